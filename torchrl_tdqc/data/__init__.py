@@ -1,0 +1,36 @@
+"""Labelled trajectory datasets in TorchRL's TED layout (see ``DESIGN.md``)."""
+from torchrl_tdqc.data.trajectories import (
+    FORMAT_VERSION,
+    REQUIRED_KEYS,
+    EpisodeIndex,
+    TaskSplit,
+    build_dataset,
+    episode_index,
+    episode_replay_buffer,
+    episodes_from_rollout,
+    keep_failed_fraction,
+    load_dataset,
+    save_dataset,
+    select_episodes,
+    split_by_task,
+    to_padded_episodes,
+    validate_trajectories,
+)
+
+__all__ = [
+    "FORMAT_VERSION",
+    "REQUIRED_KEYS",
+    "EpisodeIndex",
+    "TaskSplit",
+    "build_dataset",
+    "episode_index",
+    "episode_replay_buffer",
+    "episodes_from_rollout",
+    "keep_failed_fraction",
+    "load_dataset",
+    "save_dataset",
+    "select_episodes",
+    "split_by_task",
+    "to_padded_episodes",
+    "validate_trajectories",
+]

@@ -1,0 +1,537 @@
+"""The trajectory contract: build, validate, store, load and split labelled rollouts.
+
+A calibration dataset is a flat :class:`~tensordict.TensorDict` of steps ``[N_steps]``
+in TorchRL's TED layout, episodes contiguous (see ``DESIGN.md``):
+
+==============================  =========================  =============================================
+key                             dtype, shape per step      meaning
+==============================  =========================  =============================================
+``"episode"``                   int64 ``[]``               rollout id, unique in the dataset
+``"task_id"``                   int64 ``[]``               index into ``metadata["tasks"]``
+``"step_count"``                int64 ``[]``               t within the rollout, from 0
+``"is_init"``                   bool ``[1]``               True at t = 0
+``"success"``                   float32 ``[1]``            the episode's label, repeated on every step
+``("next", "reward")``          float32 ``[1]``            0 except on the last step, where it is the label
+``("next", "done")``            bool ``[1]``               True on the last step only
+``("next", "terminated")``      bool ``[1]``               True on the last step only
+``("next", "truncated")``       bool ``[1]``               always False: the label makes the end final
+==============================  =========================  =============================================
+
+Signals (``"token_probs"`` ``[D, K]``, ``"token_entropy"`` ``[D]``, ``"features"`` ``[F]``,
+``"action"`` ``[A]``) and any other per-step entry ride along unchanged.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.collectors.utils import split_trajectories
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import RandomSampler
+
+__all__ = [
+    "FORMAT_VERSION",
+    "REQUIRED_KEYS",
+    "EpisodeIndex",
+    "TaskSplit",
+    "build_dataset",
+    "episodes_from_rollout",
+    "validate_trajectories",
+    "episode_index",
+    "select_episodes",
+    "save_dataset",
+    "load_dataset",
+    "to_padded_episodes",
+    "split_by_task",
+    "keep_failed_fraction",
+    "episode_replay_buffer",
+]
+
+FORMAT_VERSION = 1
+_DATA_DIR = "data"
+_METADATA_FILE = "metadata.json"
+
+#: Keys every dataset carries, with their per-step shape and dtype.
+REQUIRED_KEYS: dict[NestedKey, tuple[tuple[int, ...], torch.dtype]] = {
+    "episode": ((), torch.int64),
+    "task_id": ((), torch.int64),
+    "step_count": ((), torch.int64),
+    "is_init": ((1,), torch.bool),
+    "success": ((1,), torch.float32),
+    ("next", "reward"): ((1,), torch.float32),
+    ("next", "done"): ((1,), torch.bool),
+    ("next", "terminated"): ((1,), torch.bool),
+    ("next", "truncated"): ((1,), torch.bool),
+}
+_NEXT_KEYS = ("reward", "done", "terminated", "truncated")
+
+
+def _key_name(key: NestedKey) -> str:
+    return repr(key) if isinstance(key, tuple) else f"'{key}'"
+
+
+# ----------------------------------------------------------------------------------------
+# Building
+# ----------------------------------------------------------------------------------------
+def _episode_label(episode: TensorDictBase, index: int) -> float:
+    for key in (("next", "success"), "success"):
+        if key in episode.keys(include_nested=True):
+            return float(episode.get(key)[-1].reshape(-1)[0])
+    raise ValueError(
+        f"build_dataset: episode {index} has no label: expected a 'success' or "
+        "('next', 'success') entry, or pass labels=[...]"
+    )
+
+
+def build_dataset(
+    episodes: Sequence[TensorDictBase] | TensorDictBase,
+    *,
+    labels: Sequence[float] | None = None,
+    task_ids: Sequence[int] | None = None,
+    first_episode_id: int = 0,
+    trajectory_key: NestedKey = ("collector", "traj_ids"),
+) -> TensorDict:
+    """Builds a flat dataset in the trajectory contract from whole episodes.
+
+    Args:
+        episodes: a list of per-episode tensordicts of shape ``[T_i]`` (their top-level
+            per-step entries are kept; of ``"next"`` only the contract's keys are written),
+            or a collector's flat output, which is cut into episodes with
+            :func:`episodes_from_rollout` (only complete episodes are kept).
+
+    Keyword Args:
+        labels (sequence of float, optional): each episode's success label in {0, 1}.
+            Defaults to the last step's ``("next", "success")`` (or ``"success"``).
+        task_ids (sequence of int, optional): each episode's task index. Defaults to the
+            episode's own ``"task_id"`` entry.
+        first_episode_id (int): id of the first episode; ids are consecutive.
+        trajectory_key (NestedKey): trajectory ids of a collector's output.
+
+    Returns:
+        a ``[N_steps]`` :class:`~tensordict.TensorDict` that passes :func:`validate_trajectories`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> eps = [TensorDict({"features": torch.randn(t, 3), "task_id": torch.zeros(t, dtype=torch.long)}, [t])
+        ...        for t in (4, 2)]
+        >>> td = build_dataset(eps, labels=[1.0, 0.0])
+        >>> td.batch_size, td["next", "reward"].squeeze(-1).tolist()
+        (torch.Size([6]), [0.0, 0.0, 0.0, 1.0, 0.0, 0.0])
+    """
+    if isinstance(episodes, TensorDictBase):
+        episodes = episodes_from_rollout(episodes, trajectory_key=trajectory_key)
+    episodes = list(episodes)
+    if not episodes:
+        raise ValueError("build_dataset: got no episodes")
+    for name, values in (("labels", labels), ("task_ids", task_ids)):
+        if values is not None and len(values) != len(episodes):
+            raise ValueError(
+                f"build_dataset: {name} has {len(values)} entries for {len(episodes)} episodes"
+            )
+    out = []
+    for i, episode in enumerate(episodes):
+        if episode.batch_dims != 1:
+            raise ValueError(
+                f"build_dataset: episode {i} has batch_size {tuple(episode.batch_size)}; expected [T]"
+            )
+        length = episode.batch_size[0]
+        if length == 0:
+            raise ValueError(f"build_dataset: episode {i} is empty")
+        label = float(labels[i]) if labels is not None else _episode_label(episode, i)
+        if label not in (0.0, 1.0):
+            raise ValueError(f"build_dataset: episode {i} has label {label}; expected 0 or 1")
+        if task_ids is not None:
+            task = torch.full((length,), int(task_ids[i]), dtype=torch.int64)
+        elif "task_id" in episode.keys():
+            task = episode.get("task_id").reshape(length, -1)[:, 0].to(torch.int64)
+        else:
+            raise ValueError(f"build_dataset: episode {i} has no 'task_id'; pass task_ids=[...]")
+        step = episode.exclude("next", "collector").clone()
+        last = torch.zeros(length, 1, dtype=torch.bool)
+        last[-1] = True
+        reward = torch.zeros(length, 1)
+        reward[-1] = label
+        step.update(
+            {
+                "episode": torch.full((length,), first_episode_id + i, dtype=torch.int64),
+                "task_id": task,
+                "step_count": torch.arange(length, dtype=torch.int64),
+                "is_init": torch.arange(length).unsqueeze(-1) == 0,
+                "success": torch.full((length, 1), label),
+                ("next", "reward"): reward,
+                ("next", "done"): last.clone(),
+                ("next", "terminated"): last.clone(),
+                ("next", "truncated"): torch.zeros(length, 1, dtype=torch.bool),
+            }
+        )
+        out.append(step)
+    return torch.cat(out, 0)
+
+
+def episodes_from_rollout(
+    rollout: TensorDictBase,
+    *,
+    trajectory_key: NestedKey = ("collector", "traj_ids"),
+    done_key: NestedKey = ("next", "done"),
+) -> list[TensorDictBase]:
+    """Cuts a collector's flat output into its complete episodes.
+
+    An episode is complete when its last step is done; trailing, unfinished pieces are
+    dropped (a collector's batch may end mid-episode).
+    """
+    rollout = rollout.reshape(-1)
+    if trajectory_key not in rollout.keys(include_nested=True):
+        raise ValueError(
+            f"episodes_from_rollout: key {_key_name(trajectory_key)} not found in the rollout"
+        )
+    ids = rollout.get(trajectory_key).reshape(-1)
+    done = rollout.get(done_key).reshape(len(ids), -1).any(-1)
+    episodes = []
+    for traj in torch.unique_consecutive(ids):
+        rows = (ids == traj).nonzero().squeeze(-1)
+        if not done[rows[-1]] or (rows[1:] - rows[:-1] != 1).any():
+            continue
+        episodes.append(rollout[rows])
+    return episodes
+
+
+# ----------------------------------------------------------------------------------------
+# Validation
+# ----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EpisodeIndex:
+    """Where each episode of a flat dataset lives. All fields are ``[num_episodes]``."""
+
+    episode: torch.Tensor
+    start: torch.Tensor
+    length: torch.Tensor
+    task_id: torch.Tensor
+    success: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.episode)
+
+
+def episode_index(td: TensorDictBase) -> EpisodeIndex:
+    """Episode ids, first rows, lengths, task ids and labels of a contiguous dataset."""
+    ids = td.get("episode").reshape(-1)
+    episode, length = torch.unique_consecutive(ids, return_counts=True)
+    start = torch.cumsum(length, 0) - length
+    return EpisodeIndex(
+        episode=episode,
+        start=start,
+        length=length,
+        task_id=td.get("task_id").reshape(-1)[start],
+        success=td.get("success").reshape(-1)[start],
+    )
+
+
+def _fail(what: str, key: NestedKey, episode_id: int | None = None, detail: str = "") -> None:
+    where = f" in episode {episode_id}" if episode_id is not None else ""
+    raise ValueError(f"validate_trajectories: key {_key_name(key)}: {what}{where}{detail}")
+
+
+def _first_episode(bad_rows: torch.Tensor, ids: torch.Tensor) -> int:
+    return int(ids[bad_rows.nonzero()[0, 0]])
+
+
+def validate_trajectories(
+    td: TensorDictBase, *, required_keys: Iterable[NestedKey] | None = None
+) -> EpisodeIndex:
+    """Checks a flat dataset against the trajectory contract.
+
+    Raises a :class:`ValueError` naming the key and the episode at the first violation of:
+    a missing key, a wrong dtype or per-step shape, NaN or inf in any floating entry, a
+    label not in {0, 1} or changing within an episode, a task id changing within an
+    episode, episodes that are not contiguous, ``step_count``/``is_init`` not counting from
+    0, ``done``/``terminated`` not exactly on the last step, a reward other than the label
+    on the last step and 0 elsewhere, a truncated step, an empty dataset.
+
+    Args:
+        td: a ``[N_steps]`` tensordict.
+
+    Keyword Args:
+        required_keys: extra keys that must be present (e.g. ``["token_probs"]``).
+
+    Returns:
+        the dataset's :class:`EpisodeIndex`.
+    """
+    if not isinstance(td, TensorDictBase):
+        raise TypeError(f"validate_trajectories: expected a TensorDict, got {type(td).__name__}")
+    if td.batch_dims != 1:
+        raise ValueError(
+            f"validate_trajectories: batch_size {tuple(td.batch_size)}; expected a flat [N_steps] dataset"
+        )
+    if td.batch_size[0] == 0:
+        raise ValueError("validate_trajectories: the dataset is empty (no steps, no episodes)")
+    keys = set(td.keys(include_nested=True, leaves_only=True))
+    for key in list(REQUIRED_KEYS) + list(required_keys or ()):
+        if key not in keys:
+            _fail("missing", key, detail=f"; found keys {sorted(map(str, keys))}")
+    n = td.batch_size[0]
+    for key, (shape, dtype) in REQUIRED_KEYS.items():
+        value = td.get(key)
+        if value.shape != torch.Size((n, *shape)):
+            _fail(f"shape {tuple(value.shape)}", key, detail=f"; expected {(n, *shape)}")
+        if value.dtype != dtype:
+            _fail(f"dtype {value.dtype}", key, detail=f"; expected {dtype}")
+    ids = td.get("episode")
+    for key in sorted(keys, key=str):
+        value = td.get(key)
+        if value.is_floating_point():
+            bad = ~torch.isfinite(value.reshape(n, -1)).all(-1)
+            if bad.any():
+                _fail("NaN or inf", key, _first_episode(bad, ids))
+
+    index = episode_index(td)
+    if len(torch.unique(index.episode)) != len(index):
+        counts = torch.bincount(index.episode - index.episode.min())
+        repeated = int((counts > 1).nonzero()[0, 0] + index.episode.min())
+        _fail("episodes are not contiguous (an id appears in two separate blocks)", "episode", repeated)
+    episode_of_row = torch.repeat_interleave(torch.arange(len(index)), index.length)
+    first_row = index.start[episode_of_row]
+    last_row = (index.start + index.length - 1)[episode_of_row]
+    rows = torch.arange(n)
+    is_last = (rows == last_row).unsqueeze(-1)
+
+    def check(ok: torch.Tensor, what: str, key: NestedKey) -> None:
+        ok = ok.reshape(n, -1).all(-1)
+        if not ok.all():
+            _fail(what, key, _first_episode(~ok, ids))
+
+    success = td.get("success")
+    check((success == 0) | (success == 1), "label not in {0, 1}", "success")
+    check(success == success[first_row], "label changes within the episode", "success")
+    task = td.get("task_id")
+    check(task == task[first_row], "task id changes within the episode", "task_id")
+    check(td.get("step_count") == rows - first_row, "step_count does not count 0, 1, ... ", "step_count")
+    check(td.get("is_init") == (rows == first_row).unsqueeze(-1), "is_init not exactly on step 0", "is_init")
+    check(td.get(("next", "done")) == is_last, "done not exactly on the last step", ("next", "done"))
+    check(
+        td.get(("next", "terminated")) == is_last,
+        "terminated not exactly on the last step",
+        ("next", "terminated"),
+    )
+    check(~td.get(("next", "truncated")), "truncated step (the label makes every end final)", ("next", "truncated"))
+    check(
+        td.get(("next", "reward")) == torch.where(is_last, success, torch.zeros_like(success)),
+        "reward is not the label on the last step and 0 elsewhere",
+        ("next", "reward"),
+    )
+    return index
+
+
+# ----------------------------------------------------------------------------------------
+# Selecting, splitting
+# ----------------------------------------------------------------------------------------
+def select_episodes(td: TensorDictBase, episode_ids: torch.Tensor | Sequence[int]) -> TensorDictBase:
+    """The steps of the given episodes, in the dataset's order (a copy)."""
+    episode_ids = torch.as_tensor(episode_ids, dtype=torch.int64)
+    return td[torch.isin(td.get("episode").reshape(-1), episode_ids)]
+
+
+@dataclass
+class TaskSplit:
+    """A seen/unseen task split and a train/val-seen split of the seen tasks' episodes."""
+
+    train: TensorDictBase
+    val_seen: TensorDictBase
+    unseen: TensorDictBase
+    seen_tasks: list[int]
+    unseen_tasks: list[int]
+    seed: int
+
+
+def split_by_task(
+    td: TensorDictBase,
+    seed: int,
+    unseen_fraction: float = 0.3,
+    train_fraction: float = 0.6,
+) -> TaskSplit:
+    """Splits tasks into seen and unseen, and each seen task's episodes into train and val-seen.
+
+    ``round(unseen_fraction * num_tasks)`` tasks (at least one) are held out; each seen
+    task's episodes are shuffled and ``round(train_fraction * n)`` of them go to train (at
+    least one, leaving at least one for val-seen). The same ``seed`` always gives the
+    same split (a private :class:`torch.Generator`; global RNG state is untouched).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> eps = [TensorDict({"x": torch.ones(2, 1)}, [2]) for _ in range(12)]
+        >>> td = build_dataset(eps, labels=[1, 0] * 6, task_ids=[0, 1, 2, 3] * 3)
+        >>> split = split_by_task(td, seed=0)
+        >>> len(split.seen_tasks), len(split.unseen_tasks)
+        (3, 1)
+    """
+    if not 0 < unseen_fraction < 1:
+        raise ValueError(f"split_by_task: unseen_fraction={unseen_fraction}; expected in (0, 1)")
+    if not 0 < train_fraction < 1:
+        raise ValueError(f"split_by_task: train_fraction={train_fraction}; expected in (0, 1)")
+    index = episode_index(td)
+    tasks = torch.unique(index.task_id)
+    if len(tasks) < 2:
+        raise ValueError(
+            f"split_by_task: the dataset has {len(tasks)} task(s); a seen/unseen split needs at least 2"
+        )
+    generator = torch.Generator().manual_seed(int(seed))
+    num_unseen = min(max(1, round(unseen_fraction * len(tasks))), len(tasks) - 1)
+    order = tasks[torch.randperm(len(tasks), generator=generator)]
+    unseen_tasks = sorted(order[:num_unseen].tolist())
+    seen_tasks = sorted(order[num_unseen:].tolist())
+    train_ids, val_ids = [], []
+    for task in seen_tasks:
+        episodes = index.episode[index.task_id == task]
+        if len(episodes) < 2:
+            raise ValueError(
+                f"split_by_task: seen task {task} has {len(episodes)} episode(s); "
+                "a train/val-seen split needs at least 2"
+            )
+        episodes = episodes[torch.randperm(len(episodes), generator=generator)]
+        num_train = min(max(1, round(train_fraction * len(episodes))), len(episodes) - 1)
+        train_ids.append(episodes[:num_train])
+        val_ids.append(episodes[num_train:])
+    unseen_ids = index.episode[torch.isin(index.task_id, torch.tensor(unseen_tasks))]
+    return TaskSplit(
+        train=select_episodes(td, torch.cat(train_ids)),
+        val_seen=select_episodes(td, torch.cat(val_ids)),
+        unseen=select_episodes(td, unseen_ids),
+        seen_tasks=seen_tasks,
+        unseen_tasks=unseen_tasks,
+        seed=int(seed),
+    )
+
+
+def keep_failed_fraction(td: TensorDictBase, fraction: float, seed: int) -> TensorDictBase:
+    """Keeps every successful episode and ``round(fraction * n_failed)`` failed ones.
+
+    The failed episodes kept are drawn uniformly with ``seed``; for the paper's ablation
+    over 100/60/30/10% of failed training rollouts.
+    """
+    if not 0 <= fraction <= 1:
+        raise ValueError(f"keep_failed_fraction: fraction={fraction}; expected in [0, 1]")
+    index = episode_index(td)
+    failed = index.episode[index.success == 0]
+    generator = torch.Generator().manual_seed(int(seed))
+    kept_failed = failed[torch.randperm(len(failed), generator=generator)[: round(fraction * len(failed))]]
+    return select_episodes(td, torch.cat([index.episode[index.success == 1], kept_failed]))
+
+
+# ----------------------------------------------------------------------------------------
+# Padded [B, T] episodes
+# ----------------------------------------------------------------------------------------
+def to_padded_episodes(td: TensorDictBase, *, mask_key: NestedKey = "mask") -> TensorDictBase:
+    """Turns a flat dataset into ``[B, T]`` whole episodes with a boolean mask.
+
+    The layout is that of ``torchrl.collectors.utils.split_trajectories(td,
+    trajectory_key="episode")``: episodes in the dataset's order, zero padding after
+    each episode's end (so padding has ``is_init=False`` and ``done=False``), and
+    ``mask`` ``[B, T]`` True on real steps.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = build_dataset([TensorDict({"x": torch.ones(t, 1)}, [t]) for t in (3, 1)],
+        ...                    labels=[1, 0], task_ids=[0, 0])
+        >>> to_padded_episodes(td)["mask"].tolist()
+        [[True, True, True], [True, False, False]]
+    """
+    padded = split_trajectories(td, trajectory_key="episode")
+    if mask_key != "mask":
+        padded.rename_key_("mask", mask_key)
+    return padded
+
+
+def episode_replay_buffer(
+    padded: TensorDictBase, *, batch_size: int, generator: torch.Generator | None = None
+) -> TensorDictReplayBuffer:
+    """A TorchRL replay buffer whose items are whole padded episodes ``[T]``.
+
+    ``buffer.sample()`` returns a ``[batch_size, T]`` batch of episodes drawn uniformly
+    with replacement, as Algorithm 1 of the paper samples rollouts.
+    """
+    if padded.batch_dims != 2:
+        raise ValueError(
+            f"episode_replay_buffer: expected [B, T] episodes, got batch_size {tuple(padded.batch_size)}"
+        )
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(padded.batch_size[0]),
+        sampler=RandomSampler(),
+        batch_size=batch_size,
+        generator=generator,
+    )
+    buffer.extend(padded)
+    return buffer
+
+
+# ----------------------------------------------------------------------------------------
+# Storage
+# ----------------------------------------------------------------------------------------
+def save_dataset(td: TensorDictBase, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> Path:
+    """Validates, then writes a dataset memory-mapped with a JSON metadata file.
+
+    The dataset is written under a temporary name beside ``path`` and renamed into
+    place, so an interrupted save leaves a previous dataset at ``path`` intact.
+
+    Returns:
+        the dataset folder.
+    """
+    index = validate_trajectories(td)
+    path = Path(path)
+    metadata = dict(metadata or {})
+    try:
+        json.dumps(metadata)
+    except TypeError as err:
+        raise TypeError(f"save_dataset: metadata is not JSON-serialisable: {err}") from None
+    metadata.update(
+        format_version=FORMAT_VERSION,
+        num_steps=int(td.batch_size[0]),
+        num_episodes=len(index),
+        success_rate=float(index.success.mean()),
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
+    try:
+        td.memmap(tmp / _DATA_DIR)
+        (tmp / _METADATA_FILE).write_text(json.dumps(metadata, indent=2, sort_keys=True))
+        old = None
+        if path.exists():
+            old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
+            os.replace(path, old)
+        os.replace(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return path
+
+
+def load_dataset(path: str | os.PathLike, *, validate: bool = True) -> tuple[TensorDict, dict[str, Any]]:
+    """Loads a dataset written by :func:`save_dataset`.
+
+    Returns:
+        ``(td, metadata)``: the memory-mapped ``[N_steps]`` tensordict and its metadata.
+    """
+    path = Path(path)
+    if not (path / _METADATA_FILE).is_file() or not (path / _DATA_DIR).is_dir():
+        raise FileNotFoundError(f"load_dataset: no dataset at {path} (expected {_DATA_DIR}/ and {_METADATA_FILE})")
+    metadata = json.loads((path / _METADATA_FILE).read_text())
+    if metadata.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"load_dataset: {path} has format_version {metadata.get('format_version')}; "
+            f"this library reads version {FORMAT_VERSION}"
+        )
+    td = TensorDict.load_memmap(path / _DATA_DIR)
+    if validate:
+        validate_trajectories(td)
+    return td, metadata
+
