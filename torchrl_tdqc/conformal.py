@@ -1,0 +1,583 @@
+"""Conformal alarm rules: split-conformal thresholds, functional bands, an online monitor.
+
+All alarms compare a *failure score* (``1 - state_value``, higher = more likely to fail) with a
+threshold: an alarm is raised at step ``t`` when ``failure_score[t] > delta_t``.
+
+* :func:`split_conformal_threshold`: one scalar threshold from per-episode scores, with the
+  finite-sample ``(n + 1)`` quantile.
+* :class:`FunctionalConformalBand`: the paper's one-sided functional band (appendix
+  "Functional Conformal Prediction", after Diquigiovanni et al. 2021) with the
+  corrections of ``reference-notes.md``: deviations ``D_j = max_t (x_j(t) - mu(t)) / s(t)``
+  (failure scores *above* the mean are what an alarm is about) and the finite-sample
+  ``ceil((|B| + 1)(1 - alpha))``-th smallest ``D_j``.
+* :class:`EarlyStoppingMonitor`: a TensorDict module that runs a success predictor step by
+  step and writes ``"stop"`` when the failure score crosses the band (paper Algorithm 2).
+* :func:`evaluate_band` and :func:`sweep_alpha`: offline alarms and detection rates.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from torchrl_tdqc.metrics import (
+    ArrayLike,
+    DetectionMetrics,
+    _check_labels,
+    _check_mask,
+    _check_scores,
+    _check_task_ids,
+    _pad_with_last,
+    _to_numpy,
+    detection_metrics,
+    first_alarm,
+)
+
+__all__ = [
+    "conformal_rank",
+    "min_calibration_size",
+    "split_conformal_threshold",
+    "functional_band_arrays",
+    "FunctionalConformalBand",
+    "evaluate_band",
+    "AlphaSweep",
+    "sweep_alpha",
+    "EarlyStoppingMonitor",
+]
+
+# (n + 1)(1 - alpha) is often an integer in exact arithmetic (n = 19, alpha = 0.05); without
+# the slack, float rounding would push ceil() one rank up and make the band needlessly wide.
+_RANK_SLACK = 1e-9
+
+
+def _check_alpha(alpha: float, where: str) -> float:
+    if isinstance(alpha, bool) or not isinstance(alpha, (int, float, np.floating)):
+        raise TypeError(f"{where}alpha: expected a float in (0, 1), got {type(alpha).__name__}")
+    alpha = float(alpha)
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"{where}alpha: must lie in the open interval (0, 1), got {alpha}")
+    return alpha
+
+
+def conformal_rank(n: int, alpha: float) -> int:
+    """The finite-sample rank ``ceil((n + 1)(1 - alpha))`` (1-based); may exceed ``n``."""
+    return int(math.ceil((n + 1) * (1.0 - alpha) - _RANK_SLACK))
+
+
+def min_calibration_size(alpha: float) -> int:
+    """Smallest ``n`` with ``ceil((n + 1)(1 - alpha)) <= n``, i.e. a finite conformal quantile.
+
+    Examples:
+        >>> min_calibration_size(0.1), min_calibration_size(0.05)
+        (9, 19)
+    """
+    alpha = _check_alpha(alpha, "min_calibration_size: ")
+    n = max(1, int(math.floor((1.0 - alpha) / alpha)) - 1)
+    while conformal_rank(n, alpha) > n:
+        n += 1
+    return n
+
+
+def split_conformal_threshold(
+    scores: ArrayLike,
+    alpha: float,
+    *,
+    calibrate_on: str = "success",
+) -> float:
+    """A scalar alarm threshold on per-episode failure scores, finite-sample valid.
+
+    Args:
+        scores: ``[N]`` per-episode failure scores of calibration episodes of *one* class
+            (e.g. the max failure score before the task's minimum length).
+        alpha: miscoverage level in (0, 1).
+
+    Keyword Args:
+        calibrate_on: which class ``scores`` come from.
+
+            * ``"success"``: the ``ceil((N + 1)(1 - alpha))``-th smallest score, so that a new
+              exchangeable *successful* episode has ``score <= threshold`` (no false alarm)
+              with probability ``>= 1 - alpha``.
+            * ``"failure"``: the ``floor((N + 1) alpha)``-th smallest score, so that a new
+              *failed* episode has ``score >= threshold`` with probability ``>= 1 - alpha``
+              (flag with ``score >= threshold`` for this guarantee).
+
+    Raises:
+        ValueError: when ``N`` is too small for ``alpha`` (the rank falls outside ``1..N``).
+
+    Examples:
+        >>> import numpy as np
+        >>> split_conformal_threshold(np.arange(1.0, 20.0), 0.1)
+        18.0
+        >>> split_conformal_threshold(np.arange(1.0, 20.0), 0.1, calibrate_on="failure")
+        2.0
+    """
+    where = "split_conformal_threshold: "
+    alpha = _check_alpha(alpha, where)
+    values = _to_numpy("scores", scores).astype(np.float64)
+    if values.ndim != 1 or values.shape[0] == 0:
+        raise ValueError(f"{where}scores: expected a non-empty [N] array, got shape {tuple(values.shape)}")
+    if not np.isfinite(values).all():
+        raise ValueError(f"{where}scores: non-finite values")
+    n = values.shape[0]
+    if calibrate_on == "success":
+        rank = conformal_rank(n, alpha)
+    elif calibrate_on == "failure":
+        rank = int(math.floor((n + 1) * alpha + _RANK_SLACK))
+    else:
+        raise ValueError(f"{where}calibrate_on: expected 'success' or 'failure', got {calibrate_on!r}")
+    if not 1 <= rank <= n:
+        raise ValueError(
+            f"{where}{n} calibration episodes are too few for alpha={alpha}: need at least "
+            f"{min_calibration_size(alpha)}"
+        )
+    return float(np.sort(values)[rank - 1])
+
+
+def functional_band_arrays(
+    curves_a: np.ndarray,
+    curves_b: np.ndarray,
+    alpha: float,
+    *,
+    min_modulation: float = 1e-6,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The functional band on already padded curves, vectorised over leading batch dims.
+
+    Args:
+        curves_a: ``[..., N_A, T]`` failure-score curves of split A (mean and modulation).
+        curves_b: ``[..., N_B, T]`` curves of split B (the band width).
+        alpha: miscoverage level in (0, 1).
+
+    Keyword Args:
+        min_modulation: floor of the modulation ``s(t)``. Where every A-curve equals the mean,
+            ``s(t) = 0`` would divide by zero; any positive modulation fitted on A alone keeps
+            the guarantee, so the floor only trades width, never validity.
+
+    Returns:
+        ``(mu [..., T], s [..., T], h [...])``; the band is ``mu + h[..., None] * s``.
+
+    Algorithm (paper appendix, corrected): ``mu(t)`` = mean of A;
+    ``M_k = max_t |x_k(t) - mu(t)|``; with ``r_A = ceil((N_A + 1)(1 - alpha))``, the trimmed set
+    ``H`` is all of A if ``r_A > N_A``, else the A-curves with ``M_k <= `` the ``r_A``-th smallest
+    ``M``; ``s(t) = max_{k in H} |x_k(t) - mu(t)|``; ``D_j = max_t (x_j(t) - mu(t)) / s(t)`` over B;
+    ``h`` = the ``ceil((N_B + 1)(1 - alpha))``-th smallest ``D_j``.
+    """
+    where = "functional_band_arrays: "
+    alpha = _check_alpha(alpha, where)
+    curves_a = np.asarray(curves_a, dtype=np.float64)
+    curves_b = np.asarray(curves_b, dtype=np.float64)
+    if curves_a.ndim < 2 or curves_b.ndim != curves_a.ndim or curves_a.shape[-1] != curves_b.shape[-1]:
+        raise ValueError(
+            f"{where}curves_a {tuple(curves_a.shape)} and curves_b {tuple(curves_b.shape)} must be "
+            "[..., N, T] with the same leading dims and T"
+        )
+    n_a, n_b = curves_a.shape[-2], curves_b.shape[-2]
+    rank_b = conformal_rank(n_b, alpha)
+    if n_a < 1 or rank_b > n_b:
+        raise ValueError(
+            f"{where}{n_b} curves in split B are too few for alpha={alpha}: need at least "
+            f"{min_calibration_size(alpha)} (and split A needs at least 1, got {n_a})"
+        )
+    mu = curves_a.mean(axis=-2)
+    deviation_a = np.abs(curves_a - mu[..., None, :])
+    sup_a = deviation_a.max(axis=-1)
+    rank_a = conformal_rank(n_a, alpha)
+    if rank_a > n_a:
+        keep = np.ones(sup_a.shape, dtype=bool)
+    else:
+        gamma = np.sort(sup_a, axis=-1)[..., rank_a - 1]
+        keep = sup_a <= gamma[..., None]
+    modulation = np.where(keep[..., None], deviation_a, -np.inf).max(axis=-2)
+    modulation = np.maximum(modulation, min_modulation)
+    scores_b = ((curves_b - mu[..., None, :]) / modulation[..., None, :]).max(axis=-1)
+    width = np.sort(scores_b, axis=-1)[..., rank_b - 1]
+    return mu, modulation, width
+
+
+def _band_tail(band: np.ndarray, length: int) -> np.ndarray:
+    return band[np.minimum(np.arange(length), band.shape[0] - 1)]
+
+
+class FunctionalConformalBand:
+    """One-sided functional conformal band ``delta_t`` for failure-score curves.
+
+    Fit on the failure-score curves of *successful* calibration episodes. Under
+    exchangeability, a new successful episode's curve stays at or below ``delta_t`` at every
+    step with probability ``>= 1 - alpha`` (marginally over calibration and test draws).
+    Curves of different lengths are padded to the longest by repeating their last value, and
+    the band extends past its fitted horizon with its last value, so a test episode of any
+    length is judged consistently.
+
+    Args:
+        alpha: miscoverage level in (0, 1).
+
+    Keyword Args:
+        fit_fraction: share of the calibration episodes in split A (mean and modulation);
+            the rest (split B) sets the width. Defaults to 0.5.
+        seed: seed of the A/B split.
+        min_modulation: floor of the modulation ``s(t)`` (see :func:`functional_band_arrays`).
+
+    Attributes (after :meth:`fit`):
+        mean_ (np.ndarray): ``[T]`` mean curve ``mu(t)`` of split A.
+        modulation_ (np.ndarray): ``[T]`` modulation ``s(t)``.
+        width_ (float): ``h``.
+        horizon_ (int): ``T``, the longest calibration episode.
+        num_fit_, num_calibration_ (int): ``|A|`` and ``|B|``.
+
+    Examples:
+        >>> import numpy as np
+        >>> rng = np.random.default_rng(0)
+        >>> curves = rng.uniform(0, 0.3, size=(60, 20))
+        >>> band = FunctionalConformalBand(0.1, seed=0).fit(curves, np.ones((60, 20), dtype=bool))
+        >>> band.band(25).shape, band.num_fit_, band.num_calibration_
+        ((25,), 30, 30)
+        >>> bool((band.band() >= band.mean_).all())
+        True
+    """
+
+    def __init__(
+        self,
+        alpha: float,
+        *,
+        fit_fraction: float = 0.5,
+        seed: int = 0,
+        min_modulation: float = 1e-6,
+    ) -> None:
+        where = "FunctionalConformalBand: "
+        self.alpha = _check_alpha(alpha, where)
+        if not 0.0 < float(fit_fraction) < 1.0:
+            raise ValueError(f"{where}fit_fraction must lie in (0, 1), got {fit_fraction}")
+        if not float(min_modulation) > 0.0:
+            raise ValueError(f"{where}min_modulation must be > 0, got {min_modulation}")
+        self.fit_fraction = float(fit_fraction)
+        self.seed = int(seed)
+        self.min_modulation = float(min_modulation)
+        self.mean_: np.ndarray | None = None
+        self.modulation_: np.ndarray | None = None
+        self.width_: float | None = None
+        self.horizon_: int | None = None
+        self.num_fit_: int | None = None
+        self.num_calibration_: int | None = None
+
+    def __repr__(self) -> str:
+        fitted = "" if self.width_ is None else f", horizon={self.horizon_}, width={self.width_:.4g}"
+        return f"{type(self).__name__}(alpha={self.alpha}, fit_fraction={self.fit_fraction}, seed={self.seed}{fitted})"
+
+    @property
+    def fitted(self) -> bool:
+        return self.width_ is not None
+
+    def split_sizes(self, num_episodes: int) -> tuple[int, int]:
+        """``(|A|, |B|)`` for ``num_episodes`` calibration episodes."""
+        n_a = int(round(self.fit_fraction * num_episodes))
+        n_a = min(max(n_a, 1), num_episodes - 1)
+        return n_a, num_episodes - n_a
+
+    def fit(
+        self,
+        failure_score: ArrayLike,
+        mask: ArrayLike,
+        success: ArrayLike | None = None,
+    ) -> "FunctionalConformalBand":
+        """Fits the band on successful calibration episodes.
+
+        Args:
+            failure_score: ``[B, T]`` (or ``[B, T, 1]``) failure-score curves.
+            mask: ``[B, T]`` bool padding mask.
+            success: ``[B]`` labels; when given, only episodes with label 1 are used.
+                Without it every episode is taken as successful.
+
+        Raises:
+            ValueError: on malformed input, or when split B is too small for ``alpha``
+                (the message says how many successful episodes are needed).
+        """
+        where = "FunctionalConformalBand.fit: "
+        curves = _check_scores("failure_score", failure_score, where)
+        mask_np = _to_numpy("mask", mask)
+        if mask_np.ndim == 3 and mask_np.shape[-1] == 1:
+            mask_np = mask_np[..., 0]
+        lengths = _check_mask(mask_np, curves.shape, where)
+        if not np.isfinite(curves[mask_np.astype(bool)]).all():
+            raise ValueError(f"{where}failure_score: non-finite values on unpadded steps")
+        if success is not None:
+            keep = _check_labels(success, curves.shape[0], where) == 1
+            curves, lengths = curves[keep], lengths[keep]
+        n = curves.shape[0]
+        needed = min_calibration_size(self.alpha)
+        n_a, n_b = self.split_sizes(n) if n >= 2 else (n, 0)
+        if n < 2 or n_b < needed:
+            total = needed + max(1, int(math.ceil(needed * self.fit_fraction / (1 - self.fit_fraction))))
+            raise ValueError(
+                f"{where}{n} successful calibration episodes give {n_b} in split B, too few for "
+                f"alpha={self.alpha}: split B needs at least {needed} (about {total} episodes with "
+                f"fit_fraction={self.fit_fraction})"
+            )
+        horizon = int(lengths.max())
+        curves = _pad_with_last(curves[:, :horizon], lengths)
+        order = np.random.default_rng(self.seed).permutation(n)
+        mu, modulation, width = functional_band_arrays(
+            curves[order[:n_a]], curves[order[n_a:]], self.alpha, min_modulation=self.min_modulation
+        )
+        self.mean_, self.modulation_, self.width_ = mu, modulation, float(width)
+        self.horizon_, self.num_fit_, self.num_calibration_ = horizon, n_a, n_b
+        return self
+
+    def _require_fit(self, what: str) -> None:
+        if not self.fitted:
+            raise RuntimeError(f"FunctionalConformalBand.{what}: call fit() first")
+
+    def band(self, length: int | None = None) -> np.ndarray:
+        """``delta_t = mu(t) + h s(t)`` for ``t < length`` (``[length]``); past the fitted
+        horizon the last value repeats. ``length=None`` gives the fitted horizon."""
+        self._require_fit("band")
+        values = self.mean_ + self.width_ * self.modulation_
+        if length is None:
+            return values
+        if int(length) < 1:
+            raise ValueError(f"FunctionalConformalBand.band: length must be >= 1, got {length}")
+        return _band_tail(values, int(length))
+
+    def alarms(self, failure_score: ArrayLike, mask: ArrayLike) -> np.ndarray:
+        """First step with ``failure_score > delta_t`` per episode ``[B]`` (``-1``: none)."""
+        self._require_fit("alarms")
+        return first_alarm(failure_score, mask, self.band())
+
+    def covered(self, failure_score: ArrayLike, mask: ArrayLike) -> np.ndarray:
+        """``[B]`` True where the whole curve stays at or below the band."""
+        return self.alarms(failure_score, mask) < 0
+
+
+def evaluate_band(
+    band: FunctionalConformalBand | ArrayLike | float,
+    failure_score: ArrayLike,
+    mask: ArrayLike,
+    success: ArrayLike,
+    task_id: ArrayLike | None = None,
+) -> tuple[np.ndarray, DetectionMetrics]:
+    """Applies a band (or a scalar threshold) to offline failure-score curves.
+
+    Args:
+        band: a fitted :class:`FunctionalConformalBand`, a ``[T']`` array ``delta_t``
+            (last value repeats), or a scalar threshold.
+        failure_score: ``[B, T]`` failure scores of test episodes.
+        mask: ``[B, T]`` bool padding mask.
+        success: ``[B]`` labels in {0, 1}.
+        task_id: ``[B]`` task ids for per-task rates.
+
+    Returns:
+        ``(alarm_step [B], metrics)``: the first alarm step (``-1``: none) and the detection
+        rates (failure = positive; detection time over failed episodes, 1.0 when no alarm).
+
+    Examples:
+        >>> import numpy as np
+        >>> score = np.array([[0.1, 0.9], [0.1, 0.2], [0.8, 0.1], [0.1, 0.1]])
+        >>> alarm, m = evaluate_band(np.array([0.5, 0.5]), score, np.ones((4, 2), dtype=bool),
+        ...                          np.array([0, 0, 1, 1]))
+        >>> alarm.tolist(), m.tpr, m.fpr, m.mean_detection_time
+        ([1, -1, 0, -1], 0.5, 0.5, 0.75)
+    """
+    if isinstance(band, FunctionalConformalBand):
+        band._require_fit("evaluate_band")
+        band = band.band()
+    alarm = first_alarm(failure_score, mask, band)
+    return alarm, detection_metrics(alarm, mask, success, task_id)
+
+
+@dataclass
+class AlphaSweep:
+    """Detection rates against the miscoverage level (arrays aligned with ``alphas``).
+
+    Attributes:
+        alphas, tpr, fpr, tnr, fnr, balanced_accuracy, mean_detection_time: ``[A]`` arrays.
+        bands: ``[A]`` fitted bands.
+    """
+
+    alphas: np.ndarray
+    tpr: np.ndarray
+    fpr: np.ndarray
+    tnr: np.ndarray
+    fnr: np.ndarray
+    balanced_accuracy: np.ndarray
+    mean_detection_time: np.ndarray
+    bands: list[FunctionalConformalBand]
+
+
+def sweep_alpha(
+    calibration_score: ArrayLike,
+    calibration_mask: ArrayLike,
+    test_score: ArrayLike,
+    test_mask: ArrayLike,
+    test_success: ArrayLike,
+    *,
+    alphas: Sequence[float] = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3),
+    calibration_success: ArrayLike | None = None,
+    test_task_id: ArrayLike | None = None,
+    fit_fraction: float = 0.5,
+    seed: int = 0,
+) -> AlphaSweep:
+    """Fits one band per ``alpha`` on calibration curves and measures TPR/FPR on test curves.
+
+    Args:
+        calibration_score: ``[B_c, T_c]`` failure-score curves of calibration episodes
+            (successful ones, or filtered by ``calibration_success``).
+        calibration_mask: ``[B_c, T_c]`` padding mask.
+        test_score: ``[B, T]`` failure-score curves to judge (e.g. unseen tasks).
+        test_mask: ``[B, T]`` padding mask.
+        test_success: ``[B]`` labels in {0, 1}.
+
+    Keyword Args:
+        alphas: miscoverage levels; all are checked before any fit.
+        calibration_success: ``[B_c]`` labels; only successes are used when given.
+        test_task_id: ``[B]`` task ids (for per-task rates inside each band's metrics).
+        fit_fraction, seed: passed to :class:`FunctionalConformalBand` (same split for every alpha).
+
+    Examples:
+        >>> import numpy as np
+        >>> rng = np.random.default_rng(0)
+        >>> cal = rng.uniform(0, 0.5, size=(100, 10))
+        >>> test = np.concatenate([rng.uniform(0, 0.5, (50, 10)), rng.uniform(0.3, 1, (50, 10))])
+        >>> labels = np.r_[np.ones(50), np.zeros(50)].astype(int)
+        >>> ones = np.ones((100, 10), dtype=bool)
+        >>> sweep = sweep_alpha(cal, ones, test, ones, labels, alphas=(0.1, 0.3))
+        >>> bool(sweep.fpr[0] <= sweep.fpr[1]), bool(sweep.tpr[0] <= sweep.tpr[1])
+        (True, True)
+    """
+    alphas = [_check_alpha(a, "sweep_alpha: ") for a in alphas]
+    if not alphas:
+        raise ValueError("sweep_alpha: alphas is empty")
+    rows = []
+    bands = []
+    for alpha in alphas:
+        band = FunctionalConformalBand(alpha, fit_fraction=fit_fraction, seed=seed)
+        bands.append(band.fit(calibration_score, calibration_mask, calibration_success))
+    for band in bands:
+        _, metrics = evaluate_band(band, test_score, test_mask, test_success, test_task_id)
+        rows.append(metrics)
+    column = lambda name: np.array([getattr(r, name) for r in rows], dtype=np.float64)  # noqa: E731
+    return AlphaSweep(
+        alphas=np.asarray(alphas, dtype=np.float64),
+        tpr=column("tpr"),
+        fpr=column("fpr"),
+        tnr=column("tnr"),
+        fnr=column("fnr"),
+        balanced_accuracy=column("balanced_accuracy"),
+        mean_detection_time=column("mean_detection_time"),
+        bands=bands,
+    )
+
+
+class EarlyStoppingMonitor(TensorDictModuleBase):
+    """Online early stopping: a success predictor plus a band, step by step (paper Alg. 2).
+
+    At each step it runs ``predictor`` (any TensorDict module writing ``"state_value"`` =
+    P(success), ``[..., 1]``), and writes
+
+    * ``"failure_score"`` ``[..., 1]`` = ``1 - state_value``;
+    * ``"band"`` ``[..., 1]`` = ``delta_t`` at ``t = step_count`` (past the band's length its
+      last value);
+    * ``"stop"`` bool ``[..., 1]`` = ``failure_score > band`` at this step.
+
+    Recurrent predictors (TorchRL ``GRUModule``/``LSTMModule`` inside) work as in any TorchRL
+    recurrent policy: the env needs ``InitTracker`` (``"is_init"``), ``StepCounter``
+    (``"step_count"``) and the predictor's primer, which :meth:`make_tensordict_primer`
+    returns; the recurrent state travels through ``("next", <state>)`` and ``step_mdp``.
+    Put the monitor before the actor in a ``TensorDictSequential``; ending the episode on
+    ``"stop"`` is the caller's choice (e.g. an env transform reading it).
+
+    Keyword Args:
+        predictor (TensorDictModuleBase): the success predictor.
+        band: a fitted :class:`FunctionalConformalBand`, a ``[T]`` tensor/array of ``delta_t``,
+            or a scalar threshold (e.g. from :func:`split_conformal_threshold`).
+        step_count_key (NestedKey): step counter written by ``StepCounter``. Defaults to
+            ``"step_count"``.
+        value_key (NestedKey): the predictor's output. Defaults to ``"state_value"``.
+        failure_score_key, band_key, stop_key (NestedKey): output keys. Default to
+            ``"failure_score"``, ``"band"``, ``"stop"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> predictor = TensorDictModule(
+        ...     torch.nn.Sequential(torch.nn.Linear(3, 1), torch.nn.Sigmoid()),
+        ...     in_keys=["observation"], out_keys=["state_value"])
+        >>> monitor = EarlyStoppingMonitor(predictor=predictor, band=torch.tensor([0.25, 0.75]))
+        >>> td = TensorDict({"observation": torch.zeros(4, 3),
+        ...                  "step_count": torch.tensor([[0], [1], [2], [7]])}, [4])
+        >>> monitor(td)["band"].squeeze(-1).tolist()
+        [0.25, 0.75, 0.75, 0.75]
+        >>> monitor(td)["stop"].shape, monitor(td)["stop"].dtype
+        (torch.Size([4, 1]), torch.bool)
+    """
+
+    def __init__(
+        self,
+        *,
+        predictor: TensorDictModuleBase,
+        band: FunctionalConformalBand | torch.Tensor | np.ndarray | float,
+        step_count_key: NestedKey = "step_count",
+        value_key: NestedKey = "state_value",
+        failure_score_key: NestedKey = "failure_score",
+        band_key: NestedKey = "band",
+        stop_key: NestedKey = "stop",
+    ) -> None:
+        super().__init__()
+        where = "EarlyStoppingMonitor: "
+        if not isinstance(predictor, TensorDictModuleBase):
+            raise TypeError(f"{where}predictor must be a TensorDictModuleBase, got {type(predictor).__name__}")
+        if value_key not in predictor.out_keys:
+            raise ValueError(f"{where}predictor writes {predictor.out_keys}, not value_key={value_key!r}")
+        if isinstance(band, FunctionalConformalBand):
+            band._require_fit("EarlyStoppingMonitor")
+            band = band.band()
+        values = torch.as_tensor(np.asarray(_to_numpy("band", band), dtype=np.float64))
+        values = values.to(torch.get_default_dtype()).reshape(-1)
+        if values.numel() == 0 or torch.isnan(values).any():
+            raise ValueError(f"{where}band: expected a non-empty band without NaN, got {tuple(values.shape)}")
+        self.predictor = predictor
+        self.register_buffer("band_values", values)
+        self.step_count_key = step_count_key
+        self.value_key = value_key
+        self.failure_score_key = failure_score_key
+        self.band_key = band_key
+        self.stop_key = stop_key
+        in_keys = list(predictor.in_keys)
+        if step_count_key not in in_keys:
+            in_keys.append(step_count_key)
+        self.in_keys = in_keys
+        self.out_keys = list(predictor.out_keys) + [failure_score_key, band_key, stop_key]
+
+    def make_tensordict_primer(self):
+        """The predictor's primer (its own ``make_tensordict_primer()``, else those of its
+        submodules via ``torchrl.modules.utils.get_primers_from_module``), or ``None``.
+
+        Use this rather than ``get_primers_from_module(monitor)``, which would also find the
+        predictor's submodules and add their primers twice.
+        """
+        if hasattr(self.predictor, "make_tensordict_primer"):
+            return self.predictor.make_tensordict_primer()
+        from torchrl.modules.utils import get_primers_from_module
+
+        return get_primers_from_module(self.predictor, warn=False)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.step_count_key not in tensordict.keys(include_nested=True):
+            raise KeyError(
+                f"EarlyStoppingMonitor: {self.step_count_key!r} is missing; add torchrl.envs.StepCounter to the env"
+            )
+        tensordict = self.predictor(tensordict)
+        failure = 1.0 - tensordict.get(self.value_key)
+        step = tensordict.get(self.step_count_key)
+        if step.dim() == failure.dim() - 1:
+            step = step.unsqueeze(-1)
+        index = step.clamp(0, self.band_values.numel() - 1).long()
+        band = self.band_values[index].to(failure.dtype)
+        tensordict.set(self.failure_score_key, failure)
+        tensordict.set(self.band_key, band)
+        tensordict.set(self.stop_key, failure > band)
+        return tensordict
