@@ -1,0 +1,92 @@
+"""Behaviour cloning of :class:`~envs.policy.TokenPolicy` on expert demonstrations, cached."""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tqdm.auto import trange
+
+from envs.cache import announce, cache_path
+from envs.demos import load_demos
+from envs.policy import TokenPolicy, tokenize
+from envs.suites import suite_tasks
+
+__all__ = ["BCConfig", "train_token_policy", "policy_path", "load_or_train_policy"]
+
+
+@dataclass
+class BCConfig:
+    """Everything that fixes a trained policy (its cache name is derived from it).
+
+    The defaults are the honest difficulty knobs that give a VLA-like success mix on
+    mt10: few demonstrations, a small MLP, a short training run.
+    """
+
+    suite: str = "mt10"
+    num_demos: int = 5
+    action_noise: float = 0.0
+    hidden_sizes: list[int] = field(default_factory=lambda: [64, 64])
+    steps: int = 3000
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    seed: int = 0
+
+    def name(self) -> str:
+        hidden = "x".join(map(str, self.hidden_sizes))
+        return (
+            f"{self.suite}-n{self.num_demos}-noise{self.action_noise:g}-mlp{hidden}-steps{self.steps}"
+            f"-bs{self.batch_size}-lr{self.lr:g}-wd{self.weight_decay:g}-seed{self.seed}"
+        )
+
+
+def train_token_policy(demos: TensorDictBase, config: BCConfig, *, progress: bool = True) -> TokenPolicy:
+    """Trains a :class:`TokenPolicy` by cross-entropy on the demonstrations' binned actions.
+
+    Args:
+        demos: ``[N]`` steps with ``"observation"``, ``"action"`` (in ``[-1, 1]``), ``"task_id"``.
+        config: sizes, steps and seed.
+    """
+    tasks = suite_tasks(config.suite)
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    policy = TokenPolicy(num_tasks=len(tasks), hidden_sizes=config.hidden_sizes, task_names=tasks)
+    observation = demos["observation"].clone()
+    onehot = torch.nn.functional.one_hot(demos["task_id"].clone(), len(tasks)).float()
+    targets = tokenize(demos["action"].clone(), policy.config["num_bins"])
+    policy.set_normalization(observation.mean(0), observation.std(0))
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    for _ in trange(config.steps, desc="behaviour cloning", disable=not progress, leave=False):
+        rows = torch.randint(len(observation), (config.batch_size,), generator=generator)
+        logits = policy._logits(policy._features(observation[rows], onehot[rows]))
+        loss = torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets[rows].reshape(-1))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    policy.eval()
+    return policy
+
+
+def policy_path(config: BCConfig) -> Path:
+    """Where the policy of ``config`` is cached."""
+    return cache_path("policies", config.name() + ".pt")
+
+
+def load_or_train_policy(config: BCConfig | None = None, *, retrain: bool = False) -> tuple[TokenPolicy, Path]:
+    """The cached policy of ``config``; trained (and cached) first if missing or ``retrain``.
+
+    Returns:
+        ``(policy, checkpoint_path)``; the policy is greedy (``temperature=None``).
+    """
+    config = config or BCConfig()
+    path = policy_path(config)
+    if retrain or not path.is_file():
+        announce(f"building token policy {config.name()} at {path}")
+        demos = load_demos(config.suite, num_demos=config.num_demos, action_noise=config.action_noise)
+        torch.set_num_threads(1)
+        policy = train_token_policy(demos, config)
+        policy.save(path, extra={"bc_config": json.loads(json.dumps(asdict(config)))})
+    return TokenPolicy.from_checkpoint(path), path

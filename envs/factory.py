@@ -1,0 +1,313 @@
+"""TorchRL environments over MetaWorld v3 tasks, one seeded task variation per episode.
+
+The gymnasium side is :class:`MetaWorldSchedule`: it holds one
+``gymnasium.make("Meta-World/MT1", env_name=task)`` per task it needs and, at every
+reset, moves to the next ``(task, variation_seed, episode)`` of its schedule. Its
+observation is a dict: ``"observation"`` (39-d), ``"task_onehot"`` (one-hot over the
+suite's tasks), ``"task_id"`` and ``"episode_index"`` (the schedule entry being played),
+so every step written by a collector says which task and episode it belongs to.
+
+:func:`make_env` wraps it with :class:`~torchrl.envs.GymWrapper` and the two fixes of
+MetaWorld's wrapping (observation space taken from the env after a reset, the info
+float ``success`` read as float32 into ``"success"``), then ``DoubleToFloat``,
+``StepCounter`` and ``InitTracker``.
+"""
+from __future__ import annotations
+
+import hashlib
+import pickle
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import gymnasium as gym
+import metaworld  # noqa: F401  (registers the "Meta-World/..." gymnasium ids)
+import numpy as np
+import torch
+from torchrl.data import Unbounded
+from torchrl.envs import (
+    DoubleToFloat,
+    GymWrapper,
+    InitTracker,
+    StepCounter,
+    TransformedEnv,
+    default_info_dict_reader,
+)
+
+from envs.suites import SUITES, suite_tasks
+
+__all__ = [
+    "MAX_STEPS",
+    "EpisodeSpec",
+    "MetaWorldSchedule",
+    "make_env",
+    "make_schedule_env",
+    "sample_variation",
+    "variation_seed",
+    "suite_of",
+]
+
+#: MetaWorld's own episode cap (``max_path_length``); a longer episode raises inside MetaWorld.
+MAX_STEPS = 500
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One scheduled episode: the task, the seed of its variation and its index in the dataset."""
+
+    task: str
+    variation_seed: int
+    episode: int
+
+
+def variation_seed(seed: int, task: str, episode: int) -> int:
+    """The variation seed of episode ``episode`` of ``task`` in a collection seeded ``seed``.
+
+    A hash, so that seeds of different tasks, episodes and collections never line up;
+    the demonstrations use MetaWorld's own ``MT1(task, seed=0).train_tasks`` instead.
+
+    Examples:
+        >>> variation_seed(0, "reach-v3", 0) == variation_seed(0, "reach-v3", 0)
+        True
+        >>> variation_seed(0, "reach-v3", 0) == variation_seed(0, "reach-v3", 1)
+        False
+    """
+    digest = hashlib.sha256(f"tdqc/{int(seed)}/{task}/{int(episode)}".encode()).digest()
+    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
+
+
+def suite_of(task: str) -> str:
+    """The first suite that holds ``task``."""
+    for suite, tasks in SUITES.items():
+        if task in tasks:
+            return suite
+    known = sorted({t for tasks in SUITES.values() for t in tasks})
+    raise ValueError(f"unknown task {task!r}; expected one of {known}")
+
+
+def sample_variation(raw_env: Any, seed: int) -> Any:
+    """A MetaWorld ``Task`` (goal and object placement) drawn with ``seed``.
+
+    The draw is MetaWorld's own reset-time sampling (with its rejection of goals too
+    close to the object), run once with a private generator: the env's random state and
+    its current task are left as they were, except that the returned task is not set.
+
+    Args:
+        raw_env: the unwrapped ``SawyerXYZEnv``.
+        seed: the variation seed.
+    """
+    from metaworld.types import Task
+
+    saved = (raw_env._freeze_rand_vec, raw_env.seeded_rand_vec, raw_env.np_random, raw_env._last_rand_vec)
+    saved_called = raw_env._set_task_called
+    try:
+        raw_env._set_task_called = True
+        raw_env._freeze_rand_vec = False
+        raw_env.seeded_rand_vec = True
+        raw_env.np_random = np.random.default_rng(int(seed))
+        raw_env.reset()
+        rand_vec = np.array(raw_env._last_rand_vec, dtype=np.float64)
+    finally:
+        raw_env._freeze_rand_vec, raw_env.seeded_rand_vec, raw_env.np_random, raw_env._last_rand_vec = saved
+        raw_env._set_task_called = saved_called
+    data = dict(rand_vec=rand_vec, env_cls=type(raw_env), partially_observable=False)
+    return Task(env_name=raw_env.__class__.__name__, data=pickle.dumps(data))
+
+
+class MetaWorldSchedule(gym.Env):
+    """A gymnasium env that plays a schedule of seeded MetaWorld task variations.
+
+    Args:
+        suite (str): the suite whose tasks index ``"task_onehot"`` and ``"task_id"``.
+        schedule (sequence of EpisodeSpec): the episodes, in order, one per reset.
+
+    Keyword Args:
+        terminate_on_success (bool): end an episode at its first success.
+        max_steps (int): episode cap, at most MetaWorld's 500.
+        repeat (bool): once the schedule is played, ``True`` plays its last entry again
+            with the same index (a fixed-variation env), ``False`` plays it again with
+            ``"episode_index"`` = -1 (surplus episodes a collector can drop).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        suite: str,
+        schedule: Sequence[EpisodeSpec],
+        *,
+        terminate_on_success: bool = True,
+        max_steps: int = MAX_STEPS,
+        repeat: bool = True,
+    ) -> None:
+        self.suite_tasks = suite_tasks(suite)
+        self.suite = suite
+        self.schedule = list(schedule)
+        if not self.schedule:
+            raise ValueError("MetaWorldSchedule: the schedule is empty")
+        for spec in self.schedule:
+            if spec.task not in self.suite_tasks:
+                raise ValueError(
+                    f"MetaWorldSchedule: unknown task {spec.task!r} for suite {suite!r}; "
+                    f"expected one of {list(self.suite_tasks)}"
+                )
+        self.repeat = repeat
+        self.max_steps = int(max_steps)
+        self.envs: dict[str, gym.Env] = {}
+        for task in dict.fromkeys(spec.task for spec in self.schedule):
+            env = gym.make(
+                "Meta-World/MT1",
+                env_name=task,
+                seed=0,
+                terminate_on_success=terminate_on_success,
+                max_episode_steps=self.max_steps,
+                disable_env_checker=True,
+            )
+            env.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
+            self.envs[task] = env
+        self._position = -1
+        self.current_task = self.schedule[0].task
+        self.current_index = self.schedule[0].episode
+        self._set_variation(self.schedule[0])
+        # Fix 1: the observation space the env reports at construction has stale goal
+        # bounds; the one after set_task/reset is right. Union over this schedule's tasks.
+        lows, highs = [], []
+        for env in self.envs.values():
+            env.reset()
+            space = env.unwrapped.sawyer_observation_space
+            lows.append(space.low)
+            highs.append(space.high)
+        n = len(self.suite_tasks)
+        self.observation_space = gym.spaces.Dict(
+            {
+                "observation": gym.spaces.Box(np.min(lows, 0), np.max(highs, 0), dtype=np.float64),
+                "task_onehot": gym.spaces.Box(0.0, 1.0, (n,), dtype=np.float32),
+                "task_id": gym.spaces.Box(0, n - 1, (), dtype=np.int64),
+                "episode_index": gym.spaces.Box(-1, np.iinfo(np.int64).max, (), dtype=np.int64),
+            }
+        )
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), dtype=np.float32)
+
+    @property
+    def current(self) -> gym.Env:
+        """The gymnasium MetaWorld env of the episode being played."""
+        return self.envs[self.current_task]
+
+    def _set_variation(self, spec: EpisodeSpec) -> None:
+        env = self.envs[spec.task]
+        env.unwrapped.set_task(sample_variation(env.unwrapped, spec.variation_seed))
+
+    def observation_dict(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """The dict observation for a raw 39-d MetaWorld observation of the current episode."""
+        task_id = self.suite_tasks.index(self.current_task)
+        onehot = np.zeros(len(self.suite_tasks), dtype=np.float32)
+        onehot[task_id] = 1.0
+        return {
+            "observation": np.asarray(obs, dtype=np.float64),
+            "task_onehot": onehot,
+            "task_id": np.array(task_id, dtype=np.int64),
+            "episode_index": np.array(self.current_index, dtype=np.int64),
+        }
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        # ``seed`` is ignored on purpose: the variation is the schedule's, not the caller's.
+        if self._position + 1 < len(self.schedule):
+            self._position += 1
+            spec = self.schedule[self._position]
+            self.current_index = spec.episode
+        else:
+            spec = self.schedule[-1]
+            self.current_index = spec.episode if self.repeat else -1
+        if spec.task != self.current_task or len(self.schedule) > 1 or self._position == 0:
+            self.current_task = spec.task
+            self._set_variation(spec)
+        obs, _ = self.current.reset()
+        return self.observation_dict(obs), {"success": np.zeros(1, dtype=np.float32)}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.current.step(np.asarray(action, dtype=np.float64))
+        # Fix 2: MetaWorld's success is a Python float; TorchRL's info reader needs a typed array.
+        info = {"success": np.array([info["success"]], dtype=np.float32)}
+        return self.observation_dict(obs), float(reward), bool(terminated), bool(truncated), info
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+
+
+def make_schedule_env(
+    suite: str,
+    schedule: Sequence[EpisodeSpec],
+    *,
+    terminate_on_success: bool = True,
+    max_steps: int = MAX_STEPS,
+    repeat: bool = False,
+) -> TransformedEnv:
+    """A TorchRL env playing ``schedule`` (see :class:`MetaWorldSchedule`), one episode per reset.
+
+    Returns:
+        a :class:`~torchrl.envs.TransformedEnv` with entries ``"observation"`` ``[39]`` float32,
+        ``"task_onehot"`` ``[n_tasks]``, ``"task_id"`` ``[]``, ``"episode_index"`` ``[]``,
+        ``"step_count"`` ``[1]``, ``"is_init"`` ``[1]`` and ``("next", "success")`` ``[1]``.
+    """
+    if not isinstance(max_steps, int) or not 1 <= max_steps <= MAX_STEPS:
+        raise ValueError(f"make_env: max_steps={max_steps!r}; expected an int in [1, {MAX_STEPS}]")
+    gym_env = MetaWorldSchedule(
+        suite, schedule, terminate_on_success=terminate_on_success, max_steps=max_steps, repeat=repeat
+    )
+    base = GymWrapper(gym_env, device="cpu")
+    base.set_info_dict_reader(
+        default_info_dict_reader(["success"], spec={"success": Unbounded(shape=(1,), dtype=torch.float32)})
+    )
+    return TransformedEnv(
+        base,
+        # StepCounter before InitTracker: both write on reset, neither reads the other.
+        DoubleToFloat(in_keys=["observation"]),
+    ).append_transform(StepCounter(max_steps=max_steps)).append_transform(InitTracker())
+
+
+def make_env(
+    task: str,
+    variation_seed: int,
+    *,
+    suite: str | None = None,
+    terminate_on_success: bool = True,
+    max_steps: int = MAX_STEPS,
+) -> TransformedEnv:
+    """A TorchRL env of one MetaWorld task in one seeded variation.
+
+    Every reset gives the same variation and the same initial state: the same
+    ``(task, variation_seed)`` always gives the same episode under the same actions.
+
+    Args:
+        task (str): a MetaWorld v3 task name of ``suite``, e.g. ``"reach-v3"``.
+        variation_seed (int): the seed of the task variation (goal and object placement).
+
+    Keyword Args:
+        suite (str, optional): the suite indexing ``"task_onehot"``; defaults to the first
+            suite that holds ``task`` (``"mt10"`` for the MT10 tasks).
+        terminate_on_success (bool): end an episode at its first success. Defaults to ``True``.
+        max_steps (int): episode cap (truncation), at most 500. Defaults to 500.
+
+    Examples:
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> env = make_env("reach-v3", 3, max_steps=20)
+        >>> check_env_specs(env)
+        >>> td = env.rollout(5)
+        >>> td["observation"].shape, td["task_onehot"].shape, td["next", "success"].dtype
+        (torch.Size([5, 39]), torch.Size([5, 10]), torch.float32)
+    """
+    if not isinstance(task, str):
+        raise TypeError(f"make_env: task must be a str, got {type(task).__name__}")
+    if suite is None:
+        suite = suite_of(task)
+    elif task not in suite_tasks(suite):
+        raise ValueError(f"make_env: unknown task {task!r} for suite {suite!r}; expected one of {list(suite_tasks(suite))}")
+    if isinstance(variation_seed, bool) or not isinstance(variation_seed, (int, np.integer)) or variation_seed < 0:
+        raise ValueError(f"make_env: variation_seed={variation_seed!r}; expected a non-negative int")
+    return make_schedule_env(
+        suite,
+        [EpisodeSpec(task, int(variation_seed), 0)],
+        terminate_on_success=terminate_on_success,
+        max_steps=max_steps,
+        repeat=True,
+    )

@@ -1,0 +1,326 @@
+"""Labelled rollouts of a policy on a task suite, collected by a TorchRL collector.
+
+Every episode is one seeded task variation: episode ``i`` of task ``k`` plays
+``variation_seed(seed, task, i)``, a hash that never coincides with the demonstrations'
+variations. Episodes are played by a :class:`~torchrl.collectors.MultiSyncCollector`
+over worker processes, each playing its share of the plan through a
+:class:`~envs.factory.MetaWorldSchedule`; every step carries its ``"episode_index"``,
+so the episodes are put back in plan order whatever the workers' interleaving. With a
+greedy policy the dataset is a function of the seed alone.
+
+:func:`collect_dataset` writes finished episodes in atomic shards beside the output;
+an interrupted collection resumes by skipping the shards' episodes, and the final
+dataset (``torchrl_tdqc.data.save_dataset``) is the same as an uninterrupted run's.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from functools import partial
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.collectors import MultiSyncCollector
+from tqdm.auto import tqdm
+
+from torchrl_tdqc.data import build_dataset, save_dataset
+from envs.cache import atomic_dir
+from envs.factory import MAX_STEPS, EpisodeSpec, make_schedule_env, variation_seed
+from envs.policy import TokenPolicy
+from envs.suites import suite_tasks
+
+__all__ = ["episode_plan", "collect_episodes", "collect_dataset", "success_table"]
+
+# Top-level entries of a collector's output that the dataset does not keep: the
+# state-level done flags (always False at an observation) and the collector's bookkeeping.
+_DROP = ("done", "terminated", "truncated", "collector")
+
+
+def episode_plan(suite: str, tasks: Sequence[str] | None, num_episodes: int, seed: int) -> list[EpisodeSpec]:
+    """The episodes of a collection: ``num_episodes`` per task, ids ``k * num_episodes + i``.
+
+    The plan interleaves tasks (episode 0 of every task, then episode 1, ...), so the
+    workers' shares mix easy and hard tasks.
+
+    Examples:
+        >>> plan = episode_plan("mt10", ["reach-v3", "push-v3"], 2, seed=0)
+        >>> [(p.task, p.episode) for p in plan]
+        [('reach-v3', 0), ('push-v3', 2), ('reach-v3', 1), ('push-v3', 3)]
+    """
+    all_tasks = suite_tasks(suite)
+    tasks = list(all_tasks if tasks is None else tasks)
+    if not tasks:
+        raise ValueError("episode_plan: no tasks")
+    for task in tasks:
+        if task not in all_tasks:
+            raise ValueError(f"episode_plan: unknown task {task!r} for suite {suite!r}; expected one of {list(all_tasks)}")
+    if len(set(tasks)) != len(tasks):
+        raise ValueError(f"episode_plan: repeated tasks in {tasks}")
+    if isinstance(num_episodes, bool) or not isinstance(num_episodes, int) or num_episodes < 1:
+        raise ValueError(f"episode_plan: num_episodes={num_episodes!r}; expected a positive int")
+    return [
+        EpisodeSpec(task, variation_seed(seed, task, i), k * num_episodes + i)
+        for i in range(num_episodes)
+        for k, task in enumerate(tasks)
+    ]
+
+
+def _episode_pieces(steps: TensorDictBase) -> list[TensorDictBase]:
+    """Cuts one worker's consecutive steps at every ``is_init``."""
+    starts = steps.get("is_init").reshape(-1).nonzero().reshape(-1).tolist()
+    bounds = ([0] if not starts or starts[0] != 0 else []) + starts + [len(steps)]
+    return [steps[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+def collect_episodes(
+    policy: TokenPolicy,
+    plan: Sequence[EpisodeSpec],
+    *,
+    suite: str,
+    max_steps: int = MAX_STEPS,
+    terminate_on_success: bool = True,
+    num_workers: int = 2,
+    frames_per_batch: int = 500,
+) -> Iterator[TensorDict]:
+    """Plays ``plan`` with ``policy`` and yields each finished episode ``[T]`` as it ends.
+
+    Episodes come in completion order; each carries ``"episode_index"`` (its plan id),
+    ``"task_id"``, the policy's outputs and ``("next", "success")``.
+
+    Keyword Args:
+        suite (str): the suite indexing ``"task_onehot"``.
+        max_steps (int): episode cap.
+        terminate_on_success (bool): end episodes at their first success.
+        num_workers (int): collector worker processes.
+        frames_per_batch (int): frames per collector batch, all workers together.
+    """
+    plan = list(plan)
+    if not plan:
+        return
+    num_workers = max(1, min(num_workers, len(plan)))
+    shares = [plan[w::num_workers] for w in range(num_workers)]
+    env_fns = [
+        partial(
+            make_schedule_env, suite, share, max_steps=max_steps, terminate_on_success=terminate_on_success, repeat=False
+        )
+        for share in shares
+    ]
+    wanted = {spec.episode for spec in plan}
+    collector = MultiSyncCollector(
+        env_fns,
+        policy,
+        frames_per_batch=max(frames_per_batch, num_workers),
+        total_frames=-1,
+        split_trajs=False,
+        cat_results="stack",
+        num_threads=1,
+    )
+    pending: list[list[TensorDictBase]] = [[] for _ in range(num_workers)]
+    try:
+        for batch in collector:
+            batch = batch.reshape(num_workers, -1) if batch.batch_dims == 1 else batch
+            for w in range(num_workers):
+                for piece in _episode_pieces(batch[w]):
+                    if bool(piece.get("is_init")[0]) and pending[w]:
+                        pending[w] = []  # a new episode began: the previous piece was already yielded
+                    pending[w].append(piece)
+                    if not bool(piece.get(("next", "done"))[-1]):
+                        continue
+                    episode = torch.cat(pending[w], 0) if len(pending[w]) > 1 else pending[w][0]
+                    pending[w] = []
+                    index = int(episode.get("episode_index")[0])
+                    if index in wanted:
+                        wanted.discard(index)
+                        yield episode.exclude(*_DROP).clone()
+            if not wanted:
+                break
+    finally:
+        collector.shutdown()
+
+
+def _stamp(suite, tasks, num_episodes, seed, max_steps, terminate_on_success, policy_hash) -> dict[str, Any]:
+    return dict(
+        suite=suite,
+        tasks=list(tasks),
+        num_episodes=num_episodes,
+        seed=seed,
+        max_steps=max_steps,
+        terminate_on_success=terminate_on_success,
+        policy_hash=policy_hash,
+    )
+
+
+def _read_shards(partial_dir: Path) -> list[TensorDict]:
+    episodes = []
+    for shard in sorted(partial_dir.glob("shard-*")):
+        td = TensorDict.load_memmap(shard).clone()
+        ids = td.get("episode_index").reshape(-1)
+        for episode in torch.unique_consecutive(ids).tolist():
+            episodes.append(td[ids == episode])
+    return episodes
+
+
+def collect_dataset(
+    policy: TokenPolicy,
+    path: str | Path,
+    *,
+    suite: str = "mt10",
+    tasks: Sequence[str] | None = None,
+    num_episodes: int = 50,
+    seed: int = 0,
+    max_steps: int = MAX_STEPS,
+    terminate_on_success: bool = True,
+    num_workers: int = 2,
+    frames_per_batch: int = 500,
+    shard_size: int = 10,
+    policy_hash: str = "",
+    metadata: dict[str, Any] | None = None,
+    max_new_episodes: int | None = None,
+    progress: bool = True,
+) -> Path | None:
+    """Collects ``num_episodes`` labelled episodes per task and saves them as a dataset.
+
+    Finished episodes go to atomic shards in ``<path>.partial/``; a second call with the
+    same arguments skips the episodes already there. When all are in, the dataset is
+    built in plan order (episode ids ``k * num_episodes + i``), saved with
+    :func:`torchrl_tdqc.data.save_dataset` and the shards are removed.
+
+    Args:
+        policy: the acting policy (greedy for a seed-determined dataset).
+        path: the dataset folder.
+
+    Keyword Args:
+        suite, tasks, num_episodes, seed: the plan (see :func:`episode_plan`).
+        max_steps, terminate_on_success: the env (see :func:`envs.factory.make_env`).
+        num_workers, frames_per_batch: the collector.
+        shard_size (int): episodes per shard (the most an interruption can lose).
+        policy_hash (str): the policy checkpoint's hash, checked on resume and stored.
+        metadata (dict, optional): extra metadata stored with the dataset.
+        max_new_episodes (int, optional): stop after saving about this many new episodes
+            (rounded up to whole shards), leaving the collection resumable; ``None`` runs to the end.
+        progress (bool): show a tqdm bar with episodes and success rate.
+
+    Returns:
+        the dataset folder, or ``None`` if the collection stopped at ``max_new_episodes``.
+    """
+    tasks = list(suite_tasks(suite) if tasks is None else tasks)
+    plan = episode_plan(suite, tasks, num_episodes, seed)
+    if shard_size < 1:
+        raise ValueError(f"collect_dataset: shard_size={shard_size}; expected >= 1")
+    path = Path(path)
+    partial_dir = path.parent / f"{path.name}.partial"
+    stamp = _stamp(suite, tasks, num_episodes, seed, max_steps, terminate_on_success, policy_hash)
+    partial_dir.mkdir(parents=True, exist_ok=True)
+    stamp_file = partial_dir / "collection.json"
+    if stamp_file.is_file():
+        previous = json.loads(stamp_file.read_text())
+        if previous != stamp:
+            diff = {k: (previous.get(k), v) for k, v in stamp.items() if previous.get(k) != v}
+            raise ValueError(
+                f"collect_dataset: {partial_dir} holds a different collection (stored vs asked: {diff}); "
+                "delete it or choose another path"
+            )
+    else:
+        stamp_file.write_text(json.dumps(stamp, indent=2))
+
+    done = _read_shards(partial_dir)
+    done_ids = {int(ep.get("episode_index")[0]) for ep in done}
+    todo = [spec for spec in plan if spec.episode not in done_ids]
+    successes = sum(float(ep.get(("next", "success"))[-1]) for ep in done)
+    bar = tqdm(total=len(plan), initial=len(done), desc=f"collect {suite}", unit="ep", disable=not progress)
+    bar.set_postfix(success=f"{successes / max(len(done), 1):.2f}")
+    buffer: list[TensorDict] = []
+    shard_id = len(list(partial_dir.glob("shard-*")))
+    new = 0
+
+    def flush() -> None:
+        nonlocal shard_id, buffer
+        if buffer:
+            with atomic_dir(partial_dir / f"shard-{shard_id:05d}") as tmp:
+                torch.cat(buffer, 0).memmap(tmp)
+            shard_id += 1
+            done.extend(buffer)
+            buffer = []
+
+    stopped = False
+    if todo:
+        episodes = collect_episodes(
+            policy,
+            todo,
+            suite=suite,
+            max_steps=max_steps,
+            terminate_on_success=terminate_on_success,
+            num_workers=num_workers,
+            frames_per_batch=frames_per_batch,
+        )
+        for episode in episodes:
+            buffer.append(episode)
+            new += 1
+            successes += float(episode.get(("next", "success"))[-1])
+            bar.update(1)
+            bar.set_postfix(success=f"{successes / (len(done) + len(buffer)):.2f}")
+            if len(buffer) >= shard_size:
+                flush()
+                if max_new_episodes is not None and new >= max_new_episodes:
+                    stopped = True
+                    break
+        if stopped:
+            episodes.close()
+        flush()
+    bar.close()
+    if stopped:
+        return None
+
+    done.sort(key=lambda ep: int(ep.get("episode_index")[0]))
+    ids = [int(ep.get("episode_index")[0]) for ep in done]
+    if ids != [spec.episode for spec in sorted(plan, key=lambda s: s.episode)]:
+        raise RuntimeError(f"collect_dataset: episodes {sorted(set(range(len(plan))) - set(ids))} are missing")
+    labels = [float(ep.get(("next", "success"))[-1]) for ep in done]
+    dataset = build_dataset(done, labels=labels)
+    by_id = {spec.episode: spec for spec in plan}
+    meta = dict(stamp)
+    meta.update(
+        episodes=[
+            dict(episode=i, task=by_id[i].task, variation_seed=by_id[i].variation_seed, index_in_task=i % num_episodes)
+            for i in ids
+        ],
+        policy=dict(policy.config),
+        command=" ".join(sys.argv),
+        **(metadata or {}),
+    )
+    save_dataset(dataset, path, meta)
+    shutil.rmtree(partial_dir, ignore_errors=True)
+    return path
+
+
+def success_table(
+    policy: TokenPolicy,
+    *,
+    suite: str = "mt10",
+    tasks: Sequence[str] | None = None,
+    num_episodes: int = 20,
+    seed: int = 1000,
+    max_steps: int = MAX_STEPS,
+    num_workers: int = 2,
+    progress: bool = True,
+) -> dict[str, float]:
+    """Success rate per task over ``num_episodes`` seeded variations (nothing is saved).
+
+    Returns:
+        ``{task: success rate}`` in the suite's order, plus ``"overall"``.
+    """
+    tasks = list(suite_tasks(suite) if tasks is None else tasks)
+    plan = episode_plan(suite, tasks, num_episodes, seed)
+    wins = {task: 0.0 for task in tasks}
+    by_id = {spec.episode: spec.task for spec in plan}
+    bar = tqdm(total=len(plan), desc=f"evaluate {suite}", unit="ep", disable=not progress)
+    for episode in collect_episodes(policy, plan, suite=suite, max_steps=max_steps, num_workers=num_workers):
+        wins[by_id[int(episode.get("episode_index")[0])]] += float(episode.get(("next", "success"))[-1])
+        bar.update(1)
+    bar.close()
+    table = {task: wins[task] / num_episodes for task in tasks}
+    table["overall"] = sum(wins.values()) / len(plan)
+    return table
