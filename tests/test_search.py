@@ -1,0 +1,425 @@
+"""Tests for value-guided test-time action search (torchrl_tdqc.search).
+
+A small deterministic TorchRL env (a point moved by its action) with an exact
+save/step/restore lookahead, a tiny token policy and hand-made predictors let every
+decision of the search be recomputed independently.
+"""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+from torchrl.modules import GRUModule, set_recurrent_mode
+
+from torchrl_tdqc.search import SamplingTokenPolicy, ValueGuidedPolicy
+
+D, K = 2, 9  # action dimensions, bins per dimension
+SPEED = 0.25
+GOAL = torch.tensor([0.6, -0.4])
+
+
+class PointEnv(EnvBase):
+    """A point in the plane; the action moves it by ``SPEED * action``. Deterministic."""
+
+    def __init__(self, max_steps: int = 8):
+        super().__init__(batch_size=torch.Size([]))
+        self.max_steps = max_steps
+        self.observation_spec = Composite(observation=Unbounded(shape=(2,)))
+        self.action_spec = Bounded(-1.0, 1.0, shape=(D,))
+        self.reward_spec = Unbounded(shape=(1,))
+        self.pos = torch.zeros(2)
+        self.t = 0
+
+    def _reset(self, tensordict=None):
+        self.pos = torch.tensor([-0.5, 0.3])
+        self.t = 0
+        return TensorDict(
+            {
+                "observation": self.pos.clone(),
+                "done": torch.zeros(1, dtype=torch.bool),
+                "terminated": torch.zeros(1, dtype=torch.bool),
+            },
+            [],
+        )
+
+    def _step(self, tensordict):
+        self.pos = self.pos + SPEED * tensordict["action"].clamp(-1, 1)
+        self.t += 1
+        reached = bool((self.pos - GOAL).norm() < 0.1)
+        done = reached or self.t >= self.max_steps
+        return TensorDict(
+            {
+                "observation": self.pos.clone(),
+                "reward": torch.tensor([float(reached)]),
+                "done": torch.tensor([done]),
+                "terminated": torch.tensor([reached]),
+            },
+            [],
+        )
+
+    def _set_seed(self, seed):
+        return seed
+
+    def sim_state(self):
+        return self.pos.clone(), self.t
+
+    def lookahead(self, td: TensorDictBase, actions: torch.Tensor) -> TensorDictBase:
+        """Save, step the simulator once per candidate, restore: exact by construction."""
+        pos, t = self.sim_state()
+        next_obs = []
+        for action in actions:
+            next_obs.append(self._step(TensorDict({"action": action}, []))["observation"])
+            self.pos, self.t = pos.clone(), t
+        return TensorDict({"observation": torch.stack(next_obs)}, [actions.shape[0]])
+
+
+class TinyTokenPolicy(TensorDictModuleBase):
+    """A linear token policy following the envs.policy.TokenPolicy interface (D x K bins)."""
+
+    def __init__(self, seed: int = 0):
+        super().__init__()
+        gen = torch.Generator().manual_seed(seed)
+        self.weight = torch.nn.Parameter(torch.randn(2, D * K, generator=gen) * 3)
+        self.bias = torch.nn.Parameter(torch.randn(D * K, generator=gen))
+        self.temperature = None
+        self.in_keys = ["observation"]
+        self.out_keys = ["action", "action_tokens", "token_probs", "token_entropy", "chosen_token_probs"]
+        self.batch_shapes: list[tuple[int, ...]] = []
+
+    def action_logits(self, td):
+        return (td["observation"] @ self.weight + self.bias).unflatten(-1, (D, K))
+
+    def decode(self, tokens):
+        return -1.0 + (tokens.float() + 0.5) * (2.0 / K)
+
+    def forward(self, td):
+        self.batch_shapes.append(tuple(td.batch_size))
+        logits = self.action_logits(td)
+        probs = logits.softmax(-1)
+        if self.temperature:
+            tokens = torch.distributions.Categorical(logits=logits / self.temperature).sample()
+        else:
+            tokens = logits.argmax(-1)
+        td["action_tokens"] = tokens
+        td["action"] = self.decode(tokens)
+        td["token_probs"] = probs.topk(4, dim=-1).values
+        td["token_entropy"] = -(probs * probs.log()).sum(-1)
+        td["chosen_token_probs"] = probs.gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
+        return td
+
+
+class CountingModule(TensorDictModuleBase):
+    """Wraps a predictor, recording the batch shape of every call."""
+
+    def __init__(self, module):
+        super().__init__()
+        self.module = module
+        self.in_keys = module.in_keys
+        self.out_keys = module.out_keys
+        self.batch_shapes: list[tuple[int, ...]] = []
+        self.calls: list[tuple[TensorDictBase, TensorDictBase]] = []
+
+    def forward(self, td):
+        self.batch_shapes.append(tuple(td.batch_size))
+        inputs = td.clone()
+        out = self.module(td)
+        self.calls.append((inputs, out.clone()))
+        return out
+
+
+def goal_predictor():
+    """P(success) rises as the observation nears GOAL: it prefers a known candidate."""
+
+    def value(obs):
+        return torch.sigmoid(-8.0 * (obs - GOAL).norm(dim=-1, keepdim=True) + 2.0)
+
+    return TensorDictModule(value, ["observation"], ["state_value"])
+
+
+def recurrent_predictor(seed: int = 0, hidden: int = 6):
+    """A GRU over the policy's top-K probs, with a sigmoid head (TorchRL conventions)."""
+    torch.manual_seed(seed)
+    flatten = TensorDictModule(lambda p: p.flatten(-2), ["token_probs"], ["pred_in"])
+    gru = GRUModule(input_size=D * 4, hidden_size=hidden, in_key="pred_in", out_key="embed")
+    head = TensorDictModule(
+        torch.nn.Sequential(torch.nn.Linear(hidden, 1), torch.nn.Sigmoid()), ["embed"], ["state_value"]
+    )
+    return TensorDictSequential(flatten, gru, head), gru
+
+
+class SpyLookahead:
+    def __init__(self, env):
+        self.env = env
+        self.calls: list[tuple[torch.Tensor, TensorDictBase]] = []
+
+    def __call__(self, td, actions):
+        out = self.env.lookahead(td, actions)
+        self.calls.append((actions.clone(), out.clone()))
+        return out
+
+
+def make_env(primer_from=None, max_steps=8):
+    transforms = [InitTracker(), StepCounter()]
+    if primer_from is not None:
+        transforms.append(primer_from.make_tensordict_primer())
+    return TransformedEnv(PointEnv(max_steps=max_steps), Compose(*transforms))
+
+
+def test_env_specs():
+    check_env_specs(make_env())
+
+
+def test_lookahead_leaves_env_exactly_as_before():
+    torch.manual_seed(0)
+    env, twin = make_env(), make_env()
+    td, td_twin = env.reset(), twin.reset()
+    actions = torch.rand(5, D) * 2 - 1
+    for step in range(4):
+        before = env.base_env.sim_state()
+        next_obs = env.base_env.lookahead(td, actions)
+        after = env.base_env.sim_state()
+        assert torch.equal(before[0], after[0]) and before[1] == after[1]
+        # Each looked-ahead observation is what a real step with that action gives.
+        expected = td["observation"] + SPEED * actions
+        torch.testing.assert_close(next_obs["observation"], expected)
+        action = actions[step]
+        td = env.step(td.set("action", action))
+        td_twin = twin.step(td_twin.set("action", action))
+        assert (td["next"] == td_twin["next"]).all()
+        assert td["next", "step_count"].item() == step + 1
+        td, td_twin = td["next"].clone(), td_twin["next"].clone()
+
+
+def test_rollout_executes_the_candidate_the_predictor_prefers():
+    torch.manual_seed(1)
+    env = make_env()
+    spy = SpyLookahead(env.base_env)
+    policy = TinyTokenPolicy()
+    search = ValueGuidedPolicy(
+        policy=policy, lookahead=spy, predictor=goal_predictor(), num_candidates=6, temperature=1.5
+    )
+    rollout = env.rollout(8, search)
+    steps = rollout.batch_size[0]
+    assert len(spy.calls) == steps
+    for t, (actions, _) in enumerate(spy.calls):
+        # Independent computation: where each candidate lands, which is nearest the goal.
+        landing = rollout[t]["observation"] + SPEED * actions
+        best = int(torch.argmin((landing - GOAL).norm(dim=-1)))
+        torch.testing.assert_close(rollout[t]["action"], actions[best])
+        # The executed action's tokens and chosen-token probs describe it.
+        tokens = rollout[t]["action_tokens"]
+        torch.testing.assert_close(policy.decode(tokens), actions[best])
+        probs = policy.action_logits(rollout[t]).softmax(-1)
+        torch.testing.assert_close(
+            rollout[t]["chosen_token_probs"], probs.gather(-1, tokens[:, None]).squeeze(-1)
+        )
+    # The env moved by exactly the executed actions: lookahead left no trace.
+    torch.testing.assert_close(
+        rollout["next", "observation"], rollout["observation"] + SPEED * rollout["action"]
+    )
+    assert rollout["next", "step_count"].squeeze(-1).tolist() == list(range(1, steps + 1))
+    # Guided search reaches the goal the greedy policy misses.
+    greedy = env.rollout(8, SamplingTokenPolicy(policy=policy))
+    assert not greedy["next", "terminated"].any()
+    assert rollout["next", "terminated"][-1].item()
+
+
+def test_recurrent_state_advances_on_executed_steps_only():
+    torch.manual_seed(2)
+    predictor, gru = recurrent_predictor()
+    counting = CountingModule(predictor)
+    env = make_env(primer_from=gru)
+    spy = SpyLookahead(env.base_env)
+    policy = TinyTokenPolicy(seed=3)
+    search = ValueGuidedPolicy(policy=policy, lookahead=spy, predictor=counting, num_candidates=5)
+    rollout = env.rollout(8, search)
+    steps = rollout.batch_size[0]
+    rnn = gru.gru if hasattr(gru, "gru") else gru.lstm
+    head = predictor[2].module
+
+    # Recurrent-mode recomputation over the executed episode reproduces the online values.
+    with set_recurrent_mode(True), torch.no_grad():
+        replay = predictor(rollout.select("token_probs", "is_init").unsqueeze(0).clone())
+    torch.testing.assert_close(replay["state_value"].squeeze(0), rollout["state_value"])
+
+    # Each decision, recomputed with torch.nn.GRU from scratch on the executed prefix
+    # followed by one candidate's next-step probs.
+    executed_inputs = rollout["token_probs"].flatten(-2)
+    candidate_calls = [out for inp, out in counting.calls if inp.batch_size == (5,)]
+    with torch.no_grad():
+        for t, (actions, next_obs) in enumerate(spy.calls):
+            cand = policy(next_obs.clone())["token_probs"].flatten(-2)
+            prefix, _ = rnn(executed_inputs[: t + 1].unsqueeze(0))
+            values = []
+            for i in range(actions.shape[0]):
+                seq = torch.cat([executed_inputs[: t + 1], cand[i : i + 1]])
+                out, _ = rnn(seq.unsqueeze(0))
+                values.append(head(out[0, -1]))
+            values = torch.cat(values)
+            # The candidates were scored from the state after the executed prefix.
+            scored = candidate_calls[t]
+            torch.testing.assert_close(scored["recurrent_state"][:, -1], prefix[0, -1].expand(5, -1))
+            torch.testing.assert_close(scored["state_value"].squeeze(-1), values)
+            torch.testing.assert_close(rollout[t]["action"], actions[int(values.argmax())])
+    # One predictor forward over M candidates per searched step, not M.
+    assert counting.batch_shapes == [(), (5,)] * steps
+
+
+def test_batched_candidate_queries_and_counters():
+    torch.manual_seed(3)
+    predictor, gru = recurrent_predictor(seed=1)
+    counting = CountingModule(predictor)
+    env = make_env(primer_from=gru, max_steps=6)
+    policy = TinyTokenPolicy(seed=5)
+    lookahead = SpyLookahead(env.base_env)
+    search = ValueGuidedPolicy(policy=policy, lookahead=lookahead, predictor=counting, num_candidates=7)
+    rollout = env.rollout(6, search)
+    steps = rollout.batch_size[0]
+    assert policy.batch_shapes == [(), (7,)] * steps
+    assert counting.batch_shapes == [(), (7,)] * steps
+    assert all(a.shape == (7, D) for a, _ in lookahead.calls) and len(lookahead.calls) == steps
+    assert rollout["searched"].shape == (steps, 1) and rollout["searched"].all()
+    assert rollout["extra_sim_steps"].dtype == torch.int64
+    assert rollout["extra_sim_steps"].sum().item() == 7 * steps
+
+
+def test_infinite_threshold_never_searches_and_matches_greedy():
+    torch.manual_seed(4)
+    predictor, gru = recurrent_predictor(seed=2)
+    env = make_env(primer_from=gru)
+    policy = TinyTokenPolicy(seed=6)
+    spy = SpyLookahead(env.base_env)
+    search = ValueGuidedPolicy(
+        policy=policy, lookahead=spy, predictor=predictor, num_candidates=4, threshold=math.inf
+    )
+    guided = env.rollout(8, search)
+    greedy = env.rollout(8, SamplingTokenPolicy(policy=policy))
+    assert spy.calls == []
+    assert not guided["searched"].any() and guided["extra_sim_steps"].sum().item() == 0
+    torch.testing.assert_close(guided["action"], greedy["action"])
+    torch.testing.assert_close(guided["action_tokens"], greedy["action_tokens"])
+
+
+def test_threshold_searches_exactly_when_predicted_failure_exceeds_it():
+    torch.manual_seed(5)
+    env = make_env()
+    spy = SpyLookahead(env.base_env)
+    predictor = goal_predictor()
+    threshold = 0.95
+    search = ValueGuidedPolicy(
+        policy=TinyTokenPolicy(seed=1), lookahead=spy, predictor=predictor, num_candidates=3,
+        threshold=threshold,
+    )
+    rollout = env.rollout(8, search)
+    failure = 1 - predictor(rollout.select("observation").clone())["state_value"]
+    expected = failure > threshold
+    assert expected.any() and not expected.all(), "the test needs both kinds of steps"
+    assert torch.equal(rollout["searched"], expected)
+    assert torch.equal(rollout["extra_sim_steps"], expected.long() * 3)
+    assert len(spy.calls) == int(expected.sum())
+    # The temperature setting of the wrapped policy is untouched.
+    assert search.policy.temperature is None
+
+
+def test_entropy_selection_picks_the_lowest_mean_entropy_candidate():
+    torch.manual_seed(6)
+    env = make_env()
+    spy = SpyLookahead(env.base_env)
+    policy = TinyTokenPolicy(seed=2)
+    search = ValueGuidedPolicy(policy=policy, lookahead=spy, selection="entropy", num_candidates=6)
+    rollout = env.rollout(5, search)
+    assert "state_value" not in rollout.keys()
+    for t, (actions, next_obs) in enumerate(spy.calls):
+        probs = policy.action_logits(next_obs).softmax(-1)
+        mean_entropy = -(probs * probs.log()).sum(-1).mean(-1)
+        torch.testing.assert_close(rollout[t]["action"], actions[int(torch.argmin(mean_entropy))])
+
+
+def test_runs_inside_a_collector():
+    torch.manual_seed(7)
+    predictor, gru = recurrent_predictor(seed=3)
+    env = make_env(primer_from=gru, max_steps=5)
+    search = ValueGuidedPolicy(
+        policy=TinyTokenPolicy(seed=4), lookahead=env.base_env.lookahead, predictor=predictor,
+        num_candidates=3,
+    )
+    collector = Collector(env, search, frames_per_batch=10, total_frames=20)
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2
+    data = torch.cat(batches)
+    assert data["searched"].all() and torch.all(data["extra_sim_steps"] == 3)
+    # The env moved by exactly the executed actions.
+    torch.testing.assert_close(data["next", "observation"], data["observation"] + SPEED * data["action"])
+    # Recurrent state carried across steps and reset at each episode start.
+    with set_recurrent_mode(True), torch.no_grad():
+        replay = predictor(data.select("token_probs", "is_init").unsqueeze(0).clone())
+    torch.testing.assert_close(replay["state_value"].squeeze(0), data["state_value"])
+
+
+def test_sampling_policy_draws_from_the_tempered_distribution():
+    policy = TinyTokenPolicy(seed=0)
+    gen = torch.Generator().manual_seed(0)
+    sampler = SamplingTokenPolicy(policy=policy, temperature=1.5, generator=gen)
+    td = TensorDict({"observation": torch.tensor([0.1, -0.2])}, [])
+    tokens = torch.stack([sampler(td.clone())["action_tokens"] for _ in range(3000)])
+    expected = (policy.action_logits(td) / 1.5).softmax(-1)
+    for d in range(D):
+        freq = torch.bincount(tokens[:, d], minlength=K).float() / len(tokens)
+        torch.testing.assert_close(freq, expected[d].detach(), atol=0.03, rtol=0)
+    greedy = SamplingTokenPolicy(policy=policy)(td.clone())
+    assert torch.equal(greedy["action_tokens"], policy.action_logits(td).argmax(-1))
+    assert not greedy["searched"].item() and greedy["extra_sim_steps"].item() == 0
+
+
+def _search(**kwargs):
+    env = make_env()
+    defaults = dict(policy=TinyTokenPolicy(), lookahead=env.base_env.lookahead, predictor=goal_predictor())
+    defaults.update(kwargs)
+    return ValueGuidedPolicy(**defaults)
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        (dict(num_candidates=0), ValueError, "num_candidates"),
+        (dict(num_candidates=-3), ValueError, "num_candidates"),
+        (dict(num_candidates=2.0), TypeError, "num_candidates"),
+        (dict(temperature=0.0), ValueError, "temperature"),
+        (dict(temperature=-1.0), ValueError, "temperature"),
+        (dict(temperature=float("nan")), ValueError, "temperature"),
+        (dict(predictor=TensorDictModule(torch.sigmoid, ["observation"], ["value"])), ValueError, "state_value"),
+        (dict(predictor=None), ValueError, "predictor"),
+        (dict(predictor=None, selection="entropy", threshold=0.3), ValueError, "predictor"),
+        (dict(selection="beam"), ValueError, "selection"),
+        (dict(threshold=float("nan")), ValueError, "threshold"),
+        (dict(lookahead=None), TypeError, "lookahead"),
+        (dict(policy=torch.nn.Linear(2, 2)), TypeError, "action_logits"),
+    ],
+)
+def test_bad_arguments(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        _search(**kwargs)
+    with pytest.raises((ValueError, TypeError), match="temperature"):
+        SamplingTokenPolicy(policy=TinyTokenPolicy(), temperature=0)
+
+
+def test_bad_inputs_are_named():
+    env = make_env()
+    td = env.reset()
+    bad_lookahead = _search(lookahead=lambda td, a: TensorDict({"observation": torch.zeros(2, 2)}, [2]))
+    with pytest.raises(ValueError, match=r"batch_size \[10\]"):
+        bad_lookahead(td.clone())
+    with pytest.raises(ValueError, match="batch_size"):
+        _search()(td.expand(3).clone())
+    predictor, _ = recurrent_predictor()
+    without_primer = _search(predictor=predictor)
+    with pytest.raises(KeyError, match="make_tensordict_primer"):
+        without_primer(td.clone())

@@ -1,0 +1,473 @@
+"""Value-guided test-time action search (paper Algorithm 3) as TensorDict policy modules.
+
+A frozen success predictor steers a token policy: at each step the policy's candidate
+actions are tried one step ahead in the simulator (save state, step, restore), the
+policy is queried greedily at each resulting observation, and the candidate whose
+continuation the predictor rates most likely to succeed is executed. When the
+predictor is confident enough in the greedy action, the search is skipped and its
+compute saved.
+
+Everything here is env-agnostic: the simulator is reached only through a
+``lookahead(td, actions) -> TensorDict`` callable supplied by the caller.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+from typing import Callable, Iterator, Protocol, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey, unravel_key
+
+__all__ = ["Lookahead", "ValueGuidedPolicy", "SamplingTokenPolicy", "SELECTIONS"]
+
+#: Candidate selection rules of :class:`ValueGuidedPolicy`.
+SELECTIONS = ("value", "entropy")
+
+Lookahead = Callable[[TensorDictBase, torch.Tensor], TensorDictBase]
+"""``lookahead(td, actions) -> next_td``: ``td`` is the current step (batch ``[]``),
+``actions`` is ``[M, A]``; the result is a TensorDict ``[M]`` with, for each candidate,
+the observation keys the policy reads at the next step, exactly as the env would emit
+them. The simulator must be left exactly as it was."""
+
+
+class _TokenPolicy(Protocol):
+    in_keys: Sequence[NestedKey]
+    out_keys: Sequence[NestedKey]
+
+    def __call__(self, td: TensorDictBase) -> TensorDictBase: ...
+
+    def action_logits(self, td: TensorDictBase) -> torch.Tensor: ...
+
+    def decode(self, tokens: torch.Tensor) -> torch.Tensor: ...
+
+
+@contextlib.contextmanager
+def _greedy(policy: _TokenPolicy) -> Iterator[None]:
+    """Run ``policy`` greedily (``temperature = None``) and restore its setting after."""
+    if not hasattr(policy, "temperature"):
+        yield
+        return
+    previous = policy.temperature
+    policy.temperature = None
+    try:
+        yield
+    finally:
+        policy.temperature = previous
+
+
+def _check_token_policy(policy: object) -> None:
+    for name in ("action_logits", "decode"):
+        if not callable(getattr(policy, name, None)):
+            raise TypeError(
+                f"policy must have a callable `{name}` (token-policy interface: "
+                f"action_logits(td) -> [..., D, K], decode(tokens) -> action); "
+                f"got {type(policy).__name__} without it."
+            )
+    if not callable(policy):
+        raise TypeError(f"policy must be callable on a TensorDict; got {type(policy).__name__}.")
+
+
+def _check_temperature(temperature: float, name: str = "temperature") -> float:
+    if isinstance(temperature, bool) or not isinstance(temperature, (int, float)):
+        raise TypeError(f"{name} must be a positive float; got {temperature!r}.")
+    if not math.isfinite(temperature) or temperature <= 0:
+        raise ValueError(f"{name} must be a finite float > 0; got {temperature!r}.")
+    return float(temperature)
+
+
+def _check_unbatched(td: TensorDictBase, owner: str) -> None:
+    if td.batch_dims != 0:
+        raise ValueError(
+            f"{owner} acts on one simulator: expected a tensordict with batch_size [] "
+            f"(a single, unbatched env), got batch_size {list(td.batch_size)}."
+        )
+
+
+def _sample_tokens(
+    logits: torch.Tensor, num: int, temperature: float, generator: torch.Generator | None
+) -> torch.Tensor:
+    """Draw ``num`` token vectors from per-dimension categoricals.
+
+    Args:
+        logits: ``[D, K]``.
+
+    Returns:
+        int64 ``[num, D]``, each dimension sampled independently from
+        ``softmax(logits / temperature)``.
+    """
+    probs = torch.softmax(logits.float() / temperature, dim=-1)
+    return torch.multinomial(probs, num, replacement=True, generator=generator).T.contiguous()
+
+
+class _TokenActionWriter:
+    """Writes an executed token vector into the step's tensordict, consistently.
+
+    The policy's greedy forward writes the action and its per-token summaries; when a
+    different token vector is executed, the action, the tokens and the chosen-token
+    probabilities must describe that vector, while the distribution-level keys
+    (top-K probs, entropy, features) are action-independent and stay.
+    """
+
+    def __init__(
+        self,
+        *,
+        policy: _TokenPolicy,
+        action_key: NestedKey,
+        action_tokens_key: NestedKey,
+        chosen_token_probs_key: NestedKey,
+    ) -> None:
+        self.policy = policy
+        self.action_key = unravel_key(action_key)
+        self.action_tokens_key = unravel_key(action_tokens_key)
+        self.chosen_token_probs_key = unravel_key(chosen_token_probs_key)
+
+    def write(self, td: TensorDictBase, tokens: torch.Tensor, logits: torch.Tensor) -> None:
+        """``tokens``: int64 ``[D]``; ``logits``: ``[D, K]`` at this step."""
+        action = self.policy.decode(tokens)
+        greedy_action = td.get(self.action_key, None)
+        if greedy_action is not None:
+            action = action.to(greedy_action.dtype).reshape(greedy_action.shape)
+        td.set(self.action_key, action)
+        if self.action_tokens_key in td.keys(True):
+            td.set(self.action_tokens_key, tokens.to(td.get(self.action_tokens_key).dtype))
+        if self.chosen_token_probs_key in td.keys(True):
+            # Same definition as the token policy: temperature-1 softmax of the logits.
+            probs = torch.softmax(logits.float(), dim=-1)
+            chosen = probs.gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
+            td.set(self.chosen_token_probs_key, chosen.to(td.get(self.chosen_token_probs_key).dtype))
+
+
+class ValueGuidedPolicy(TensorDictModuleBase):
+    """Value-guided test-time action search (Algorithm 3 of the TDQC paper).
+
+    At each step:
+
+    1. the wrapped token policy acts greedily on the current observation, and the frozen
+       predictor scores the step (``"state_value"`` = P(success); predicted failure is
+       ``1 - state_value``);
+    2. if ``threshold`` is not ``None`` and the predicted failure is ``<= threshold``,
+       the greedy action is executed (no search);
+    3. otherwise ``num_candidates`` (M) token vectors are sampled at ``temperature``
+       from the policy's logits, each is tried one step ahead with ``lookahead``, the
+       policy is queried greedily at each of the M next observations (one batched
+       forward), and each candidate is scored (one batched forward):
+
+       - ``selection="value"``: the predictor's ``"state_value"`` at the next step,
+         advanced from a copy of its current recurrent state;
+       - ``selection="entropy"`` (the paper's "probs entropy" baseline): minus the
+         policy's mean token entropy at the next observation;
+
+       the best-scoring candidate is executed (ties: the first).
+
+    A recurrent predictor (TorchRL ``GRUModule``/``LSTMModule`` conventions: reads
+    ``"is_init"`` and its state keys, writes ``("next", <state>)``) advances its state
+    in the tensordict on the executed step only: the candidates are scored from a copy,
+    so lookahead never leaks into the history. The env needs the predictor's
+    ``make_tensordict_primer()`` and an ``InitTracker`` for the state to be carried.
+    The current step's predictor input is the policy's greedy forward at this step;
+    token-distribution keys (``"token_probs"``, ``"token_entropy"``, ``"features"``)
+    do not depend on the executed action, so the history is exact for predictors that
+    read them. Predictors that read ``"chosen_token_probs"`` see the greedy tokens' here.
+
+    Args:
+        (keyword only)
+        policy: a token policy: a TensorDict module reading the observation keys and
+            writing ``action_key`` when called, with ``action_logits(td) -> [..., D, K]``
+            and ``decode(tokens [..., D]) -> action [..., A]``. If it has a
+            ``temperature`` attribute, it is set to ``None`` (greedy) around each call
+            and restored after.
+        lookahead: ``lookahead(td, actions [M, A]) -> TensorDict [M]`` of next
+            observations, the simulator left exactly as before (see :data:`Lookahead`).
+        predictor: a frozen TensorDict module writing ``value_key`` ``[..., 1]`` in
+            (0, 1). Required for ``selection="value"`` and for a ``threshold``.
+        num_candidates: M >= 1. Default 10 (the paper).
+        temperature: candidate sampling temperature tau > 0. Default 1.5 (the paper).
+        threshold: search only when ``1 - state_value > threshold``; ``None`` searches
+            at every step. Default ``None``.
+        selection: ``"value"`` or ``"entropy"``.
+        generator: optional ``torch.Generator`` for candidate sampling (else the global
+            RNG, which ``torch.manual_seed`` fixes).
+        value_key, entropy_key, action_key, action_tokens_key, chosen_token_probs_key,
+        searched_key, extra_sim_steps_key: key names.
+
+    Reads: the policy's and the predictor's in-keys (e.g. ``"observation"``,
+    ``"task_onehot"``, ``"is_init"``, ``"recurrent_state"``).
+
+    Writes (batch ``[]``): the policy's outputs (``"action"`` ``[A]`` replaced by the
+    executed candidate's, with ``"action_tokens"`` ``[D]`` and
+    ``"chosen_token_probs"`` ``[D]`` to match), the predictor's outputs for the
+    executed step (``"state_value"`` ``[1]``, ``("next", <state>)``), ``"searched"``
+    bool ``[1]`` and ``"extra_sim_steps"`` int64 ``[1]`` (M when searched, else 0).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> class Policy(TensorDictModule):
+        ...     def __init__(self):
+        ...         super().__init__(torch.nn.Linear(2, 2 * 5), ["observation"], ["action_tokens", "action"])
+        ...     def action_logits(self, td):
+        ...         return self.module(td["observation"]).unflatten(-1, (2, 5))
+        ...     def decode(self, tokens):
+        ...         return tokens.float() / 2 - 1
+        ...     def forward(self, td):
+        ...         td["action_tokens"] = self.action_logits(td).argmax(-1)
+        ...         td["action"] = self.decode(td["action_tokens"])
+        ...         return td
+        >>> def lookahead(td, actions):  # a simulator where next obs = obs + action
+        ...     return TensorDict({"observation": td["observation"] + actions}, [actions.shape[0]])
+        >>> predictor = TensorDictModule(
+        ...     lambda obs: torch.sigmoid(-obs.norm(dim=-1, keepdim=True)),
+        ...     ["observation"], ["state_value"])
+        >>> search = ValueGuidedPolicy(policy=Policy(), lookahead=lookahead, predictor=predictor,
+        ...                            num_candidates=4, temperature=1.5)
+        >>> out = search(TensorDict({"observation": torch.ones(2)}, []))
+        >>> out["searched"], out["extra_sim_steps"]
+        (tensor([True]), tensor([4]))
+    """
+
+    def __init__(
+        self,
+        *,
+        policy: _TokenPolicy,
+        lookahead: Lookahead,
+        predictor: TensorDictModuleBase | None = None,
+        num_candidates: int = 10,
+        temperature: float = 1.5,
+        threshold: float | None = None,
+        selection: str = "value",
+        generator: torch.Generator | None = None,
+        value_key: NestedKey = "state_value",
+        entropy_key: NestedKey = "token_entropy",
+        action_key: NestedKey = "action",
+        action_tokens_key: NestedKey = "action_tokens",
+        chosen_token_probs_key: NestedKey = "chosen_token_probs",
+        searched_key: NestedKey = "searched",
+        extra_sim_steps_key: NestedKey = "extra_sim_steps",
+    ) -> None:
+        super().__init__()
+        _check_token_policy(policy)
+        if not callable(lookahead):
+            raise TypeError(f"lookahead must be callable (td, actions) -> TensorDict; got {lookahead!r}.")
+        if isinstance(num_candidates, bool) or not isinstance(num_candidates, int):
+            raise TypeError(f"num_candidates must be an int >= 1; got {num_candidates!r}.")
+        if num_candidates < 1:
+            raise ValueError(f"num_candidates (M) must be >= 1; got {num_candidates}.")
+        self.temperature = _check_temperature(temperature)
+        if selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {SELECTIONS}; got {selection!r}.")
+        if threshold is not None:
+            if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or math.isnan(threshold):
+                raise ValueError(f"threshold must be a float (failure level) or None; got {threshold!r}.")
+            threshold = float(threshold)
+        self.value_key = unravel_key(value_key)
+        if predictor is None and (selection == "value" or threshold is not None):
+            raise ValueError(
+                f"a predictor is required for selection='value' or a threshold "
+                f"(got selection={selection!r}, threshold={threshold!r}, predictor=None)."
+            )
+        self._state_keys: list[NestedKey] = []
+        if predictor is not None:
+            out_keys = [unravel_key(k) for k in getattr(predictor, "out_keys", ())]
+            if self.value_key not in out_keys:
+                raise ValueError(
+                    f"predictor must write {self.value_key!r} (P(success)); its out_keys are {out_keys}."
+                )
+            # TorchRL recurrent modules write their next state under ("next", key) and
+            # read it back under key: those are the state entries to copy for candidates.
+            self._state_keys = [
+                unravel_key(k[1:]) for k in out_keys if isinstance(k, tuple) and k[0] == "next"
+            ]
+            self._predictor_in_keys = [unravel_key(k) for k in predictor.in_keys]
+            self._predictor_out_keys = out_keys
+
+        self.policy = policy
+        self.predictor = predictor
+        self.lookahead = lookahead
+        self.num_candidates = num_candidates
+        self.threshold = threshold
+        self.selection = selection
+        self.generator = generator
+        self.entropy_key = unravel_key(entropy_key)
+        self.searched_key = unravel_key(searched_key)
+        self.extra_sim_steps_key = unravel_key(extra_sim_steps_key)
+        self._writer = _TokenActionWriter(
+            policy=policy,
+            action_key=action_key,
+            action_tokens_key=action_tokens_key,
+            chosen_token_probs_key=chosen_token_probs_key,
+        )
+        policy_in = [unravel_key(k) for k in getattr(policy, "in_keys", ())]
+        policy_out = [unravel_key(k) for k in getattr(policy, "out_keys", (action_key,))]
+        self._policy_in_keys = policy_in
+        in_keys = list(policy_in)
+        out_keys = list(policy_out)
+        if predictor is not None:
+            in_keys += [k for k in self._predictor_in_keys if k not in in_keys and k not in policy_out]
+            out_keys += [k for k in self._predictor_out_keys if k not in out_keys]
+        out_keys += [self.searched_key, self.extra_sim_steps_key]
+        self.in_keys = in_keys
+        self.out_keys = out_keys
+
+    def _predict(self, td: TensorDictBase) -> TensorDictBase:
+        """Run the predictor on a copy holding only its inputs (it writes intermediates)."""
+        missing = [k for k in self._predictor_in_keys if k not in td.keys(True)]
+        if missing:
+            hint = (
+                " Recurrent state keys come from the predictor's make_tensordict_primer() "
+                "and 'is_init' from an InitTracker on the env."
+                if any(k in self._state_keys or k == "is_init" for k in missing)
+                else ""
+            )
+            raise KeyError(f"predictor input keys {missing} missing from the tensordict.{hint}")
+        return self.predictor(td.select(*self._predictor_in_keys))
+
+    def _search_needed(self, value: torch.Tensor) -> bool:
+        if self.threshold is None:
+            return True
+        failure = 1.0 - float(value.reshape(-1)[0])
+        return failure > self.threshold
+
+    def _candidate_scores(
+        self, td: TensorDictBase, predicted: TensorDictBase | None, candidates: TensorDictBase
+    ) -> torch.Tensor:
+        """Score the M looked-ahead candidates, ``[M]``; higher is better."""
+        num = candidates.batch_size[0]
+        with _greedy(self.policy):
+            candidates = self.policy(candidates)
+        if self.selection == "entropy":
+            return -candidates.get(self.entropy_key).float().mean(-1)
+        for key in self._state_keys:
+            state = predicted.get(unravel_key(("next", key)))
+            candidates.set(key, state.expand(num, *state.shape).clone())
+        # The candidates continue the current episode: no hidden-state reset.
+        candidates.set("is_init", torch.zeros(num, 1, dtype=torch.bool))
+        return self._predict(candidates).get(self.value_key).reshape(num)
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        _check_unbatched(tensordict, type(self).__name__)
+        with _greedy(self.policy):
+            tensordict = self.policy(tensordict)
+        predicted = None
+        if self.predictor is not None:
+            predicted = self._predict(tensordict)
+            tensordict.update(predicted.select(*self._predictor_out_keys))
+        search = predicted is None or self._search_needed(predicted.get(self.value_key))
+        if search:
+            logits = self.policy.action_logits(tensordict)
+            tokens = _sample_tokens(logits, self.num_candidates, self.temperature, self.generator)
+            actions = self.policy.decode(tokens)
+            candidates = self.lookahead(tensordict, actions)
+            self._check_candidates(candidates)
+            best = int(torch.argmax(self._candidate_scores(tensordict, predicted, candidates)))
+            self._writer.write(tensordict, tokens[best], logits)
+        tensordict.set(self.searched_key, torch.tensor([search]))
+        tensordict.set(
+            self.extra_sim_steps_key,
+            torch.tensor([self.num_candidates if search else 0], dtype=torch.int64),
+        )
+        return tensordict
+
+    def _check_candidates(self, candidates: TensorDictBase) -> None:
+        if not isinstance(candidates, TensorDictBase) or tuple(candidates.batch_size) != (
+            self.num_candidates,
+        ):
+            found = (
+                f"batch_size {list(candidates.batch_size)}"
+                if isinstance(candidates, TensorDictBase)
+                else type(candidates).__name__
+            )
+            raise ValueError(
+                f"lookahead must return a TensorDict with batch_size [{self.num_candidates}] "
+                f"(one next observation per candidate); got {found}."
+            )
+        missing = [k for k in self._policy_in_keys if k not in candidates.keys(True)]
+        if missing:
+            raise KeyError(f"lookahead output lacks the policy's input keys {missing}.")
+
+
+class SamplingTokenPolicy(TensorDictModuleBase):
+    """A token policy acting by plain temperature sampling (or greedily), no search.
+
+    The search experiment's unguided baselines: it writes the same
+    ``"searched"`` (always False) and ``"extra_sim_steps"`` (always 0) entries as
+    :class:`ValueGuidedPolicy`, so every method is read by the same code. The policy's
+    greedy forward supplies its usual outputs; with a temperature, the executed
+    tokens are then drawn from ``softmax(logits / temperature)`` per dimension and
+    ``"action"``, ``"action_tokens"``, ``"chosen_token_probs"`` rewritten to match.
+
+    Args:
+        (keyword only)
+        policy: a token policy (see :class:`ValueGuidedPolicy`).
+        temperature: ``None`` for greedy argmax, else a float > 0.
+        generator: optional ``torch.Generator`` for sampling.
+        action_key, action_tokens_key, chosen_token_probs_key, searched_key,
+        extra_sim_steps_key: key names.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> class Policy(TensorDictModule):
+        ...     def __init__(self):
+        ...         super().__init__(torch.nn.Linear(2, 2 * 5), ["observation"], ["action"])
+        ...     def action_logits(self, td):
+        ...         return self.module(td["observation"]).unflatten(-1, (2, 5))
+        ...     def decode(self, tokens):
+        ...         return tokens.float() / 2 - 1
+        ...     def forward(self, td):
+        ...         td["action"] = self.decode(self.action_logits(td).argmax(-1))
+        ...         return td
+        >>> sampler = SamplingTokenPolicy(policy=Policy(), temperature=1.5)
+        >>> out = sampler(TensorDict({"observation": torch.ones(2)}, []))
+        >>> out["action"].shape, out["extra_sim_steps"]
+        (torch.Size([2]), tensor([0]))
+    """
+
+    def __init__(
+        self,
+        *,
+        policy: _TokenPolicy,
+        temperature: float | None = None,
+        generator: torch.Generator | None = None,
+        action_key: NestedKey = "action",
+        action_tokens_key: NestedKey = "action_tokens",
+        chosen_token_probs_key: NestedKey = "chosen_token_probs",
+        searched_key: NestedKey = "searched",
+        extra_sim_steps_key: NestedKey = "extra_sim_steps",
+    ) -> None:
+        super().__init__()
+        _check_token_policy(policy)
+        self.temperature = None if temperature is None else _check_temperature(temperature)
+        self.policy = policy
+        self.generator = generator
+        self.searched_key = unravel_key(searched_key)
+        self.extra_sim_steps_key = unravel_key(extra_sim_steps_key)
+        self._writer = _TokenActionWriter(
+            policy=policy,
+            action_key=action_key,
+            action_tokens_key=action_tokens_key,
+            chosen_token_probs_key=chosen_token_probs_key,
+        )
+        self.in_keys = [unravel_key(k) for k in getattr(policy, "in_keys", ())]
+        self.out_keys = [unravel_key(k) for k in getattr(policy, "out_keys", (action_key,))] + [
+            self.searched_key,
+            self.extra_sim_steps_key,
+        ]
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        _check_unbatched(tensordict, type(self).__name__)
+        with _greedy(self.policy):
+            tensordict = self.policy(tensordict)
+        if self.temperature is not None:
+            logits = self.policy.action_logits(tensordict)
+            tokens = _sample_tokens(logits, 1, self.temperature, self.generator)[0]
+            self._writer.write(tensordict, tokens, logits)
+        tensordict.set(self.searched_key, torch.tensor([False]))
+        tensordict.set(self.extra_sim_steps_key, torch.zeros(1, dtype=torch.int64))
+        return tensordict
