@@ -288,6 +288,8 @@ def test_batched_candidate_queries_and_counters():
     assert rollout["searched"].shape == (steps, 1) and rollout["searched"].all()
     assert rollout["extra_sim_steps"].dtype == torch.int64
     assert rollout["extra_sim_steps"].sum().item() == 7 * steps
+    # Only P(success) and the carried state come back from the predictor.
+    assert not {"embed", "pred_in"} & set(rollout.keys())
 
 
 def test_infinite_threshold_never_searches_and_matches_greedy():

@@ -282,7 +282,11 @@ class ValueGuidedPolicy(TensorDictModuleBase):
                 unravel_key(k[1:]) for k in out_keys if isinstance(k, tuple) and k[0] == "next"
             ]
             self._predictor_in_keys = [unravel_key(k) for k in predictor.in_keys]
-            self._predictor_out_keys = out_keys
+            # Only P(success) and the carried state go back into the step: intermediate
+            # activations would bloat every collected batch.
+            self._predictor_out_keys = [self.value_key] + [
+                unravel_key(("next", k)) for k in self._state_keys
+            ]
 
         self.policy = policy
         self.predictor = predictor
