@@ -387,3 +387,21 @@ def test_monitor_primer_delegation_and_errors():
 
     with pytest.raises(KeyError, match="StepCounter"):
         monitor(TensorDict({"observation": torch.zeros(2, 3)}, [2]))
+
+
+@pytest.mark.parametrize("rnn", ["gru", "lstm"])
+def test_monitor_with_recurrent_success_predictor(rnn):
+    from torchrl_tdqc.modules import RecurrentSuccessPredictor
+
+    torch.manual_seed(3)
+    predictor = RecurrentSuccessPredictor("observation", (3,), hidden_size=8, rnn=rnn)
+    band = torch.full((12,), 0.5)
+    monitor = EarlyStoppingMonitor(predictor=predictor, band=band)
+    assert monitor.make_tensordict_primer() is not None
+    data = rollout(monitor, make_actor(), steps=20)
+    keys = ["observation", "is_init"]
+    inputs = data.select(*keys).unsqueeze(0)
+    with torch.no_grad(), set_recurrent_mode(True):
+        offline = predictor(inputs)["state_value"][0]
+    torch.testing.assert_close(data["failure_score"], 1.0 - offline)
+    torch.testing.assert_close(data["stop"], data["failure_score"] > 0.5)
