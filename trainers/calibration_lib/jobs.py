@@ -1,0 +1,258 @@
+"""One (seed, method) job of the calibration experiment: split, fit, evaluate.
+
+A :class:`Job` is a plain, picklable description; :func:`run_job` is a pure function of it
+(it seeds torch from the job and uses one thread), so the local and the Ray launcher give
+the same numbers. It returns a plain dict (JSON-serialisable) with every number of the
+job, which the driver aggregates (:mod:`calibration_lib.report`) and logs.
+
+The steps follow the paper's protocol (reference-notes §1):
+
+1. ``split_by_task(dataset, seed)``: seen/unseen tasks, train/val-seen episodes, the same
+   split for every method of a seed; optionally keep only a fraction of the failed
+   training episodes (the failed-episode ablation);
+2. fit the method on the training episodes only (constant: the train success rate; static
+   scorers: an isotonic map; learned: its loss, early-stopped on the val-seen Brier at
+   stop time, or val-seen ROC-AUC for SAFE-MLP which has no probability);
+3. evaluate on val-seen, unseen and any cross-suite dataset; in the evaluation phase, fit
+   the functional conformal band on the val-seen successes and measure TPR/FPR on unseen.
+"""
+from __future__ import annotations
+
+import math
+import time
+import zlib
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_tdqc.data import keep_failed_fraction, load_dataset, split_by_task, to_padded_episodes
+
+from torchrl_tdqc.training import predict_padded
+
+from .evaluation import conformal_metrics, cumulative_score, split_arrays, split_metrics
+from .methods import METHODS, MethodSpec
+from .training import fit_learned
+
+__all__ = ["Job", "run_job", "dataset_cache_clear"]
+
+_CONTRACT_KEYS = (
+    "episode",
+    "task_id",
+    "is_init",
+    "success",
+    ("next", "reward"),
+    ("next", "done"),
+    ("next", "terminated"),
+    ("next", "truncated"),
+)
+_DATASETS: dict[str, TensorDictBase] = {}
+
+
+@dataclass(frozen=True)
+class Job:
+    """A (seed, method, hyperparameters) job.
+
+    Attributes:
+        phase: ``"tune"`` (val-seen numbers only, for hyperparameter selection) or ``"eval"``.
+        seed: the split seed (also seeds the network initialisation and batch sampling).
+        method: a registry name of :data:`~calibration_lib.methods.METHODS`.
+        hparams: the method's hyperparameters (``lr``, ...); empty for untrained methods.
+        dataset: path of the dataset (``torchrl_tdqc.data.save_dataset`` format).
+        cross_datasets: ``{suite: path}`` of datasets evaluated whole as extra unseen sets.
+        split: ``split_by_task`` keyword arguments (``unseen_fraction``, ``train_fraction``).
+        train: training settings (epochs, patience, batch size, model sizes, optimiser).
+        evaluation: quantiles, ECE bins, conformal alphas.
+        failed_fraction: share of the failed training episodes kept (1.0: all).
+        variant: name of the ablation variant (``None``: the main experiment).
+        progress: show an epoch bar.
+    """
+
+    phase: str
+    seed: int
+    method: str
+    hparams: dict[str, Any]
+    dataset: str
+    split: dict[str, float]
+    train: dict[str, Any]
+    evaluation: dict[str, Any]
+    cross_datasets: dict[str, str] = field(default_factory=dict)
+    failed_fraction: float = 1.0
+    variant: str | None = None
+    progress: bool = False
+
+    @property
+    def label(self) -> str:
+        hp = ",".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in sorted(self.hparams.items()))
+        extra = f" [{self.variant}]" if self.variant else ""
+        return f"{self.method}{' ' + hp if hp else ''}{extra}"
+
+
+def dataset_cache_clear() -> None:
+    """Forgets the datasets this process has loaded."""
+    _DATASETS.clear()
+
+
+def _dataset(path: str) -> TensorDictBase:
+    # validated once by the driver before any job starts
+    if path not in _DATASETS:
+        _DATASETS[path] = load_dataset(path, validate=False)[0]
+    return _DATASETS[path]
+
+
+def _keys_for(spec: MethodSpec) -> list:
+    keys = list(_CONTRACT_KEYS)
+    if spec.family == "static":
+        keys.append("chosen_token_probs" if spec.static_kind.endswith("prob") else "token_entropy")
+    elif spec.in_key is not None:
+        keys.append(spec.in_key)
+    return keys
+
+
+def _padded(td: TensorDictBase, spec: MethodSpec) -> TensorDictBase:
+    return to_padded_episodes(td.select(*_keys_for(spec)).to_tensordict())
+
+
+def job_seed(seed: int, method: str) -> int:
+    """The torch seed of a job: a stable function of (split seed, method), shared by its grid points."""
+    return zlib.crc32(f"{seed}/{method}".encode()) & 0x7FFFFFFF
+
+
+class _Scored:
+    """A fitted method's outputs on a split: ``success_prob`` (or None) and ``failure_score``, ``[B, T]`` numpy."""
+
+    def __init__(self, success_prob: np.ndarray | None, failure_score: np.ndarray) -> None:
+        self.success_prob = success_prob
+        self.failure_score = failure_score
+
+
+def _fit_untrained(spec: MethodSpec, train: TensorDictBase):
+    """The constant predictor or a static scorer, fitted on the training episodes."""
+    if spec.family == "constant":
+        labels = train.get("success")[:, 0].reshape(-1)
+        rate = float(labels.float().mean())
+
+        def score(padded: TensorDictBase) -> _Scored:
+            shape = padded.batch_size
+            return _Scored(np.full(tuple(shape), rate), np.full(tuple(shape), 1.0 - rate))
+
+        return score, {"train_success_rate": rate}
+    from torchrl_tdqc.modules import StaticSuccessScorer
+
+    scorer = StaticSuccessScorer(kind=spec.static_kind).fit(train)
+
+    @torch.no_grad()
+    def score(padded: TensorDictBase) -> _Scored:
+        out = scorer(padded.clone(False))
+        # ROC-AUC and bands use the raw uncertainty (higher = more likely to fail, as in the
+        # paper); the Brier uses the fitted monotone map to P(success).
+        return _Scored(
+            out.get("state_value").squeeze(-1).double().numpy(), out.get("uncertainty_score").double().numpy()
+        )
+
+    return score, {}
+
+
+def _learned_scorer(spec: MethodSpec, predictor: torch.nn.Module):
+    def score(padded: TensorDictBase) -> _Scored:
+        value = predict_padded(predictor, padded)
+        if spec.has_brier:
+            prob = value.double().numpy()
+            return _Scored(prob, 1.0 - prob)
+        return _Scored(None, cumulative_score(value, padded).double().numpy())
+
+    return score
+
+
+def run_job(job: Job) -> dict[str, Any]:
+    """Runs one job; returns ``{"phase", "seed", "method", "hparams", "variant", "splits", ...}``.
+
+    ``splits`` maps ``"val_seen"``, ``"unseen"`` (evaluation phase) and ``"cross:<suite>"`` to
+    :func:`~calibration_lib.evaluation.split_metrics` dicts; ``"training"`` holds the epoch
+    history and the stopping epoch; ``"conformal"`` the alpha sweep on unseen tasks.
+    """
+    start = time.perf_counter()
+    torch.set_num_threads(1)
+    torch.manual_seed(job_seed(job.seed, job.method))
+    spec = METHODS[job.method]
+    quantiles = [float(q) for q in job.evaluation["quantiles"]]
+    ece_bins = int(job.evaluation.get("ece_bins", 12))
+
+    split = split_by_task(_dataset(job.dataset), job.seed, **job.split)
+    train_td = split.train
+    if job.failed_fraction < 1.0:
+        train_td = keep_failed_fraction(train_td, job.failed_fraction, seed=job.seed)
+    train, val = _padded(train_td, spec), _padded(split.val_seen, spec)
+    val_arrays = split_arrays(val)
+
+    training: dict[str, Any] = {}
+    if spec.trained:
+        predictor, training = fit_learned(
+            spec, train, val, val_arrays, hparams=job.hparams, settings=job.train, seed=job_seed(job.seed, job.method),
+            quantiles=quantiles, progress=job.progress, desc=f"seed {job.seed} {job.label}",
+        )
+        score = _learned_scorer(spec, predictor)
+    else:
+        score, training = _fit_untrained(spec, train)
+
+    sets = {"val_seen": (val, val_arrays)}
+    if job.phase == "eval":
+        unseen = _padded(split.unseen, spec)
+        sets["unseen"] = (unseen, split_arrays(unseen))
+        for suite, path in sorted(job.cross_datasets.items()):
+            cross = _padded(_dataset(path), spec)
+            sets[f"cross:{suite}"] = (cross, split_arrays(cross))
+
+    scored = {name: score(padded) for name, (padded, _) in sets.items()}
+    splits = {
+        name: split_metrics(scored[name].success_prob, scored[name].failure_score, arrays, quantiles=quantiles,
+                            ece_bins=ece_bins)
+        for name, (_, arrays) in sets.items()
+    }
+    result: dict[str, Any] = {
+        "phase": job.phase,
+        "seed": int(job.seed),
+        "method": job.method,
+        "hparams": dict(job.hparams),
+        "variant": job.variant,
+        "failed_fraction": float(job.failed_fraction),
+        "seen_tasks": list(split.seen_tasks),
+        "unseen_tasks": list(split.unseen_tasks),
+        "num_train_episodes": int(train.batch_size[0]),
+        "train_success_rate": float(train.get("success")[:, 0].float().mean()),
+        "splits": splits,
+        "training": training,
+    }
+    if job.phase == "eval" and job.variant is None:
+        conformal = {}
+        for name in [n for n in sets if n != "val_seen"]:
+            conformal[name] = conformal_metrics(
+                scored["val_seen"].failure_score, val_arrays, scored[name].failure_score, sets[name][1],
+                alphas=[float(a) for a in job.evaluation["alphas"]],
+                fit_fraction=float(job.evaluation.get("fit_fraction", 0.5)), seed=job.seed,
+                example_alpha=float(job.evaluation.get("example_alpha", 0.1)),
+            )
+        result["conformal"] = conformal
+    result["seconds"] = time.perf_counter() - start
+    return _plain(result)
+
+
+def _plain(value: Any) -> Any:
+    """JSON-ready copy: numpy scalars to floats, non-finite floats kept as float nan."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        return float(value)
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, torch.Tensor):
+        return _plain(value.tolist())
+    return value
+
+
+def is_nan(value: Any) -> bool:
+    return isinstance(value, float) and math.isnan(value)

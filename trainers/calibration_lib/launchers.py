@@ -1,0 +1,153 @@
+"""Where the (seed, method) jobs run: in this process, or as Ray tasks on a Ray cluster.
+
+A launcher maps a job function over a list of jobs and returns the results in the jobs'
+order. Jobs are pure functions of their arguments (each seeds torch itself and uses one
+thread), so both launchers give the same numbers for the same jobs.
+
+Ray stays optional: it is imported only when a :class:`RayLauncher` is built.
+"""
+from __future__ import annotations
+
+import sys
+from typing import Any, Callable, Protocol, Sequence
+
+from tqdm.auto import tqdm
+
+__all__ = ["Launcher", "LocalLauncher", "RayLauncher", "make_launcher"]
+
+
+class Launcher(Protocol):
+    name: str
+
+    def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str) -> list[Any]: ...
+
+    def close(self) -> None: ...
+
+
+def _seed_of(job: Any) -> Any:
+    return getattr(job, "seed", None)
+
+
+def _label(job: Any) -> str:
+    return str(getattr(job, "label", job))
+
+
+class LocalLauncher:
+    """Runs the jobs one after the other in this process, with a bar over seeds and one over methods.
+
+    Examples:
+        >>> LocalLauncher(progress=False).map(abs, [-2, 3], desc="demo")
+        [2, 3]
+    """
+
+    name = "local"
+
+    def __init__(self, *, progress: bool = True) -> None:
+        self.progress = progress
+
+    def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str) -> list[Any]:
+        jobs = list(jobs)
+        seeds: list[Any] = []
+        for job in jobs:
+            if _seed_of(job) not in seeds:
+                seeds.append(_seed_of(job))
+        results: dict[int, Any] = {}
+        for seed in tqdm(seeds, desc=f"{desc}: seeds", disable=not self.progress, file=sys.stderr):
+            batch = [i for i, job in enumerate(jobs) if _seed_of(job) == seed]
+            bar = tqdm(batch, desc=f"{desc}: seed {seed}: methods", leave=False, disable=not self.progress,
+                       file=sys.stderr)
+            for i in bar:
+                bar.set_postfix_str(_label(jobs[i]))
+                results[i] = fn(jobs[i])
+        return [results[i] for i in range(len(jobs))]
+
+    def close(self) -> None:
+        pass
+
+
+class RayLauncher:
+    """Runs each job as a Ray task (``num_cpus_per_job`` CPUs each) and gathers them in order.
+
+    Keyword Args:
+        address (str, optional): the cluster to join (``"auto"``, ``"ray://host:10001"``);
+            ``None`` starts a local Ray instance with ``num_cpus`` CPUs.
+        num_cpus (int, optional): CPUs of the local instance (ignored with an address).
+        num_cpus_per_job (float): CPUs reserved by each task. Defaults to 1.
+        runtime_env (dict, optional): Ray runtime environment (e.g. ``pip``/``env_vars`` on a
+            remote cluster). The job code of ``trainers/calibration_lib`` is shipped by value,
+            so workers only need ``torchrl_tdqc`` installed.
+        progress (bool): a bar over finished jobs.
+    """
+
+    name = "ray"
+
+    def __init__(
+        self,
+        *,
+        address: str | None = None,
+        num_cpus: int | None = None,
+        num_cpus_per_job: float = 1.0,
+        runtime_env: dict | None = None,
+        progress: bool = True,
+    ) -> None:
+        try:
+            import ray
+        except ImportError as err:  # pragma: no cover - exercised only without the extra
+            raise ImportError(
+                "launcher=ray needs Ray: pip install -c constraints.txt -e '.[ray]' (or use launcher=local)"
+            ) from err
+        import cloudpickle
+
+        # Workers on a remote cluster cannot import the trainers' folder: ship it by value.
+        cloudpickle.register_pickle_by_value(sys.modules[__name__.rpartition(".")[0]])
+        self._ray = ray
+        self._started_here = not ray.is_initialized()
+        if self._started_here:
+            kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
+            if address:
+                kwargs["address"] = address
+            elif num_cpus is not None:
+                kwargs["num_cpus"] = int(num_cpus)
+            if runtime_env:
+                kwargs["runtime_env"] = dict(runtime_env)
+            ray.init(**kwargs)
+        self.num_cpus_per_job = float(num_cpus_per_job)
+        self.progress = progress
+
+    def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str) -> list[Any]:
+        ray = self._ray
+        remote = ray.remote(num_cpus=self.num_cpus_per_job, max_retries=0)(fn)
+        refs = [remote.remote(job) for job in jobs]
+        position = {ref: i for i, ref in enumerate(refs)}
+        results: dict[int, Any] = {}
+        pending = list(refs)
+        with tqdm(total=len(refs), desc=f"{desc}: (seed, method) jobs on Ray", disable=not self.progress,
+                  file=sys.stderr) as bar:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                for ref in done:
+                    results[position[ref]] = ray.get(ref)
+                    bar.set_postfix_str(_label(jobs[position[ref]]))
+                    bar.update(1)
+        return [results[i] for i in range(len(refs))]
+
+    def close(self) -> None:
+        if self._started_here and self._ray.is_initialized():
+            self._ray.shutdown()
+
+
+def make_launcher(cfg: Any, *, progress: bool = True) -> Launcher:
+    """The launcher a ``launcher`` config group asks for (``name: local`` or ``name: ray``)."""
+    name = cfg.get("name", "local")
+    if name == "local":
+        return LocalLauncher(progress=progress)
+    if name == "ray":
+        runtime_env = cfg.get("runtime_env") or None
+        return RayLauncher(
+            address=cfg.get("address") or None,
+            num_cpus=cfg.get("num_cpus"),
+            num_cpus_per_job=cfg.get("num_cpus_per_job", 1),
+            runtime_env=dict(runtime_env) if runtime_env else None,
+            progress=progress,
+        )
+    raise ValueError(f"launcher.name={name!r}; expected 'local' or 'ray'")

@@ -1,0 +1,51 @@
+"""TorchRL loggers for the experiment: wandb offline by default, CSV as an option.
+
+Jobs run anywhere (a Ray worker has no logger), so they return their epoch histories and
+the driver logs everything once the jobs are back: per-epoch training curves, per-seed
+metrics, the tables as text.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from torchrl.record.loggers import CSVLogger, Logger, WandbLogger
+
+__all__ = ["make_logger", "log_results", "log_text"]
+
+
+def make_logger(cfg: Mapping[str, Any], run_dir: Path, exp_name: str) -> Logger | None:
+    """``WandbLogger`` (``offline: true`` by default), ``CSVLogger`` or ``None``, writing under ``run_dir``."""
+    backend = cfg.get("backend", "wandb")
+    if backend == "wandb":
+        return WandbLogger(exp_name=exp_name, offline=bool(cfg.get("offline", True)), save_dir=str(run_dir),
+                           project=cfg.get("project", "torchrl-tdqc"), log_env_packages=False)
+    if backend == "csv":
+        return CSVLogger(exp_name=exp_name, log_dir=str(run_dir / "logs"))
+    if backend in ("none", None, ""):
+        return None
+    raise ValueError(f"logger.backend={backend!r}; expected 'wandb', 'csv' or 'none'")
+
+
+def log_results(logger: Logger | None, results: Sequence[Mapping[str, Any]], *, phase: str) -> None:
+    """Epoch curves (``<phase>/<method>/seed<k>/...`` by epoch) and final split metrics (by seed)."""
+    if logger is None:
+        return
+    for r in results:
+        tag = f"{phase}/{r['method']}" + (f"[{r['variant']}]" if r.get("variant") else "")
+        if phase == "tune" and r["hparams"]:
+            tag += "/" + ",".join(f"{k}={v}" for k, v in sorted(r["hparams"].items()))
+        for record in r["training"].get("history", []):
+            for key in ("train_loss", "val"):
+                if key in record:
+                    logger.log_scalar(f"{tag}/seed{r['seed']}/{key}", float(record[key]), step=int(record["epoch"]))
+        for split, values in r["splits"].items():
+            for key in ("brier_stop", "roc_auc", "ece_stop"):
+                if key in values:
+                    logger.log_scalar(f"{tag}/{split}/{key}", float(values[key]), step=int(r["seed"]))
+
+
+def log_text(logger: Logger | None, name: str, text: str) -> None:
+    """A table as text, where the backend takes text (wandb); the CSV logger has no text channel."""
+    if logger is not None and hasattr(logger, "log_str"):
+        logger.log_str(name, text)

@@ -1,0 +1,41 @@
+"""The MetaWorld datasets of the experiment, through the benchmark's cache (``envs.datasets``).
+
+The first run trains the token policy (behaviour cloning on scripted-expert demos) and
+collects its labelled rollouts, exactly as ``python trainers/collect_rollouts.py`` does;
+later runs load them from ``$TORCHRL_TDQC_HOME``.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping
+
+__all__ = ["metaworld_dataset"]
+
+
+def metaworld_dataset(dcfg: Mapping[str, Any], *, offline: bool, suite: str | None = None) -> Path:
+    """The cached rollouts ``dcfg`` describes (``suite`` overrides its suite: the cross-suite set).
+
+    ``dcfg`` keys: ``suite``, ``tasks`` (``None``: all of the suite's; ignored for another
+    suite), ``num_episodes`` per task, ``seed``, ``max_steps``, ``policy`` (``envs.bc.BCConfig``
+    fields; the policy is trained on the dataset's suite), ``num_workers``.
+    """
+    from envs.bc import BCConfig
+    from envs.datasets import dataset_path, rollout_dataset
+
+    main_suite = str(dcfg["suite"])
+    suite = suite or main_suite
+    tasks = dcfg.get("tasks") if suite == main_suite else None
+    tasks = list(tasks) if tasks else None
+    policy = BCConfig(suite=suite, **dict(dcfg.get("policy") or {}))
+    kwargs = dict(policy=policy, tasks=tasks, num_episodes=int(dcfg["num_episodes"]), seed=int(dcfg["seed"]),
+                  max_steps=int(dcfg["max_steps"]))
+    if offline:
+        path = dataset_path(suite, **kwargs)
+        if not (path / "metadata.json").is_file():
+            raise FileNotFoundError(
+                f"offline=true and there is no cached {suite} dataset at {path}. Build it first with "
+                f"`python trainers/collect_rollouts.py` (same dataset settings), or run without offline=true "
+                f"to build it now (TORCHRL_TDQC_HOME={path.parents[1]})"
+            )
+        return path
+    return rollout_dataset(suite, num_workers=int(dcfg.get("num_workers", 2)), offline=False, **kwargs)

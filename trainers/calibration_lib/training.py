@@ -1,0 +1,151 @@
+"""From a method spec to a trained predictor: network, loss, optimiser, early stopping.
+
+:func:`build_predictor` and :func:`build_loss` turn a :class:`~calibration_lib.methods.MethodSpec`
+and the model settings into the library's objects (``torchrl_tdqc.modules`` predictors,
+``TDQCLoss`` with its value estimator, ``SafeCumulativeLoss``). :func:`fit_learned` trains
+them with the library's loop (whole rollouts, loss, AdamW step, periodic hard target
+update) and early-stops on the validation metric of the method (val-seen Brier at stop
+time, or val-seen ROC-AUC for SAFE-MLP), keeping the best weights.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import warnings
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.objectives.utils import ValueEstimators
+from tqdm.auto import tqdm
+
+from torchrl_tdqc.modules import MLPSuccessPredictor, RecurrentSuccessPredictor
+from torchrl_tdqc.objectives import SafeCumulativeLoss, TDQCLoss
+from torchrl_tdqc.training import fit_predictor, predict_padded
+
+from .evaluation import cumulative_score, split_metrics
+from .methods import MethodSpec
+
+__all__ = ["build_predictor", "build_loss", "fit_learned"]
+
+_ESTIMATORS = {"td0": ValueEstimators.TD0, "td1": ValueEstimators.TD1, "td_lambda": ValueEstimators.TDLambda}
+
+
+def build_predictor(spec: MethodSpec, input_shape: Sequence[int], model: Mapping[str, Any]) -> torch.nn.Module:
+    """The method's network, sized by ``model`` (``rnn_hidden``, ``safe_hidden``, ``mlp_hidden``, ``head_hidden``)."""
+    shape = tuple(int(s) for s in input_shape)
+    if spec.predictor == "mlp":
+        return MLPSuccessPredictor(spec.in_key, shape, hidden_size=int(model["mlp_hidden"]), num_layers=2,
+                                   num_bins=spec.num_bins)
+    if spec.predictor == "lstm":
+        hidden = int(model["safe_hidden"])
+        return RecurrentSuccessPredictor(
+            spec.in_key, shape, hidden_size=hidden, rnn="lstm", projection_layers=spec.projection_layers,
+            head_hidden=0 if spec.linear_head else int(model["head_hidden"]), num_bins=spec.num_bins,
+        )
+    if spec.predictor == "gru":
+        return RecurrentSuccessPredictor(
+            spec.in_key, shape, hidden_size=int(model["rnn_hidden"]), rnn="gru",
+            projection_layers=spec.projection_layers, head_hidden=int(model["head_hidden"]), num_bins=spec.num_bins,
+        )
+    raise ValueError(f"build_predictor: method {spec.name!r} has no predictor")
+
+
+def build_loss(spec: MethodSpec, predictor: torch.nn.Module, *, class_weights: str | None) -> torch.nn.Module:
+    """``TDQCLoss`` with the spec's estimator (gamma = 1) and distance, or ``SafeCumulativeLoss``."""
+    if spec.loss == "safe_cumulative":
+        return SafeCumulativeLoss(predictor, class_weights=class_weights)
+    loss = TDQCLoss(
+        predictor, loss_function=spec.loss_function, class_weights=class_weights,
+        delay_value=spec.estimator != "td1",
+    )
+    kwargs = {"lmbda": float(spec.lmbda)} if spec.estimator == "td_lambda" else {}
+    loss.make_value_estimator(_ESTIMATORS[spec.estimator], gamma=1.0, **kwargs)
+    return loss
+
+
+def _selection_score(spec: MethodSpec, val_arrays: Mapping[str, np.ndarray], quantiles: Sequence[float]):
+    """``(predictor, val) -> float`` to minimise: val-seen Brier at stop time, or -ROC-AUC (SAFE-MLP)."""
+
+    def score(predictor: torch.nn.Module, val: TensorDictBase) -> float:
+        value = predict_padded(predictor, val)
+        if spec.has_brier:
+            prob = value.double().numpy()
+            metrics = split_metrics(prob, 1.0 - prob, val_arrays, quantiles=quantiles)
+        else:
+            metrics = split_metrics(None, cumulative_score(value, val).double().numpy(), val_arrays,
+                                    quantiles=quantiles)
+        chosen = metrics["brier_stop"] if spec.select_by == "brier" else -metrics["roc_auc"]
+        return math.inf if math.isnan(chosen) else float(chosen)
+
+    return score
+
+
+def fit_learned(
+    spec: MethodSpec,
+    train: TensorDictBase,
+    val: TensorDictBase,
+    val_arrays: Mapping[str, np.ndarray],
+    *,
+    hparams: Mapping[str, Any],
+    settings: Mapping[str, Any],
+    seed: int,
+    quantiles: Sequence[float],
+    progress: bool = False,
+    desc: str = "",
+) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """Trains a learned method on ``[B, T]`` training episodes, early-stopped on val-seen.
+
+    The loop is :func:`torchrl_tdqc.training.fit_predictor` (shuffled whole episodes, AdamW,
+    hard target copy, best val-seen weights restored); the validation score is the method's
+    selection metric (:attr:`MethodSpec.select_by`).
+
+    Args:
+        spec: the method.
+        train, val: ``[B, T]`` padded episodes (training, val-seen).
+        val_arrays: ``split_arrays(val)``.
+
+    Keyword Args:
+        hparams: the tuned hyperparameters (``lr``, or any ``settings`` key to override).
+        settings: ``epochs``, ``patience``, ``batch_episodes``, ``weight_decay``,
+            ``target_update_interval``, ``class_weights``, ``grad_clip`` and ``model`` sizes.
+        seed: seeds the episode shuffling.
+
+    Returns:
+        ``(predictor with the best val-seen weights, summary)``; the summary holds the
+        per-epoch history (``train_loss``, ``val``: the selection metric, minimised),
+        ``best_epoch`` (0: the untrained network was best) and ``epochs_run``.
+    """
+    cfg = {**settings, **hparams}
+    input_shape = train.get(spec.in_key).shape[2:]
+    predictor = build_predictor(spec, input_shape, cfg["model"])
+    loss = build_loss(spec, predictor, class_weights=cfg.get("class_weights") or None)
+    bar = tqdm(total=int(cfg["epochs"]), desc=f"{desc}: epochs", leave=False, disable=not progress, file=sys.stderr)
+
+    def on_epoch(record: dict[str, float]) -> None:
+        bar.update(1)
+        bar.set_postfix(loss=f"{record['train_loss']:.4f}", val=f"{record['val']:.4f}")
+
+    try:
+        with warnings.catch_warnings():
+            # fit_predictor probes the loss's target parameters before attaching its updater
+            warnings.filterwarnings("ignore", message="No target network updater")
+            result = fit_predictor(
+                predictor, loss, train, val,
+                epochs=int(cfg["epochs"]), lr=float(cfg["lr"]), weight_decay=float(cfg["weight_decay"]),
+                batch_size=int(cfg["batch_episodes"]), patience=int(cfg["patience"]),
+                target_update_interval=int(cfg["target_update_interval"]), max_grad_norm=cfg.get("grad_clip"),
+                seed=int(seed), val_score=_selection_score(spec, val_arrays, quantiles), callback=on_epoch,
+            )
+    finally:
+        bar.close()
+    predictor.eval()
+    best = result.best_val if spec.select_by == "brier" else -result.best_val
+    return predictor, {
+        "history": result.history,
+        "best_epoch": int(result.best_epoch),
+        "epochs_run": len(result.history),
+        "selected_by": f"val_seen {'brier_stop' if spec.select_by == 'brier' else 'roc_auc'}",
+        "best_val": float(best),
+    }

@@ -1,0 +1,2 @@
+# Every (seed, method) job in this process, one after the other.
+name: local

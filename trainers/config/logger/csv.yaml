@@ -1,0 +1,2 @@
+# TorchRL's CSVLogger, written under the run folder.
+backend: csv

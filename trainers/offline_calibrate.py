@@ -1,0 +1,157 @@
+"""The paper's calibration experiment on the MetaWorld benchmark, end to end.
+
+    python trainers/offline_calibrate.py                      # default: mt10, 2 tuning + 3 eval seeds
+    python trainers/offline_calibrate.py experiment=ci        # two tasks, a few minutes
+    python trainers/offline_calibrate.py experiment=paper launcher=ray launcher.address=auto
+    python trainers/offline_calibrate.py experiment=failed_fraction | cross_suite | td_ablation
+    python trainers/offline_calibrate.py dataset=synthetic    # no simulator: exact-value synthetic task
+
+Protocol (the paper's section 6 and appendix; reference-notes §1):
+
+0. build or load the token policy and its labelled rollouts (``trainers/collect_rollouts.py``'s
+   cache) and check every input before any training;
+1. tuning: on each tuning seed's split, train every learned method at every grid point and
+   keep, per method, the point with the best mean val-seen Brier at stop time (ROC-AUC for
+   SAFE-MLP, which outputs no probability);
+2. evaluation: on each evaluation seed's split (the same split for every method), train
+   with the frozen hyperparameters, early-stop on val-seen, and evaluate on val-seen and
+   unseen tasks (and the cross-suite set); fit the functional conformal band on val-seen
+   successes and measure TPR/FPR on unseen tasks;
+3. report: Brier and ROC-AUC tables (mean +- std over evaluation seeds), Wilcoxon tests of
+   each TDQC method against its BCE twin, Spearman correlations, figures, ``results.json``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from calibration_lib.figures import draw_figures
+from calibration_lib.inputs import check_dataset, check_protocol, prepare_dataset
+from calibration_lib.jobs import run_job
+from calibration_lib.launchers import make_launcher
+from calibration_lib.loggers import log_results, log_text, make_logger
+from calibration_lib.methods import paired_methods, resolve_methods
+from calibration_lib.protocol import eval_jobs, select_hparams, tuning_jobs
+from calibration_lib.report import build_report
+
+
+def _json_safe(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def run(cfg: DictConfig) -> dict:
+    """Runs the experiment described by ``cfg``; returns the ``results.json`` content."""
+    started = time.perf_counter()
+    torch.set_num_threads(1)
+    run_dir = Path(cfg.run_dir).expanduser().resolve()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    print(f"[offline_calibrate] run folder: {run_dir}", flush=True)
+
+    # 0. inputs, all checked before any training
+    specs = resolve_methods(cfg.methods)
+    names = [s.name for s in specs]
+    failed_methods = [s.name for s in resolve_methods(cfg.ablation.failed_methods)] if any(
+        float(f) < 1.0 for f in cfg.ablation.failed_fractions) else []
+    missing = sorted(set(failed_methods) - set(names))
+    if missing:
+        raise ValueError(f"ablation.failed_methods {missing} are not in methods {names}: add them to methods")
+    from envs.cache import cache_home
+
+    dataset = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home())
+    index, metadata, shapes = check_dataset(dataset, specs)
+    check_protocol(index, tuning_seeds=cfg.seeds.tuning, eval_seeds=cfg.seeds.eval, split=cfg.split, path=dataset)
+    cross = {}
+    if cfg.cross_suite:
+        cross_path = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home(),
+                                     suite=str(cfg.cross_suite))
+        _, _, cross_shapes = check_dataset(cross_path, specs)
+        if cross_shapes != shapes:
+            raise ValueError(f"cross_suite={cfg.cross_suite}: per-step shapes {cross_shapes} differ from the main "
+                             f"dataset's {shapes}; both suites need the same policy architecture")
+        cross[str(cfg.cross_suite)] = str(cross_path)
+    print(f"[offline_calibrate] dataset: {dataset} ({len(index)} episodes, "
+          f"{len(set(index.task_id.tolist()))} tasks, success rate {float(index.success.mean()):.3f})", flush=True)
+
+    launcher = make_launcher(cfg.launcher, progress=bool(cfg.progress))
+    logger = make_logger(cfg.logger, run_dir, exp_name=f"offline_calibrate-{run_dir.name}")
+    if logger is not None:
+        logger.log_hparams(OmegaConf.to_container(cfg, resolve=True))
+    common = dict(
+        dataset=str(dataset),
+        cross_datasets=cross,
+        split=OmegaConf.to_container(cfg.split),
+        train=OmegaConf.to_container(cfg.train),
+        evaluation=OmegaConf.to_container(cfg.evaluation),
+        progress=bool(cfg.progress) and launcher.name == "local",
+    )
+    try:
+        # 1. tuning on the tuning seeds, then frozen
+        tune_results = []
+        if cfg.tuning.enabled and len(cfg.seeds.tuning):
+            jobs = tuning_jobs(specs, cfg.seeds.tuning, OmegaConf.to_container(cfg.tuning.grid), **common)
+            tune_results = launcher.map(run_job, jobs, desc="tuning")
+        hparams, tuning_table = select_hparams(specs, tune_results, default={"lr": float(cfg.train.lr)})
+        log_results(logger, tune_results, phase="tune")
+        # 2. evaluation on the evaluation seeds
+        jobs = eval_jobs(specs, cfg.seeds.eval, hparams, failed_fractions=list(cfg.ablation.failed_fractions),
+                         failed_methods=failed_methods, **common)
+        results = launcher.map(run_job, jobs, desc="evaluation")
+        log_results(logger, results, phase="eval")
+    finally:
+        launcher.close()
+
+    # 3. report
+    splits = ["val_seen", "unseen"] + [f"cross:{s}" for s in sorted(cross)]
+    markdown, summary, files = build_report(
+        results, methods=names, splits=splits, pairs=paired_methods(specs),
+        failed_fractions=list(cfg.ablation.failed_fractions), failed_methods=failed_methods,
+    )
+    for name, text in files.items():
+        (run_dir / name).write_text(text)
+        if name.endswith(".md"):
+            log_text(logger, name, text)
+    figures = draw_figures(results, names, splits, run_dir / "figures",
+                           example_method=cfg.evaluation.get("example_method"))
+    output = {
+        "command": " ".join(sys.argv),
+        "config": OmegaConf.to_container(cfg, resolve=True),
+        "dataset": {"path": str(dataset), "num_episodes": len(index), "metadata": metadata, "cross": cross},
+        "seeds": {"tuning": list(cfg.seeds.tuning), "eval": list(cfg.seeds.eval)},
+        "hparams": hparams,
+        "tuning": tuning_table,
+        "summary": summary,
+        "figures": figures,
+        "jobs": {"tune": tune_results, "eval": results},
+        "seconds": time.perf_counter() - started,
+    }
+    (run_dir / "results.json").write_text(json.dumps(_json_safe(output), indent=1, default=str))
+    (run_dir / "report.md").write_text(markdown)
+    if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "finish"):
+        logger.experiment.finish()
+    print(markdown, flush=True)
+    print(f"[offline_calibrate] chosen hyperparameters: {hparams}", flush=True)
+    print(f"[offline_calibrate] wrote {run_dir}/results.json, report.md, tables (*.md, *.csv) and "
+          f"{len(figures)} figures in {run_dir}/figures ({output['seconds']:.0f} s)", flush=True)
+    return output
+
+
+@hydra.main(version_base=None, config_path="config", config_name="offline_calibrate")
+def main(cfg: DictConfig) -> None:
+    run(cfg)
+
+
+if __name__ == "__main__":
+    main()
