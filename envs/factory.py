@@ -167,7 +167,8 @@ class MetaWorldSchedule(gym.Env):
         self._position = -1
         self.current_task = self.schedule[0].task
         self.current_index = self.schedule[0].episode
-        self._set_variation(self.schedule[0])
+        for task in self.envs:  # every MetaWorld env needs a task before its first reset
+            self._set_variation(next(spec for spec in self.schedule if spec.task == task))
         # Fix 1: the observation space the env reports at construction has stale goal
         # bounds; the one after set_task/reset is right. Union over this schedule's tasks.
         lows, highs = [], []
@@ -213,13 +214,10 @@ class MetaWorldSchedule(gym.Env):
         if self._position + 1 < len(self.schedule):
             self._position += 1
             spec = self.schedule[self._position]
-            self.current_index = spec.episode
-        else:
-            spec = self.schedule[-1]
-            self.current_index = spec.episode if self.repeat else -1
-        if spec.task != self.current_task or len(self.schedule) > 1 or self._position == 0:
-            self.current_task = spec.task
+            self.current_task, self.current_index = spec.task, spec.episode
             self._set_variation(spec)
+        else:  # the last variation stays set (MetaWorld freezes it): play it again
+            self.current_index = self.schedule[-1].episode if self.repeat else -1
         obs, _ = self.current.reset()
         return self.observation_dict(obs), {"success": np.zeros(1, dtype=np.float32)}
 

@@ -109,6 +109,7 @@ def collect_episodes(
         for share in shares
     ]
     wanted = {spec.episode for spec in plan}
+    remaining = [{spec.episode for spec in share} for share in shares]
     collector = MultiSyncCollector(
         env_fns,
         policy,
@@ -132,6 +133,12 @@ def collect_episodes(
                     episode = torch.cat(pending[w], 0) if len(pending[w]) > 1 else pending[w][0]
                     pending[w] = []
                     index = int(episode.get("episode_index")[0])
+                    if index < 0 and remaining[w]:
+                        raise RuntimeError(
+                            f"collect_episodes: worker {w} ran past its schedule with episodes "
+                            f"{sorted(remaining[w])} unplayed (an unexpected env reset skipped them)"
+                        )
+                    remaining[w].discard(index)
                     if index in wanted:
                         wanted.discard(index)
                         yield episode.exclude(*_DROP).clone()

@@ -1,0 +1,98 @@
+"""Steps per second of MetaWorld rollouts, three ways, printed as ratios to the raw env.
+
+    python benchmarks/bench_collection.py [--steps 4000] [--task reach-v3]
+
+(a) the raw gymnasium MetaWorld env, actions from the scripted expert (clipped);
+(b) the TorchRL env (envs.factory.make_env) driven by TokenPolicy, one process;
+(c) a MultiSyncCollector over two worker processes running (b)'s env and policy;
+    timed from its first batch (worker start-up is reported separately).
+All three use terminate_on_success=False and 500-step episodes, auto-reset, the same task.
+Numbers from one run on this machine (2 shared cores): compare ratios, not absolutes.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from functools import partial
+
+import gymnasium as gym
+import metaworld  # noqa: F401
+import numpy as np
+import torch
+
+
+def raw_env_steps_per_s(task: str, steps: int) -> float:
+    from metaworld.policies import ENV_POLICY_MAP
+
+    env = gym.make("Meta-World/MT1", env_name=task, seed=0, terminate_on_success=False, disable_env_checker=True)
+    expert = ENV_POLICY_MAP[task]()
+    obs, _ = env.reset()
+    start = time.perf_counter()
+    for _ in range(steps):
+        obs, _, terminated, truncated, _ = env.step(np.clip(expert.get_action(obs), -1, 1))
+        if terminated or truncated:
+            obs, _ = env.reset()
+    return steps / (time.perf_counter() - start)
+
+
+def torchrl_env_steps_per_s(task: str, steps: int, policy) -> float:
+    from envs.factory import make_env
+
+    env = make_env(task, 0, terminate_on_success=False)
+    env.rollout(10, policy)
+    start = time.perf_counter()
+    with torch.no_grad():
+        env.rollout(steps, policy, break_when_any_done=False)
+    return steps / (time.perf_counter() - start)
+
+
+def collector_steps_per_s(task: str, steps: int, policy, workers: int = 2) -> tuple[float, float]:
+    from torchrl.collectors import MultiSyncCollector
+
+    from envs.factory import make_env
+
+    frames_per_batch = 500
+    start = time.perf_counter()
+    collector = MultiSyncCollector(
+        [partial(make_env, task, w, terminate_on_success=False) for w in range(workers)],
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=steps + frames_per_batch,
+        num_threads=1,
+    )
+    iterator = iter(collector)
+    next(iterator)
+    startup = time.perf_counter() - start
+    start = time.perf_counter()
+    frames = sum(batch.numel() for batch in iterator)
+    rate = frames / (time.perf_counter() - start)
+    collector.shutdown()
+    return rate, startup
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--steps", type=int, default=4000)
+    parser.add_argument("--task", default="reach-v3")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    from envs.policy import TokenPolicy
+
+    policy = TokenPolicy(num_tasks=10)
+    raw = raw_env_steps_per_s(args.task, args.steps)
+    single = torchrl_env_steps_per_s(args.task, args.steps, policy)
+    multi, startup = collector_steps_per_s(args.task, args.steps, policy)
+    print(f"task {args.task}, {args.steps} steps each, torch threads 1")
+    print(f"{'setting':<44}{'steps/s':>10}{'ratio to (a)':>14}")
+    for name, rate in (
+        ("(a) raw MetaWorld env + scripted expert", raw),
+        ("(b) TorchRL env + TokenPolicy, 1 process", single),
+        ("(c) MultiSyncCollector, 2 workers", multi),
+    ):
+        print(f"{name:<44}{rate:>10.0f}{rate / raw:>14.2f}")
+    print(f"(c) worker start-up before the first batch: {startup:.1f} s")
+
+
+if __name__ == "__main__":
+    main()

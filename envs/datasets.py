@@ -1,0 +1,97 @@
+"""The cached labelled-rollout datasets of the benchmark: build once, then load."""
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+from typing import Sequence
+
+from envs.bc import BCConfig, load_or_train_policy
+from envs.cache import announce, cache_path
+from envs.factory import MAX_STEPS
+from envs.policy import checkpoint_hash
+from envs.rollouts import collect_dataset
+from envs.suites import suite_tasks
+
+__all__ = ["dataset_path", "rollout_dataset"]
+
+
+def dataset_path(
+    suite: str = "mt10",
+    *,
+    policy: BCConfig | None = None,
+    tasks: Sequence[str] | None = None,
+    num_episodes: int = 50,
+    seed: int = 0,
+    max_steps: int = MAX_STEPS,
+) -> Path:
+    """Where the dataset of these settings is cached (the policy's own suite drives the actions).
+
+    Examples:
+        >>> dataset_path("mt10").name
+        'mt10-all-ep50-seed0-max500-by-mt10-n5-noise0-mlp64x64-steps3000-bs256-lr0.001-wd0.01-seed0'
+    """
+    policy = policy or BCConfig(suite=suite)
+    all_tasks = suite_tasks(suite)
+    which = "all" if tasks is None or list(tasks) == list(all_tasks) else "+".join(t.removesuffix("-v3") for t in tasks)
+    return cache_path(
+        "datasets", f"{suite}-{which}-ep{num_episodes}-seed{seed}-max{max_steps}-by-{policy.name()}"
+    )
+
+
+def rollout_dataset(
+    suite: str = "mt10",
+    *,
+    policy: BCConfig | None = None,
+    tasks: Sequence[str] | None = None,
+    num_episodes: int = 50,
+    seed: int = 0,
+    max_steps: int = MAX_STEPS,
+    num_workers: int = 2,
+    frames_per_batch: int = 1000,
+    shard_size: int = 10,
+    offline: bool = False,
+    progress: bool = True,
+) -> Path:
+    """The cached rollout dataset of the policy ``policy`` on ``suite``; collected if missing.
+
+    The policy (trained on ``policy.suite``, which must be ``suite``: its task one-hot is
+    over that suite) is itself loaded from the cache or trained first. An interrupted
+    collection resumes where it stopped.
+
+    Keyword Args:
+        offline (bool): never build anything; a missing dataset raises ``FileNotFoundError``.
+
+    Returns:
+        the dataset folder, readable with :func:`torchrl_tdqc.data.load_dataset`.
+    """
+    policy_config = policy or BCConfig(suite=suite)
+    if policy_config.suite != suite:
+        raise ValueError(
+            f"rollout_dataset: the policy is trained on suite {policy_config.suite!r} but the rollouts are on "
+            f"{suite!r}; the task one-hot is per suite, so train a policy on {suite!r} (BCConfig(suite={suite!r}))"
+        )
+    path = dataset_path(
+        suite, policy=policy_config, tasks=tasks, num_episodes=num_episodes, seed=seed, max_steps=max_steps
+    )
+    if (path / "metadata.json").is_file():
+        return path
+    if offline:
+        raise FileNotFoundError(f"rollout_dataset: no dataset at {path} and offline=True (run python trainers/collect_rollouts.py)")
+    actor, checkpoint = load_or_train_policy(policy_config)
+    announce(f"building rollout dataset {path.name} at {path}")
+    collect_dataset(
+        actor,
+        path,
+        suite=suite,
+        tasks=tasks,
+        num_episodes=num_episodes,
+        seed=seed,
+        max_steps=max_steps,
+        num_workers=num_workers,
+        frames_per_batch=frames_per_batch,
+        shard_size=shard_size,
+        policy_hash=checkpoint_hash(checkpoint),
+        metadata=dict(policy_checkpoint=str(checkpoint), bc_config=asdict(policy_config)),
+        progress=progress,
+    )
+    return path

@@ -1,0 +1,159 @@
+"""Exact one-step lookahead in MetaWorld: save the simulator state, step, restore.
+
+The step is taken on the unwrapped ``SawyerXYZEnv`` (stepping the gymnasium or TorchRL
+wrappers would advance their counters). The saved state is MuJoCo's integration state
+(``mj_getState(..., mjSTATE_INTEGRATION)``: time, positions, velocities, controls,
+mocap, warm start, ...; derived quantities are recomputed by ``mj_forward`` on restore,
+as MetaWorld's own ``step`` ends with one) plus the
+Python attributes MetaWorld's ``step`` and ``evaluate_state`` write
+(``curr_path_length``, ``_prev_obs``, ``_last_stable_obs``, ``_did_see_sim_exception``
+and, where present, ``pickCompleted``, ``placeCompleted``, ``reachCompleted``,
+``_target_to_obj_init``). After a restore, the env continues bit for bit as if it had
+never looked.
+"""
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.envs import EnvBase, GymWrapper, StepCounter, TransformedEnv
+
+from envs.factory import MetaWorldSchedule
+
+__all__ = ["SimState", "save_state", "restore_state", "schedule_of", "Lookahead"]
+
+_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+_ATTRIBUTES = (
+    "curr_path_length",
+    "_prev_obs",
+    "_last_stable_obs",
+    "_did_see_sim_exception",
+    "pickCompleted",
+    "placeCompleted",
+    "reachCompleted",
+    "_target_to_obj_init",
+)
+
+
+class SimState:
+    """A saved MetaWorld simulator state (see :func:`save_state`)."""
+
+    __slots__ = ("physics", "attributes")
+
+    def __init__(self, physics: np.ndarray, attributes: dict[str, Any]) -> None:
+        self.physics = physics
+        self.attributes = attributes
+
+
+def save_state(raw_env: Any, into: SimState | None = None) -> SimState:
+    """Saves the state of an unwrapped MetaWorld env; ``into`` reuses a previous buffer."""
+    if into is None:
+        into = SimState(np.empty(mujoco.mj_stateSize(raw_env.model, _SPEC)), {})
+    mujoco.mj_getState(raw_env.model, raw_env.data, into.physics, _SPEC)
+    into.attributes = {name: copy.copy(getattr(raw_env, name)) for name in _ATTRIBUTES if hasattr(raw_env, name)}
+    return into
+
+
+def restore_state(raw_env: Any, state: SimState) -> None:
+    """Puts an unwrapped MetaWorld env back in ``state``."""
+    mujoco.mj_setState(raw_env.model, raw_env.data, state.physics, _SPEC)
+    mujoco.mj_forward(raw_env.model, raw_env.data)
+    # mj_forward leaves the integration state alone in practice; setting it again makes
+    # that a guarantee rather than an assumption.
+    mujoco.mj_setState(raw_env.model, raw_env.data, state.physics, _SPEC)
+    for name, value in state.attributes.items():
+        setattr(raw_env, name, copy.copy(value))
+
+
+def schedule_of(env: EnvBase) -> MetaWorldSchedule:
+    """The :class:`~envs.factory.MetaWorldSchedule` inside a TorchRL env made by :func:`~envs.factory.make_env`."""
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    if not isinstance(base, GymWrapper) or not isinstance(getattr(base, "_env", None), MetaWorldSchedule):
+        raise TypeError(
+            f"lookahead: expected an env from envs.factory.make_env (a GymWrapper over MetaWorldSchedule), "
+            f"got {type(base).__name__}"
+        )
+    return base._env
+
+
+class Lookahead:
+    """One-step lookahead on a TorchRL MetaWorld env, leaving the env untouched.
+
+    Args:
+        env: a TorchRL env from :func:`envs.factory.make_env` or
+            :func:`envs.factory.make_schedule_env`, mid-episode.
+
+    ``lookahead(action)`` returns a TensorDict with the entries the env would write under
+    ``"next"`` after ``action`` (``"observation"`` ``[39]`` float32 as after ``DoubleToFloat``,
+    ``"task_onehot"``, ``"task_id"`` ``[1]``, ``"episode_index"`` ``[1]``, ``"reward"`` ``[1]``,
+    ``"success"`` ``[1]``, ``"terminated"``, ``"truncated"``, ``"done"`` ``[1]``, ``"step_count"``
+    ``[1]``); ``lookahead.batch(actions)`` does the same for ``[M, 4]`` actions, giving ``[M]``.
+
+    Examples:
+        >>> import torch
+        >>> from envs.factory import make_env
+        >>> env = make_env("reach-v3", 0, max_steps=50)
+        >>> td = env.reset()
+        >>> look = Lookahead(env)
+        >>> preview = look(torch.tensor([0.5, 0.0, 0.0, 0.0]))
+        >>> td["action"] = torch.tensor([0.5, 0.0, 0.0, 0.0])
+        >>> nxt = env.step(td)["next"]
+        >>> bool((preview["observation"] == nxt["observation"]).all()), bool(preview["reward"] == nxt["reward"])
+        (True, True)
+    """
+
+    def __init__(self, env: EnvBase) -> None:
+        self.env = env
+        self.schedule = schedule_of(env)
+        self._buffers: dict[str, SimState] = {}
+        counters = [t for t in env.transform if isinstance(t, StepCounter)] if isinstance(env, TransformedEnv) else []
+        self.max_steps = min([self.schedule.max_steps] + [int(t.max_steps) for t in counters if t.max_steps])
+        self.terminate_on_success = bool(self.schedule.current.get_wrapper_attr("terminate_on_success"))
+
+    def _preview(self, action: torch.Tensor) -> TensorDict:
+        raw = self.schedule.current.unwrapped
+        state = save_state(raw, self._buffers.get(self.schedule.current_task))
+        self._buffers[self.schedule.current_task] = state
+        try:
+            obs, reward, _, raw_truncated, info = raw.step(np.asarray(action, dtype=np.float64).reshape(4))
+            steps = int(raw.curr_path_length)
+        finally:
+            restore_state(raw, state)
+        success = float(info["success"])
+        terminated = self.terminate_on_success and success > 0
+        truncated = steps >= self.max_steps or bool(raw_truncated)
+        obs_dict = self.schedule.observation_dict(obs)
+        flag = lambda value: torch.tensor([bool(value)])  # noqa: E731
+        return TensorDict(
+            {
+                "observation": torch.as_tensor(obs_dict["observation"]).to(torch.float32),
+                "task_onehot": torch.as_tensor(obs_dict["task_onehot"]),
+                "task_id": torch.as_tensor(obs_dict["task_id"]).reshape(1),
+                "episode_index": torch.as_tensor(obs_dict["episode_index"]).reshape(1),
+                "reward": torch.tensor([reward], dtype=torch.float32),
+                "success": torch.tensor([success], dtype=torch.float32),
+                "terminated": flag(terminated),
+                "truncated": flag(truncated),
+                "done": flag(terminated or truncated),
+                "step_count": torch.tensor([steps], dtype=torch.int64),
+            },
+            [],
+        )
+
+    def __call__(self, action: torch.Tensor) -> TensorDict:
+        """The next step's entries for one action ``[4]``, without changing the env."""
+        action = torch.as_tensor(action)
+        if action.shape != (4,):
+            raise ValueError(f"Lookahead: action shape {tuple(action.shape)}; expected (4,)")
+        return self._preview(action)
+
+    def batch(self, actions: torch.Tensor) -> TensorDict:
+        """The next step's entries ``[M]`` for each of ``M`` candidate actions ``[M, 4]``."""
+        actions = torch.as_tensor(actions)
+        if actions.dim() != 2 or actions.shape[-1] != 4:
+            raise ValueError(f"Lookahead.batch: actions shape {tuple(actions.shape)}; expected (M, 4)")
+        return torch.stack([self._preview(a) for a in actions], 0)

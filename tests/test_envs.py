@@ -1,0 +1,224 @@
+"""Tests of the MetaWorld benchmark (envs/): small — two tasks, a few short episodes."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from envs.bc import BCConfig, train_token_policy
+from envs.demos import record_demos
+from envs.factory import EpisodeSpec, make_env, make_schedule_env, variation_seed
+from envs.lookahead import Lookahead
+from envs.policy import TokenPolicy, checkpoint_hash, tokenize
+from envs.rollouts import collect_dataset, collect_episodes, episode_plan
+from torchrl_tdqc.data import load_dataset, validate_trajectories
+
+TASKS = ["reach-v3", "drawer-close-v3"]
+MT10_IDS = {"reach-v3": 0, "drawer-close-v3": 5}
+SIGNALS = ["token_probs", "token_entropy", "chosen_token_probs", "features", "action", "action_tokens"]
+
+
+@pytest.fixture(scope="module")
+def policy() -> TokenPolicy:
+    torch.manual_seed(0)
+    return TokenPolicy(num_tasks=10, hidden_sizes=[32, 32])
+
+
+def _greedy_rollout(env, policy, steps):
+    return env.rollout(steps, policy, break_when_any_done=False)
+
+
+# -- env factory -------------------------------------------------------------------------
+@pytest.mark.parametrize("task,suite", [("reach-v3", None), ("push-wall-v3", "mt5x")])
+def test_specs(task, suite):
+    env = make_env(task, 7, suite=suite, max_steps=20)
+    check_env_specs(env)
+    td = env.reset()
+    n = 10 if suite is None else 5
+    assert td["observation"].dtype == torch.float32 and td["observation"].shape == (39,)
+    assert td["task_onehot"].shape == (n,) and td["task_onehot"].sum() == 1
+    assert int(td["task_id"]) == int(td["task_onehot"].argmax())
+    assert "success" in env.full_observation_spec.keys() or "success" in env.observation_spec.keys()
+
+
+def test_same_seed_same_rollout_and_other_seed_other_variation(policy):
+    a = _greedy_rollout(make_env("reach-v3", 11, max_steps=25), policy, 25)
+    b = _greedy_rollout(make_env("reach-v3", 11, max_steps=25), policy, 25)
+    assert (a == b).all()
+    c = make_env("reach-v3", 12, max_steps=25).reset()
+    assert not torch.equal(a["observation"][0], c["observation"])
+    # every reset of a fixed-variation env replays the same initial state
+    env = make_env("reach-v3", 11, max_steps=25)
+    assert torch.equal(env.reset()["observation"], env.reset()["observation"])
+    assert torch.equal(env.reset()["observation"], a["observation"][0])
+
+
+def test_episode_ends_at_max_steps_and_on_success():
+    env = make_env("reach-v3", 3, max_steps=15)
+    td = env.rollout(100)  # stops at the first done
+    assert td.batch_size == (15,) and bool(td["next", "truncated"][-1])
+    # the scripted expert solves reach: with termination on, the episode stops at success
+    from metaworld.policies import ENV_POLICY_MAP
+
+    expert = ENV_POLICY_MAP["reach-v3"]()
+    env = make_env("reach-v3", 3, max_steps=200)
+    td = env.reset()
+    for t in range(200):
+        td["action"] = torch.as_tensor(np.clip(expert.get_action(td["observation"].double().numpy()), -1, 1)).float()
+        td = env.step(td)
+        if td["next", "done"]:
+            break
+        td = td["next"]
+    assert bool(td["next", "terminated"]) and float(td["next", "success"]) == 1.0 and t < 199
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="unknown task 'nope-v3'"):
+        make_env("nope-v3", 0)
+    with pytest.raises(ValueError, match="unknown task 'reach-v3' for suite 'mt5x'"):
+        make_env("reach-v3", 0, suite="mt5x")
+    with pytest.raises(ValueError, match="variation_seed"):
+        make_env("reach-v3", -1)
+    with pytest.raises(ValueError, match="max_steps"):
+        make_env("reach-v3", 0, max_steps=501)
+    with pytest.raises(ValueError, match="num_episodes=-3"):
+        episode_plan("mt10", TASKS, -3, seed=0)
+    with pytest.raises(ValueError, match="unknown task"):
+        episode_plan("mt10", ["reach-v3", "bogus"], 2, seed=0)
+    with pytest.raises(ValueError, match="unknown suite"):
+        episode_plan("mt99", None, 2, seed=0)
+
+
+def test_variation_seeds_differ_and_are_stable():
+    plan = episode_plan("mt10", TASKS, 3, seed=0)
+    assert len({p.variation_seed for p in plan}) == 6
+    assert sorted(p.episode for p in plan) == list(range(6))
+    assert plan == episode_plan("mt10", TASKS, 3, seed=0)
+    assert variation_seed(1, "reach-v3", 0) != variation_seed(0, "reach-v3", 0)
+
+
+# -- lookahead ---------------------------------------------------------------------------
+@pytest.mark.parametrize("task", ["pick-place-v3", "drawer-close-v3"])
+def test_lookahead_restores_bit_for_bit(task):
+    steps = 30
+    generator = torch.Generator().manual_seed(0)
+    actions = torch.rand(steps, 4, generator=generator) * 2 - 1
+    candidates = torch.rand(steps, 5, 4, generator=generator) * 2 - 1
+    plain, looked = make_env(task, 5, max_steps=steps), make_env(task, 5, max_steps=steps)
+    look = Lookahead(looked)
+    td_plain, td_looked = plain.reset(), looked.reset()
+    for t in range(steps):
+        preview = look.batch(candidates[t])  # look at 5 other actions first
+        assert preview.batch_size == (5,) and preview["observation"].dtype == torch.float32
+        single = look(actions[t])
+        td_plain["action"], td_looked["action"] = actions[t], actions[t].clone()
+        out_plain, out_looked = plain.step(td_plain)["next"], looked.step(td_looked)["next"]
+        for key in ("observation", "reward", "success", "done", "terminated", "truncated", "step_count"):
+            assert torch.equal(out_plain[key], out_looked[key]), (t, key)
+            assert torch.equal(single[key], out_plain[key]), (t, key)
+        td_plain, td_looked = out_plain, out_looked
+
+
+def test_lookahead_rejects_other_envs_and_bad_actions():
+    from torchrl.envs import GymEnv
+
+    with pytest.raises(TypeError, match="make_env"):
+        Lookahead(GymEnv("Pendulum-v1"))
+    env = make_env("reach-v3", 0, max_steps=10)
+    env.reset()
+    with pytest.raises(ValueError, match="expected \\(M, 4\\)"):
+        Lookahead(env).batch(torch.zeros(4))
+
+
+# -- policy ------------------------------------------------------------------------------
+def test_token_policy_outputs_are_its_own_probabilities(policy):
+    td = TensorDict({"observation": torch.randn(6, 39), "task_onehot": torch.eye(10)[:6]}, [6])
+    out = policy(td.clone())
+    probs = torch.softmax(policy.action_logits(td), -1)
+    assert torch.equal(out["action_tokens"], probs.argmax(-1))
+    assert torch.allclose(out["token_probs"], probs.sort(-1, descending=True).values[..., :10])
+    assert torch.allclose(out["chosen_token_probs"], probs.max(-1).values)
+    entropy = torch.distributions.Categorical(probs=probs).entropy()
+    assert torch.allclose(out["token_entropy"], entropy, atol=1e-5)
+    assert torch.equal(out["action"], policy.decode(out["action_tokens"]))
+    assert torch.equal(tokenize(out["action"]), out["action_tokens"])
+    assert out["features"].shape == (6, 32)
+    policy.temperature = 1.5
+    try:
+        torch.manual_seed(0)
+        sampled = policy(td.clone())
+        assert torch.allclose(
+            sampled["chosen_token_probs"], probs.gather(-1, sampled["action_tokens"].unsqueeze(-1)).squeeze(-1)
+        )
+    finally:
+        policy.temperature = None
+
+
+def test_checkpoint_roundtrip_and_mismatch(tmp_path, policy):
+    path = policy.save(tmp_path / "p.pt")
+    loaded = TokenPolicy.from_checkpoint(path)
+    td = TensorDict({"observation": torch.randn(3, 39), "task_onehot": torch.eye(10)[:3]}, [3])
+    assert torch.equal(loaded(td.clone())["action"], policy(td.clone())["action"])
+    assert len(checkpoint_hash(path)) == 16
+    with pytest.raises(ValueError, match="num_tasks: checkpoint 10, policy 5"):
+        TokenPolicy(num_tasks=5, hidden_sizes=[32, 32]).load_checkpoint(path)
+    with pytest.raises(ValueError, match="hidden_sizes"):
+        TokenPolicy(num_tasks=10, hidden_sizes=[64, 64]).load_checkpoint(path)
+    torch.save({"weights": torch.zeros(1)}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a TokenPolicy checkpoint"):
+        TokenPolicy.from_checkpoint(tmp_path / "other.pt")
+
+
+def test_demos_and_behaviour_cloning_fit_the_expert():
+    demos = record_demos("mt10", num_demos=2, tasks=["reach-v3"], extra_steps=3)
+    assert demos["action"].abs().max() <= 1 and int(demos["demo"].max()) == 1
+    assert (demos["task_id"] == 0).all()
+    policy = train_token_policy(demos, BCConfig(steps=300, hidden_sizes=[64, 64]), progress=False)
+    td = TensorDict({"observation": demos["observation"], "task_onehot": torch.eye(10)[demos["task_id"]]}, len(demos))
+    accuracy = (policy(td)["action_tokens"] == tokenize(demos["action"])).float().mean()
+    assert accuracy > 0.5  # chance is 1/256
+
+
+# -- rollouts ----------------------------------------------------------------------------
+def test_collect_episodes_follow_the_plan(policy):
+    plan = episode_plan("mt10", TASKS, 2, seed=3)
+    episodes = {int(e["episode_index"][0]): e for e in collect_episodes(policy, plan, suite="mt10", max_steps=12, frames_per_batch=30)}
+    assert sorted(episodes) == [0, 1, 2, 3]
+    for spec in plan:
+        ep = episodes[spec.episode]
+        assert ep.batch_size[0] <= 12 and (ep["task_id"] == MT10_IDS[spec.task]).all()
+        # the collector's episode is the episode a standalone env of that variation plays
+        env = make_schedule_env("mt10", [spec], max_steps=12, repeat=True)
+        alone = env.rollout(12, policy)
+        assert torch.equal(alone["observation"], ep["observation"][: len(alone)])
+
+
+@pytest.mark.slow
+def test_collected_dataset_valid_and_resume_equals_uninterrupted(tmp_path, policy):
+    kwargs = dict(suite="mt10", tasks=TASKS, num_episodes=3, seed=0, max_steps=15, frames_per_batch=40, progress=False)
+    full = collect_dataset(policy, tmp_path / "full", shard_size=2, policy_hash="abc", **kwargs)
+    td, meta = load_dataset(full)
+    index = validate_trajectories(td, required_keys=SIGNALS)
+    assert len(index) == 6 and td["token_probs"].shape[1:] == (4, 10) and td["features"].shape[1:] == (32,)
+    assert meta["tasks"] == TASKS and meta["policy_hash"] == "abc" and meta["seed"] == 0
+    assert [e["variation_seed"] for e in meta["episodes"]] == [variation_seed(0, TASKS[i // 3], i % 3) for i in range(6)]
+    assert index.task_id.tolist() == [0, 0, 0, 5, 5, 5]
+    assert not (tmp_path / "full.partial").exists()
+
+    # interrupted after one shard, then resumed: the same dataset
+    assert collect_dataset(policy, tmp_path / "resumed", shard_size=2, policy_hash="abc", max_new_episodes=2, **kwargs) is None
+    shards = sorted((tmp_path / "resumed.partial").glob("shard-*"))
+    assert len(shards) == 1 and not (tmp_path / "resumed").exists()
+    with pytest.raises(ValueError, match="holds a different collection"):
+        collect_dataset(policy, tmp_path / "resumed", shard_size=2, policy_hash="other", **kwargs)
+    resumed = collect_dataset(policy, tmp_path / "resumed", shard_size=2, policy_hash="abc", **kwargs)
+    td2, meta2 = load_dataset(resumed)
+    assert td2.batch_size == td.batch_size and set(td2.keys(True, True)) == set(td.keys(True, True))
+    for key in td.keys(True, True):
+        assert torch.equal(td[key], td2[key]), key
+    meta.pop("command"), meta2.pop("command")
+    assert json.dumps(meta, sort_keys=True) == json.dumps(meta2, sort_keys=True)

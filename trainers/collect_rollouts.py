@@ -1,0 +1,48 @@
+"""Collect the labelled rollout dataset of the token policy on a suite (cached, resumable).
+
+    python trainers/collect_rollouts.py             # mt10, 50 episodes per task
+    python trainers/collect_rollouts.py size=ci     # two tasks, three short episodes each
+    python trainers/collect_rollouts.py suite=mt5x  # the cross-suite set (its own policy)
+
+Steps: load or train the policy (envs.bc) -> play num_episodes seeded variations per
+task with a 2-worker TorchRL collector -> atomic shards -> the dataset, saved with
+torchrl_tdqc.data.save_dataset under $TORCHRL_TDQC_HOME/datasets.
+"""
+from __future__ import annotations
+
+import time
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from envs.bc import BCConfig
+from envs.datasets import rollout_dataset
+from torchrl_tdqc.data import load_dataset
+
+
+@hydra.main(version_base=None, config_path="config", config_name="collect_rollouts")
+def main(cfg: DictConfig) -> None:
+    torch.set_num_threads(1)
+    start = time.perf_counter()
+    path = rollout_dataset(
+        cfg.suite,
+        policy=BCConfig(**OmegaConf.to_container(cfg.policy, resolve=True)),
+        tasks=list(cfg.tasks) if cfg.tasks is not None else None,
+        num_episodes=cfg.num_episodes,
+        seed=cfg.seed,
+        max_steps=cfg.max_steps,
+        num_workers=cfg.num_workers,
+        frames_per_batch=cfg.frames_per_batch,
+        shard_size=cfg.shard_size,
+        progress=cfg.progress,
+    )
+    td, meta = load_dataset(path)
+    print(
+        f"dataset {path}: {meta['num_episodes']} episodes, {meta['num_steps']} steps, "
+        f"success rate {meta['success_rate']:.3f} ({time.perf_counter() - start:.1f} s)"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,35 @@
+# python trainers/collect_rollouts.py [size=ci] [key=value ...]
+#
+# Labelled rollouts of the token policy on a task suite, written to the cache in the
+# trajectory contract (torchrl_tdqc.data). Trains or loads the cached policy first.
+# Resumable: rerun the same command after an interruption.
+defaults:
+  - _self_
+  - size: default
+
+suite: mt10
+tasks: null             # null: all tasks of the suite
+num_episodes: 50        # per task, each a distinct seeded variation
+seed: 0
+max_steps: 500
+num_workers: 2          # collector worker processes
+frames_per_batch: 1000
+shard_size: 10          # episodes per atomic shard (at most this many are redone after a crash)
+progress: true
+
+policy:                 # the BC config of the acting policy (see train_policy.yaml)
+  suite: ${suite}
+  num_demos: 5
+  action_noise: 0.0
+  hidden_sizes: [64, 64]
+  steps: 3000
+  batch_size: 256
+  lr: 0.001
+  weight_decay: 0.01
+  seed: 0
+
+hydra:
+  run:
+    dir: ${oc.env:TORCHRL_TDQC_RUNS,outputs}/collect_rollouts/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false
