@@ -1,0 +1,15 @@
+"""Success predictors as TensorDict modules: each writes ``"state_value"`` = P(success) in (0, 1)."""
+from torchrl_tdqc.modules.heads import ValueHead, value_support
+from torchrl_tdqc.modules.mlp import MLPSuccessPredictor
+from torchrl_tdqc.modules.recurrent import RecurrentSuccessPredictor
+from torchrl_tdqc.modules.static import STATIC_SCORES, StaticSuccessScorer, static_uncertainty
+
+__all__ = [
+    "MLPSuccessPredictor",
+    "RecurrentSuccessPredictor",
+    "STATIC_SCORES",
+    "StaticSuccessScorer",
+    "ValueHead",
+    "static_uncertainty",
+    "value_support",
+]

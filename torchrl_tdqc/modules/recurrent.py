@@ -1,0 +1,146 @@
+"""Recurrent success predictor: input projection, TorchRL GRU/LSTM module, MLP head."""
+from __future__ import annotations
+
+from typing import Literal, Sequence
+
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.modules import GRUModule, LSTMModule
+
+from torchrl_tdqc.modules.heads import FlattenLast, ValueHead, input_size, projection
+
+__all__ = ["RecurrentSuccessPredictor"]
+
+
+class RecurrentSuccessPredictor(TensorDictSequential):
+    """P(success | history) from a recurrent network over an episode's per-step signal.
+
+    ``in_key`` -> flatten -> ``(Linear, LayerNorm, ReLU) x projection_layers`` ->
+    :class:`~torchrl.modules.GRUModule` / :class:`~torchrl.modules.LSTMModule` ->
+    ``Linear, ReLU, Linear`` -> ``"state_value_logits"`` -> ``"state_value"``.
+
+    The same module runs two ways with the same outputs:
+
+    - over ``[B, T]`` whole episodes inside ``torchrl.modules.set_recurrent_mode(True)``
+      (training, packed evaluation); the hidden state starts from zero (or from the
+      recurrent-state key at the first step, if present) and resets where ``"is_init"`` is
+      True. Outside recurrent mode a ``[B, T]`` batch is treated as ``B * T`` single steps;
+    - step by step in ``env.rollout`` or a collector, with the recurrent state carried in
+      ``("next", recurrent_state_key)``: add :meth:`make_tensordict_primer` and an
+      ``InitTracker`` to the environment.
+
+    The module writes intermediate entries (``"tdqc_embedding"``, ``"tdqc_rnn_output"``)
+    into its input; call it on a ``select(...)`` copy when that matters.
+
+    Args:
+        in_key (NestedKey): the per-step input, e.g. ``"token_probs"`` ``[..., D, K]`` or
+            ``"features"`` ``[..., F]``.
+        input_shape (int or sequence of int): the per-step shape of ``in_key``
+            (``(D, K)`` or ``(F,)``).
+
+    Keyword Args:
+        hidden_size (int): recurrent hidden size. Defaults to 64 (the paper uses 256; 64 is
+            about 7x cheaper on CPU).
+        rnn (str): ``"gru"`` (default, the black-box RNN) or ``"lstm"`` (SAFE-LSTM).
+        num_layers (int): recurrent layers. Defaults to 1.
+        projection_size (int, optional): width of the input projection. Defaults to
+            ``hidden_size``.
+        projection_layers (int): number of ``(Linear, LayerNorm, ReLU)`` blocks; 0 feeds the
+            input straight to the RNN (SAFE-LSTM). Defaults to 2.
+        head_hidden (int, optional): hidden width of the MLP head; 0 makes it linear.
+            Defaults to ``hidden_size``.
+        num_bins (int, optional): ``m`` value bins on ``linspace(0, 1, m)`` (categorical TD);
+            ``None`` (default) for a sigmoid head.
+        recurrent_state_key (str): prefix of the recurrent-state keys (``"<prefix>"`` for
+            a GRU, ``"<prefix>_h"``/``"<prefix>_c"`` for an LSTM). Defaults to ``"recurrent_state"``.
+        out_key (NestedKey): where P(success) ``[..., 1]`` goes. Defaults to ``"state_value"``.
+
+    Writes:
+        ``"state_value_logits"`` ``[..., 1]`` or ``[..., m]``, ``"state_value"`` ``[..., 1]``,
+        ``("next", recurrent_state_key...)`` ``[..., num_layers, hidden_size]``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.modules import set_recurrent_mode
+        >>> net = RecurrentSuccessPredictor("features", (5,), hidden_size=8)
+        >>> is_init = torch.zeros(2, 7, 1, dtype=torch.bool); is_init[:, 0] = True
+        >>> td = TensorDict({"features": torch.randn(2, 7, 5), "is_init": is_init}, [2, 7])
+        >>> with set_recurrent_mode(True):
+        ...     out = net(td)
+        >>> out["state_value"].shape
+        torch.Size([2, 7, 1])
+    """
+
+    def __init__(
+        self,
+        in_key: NestedKey,
+        input_shape: int | Sequence[int],
+        *,
+        hidden_size: int = 64,
+        rnn: Literal["gru", "lstm"] = "gru",
+        num_layers: int = 1,
+        projection_size: int | None = None,
+        projection_layers: int = 2,
+        head_hidden: int | None = None,
+        num_bins: int | None = None,
+        recurrent_state_key: str = "recurrent_state",
+        out_key: NestedKey = "state_value",
+    ) -> None:
+        if rnn not in ("gru", "lstm"):
+            raise ValueError(f"RecurrentSuccessPredictor: rnn={rnn!r}; expected 'gru' or 'lstm'")
+        if not isinstance(hidden_size, int) or hidden_size <= 0:
+            raise ValueError(f"RecurrentSuccessPredictor: hidden_size={hidden_size!r}; expected a positive int")
+        if num_bins is not None and (not isinstance(num_bins, int) or num_bins < 2):
+            raise ValueError(f"RecurrentSuccessPredictor: num_bins={num_bins!r}; expected None or an int >= 2")
+        flat, ndims = input_size(input_shape)
+        projection_size = hidden_size if projection_size is None else projection_size
+        head_hidden = hidden_size if head_hidden is None else head_hidden
+        embed = nn.Sequential(FlattenLast(ndims), *projection(flat, projection_size, projection_layers))
+        rnn_input = projection_size if projection_layers > 0 else flat
+        if rnn == "gru":
+            state_keys = [recurrent_state_key]
+            rnn_module = GRUModule(
+                input_size=rnn_input,
+                hidden_size=hidden_size,
+                num_layers=num_layers,
+                in_keys=["tdqc_embedding", *state_keys],
+                out_keys=["tdqc_rnn_output", *[("next", k) for k in state_keys]],
+            )
+        else:
+            state_keys = [f"{recurrent_state_key}_h", f"{recurrent_state_key}_c"]
+            rnn_module = LSTMModule(
+                input_size=rnn_input,
+                hidden_size=hidden_size,
+                num_layers=num_layers,
+                in_keys=["tdqc_embedding", *state_keys],
+                out_keys=["tdqc_rnn_output", *[("next", k) for k in state_keys]],
+            )
+        out_dim = 1 if num_bins is None else num_bins
+        if head_hidden:
+            head = nn.Sequential(nn.Linear(hidden_size, head_hidden), nn.ReLU(), nn.Linear(head_hidden, out_dim))
+        else:
+            head = nn.Linear(hidden_size, out_dim)
+        super().__init__(
+            TensorDictModule(embed, in_keys=[in_key], out_keys=["tdqc_embedding"]),
+            rnn_module,
+            TensorDictModule(head, in_keys=["tdqc_rnn_output"], out_keys=["state_value_logits"]),
+            ValueHead(num_bins=num_bins, out_key=out_key),
+        )
+        self.num_bins = num_bins
+        self.rnn_type = rnn
+        self.hidden_size = hidden_size
+        self.recurrent_state_keys = state_keys
+
+    @property
+    def rnn_module(self) -> GRUModule | LSTMModule:
+        return self.module[1]
+
+    @property
+    def support(self):
+        return self.module[-1].support
+
+    def make_tensordict_primer(self):
+        """The environment transform that creates the recurrent-state entries at reset."""
+        return self.rnn_module.make_tensordict_primer()

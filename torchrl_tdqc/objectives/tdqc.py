@@ -1,0 +1,364 @@
+"""TDQC: temporal-difference value learning of P(success) as a TorchRL loss."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.modules import set_recurrent_mode
+from torchrl.objectives import LossModule
+from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
+
+from torchrl_tdqc.objectives.hl_gauss import hl_gauss_projection
+from torchrl_tdqc.objectives.weights import masked_mean, rollout_class_weights
+
+__all__ = ["TDQCLoss"]
+
+_EPS = 1e-6
+
+
+class TDQCLoss(LossModule):
+    """Regresses P(success | history) on temporal-difference targets of a sparse terminal reward.
+
+    With ``gamma = 1`` and the label as the only reward (on the last step), the value of
+    the policy is P(success | h_t), the Brier-optimal sequential predictor; TD(0)
+    (``ValueEstimators.TD0``, the default) is TDQC, ``TDLambda`` TD(lambda) and ``TD1`` the
+    Monte-Carlo target (with ``loss_function="bce"`` the paper's RNN-BCE / SAFE-LSTM
+    baselines). A predictor with ``num_bins`` (categorical head) is trained by
+    cross-entropy against HL-Gauss projections of the target.
+
+    The loss reads ``[B, T]`` batches of whole (or leading parts of) episodes, padded at
+    the end and masked (``to_padded_episodes`` / ``episode_replay_buffer``). Bootstrapped
+    values come from the target network run over each row's *whole* sequence (so a
+    recurrent critic sees the history; TorchRL's own next-value path would evaluate
+    ``("next", obs)`` alone from a zero state), extended by the row's final
+    ``("next", <obs>)`` where present. They are passed to the estimator as ``next_value``
+    and zeroed where terminated or padded; padding gets reward 0 and ``done = True``, so no
+    target crosses an episode end or reads padding, and padded steps contribute exactly
+    nothing (``torch.where``, not multiplication).
+
+    Args:
+        value_network (TensorDictModule): a success predictor writing ``"state_value"``
+            ``[B, T, 1]`` (and ``"state_value_logits"``); e.g.
+            :class:`~torchrl_tdqc.modules.RecurrentSuccessPredictor`. Its ``num_bins``
+            attribute, if not ``None``, selects the categorical loss.
+
+    Keyword Args:
+        loss_function (str): ``"l2"`` (default, squared error) or ``"bce"`` (binary
+            cross-entropy against the soft target). Ignored with a categorical network.
+        class_weights (str, Tensor or None): ``"balanced"`` (default, as the paper):
+            rollout-level inverse frequency in the batch, ``w_c = N / (n_c + 1)``; a tensor
+            ``[w_fail, w_succ]``; or ``None``. Weights change the minimiser away from
+            P(success) when the classes are unbalanced: use ``None`` for calibration studies.
+        delay_value (bool): keep a target network (``create_target_params=True``), moved
+            by ``HardUpdate``/``SoftUpdate``. Defaults to ``True``; ``False`` bootstraps
+            from the online parameters (detached).
+        sigma_ratio (float): HL-Gauss ``sigma / bin width``. Defaults to 0.75.
+
+    Reads (``[B, T]`` and per-step shape):
+        ``value_network.in_keys`` (``"is_init"`` ``[B, T, 1]`` resets a recurrent state),
+        ``("next", "reward"|"done"|"terminated")`` ``[B, T, 1]``, ``"mask"`` ``[B, T]``,
+        ``"success"`` ``[B, T, 1]`` (class weights), optionally ``("next", <obs key>)``.
+
+    Returns:
+        a TensorDict with ``"loss_value"`` (differentiable) and the detached diagnostics
+        ``"td_error"`` (mean ``|value - target|`` over real steps), ``"value_mean"``,
+        ``"target_mean"``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.objectives import SoftUpdate
+        >>> from torchrl.objectives.utils import ValueEstimators
+        >>> from torchrl_tdqc.data import build_dataset, to_padded_episodes
+        >>> from torchrl_tdqc.modules import RecurrentSuccessPredictor
+        >>> from tensordict import TensorDict
+        >>> eps = [TensorDict({"features": torch.randn(t, 3), "task_id": torch.zeros(t, dtype=torch.long)}, [t])
+        ...        for t in (5, 3)]
+        >>> batch = to_padded_episodes(build_dataset(eps, labels=[1, 0]))
+        >>> loss = TDQCLoss(RecurrentSuccessPredictor("features", 3, hidden_size=8), class_weights=None)
+        >>> loss.make_value_estimator(ValueEstimators.TDLambda, lmbda=0.8)
+        >>> updater = SoftUpdate(loss, tau=0.05)
+        >>> out = loss(batch)
+        >>> out["loss_value"].backward()
+        >>> updater.step()
+        >>> sorted(out.keys())
+        ['loss_value', 'target_mean', 'td_error', 'value_mean']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys the loss reads.
+
+        Attributes:
+            value (NestedKey): P(success) ``[B, T, 1]`` written by the network. Defaults to ``"state_value"``.
+            value_logits (NestedKey): logits ``[B, T, 1]`` or ``[B, T, m]``. Defaults to ``"state_value_logits"``.
+            value_target (NestedKey): the estimator's target key. Defaults to ``"value_target"``.
+            reward (NestedKey): under ``"next"``. Defaults to ``"reward"``.
+            done (NestedKey): under ``"next"``. Defaults to ``"done"``.
+            terminated (NestedKey): under ``"next"``. Defaults to ``"terminated"``.
+            mask (NestedKey): real (not padded) steps ``[B, T]``. Defaults to ``"mask"``.
+            success (NestedKey): the episode label ``[B, T, 1]``, for class weights. Defaults to ``"success"``.
+            is_init (NestedKey): first steps ``[B, T, 1]``, to count rollouts. Defaults to ``"is_init"``.
+        """
+
+        value: NestedKey = "state_value"
+        value_logits: NestedKey = "state_value_logits"
+        value_target: NestedKey = "value_target"
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+        mask: NestedKey = "mask"
+        success: NestedKey = "success"
+        is_init: NestedKey = "is_init"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    default_value_estimator = ValueEstimators.TD0
+    SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0, ValueEstimators.TD1, ValueEstimators.TDLambda)
+    out_keys = ["loss_value", "td_error", "value_mean", "target_mean"]
+
+    value_network: TensorDictModule
+    value_network_params: TensorDictParams
+    target_value_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        value_network: TensorDictModule,
+        *,
+        loss_function: Literal["l2", "bce"] = "l2",
+        class_weights: Literal["balanced"] | torch.Tensor | None = "balanced",
+        delay_value: bool = True,
+        sigma_ratio: float = 0.75,
+    ) -> None:
+        if loss_function not in ("l2", "bce"):
+            raise ValueError(f"TDQCLoss: loss_function={loss_function!r}; expected 'l2' or 'bce'")
+        if isinstance(class_weights, str) and class_weights != "balanced":
+            raise ValueError(f"TDQCLoss: class_weights={class_weights!r}; expected 'balanced', a tensor or None")
+        if isinstance(class_weights, torch.Tensor) and class_weights.shape != (2,):
+            raise ValueError(
+                f"TDQCLoss: class_weights tensor has shape {tuple(class_weights.shape)}; expected [2] = [w_fail, w_succ]"
+            )
+        if not hasattr(value_network, "in_keys"):
+            raise TypeError(f"TDQCLoss: value_network must be a TensorDict module, got {type(value_network).__name__}")
+        super().__init__()
+        self.loss_function = loss_function
+        self.class_weights = class_weights
+        self.delay_value = delay_value
+        self.sigma_ratio = sigma_ratio
+        self.num_bins = getattr(value_network, "num_bins", None)
+        support = getattr(value_network, "support", None)
+        self.register_buffer("support", None if support is None else support.detach().clone())
+        self._recurrent_keys = self._state_keys(value_network)
+        self.convert_to_functional(value_network, "value_network", create_target_params=delay_value)
+        self._in_keys = None
+
+    @staticmethod
+    def _state_keys(network) -> set:
+        keys = set()
+        for module in getattr(network, "module", []) or []:
+            if hasattr(module, "make_tensordict_primer"):
+                keys.update(k for k in module.in_keys[1:])
+        return keys
+
+    # ------------------------------------------------------------------ estimator
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams) -> None:
+        """Builds the target estimator (``TD0`` by default) with ``gamma = 1`` unless given.
+
+        ``TDLambda`` defaults to ``lmbda = 0.8`` (the paper) and falls back to the
+        non-vectorised recursion when ``gamma * lmbda < 1e-7`` (TorchRL's vectorised
+        version fails there). The network is never called by the estimator (next values
+        are passed in), so ``deactivate_vmap=True``.
+        """
+        if value_type is None:
+            value_type = self.default_value_estimator
+        hyperparams.setdefault("gamma", 1.0)
+        hyperparams.setdefault("deactivate_vmap", True)
+        if value_type == ValueEstimators.TDLambda:
+            hyperparams.setdefault("lmbda", 0.8)
+            if float(hyperparams["gamma"]) * float(hyperparams["lmbda"]) < 1e-7:
+                hyperparams.setdefault("vectorized", False)
+        dispatch_value_estimator(
+            self,
+            value_type,
+            supported=self.SUPPORTED_VALUE_ESTIMATORS,
+            tensor_keys={
+                "value_target": self.tensor_keys.value_target,
+                "value": self.tensor_keys.value,
+                "reward": self.tensor_keys.reward,
+                "done": self.tensor_keys.done,
+                "terminated": self.tensor_keys.terminated,
+            },
+            **hyperparams,
+        )
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if self._value_estimator is not None:
+            self._value_estimator.set_keys(
+                value_target=self.tensor_keys.value_target,
+                value=self.tensor_keys.value,
+                reward=self.tensor_keys.reward,
+                done=self.tensor_keys.done,
+                terminated=self.tensor_keys.terminated,
+            )
+        self._in_keys = None
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            keys = [
+                *self.value_network.in_keys,
+                ("next", self.tensor_keys.reward),
+                ("next", self.tensor_keys.done),
+                ("next", self.tensor_keys.terminated),
+                self.tensor_keys.mask,
+            ]
+            if self.class_weights == "balanced":
+                keys += [self.tensor_keys.success, self.tensor_keys.is_init]
+            self._in_keys = list(dict.fromkeys(keys))
+        return self._in_keys
+
+    # ------------------------------------------------------------------ helpers
+    def _check_batch(self, tensordict: TensorDictBase) -> torch.Tensor:
+        if tensordict.batch_dims != 2:
+            raise ValueError(
+                f"TDQCLoss: expected a [B, T] batch of episodes, got batch_size {tuple(tensordict.batch_size)}"
+            )
+        keys = tensordict.keys(include_nested=True)
+        needed = [self.tensor_keys.mask] + [
+            ("next", k) for k in (self.tensor_keys.reward, self.tensor_keys.done, self.tensor_keys.terminated)
+        ]
+        for key in needed:
+            if key not in keys:
+                raise ValueError(f"TDQCLoss: key {key!r} not found in the batch (see set_keys)")
+        mask = tensordict.get(self.tensor_keys.mask).reshape(tensordict.batch_size)
+        if mask.dtype != torch.bool:
+            raise TypeError(f"TDQCLoss: key {self.tensor_keys.mask!r} has dtype {mask.dtype}; expected torch.bool")
+        lengths = mask.sum(-1)
+        steps = torch.arange(mask.shape[-1], device=mask.device)
+        if not torch.equal(mask, steps < lengths.unsqueeze(-1)):
+            raise ValueError(f"TDQCLoss: key {self.tensor_keys.mask!r}: padding must come after each row's real steps")
+        return mask
+
+    def _network_input(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.select(*self.value_network.in_keys, strict=False)
+
+    def _next_values(
+        self, tensordict: TensorDictBase, net_in: TensorDictBase, mask: torch.Tensor, row_end: torch.Tensor
+    ) -> torch.Tensor:
+        """Target-network values of each step's next observation ``[B, T, 1]`` (not yet zeroed)."""
+        batch, time = mask.shape
+        lengths = mask.sum(-1)
+        extended = torch.cat([net_in, net_in[:, -1:].clone().zero_()], 1)
+        rows = torch.arange(batch, device=mask.device)
+        has_rows = lengths > 0
+        rows, last = rows[has_rows], lengths[has_rows] - 1
+        keys = tensordict.keys(include_nested=True)
+        obs_keys = [k for k in self.value_network.in_keys if k != "is_init" and k not in self._recurrent_keys]
+        terminated = tensordict.get(("next", self.tensor_keys.terminated)).reshape(batch, time)
+        open_end = (row_end & ~terminated).any()
+        for key in obs_keys:
+            if ("next", key) in keys:
+                extended.get(key)[rows, last + 1] = tensordict.get(("next", key))[rows, last].to(
+                    extended.get(key).dtype
+                )
+            elif open_end:
+                raise ValueError(
+                    f"TDQCLoss: a row ends on a step that is not terminated, and ('next', {key!r}) is "
+                    "missing to bootstrap from"
+                )
+        params = self.target_value_network_params if self.delay_value else self.value_network_params.detach()
+        with torch.no_grad(), set_recurrent_mode(True), params.to_module(
+            self.value_network, preserve_module_state=False
+        ):
+            out = self.value_network(extended)
+        return out.get(self.tensor_keys.value)[:, 1:]
+
+    def _weights(self, tensordict: TensorDictBase, mask: torch.Tensor) -> torch.Tensor | None:
+        if self.class_weights is None:
+            return None
+        success = tensordict.get(self.tensor_keys.success).reshape(mask.shape)
+        if isinstance(self.class_weights, torch.Tensor):
+            w_fail, w_succ = self.class_weights.to(success)
+        else:
+            keys = tensordict.keys(include_nested=True)
+            first = (
+                tensordict.get(self.tensor_keys.is_init).reshape(mask.shape)
+                if self.tensor_keys.is_init in keys
+                else torch.zeros_like(mask).index_fill_(-1, torch.tensor([0], device=mask.device), True)
+            )
+            w_fail, w_succ = rollout_class_weights(success[first & mask])
+        return torch.where(success > 0.5, w_succ, w_fail)
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        mask = self._check_batch(tensordict)
+        batch, time = mask.shape
+        net_in = self._network_input(tensordict)
+        with set_recurrent_mode(True), self.value_network_params.to_module(
+            self.value_network, preserve_module_state=False
+        ):
+            out = self.value_network(net_in.clone(False))
+        value = out.get(self.tensor_keys.value).reshape(batch, time, 1)
+
+        lengths = mask.sum(-1)
+        row_end = torch.arange(time, device=mask.device) == (lengths - 1).unsqueeze(-1)
+        nxt = lambda key: tensordict.get(("next", key)).reshape(batch, time, 1)  # noqa: E731
+        pad = ~mask.unsqueeze(-1)
+        reward = torch.where(pad, torch.zeros_like(nxt(self.tensor_keys.reward)), nxt(self.tensor_keys.reward))
+        terminated = nxt(self.tensor_keys.terminated) | pad
+        done = nxt(self.tensor_keys.done) | pad | row_end.unsqueeze(-1) | terminated
+
+        estimator = self.value_estimator
+        skip_bootstrap = (
+            self.value_type == ValueEstimators.TD1 and bool(terminated[row_end.unsqueeze(-1)].all())
+        )
+        if skip_bootstrap:
+            next_value = torch.zeros_like(value)
+        else:
+            next_value = self._next_values(tensordict, net_in, mask, row_end).reshape(batch, time, 1)
+        next_value = torch.where(terminated, torch.zeros_like(next_value), next_value.to(value.dtype))
+        estimator_in = TensorDict(
+            {
+                ("next", self.tensor_keys.reward): reward,
+                ("next", self.tensor_keys.done): done,
+                ("next", self.tensor_keys.terminated): terminated,
+            },
+            [batch, time],
+        )
+        with torch.no_grad():
+            target = estimator.value_estimate(estimator_in, next_value=next_value).reshape(batch, time, 1)
+        target = target.clamp(0.0, 1.0)
+
+        per_step = self._distance(value, out, target).reshape(batch, time)
+        weights = self._weights(tensordict, mask)
+        loss = masked_mean(per_step, mask, weights)
+        error = (value.detach() - target).abs().squeeze(-1)
+        return TensorDict(
+            {
+                "loss_value": loss,
+                "td_error": masked_mean(error, mask),
+                "value_mean": masked_mean(value.detach().squeeze(-1), mask),
+                "target_mean": masked_mean(target.squeeze(-1), mask),
+            },
+            [],
+        )
+
+    def _distance(self, value: torch.Tensor, out: TensorDictBase, target: torch.Tensor) -> torch.Tensor:
+        logits = out.get(self.tensor_keys.value_logits, None)
+        if self.num_bins is not None:
+            if logits is None or logits.shape[-1] != self.num_bins:
+                raise ValueError(
+                    f"TDQCLoss: categorical network (num_bins={self.num_bins}) must write "
+                    f"{self.tensor_keys.value_logits!r} [..., {self.num_bins}]"
+                )
+            probs = hl_gauss_projection(target, self.support.to(target), sigma_ratio=self.sigma_ratio)
+            return -(probs * torch.log_softmax(logits.reshape(*target.shape[:-1], -1), -1)).sum(-1)
+        if self.loss_function == "l2":
+            return (value - target).pow(2).squeeze(-1)
+        if logits is not None and logits.shape[-1] == 1:
+            return F.binary_cross_entropy_with_logits(logits.reshape_as(target), target, reduction="none").squeeze(-1)
+        return F.binary_cross_entropy(value.clamp(_EPS, 1 - _EPS), target, reduction="none").squeeze(-1)
