@@ -405,3 +405,24 @@ def test_monitor_with_recurrent_success_predictor(rnn):
         offline = predictor(inputs)["state_value"][0]
     torch.testing.assert_close(data["failure_score"], 1.0 - offline)
     torch.testing.assert_close(data["stop"], data["failure_score"] > 0.5)
+
+
+def test_monitor_running_max_in_rollout():
+    from torchrl_tdqc.metrics import running_max
+
+    predictor, actor = make_gru_predictor(seed=4), make_actor()
+    probe = rollout(EarlyStoppingMonitor(predictor=predictor, band=0.5), actor, steps=24)
+    band = torch.full((12,), float(probe["failure_score"].quantile(0.6)))
+    monitor = EarlyStoppingMonitor(predictor=predictor, band=band, running_max=True)
+    assert "failure_score_max" in monitor.make_tensordict_primer()[-1].primers.keys()
+    data = rollout(monitor, actor, steps=24)
+    failure = data["failure_score"].reshape(2, 12).numpy()
+    expected = running_max(failure, np.ones((2, 12), dtype=bool))  # reset at each episode start
+    np.testing.assert_allclose(data["failure_score_max"].reshape(2, 12).numpy(), expected, rtol=0, atol=0)
+    stop = data["stop"].reshape(2, 12).numpy()
+    np.testing.assert_array_equal(stop, expected > band[0].item())
+    assert stop.any() and not stop.all()
+    # Once the running max is over a flat band, it stays over: stop is absorbing within an episode.
+    for row in stop:
+        if row.any():
+            assert row[row.argmax():].all()

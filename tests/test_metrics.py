@@ -156,8 +156,9 @@ def test_task_mean_skips_one_class_tasks():
     score, mask, labels, tasks, _ = make_batch(1, num_tasks=3)
     labels = labels.copy()
     labels[tasks == 2] = 1
-    with pytest.warns(UserWarning, match="task 2"):
+    with pytest.warns(UserWarning, match=r"tasks \[2\] have one class only") as record:
         res = roc_auc_at_min_length(score, mask, labels, tasks)
+    assert len(record) == 1
     assert math.isnan(res.per_task[2])
     assert res.task_mean == pytest.approx(np.mean([res.per_task[0], res.per_task[1]]))
 

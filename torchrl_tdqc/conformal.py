@@ -489,6 +489,12 @@ class EarlyStoppingMonitor(TensorDictModuleBase):
     Put the monitor before the actor in a ``TensorDictSequential``; ending the episode on
     ``"stop"`` is the caller's choice (e.g. an env transform reading it).
 
+    With ``running_max=True`` the rule compares the running maximum of the failure score
+    since the episode's first step (reset where ``"is_init"`` is True) with the band, for
+    bands fitted on running-max curves (:func:`torchrl_tdqc.metrics.running_max`). The
+    running maximum is carried like a recurrent state, in ``running_max_key`` and
+    ``("next", running_max_key)``; :meth:`make_tensordict_primer` then includes its primer.
+
     Keyword Args:
         predictor (TensorDictModuleBase): the success predictor.
         band: a fitted :class:`FunctionalConformalBand`, a ``[T]`` tensor/array of ``delta_t``,
@@ -498,6 +504,9 @@ class EarlyStoppingMonitor(TensorDictModuleBase):
         value_key (NestedKey): the predictor's output. Defaults to ``"state_value"``.
         failure_score_key, band_key, stop_key (NestedKey): output keys. Default to
             ``"failure_score"``, ``"band"``, ``"stop"``.
+        running_max (bool): stop on the running max of the failure score. Defaults to ``False``.
+        running_max_key (NestedKey): where the running max ``[..., 1]`` is kept. Defaults to
+            ``"failure_score_max"``.
 
     Examples:
         >>> import torch
@@ -525,6 +534,8 @@ class EarlyStoppingMonitor(TensorDictModuleBase):
         failure_score_key: NestedKey = "failure_score",
         band_key: NestedKey = "band",
         stop_key: NestedKey = "stop",
+        running_max: bool = False,
+        running_max_key: NestedKey = "failure_score_max",
     ) -> None:
         super().__init__()
         where = "EarlyStoppingMonitor: "
@@ -546,11 +557,15 @@ class EarlyStoppingMonitor(TensorDictModuleBase):
         self.failure_score_key = failure_score_key
         self.band_key = band_key
         self.stop_key = stop_key
+        self.running_max = bool(running_max)
+        self.running_max_key = running_max_key
         in_keys = list(predictor.in_keys)
-        if step_count_key not in in_keys:
-            in_keys.append(step_count_key)
+        extra_in = [step_count_key] + (["is_init", running_max_key] if self.running_max else [])
+        in_keys += [key for key in extra_in if key not in in_keys]
         self.in_keys = in_keys
         self.out_keys = list(predictor.out_keys) + [failure_score_key, band_key, stop_key]
+        if self.running_max:
+            self.out_keys += [running_max_key, ("next", running_max_key)]
 
     def make_tensordict_primer(self):
         """The predictor's primer (its own ``make_tensordict_primer()``, else those of its
@@ -560,10 +575,18 @@ class EarlyStoppingMonitor(TensorDictModuleBase):
         predictor's submodules and add their primers twice.
         """
         if hasattr(self.predictor, "make_tensordict_primer"):
-            return self.predictor.make_tensordict_primer()
-        from torchrl.modules.utils import get_primers_from_module
+            primer = self.predictor.make_tensordict_primer()
+        else:
+            from torchrl.modules.utils import get_primers_from_module
 
-        return get_primers_from_module(self.predictor, warn=False)
+            primer = get_primers_from_module(self.predictor, warn=False)
+        if not self.running_max:
+            return primer
+        from torchrl.data import Unbounded
+        from torchrl.envs import Compose, TensorDictPrimer
+
+        own = TensorDictPrimer({self.running_max_key: Unbounded(shape=(1,))}, expand_specs=True)
+        return own if primer is None else Compose(primer, own)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.step_count_key not in tensordict.keys(include_nested=True):
@@ -579,5 +602,19 @@ class EarlyStoppingMonitor(TensorDictModuleBase):
         band = self.band_values[index].to(failure.dtype)
         tensordict.set(self.failure_score_key, failure)
         tensordict.set(self.band_key, band)
+        if self.running_max:
+            failure = self._running_max(tensordict, failure)
         tensordict.set(self.stop_key, failure > band)
         return tensordict
+
+    def _running_max(self, tensordict: TensorDictBase, failure: torch.Tensor) -> torch.Tensor:
+        if "is_init" not in tensordict.keys():
+            raise KeyError("EarlyStoppingMonitor(running_max=True): 'is_init' is missing; add torchrl.envs.InitTracker")
+        previous = tensordict.get(self.running_max_key, None)
+        if previous is None:
+            current = failure
+        else:
+            current = torch.where(tensordict.get("is_init"), failure, torch.maximum(previous.to(failure.dtype), failure))
+        tensordict.set(self.running_max_key, current)
+        tensordict.set(("next", self.running_max_key), current)
+        return current

@@ -404,11 +404,14 @@ class RocAuc:
     task_min_length: dict[int, int]
 
 
-def _auc(failure: np.ndarray, labels: np.ndarray, what: str) -> float:
+def _auc(failure: np.ndarray, labels: np.ndarray, what: str | None) -> float:
+    """ROC-AUC with failure as the positive class; nan (and a warning naming ``what``, unless
+    ``None``) when one class is missing."""
     is_failure = 1 - labels
     if is_failure.min() == is_failure.max():
-        only = "successes" if labels[0] == 1 else "failures"
-        warnings.warn(f"ROC-AUC of {what}: one class only ({only}); returning nan", stacklevel=3)
+        if what is not None:
+            only = "successes" if labels[0] == 1 else "failures"
+            warnings.warn(f"ROC-AUC of {what}: one class only ({only}); returning nan", stacklevel=3)
         return math.nan
     return float(roc_auc_score(is_failure, failure))
 
@@ -467,12 +470,21 @@ def roc_auc_at_min_length(
     at_q = {q: _gather(score, quantile_indices(t_k, q)) for q in quantiles}
     task_list = [int(k) for k in np.unique(tasks)]
 
-    def per_task(values: np.ndarray, what: str) -> dict[int, float]:
-        return {k: _auc(values[tasks == k], labels[tasks == k], f"{what}, task {k}") for k in task_list}
+    one_class = [k for k in task_list if labels[tasks == k].min() == labels[tasks == k].max()]
+    if one_class:
+        # One warning for all variants: the same tasks are one-class in every one of them.
+        warnings.warn(
+            f"roc_auc_at_min_length: tasks {one_class} have one class only; their per-task ROC-AUC is nan "
+            "and task means skip them",
+            stacklevel=2,
+        )
 
-    pt = per_task(at_min, "max before min length")
-    pt_end = per_task(by_end, "max by end")
-    pt_q = {q: per_task(v, f"score at quantile {q}") for q, v in at_q.items()}
+    def per_task(values: np.ndarray) -> dict[int, float]:
+        return {k: _auc(values[tasks == k], labels[tasks == k], None) for k in task_list}
+
+    pt = per_task(at_min)
+    pt_end = per_task(by_end)
+    pt_q = {q: per_task(v) for q, v in at_q.items()}
     return RocAuc(
         pooled=_auc(at_min, labels, "max before min length, pooled"),
         task_mean=_nanmean(list(pt.values())),
