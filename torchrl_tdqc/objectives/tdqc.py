@@ -294,33 +294,34 @@ class TDQCLoss(LossModule):
         return torch.where(success > 0.5, w_succ, w_fail)
 
     # ------------------------------------------------------------------ forward
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        mask = self._check_batch(tensordict)
-        batch, time = mask.shape
+    def _clean_input(self, tensordict: TensorDictBase, mask: torch.Tensor) -> TensorDictBase:
+        """The network's inputs with padded steps zeroed, so garbage there cannot reach a gradient."""
         net_in = self._network_input(tensordict)
-        with set_recurrent_mode(True), self.value_network_params.to_module(
-            self.value_network, preserve_module_state=False
-        ):
-            out = self.value_network(net_in.clone(False))
-        value = out.get(self.tensor_keys.value).reshape(batch, time, 1)
+        for key, value in list(net_in.items(include_nested=True, leaves_only=True)):
+            if value.is_floating_point():
+                keep = mask.reshape(*mask.shape, *([1] * (value.ndim - 2)))
+                net_in.set(key, torch.where(keep, value, torch.zeros_like(value)))
+        return net_in
 
+    def _targets(self, tensordict: TensorDictBase, net_in: TensorDictBase, mask: torch.Tensor) -> torch.Tensor:
+        batch, time = mask.shape
         lengths = mask.sum(-1)
         row_end = torch.arange(time, device=mask.device) == (lengths - 1).unsqueeze(-1)
-        nxt = lambda key: tensordict.get(("next", key)).reshape(batch, time, 1)  # noqa: E731
         pad = ~mask.unsqueeze(-1)
-        reward = torch.where(pad, torch.zeros_like(nxt(self.tensor_keys.reward)), nxt(self.tensor_keys.reward))
+
+        def nxt(key):
+            return tensordict.get(("next", key)).reshape(batch, time, 1)
+
+        raw_reward = nxt(self.tensor_keys.reward)
+        reward = torch.where(pad, torch.zeros_like(raw_reward), raw_reward)
         terminated = nxt(self.tensor_keys.terminated) | pad
         done = nxt(self.tensor_keys.done) | pad | row_end.unsqueeze(-1) | terminated
-
         estimator = self.value_estimator
-        skip_bootstrap = (
-            self.value_type == ValueEstimators.TD1 and bool(terminated[row_end.unsqueeze(-1)].all())
-        )
-        if skip_bootstrap:
-            next_value = torch.zeros_like(value)
+        if self.value_type == ValueEstimators.TD1 and bool(terminated[row_end.unsqueeze(-1)].all()):
+            next_value = torch.zeros_like(reward)  # Monte-Carlo: nothing is bootstrapped
         else:
             next_value = self._next_values(tensordict, net_in, mask, row_end).reshape(batch, time, 1)
-        next_value = torch.where(terminated, torch.zeros_like(next_value), next_value.to(value.dtype))
+        next_value = torch.where(terminated, torch.zeros_like(next_value), next_value.to(reward.dtype))
         estimator_in = TensorDict(
             {
                 ("next", self.tensor_keys.reward): reward,
@@ -331,11 +332,25 @@ class TDQCLoss(LossModule):
         )
         with torch.no_grad():
             target = estimator.value_estimate(estimator_in, next_value=next_value).reshape(batch, time, 1)
-        target = target.clamp(0.0, 1.0)
+        return torch.where(pad, torch.zeros_like(target), target.clamp(0.0, 1.0))
 
+    def value_targets(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The regression targets ``[B, T, 1]`` the loss uses (0 on padded steps), detached."""
+        mask = self._check_batch(tensordict)
+        return self._targets(tensordict, self._clean_input(tensordict, mask), mask)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        mask = self._check_batch(tensordict)
+        batch, time = mask.shape
+        net_in = self._clean_input(tensordict, mask)
+        with set_recurrent_mode(True), self.value_network_params.to_module(
+            self.value_network, preserve_module_state=False
+        ):
+            out = self.value_network(net_in.clone(False))
+        value = out.get(self.tensor_keys.value).reshape(batch, time, 1)
+        target = self._targets(tensordict, net_in, mask)
         per_step = self._distance(value, out, target).reshape(batch, time)
-        weights = self._weights(tensordict, mask)
-        loss = masked_mean(per_step, mask, weights)
+        loss = masked_mean(per_step, mask, self._weights(tensordict, mask))
         error = (value.detach() - target).abs().squeeze(-1)
         return TensorDict(
             {
