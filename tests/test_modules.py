@@ -1,0 +1,197 @@
+"""Success predictors and static scorers."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from sklearn.isotonic import IsotonicRegression
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
+from torchrl.modules import set_recurrent_mode
+
+from torchrl_tdqc.data import build_dataset, to_padded_episodes
+from torchrl_tdqc.modules import (
+    STATIC_SCORES,
+    MLPSuccessPredictor,
+    RecurrentSuccessPredictor,
+    StaticSuccessScorer,
+    ValueHead,
+    static_uncertainty,
+    value_support,
+)
+
+torch.set_num_threads(1)
+
+
+class ReplayEnv(EnvBase):
+    """Emits a fixed sequence of ``"features"``, one per step, then is done."""
+
+    def __init__(self, features: torch.Tensor):
+        super().__init__(batch_size=torch.Size([]))
+        self.sequence = features
+        self.observation_spec = Composite(features=Unbounded(shape=features.shape[-1:]))
+        self.action_spec = Unbounded(shape=(1,))
+        self.reward_spec = Unbounded(shape=(1,))
+        self.t = 0
+
+    def _reset(self, tensordict):
+        self.t = 0
+        return TensorDict(
+            {"features": self.sequence[0], "done": torch.zeros(1, dtype=torch.bool),
+             "terminated": torch.zeros(1, dtype=torch.bool)}, []
+        )
+
+    def _step(self, tensordict):
+        self.t += 1
+        done = self.t >= len(self.sequence)
+        obs = self.sequence[min(self.t, len(self.sequence) - 1)]
+        return TensorDict(
+            {"features": obs, "reward": torch.zeros(1), "done": torch.tensor([done]),
+             "terminated": torch.tensor([done])}, []
+        )
+
+    def _set_seed(self, seed):
+        return seed
+
+
+def episodes(lengths=(7, 3, 5), dim=4, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    eps = [TensorDict({"features": torch.randn(t, dim, generator=gen), "task_id": torch.zeros(t, dtype=torch.long)}, [t])
+           for t in lengths]
+    return to_padded_episodes(build_dataset(eps, labels=[1, 0, 1][: len(lengths)]))
+
+
+@pytest.mark.parametrize("rnn, num_bins", [("gru", None), ("lstm", None), ("gru", 11)])
+def test_recurrent_mode_equals_step_by_step_rollout_with_primers(rnn, num_bins):
+    torch.manual_seed(0)
+    padded = episodes()
+    net = RecurrentSuccessPredictor("features", 4, hidden_size=16, rnn=rnn, num_bins=num_bins)
+    with set_recurrent_mode(True):
+        packed = net(padded.select(*net.in_keys, strict=False))["state_value"].squeeze(-1)
+    act = TensorDictModule(lambda v: torch.zeros_like(v), in_keys=["state_value"], out_keys=["action"])
+    policy = TensorDictSequential(net, act)
+    for i, length in enumerate(padded["mask"].sum(-1).tolist()):
+        env = TransformedEnv(ReplayEnv(padded["features"][i, :length]), Compose(InitTracker(), net.make_tensordict_primer()))
+        rollout = env.rollout(max_steps=length, policy=policy)
+        assert rollout.batch_size == torch.Size([length])
+        torch.testing.assert_close(rollout["state_value"].squeeze(-1), packed[i, :length], atol=1e-5, rtol=1e-5)
+        assert rollout["state_value"].min() > 0 and rollout["state_value"].max() < 1
+
+
+def test_hidden_state_resets_at_is_init_within_a_row():
+    torch.manual_seed(0)
+    padded = episodes(lengths=(4, 3))
+    net = RecurrentSuccessPredictor("features", 4, hidden_size=8)
+    joined = torch.cat([padded[0, :4], padded[1, :3]], 0)[None]  # two episodes in one row
+    with set_recurrent_mode(True):
+        separate = net(padded.select(*net.in_keys, strict=False))["state_value"].squeeze(-1)
+        together = net(joined.select(*net.in_keys, strict=False))["state_value"].squeeze(-1)[0]
+    torch.testing.assert_close(together, torch.cat([separate[0, :4], separate[1, :3]]), atol=1e-6, rtol=0)
+    # outside recurrent mode each step is scored from a zero state: different from the history-aware output
+    single = net(padded.select(*net.in_keys, strict=False))["state_value"].squeeze(-1)
+    assert not torch.allclose(single[0, 1:4], separate[0, 1:4], atol=1e-4)
+
+
+def test_categorical_head_is_the_expectation_over_linspace():
+    head = ValueHead(num_bins=5)
+    logits = torch.tensor([[0.0, 1.0, 2.0, -1.0, 0.5]])
+    out = head(TensorDict({"state_value_logits": logits}, [1]))["state_value"]
+    expected = (torch.softmax(logits, -1) * torch.tensor([0.0, 0.25, 0.5, 0.75, 1.0])).sum(-1, keepdim=True)
+    torch.testing.assert_close(out, expected)
+    torch.testing.assert_close(value_support(3), torch.tensor([0.0, 0.5, 1.0]))
+    net = RecurrentSuccessPredictor("features", 4, hidden_size=8, num_bins=21)
+    with set_recurrent_mode(True):
+        td = net(episodes().select(*net.in_keys, strict=False))
+    assert td["state_value_logits"].shape[-1] == 21 and td["state_value"].shape[-1] == 1
+
+
+def test_mlp_predictor_is_per_step_and_flattens_token_probs():
+    torch.manual_seed(0)
+    net = MLPSuccessPredictor("token_probs", (3, 5), hidden_size=8)
+    x = torch.rand(2, 6, 3, 5)
+    full = net(TensorDict({"token_probs": x}, [2, 6]))["state_value"]
+    one = net(TensorDict({"token_probs": x[:, 2]}, [2]))["state_value"]
+    torch.testing.assert_close(full[:, 2], one)
+    assert full.shape == (2, 6, 1)
+
+
+def _static_reference(kind, probs, entropy, is_init):
+    """Per-row numpy recomputation of the five scores of reference-notes §1."""
+    probs, entropy = probs.numpy().astype(np.float64), entropy.numpy().astype(np.float64)
+    surprise = -np.log(probs)
+    per_step = {
+        "max_prob": surprise.max(-1), "avg_prob": surprise.mean(-1), "avg_entropy": entropy.mean(-1),
+    }
+    base = per_step.get(kind) if not kind.startswith("running") else per_step[kind.removeprefix("running_")]
+    if not kind.startswith("running"):
+        return base
+    out = np.zeros_like(base)
+    for b in range(base.shape[0]):
+        total, count = 0.0, 0
+        for t in range(base.shape[1]):
+            if is_init[b, t]:
+                total, count = 0.0, 0
+            total += base[b, t]
+            count += 1
+            out[b, t] = total / count
+    return out
+
+
+@pytest.mark.parametrize("kind", STATIC_SCORES)
+def test_static_scores_match_an_independent_computation(kind):
+    gen = torch.Generator().manual_seed(1)
+    probs = torch.rand(3, 6, 4, generator=gen).clamp_min(0.05)
+    entropy = torch.rand(3, 6, 4, generator=gen) * 2
+    is_init = torch.zeros(3, 6, dtype=torch.bool)
+    is_init[:, 0] = True
+    is_init[1, 3] = True  # a second episode starting mid-row
+    score = static_uncertainty(kind, chosen_token_probs=probs, token_entropy=entropy, is_init=is_init)
+    np.testing.assert_allclose(score.numpy(), _static_reference(kind, probs, entropy, is_init), rtol=1e-5, atol=1e-6)
+
+
+def test_static_scorer_map_is_isotonic_fitted_on_training_only():
+    from torchrl_tdqc.data.synthetic import HiddenProgressTask
+
+    task = HiddenProgressTask()
+    train = to_padded_episodes(task.sample(150, seed=0))
+    test = to_padded_episodes(task.sample(60, seed=1))
+    scorer = StaticSuccessScorer(kind="avg_entropy").fit(train)
+    out = scorer(test.clone())
+    mask = train["mask"]
+    reference = IsotonicRegression(increasing="auto", out_of_bounds="clip", y_min=0, y_max=1).fit(
+        train["token_entropy"].mean(-1)[mask].double().numpy(), train["success"].squeeze(-1)[mask].double().numpy()
+    )
+    expected = reference.predict(test["token_entropy"].mean(-1)[test["mask"]].double().numpy())
+    got = out["state_value"].squeeze(-1)[test["mask"]].double().numpy()
+    np.testing.assert_allclose(got, np.clip(expected, 1e-6, 1 - 1e-6), atol=1e-5)
+    assert ((got > 0) & (got < 1)).all()
+    # scoring other data does not move the map
+    scorer(to_padded_episodes(task.sample(30, seed=5)))
+    torch.testing.assert_close(scorer(test.clone())["state_value"], out["state_value"])
+    # the fitted map is monotone in the score
+    order = np.argsort(test["token_entropy"].mean(-1)[test["mask"]].numpy())
+    diffs = np.diff(got[order])
+    assert (diffs >= -1e-9).all() or (diffs <= 1e-9).all()
+
+
+def test_bad_inputs_raise_clear_errors():
+    with pytest.raises(ValueError, match="rnn"):
+        RecurrentSuccessPredictor("features", 4, rnn="rnn")
+    with pytest.raises(ValueError, match="input_shape"):
+        RecurrentSuccessPredictor("features", (4, 0))
+    with pytest.raises(ValueError, match="num_bins"):
+        MLPSuccessPredictor("features", 4, num_bins=1)
+    with pytest.raises(ValueError, match="kind"):
+        StaticSuccessScorer(kind="min_prob")
+    with pytest.raises(RuntimeError, match="fit"):
+        StaticSuccessScorer(kind="avg_prob")(TensorDict({"chosen_token_probs": torch.rand(2, 3, 4)}, [2, 3]))
+    with pytest.raises(ValueError, match="is_init"):
+        static_uncertainty("running_avg_prob", chosen_token_probs=torch.rand(2, 3, 4))
+    with pytest.raises(ValueError, match=r"\[B, T\]"):
+        StaticSuccessScorer(kind="avg_prob").fit(TensorDict({}, [3]))
+    with pytest.raises(ValueError, match="'mask'"):
+        StaticSuccessScorer(kind="avg_prob").fit(TensorDict({"chosen_token_probs": torch.rand(2, 3, 4)}, [2, 3]))
