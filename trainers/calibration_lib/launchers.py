@@ -96,9 +96,10 @@ class RayLauncher:
             raise ImportError(
                 "launcher=ray needs Ray: pip install -c constraints.txt -e '.[ray]' (or use launcher=local)"
             ) from err
-        import cloudpickle
+        from ray import cloudpickle  # Ray serialises with its own vendored cloudpickle
 
-        # Workers on a remote cluster cannot import the trainers' folder: ship it by value.
+        # Workers (on a cluster, or started from another folder) cannot import the trainers'
+        # folder: ship its code by value with each task.
         cloudpickle.register_pickle_by_value(sys.modules[__name__.rpartition(".")[0]])
         self._ray = ray
         self._started_here = not ray.is_initialized()

@@ -1,0 +1,234 @@
+"""The calibration experiment (``trainers/offline_calibrate.py``) end to end, on the synthetic task.
+
+The experiment is composed with hydra's compose API and run in-process; MetaWorld itself
+is exercised by the ``experiment=ci`` run of ``.ci/run``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from sklearn.metrics import brier_score_loss, roc_auc_score
+
+TRAINERS = Path(__file__).resolve().parents[1] / "trainers"
+sys.path.insert(0, str(TRAINERS))
+
+import offline_calibrate  # noqa: E402
+from calibration_lib.methods import METHODS, resolve_methods  # noqa: E402
+
+from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes  # noqa: E402
+from torchrl_tdqc.data.synthetic import HiddenProgressTask  # noqa: E402
+
+SYNTHETIC = ["dataset=synthetic", "dataset.num_episodes=160"]
+SMALL = [
+    "logger=csv",
+    "progress=false",
+    "train.epochs=2",
+    "train.patience=2",
+    "train.batch_episodes=32",
+    "train.model.rnn_hidden=8",
+    "train.model.safe_hidden=8",
+    "train.model.mlp_hidden=8",
+    "train.model.head_hidden=8",
+]
+
+
+def compose_cfg(tmp_path: Path, *overrides: str):
+    with initialize_config_dir(config_dir=str(TRAINERS / "config"), version_base=None):
+        return compose("offline_calibrate", overrides=[f"run_dir={tmp_path / 'run'}", *overrides])
+
+
+@pytest.fixture(autouse=True)
+def _home(tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCHRL_TDQC_HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("WANDB_MODE", "offline")
+
+
+@pytest.fixture
+def no_training(monkeypatch):
+    def fail(job):
+        raise AssertionError(f"a job started: {job.label}")
+
+    monkeypatch.setattr(offline_calibrate, "run_job", fail)
+
+
+def _episode_arrays(padded):
+    return (
+        padded["mask"].numpy(),
+        padded["success"][:, 0, 0].numpy(),
+        padded["task_id"][:, 0].numpy(),
+    )
+
+
+def test_synthetic_run_writes_tables_results_and_figures(tmp_path):
+    methods = ["constant", "max_prob", "running_avg_entropy", "SAFE-MLP", "SAFE-RNN", "RNN-BCE", "RNN-TDQC"]
+    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, f"methods=[{','.join(methods)}]", "seeds.tuning=[0]",
+                      "seeds.eval=[1,2,3]", "tuning.grid.lr=[0.001,0.01]")
+    out = offline_calibrate.run(cfg)
+    run = tmp_path / "run"
+    for name in ("brier_table.md", "brier_table.csv", "roc_auc_table.md", "roc_auc_table.csv", "paired_tests.md",
+                 "brier_ece_by_quantile.md", "report.md", "results.json"):
+        assert (run / name).is_file(), name
+    figures = sorted(p.name for p in (run / "figures").glob("*.png"))
+    assert {"brier_by_quantile_unseen.png", "brier_by_quantile_val_seen.png", "roc_auc_vs_brier.png",
+            "tpr_fpr_vs_alpha_unseen.png", "episode_band.png", "ece_vs_brier.png"} <= set(figures)
+    results = json.loads((run / "results.json").read_text())
+    evals = results["jobs"]["eval"]
+    assert {(r["seed"], r["method"]) for r in evals} == {(s, m) for s in (1, 2, 3) for m in methods}
+    assert all(r["phase"] == "tune" and r["seed"] == 0 for r in results["jobs"]["tune"])
+    # the tuning phase trains the learned methods only, at every grid point
+    assert {(r["method"], r["hparams"]["lr"]) for r in results["jobs"]["tune"]} == {
+        (m, lr) for m in methods if METHODS[m].trained for lr in (0.001, 0.01)
+    }
+
+    # hyperparameters: the grid point with the best tuning-seed val-seen metric, frozen for every eval seed
+    for m in methods:
+        if not METHODS[m].trained:
+            continue
+        rows = [r for r in results["jobs"]["tune"] if r["method"] == m]
+        key = "brier_stop" if METHODS[m].has_brier else "roc_auc"
+        pick = (min if METHODS[m].has_brier else max)(rows, key=lambda r: r["splits"]["val_seen"][key])
+        assert results["hparams"][m] == pick["hparams"]
+        assert all(r["hparams"] == pick["hparams"] for r in evals if r["method"] == m)
+
+    # one split per seed, shared by every method
+    for seed in (1, 2, 3):
+        splits = {(tuple(r["seen_tasks"]), tuple(r["unseen_tasks"])) for r in evals if r["seed"] == seed}
+        assert len(splits) == 1
+
+    td, _ = load_dataset(results["dataset"]["path"])
+    for seed in (1, 2, 3):
+        split = split_by_task(td, seed)
+        # the constant predictor, recomputed from the split with sklearn
+        rate = float(to_padded_episodes(split.train)["success"][:, 0].mean())
+        unseen = to_padded_episodes(split.unseen)
+        mask, labels, tasks = _episode_arrays(unseen)
+        job = next(r for r in evals if r["seed"] == seed and r["method"] == "constant")
+        assert job["splits"]["unseen"]["brier_stop"] == pytest.approx(
+            brier_score_loss(labels, np.full(len(labels), rate)), abs=1e-9)
+        # max prob's ROC-AUC: max over t < T_k of max_i -log p_t^i, failure = positive (sklearn)
+        surprise = (-torch.log(unseen["chosen_token_probs"].clamp_min(1e-6))).amax(-1).numpy()
+        lengths = mask.sum(1)
+        t_k = {k: lengths[tasks == k].min() for k in np.unique(tasks)}
+        per_episode = [surprise[i, : t_k[tasks[i]]].max() for i in range(len(labels))]
+        job = next(r for r in evals if r["seed"] == seed and r["method"] == "max_prob")
+        expected = roc_auc_score(1 - labels, per_episode) if 0 < labels.mean() < 1 else math.nan
+        got = job["splits"]["unseen"]["roc_auc"]
+        assert (math.isnan(expected) and got is None) or got == pytest.approx(expected, abs=1e-9)
+
+    # the tables are the mean +- sample std of the per-seed numbers
+    brier_rows = {row["method"]: row for row in results["summary"]["brier_table"]}
+    for m in methods:
+        values = [r["splits"]["unseen"].get("brier_stop") for r in evals if r["method"] == m]
+        if not METHODS[m].has_brier:
+            assert brier_rows[m]["unseen"] is None
+            continue
+        mean, std, n = brier_rows[m]["unseen"]
+        assert mean == pytest.approx(np.mean(values)) and std == pytest.approx(np.std(values, ddof=1)) and n == 3
+    csv_lines = (run / "brier_table.csv").read_text().splitlines()
+    assert csv_lines[0].startswith("metric,method,display,group,val_seen_mean")
+    assert len(csv_lines) == 1 + len(methods)
+    # the Wilcoxon test pairs RNN-TDQC with RNN-BCE over the three evaluation seeds
+    tests = [t for t in results["summary"]["paired_tests"] if t["metric"] == "brier_stop" and t["split"] == "unseen"]
+    assert [(t["method"], t["twin"], t["n"]) for t in tests] == [("RNN-TDQC", "RNN-BCE", 3)]
+    assert "Wilcoxon" in (run / "report.md").read_text()
+    assert out["hparams"] == results["hparams"]
+
+
+def test_failed_fraction_ablation_trains_on_fewer_failures(tmp_path):
+    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "experiment=failed_fraction", "methods=[constant,RNN-TDQC]",
+                      "ablation.failed_methods=[RNN-TDQC]", "ablation.failed_fractions=[1.0,0.3]",
+                      "seeds.tuning=[]", "seeds.eval=[1,2]")
+    out = offline_calibrate.run(cfg)
+    jobs = out["jobs"]["eval"]
+    full = {r["seed"]: r for r in jobs if r["method"] == "RNN-TDQC" and r["variant"] is None}
+    cut = {r["seed"]: r for r in jobs if r["variant"] == "failed_fraction=0.3"}
+    assert sorted(cut) == [1, 2] and all(r["method"] == "RNN-TDQC" for r in cut.values())
+    for seed in (1, 2):
+        n_full, rate_full = full[seed]["num_train_episodes"], full[seed]["train_success_rate"]
+        n_fail = round(n_full * (1 - rate_full))
+        assert cut[seed]["num_train_episodes"] == n_full - n_fail + round(0.3 * n_fail)
+    assert "Failed-episode ablation" in (tmp_path / "run" / "report.md").read_text()
+    assert [row["fraction"] for row in out["summary"]["failed_fraction_table"]] == [1.0, 0.3]
+
+
+def test_unknown_method_stops_before_training(tmp_path, no_training):
+    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "methods=[RNN-TDQC,RNN-TQDC]")
+    with pytest.raises(ValueError, match=r"unknown method name\(s\) \['RNN-TQDC'\]; known methods are"):
+        offline_calibrate.run(cfg)
+    assert resolve_methods(["Max prob.", "rnn-tdqc"])[0].name == "max_prob"
+
+
+def test_invalid_dataset_stops_before_training(tmp_path, no_training):
+    td = HiddenProgressTask(num_tasks=3).sample(30, seed=0)
+    td["features"][5, 0] = float("nan")
+    folder = tmp_path / "broken"
+    td.memmap(folder / "data")
+    (folder / "metadata.json").write_text(json.dumps({"format_version": 1}))
+    cfg = compose_cfg(tmp_path, *SMALL, "dataset=path", f"dataset.path={folder}")
+    with pytest.raises(ValueError, match=r"fails the trajectory contract: .*'features': NaN or inf in episode .*rebuild"):
+        offline_calibrate.run(cfg)
+
+
+def test_missing_signal_names_the_methods_key(tmp_path, no_training):
+    td = HiddenProgressTask(num_tasks=3).sample(30, seed=0).exclude("token_entropy")
+    from torchrl_tdqc.data import save_dataset
+
+    folder = save_dataset(td, tmp_path / "ds")
+    cfg = compose_cfg(tmp_path, *SMALL, "dataset=path", f"dataset.path={folder}", "methods=[avg_entropy]")
+    with pytest.raises(ValueError, match=r"'token_entropy': missing"):
+        offline_calibrate.run(cfg)
+
+
+def test_too_few_tasks_stops_before_training(tmp_path, no_training):
+    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "dataset.num_tasks=1")
+    with pytest.raises(ValueError, match=r"has 1 task\(s\) .*needs at least 2"):
+        offline_calibrate.run(cfg)
+
+
+def test_overlapping_seeds_stop_before_training(tmp_path, no_training):
+    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "seeds.tuning=[0,1]", "seeds.eval=[1,2]")
+    with pytest.raises(ValueError, match=r"seeds \[1\] are both tuning and evaluation seeds"):
+        offline_calibrate.run(cfg)
+
+
+def test_offline_without_cache_stops_before_building(tmp_path, no_training):
+    cfg = compose_cfg(tmp_path, "logger=none", "offline=true")
+    with pytest.raises(FileNotFoundError, match=r"offline=true and there is no cached mt10 dataset .*collect_rollouts"):
+        offline_calibrate.run(cfg)
+    home = tmp_path / "home"
+    assert not (home / "policies").exists() and not (home / "demos").exists()
+
+
+def test_ci_experiment_uses_two_tasks():
+    with initialize_config_dir(config_dir=str(TRAINERS / "config"), version_base=None):
+        cfg = compose("offline_calibrate", overrides=["experiment=ci", "run_dir=/tmp/unused"])
+    assert cfg.dataset.kind == "metaworld" and len(cfg.dataset.tasks) == 2
+    assert not set(cfg.seeds.tuning) & set(cfg.seeds.eval)
+    resolve_methods(cfg.methods)
+
+
+@pytest.mark.slow
+def test_ray_launcher_gives_the_local_numbers(tmp_path):
+    pytest.importorskip("ray")
+    common = [*SYNTHETIC, *SMALL, "logger=none", "methods=[constant,avg_prob,SAFE-MLP,RNN-TDQC]", "seeds.tuning=[0]",
+              "seeds.eval=[1,2]", "tuning.grid.lr=[0.001,0.01]"]
+    local = offline_calibrate.run(compose_cfg(tmp_path / "local", *common, "launcher=local"))
+    ray_run = offline_calibrate.run(compose_cfg(tmp_path / "ray", *common, "launcher=ray", "launcher.num_cpus=2"))
+    import ray
+
+    assert not ray.is_initialized()  # the launcher shut down the instance it started
+
+    def strip(job):
+        return {k: v for k, v in job.items() if k != "seconds"}
+
+    for phase in ("tune", "eval"):
+        assert [strip(j) for j in local["jobs"][phase]] == [strip(j) for j in ray_run["jobs"][phase]]
+    assert local["hparams"] == ray_run["hparams"]
+    assert local["summary"]["brier_table"] == ray_run["summary"]["brier_table"]

@@ -1,0 +1,30 @@
+# @package _global_
+# CI: the same code path on two MetaWorld tasks (one seen, one unseen per seed), a short
+# policy and dataset, tiny networks, one tuning and two evaluation seeds. A few minutes on
+# 2 cores from an empty cache.
+dataset:
+  tasks: [reach-v3, push-v3]
+  num_episodes: 12
+  max_steps: 150
+seeds:
+  tuning: [0]
+  eval: [1, 2]
+tuning:
+  grid:
+    lr: [0.003]
+train:
+  epochs: 3
+  patience: 2
+  batch_episodes: 16
+  model:
+    rnn_hidden: 16
+    safe_hidden: 16
+    mlp_hidden: 16
+    head_hidden: 16
+evaluation:
+  alphas: [0.2, 0.3]
+methods: [constant, max_prob, avg_prob, running_avg_prob, avg_entropy, running_avg_entropy, SAFE-RNN, SAFE-RNN-TDQC,
+          SAFE-MLP, SAFE-MLP-BCE, SAFE-MLP-TDQC, RNN-BCE, RNN-TDQC, RNN-TDQC-lambda0.5, RNN-TDQC-lambda0.8,
+          RNN-TDQC-categorical]
+logger:
+  backend: csv
