@@ -1,0 +1,142 @@
+"""The action-search experiment's method parsing and report arithmetic (no simulator)."""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "trainers"))
+
+import action_search  # noqa: E402
+
+
+def test_parse_methods_kinds_and_thresholds():
+    methods = action_search.parse_methods(
+        ["greedy", "temperature", "probs_entropy", "RNN-BCE", "RNN-TDQC", "RNN-TDQC@0.35", "rnn-tdqc@0.5"]
+    )
+    assert [m.kind for m in methods] == ["greedy", "sample", "entropy", "value", "value", "value", "value"]
+    assert [m.predictor for m in methods[3:]] == ["RNN-BCE", "RNN-TDQC", "RNN-TDQC", "RNN-TDQC"]
+    assert [m.threshold for m in methods[3:]] == [None, None, 0.35, 0.5]
+    assert methods[5].display(1.5) == "RNN-TDQC guided, thresh 0.35"
+    assert methods[1].display(1.5) == "Temperature 1.5 (no search)"
+
+
+@pytest.mark.parametrize(
+    "names, match",
+    [
+        ([], "empty"),
+        (["beam"], "neither"),
+        (["max_prob"], "recurrent predictor"),
+        (["SAFE-MLP"], "recurrent predictor"),
+        (["RNN-TDQC@high"], "not a number"),
+        (["RNN-TDQC@1.5"], r"\[0, 1\]"),
+        (["greedy", "greedy"], "repeated"),
+    ],
+)
+def test_parse_methods_rejects_bad_names(names, match):
+    with pytest.raises(ValueError, match=match):
+        action_search.parse_methods(names)
+
+
+def _rows():
+    # Two seeds, two tasks, two episodes each; success chosen by hand.
+    rows = []
+    success = {
+        ("greedy", 0, "a"): [1, 0], ("greedy", 0, "b"): [0, 0], ("greedy", 1, "a"): [1, 1], ("greedy", 1, "b"): [0, 0],
+        ("RNN-TDQC", 0, "a"): [1, 1], ("RNN-TDQC", 0, "b"): [1, 0], ("RNN-TDQC", 1, "a"): [1, 0], ("RNN-TDQC", 1, "b"): [0, 0],
+    }
+    for (method, seed, task), outcomes in success.items():
+        for episode, s in enumerate(outcomes):
+            searched = 0 if method == "greedy" else 10 + episode
+            rows.append(dict(seed=seed, method=method, task=task, episode=episode, variation_seed=0, success=float(s),
+                             length=20, extra_sim_steps=4 * searched, searched_steps=searched))
+    return rows
+
+
+def test_summary_means_and_standard_errors():
+    methods = action_search.parse_methods(["greedy", "RNN-TDQC"])
+    summary = action_search.summarise(_rows(), methods, ["a", "b"], [0, 1])
+    greedy, guided = summary
+    # greedy task a: seeds 0.5 and 1.0 -> mean 0.75, se = std([.5, 1], ddof=1) / sqrt(2) = 0.25
+    assert greedy["success/a"] == pytest.approx((0.75, 0.25))
+    assert greedy["success/b"] == pytest.approx((0.0, 0.0))
+    # guided average per seed: seed 0 (1.0 + 0.5) / 2 = 0.75, seed 1 (0.5 + 0) / 2 = 0.25
+    assert guided["per_seed_average"] == pytest.approx([0.75, 0.25])
+    assert guided["success/average"] == pytest.approx((0.5, 0.25))
+    # extra steps: episodes searched 10 and 11 steps at M = 4 -> 42 per episode in every seed
+    assert guided["extra_sim_steps"] == pytest.approx((42.0, 0.0))
+    assert guided["searched_fraction"] == pytest.approx((10.5 / 20, 0.0))
+    assert greedy["extra_sim_steps"] == pytest.approx((0.0, 0.0))
+
+
+def test_paired_differences_count_matched_episodes():
+    result = action_search.paired_differences(_rows(), "RNN-TDQC", "greedy", [0, 1])
+    # per seed: 0.75 - 0.25 = 0.5 and 0.25 - 0.5 = -0.25
+    mean, se = result["difference"]
+    assert mean == pytest.approx(0.125)
+    assert se == pytest.approx(np.std([0.5, -0.25], ddof=1) / math.sqrt(2))
+    # guided wins (seed 0, a, ep 1), (seed 0, b, ep 0); loses (seed 1, a, ep 1)
+    assert (result["wins"], result["losses"]) == (2, 1)
+
+
+def test_mean_se_single_value_has_no_error():
+    mean, se = action_search.mean_se([0.4])
+    assert mean == 0.4 and math.isnan(se)
+    assert action_search._cell((0.4, se)) == "0.40"
+
+
+def test_table_has_a_row_per_method_and_a_column_per_task():
+    methods = action_search.parse_methods(["greedy", "RNN-TDQC"])
+    summary = action_search.summarise(_rows(), methods, ["a", "b"], [0, 1])
+    table = action_search.table_markdown(summary, methods, ["a", "b"], 1.5)
+    lines = table.splitlines()
+    assert len(lines) == 4 and lines[0].startswith("| Method | a | b | Average")
+    assert "| RNN-TDQC guided | 0.75 ± 0.25 | 0.25 ± 0.25 | **0.50 ± 0.25** | 42 ± 0 | 52% | 20 ± 0 |" == lines[3]
+
+
+def test_primers_are_shared_per_key_and_conflicts_are_named():
+    from torchrl_tdqc.modules import RecurrentSuccessPredictor
+
+    class Env:
+        def __init__(self):
+            self.transforms = []
+
+        def append_transform(self, transform):
+            self.transforms.append(transform)
+
+    a = RecurrentSuccessPredictor("token_probs", (4, 10), hidden_size=8)
+    b = RecurrentSuccessPredictor("token_probs", (4, 10), hidden_size=8)
+    env = Env()
+    action_search.add_primers(env, {"A": a, "B": b})
+    assert len(env.transforms) == 1
+    c = RecurrentSuccessPredictor("token_probs", (4, 10), hidden_size=16)
+    with pytest.raises(ValueError, match="recurrent-state key"):
+        action_search.add_primers(Env(), {"A": a, "C": c})
+    lstm = RecurrentSuccessPredictor("token_probs", (4, 10), hidden_size=8, rnn="lstm")
+    env = Env()
+    action_search.add_primers(env, {"A": a, "L": lstm})
+    assert len(env.transforms) == 2
+
+
+def test_saved_predictors_reload_identically(tmp_path):
+    from omegaconf import OmegaConf
+
+    from calibration_lib.methods import METHODS
+    from calibration_lib.training import build_predictor
+
+    model = dict(rnn_hidden=8, safe_hidden=8, mlp_hidden=8, head_hidden=8)
+    cfg = OmegaConf.create(dict(train=dict(model=model)))
+    torch.manual_seed(0)
+    net = build_predictor(METHODS["RNN-TDQC"], (4, 10), model)
+    action_search.save_predictors({"RNN-TDQC": net}, {"RNN-TDQC": (4, 10)}, 3, cfg, tmp_path)
+    loaded = action_search.load_predictors(["RNN-TDQC"], 3, str(tmp_path))["RNN-TDQC"]
+    td = TensorDict({"token_probs": torch.rand(5, 4, 10), "is_init": torch.ones(5, 1, dtype=torch.bool)}, [5])
+    assert torch.equal(net(td.clone())["state_value"], loaded(td.clone())["state_value"])
+    with pytest.raises(FileNotFoundError, match="seed 4"):
+        action_search.load_predictors(["RNN-TDQC"], 4, str(tmp_path))

@@ -1,0 +1,464 @@
+"""Value-guided test-time action search on unseen MetaWorld tasks: success against compute.
+
+    python trainers/action_search.py                                  # default (< 20 min, 2 cores)
+    python trainers/action_search.py --config-name action_search_ci   # CI (< 3 min)
+    python trainers/action_search.py seeds=[0,1,2,3] episodes_per_task=10
+
+The paper's Algorithm 3 and its success-versus-compute figure, on the MetaWorld stand-in:
+
+1. build or load the cached token policy and labelled ``mt10`` dataset (the calibration
+   experiment's; ``envs``), split its tasks seen/unseen with ``split_by_task``;
+2. for each seed, train the guiding predictors (RNN-TDQC, RNN-BCE on ``"token_probs"``) on
+   the seen tasks' training episodes, early-stopped on val-seen Brier (``fit_predictor``);
+3. on every unseen task, play the same seeded task variations with each method: greedy;
+   temperature sampling without search; "probs entropy" selection; RNN-BCE- and
+   RNN-TDQC-guided search (M candidates at temperature tau, one exact simulator step of
+   lookahead each); RNN-TDQC searching only when its predicted failure exceeds a threshold;
+4. report success per task and on average (mean +- standard error over seeds) against the
+   mean extra simulator steps per episode: ``results.md``, ``summary.csv``,
+   ``episodes.csv``, ``results.json`` and ``success_vs_compute.png`` in the run folder.
+
+Everything is fixed by the seeds: the split (``split.seed``), each seed's predictor
+initialisation and training order, its task variations and its candidate sampling.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tqdm.auto import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from calibration_lib.evaluation import split_arrays  # noqa: E402
+from calibration_lib.inputs import prepare_dataset  # noqa: E402
+from calibration_lib.loggers import make_logger  # noqa: E402
+from calibration_lib.methods import METHODS, MethodSpec, resolve_methods  # noqa: E402
+from calibration_lib.training import build_predictor, fit_learned  # noqa: E402
+from envs.bc import BCConfig, load_or_train_policy  # noqa: E402
+from envs.cache import cache_home  # noqa: E402
+from envs.factory import EpisodeSpec, make_schedule_env, variation_seed  # noqa: E402
+from envs.policy import TokenPolicy  # noqa: E402
+from envs.search import MetaWorldLookahead  # noqa: E402
+from envs.suites import suite_tasks  # noqa: E402
+from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes  # noqa: E402
+from torchrl_tdqc.search import SamplingTokenPolicy, ValueGuidedPolicy  # noqa: E402
+
+_PREDICTOR_FORMAT = "action_search.predictor/1"
+
+
+# ----------------------------------------------------------------------------- methods
+@dataclass(frozen=True)
+class SearchMethod:
+    """One curve point of the figure.
+
+    Attributes:
+        name: as written in the config (``"greedy"``, ``"temperature"``, ``"probs_entropy"``,
+            a predictor method such as ``"RNN-TDQC"``, or ``"RNN-TDQC@0.35"`` for a threshold).
+        kind: ``"greedy"``, ``"sample"``, ``"entropy"`` or ``"value"``.
+        predictor: registry name of the guiding predictor (``"value"`` only).
+        threshold: search only when predicted failure exceeds it (``None``: always).
+    """
+
+    name: str
+    kind: str
+    predictor: str | None = None
+    threshold: float | None = None
+
+    def display(self, temperature: float) -> str:
+        if self.kind == "greedy":
+            return "Greedy"
+        if self.kind == "sample":
+            return f"Temperature {temperature:g} (no search)"
+        if self.kind == "entropy":
+            return "Probs entropy"
+        base = METHODS[self.predictor].display.replace(" (Ours)", "")
+        return f"{base} guided" + ("" if self.threshold is None else f", thresh {self.threshold:g}")
+
+
+def parse_methods(names: Sequence[str]) -> list[SearchMethod]:
+    """The methods of the config, checked before any work.
+
+    Examples:
+        >>> [m.kind for m in parse_methods(["greedy", "temperature", "probs_entropy", "RNN-TDQC@0.35"])]
+        ['greedy', 'sample', 'entropy', 'value']
+    """
+    if not names:
+        raise ValueError("methods: the list is empty")
+    methods = []
+    for raw in names:
+        name = str(raw)
+        if name == "greedy":
+            methods.append(SearchMethod(name, "greedy"))
+        elif name == "temperature":
+            methods.append(SearchMethod(name, "sample"))
+        elif name == "probs_entropy":
+            methods.append(SearchMethod(name, "entropy"))
+        else:
+            predictor, _, threshold = name.partition("@")
+            try:
+                spec = resolve_methods([predictor])[0]
+            except ValueError as error:
+                raise ValueError(
+                    f"methods: {name!r} is neither 'greedy', 'temperature', 'probs_entropy' nor a "
+                    f"predictor method[@threshold]: {error}"
+                ) from None
+            if spec.predictor not in ("gru", "lstm") or not spec.has_brier:
+                raise ValueError(
+                    f"methods: {name!r}: guided search needs a recurrent predictor of P(success) "
+                    f"(e.g. RNN-TDQC, RNN-BCE, SAFE-RNN-TDQC); {spec.name} is a {spec.family} {spec.predictor} method"
+                )
+            value = None
+            if threshold:
+                try:
+                    value = float(threshold)
+                except ValueError:
+                    raise ValueError(f"methods: {name!r}: threshold {threshold!r} is not a number") from None
+                if not 0.0 <= value <= 1.0:
+                    raise ValueError(f"methods: {name!r}: threshold {value} is a failure level, expected in [0, 1]")
+            methods.append(SearchMethod(name, "value", spec.name, value))
+    if len({m.name for m in methods}) != len(methods):
+        raise ValueError(f"methods: repeated entries in {list(names)}")
+    return methods
+
+
+# ----------------------------------------------------------------------------- inputs
+def load_inputs(cfg: DictConfig) -> tuple[TokenPolicy, Any, dict, Path]:
+    """The cached token policy and calibration dataset (built first if missing and allowed).
+
+    The dataset is the calibration experiment's (``dataset`` config group, the same cache
+    as ``offline_calibrate``); the policy is the one that collected it.
+    """
+    path = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home())
+    td, metadata = load_dataset(path)
+    bc = metadata.get("bc_config")
+    if bc is None:
+        bc = dict(suite=str(cfg.dataset.suite), **dict(cfg.dataset.get("policy") or {}))
+    policy, _ = load_or_train_policy(BCConfig(**bc))
+    return policy, td, metadata, path
+
+
+# ----------------------------------------------------------------------------- predictors
+def train_predictors(names: Sequence[str], split: Any, seed: int, cfg: DictConfig) -> tuple[dict, dict]:
+    """Each named predictor trained on ``split.train``, early-stopped on val-seen (as offline_calibrate)."""
+    train = to_padded_episodes(split.train)
+    val = to_padded_episodes(split.val_seen)
+    settings = OmegaConf.to_container(cfg.train, resolve=True)
+    predictors, report = {}, {}
+    for name in names:
+        torch.manual_seed(seed)
+        start = time.perf_counter()
+        net, summary = fit_learned(
+            METHODS[name], train, val, split_arrays(val), hparams={"lr": settings["lr"]}, settings=settings,
+            seed=seed, quantiles=list(cfg.quantiles), progress=bool(cfg.progress), desc=f"seed {seed} {name}",
+        )
+        predictors[name] = net.eval().requires_grad_(False)
+        summary.pop("history")
+        report[name] = dict(summary, seconds=round(time.perf_counter() - start, 1))
+    return predictors, report
+
+
+def save_predictors(predictors: dict, shapes: dict, seed: int, cfg: DictConfig, run_dir: Path) -> None:
+    """``<run>/predictors/seed<k>/<method>.pt``, reloadable with ``predictors_from=<run>``."""
+    folder = run_dir / "predictors" / f"seed{seed}"
+    folder.mkdir(parents=True, exist_ok=True)
+    model = OmegaConf.to_container(cfg.train.model, resolve=True)
+    for name, net in predictors.items():
+        payload = dict(format=_PREDICTOR_FORMAT, method=name, input_shape=list(shapes[name]), model=model,
+                       state_dict=net.state_dict())
+        tmp = folder / f".{name}.pt.tmp"
+        torch.save(payload, tmp)
+        tmp.replace(folder / f"{name}.pt")
+
+
+def load_predictors(names: Sequence[str], seed: int, source: str) -> dict:
+    """Predictors saved by :func:`save_predictors` in the run folder ``source``."""
+    predictors = {}
+    for name in names:
+        path = Path(source).expanduser() / "predictors" / f"seed{seed}" / f"{name}.pt"
+        if not path.is_file():
+            raise FileNotFoundError(f"predictors_from={source}: no {path} (seed {seed}, method {name})")
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        if payload.get("format") != _PREDICTOR_FORMAT or payload.get("method") != name:
+            raise ValueError(f"{path}: not an action_search predictor of {name} (format {payload.get('format')!r})")
+        net = build_predictor(METHODS[name], payload["input_shape"], payload["model"])
+        net.load_state_dict(payload["state_dict"])
+        predictors[name] = net.eval().requires_grad_(False)
+    return predictors
+
+
+def add_primers(env, predictors: dict) -> None:
+    """One primer per distinct recurrent-state key (methods use one predictor at a time)."""
+    seen: dict = {}
+    for name, net in predictors.items():
+        primer = net.make_tensordict_primer()
+        for key, spec in primer.primers.items(True, True):
+            if key in seen and seen[key][1] != spec.shape:
+                raise ValueError(
+                    f"predictors {seen[key][0]} and {name} share the recurrent-state key {key!r} with different "
+                    f"shapes {tuple(seen[key][1])} and {tuple(spec.shape)}"
+                )
+        if all(key in seen for key in primer.primers.keys(True, True)):
+            continue
+        for key, spec in primer.primers.items(True, True):
+            seen[key] = (name, spec.shape)
+        env.append_transform(primer)
+
+
+# ----------------------------------------------------------------------------- evaluation
+def make_actor(method: SearchMethod, policy, predictors, env, generator, cfg: DictConfig):
+    search = cfg.search
+    if method.kind == "greedy":
+        return SamplingTokenPolicy(policy=policy)
+    if method.kind == "sample":
+        return SamplingTokenPolicy(policy=policy, temperature=float(search.temperature), generator=generator)
+    common = dict(
+        policy=policy, lookahead=MetaWorldLookahead(env), num_candidates=int(search.num_candidates),
+        temperature=float(search.temperature), generator=generator,
+    )
+    if method.kind == "entropy":
+        return ValueGuidedPolicy(selection="entropy", **common)
+    return ValueGuidedPolicy(predictor=predictors[method.predictor], threshold=method.threshold, **common)
+
+
+def evaluate_task(
+    task: str, suite: str, methods: Sequence[SearchMethod], policy, predictors, seed: int, cfg: DictConfig
+) -> list[dict]:
+    """Plays the same ``episodes_per_task`` variations of ``task`` with every method."""
+    n = int(cfg.episodes_per_task)
+    variations = [variation_seed(int(cfg.variation_seed_offset) + seed, task, i) for i in range(n)]
+    # One env per (seed, task): its schedule replays the variations once per method.
+    schedule = [EpisodeSpec(task, v, i) for _ in methods for i, v in enumerate(variations)]
+    env = make_schedule_env(suite, schedule, max_steps=int(cfg.max_steps), repeat=False)
+    add_primers(env, predictors)
+    rows = []
+    try:
+        for m, method in enumerate(methods):
+            generator = torch.Generator().manual_seed(seed * 1_000_003 + m * 7919 + suite_tasks(suite).index(task))
+            actor = make_actor(method, policy, predictors, env, generator, cfg)
+            for i, v in enumerate(variations):
+                rollout = env.rollout(int(cfg.max_steps), actor, break_when_any_done=True)
+                assert int(rollout["episode_index"][0]) == i and int(rollout["step_count"][0]) == 0
+                rows.append(
+                    dict(
+                        seed=seed, method=method.name, task=task, episode=i, variation_seed=v,
+                        success=float(rollout["next", "success"].max() > 0),
+                        length=int(rollout.batch_size[0]),
+                        extra_sim_steps=int(rollout["extra_sim_steps"].sum()),
+                        searched_steps=int(rollout["searched"].sum()),
+                    )
+                )
+    finally:
+        env.close()
+    return rows
+
+
+# ----------------------------------------------------------------------------- report
+def mean_se(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and standard error (ddof 1; NaN with one value)."""
+    x = np.asarray(values, dtype=float)
+    se = float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else float("nan")
+    return float(x.mean()), se
+
+
+def summarise(rows: list[dict], methods: Sequence[SearchMethod], tasks: Sequence[str], seeds: Sequence[int]) -> list[dict]:
+    """Per method: success per task and on average, extra steps per episode, mean +- SE over seeds."""
+    summary = []
+    for method in methods:
+        mine = [r for r in rows if r["method"] == method.name]
+        entry: dict[str, Any] = dict(method=method.name)
+        per_seed_avg, per_seed_extra, per_seed_searched, per_seed_len = [], [], [], []
+        for task in tasks:
+            per_seed = [np.mean([r["success"] for r in mine if r["seed"] == s and r["task"] == task]) for s in seeds]
+            entry[f"success/{task}"] = mean_se(per_seed)
+        for s in seeds:
+            ep = [r for r in mine if r["seed"] == s]
+            per_seed_avg.append(np.mean([np.mean([r["success"] for r in ep if r["task"] == t]) for t in tasks]))
+            per_seed_extra.append(np.mean([r["extra_sim_steps"] for r in ep]))
+            per_seed_searched.append(np.sum([r["searched_steps"] for r in ep]) / np.sum([r["length"] for r in ep]))
+            per_seed_len.append(np.mean([r["length"] for r in ep]))
+        entry["success/average"] = mean_se(per_seed_avg)
+        entry["extra_sim_steps"] = mean_se(per_seed_extra)
+        entry["searched_fraction"] = mean_se(per_seed_searched)
+        entry["episode_length"] = mean_se(per_seed_len)
+        entry["per_seed_average"] = [float(v) for v in per_seed_avg]
+        summary.append(entry)
+    return summary
+
+
+def paired_differences(rows: list[dict], a: str, b: str, seeds: Sequence[int]) -> dict[str, Any]:
+    """Method ``a`` minus ``b``: per-seed average success difference, and matched-episode wins/losses."""
+    def avg(method, s):
+        ep = [r for r in rows if r["method"] == method and r["seed"] == s]
+        tasks = sorted({r["task"] for r in ep})
+        return np.mean([np.mean([r["success"] for r in ep if r["task"] == t]) for t in tasks])
+
+    diff = mean_se([avg(a, s) - avg(b, s) for s in seeds])
+    key = lambda r: (r["seed"], r["task"], r["episode"])  # noqa: E731
+    other = {key(r): r["success"] for r in rows if r["method"] == b}
+    wins = sum(1 for r in rows if r["method"] == a and r["success"] > other[key(r)])
+    losses = sum(1 for r in rows if r["method"] == a and r["success"] < other[key(r)])
+    return dict(a=a, b=b, difference=diff, wins=wins, losses=losses)
+
+
+def _cell(value: tuple[float, float], digits: int = 2) -> str:
+    mean, se = value
+    return f"{mean:.{digits}f}" if math.isnan(se) else f"{mean:.{digits}f} ± {se:.{digits}f}"
+
+
+def table_markdown(summary, methods, tasks, temperature: float) -> str:
+    header = ["Method", *[t.replace("-v3", "") for t in tasks], "Average", "Extra sim steps / episode", "Searched steps", "Episode length"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for entry, method in zip(summary, methods):
+        cells = [method.display(temperature)]
+        cells += [_cell(entry[f"success/{t}"]) for t in tasks]
+        cells += [f"**{_cell(entry['success/average'])}**", _cell(entry["extra_sim_steps"], 0),
+                  f"{100 * entry['searched_fraction'][0]:.0f}%", _cell(entry["episode_length"], 0)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def plot_success_vs_compute(path: Path, summary, methods, temperature: float, title: str) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 4.4))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    for entry, method in zip(summary, methods):
+        (x, xe), (y, ye) = entry["extra_sim_steps"], entry["success/average"]
+        marker = {"greedy": "s", "sample": "D", "entropy": "^"}.get(method.kind, "o")
+        ax.errorbar(x, y, xerr=None if math.isnan(xe) else xe, yerr=None if math.isnan(ye) else ye,
+                    fmt=marker, capsize=3, label=method.display(temperature))
+    ax.set_xlabel("extra simulator steps per episode (lookahead)")
+    ax.set_ylabel("success rate on unseen tasks")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=130)
+    tmp.replace(path)
+
+
+# ----------------------------------------------------------------------------- main
+@hydra.main(version_base=None, config_path="config", config_name="action_search")
+def main(cfg: DictConfig) -> None:
+    torch.set_num_threads(1)
+    started = time.perf_counter()
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    methods = parse_methods(cfg.methods)
+    seeds = [int(s) for s in cfg.seeds]
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds={seeds}: expected distinct seeds")
+    for key in ("episodes_per_task", "max_steps"):
+        if int(cfg[key]) < 1:
+            raise ValueError(f"{key}={cfg[key]}; expected >= 1")
+    if cfg.predictors_from is not None and not Path(str(cfg.predictors_from)).expanduser().is_dir():
+        raise FileNotFoundError(f"predictors_from={cfg.predictors_from}: no such run folder")
+    logger = make_logger(cfg.logger, run_dir, exp_name=f"action_search-{run_dir.name}")
+
+    policy, dataset, metadata, dataset_path = load_inputs(cfg)
+    timings = {"inputs": round(time.perf_counter() - started, 1), "training": 0.0, "evaluation": 0.0}
+    split = split_by_task(
+        dataset, seed=int(cfg.split.seed), unseen_fraction=float(cfg.split.unseen_fraction),
+        train_fraction=float(cfg.split.train_fraction),
+    )
+    suite = str(metadata.get("suite", cfg.dataset.suite))
+    # The MetaWorld datasets store the suite index as "task_id" (metadata "tasks" may be a subset).
+    names = list(suite_tasks(suite))
+    tasks = [names[k] for k in split.unseen_tasks]
+    if cfg.tasks is not None:
+        tasks = [t for t in tasks if t in set(cfg.tasks)] or list(cfg.tasks)
+    predictor_names = sorted({m.predictor for m in methods if m.kind == "value"})
+    print(f"run folder: {run_dir}\nunseen tasks (split seed {cfg.split.seed}): {tasks}\nmethods: {[m.name for m in methods]}")
+
+    rows: list[dict] = []
+    training: dict[str, Any] = {}
+    blocks = tqdm(total=len(seeds) * len(tasks), desc="seeds x tasks", disable=not cfg.progress)
+    for s_index, seed in enumerate(seeds):
+        tick = time.perf_counter()
+        if cfg.predictors_from is not None:
+            predictors, training[str(seed)] = load_predictors(predictor_names, seed, str(cfg.predictors_from)), "loaded"
+        else:
+            predictors, training[str(seed)] = train_predictors(predictor_names, split, seed, cfg)
+            shapes = {n: split.train.get(METHODS[n].in_key).shape[1:] for n in predictor_names}
+            save_predictors(predictors, shapes, seed, cfg, run_dir)
+        timings["training"] += time.perf_counter() - tick
+        tick = time.perf_counter()
+        for task in tasks:
+            rows += evaluate_task(task, suite, methods, policy, predictors, seed, cfg)
+            blocks.update(1)
+        timings["evaluation"] += time.perf_counter() - tick
+        if logger is not None:
+            for method in methods:
+                ep = [r for r in rows if r["seed"] == seed and r["method"] == method.name]
+                logger.log_scalar(f"{method.name}/success", float(np.mean([r["success"] for r in ep])), step=s_index)
+                logger.log_scalar(f"{method.name}/extra_sim_steps", float(np.mean([r["extra_sim_steps"] for r in ep])), step=s_index)
+    blocks.close()
+
+    temperature = float(cfg.search.temperature)
+    summary = summarise(rows, methods, tasks, seeds)
+    table = table_markdown(summary, methods, tasks, temperature)
+    comparisons = []
+    by_name = {m.name: m for m in methods}
+    guided = [m.name for m in methods if m.kind == "value" and m.threshold is None]
+    for a in guided:
+        for b in [m.name for m in methods if m.kind in ("greedy", "entropy")] + [g for g in guided if g != a]:
+            comparisons.append(paired_differences(rows, a, b, seeds))
+    for m in methods:
+        if m.kind == "value" and m.threshold is not None and m.predictor in by_name:
+            comparisons.append(paired_differences(rows, m.name, m.predictor, seeds))
+
+    header = (
+        f"Unseen tasks {tasks} (split seed {cfg.split.seed}), seeds {seeds}, {cfg.episodes_per_task} episodes "
+        f"per task and seed, max {cfg.max_steps} steps, M = {cfg.search.num_candidates}, "
+        f"temperature {temperature:g}. Success: mean ± standard error over seeds."
+    )
+    lines = [f"# Value-guided action search\n\n{header}\n\n{table}\n\n## Paired differences (a - b)\n",
+             "| a | b | average success difference | matched episodes a wins / b wins |", "|---|---|---|---|"]
+    for c in comparisons:
+        lines.append(f"| {c['a']} | {c['b']} | {_cell(c['difference'], 3)} | {c['wins']} / {c['losses']} |")
+    markdown = "\n".join(lines) + "\n"
+    (run_dir / "results.md").write_text(markdown)
+    write_csv(run_dir / "episodes.csv", rows)
+    flat = []
+    for entry in summary:
+        row = {"method": entry["method"]}
+        for key, value in entry.items():
+            if isinstance(value, tuple):
+                row[f"{key}/mean"], row[f"{key}/se"] = value
+        flat.append(row)
+    write_csv(run_dir / "summary.csv", flat)
+    plot_success_vs_compute(run_dir / "success_vs_compute.png", summary, methods, temperature, header[:110])
+    results = dict(
+        config=OmegaConf.to_container(cfg, resolve=True), dataset=str(dataset_path), unseen_tasks=tasks, summary=summary,
+        comparisons=comparisons, predictor_training=training, seconds=round(time.perf_counter() - started, 1),
+        timings={k: round(v, 1) for k, v in timings.items()},
+        command=" ".join(sys.argv),
+    )
+    (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    print(markdown)
+    print(f"results in {run_dir} ({results['seconds']} s; {results['timings']})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,66 @@
+# python trainers/action_search.py [key=value ...]
+#
+# Value-guided test-time action search (paper Algorithm 3) on the unseen tasks of a task
+# split, against compute. The dataset and policy are the calibration experiment's
+# (`dataset` group, same cache as offline_calibrate; built first when missing). Sized to
+# finish in under 20 minutes on 2 CPU cores once that cache exists.
+defaults:
+  - dataset: mt10
+  - logger: csv
+  - _self_
+
+split:
+  seed: 2               # offline_calibrate's first evaluation seed: the same unseen tasks
+  unseen_fraction: 0.3  # 3 of 10 tasks held out: the search is evaluated on those
+  train_fraction: 0.6
+
+# Guiding predictors: trained per seed on the split's training episodes with
+# offline_calibrate's own code (calibration_lib.training.fit_learned: early stopping on
+# val-seen Brier at stop time), unless predictors_from names an earlier action_search run.
+predictors_from: null
+train:
+  lr: 0.001             # fixed (offline_calibrate tunes it on its tuning seeds)
+  epochs: 30
+  patience: 6
+  batch_episodes: 64
+  weight_decay: 0.01
+  target_update_interval: 10
+  class_weights: balanced   # as the paper and offline_calibrate; null for unweighted
+  grad_clip: 1.0
+  model:
+    rnn_hidden: 64
+    safe_hidden: 64
+    mlp_hidden: 64
+    head_hidden: 64
+quantiles: [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
+
+search:
+  num_candidates: 10    # M (the paper)
+  temperature: 1.5      # tau (the paper)
+
+# greedy | temperature | probs_entropy | <predictor method> | <predictor method>@<failure threshold>
+methods:
+  - greedy
+  - temperature
+  - probs_entropy
+  - RNN-BCE
+  - RNN-TDQC
+  - RNN-TDQC@0.3
+  - RNN-TDQC@0.35
+  - RNN-TDQC@0.5
+
+seeds: [0, 1, 2]        # predictor training, task variations and candidate sampling
+episodes_per_task: 5    # seeded variations per unseen task and seed (the same for every method)
+max_steps: 200          # episode cap at evaluation (greedy successes take 47-106 steps)
+variation_seed_offset: 5000  # evaluation variations never coincide with the dataset's
+tasks: null             # null: the split's unseen tasks
+
+offline: false          # true: fail instead of building a missing policy or dataset
+progress: true
+run_dir: ${hydra:runtime.output_dir}
+
+hydra:
+  run:
+    dir: ${oc.env:TORCHRL_TDQC_RUNS,outputs}/action_search/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

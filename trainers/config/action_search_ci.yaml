@@ -1,0 +1,39 @@
+# python trainers/action_search.py --config-name action_search_ci
+#
+# CI: the same code path on offline_calibrate's CI dataset (two tasks, one unseen), tiny
+# predictors, short episodes, M = 4. Under 3 minutes on 2 cores once that dataset is cached
+# (CI runs offline_calibrate's ci first; from an empty cache the policy and dataset are built).
+defaults:
+  - action_search
+  - _self_
+
+dataset:
+  tasks: [reach-v3, push-v3]
+  num_episodes: 12
+  max_steps: 150
+
+split:
+  seed: 1
+
+train:
+  lr: 0.003
+  epochs: 3
+  patience: 2
+  batch_episodes: 16
+  model:
+    rnn_hidden: 16
+    safe_hidden: 16
+    mlp_hidden: 16
+    head_hidden: 16
+
+search:
+  num_candidates: 4
+
+seeds: [0, 1, 2]
+episodes_per_task: 2
+max_steps: 40
+progress: false
+
+hydra:
+  run:
+    dir: ${oc.env:TORCHRL_TDQC_RUNS,outputs}/action_search_ci/${now:%Y-%m-%d_%H-%M-%S}
