@@ -347,6 +347,7 @@ def plot_success_vs_compute(path: Path, summary, methods, temperature: float, ti
         marker = {"greedy": "s", "sample": "D", "entropy": "^"}.get(method.kind, "o")
         ax.errorbar(x, y, xerr=None if math.isnan(xe) else xe, yerr=None if math.isnan(ye) else ye,
                     fmt=marker, capsize=3, label=method.display(temperature))
+    ax.set_ylim(-0.03, 1.03)
     ax.set_xlabel("extra simulator steps per episode (lookahead)")
     ax.set_ylabel("success rate on unseen tasks")
     ax.set_title(title, fontsize=9)
@@ -448,7 +449,9 @@ def main(cfg: DictConfig) -> None:
                 row[f"{key}/mean"], row[f"{key}/se"] = value
         flat.append(row)
     write_csv(run_dir / "summary.csv", flat)
-    plot_success_vs_compute(run_dir / "success_vs_compute.png", summary, methods, temperature, header[:110])
+    title = (f"unseen {', '.join(t.removesuffix('-v3') for t in tasks)}; {len(seeds)} seeds x "
+             f"{cfg.episodes_per_task} episodes/task; M = {cfg.search.num_candidates}, tau = {temperature:g}")
+    plot_success_vs_compute(run_dir / "success_vs_compute.png", summary, methods, temperature, title)
     results = dict(
         config=OmegaConf.to_container(cfg, resolve=True), dataset=str(dataset_path), unseen_tasks=tasks, summary=summary,
         comparisons=comparisons, predictor_training=training, seconds=round(time.perf_counter() - started, 1),
