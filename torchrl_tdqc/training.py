@@ -158,7 +158,9 @@ def fit_predictor(
     params = [p for p in predictor.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
     updater = None
-    if getattr(loss, "delay_value", False) and hasattr(loss, "target_value_network_params"):
+    # only delay_value is read: touching target_value_network_params before an updater is
+    # attached makes TorchRL warn
+    if getattr(loss, "delay_value", False):
         if tau is not None:
             updater = SoftUpdate(loss, tau=tau)
         elif target_update_interval is not None:

@@ -79,6 +79,8 @@ class HiddenProgressTask:
         vocab (int): tokens per dimension. Defaults to 16.
         top_k (int): ``K`` of ``"token_probs"``. Defaults to 5.
         policy_seed (int): seed of the fixed token projection ``W``. Defaults to 0.
+        abandon_lost (bool): lost episodes end early (``give_up``); ``False`` makes every
+            failure run to the horizon, as MetaWorld failures run to 500 steps. Defaults to True.
 
     Per-step keys of :meth:`sample`'s dataset (besides the trajectory contract):
         ``"features"`` ``[obs_dim + num_tasks]`` (observation and task one-hot),
@@ -102,6 +104,7 @@ class HiddenProgressTask:
     vocab: int = 16
     top_k: int = 5
     policy_seed: int = 0
+    abandon_lost: bool = True
     _table: dict[str, torch.Tensor] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -117,6 +120,8 @@ class HiddenProgressTask:
         if self.top_k > self.vocab:
             raise ValueError(f"HiddenProgressTask: top_k={self.top_k} > vocab={self.vocab}")
         self._table = _task_table(self.num_tasks)
+        if not self.abandon_lost:
+            self._table["give_up"] = torch.zeros_like(self._table["give_up"])
         means = torch.zeros(_NUM_STATES, self.obs_dim)
         means[0, 0] = 1.0
         means[1, 1 % self.obs_dim] = 1.0

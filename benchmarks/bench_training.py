@@ -1,0 +1,112 @@
+"""Training and evaluation speed of RecurrentSuccessPredictor; packed evaluation against a step loop.
+
+    python benchmarks/bench_training.py                      # 500 episodes of up to 500 steps
+    python benchmarks/bench_training.py --hidden 256 --threads 2
+
+Data: ``HiddenProgressTask(horizons=(500,) * 4, abandon_lost=False)``: successes end early,
+failures run the full 500 steps, as MetaWorld rollouts do. Measured in one run:
+
+- training: TD(0) ``TDQCLoss`` gradient steps (forward over the online net, whole-sequence
+  target-net pass, backward, AdamW, HardUpdate) on shuffled ``[batch, T]`` batches of whole
+  episodes trimmed to their longest episode; reported as gradient steps/s and real
+  (unpadded) steps/s;
+- evaluation, packed: one recurrent-mode pass over all ``[B, T]`` episodes per chunk
+  (``predict_padded``);
+- evaluation, step by step: the authors' pattern, the GRU advanced one time step at a time
+  with its hidden state carried (batched over all episodes);
+- the ratio packed / step-by-step, and the largest difference between the two outputs.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from torchrl.objectives import HardUpdate
+
+from torchrl_tdqc.data import episode_index, to_padded_episodes
+from torchrl_tdqc.data.synthetic import HiddenProgressTask
+from torchrl_tdqc.modules import RecurrentSuccessPredictor
+from torchrl_tdqc.objectives import TDQCLoss
+from torchrl_tdqc.training import predict_padded
+
+
+def step_by_step(net: RecurrentSuccessPredictor, padded, in_key: str) -> torch.Tensor:
+    """Scores ``[B, T]`` episodes one time step at a time, carrying the recurrent state."""
+    batch, time_steps = padded.batch_size
+    state_keys = net.recurrent_state_keys
+    state = None
+    out = torch.zeros(batch, time_steps)
+    with torch.no_grad():
+        for t in range(time_steps):
+            step = padded[:, t].select(in_key, "is_init")
+            if state is not None:
+                step.update(state)
+            result = net(step)
+            out[:, t] = result["state_value"].squeeze(-1)
+            state = {key: result.get(("next", key)) for key in state_keys}
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=500)
+    parser.add_argument("--max-steps", type=int, default=500)
+    parser.add_argument("--hidden", type=int, default=64)
+    parser.add_argument("--in-key", default="token_probs")
+    parser.add_argument("--batch", type=int, default=64, help="episodes per gradient step")
+    parser.add_argument("--train-steps", type=int, default=20)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+
+    task = HiddenProgressTask(horizons=(args.max_steps,) * 4, abandon_lost=False)
+    start = time.perf_counter()
+    flat = task.sample(args.episodes, seed=args.seed)
+    padded = to_padded_episodes(flat)
+    index = episode_index(flat)
+    print(f"data: {args.episodes} episodes, {flat.batch_size[0]} steps (mean length {index.length.float().mean():.0f}, "
+          f"max {int(index.length.max())}, success rate {index.success.mean():.2f}), built in "
+          f"{time.perf_counter() - start:.1f} s; hidden {args.hidden}, in_key {args.in_key!r}, threads {args.threads}, "
+          f"seed {args.seed}")
+
+    net = RecurrentSuccessPredictor(args.in_key, tuple(padded.get(args.in_key).shape[2:]), hidden_size=args.hidden)
+    loss = TDQCLoss(net)
+    updater = HardUpdate(loss, value_network_update_interval=9)
+    optimizer = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=0.01)
+    generator = torch.Generator().manual_seed(args.seed)
+    lengths = padded["mask"].sum(-1)
+    real_steps = 0
+    loss(padded[: args.batch])  # warm-up
+    start = time.perf_counter()
+    for _ in range(args.train_steps):
+        rows = torch.randint(args.episodes, (args.batch,), generator=generator)
+        batch = padded[rows][:, : int(lengths[rows].max())]
+        out = loss(batch)
+        optimizer.zero_grad()
+        out["loss_value"].backward()
+        optimizer.step()
+        updater.step()
+        real_steps += int(lengths[rows].sum())
+    train_time = time.perf_counter() - start
+    print(f"training: {args.train_steps / train_time:.2f} gradient steps/s ({args.batch} episodes each), "
+          f"{real_steps / train_time:,.0f} real steps/s")
+
+    total = int(lengths.sum())
+    start = time.perf_counter()
+    packed = predict_padded(net, padded, batch_size=args.episodes)
+    packed_time = time.perf_counter() - start
+    start = time.perf_counter()
+    looped = step_by_step(net, padded, args.in_key)
+    loop_time = time.perf_counter() - start
+    mask = padded["mask"]
+    diff = float((packed - looped).abs()[mask].max())
+    print(f"evaluation, packed whole episodes: {total / packed_time:,.0f} steps/s ({packed_time:.2f} s)")
+    print(f"evaluation, step-by-step loop:     {total / loop_time:,.0f} steps/s ({loop_time:.2f} s)")
+    print(f"packed / step-by-step speed ratio: {loop_time / packed_time:.1f}x (max |difference| {diff:.1e})")
+
+
+if __name__ == "__main__":
+    main()

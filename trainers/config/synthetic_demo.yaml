@@ -1,0 +1,37 @@
+# python trainers/synthetic_demo.py [key=value ...]
+#
+# TD(0) against Monte-Carlo (and TD(lambda), categorical TD) on the synthetic hidden-progress
+# task, where the exact P(success | history) is known: prints each method's sequential Brier
+# on held-out episodes next to the Bayes-optimal one. About a minute per method and seed on
+# one CPU core.
+task:
+  num_tasks: 4
+  horizons: null          # null: 60, 70, 80, 90
+  noise: 1.0              # observation noise: larger = more partially observed
+data:
+  train_episodes: 1500
+  val_episodes: 300
+  test_episodes: 1000
+model:
+  in_key: features        # or token_probs (black box)
+  hidden_size: 32
+train:
+  epochs: 25
+  lr: 0.003
+  batch_size: 32
+  patience: 5
+  weight_decay: 0.01
+  target_update_interval: 10
+  class_weights: null     # balanced weights move the minimiser away from P(success)
+methods: [td0, mc_bce, td_lambda, categorical]
+lmbda: 0.8
+num_bins: 21
+seeds: [0]                # each seed draws new data, initialisation and batch order
+threads: 1
+run_dir: ${hydra:runtime.output_dir}
+
+hydra:
+  run:
+    dir: ${oc.env:TORCHRL_TDQC_RUNS,outputs}/synthetic_demo/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false
