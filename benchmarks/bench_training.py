@@ -12,9 +12,11 @@ failures run the full 500 steps, as MetaWorld rollouts do. Measured in one run:
   (unpadded) steps/s;
 - evaluation, packed: one recurrent-mode pass over all ``[B, T]`` episodes per chunk
   (``predict_padded``);
-- evaluation, step by step: the authors' pattern, the GRU advanced one time step at a time
-  with its hidden state carried (batched over all episodes);
-- the ratio packed / step-by-step, and the largest difference between the two outputs.
+- evaluation, step by step, the authors' pattern: each episode alone, the GRU advanced one
+  time step at a time with its hidden state carried (on the first ``--loop-episodes``
+  episodes, steps/s extrapolates);
+- evaluation, step by step batched over all episodes (every episode's step t at once);
+- the speed ratios of packed to both loops, and the largest difference between outputs.
 """
 from __future__ import annotations
 
@@ -56,6 +58,7 @@ def main() -> None:
     parser.add_argument("--in-key", default="token_probs")
     parser.add_argument("--batch", type=int, default=64, help="episodes per gradient step")
     parser.add_argument("--train-steps", type=int, default=20)
+    parser.add_argument("--loop-episodes", type=int, default=50, help="episodes scored one by one")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
@@ -103,9 +106,20 @@ def main() -> None:
     loop_time = time.perf_counter() - start
     mask = padded["mask"]
     diff = float((packed - looped).abs()[mask].max())
-    print(f"evaluation, packed whole episodes: {total / packed_time:,.0f} steps/s ({packed_time:.2f} s)")
-    print(f"evaluation, step-by-step loop:     {total / loop_time:,.0f} steps/s ({loop_time:.2f} s)")
-    print(f"packed / step-by-step speed ratio: {loop_time / packed_time:.1f}x (max |difference| {diff:.1e})")
+    few = min(args.loop_episodes, args.episodes)
+    start = time.perf_counter()
+    single = [step_by_step(net, padded[i : i + 1, : int(lengths[i])], args.in_key) for i in range(few)]
+    single_time = time.perf_counter() - start
+    single_steps = int(lengths[:few].sum())
+    diff_single = max(float((s[0] - packed[i, : int(lengths[i])]).abs().max()) for i, s in enumerate(single))
+    packed_rate, loop_rate, single_rate = total / packed_time, total / loop_time, single_steps / single_time
+    print(f"evaluation, packed whole episodes:          {packed_rate:,.0f} steps/s ({packed_time:.2f} s)")
+    print(f"evaluation, step loop, one episode at once: {single_rate:,.0f} steps/s "
+          f"({few} episodes, {single_steps} steps, {single_time:.2f} s)")
+    print(f"evaluation, step loop, all episodes at once: {loop_rate:,.0f} steps/s ({loop_time:.2f} s)")
+    print(f"packed / step-by-step (one episode at once, the authors' pattern): {packed_rate / single_rate:.1f}x")
+    print(f"packed / step-by-step (batched over episodes):                    {packed_rate / loop_rate:.1f}x")
+    print(f"max |packed - step-by-step|: {max(diff, diff_single):.1e}")
 
 
 if __name__ == "__main__":
