@@ -126,7 +126,7 @@ def collect_episodes(
             for w in range(num_workers):
                 for piece in _episode_pieces(batch[w]):
                     if bool(piece.get("is_init")[0]) and pending[w]:
-                        pending[w] = []  # a new episode began: the previous piece was already yielded
+                        pending[w] = []  # an unfinished episode (impossible with reset_when_done): dropped
                     pending[w].append(piece)
                     if not bool(piece.get(("next", "done"))[-1]):
                         continue
