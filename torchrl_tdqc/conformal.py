@@ -222,8 +222,8 @@ class FunctionalConformalBand:
         seed: seed of the A/B split.
         min_modulation: floor of the modulation ``s(t)`` (see :func:`functional_band_arrays`).
 
-    Attributes (after :meth:`fit`):
-        mean_ (np.ndarray): ``[T]`` mean curve ``mu(t)`` of split A.
+    Attributes:
+        mean_ (np.ndarray): ``[T]`` mean curve ``mu(t)`` of split A (this and the rest: after :meth:`fit`).
         modulation_ (np.ndarray): ``[T]`` modulation ``s(t)``.
         width_ (float): ``h``.
         horizon_ (int): ``T``, the longest calibration episode.

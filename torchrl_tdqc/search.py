@@ -190,8 +190,8 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         selection: ``"value"`` or ``"entropy"``.
         generator: optional ``torch.Generator`` for candidate sampling (else the global
             RNG, which ``torch.manual_seed`` fixes).
-        value_key, entropy_key, action_key, action_tokens_key, chosen_token_probs_key,
-        searched_key, extra_sim_steps_key: key names.
+        value_key, entropy_key, action_key, action_tokens_key, chosen_token_probs_key, searched_key, extra_sim_steps_key:
+            key names.
 
     Reads: the policy's and the predictor's in-keys (e.g. ``"observation"``,
     ``"task_onehot"``, ``"is_init"``, ``"recurrent_state"``).
@@ -409,8 +409,8 @@ class SamplingTokenPolicy(TensorDictModuleBase):
         policy: a token policy (see :class:`ValueGuidedPolicy`).
         temperature: ``None`` for greedy argmax, else a float > 0.
         generator: optional ``torch.Generator`` for sampling.
-        action_key, action_tokens_key, chosen_token_probs_key, searched_key,
-        extra_sim_steps_key: key names.
+        action_key, action_tokens_key, chosen_token_probs_key, searched_key, extra_sim_steps_key:
+            key names.
 
     Examples:
         >>> import torch

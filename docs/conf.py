@@ -1,0 +1,104 @@
+"""Sphinx configuration of the torchrl-tdqc documentation.
+
+Build (from the repository root; any warning or failing tutorial fails the build):
+
+    sphinx-build -W --keep-going -b html docs docs/_build/html
+
+Tutorials are plain Python scripts in ``docs/tutorials`` (TorchRL's convention: comment
+blocks are the prose); sphinx-gallery executes every one of them at build time and writes
+the pages under ``docs/auto_tutorials`` and the run times to ``docs/sg_execution_times.rst``.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import warnings
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "docs"))
+
+# Tutorials run on CPU, one thread each, offline (wandb never reaches the network), with
+# the benchmark's cache under $TORCHRL_TDQC_HOME (CI sets it) or a folder beside the build.
+os.environ.setdefault("TORCHRL_TDQC_HOME", str(ROOT / "docs" / "_build" / "tdqc-cache"))
+os.environ.setdefault("WANDB_MODE", "offline")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import torchrl_tdqc  # noqa: E402
+from tdqc_sphinx import SavedFigureScraper  # noqa: E402
+
+project = "torchrl-tdqc"
+author = "torchrl-tdqc developers"
+copyright = "2026, torchrl-tdqc developers"
+release = version = torchrl_tdqc.__version__
+
+extensions = [
+    "sphinx.ext.autodoc",
+    "sphinx.ext.autosummary",
+    "sphinx.ext.napoleon",
+    "sphinx.ext.mathjax",
+    "sphinx.ext.viewcode",
+    "matplotlib.sphinxext.plot_directive",
+    "sphinx_gallery.gen_gallery",
+]
+
+# docs/tutorials holds the tutorial *sources* (Python scripts); their pages are generated
+# into docs/auto_tutorials.
+exclude_patterns = ["_build", "tutorials", "Thumbs.db", ".DS_Store"]
+
+# -- API reference ---------------------------------------------------------------------
+autosummary_generate = True
+autodoc_default_options = {"members": True, "show-inheritance": True, "member-order": "bysource"}
+autodoc_typehints = "description"
+autodoc_class_signature = "separated"
+# TorchRL/tensordict base classes carry their own (reST-incompatible) docstrings; only our
+# members are documented.
+autodoc_inherit_docstrings = False
+napoleon_google_docstring = True
+napoleon_numpy_docstring = False
+napoleon_use_rtype = False
+napoleon_custom_sections = [
+    ("Keyword Args", "params_style"),
+    ("Reads", "notes_style"),
+    ("Writes", "notes_style"),
+    ("Algorithm", "notes_style"),
+]
+
+# -- Tutorials (sphinx-gallery) --------------------------------------------------------
+
+
+sphinx_gallery_conf = {
+    "examples_dirs": ["tutorials"],
+    "gallery_dirs": ["auto_tutorials"],
+    "filename_pattern": r"/",  # execute every tutorial, not only plot_*.py
+    "ignore_pattern": r"/_",  # helpers named _*.py are not tutorials
+    "within_subsection_order": "FileNameSortKey",
+    "backreferences_dir": "gen_modules/backreferences",
+    "doc_module": ("torchrl_tdqc",),
+    "image_scrapers": ("matplotlib", SavedFigureScraper()),
+    "download_all_examples": False,
+    "remove_config_comments": True,
+    "show_memory": False,
+    "min_reported_time": 0,
+    "reset_modules_order": "both",
+    "promote_jupyter_magic": False,
+    "plot_gallery": "True",
+    "only_warn_on_example_error": False,
+    "abort_on_example_error": False,
+}
+
+# The index figure is drawn at build time from the synthetic task (no binary files in git).
+plot_include_source = False
+plot_html_show_source_link = False
+plot_html_show_formats = False
+plot_formats = [("png", 110)]
+
+# -- HTML ------------------------------------------------------------------------------
+html_theme = "furo"
+html_title = f"torchrl-tdqc {release}"
+
+# Tutorials may warn about things users should see (e.g. one-class tasks); those warnings go
+# to the page, never to sphinx's own log, so -W only trips on documentation problems.
+warnings.filterwarnings("ignore", category=DeprecationWarning)
