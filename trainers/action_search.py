@@ -383,7 +383,7 @@ def main(cfg: DictConfig) -> None:
         dataset, seed=int(cfg.split.seed), unseen_fraction=float(cfg.split.unseen_fraction),
         train_fraction=float(cfg.split.train_fraction),
     )
-    suite = str(metadata.get("suite", cfg.dataset.suite))
+    suite = str(metadata.get("suite") or cfg.dataset.get("suite"))
     # The MetaWorld datasets store the suite index as "task_id" (metadata "tasks" may be a subset).
     names = list(suite_tasks(suite))
     tasks = [names[k] for k in split.unseen_tasks]
