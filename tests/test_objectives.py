@@ -355,3 +355,34 @@ def test_bad_inputs_raise_clear_errors():
         loss(batch.exclude(("next", "reward")))
     with pytest.raises(ValueError, match="B, T"):
         SafeCumulativeLoss(MLPSuccessPredictor("logit_x", 1))(batch[0])
+
+
+def test_fit_predictor_is_deterministic_restores_best_and_stops_early():
+    from torchrl_tdqc.data.synthetic import HiddenProgressTask
+    from torchrl_tdqc.training import fit_predictor, predict_padded, stepwise_brier
+
+    task = HiddenProgressTask()
+    train, val = (to_padded_episodes(task.sample(32, seed=s)) for s in (0, 1))
+
+    def run():
+        torch.manual_seed(0)
+        net = RecurrentSuccessPredictor("features", 8, hidden_size=8)
+        records = []
+        result = fit_predictor(net, TDQCLoss(net, class_weights=None), train, val, epochs=4, lr=1e-2,
+                               batch_size=16, patience=2, seed=3, callback=records.append)
+        return net, result, records
+
+    net, result, records = run()
+    _, again, _ = run()
+    assert [r["val"] for r in result.history] == [r["val"] for r in again.history]
+    assert records == result.history and 1 <= len(result.history) <= 4
+    best = min([r["val"] for r in result.history])
+    if result.best_epoch > 0:
+        assert result.best_val == pytest.approx(best)
+        stale = len(result.history) - result.best_epoch
+        assert stale <= 2 or len(result.history) == 4
+    assert stepwise_brier(predict_padded(net, val), val) == pytest.approx(result.best_val, abs=1e-6)
+    for key, value in net.state_dict().items():
+        torch.testing.assert_close(value, result.best_state[key])
+    with pytest.raises(ValueError, match="train_padded"):
+        fit_predictor(net, TDQCLoss(net), train[0], val)

@@ -98,6 +98,7 @@ def fit_predictor(
     weight_decay: float = 0.01,
     batch_size: int = 64,
     patience: int | None = 10,
+    min_epochs: int = 0,
     target_update_interval: int | None = 10,
     tau: float | None = None,
     max_grad_norm: float | None = 1.0,
@@ -125,6 +126,8 @@ def fit_predictor(
 
     Keyword Args:
         epochs, lr, weight_decay, batch_size, patience (None: no early stopping),
+        min_epochs (no early stop before this many epochs: a categorical head may sit on a
+        plateau for its first epochs),
         target_update_interval, tau, max_grad_norm (None: no clipping), seed: as above.
         val_score: ``(predictor, val_padded) -> float`` to minimise instead of the Brier.
         restore_best: load ``best_state`` into the predictor before returning. Defaults to True.
@@ -208,7 +211,7 @@ def fit_predictor(
             best_state = copy.deepcopy(predictor.state_dict())
         else:
             stale += 1
-            if patience is not None and stale >= patience:
+            if patience is not None and stale >= patience and epoch >= min_epochs:
                 break
     if restore_best:
         predictor.load_state_dict(best_state)

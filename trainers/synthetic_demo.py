@@ -52,6 +52,7 @@ def train_method(name: str, cfg: DictConfig, splits: dict, seed: int):
     result = fit_predictor(
         net, loss, splits["train"], splits["val"], epochs=cfg.train.epochs, lr=cfg.train.lr,
         weight_decay=cfg.train.weight_decay, batch_size=cfg.train.batch_size, patience=cfg.train.patience,
+        min_epochs=cfg.train.min_epochs,
         target_update_interval=cfg.train.target_update_interval, seed=seed,
     )
     return net, result

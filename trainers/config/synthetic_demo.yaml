@@ -20,6 +20,7 @@ train:
   lr: 0.003
   batch_size: 32
   patience: 5
+  min_epochs: 10          # categorical TD sits near 0.5 for its first few epochs
   weight_decay: 0.01
   target_update_interval: 10
   class_weights: null     # balanced weights move the minimiser away from P(success)
