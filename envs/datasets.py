@@ -18,7 +18,7 @@ __all__ = ["dataset_path", "rollout_dataset"]
 def dataset_path(
     suite: str = "mt10",
     *,
-    policy: BCConfig | None = None,
+    policy_config: BCConfig | None = None,
     tasks: Sequence[str] | None = None,
     num_episodes: int = 50,
     seed: int = 0,
@@ -30,18 +30,18 @@ def dataset_path(
         >>> dataset_path("mt10").name
         'mt10-all-ep50-seed0-max500-by-mt10-n5-noise0-mlp64x64-steps3000-bs256-lr0.001-wd0.01-seed0'
     """
-    policy = policy or BCConfig(suite=suite)
+    policy_config = policy_config or BCConfig(suite=suite)
     all_tasks = suite_tasks(suite)
     which = "all" if tasks is None or list(tasks) == list(all_tasks) else "+".join(t.removesuffix("-v3") for t in tasks)
     return cache_path(
-        "datasets", f"{suite}-{which}-ep{num_episodes}-seed{seed}-max{max_steps}-by-{policy.name()}"
+        "datasets", f"{suite}-{which}-ep{num_episodes}-seed{seed}-max{max_steps}-by-{policy_config.name()}"
     )
 
 
 def rollout_dataset(
     suite: str = "mt10",
     *,
-    policy: BCConfig | None = None,
+    policy_config: BCConfig | None = None,
     tasks: Sequence[str] | None = None,
     num_episodes: int = 50,
     seed: int = 0,
@@ -52,26 +52,34 @@ def rollout_dataset(
     offline: bool = False,
     progress: bool = True,
 ) -> Path:
-    """The cached rollout dataset of the policy ``policy`` on ``suite``; collected if missing.
+    """The cached rollout dataset of the policy of ``policy_config`` on ``suite``; collected if missing.
 
-    The policy (trained on ``policy.suite``, which must be ``suite``: its task one-hot is
+    The policy (trained on ``policy_config.suite``, which must be ``suite``: its task one-hot is
     over that suite) is itself loaded from the cache or trained first. An interrupted
     collection resumes where it stopped.
 
     Keyword Args:
+        policy_config (BCConfig, optional): the acting policy; defaults to ``BCConfig(suite=suite)``.
+        tasks, num_episodes, seed, max_steps: the plan and env (see :func:`envs.rollouts.collect_dataset`).
+        num_workers, frames_per_batch, shard_size: the collector and the resumable shards.
         offline (bool): never build anything; a missing dataset raises ``FileNotFoundError``.
 
     Returns:
         the dataset folder, readable with :func:`torchrl_tdqc.data.load_dataset`.
+
+    Examples:
+        >>> from torchrl_tdqc.data import load_dataset
+        >>> path = rollout_dataset("mt10", tasks=["reach-v3"], num_episodes=2, max_steps=20)  # doctest: +SKIP
+        >>> td, meta = load_dataset(path)  # doctest: +SKIP
     """
-    policy_config = policy or BCConfig(suite=suite)
+    policy_config = policy_config or BCConfig(suite=suite)
     if policy_config.suite != suite:
         raise ValueError(
             f"rollout_dataset: the policy is trained on suite {policy_config.suite!r} but the rollouts are on "
             f"{suite!r}; the task one-hot is per suite, so train a policy on {suite!r} (BCConfig(suite={suite!r}))"
         )
     path = dataset_path(
-        suite, policy=policy_config, tasks=tasks, num_episodes=num_episodes, seed=seed, max_steps=max_steps
+        suite, policy_config=policy_config, tasks=tasks, num_episodes=num_episodes, seed=seed, max_steps=max_steps
     )
     if (path / "metadata.json").is_file():
         return path

@@ -246,6 +246,12 @@ def make_schedule_env(
         a :class:`~torchrl.envs.TransformedEnv` with entries ``"observation"`` ``[39]`` float32,
         ``"task_onehot"`` ``[n_tasks]``, ``"task_id"`` ``[]``, ``"episode_index"`` ``[]``,
         ``"step_count"`` ``[1]``, ``"is_init"`` ``[1]`` and ``("next", "success")`` ``[1]``.
+
+    Examples:
+        >>> env = make_schedule_env("mt10", [EpisodeSpec("reach-v3", 1, 0), EpisodeSpec("push-v3", 2, 1)],
+        ...                         max_steps=5)
+        >>> [int(env.rollout(5)["episode_index"][0]) for _ in range(3)]
+        [0, 1, -1]
     """
     if not isinstance(max_steps, int) or not 1 <= max_steps <= MAX_STEPS:
         raise ValueError(f"make_env: max_steps={max_steps!r}; expected an int in [1, {MAX_STEPS}]")

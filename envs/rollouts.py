@@ -212,6 +212,16 @@ def collect_dataset(
 
     Returns:
         the dataset folder, or ``None`` if the collection stopped at ``max_new_episodes``.
+
+    Examples:
+        >>> from envs.policy import TokenPolicy
+        >>> from torchrl_tdqc.data import load_dataset
+        >>> policy = TokenPolicy(num_tasks=10)
+        >>> path = collect_dataset(policy, "/tmp/tdqc-demo", tasks=["reach-v3"], num_episodes=2,
+        ...                        max_steps=20, progress=False)  # doctest: +SKIP
+        >>> td, meta = load_dataset(path)  # doctest: +SKIP
+        >>> meta["num_episodes"], td["token_probs"].shape[1:]  # doctest: +SKIP
+        (2, torch.Size([4, 10]))
     """
     tasks = list(suite_tasks(suite) if tasks is None else tasks)
     plan = episode_plan(suite, tasks, num_episodes, seed)

@@ -27,7 +27,7 @@ def main(cfg: DictConfig) -> None:
     start = time.perf_counter()
     path = rollout_dataset(
         cfg.suite,
-        policy=BCConfig(**OmegaConf.to_container(cfg.policy, resolve=True)),
+        policy_config=BCConfig(**OmegaConf.to_container(cfg.policy, resolve=True)),
         tasks=list(cfg.tasks) if cfg.tasks is not None else None,
         num_episodes=cfg.num_episodes,
         seed=cfg.seed,
