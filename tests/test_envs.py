@@ -222,3 +222,23 @@ def test_collected_dataset_valid_and_resume_equals_uninterrupted(tmp_path, polic
         assert torch.equal(td[key], td2[key]), key
     meta.pop("command"), meta2.pop("command")
     assert json.dumps(meta, sort_keys=True) == json.dumps(meta2, sort_keys=True)
+
+
+# -- cache -------------------------------------------------------------------------------
+def test_cache_home_and_atomic_writes(tmp_path, monkeypatch):
+    from envs.cache import atomic_dir, cache_home, cache_path
+
+    monkeypatch.setenv("TORCHRL_TDQC_HOME", str(tmp_path / "home"))
+    assert cache_home() == tmp_path / "home" and cache_path("a", "b") == tmp_path / "home" / "a" / "b"
+    monkeypatch.delenv("TORCHRL_TDQC_HOME")
+    assert str(cache_home()).endswith(".cache/torchrl_tdqc")
+    target = tmp_path / "out"
+    with atomic_dir(target) as tmp:
+        (tmp / "x").write_text("1")
+    with pytest.raises(RuntimeError):
+        with atomic_dir(target) as tmp:
+            (tmp / "x").write_text("2")
+            raise RuntimeError("interrupted")
+    # the failed write left the previous folder intact and no temporary behind
+    assert (target / "x").read_text() == "1"
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]
