@@ -28,6 +28,7 @@ from torchrl_tdqc.data.synthetic import HiddenProgressTask  # noqa: E402
 SYNTHETIC = ["dataset=synthetic", "dataset.num_episodes=160"]
 SMALL = [
     "logger=csv",
+    "launcher.num_workers=1",
     "progress=false",
     "train.epochs=2",
     "train.patience=2",
@@ -217,9 +218,10 @@ def test_ci_experiment_uses_two_tasks():
 @pytest.mark.slow
 def test_ray_launcher_gives_the_local_numbers(tmp_path):
     pytest.importorskip("ray")
-    common = [*SYNTHETIC, *SMALL, "logger=none", "methods=[constant,avg_prob,SAFE-MLP,RNN-TDQC]", "seeds.tuning=[0]",
-              "seeds.eval=[1,2]", "tuning.grid.lr=[0.001,0.01]"]
-    local = offline_calibrate.run(compose_cfg(tmp_path / "local", *common, "launcher=local"))
+    common = [*SYNTHETIC, *[o for o in SMALL if not o.startswith("launcher.")], "logger=none",
+              "methods=[constant,avg_prob,SAFE-MLP,RNN-TDQC]", "seeds.tuning=[0]", "seeds.eval=[1,2]",
+              "tuning.grid.lr=[0.001,0.01]"]
+    local = offline_calibrate.run(compose_cfg(tmp_path / "local", *common, "launcher=local", "launcher.num_workers=1"))
     ray_run = offline_calibrate.run(compose_cfg(tmp_path / "ray", *common, "launcher=ray", "launcher.num_cpus=2"))
     import ray
 
@@ -232,3 +234,33 @@ def test_ray_launcher_gives_the_local_numbers(tmp_path):
         assert [strip(j) for j in local["jobs"][phase]] == [strip(j) for j in ray_run["jobs"][phase]]
     assert local["hparams"] == ray_run["hparams"]
     assert local["summary"]["brier_table"] == ray_run["summary"]["brier_table"]
+
+
+def test_local_worker_processes_give_the_in_process_numbers(tmp_path):
+    common = [*SYNTHETIC, *[o for o in SMALL if not o.startswith("launcher.")], "logger=none",
+              "methods=[running_avg_prob,SAFE-MLP-TDQC,RNN-BCE]", "seeds.tuning=[]", "seeds.eval=[1,2]"]
+    single = offline_calibrate.run(compose_cfg(tmp_path / "one", *common, "launcher.num_workers=1"))
+    pool = offline_calibrate.run(compose_cfg(tmp_path / "two", *common, "launcher.num_workers=2"))
+    strip = lambda job: {k: v for k, v in job.items() if k != "seconds"}  # noqa: E731
+    assert [strip(j) for j in single["jobs"]["eval"]] == [strip(j) for j in pool["jobs"]["eval"]]
+
+
+def test_monte_carlo_target_is_torchrl_td1(tmp_path):
+    """The BCE baselines' TD(lambda = 1) recursion gives TorchRL's TD1 loss exactly."""
+    from torchrl.objectives.utils import ValueEstimators
+
+    from calibration_lib.training import build_loss, build_predictor
+    from torchrl_tdqc.objectives import TDQCLoss
+
+    padded = to_padded_episodes(HiddenProgressTask(num_tasks=3, top_k=5).sample(24, seed=3))
+    for name in ("RNN-BCE", "SAFE-RNN", "SAFE-MLP-BCE"):
+        spec = METHODS[name]
+        torch.manual_seed(0)
+        net = build_predictor(spec, padded[spec.in_key].shape[2:], {"rnn_hidden": 8, "safe_hidden": 8,
+                                                                    "mlp_hidden": 8, "head_hidden": 8})
+        ours = build_loss(spec, net, class_weights="balanced")
+        reference = TDQCLoss(net, loss_function="bce", class_weights="balanced", delay_value=False)
+        reference.make_value_estimator(ValueEstimators.TD1, gamma=1.0)
+        a, b = ours(padded.clone()), reference(padded.clone())
+        assert float(a["loss_value"].detach()) == pytest.approx(float(b["loss_value"].detach()), rel=1e-6)
+        assert float(a["target_mean"]) == pytest.approx(float(b["target_mean"]), rel=1e-6)

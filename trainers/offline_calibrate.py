@@ -95,7 +95,7 @@ def run(cfg: DictConfig) -> dict:
         split=OmegaConf.to_container(cfg.split),
         train=OmegaConf.to_container(cfg.train),
         evaluation=OmegaConf.to_container(cfg.evaluation),
-        progress=bool(cfg.progress) and launcher.name == "local",
+        progress=bool(cfg.progress) and launcher.in_process,
     )
     try:
         # 1. tuning on the tuning seeds, then frozen

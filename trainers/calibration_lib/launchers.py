@@ -23,6 +23,9 @@ class Launcher(Protocol):
 
     def close(self) -> None: ...
 
+    @property
+    def in_process(self) -> bool: ...
+
 
 def _seed_of(job: Any) -> Any:
     return getattr(job, "seed", None)
@@ -33,7 +36,16 @@ def _label(job: Any) -> str:
 
 
 class LocalLauncher:
-    """Runs the jobs one after the other in this process, with a bar over seeds and one over methods.
+    """Runs the jobs on this machine: in this process, or over ``num_workers`` worker processes.
+
+    With one worker the jobs run one after the other with a bar over seeds, one over the
+    seed's methods (and the jobs' own epoch bars); with more, a pool of spawned processes
+    runs them side by side (one thread each) under a bar over jobs. The numbers are the same
+    either way: every job seeds itself.
+
+    Keyword Args:
+        num_workers (int): worker processes; 1 runs in this process. Defaults to 1.
+        progress (bool): show the bars.
 
     Examples:
         >>> LocalLauncher(progress=False).map(abs, [-2, 3], desc="demo")
@@ -42,11 +54,20 @@ class LocalLauncher:
 
     name = "local"
 
-    def __init__(self, *, progress: bool = True) -> None:
+    def __init__(self, *, num_workers: int = 1, progress: bool = True) -> None:
+        if int(num_workers) < 1:
+            raise ValueError(f"launcher.num_workers={num_workers}; expected >= 1")
+        self.num_workers = int(num_workers)
         self.progress = progress
+
+    @property
+    def in_process(self) -> bool:
+        return self.num_workers == 1
 
     def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str) -> list[Any]:
         jobs = list(jobs)
+        if not self.in_process and len(jobs) > 1:
+            return self._pool_map(fn, jobs, desc)
         seeds: list[Any] = []
         for job in jobs:
             if _seed_of(job) not in seeds:
@@ -59,6 +80,24 @@ class LocalLauncher:
             for i in bar:
                 bar.set_postfix_str(_label(jobs[i]))
                 results[i] = fn(jobs[i])
+        return [results[i] for i in range(len(jobs))]
+
+    def _pool_map(self, fn: Callable[[Any], Any], jobs: list[Any], desc: str) -> list[Any]:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        results: dict[int, Any] = {}
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=self.num_workers, mp_context=context) as pool, tqdm(
+            total=len(jobs), desc=f"{desc}: (seed, method) jobs on {self.num_workers} workers",
+            disable=not self.progress, file=sys.stderr,
+        ) as bar:
+            futures = {pool.submit(fn, job): i for i, job in enumerate(jobs)}
+            for future in as_completed(futures):
+                i = futures[future]
+                results[i] = future.result()
+                bar.set_postfix_str(f"seed {_seed_of(jobs[i])} {_label(jobs[i])}")
+                bar.update(1)
         return [results[i] for i in range(len(jobs))]
 
     def close(self) -> None:
@@ -115,6 +154,10 @@ class RayLauncher:
         self.num_cpus_per_job = float(num_cpus_per_job)
         self.progress = progress
 
+    @property
+    def in_process(self) -> bool:
+        return False
+
     def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str) -> list[Any]:
         ray = self._ray
         remote = ray.remote(num_cpus=self.num_cpus_per_job, max_retries=0)(fn)
@@ -141,7 +184,7 @@ def make_launcher(cfg: Any, *, progress: bool = True) -> Launcher:
     """The launcher a ``launcher`` config group asks for (``name: local`` or ``name: ray``)."""
     name = cfg.get("name", "local")
     if name == "local":
-        return LocalLauncher(progress=progress)
+        return LocalLauncher(num_workers=int(cfg.get("num_workers", 1)), progress=progress)
     if name == "ray":
         runtime_env = cfg.get("runtime_env") or None
         return RayLauncher(

@@ -27,7 +27,7 @@ def metaworld_dataset(dcfg: Mapping[str, Any], *, offline: bool, suite: str | No
     tasks = dcfg.get("tasks") if suite == main_suite else None
     tasks = list(tasks) if tasks else None
     policy = BCConfig(suite=suite, **dict(dcfg.get("policy") or {}))
-    kwargs = dict(policy=policy, tasks=tasks, num_episodes=int(dcfg["num_episodes"]), seed=int(dcfg["seed"]),
+    kwargs = dict(policy_config=policy, tasks=tasks, num_episodes=int(dcfg["num_episodes"]), seed=int(dcfg["seed"]),
                   max_steps=int(dcfg["max_steps"]))
     if offline:
         path = dataset_path(suite, **kwargs)

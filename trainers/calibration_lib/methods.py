@@ -54,6 +54,8 @@ class MethodSpec:
         twin: the BCE method it is paired with in the Wilcoxon test (TDQC methods).
         select_by: the validation metric hyperparameters and early stopping use
             (``"brier"``, lower is better; ``"roc_auc"``, higher is better).
+        hparams_from: a method whose tuned hyperparameters this one reuses when both run
+            (an ablation changes one thing: the RNN-TDQC ablations reuse RNN-TDQC's).
     """
 
     name: str
@@ -73,6 +75,7 @@ class MethodSpec:
     has_brier: bool = True
     twin: str | None = None
     select_by: Literal["brier", "roc_auc"] = "brier"
+    hparams_from: str | None = None
 
     @property
     def trained(self) -> bool:
@@ -123,11 +126,11 @@ _ALL: tuple[MethodSpec, ...] = (
     _black("RNN-BCE", "RNN-BCE", estimator="td1", loss_function="bce"),
     _black("RNN-TDQC", "RNN-TDQC (Ours)", estimator="td0", loss_function="l2", twin="RNN-BCE"),
     _black("RNN-TDQC-lambda0.5", "RNN-TD(lambda=0.5)", _ABLATION, estimator="td_lambda", loss_function="l2",
-           lmbda=0.5, twin="RNN-BCE"),
+           lmbda=0.5, twin="RNN-BCE", hparams_from="RNN-TDQC"),
     _black("RNN-TDQC-lambda0.8", "RNN-TD(lambda=0.8)", _ABLATION, estimator="td_lambda", loss_function="l2",
-           lmbda=0.8, twin="RNN-BCE"),
+           lmbda=0.8, twin="RNN-BCE", hparams_from="RNN-TDQC"),
     _black("RNN-TDQC-categorical", "RNN-TDQC categorical (HL-Gauss, 21 bins)", _ABLATION, estimator="td0",
-           loss_function="l2", num_bins=21, twin="RNN-BCE"),
+           loss_function="l2", num_bins=21, twin="RNN-BCE", hparams_from="RNN-TDQC"),
 )
 
 #: Every method, by registry name, in table order.

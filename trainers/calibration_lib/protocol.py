@@ -41,13 +41,17 @@ def grid_points(grid: Mapping[str, Sequence[Any]] | None) -> list[dict[str, Any]
 def tuning_jobs(
     specs: Sequence[MethodSpec], seeds: Sequence[int], grid: Mapping[str, Sequence[Any]] | None, **common: Any
 ) -> list[Job]:
-    """Jobs of the tuning phase: learned methods only, one per (seed, method, grid point)."""
+    """Jobs of the tuning phase: learned methods only, one per (seed, method, grid point).
+
+    A method whose ``hparams_from`` source is also listed is not tuned: it reuses the source's choice.
+    """
     points = grid_points(grid)
+    names = {s.name for s in specs}
     return [
         Job(phase="tune", seed=int(seed), method=spec.name, hparams=dict(point), **common)
         for seed in seeds
         for spec in specs
-        if spec.trained
+        if spec.trained and spec.hparams_from not in names
         for point in points
     ]
 
@@ -62,9 +66,13 @@ def select_hparams(
     """
     chosen: dict[str, dict[str, Any]] = {}
     table: list[dict[str, Any]] = []
-    for spec in specs:
+    names = {s.name for s in specs}
+    for spec in sorted(specs, key=lambda s: s.hparams_from in names):
         if not spec.trained:
             chosen[spec.name] = {}
+            continue
+        if spec.hparams_from in names:
+            chosen[spec.name] = dict(chosen[spec.hparams_from])
             continue
         rows = [r for r in results if r["method"] == spec.name]
         if not rows:
@@ -86,7 +94,7 @@ def select_hparams(
             if not math.isnan(score) and score < best_score:
                 best, best_score = point, score
         chosen[spec.name] = dict(best if best is not None else points[0])
-    return chosen, table
+    return {spec.name: chosen[spec.name] for spec in specs}, table
 
 
 def eval_jobs(

@@ -29,8 +29,6 @@ from .methods import MethodSpec
 
 __all__ = ["build_predictor", "build_loss", "fit_learned"]
 
-_ESTIMATORS = {"td0": ValueEstimators.TD0, "td1": ValueEstimators.TD1, "td_lambda": ValueEstimators.TDLambda}
-
 
 def build_predictor(spec: MethodSpec, input_shape: Sequence[int], model: Mapping[str, Any]) -> torch.nn.Module:
     """The method's network, sized by ``model`` (``rnn_hidden``, ``safe_hidden``, ``mlp_hidden``, ``head_hidden``)."""
@@ -56,12 +54,19 @@ def build_loss(spec: MethodSpec, predictor: torch.nn.Module, *, class_weights: s
     """``TDQCLoss`` with the spec's estimator (gamma = 1) and distance, or ``SafeCumulativeLoss``."""
     if spec.loss == "safe_cumulative":
         return SafeCumulativeLoss(predictor, class_weights=class_weights)
+    # the Monte-Carlo target needs no target network
     loss = TDQCLoss(
         predictor, loss_function=spec.loss_function, class_weights=class_weights,
         delay_value=spec.estimator != "td1",
     )
-    kwargs = {"lmbda": float(spec.lmbda)} if spec.estimator == "td_lambda" else {}
-    loss.make_value_estimator(_ESTIMATORS[spec.estimator], gamma=1.0, **kwargs)
+    if spec.estimator == "td0":
+        loss.make_value_estimator(ValueEstimators.TD0, gamma=1.0)
+    else:
+        # TorchRL's vectorised TD(lambda)/TD(1) estimators are an O(T^2) conv1d: at T = 500 about
+        # 8x slower than the recursion. TD(1) is TD(lambda = 1), bit for bit, because every
+        # episode ends terminated (no bootstrap at the end; tested in test_offline_calibrate).
+        lmbda = 1.0 if spec.estimator == "td1" else float(spec.lmbda)
+        loss.make_value_estimator(ValueEstimators.TDLambda, gamma=1.0, lmbda=lmbda, vectorized=False)
     return loss
 
 

@@ -27,10 +27,13 @@ methods:
   - SAFE-MLP-TDQC
   - RNN-BCE
   - RNN-TDQC
+  - RNN-TDQC-lambda0.5     # ablations of RNN-TDQC (reuse its tuned hyperparameters)
+  - RNN-TDQC-lambda0.8
+  - RNN-TDQC-categorical
 
 seeds:
-  tuning: [0, 1]        # hyperparameter selection only
-  eval: [2, 3, 4]       # the reported numbers; must not overlap the tuning seeds
+  tuning: [0]           # hyperparameter selection only (the paper: 2)
+  eval: [1, 2, 3]       # the reported numbers; must not overlap the tuning seeds (the paper: 19)
 
 split:
   unseen_fraction: 0.3  # 3 of 10 tasks held out
@@ -42,20 +45,20 @@ tuning:
     lr: [0.001, 0.003]
 
 train:
-  lr: 0.001             # used when tuning is disabled
-  epochs: 40
-  patience: 6           # epochs without val-seen improvement before stopping
-  batch_episodes: 64
-  steps_per_epoch: null # null: ceil(train episodes / batch_episodes)
+  lr: 0.003             # used when tuning is disabled
+  epochs: 12            # at most; early stopping on val-seen (the paper: 1000 epochs)
+  patience: 3           # epochs without val-seen improvement before stopping
+  batch_episodes: 16    # whole episodes per gradient step (13 steps per epoch on mt10)
   weight_decay: 0.01    # AdamW, as the paper
-  target_update_interval: 10  # hard target copy every 10 gradient steps (the authors' setting)
-  class_weights: balanced     # rollout-level inverse frequency, as the paper; null to switch off
+  target_update_interval: 2   # hard target copy every 2 gradient steps (the authors: 10, over 1000 epochs)
+  class_weights: null   # the paper weights rollouts by inverse class frequency ("balanced"); weights move the
+                        # loss minimiser away from P(success), so the calibration runs leave them off
   grad_clip: 1.0
-  model:
-    rnn_hidden: 64      # black-box GRU (paper: 256 hidden GRU + 512 MLP head)
-    safe_hidden: 64     # SAFE-LSTM (paper: 256)
+  model:                # sized for 2 CPU cores (reference-notes §3: a 256 GRU is ~7x a 64 one)
+    rnn_hidden: 32      # black-box GRU (paper: 256 hidden GRU + 512 MLP head)
+    safe_hidden: 32     # SAFE-LSTM (paper: 256)
     mlp_hidden: 64      # SAFE-MLP (paper: 256)
-    head_hidden: 64
+    head_hidden: 32
 
 evaluation:
   quantiles: [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]

@@ -3,8 +3,8 @@
 # policy and dataset, tiny networks, one tuning and two evaluation seeds. A few minutes on
 # 2 cores from an empty cache.
 dataset:
-  tasks: [reach-v3, push-v3]
-  num_episodes: 12
+  tasks: [push-v3, peg-insert-side-v3]   # both have successes and failures with the default policy
+  num_episodes: 16
   max_steps: 150
 seeds:
   tuning: [0]
@@ -13,9 +13,9 @@ tuning:
   grid:
     lr: [0.003]
 train:
-  epochs: 3
+  epochs: 2
   patience: 2
-  batch_episodes: 16
+  batch_episodes: 8
   model:
     rnn_hidden: 16
     safe_hidden: 16

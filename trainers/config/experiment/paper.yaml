@@ -11,6 +11,9 @@ tuning:
 train:
   epochs: 300
   patience: 30
+  batch_episodes: 64
+  target_update_interval: 10
+  class_weights: balanced
   model:
     rnn_hidden: 256
     safe_hidden: 256
