@@ -423,5 +423,8 @@ def test_bad_inputs_are_named():
         _search()(td.expand(3).clone())
     predictor, _ = recurrent_predictor()
     without_primer = _search(predictor=predictor)
-    with pytest.raises(KeyError, match="make_tensordict_primer"):
+    with pytest.raises(ValueError, match="make_tensordict_primer"):
         without_primer(td.clone())
+    no_observation = _search(lookahead=lambda td, a: TensorDict({"obs": torch.zeros(10, 2)}, [10]))
+    with pytest.raises(ValueError, match="policy's input keys"):
+        no_observation(td.clone())

@@ -326,7 +326,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
                 if any(k in self._state_keys or k == "is_init" for k in missing)
                 else ""
             )
-            raise KeyError(f"predictor input keys {missing} missing from the tensordict.{hint}")
+            raise ValueError(f"predictor input keys {missing} missing from the tensordict.{hint}")
         return self.predictor(td.select(*self._predictor_in_keys))
 
     def _search_needed(self, value: torch.Tensor) -> bool:
@@ -391,7 +391,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             )
         missing = [k for k in self._policy_in_keys if k not in candidates.keys(True)]
         if missing:
-            raise KeyError(f"lookahead output lacks the policy's input keys {missing}.")
+            raise ValueError(f"lookahead output lacks the policy's input keys {missing}.")
 
 
 class SamplingTokenPolicy(TensorDictModuleBase):
