@@ -264,3 +264,18 @@ def test_monte_carlo_target_is_torchrl_td1(tmp_path):
         a, b = ours(padded.clone()), reference(padded.clone())
         assert float(a["loss_value"].detach()) == pytest.approx(float(b["loss_value"].detach()), rel=1e-6)
         assert float(a["target_mean"]) == pytest.approx(float(b["target_mean"]), rel=1e-6)
+
+
+def test_cross_suite_adds_a_column_evaluated_on_the_whole_second_set(tmp_path):
+    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "experiment=cross_suite", "methods=[constant,RNN-BCE,RNN-TDQC]",
+                      "seeds.tuning=[]", "seeds.eval=[1,2]")
+    out = offline_calibrate.run(cfg)
+    cross = out["dataset"]["cross"]["mt5x"]
+    assert cross != out["dataset"]["path"]
+    td, _ = load_dataset(cross)
+    n_cross = len(td["episode"].unique())
+    for job in out["jobs"]["eval"]:
+        assert job["splits"]["cross:mt5x"]["num_episodes"] == n_cross
+    row = next(r for r in out["summary"]["brier_table"] if r["method"] == "RNN-TDQC")
+    assert row["cross:mt5x"][2] == 2
+    assert "Cross-suite mt5x" in (tmp_path / "run" / "brier_table.md").read_text()

@@ -31,6 +31,7 @@ def _build_synthetic(dcfg: Mapping[str, Any], path: Path) -> Path:
     task = HiddenProgressTask(
         num_tasks=int(dcfg["num_tasks"]), obs_dim=int(dcfg["obs_dim"]), noise=float(dcfg["noise"]),
         action_dims=int(dcfg["action_dims"]), vocab=int(dcfg["vocab"]), top_k=int(dcfg["top_k"]),
+        policy_seed=int(dcfg.get("policy_seed", 0)),
     )
     td = task.sample(int(dcfg["num_episodes"]), seed=int(dcfg["seed"]))
     meta = {"kind": "synthetic", "tasks": [f"synthetic-{k}" for k in range(task.num_tasks)],
@@ -45,7 +46,8 @@ def prepare_dataset(dcfg: Mapping[str, Any], *, offline: bool, cache_root: Path,
 
     - ``"path"``: an existing dataset folder at ``dcfg["path"]``;
     - ``"synthetic"``: :class:`~torchrl_tdqc.data.synthetic.HiddenProgressTask` samples, cached
-      under ``cache_root/datasets`` (built in seconds, no simulator);
+      under ``cache_root/datasets`` (built in seconds, no simulator); with ``suite``, a second
+      synthetic set with another token projection and other draws (the cross-suite stand-in);
     - ``"metaworld"``: the token policy's labelled rollouts on a suite, built through
       ``trainers/collect_rollouts.py``'s cache (``suite`` overrides ``dcfg["suite"]``, for the
       cross-suite set). With ``offline`` a missing cache is an error.
@@ -60,6 +62,10 @@ def prepare_dataset(dcfg: Mapping[str, Any], *, offline: bool, cache_root: Path,
             )
         return path
     if kind == "synthetic":
+        if suite is not None:
+            # another "suite" of the synthetic family: a different token projection and draws
+            salt = int(hashlib.sha1(suite.encode()).hexdigest()[:6], 16)
+            dcfg = {**dcfg, "policy_seed": salt, "seed": int(dcfg["seed"]) + salt}
         path = _synthetic_path(dcfg, cache_root)
         if not path.exists():
             _build_synthetic(dcfg, path)
