@@ -428,3 +428,27 @@ def test_bad_inputs_are_named():
     no_observation = _search(lookahead=lambda td, a: TensorDict({"obs": torch.zeros(10, 2)}, [10]))
     with pytest.raises(ValueError, match="policy's input keys"):
         no_observation(td.clone())
+
+
+def test_include_greedy_keeps_greedy_unless_a_candidate_scores_higher():
+    torch.manual_seed(8)
+    env = make_env()
+    policy = TinyTokenPolicy(seed=1)
+    flat = TensorDictModule(lambda obs: torch.full((*obs.shape[:-1], 1), 0.5), ["observation"], ["state_value"])
+    spy = SpyLookahead(env.base_env)
+    search = ValueGuidedPolicy(policy=policy, lookahead=spy, predictor=flat, num_candidates=5, include_greedy=True)
+    guided = env.rollout(8, search)
+    greedy = env.rollout(8, SamplingTokenPolicy(policy=policy))
+    # All candidates tie under a constant predictor: the first, greedy, one is executed.
+    torch.testing.assert_close(guided["action"], greedy["action"])
+    assert guided["searched"].all() and all(a.shape == (5, D) for a, _ in spy.calls)
+    # With a discriminating predictor, the greedy action is candidate 0 and the best one is executed.
+    spy = SpyLookahead(env.base_env)
+    search = ValueGuidedPolicy(
+        policy=policy, lookahead=spy, predictor=goal_predictor(), num_candidates=5, include_greedy=True
+    )
+    rollout = env.rollout(8, search)
+    for t, (actions, _) in enumerate(spy.calls):
+        torch.testing.assert_close(actions[0], policy.decode(policy.action_logits(rollout[t]).argmax(-1)))
+        landing = rollout[t]["observation"] + SPEED * actions
+        torch.testing.assert_close(rollout[t]["action"], actions[int(torch.argmin((landing - GOAL).norm(dim=-1)))])

@@ -188,6 +188,9 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         threshold: search only when ``1 - state_value > threshold``; ``None`` searches
             at every step. Default ``None``.
         selection: ``"value"`` or ``"entropy"``.
+        include_greedy: make the greedy action the first of the M candidates (M - 1
+            are sampled), so the search departs from the greedy policy only when another
+            candidate scores strictly higher. Default ``False`` (the paper: all M sampled).
         generator: optional ``torch.Generator`` for candidate sampling (else the global
             RNG, which ``torch.manual_seed`` fixes).
         value_key, entropy_key, action_key, action_tokens_key, chosen_token_probs_key, searched_key, extra_sim_steps_key:
@@ -239,6 +242,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         temperature: float = 1.5,
         threshold: float | None = None,
         selection: str = "value",
+        include_greedy: bool = False,
         generator: torch.Generator | None = None,
         value_key: NestedKey = "state_value",
         entropy_key: NestedKey = "token_entropy",
@@ -294,6 +298,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         self.num_candidates = num_candidates
         self.threshold = threshold
         self.selection = selection
+        self.include_greedy = bool(include_greedy)
         self.generator = generator
         self.entropy_key = unravel_key(entropy_key)
         self.searched_key = unravel_key(searched_key)
@@ -364,6 +369,8 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         if search:
             logits = self.policy.action_logits(tensordict)
             tokens = _sample_tokens(logits, self.num_candidates, self.temperature, self.generator)
+            if self.include_greedy:
+                tokens[0] = logits.argmax(-1)
             actions = self.policy.decode(tokens)
             candidates = self.lookahead(tensordict, actions)
             self._check_candidates(candidates)

@@ -224,7 +224,7 @@ def make_actor(method: SearchMethod, policy, predictors, env, generator, cfg: Di
         return SamplingTokenPolicy(policy=policy, temperature=float(search.temperature), generator=generator)
     common = dict(
         policy=policy, lookahead=MetaWorldLookahead(env), num_candidates=int(search.num_candidates),
-        temperature=float(search.temperature), generator=generator,
+        temperature=float(search.temperature), include_greedy=bool(search.include_greedy), generator=generator,
     )
     if method.kind == "entropy":
         return ValueGuidedPolicy(selection="entropy", **common)
@@ -432,7 +432,8 @@ def main(cfg: DictConfig) -> None:
     header = (
         f"Unseen tasks {tasks} (split seed {cfg.split.seed}), seeds {seeds}, {cfg.episodes_per_task} episodes "
         f"per task and seed, max {cfg.max_steps} steps, M = {cfg.search.num_candidates}, "
-        f"temperature {temperature:g}. Success: mean ± standard error over seeds."
+        f"temperature {temperature:g}{', greedy action among the candidates' if cfg.search.include_greedy else ''}. "
+        f"Success: mean ± standard error over seeds."
     )
     lines = [f"# Value-guided action search\n\n{header}\n\n{table}\n\n## Paired differences (a - b)\n",
              "| a | b | average success difference | matched episodes a wins / b wins |", "|---|---|---|---|"]

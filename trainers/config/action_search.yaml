@@ -37,6 +37,7 @@ quantiles: [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
 search:
   num_candidates: 10    # M (the paper)
   temperature: 1.5      # tau (the paper)
+  include_greedy: false # true: the greedy action is candidate 0 (M - 1 sampled); the paper samples all M
 
 # greedy | temperature | probs_entropy | <predictor method> | <predictor method>@<failure threshold>
 methods:
