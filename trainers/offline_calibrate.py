@@ -85,7 +85,7 @@ def run(cfg: DictConfig) -> dict:
     print(f"[offline_calibrate] dataset: {dataset} ({len(index)} episodes, "
           f"{len(set(index.task_id.tolist()))} tasks, success rate {float(index.success.mean()):.3f})", flush=True)
 
-    launcher = make_launcher(cfg.launcher, progress=bool(cfg.progress))
+    launcher = make_launcher(OmegaConf.to_container(cfg.launcher, resolve=True), progress=bool(cfg.progress))
     logger = make_logger(cfg.logger, run_dir, exp_name=f"offline_calibrate-{run_dir.name}")
     if logger is not None:
         logger.log_hparams(OmegaConf.to_container(cfg, resolve=True))

@@ -1,11 +1,12 @@
 """The paper's figures from evaluation results, drawn by ``torchrl_tdqc.plotting``.
 
-- ``brier_by_quantile_<split>.png``: Brier against the time quantile per method (mean +- std
-  over seeds) with the constant predictor's line;
+- ``brier_by_quantile_<split>.png``: Brier against the time quantile per learned method (mean
+  +- std over seeds) with the constant predictor's line;
 - ``roc_auc_vs_brier.png``: ROC-AUC against Brier at stop time, one point per (learned
   method, split, seed), Spearman rho in the title;
 - ``ece_vs_brier.png``: ECE against Brier, one point per (method, split, quantile) seed mean;
-- ``tpr_fpr_vs_alpha_<split>.png``: the functional band's TPR and FPR against alpha (seed means);
+- ``tpr_fpr_vs_alpha_<split>.png``: the functional band's TPR and FPR against alpha (seed means)
+  for the TDQC methods and their BCE twins;
 - ``episode_band.png``: one unseen episode's failure score with its band.
 """
 from __future__ import annotations
@@ -73,7 +74,7 @@ def draw_figures(
                 continue
             if METHODS[name].family == "constant":
                 constant = runs
-            else:
+            elif METHODS[name].trained:  # as the paper's figure: learned methods, constant line
                 curves[METHODS[name].display] = runs
         if curves:
             path = plot_brier_by_quantile(
@@ -122,7 +123,10 @@ def draw_figures(
         for name in methods:
             runs = [r["conformal"][split] for r in results if r["method"] == name and split in r.get("conformal", {})]
             sweep = _mean_sweep(runs)
-            if sweep is not None and METHODS[name].trained:
+            # the TDQC methods and their BCE twins (the ablations would crowd the figure)
+            if sweep is not None and (METHODS[name].twin or any(s.twin == name for s in METHODS.values())) and (
+                "Ablation" not in METHODS[name].group
+            ):
                 sweeps[name] = sweep
         if sweeps:
             paths[f"tpr_fpr_vs_alpha_{split}"] = str(plot_detection_vs_alpha(

@@ -375,6 +375,12 @@ def build_report(
     files["brier_table.md"], files["roc_auc_table.md"] = brier_md + "\n", roc_md + "\n"
     files["brier_table.csv"] = table_csv(brier_rows, splits, metric="brier_stop")
     files["roc_auc_table.csv"] = table_csv(roc_rows, splits, metric="roc_auc_x100")
+    # per-task ROC-AUC, averaged over tasks with both outcomes: no credit for telling tasks apart
+    task_rows = metric_table(results, "roc_auc_task_mean", methods, splits, scale=100.0)
+    task_md = table_markdown(task_rows, splits, title="ROC-AUC x 100 within tasks (per-task ROC-AUC at the minimum "
+                             "length, averaged over tasks with both outcomes)", arrow="↑", digits=2, best="max")
+    files["roc_auc_task_mean_table.md"] = task_md + "\n"
+    files["roc_auc_task_mean_table.csv"] = table_csv(task_rows, splits, metric="roc_auc_task_mean_x100")
     tests = paired_tests(results, pairs, splits)
     tests_md = tests_markdown(tests)
     files["paired_tests.md"] = tests_md + "\n"
@@ -388,10 +394,11 @@ def build_report(
         f"Spearman rho, ECE vs sequential Brier over (method, split, quantile) seed means: "
         f"{ece_brier['rho']:.3f} (p = {_p(ece_brier['p_value'])}, {len(ece_brier['points'])} points)"
     )
-    sections = [brier_md, roc_md, tests_md, corr_md, ece_md]
+    sections = [brier_md, roc_md, task_md, tests_md, corr_md, ece_md]
     summary: dict[str, Any] = {
         "brier_table": brier_rows,
         "roc_auc_table": roc_rows,
+        "roc_auc_task_mean_table": task_rows,
         "paired_tests": tests,
         "spearman_roc_auc_vs_brier": roc_brier,
         "spearman_ece_vs_brier": ece_brier,
