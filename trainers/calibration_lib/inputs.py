@@ -54,6 +54,11 @@ def prepare_dataset(dcfg: Mapping[str, Any], *, offline: bool, cache_root: Path,
     """
     kind = dcfg.get("kind")
     if kind == "path":
+        if suite is not None:
+            raise ValueError(
+                f"cross_suite={suite!r} needs dataset=mt10 (MetaWorld) or dataset=synthetic: a dataset folder "
+                "(dataset=path) has no second suite"
+            )
         path = Path(str(dcfg["path"])).expanduser()
         if not path.exists():
             raise FileNotFoundError(
