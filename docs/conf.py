@@ -81,6 +81,7 @@ sphinx_gallery_conf = {
     "download_all_examples": False,
     "remove_config_comments": True,
     "show_memory": False,
+    "capture_repr": (),  # plotting helpers return their file's path: not worth printing
     "min_reported_time": 0,
     "reset_modules_order": "both",
     "promote_jupyter_magic": False,

@@ -238,6 +238,7 @@ plot_brier_by_quantile(
 # are the *final* weights: the Monte-Carlo learner is shown after it has overfitted.
 # Early stopping on a validation set (what :func:`~torchrl_tdqc.training.fit_predictor`
 # does) narrows the gap but does not close it: TD(0)'s best point is also the lower one. On
-# the real benchmark (next tutorial) the same comparison is RNN-TDQC against RNN-BCE.
+# the real benchmark (the :ref:`next tutorial <sphx_glr_auto_tutorials_02_metaworld_calibration.py>`) the same
+# comparison is RNN-TDQC against RNN-BCE.
 
 print(f"tutorial ran in {time.perf_counter() - started:.0f} s")
