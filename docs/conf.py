@@ -27,7 +27,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 import torchrl_tdqc  # noqa: E402
-from tdqc_sphinx import SavedFigureScraper  # noqa: E402
+from tdqc_sphinx import SavedFigureScraper, init_signature  # noqa: E402
 
 project = "torchrl-tdqc"
 author = "torchrl-tdqc developers"
@@ -52,7 +52,6 @@ exclude_patterns = ["_build", "tutorials", "Thumbs.db", ".DS_Store"]
 autosummary_generate = True
 autodoc_default_options = {"members": True, "show-inheritance": True, "member-order": "bysource"}
 autodoc_typehints = "description"
-autodoc_class_signature = "separated"
 # TorchRL/tensordict base classes carry their own (reST-incompatible) docstrings; only our
 # members are documented.
 autodoc_inherit_docstrings = False
@@ -103,3 +102,7 @@ html_title = f"torchrl-tdqc {release}"
 # Tutorials may warn about things users should see (e.g. one-class tasks); those warnings go
 # to the page, never to sphinx's own log, so -W only trips on documentation problems.
 warnings.filterwarnings("ignore", category=DeprecationWarning)
+
+
+def setup(app):
+    app.connect("autodoc-process-signature", init_signature)

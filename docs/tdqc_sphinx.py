@@ -1,12 +1,13 @@
 """Helpers of the docs build (kept in an importable module: sphinx pickles its config)."""
 from __future__ import annotations
 
+import inspect
 import shutil
 from pathlib import Path
 
 from sphinx_gallery.scrapers import figure_rst
 
-__all__ = ["SavedFigureScraper"]
+__all__ = ["SavedFigureScraper", "init_signature"]
 
 
 class SavedFigureScraper:
@@ -32,3 +33,20 @@ class SavedFigureScraper:
                 images.append(target)
             shutil.rmtree(folder, ignore_errors=True)
         return figure_rst(images, gallery_conf["src_dir"])
+
+
+def init_signature(app, what, name, obj, options, signature, return_annotation):
+    """Shows ``__init__``'s signature for classes whose base hides it behind ``__new__``.
+
+    TorchRL's ``LossModule`` and tensordict's ``TensorDictModuleBase`` define
+    ``__new__(cls, *args, **kwargs)``, which autodoc reports instead of the constructor's
+    keyword-only arguments. Annotations are left to the parameter descriptions.
+    """
+    if what != "class" or signature != "(*args, **kwargs)":
+        return None
+    try:
+        sig = inspect.signature(obj.__init__)
+    except (TypeError, ValueError):
+        return None
+    params = [p.replace(annotation=inspect.Parameter.empty) for p in list(sig.parameters.values())[1:]]
+    return str(sig.replace(parameters=params, return_annotation=inspect.Signature.empty)), None
