@@ -199,8 +199,9 @@ plot_detection_vs_alpha({"RNN-TDQC": sweep}, "figures/detection_vs_alpha.png",
                         title="Unseen tasks: TPR and FPR against alpha (split seed 2)")
 
 # %%
-# With a dozen calibration successes per half, ``alpha`` below about 0.1 is out of reach
-# (:func:`~torchrl_tdqc.conformal.min_calibration_size`): the finite-sample rank would fall
-# past the last curve. More calibration rollouts buy smaller ``alpha``.
+# With about a dozen calibration successes per half, ``alpha = 0.05`` is out of reach: it
+# needs at least 19 curves in half B (:func:`~torchrl_tdqc.conformal.min_calibration_size`),
+# otherwise the finite-sample rank falls past the last curve. More calibration rollouts buy
+# a smaller ``alpha``.
 
 print(f"tutorial ran in {time.perf_counter() - started:.0f} s")
