@@ -279,3 +279,12 @@ def test_cross_suite_adds_a_column_evaluated_on_the_whole_second_set(tmp_path):
     row = next(r for r in out["summary"]["brier_table"] if r["method"] == "RNN-TDQC")
     assert row["cross:mt5x"][2] == 2
     assert "Cross-suite mt5x" in (tmp_path / "run" / "brier_table.md").read_text()
+
+
+def test_cross_suite_of_a_dataset_folder_stops_before_training(tmp_path, no_training):
+    from torchrl_tdqc.data import save_dataset
+
+    folder = save_dataset(HiddenProgressTask(num_tasks=3).sample(30, seed=0), tmp_path / "ds")
+    cfg = compose_cfg(tmp_path, *SMALL, "dataset=path", f"dataset.path={folder}", "cross_suite=mt5x")
+    with pytest.raises(ValueError, match=r"cross_suite='mt5x' needs dataset=mt10 .* or dataset=synthetic"):
+        offline_calibrate.run(cfg)
