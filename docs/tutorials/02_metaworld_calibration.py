@@ -29,6 +29,8 @@ import multiprocessing
 if multiprocessing.get_start_method(allow_none=True) is None:
     multiprocessing.set_start_method("fork")
 
+import contextlib
+import io
 import sys
 import time
 import warnings
@@ -66,7 +68,10 @@ started = time.perf_counter()
 TASKS = ["reach-v3", "push-v3", "drawer-open-v3", "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3"]
 print("cache:", cache_home())
 tick = time.perf_counter()
-path = rollout_dataset("mt10", tasks=TASKS, num_episodes=30, max_steps=120, progress=False)
+# A first build shows progress bars on a terminal; on a captured page (these docs) they are noise.
+quiet = contextlib.nullcontext() if sys.stderr.isatty() else contextlib.redirect_stderr(io.StringIO())
+with quiet:
+    path = rollout_dataset("mt10", tasks=TASKS, num_episodes=30, max_steps=120, progress=False)
 print(f"dataset ready in {time.perf_counter() - tick:.0f} s: {path.name}")
 
 # %%
@@ -125,7 +130,11 @@ for name, part in (("train", train), ("val-seen", val_seen), ("unseen", unseen))
 #
 # :func:`~torchrl_tdqc.training.fit_predictor` trains on whole episodes and keeps the weights
 # with the best val-seen Brier. The network is much smaller than the paper's (GRU 32 instead
-# of 256) and training is short, to fit two CPU cores.
+# of 256) and training is short, to fit two CPU cores. Give TD(0) some patience: the label
+# reaches the early steps only through the chain of bootstrapped targets (one step per
+# target-network copy), so its validation score can sit still for several epochs before it
+# drops; stopping after a handful of flat epochs would compare an unfinished TDQC with a
+# finished BCE.
 
 
 def make_method(name: str, seed: int):
@@ -147,7 +156,7 @@ for name in ("RNN-TDQC", "RNN-BCE"):
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="No target network updater")  # fit_predictor adds it
         fit = fit_predictor(
-            predictor, loss, train, val_seen, epochs=60, patience=6, lr=3e-3, batch_size=16,
+            predictor, loss, train, val_seen, epochs=100, patience=10, lr=3e-3, batch_size=16,
             target_update_interval=2, seed=SEED,
         )
     predictors[name] = predictor
@@ -216,7 +225,7 @@ from calibration_lib.report import metric_table, table_markdown  # noqa: E402
 METHODS = ["constant", "max_prob", "RNN-BCE", "RNN-TDQC"]
 EVAL_SEEDS = [1, 2, 3]
 settings = dict(
-    epochs=60, patience=6, batch_episodes=16, weight_decay=0.01, target_update_interval=2,
+    epochs=100, patience=10, batch_episodes=16, weight_decay=0.01, target_update_interval=2,
     class_weights=None, grad_clip=1.0,
     model=dict(rnn_hidden=32, safe_hidden=32, mlp_hidden=64, head_hidden=32),
 )

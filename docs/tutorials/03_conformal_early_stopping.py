@@ -64,7 +64,7 @@ loss = TDQCLoss(predictor, class_weights=None)
 loss.make_value_estimator(ValueEstimators.TD0)
 with warnings.catch_warnings():
     warnings.filterwarnings("ignore", message="No target network updater")
-    fit = fit_predictor(predictor, loss, train, val_seen, epochs=60, patience=6, lr=3e-3, batch_size=16,
+    fit = fit_predictor(predictor, loss, train, val_seen, epochs=100, patience=10, lr=3e-3, batch_size=16,
                         target_update_interval=2, seed=2)
 predictor.eval().requires_grad_(False)
 print(f"RNN-TDQC: val-seen Brier {fit.best_val:.4f} (epoch {fit.best_epoch})")
