@@ -299,6 +299,9 @@ def collect_dataset(
     dataset = build_dataset(done, labels=labels)
     by_id = {spec.episode: spec for spec in plan}
     meta = dict(stamp)
+    # The contract: "task_id" indexes metadata["tasks"]. Ids are suite indices (the policy's
+    # task one-hot), so "tasks" is the whole suite and "collected_tasks" the ones played.
+    meta.update(tasks=list(suite_tasks(suite)), collected_tasks=list(tasks))
     meta.update(
         episodes=[
             dict(episode=i, task=by_id[i].task, variation_seed=by_id[i].variation_seed, index_in_task=i % num_episodes)

@@ -204,7 +204,9 @@ def test_collected_dataset_valid_and_resume_equals_uninterrupted(tmp_path, polic
     td, meta = load_dataset(full)
     index = validate_trajectories(td, required_keys=SIGNALS)
     assert len(index) == 6 and td["token_probs"].shape[1:] == (4, 10) and td["features"].shape[1:] == (32,)
-    assert meta["tasks"] == TASKS and meta["policy_hash"] == "abc" and meta["seed"] == 0
+    assert meta["collected_tasks"] == TASKS and meta["policy_hash"] == "abc" and meta["seed"] == 0
+    # the contract: task_id indexes metadata["tasks"]
+    assert [meta["tasks"][k] for k in index.task_id.tolist()] == [TASKS[0]] * 3 + [TASKS[1]] * 3
     assert [e["variation_seed"] for e in meta["episodes"]] == [variation_seed(0, TASKS[i // 3], i % 3) for i in range(6)]
     assert index.task_id.tolist() == [0, 0, 0, 5, 5, 5]
     assert not (tmp_path / "full.partial").exists()
