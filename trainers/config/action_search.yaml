@@ -25,7 +25,7 @@ train:
   batch_episodes: 64
   weight_decay: 0.01
   target_update_interval: 10
-  class_weights: balanced   # as the paper and offline_calibrate; null for unweighted
+  class_weights: null       # as offline_calibrate's default: balanced weights move the minimiser off P(success) (the paper: balanced)
   grad_clip: 1.0
   model:
     rnn_hidden: 64
