@@ -1,6 +1,6 @@
 """The paper's calibration experiment on the MetaWorld benchmark, end to end.
 
-    python trainers/offline_calibrate.py                      # default: mt10, 2 tuning + 3 eval seeds
+    python trainers/offline_calibrate.py                      # default: mt10, 1 tuning + 3 eval seeds
     python trainers/offline_calibrate.py experiment=ci        # two tasks, a few minutes
     python trainers/offline_calibrate.py experiment=paper launcher=ray launcher.address=auto
     python trainers/offline_calibrate.py experiment=failed_fraction | cross_suite | td_ablation
