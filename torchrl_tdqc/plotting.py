@@ -47,6 +47,23 @@ def _save(fig: Figure, path: str | os.PathLike, dpi: int, description: str = "")
     return path
 
 
+def _colours(n: int) -> list:
+    """``n`` distinct colours: tab10 up to 10, tab20 up to 20, then tab20 again (markers differ)."""
+    from matplotlib import colormaps
+
+    cmap = colormaps["tab10" if n <= 10 else "tab20"]
+    return [cmap(i % cmap.N) for i in range(n)]
+
+
+def _legend(ax) -> None:
+    """A legend inside the axes when short, to their right when it would cover the data."""
+    handles, _ = ax.get_legend_handles_labels()
+    if len(handles) <= 4:
+        ax.legend(fontsize="small")
+    else:
+        ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+
+
 def _brier_curve(value: BrierInput, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(quantiles, mean, std)`` from one result or a list of results (one per seed)."""
     runs = [value] if isinstance(value, (SequentialBrier, Mapping)) else list(value)
@@ -93,9 +110,9 @@ def plot_brier_by_quantile(
         raise ValueError("plot_brier_by_quantile: results is empty")
     fig = Figure(figsize=(6.0, 4.0))
     ax = fig.add_subplot()
-    for name, value in results.items():
+    for (name, value), colour in zip(results.items(), _colours(len(results))):
         q, mean, std = _brier_curve(value, name)
-        (line,) = ax.plot(q, mean, marker="o", label=name)
+        (line,) = ax.plot(q, mean, marker="o", color=colour, label=name)
         if np.any(std > 0):
             ax.fill_between(q, mean - std, mean + std, color=line.get_color(), alpha=0.15)
     if constant is not None:
@@ -108,7 +125,7 @@ def plot_brier_by_quantile(
     ax.set_ylabel("Brier score")
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize="small")
+    _legend(ax)
     return _save(fig, path, dpi)
 
 
@@ -154,19 +171,21 @@ def plot_roc_auc_vs_brier(
     rho = float(spearmanr(x, y).statistic) if np.ptp(x) > 0 and np.ptp(y) > 0 else math.nan
     fig = Figure(figsize=(5.5, 4.5))
     ax = fig.add_subplot()
-    for group in dict.fromkeys(labels.tolist()):
+    names = list(dict.fromkeys(labels.tolist()))
+    for i, (group, colour) in enumerate(zip(names, _colours(len(names)))):
         sel = labels == group
-        ax.scatter(x[sel], y[sel], s=22, alpha=0.8, label=None if groups is None else group)
+        marker = "osD^v"[(i // 20) % 5]
+        ax.scatter(x[sel], y[sel], s=22, alpha=0.8, color=colour, marker=marker, label=None if groups is None else group)
     if np.ptp(x) > 0:
         slope, intercept = np.polyfit(x, y, 1)
         grid = np.linspace(x.min(), x.max(), 50)
         ax.plot(grid, slope * grid + intercept, "k--", linewidth=1)
     ax.set_xlabel("Brier score (lower is better)")
     ax.set_ylabel("ROC-AUC (higher is better)")
-    ax.set_title(f"{title}: Spearman rho = {rho:.3f}")
+    ax.set_title(f"{title}\nSpearman rho = {rho:.3f}")
     ax.grid(alpha=0.3)
     if groups is not None:
-        ax.legend(fontsize="small")
+        _legend(ax)
     return _save(fig, path, dpi, description=f"spearman_rho={rho!r} n={x.size}")
 
 
@@ -204,9 +223,9 @@ def plot_detection_vs_alpha(
     fig = Figure(figsize=(6.0, 4.0))
     ax = fig.add_subplot()
     top = 0.0
-    for name, sweep in sweeps.items():
+    for (name, sweep), colour in zip(sweeps.items(), _colours(len(sweeps))):
         prefix = f"{name} " if name else ""
-        (line,) = ax.plot(sweep.alphas, sweep.tpr, marker="o", label=f"{prefix}TPR")
+        (line,) = ax.plot(sweep.alphas, sweep.tpr, marker="o", color=colour, label=f"{prefix}TPR")
         ax.plot(sweep.alphas, sweep.fpr, marker="s", linestyle="--", color=line.get_color(), label=f"{prefix}FPR")
         top = max(top, float(np.max(sweep.alphas)))
     ax.plot([0, top], [0, top], color="grey", linestyle=":", label="FPR = alpha")
@@ -215,7 +234,7 @@ def plot_detection_vs_alpha(
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize="small")
+    _legend(ax)
     return _save(fig, path, dpi)
 
 
