@@ -288,3 +288,30 @@ def test_cross_suite_of_a_dataset_folder_stops_before_training(tmp_path, no_trai
     cfg = compose_cfg(tmp_path, *SMALL, "dataset=path", f"dataset.path={folder}", "cross_suite=mt5x")
     with pytest.raises(ValueError, match=r"cross_suite='mt5x' needs dataset=mt10 .* or dataset=synthetic"):
         offline_calibrate.run(cfg)
+
+
+def test_conformal_example_is_a_failure_the_band_stops():
+    from calibration_lib.evaluation import conformal_metrics
+
+    rng = np.random.default_rng(0)
+    T = 30
+    mask = np.ones((80, T), dtype=bool)
+    calibration = {"mask": mask, "success": np.ones(80, dtype=np.int64)}
+    calibration_score = rng.uniform(0.0, 0.4, (80, T))
+    # test episode 0 fails below every band; episode 1 fails and crosses it at step 12
+    test_score = rng.uniform(0.0, 0.3, (4, T))
+    test_score[1, 12:] = 0.95
+    test = {"mask": np.ones((4, T), dtype=bool), "success": np.array([0, 0, 1, 1]),
+            "episode": np.array([10, 11, 12, 13]), "task_id": np.zeros(4, dtype=np.int64)}
+    out = conformal_metrics(calibration_score, calibration, test_score, test, alphas=[0.2], fit_fraction=0.5,
+                            seed=0, example_alpha=0.2)
+    example = out["example"]
+    assert example["episode"] == 11 and example["success"] == 0
+    assert example["stopped_at"] == 12
+    assert example["failure_score"][example["stopped_at"]] > example["band"][example["stopped_at"]]
+
+    # no failure crosses: the first failed episode, marked as never stopped
+    test_score[1, 12:] = 0.0
+    out = conformal_metrics(calibration_score, calibration, test_score, test, alphas=[0.2], fit_fraction=0.5,
+                            seed=0, example_alpha=0.2)
+    assert out["example"]["episode"] == 10 and out["example"]["stopped_at"] is None

@@ -106,8 +106,8 @@ def conformal_metrics(
 
     The functional band is fitted on the *successful* calibration (val-seen) episodes' failure
     curves; alphas that split B is too small for are skipped and listed under ``skipped``.
-    The example is the test set's first failed episode (or its first episode) at
-    ``example_alpha`` (or the nearest fitted alpha).
+    The example, at ``example_alpha`` (or the nearest fitted alpha), is the test set's first
+    failed episode that the band stops, else its first failed episode, else its first episode.
     """
     n_success = int(calibration["success"].sum())
 
@@ -132,15 +132,24 @@ def conformal_metrics(
         detection_time=[_clean(v) for v in sweep.mean_detection_time],
     )
     index = int(np.argmin([abs(a - example_alpha) for a in usable]))
-    failed = np.flatnonzero(test["success"] == 0)
-    row = int(failed[0]) if len(failed) else 0
+    band = sweep.bands[index]
+
+    def first_alarm(row: int) -> int | None:
+        length = int(test["mask"][row].sum())
+        above = np.flatnonzero(test_score[row, :length] > band.band(length))
+        return int(above[0]) if above.size else None
+
+    failed = np.flatnonzero(test["success"] == 0).tolist()
+    # an episode the band stops shows what the monitor does; failing that, a missed failure
+    row = next((r for r in failed if first_alarm(r) is not None), failed[0] if failed else 0)
     length = int(test["mask"][row].sum())
     out["example"] = {
         "episode": int(test["episode"][row]),
         "task_id": int(test["task_id"][row]),
         "success": int(test["success"][row]),
         "alpha": float(usable[index]),
+        "stopped_at": first_alarm(row),
         "failure_score": [float(v) for v in test_score[row, :length]],
-        "band": [float(v) for v in sweep.bands[index].band(length)],
+        "band": [float(v) for v in band.band(length)],
     }
     return out

@@ -49,6 +49,12 @@ def _mean_sweep(sweeps: Sequence[Mapping[str, Any]]) -> AlphaSweep | None:
     )
 
 
+def _outcome(example: Mapping[str, Any]) -> str:
+    label = "succeeded" if example["success"] else "failed"
+    stop = example.get("stopped_at")
+    return f"episode {label}, " + ("never stopped" if stop is None else f"stopped at step {stop}")
+
+
 def draw_figures(
     results: Sequence[Mapping[str, Any]],
     methods: Sequence[str],
@@ -145,6 +151,6 @@ def draw_figures(
             np.asarray(ex["failure_score"]), np.asarray(ex["band"]), out_dir / "episode_band.png",
             success=bool(ex["success"]),
             title=f"{METHODS[r['method']].display}, seed {r['seed']}, unseen episode {ex['episode']} "
-                  f"(task {ex['task_id']}), alpha={ex['alpha']:g}",
+                  f"(task {ex['task_id']}), alpha={ex['alpha']:g}\n{_outcome(ex)}",
         ))
     return paths
