@@ -10,7 +10,7 @@ defaults:
   - _self_
 
 split:
-  seed: 2               # offline_calibrate's first evaluation seed: the same unseen tasks
+  seed: 2               # one of offline_calibrate's evaluation seeds: the same unseen tasks as its split
   unseen_fraction: 0.3  # 3 of 10 tasks held out: the search is evaluated on those
   train_fraction: 0.6
 

@@ -33,7 +33,8 @@ methods:
 
 seeds:
   tuning: [0]           # hyperparameter selection only (the paper: 2)
-  eval: [1, 2, 3]       # the reported numbers; must not overlap the tuning seeds (the paper: 19)
+  eval: [1, 2, 3, 4, 5] # the reported numbers; must not overlap the tuning seeds (the paper: 19). Five, so
+                        # that the paired Wilcoxon test can reach p = 1/32 (three seeds: 1/8 at best)
 
 split:
   unseen_fraction: 0.3  # 3 of 10 tasks held out
