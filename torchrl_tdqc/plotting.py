@@ -48,7 +48,7 @@ def _save(fig: Figure, path: str | os.PathLike, dpi: int, description: str = "")
 
 
 def _colours(n: int) -> list:
-    """``n`` distinct colours: tab10 up to 10, tab20 up to 20, then tab20 again (markers differ)."""
+    """``n`` colours: tab10 up to 10, tab20 up to 20; past 20 the colours repeat."""
     from matplotlib import colormaps
 
     cmap = colormaps["tab10" if n <= 10 else "tab20"]

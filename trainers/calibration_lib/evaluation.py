@@ -133,22 +133,18 @@ def conformal_metrics(
     )
     index = int(np.argmin([abs(a - example_alpha) for a in usable]))
     band = sweep.bands[index]
-
-    def first_alarm(row: int) -> int | None:
-        length = int(test["mask"][row].sum())
-        above = np.flatnonzero(test_score[row, :length] > band.band(length))
-        return int(above[0]) if above.size else None
-
-    failed = np.flatnonzero(test["success"] == 0).tolist()
+    alarms = band.alarms(test_score, test["mask"])
+    failed = np.flatnonzero(test["success"] == 0)
+    stopped = failed[alarms[failed] >= 0]
     # an episode the band stops shows what the monitor does; failing that, a missed failure
-    row = next((r for r in failed if first_alarm(r) is not None), failed[0] if failed else 0)
+    row = int(stopped[0]) if stopped.size else int(failed[0]) if failed.size else 0
     length = int(test["mask"][row].sum())
     out["example"] = {
         "episode": int(test["episode"][row]),
         "task_id": int(test["task_id"][row]),
         "success": int(test["success"][row]),
         "alpha": float(usable[index]),
-        "stopped_at": first_alarm(row),
+        "stopped_at": int(alarms[row]) if alarms[row] >= 0 else None,
         "failure_score": [float(v) for v in test_score[row, :length]],
         "band": [float(v) for v in band.band(length)],
     }

@@ -48,7 +48,8 @@ tuning:
 train:
   lr: 0.003             # used when tuning is disabled
   epochs: 20            # at most; early stopping on val-seen (the paper: 1000 epochs). With 12 the TD
-                        # methods were still improving when cut off; with a cap of 40 they stop by epoch 20
+                        # methods were still improving when cut off; with a cap of 40 all but the
+                        # categorical head stopped by epoch 23 (seeds 1-3)
   patience: 5           # epochs without val-seen improvement before stopping (3 stopped RNN-BCE at its
                         # untrained start on 2 of 3 seeds: its val Brier rises for a few epochs first)
   batch_episodes: 16    # whole episodes per gradient step (13 steps per epoch on mt10)
