@@ -6,7 +6,7 @@ Build (from the repository root; any warning or failing tutorial fails the build
 
 Tutorials are plain Python scripts in ``docs/tutorials`` (TorchRL's convention: comment
 blocks are the prose); sphinx-gallery executes every one of them at build time and writes
-the pages under ``docs/auto_tutorials`` and the run times to ``docs/sg_execution_times.rst``.
+the pages under ``docs/auto_tutorials``; each tutorial's run time is printed in the build log.
 """
 from __future__ import annotations
 
@@ -39,6 +39,9 @@ extensions = [
     "sphinx.ext.autosummary",
     "sphinx.ext.napoleon",
     "sphinx.ext.mathjax",
+    # MathJax ships inside the built site (the default loads it from a CDN, so formulas
+    # show as raw LaTeX when the pages are opened without a network).
+    "sphinx-mathjax-offline",
     "sphinx.ext.viewcode",
     "matplotlib.sphinxext.plot_directive",
     "sphinx_gallery.gen_gallery",
@@ -82,6 +85,9 @@ sphinx_gallery_conf = {
     "show_memory": False,
     "capture_repr": (),  # plotting helpers return their file's path: not worth printing
     "min_reported_time": 0,
+    # The execution-times pages load jQuery and DataTables from CDNs; the build log prints
+    # each tutorial's time instead, so the site loads no script from outside itself.
+    "write_computation_times": False,
     "reset_modules_order": "both",
     "promote_jupyter_magic": False,
     "plot_gallery": "True",
