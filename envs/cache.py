@@ -1,20 +1,21 @@
 """The benchmark's cache: demonstrations, policies and datasets, built once and reused.
 
 Everything lives under ``$TORCHRL_TDQC_HOME`` (default ``~/.cache/torchrl_tdqc``).
-Writes are atomic: a file or folder is written under a temporary name beside its
-destination and renamed into place, so an interrupted build leaves nothing half-written.
+Writes are atomic (the library's :func:`~torchrl_tdqc.data.storage.atomic_dir` and
+:func:`~torchrl_tdqc.data.storage.atomic_file`): a file or folder is written under a
+temporary name beside its destination and swapped into place, so an interrupted build
+leaves nothing half-written.
 """
 from __future__ import annotations
 
-import contextlib
 import os
-import shutil
 import sys
-import uuid
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import torch
+
+from torchrl_tdqc.data.storage import atomic_dir, atomic_file
 
 __all__ = ["cache_home", "cache_path", "announce", "atomic_dir", "atomic_torch_save"]
 
@@ -42,48 +43,9 @@ def announce(message: str) -> None:
     print(f"[torchrl_tdqc] {message}", file=sys.stderr, flush=True)
 
 
-def _tmp_name(path: Path) -> Path:
-    return path.parent / f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-
-
-@contextlib.contextmanager
-def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
-    """Yields a temporary folder that replaces ``path`` when the block ends without error.
-
-    Examples:
-        >>> import tempfile, pathlib
-        >>> root = pathlib.Path(tempfile.mkdtemp())
-        >>> with atomic_dir(root / "out") as tmp:
-        ...     _ = (tmp / "a.txt").write_text("hi")
-        >>> (root / "out" / "a.txt").read_text()
-        'hi'
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_name(path)
-    tmp.mkdir()
-    try:
-        yield tmp
-        if path.exists():
-            old = _tmp_name(path)
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-
-
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
-    """``torch.save`` to a temporary file, then rename it to ``path``."""
+    """``torch.save`` to a temporary file, then rename it to ``path`` (the library's :func:`atomic_file`)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_name(path)
-    try:
+    with atomic_file(path) as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path

@@ -22,7 +22,8 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from envs.cache import announce, atomic_dir, cache_path
+from torchrl_tdqc.data import atomic_file, load_tensors, save_tensors
+from envs.cache import announce, cache_path
 from envs.factory import MAX_STEPS
 from envs.suites import suite_tasks
 
@@ -140,7 +141,7 @@ def load_demos(
     if not (path / "done.json").is_file():
         announce(f"building expert demonstrations {name} at {path}")
         demos = record_demos(suite, num_demos=num_demos, action_noise=action_noise, extra_steps=extra_steps, seed=seed)
-        with atomic_dir(path) as tmp:
-            demos.memmap(tmp / "data")
-            (tmp / "done.json").write_text(json.dumps({"suite": suite, "num_demos": num_demos, "steps": len(demos)}))
-    return TensorDict.load_memmap(path / "data")
+        save_tensors(demos, path / "data")
+        with atomic_file(path / "done.json") as tmp:
+            tmp.write_text(json.dumps({"suite": suite, "num_demos": num_demos, "steps": len(demos)}))
+    return load_tensors(path / "data")

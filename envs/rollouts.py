@@ -14,6 +14,7 @@ dataset (``torchrl_tdqc.data.save_dataset``) is the same as an uninterrupted run
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import sys
@@ -26,8 +27,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import MultiSyncCollector
 from tqdm.auto import tqdm
 
-from torchrl_tdqc.data import build_dataset, save_dataset
-from envs.cache import atomic_dir
+from torchrl_tdqc.data import atomic_file, build_dataset, load_tensors, save_dataset, save_tensors
+from torchrl_tdqc.data.storage import read_json
 from envs.factory import MAX_STEPS, EpisodeSpec, make_schedule_env, variation_seed
 from envs.policy import TokenPolicy
 from envs.suites import suite_tasks
@@ -145,7 +146,20 @@ def collect_episodes(
             if not wanted:
                 break
     finally:
-        collector.shutdown()
+        _shutdown(collector)
+
+
+def _shutdown(collector: MultiSyncCollector) -> None:
+    """Stops the workers (bounded) and the collector's weight-sync queues now.
+
+    After Ctrl-C the traceback keeps the collector alive until interpreter exit, where its
+    weight-sync schemes' ``__del__`` starts a queue feeder thread and hangs (>60 s); shutting
+    them down here, while the interpreter runs, makes Ctrl-C stop within seconds.
+    """
+    collector.shutdown(timeout=2.0, raise_on_error=False)
+    for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
+        with contextlib.suppress(Exception):
+            scheme.shutdown()
 
 
 def _stamp(suite, tasks, num_episodes, seed, max_steps, terminate_on_success, policy_hash) -> dict[str, Any]:
@@ -161,9 +175,18 @@ def _stamp(suite, tasks, num_episodes, seed, max_steps, terminate_on_success, po
 
 
 def _read_shards(partial_dir: Path) -> list[TensorDict]:
+    """The episodes of every shard, each shard verified against its manifest first."""
     episodes = []
     for shard in sorted(partial_dir.glob("shard-*")):
-        td = TensorDict.load_memmap(shard).clone()
+        try:
+            td = load_tensors(shard, writable=True)
+        except ValueError as err:
+            raise ValueError(
+                f"collect_dataset: shard {shard} is damaged ({err}); delete that shard folder and rerun to "
+                "collect its episodes again"
+            ) from None
+        if "episode_index" not in td.keys() or td.batch_dims != 1:
+            raise ValueError(f"collect_dataset: shard {shard} has no flat 'episode_index'; delete it and rerun")
         ids = td.get("episode_index").reshape(-1)
         for episode in torch.unique_consecutive(ids).tolist():
             episodes.append(td[ids == episode])
@@ -233,7 +256,7 @@ def collect_dataset(
     partial_dir.mkdir(parents=True, exist_ok=True)
     stamp_file = partial_dir / "collection.json"
     if stamp_file.is_file():
-        previous = json.loads(stamp_file.read_text())
+        previous = read_json(stamp_file)
         if previous != stamp:
             diff = {k: (previous.get(k), v) for k, v in stamp.items() if previous.get(k) != v}
             raise ValueError(
@@ -241,7 +264,8 @@ def collect_dataset(
                 "delete it or choose another path"
             )
     else:
-        stamp_file.write_text(json.dumps(stamp, indent=2))
+        with atomic_file(stamp_file) as tmp:
+            tmp.write_text(json.dumps(stamp, indent=2))
 
     done = _read_shards(partial_dir)
     done_ids = {int(ep.get("episode_index")[0]) for ep in done}
@@ -256,8 +280,7 @@ def collect_dataset(
     def flush() -> None:
         nonlocal shard_id, buffer
         if buffer:
-            with atomic_dir(partial_dir / f"shard-{shard_id:05d}") as tmp:
-                torch.cat(buffer, 0).memmap(tmp)
+            save_tensors(torch.cat(buffer, 0), partial_dir / f"shard-{shard_id:05d}")
             shard_id += 1
             done.extend(buffer)
             buffer = []

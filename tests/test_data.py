@@ -9,7 +9,7 @@ import textwrap
 
 import pytest
 import torch
-from tensordict import MemoryMappedTensor, TensorDict
+from tensordict import TensorDict
 
 from torchrl_tdqc.data import (
     build_dataset,
@@ -175,7 +175,8 @@ class TestStorage:
         assert metadata["tasks"] == ["a", "b", "c", "d"]
         assert metadata["num_episodes"] == len(LENGTHS) and metadata["num_steps"] == sum(LENGTHS)
         assert (loaded == dataset).all()
-        assert isinstance(loaded.get("features"), MemoryMappedTensor)
+        loaded.get("features")[0, 0] = 123.0  # mapped copy-on-write: the file keeps the saved value
+        assert (load_dataset(path)[0].get("features") == dataset.get("features")).all()
 
     def test_invalid_dataset_is_not_written(self, dataset, tmp_path):
         save_dataset(dataset, tmp_path / "ds", {"v": 1})
@@ -198,13 +199,15 @@ class TestStorage:
             f"""
             import os, json
             from tensordict import TensorDict
+            import torchrl_tdqc.data.storage as S
             import torchrl_tdqc.data.trajectories as T
             from torchrl_tdqc.data import load_dataset
             td, _ = load_dataset({str(tmp_path / 'ds')!r})
             td = td.clone()
-            def die(*args, **kwargs):
-                os._exit(3)   # killed after the data is written, before the rename
-            T.os.replace = die
+            def die(step):
+                if step == "written":
+                    os._exit(3)   # killed after the data is written, before the swap
+            S._step = die
             T.save_dataset(td, {str(tmp_path / 'ds')!r}, {{"v": 2}})
             """
         )
@@ -220,6 +223,7 @@ class TestStorage:
         meta = json.loads((tmp_path / "ds" / "metadata.json").read_text())
         meta["format_version"] = 99
         (tmp_path / "ds" / "metadata.json").write_text(json.dumps(meta))
+        (tmp_path / "ds" / "manifest.json").unlink()  # else the edit itself is reported as damage
         with pytest.raises(ValueError, match="format_version 99"):
             load_dataset(tmp_path / "ds")
 

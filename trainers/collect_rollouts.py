@@ -10,6 +10,7 @@ torchrl_tdqc.data.save_dataset under $TORCHRL_TDQC_HOME/datasets.
 """
 from __future__ import annotations
 
+import sys
 import time
 
 import hydra
@@ -25,7 +26,22 @@ from torchrl_tdqc.data import load_dataset
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(1)
     start = time.perf_counter()
-    path = rollout_dataset(
+    try:
+        path = _collect(cfg)
+    except KeyboardInterrupt:
+        # the finished shards are on disk; the same command resumes from them
+        print("[collect_rollouts] interrupted: the episodes collected so far are saved; rerun the same command "
+              "to resume", file=sys.stderr, flush=True)
+        sys.exit(130)
+    td, meta = load_dataset(path)
+    print(
+        f"dataset {path}: {meta['num_episodes']} episodes, {meta['num_steps']} steps, "
+        f"success rate {meta['success_rate']:.3f} ({time.perf_counter() - start:.1f} s)"
+    )
+
+
+def _collect(cfg: DictConfig):
+    return rollout_dataset(
         cfg.suite,
         policy_config=BCConfig(**OmegaConf.to_container(cfg.policy, resolve=True)),
         tasks=list(cfg.tasks) if cfg.tasks is not None else None,
@@ -36,11 +52,6 @@ def main(cfg: DictConfig) -> None:
         frames_per_batch=cfg.frames_per_batch,
         shard_size=cfg.shard_size,
         progress=cfg.progress,
-    )
-    td, meta = load_dataset(path)
-    print(
-        f"dataset {path}: {meta['num_episodes']} episodes, {meta['num_steps']} steps, "
-        f"success rate {meta['success_rate']:.3f} ({time.perf_counter() - start:.1f} s)"
     )
 
 

@@ -1,4 +1,5 @@
-"""Labelled trajectory datasets in TorchRL's TED layout (see ``DESIGN.md``)."""
+"""Labelled trajectory datasets in TorchRL's TED layout, and their safe storage."""
+from torchrl_tdqc.data.storage import StorageError, atomic_dir, atomic_file, load_tensors, save_tensors
 from torchrl_tdqc.data.trajectories import (
     FORMAT_VERSION,
     REQUIRED_KEYS,
@@ -18,6 +19,11 @@ from torchrl_tdqc.data.trajectories import (
 )
 
 __all__ = [
+    "StorageError",
+    "atomic_dir",
+    "atomic_file",
+    "load_tensors",
+    "save_tensors",
     "FORMAT_VERSION",
     "REQUIRED_KEYS",
     "EpisodeIndex",

@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -36,6 +34,19 @@ from tensordict.utils import NestedKey
 from torchrl.collectors.utils import split_trajectories
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
+
+from torchrl_tdqc.data import storage
+from torchrl_tdqc.data.storage import (
+    StorageError,
+    atomic_dir,
+    is_written_by_us,
+    read_json,
+    read_memmap,
+    recover,
+    verify_manifest,
+    warn_unverified,
+    write_manifest,
+)
 
 __all__ = [
     "FORMAT_VERSION",
@@ -445,6 +456,12 @@ def to_padded_episodes(td: TensorDictBase, *, mask_key: NestedKey = "mask") -> T
         >>> to_padded_episodes(td)["mask"].tolist()
         [[True, True, True], [True, False, False]]
     """
+    if td.batch_dims != 1 or td.batch_size[0] == 0:
+        raise ValueError(
+            f"to_padded_episodes: expected a non-empty flat [N_steps] dataset, got batch_size {tuple(td.batch_size)}"
+        )
+    if "episode" not in td.keys():
+        raise ValueError("to_padded_episodes: key 'episode' not found (see build_dataset)")
     padded = split_trajectories(td, trajectory_key="episode")
     if mask_key != "mask":
         padded.rename_key_("mask", mask_key)
@@ -476,62 +493,141 @@ def episode_replay_buffer(
 # ----------------------------------------------------------------------------------------
 # Storage
 # ----------------------------------------------------------------------------------------
-def save_dataset(td: TensorDictBase, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> Path:
-    """Validates, then writes a dataset memory-mapped with a JSON metadata file.
+def _is_dataset(path: Path) -> bool:
+    """Whether ``path`` is a dataset folder this library wrote (with or without a manifest)."""
+    if is_written_by_us(path, "dataset"):
+        return True
+    # written before manifests: metadata.json with a format version, data/, nothing else
+    names = {p.name for p in path.iterdir()} if path.is_dir() else set()
+    if not names <= {_DATA_DIR, _METADATA_FILE} or not (path / _DATA_DIR).is_dir():
+        return False
+    try:
+        return "format_version" in read_json(path / _METADATA_FILE)
+    except (FileNotFoundError, StorageError, OSError):
+        return False
 
-    The dataset is written under a temporary name beside ``path`` and renamed into
-    place, so an interrupted save leaves a previous dataset at ``path`` intact.
+
+def _check_metadata_tasks(metadata: dict[str, Any], index: EpisodeIndex, where: str) -> None:
+    tasks = metadata.get("tasks")
+    if tasks is None:
+        return
+    if not isinstance(tasks, list):
+        raise ValueError(f"{where}: metadata['tasks'] is a {type(tasks).__name__}; expected a list of task names")
+    bad = index.task_id[(index.task_id < 0) | (index.task_id >= len(tasks))]
+    if len(bad):
+        episode = int(index.episode[index.task_id == bad[0]][0])
+        raise ValueError(
+            f"{where}: key 'task_id' is {int(bad[0])} in episode {episode}, outside metadata['tasks'] "
+            f"({len(tasks)} tasks: ids 0..{len(tasks) - 1})"
+        )
+
+
+def save_dataset(td: TensorDictBase, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> Path:
+    """Validates, then writes a dataset memory-mapped with a JSON metadata file and a manifest.
+
+    The dataset is written under a temporary name beside ``path`` and swapped into place in
+    one atomic step (see :func:`~torchrl_tdqc.data.storage.atomic_dir`), so an interrupted
+    save leaves the previous dataset at ``path`` intact and no temporary folder behind. The
+    manifest (``manifest.json``) records every file's byte count and SHA-256 for
+    :func:`load_dataset` to check.
+
+    Args:
+        td: a ``[N_steps]`` dataset in the trajectory contract.
+        path: the dataset folder; it must be absent, empty, or a dataset written by this
+            function (anything else raises :class:`FileExistsError` and is left untouched).
+        metadata: JSON-serialisable extra metadata. Its ``"tasks"`` list, if given, must
+            cover every ``"task_id"``.
 
     Returns:
         the dataset folder.
+
+    Examples:
+        >>> import tempfile, pathlib, torch
+        >>> from tensordict import TensorDict
+        >>> td = build_dataset([TensorDict({"x": torch.ones(t, 1)}, [t]) for t in (3, 1)],
+        ...                    labels=[1, 0], task_ids=[0, 0])
+        >>> path = save_dataset(td, pathlib.Path(tempfile.mkdtemp()) / "ds", {"tasks": ["reach"]})
+        >>> sorted(p.name for p in path.iterdir())
+        ['data', 'manifest.json', 'metadata.json']
     """
     index = validate_trajectories(td)
     path = Path(path)
+    if metadata is not None and not isinstance(metadata, dict):
+        raise TypeError(f"save_dataset: metadata is a {type(metadata).__name__}; expected a dict")
     metadata = dict(metadata or {})
     try:
         json.dumps(metadata)
-    except TypeError as err:
-        raise TypeError(f"save_dataset: metadata is not JSON-serialisable: {err}") from None
+    except (TypeError, ValueError) as err:
+        raise TypeError(
+            f"save_dataset: metadata is not JSON-serialisable: {err} (convert OmegaConf containers with "
+            "OmegaConf.to_container)"
+        ) from None
+    _check_metadata_tasks(metadata, index, "save_dataset")
     metadata.update(
         format_version=FORMAT_VERSION,
         num_steps=int(td.batch_size[0]),
         num_episodes=len(index),
         success_rate=float(index.success.mean()),
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    try:
+    with atomic_dir(path, may_replace=_is_dataset, what="dataset") as tmp:
         td.memmap(tmp / _DATA_DIR)
+        storage._step("data written")
         (tmp / _METADATA_FILE).write_text(json.dumps(metadata, indent=2, sort_keys=True))
-        old = None
-        if path.exists():
-            old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(path, old)
-        os.replace(tmp, path)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        storage._step("metadata written")
+        write_manifest(tmp, "dataset")
     return path
 
 
-def load_dataset(path: str | os.PathLike, *, validate: bool = True) -> tuple[TensorDict, dict[str, Any]]:
-    """Loads a dataset written by :func:`save_dataset`.
+def load_dataset(
+    path: str | os.PathLike, *, validate: bool = True, writable: bool = False
+) -> tuple[TensorDict, dict[str, Any]]:
+    """Loads a dataset written by :func:`save_dataset`, checked and read-only.
+
+    Nothing is unpickled and nothing is written: ``metadata.json`` and tensordict's
+    ``meta.json`` files are parsed as JSON, a non-tensor entry is refused, every file is
+    checked against the byte count and SHA-256 recorded at save time and against the size
+    its declared shape and dtype imply, and the tensors map the files copy-on-write.
+    A dataset written before checksums were recorded loads with the size checks and a
+    one-time warning. A save that a killed process interrupted is rolled back first.
+
+    Keyword Args:
+        validate (bool): also check the trajectory contract (:func:`validate_trajectories`).
+        writable (bool): return an in-memory copy that can be changed; by default writes
+            into the returned tensors stay in memory and never reach the files.
 
     Returns:
-        ``(td, metadata)``: the memory-mapped ``[N_steps]`` tensordict and its metadata.
+        ``(td, metadata)``: the ``[N_steps]`` tensordict and its metadata.
+
+    Raises:
+        FileNotFoundError: no dataset at ``path``.
+        ValueError: (:class:`~torchrl_tdqc.data.storage.StorageError`) naming the damaged,
+            missing or foreign file, or metadata that disagrees with the data.
     """
     path = Path(path)
+    recover(path)
     if not (path / _METADATA_FILE).is_file() or not (path / _DATA_DIR).is_dir():
         raise FileNotFoundError(f"load_dataset: no dataset at {path} (expected {_DATA_DIR}/ and {_METADATA_FILE})")
-    metadata = json.loads((path / _METADATA_FILE).read_text())
+    checked = verify_manifest(path, "dataset")
+    metadata = read_json(path / _METADATA_FILE)
     if metadata.get("format_version") != FORMAT_VERSION:
         raise ValueError(
-            f"load_dataset: {path} has format_version {metadata.get('format_version')}; "
+            f"load_dataset: {path / _METADATA_FILE} has format_version {metadata.get('format_version')}; "
             f"this library reads version {FORMAT_VERSION}"
         )
-    td = TensorDict.load_memmap(path / _DATA_DIR)
-    if validate:
-        validate_trajectories(td)
-    return td, metadata
-
+    if not checked:
+        extra = sorted(p.name for p in path.iterdir() if p.name not in (_DATA_DIR, _METADATA_FILE))
+        if extra:
+            raise StorageError(f"load_dataset: {path / extra[0]} is not part of a dataset (not loaded)")
+        warn_unverified(path, "dataset", "Re-save it with save_dataset(*load_dataset(path)) to record them.")
+    td = read_memmap(path / _DATA_DIR)
+    if td.batch_dims != 1 or "episode" not in td.keys() or "task_id" not in td.keys():
+        raise StorageError(f"load_dataset: {path / _DATA_DIR} is not a flat dataset with 'episode' and 'task_id'")
+    index = validate_trajectories(td) if validate else episode_index(td)
+    for key, found in (("num_steps", int(td.batch_size[0])), ("num_episodes", len(index))):
+        if key in metadata and metadata[key] != found:
+            raise StorageError(
+                f"load_dataset: {path / _METADATA_FILE} says {key}={metadata[key]} but {path / _DATA_DIR} holds "
+                f"{found}; the files do not belong together"
+            )
+    _check_metadata_tasks(metadata, index, f"load_dataset: {path}")
+    return (td.clone() if writable else td), metadata

@@ -67,6 +67,7 @@ class MLPSuccessPredictor(TensorDictSequential):
             ValueHead(num_bins=num_bins, out_key=out_key),
         )
         self.num_bins = num_bins
+        self.input_shape = (flat,) if isinstance(input_shape, int) else tuple(int(d) for d in input_shape)
 
     @property
     def support(self):

@@ -129,6 +129,7 @@ class RecurrentSuccessPredictor(TensorDictSequential):
             ValueHead(num_bins=num_bins, out_key=out_key),
         )
         self.num_bins = num_bins
+        self.input_shape = (flat,) if isinstance(input_shape, int) else tuple(int(d) for d in input_shape)
         self.rnn_type = rnn
         self.hidden_size = hidden_size
         self.recurrent_state_keys = state_keys

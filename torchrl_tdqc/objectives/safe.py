@@ -11,7 +11,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from torchrl_tdqc._segments import segment_cumsum
-from torchrl_tdqc.objectives.weights import masked_mean, rollout_class_weights
+from torchrl_tdqc.objectives.weights import check_class_weights, masked_mean, rollout_class_weights
 
 __all__ = ["SafeCumulativeLoss", "cumulative_failure_score"]
 
@@ -50,7 +50,8 @@ class SafeCumulativeLoss(LossModule):
 
     Keyword Args:
         class_weights (str, Tensor or None): ``"balanced"`` (default): ``w_c = N / (n_c + 1)``
-            over the batch's rollouts; a tensor ``[w_fail, w_succ]``; or ``None``.
+            over the batch's rollouts; a float tensor ``[w_fail, w_succ]`` of finite weights
+            >= 0, not both 0; or ``None``. Anything else raises ``TypeError``.
 
     Reads: the network's in_keys, ``"is_init"`` ``[B, T, 1]``, ``"mask"`` ``[B, T]``,
     ``"success"`` ``[B, T, 1]``. Returns ``"loss_value"`` and ``"score_mean"`` (detached).
@@ -97,8 +98,7 @@ class SafeCumulativeLoss(LossModule):
         *,
         class_weights: Literal["balanced"] | torch.Tensor | None = "balanced",
     ) -> None:
-        if isinstance(class_weights, str) and class_weights != "balanced":
-            raise ValueError(f"SafeCumulativeLoss: class_weights={class_weights!r}; expected 'balanced', a tensor or None")
+        class_weights = check_class_weights(class_weights, "SafeCumulativeLoss")
         super().__init__()
         self.class_weights = class_weights
         self.convert_to_functional(network, "network", create_target_params=False)

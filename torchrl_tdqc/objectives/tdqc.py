@@ -1,24 +1,74 @@
 """TDQC: temporal-difference value learning of P(success) as a TorchRL loss."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
+from torchrl.objectives.value import TD0Estimator, TD1Estimator, TDLambdaEstimator, ValueEstimatorBase
 
 from torchrl_tdqc.objectives.hl_gauss import hl_gauss_projection
-from torchrl_tdqc.objectives.weights import masked_mean, rollout_class_weights
+from torchrl_tdqc.objectives.weights import check_class_weights, masked_mean, rollout_class_weights
 
 __all__ = ["TDQCLoss"]
 
 _EPS = 1e-6
+_ESTIMATOR_CLASSES = {
+    TD0Estimator: ValueEstimators.TD0,
+    TD1Estimator: ValueEstimators.TD1,
+    TDLambdaEstimator: ValueEstimators.TDLambda,
+}
+
+
+def _estimator_enum(value_type) -> ValueEstimators:
+    """A ``ValueEstimators`` member from itself or its name, any case (``"tdlambda"``, ``"TD0"``)."""
+    if isinstance(value_type, ValueEstimators):
+        return value_type
+    if isinstance(value_type, str):
+        for member in ValueEstimators:
+            if value_type.lower() in (member.name.lower(), str(member.value).lower()):
+                return member
+        raise ValueError(
+            f"TDQCLoss.make_value_estimator: unknown estimator {value_type!r}; expected one of "
+            "'td0', 'td1', 'tdlambda' (or a ValueEstimators member, an estimator class or instance)"
+        )
+    raise TypeError(
+        f"TDQCLoss.make_value_estimator: value_type is a {type(value_type).__name__}; expected a ValueEstimators "
+        "member, its name, an estimator class or an estimator instance"
+    )
+
+
+def _check_estimator_class(cls: type) -> ValueEstimators:
+    for known, kind in _ESTIMATOR_CLASSES.items():
+        if issubclass(cls, known):
+            return kind
+    raise NotImplementedError(
+        f"TDQCLoss: estimator {cls.__name__} is not supported; use TD0Estimator, TD1Estimator or TDLambdaEstimator"
+    )
+
+
+def _check_gamma_lmbda(gamma, lmbda) -> None:
+    for name, value, low_open in (("gamma", gamma, True), ("lmbda", lmbda, False)):
+        if value is None:
+            continue
+        if isinstance(value, torch.Tensor):
+            if value.numel() != 1:
+                continue  # a per-sample tensor is TorchRL's business
+            value = float(value)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise TypeError(f"TDQCLoss.make_value_estimator: {name}={value!r}; expected a float")
+        ok = (0 < value <= 1) if low_open else (0 <= value <= 1)
+        if not ok:
+            interval = "(0, 1]" if low_open else "[0, 1]"
+            raise ValueError(f"TDQCLoss.make_value_estimator: {name}={value}; expected a float in {interval}")
 
 
 class TDQCLoss(LossModule):
@@ -51,18 +101,31 @@ class TDQCLoss(LossModule):
         loss_function (str): ``"l2"`` (default, squared error) or ``"bce"`` (binary
             cross-entropy against the soft target). Ignored with a categorical network.
         class_weights (str, Tensor or None): ``"balanced"`` (default, as the paper):
-            rollout-level inverse frequency in the batch, ``w_c = N / (n_c + 1)``; a tensor
-            ``[w_fail, w_succ]``; or ``None``. Weights change the minimiser away from
-            P(success) when the classes are unbalanced: use ``None`` for calibration studies.
+            rollout-level inverse frequency in the batch, ``w_c = N / (n_c + 1)``; a float
+            tensor ``[w_fail, w_succ]`` of finite weights >= 0, not both 0; or ``None``.
+            Anything else (a list, a tuple, a number) raises ``TypeError``. Weights change
+            the minimiser away from P(success) when the classes are unbalanced: use ``None``
+            for calibration studies.
         delay_value (bool): keep a target network (``create_target_params=True``), moved
             by ``HardUpdate``/``SoftUpdate``. Defaults to ``True``; ``False`` bootstraps
             from the online parameters (detached).
-        sigma_ratio (float): HL-Gauss ``sigma / bin width``. Defaults to 0.75.
+        sigma_ratio (float): HL-Gauss ``sigma / bin width``, > 0. Defaults to 0.75.
 
-    Reads (``[B, T]`` and per-step shape):
+    Reads (``[B, T]`` and per-step shape), all listed in :attr:`in_keys`:
         ``value_network.in_keys`` (``"is_init"`` ``[B, T, 1]`` resets a recurrent state),
         ``("next", "reward"|"done"|"terminated")`` ``[B, T, 1]``, ``"mask"`` ``[B, T]``,
-        ``"success"`` ``[B, T, 1]`` (class weights), optionally ``("next", <obs key>)``.
+        ``"success"`` ``[B, T, 1]`` (class weights), ``("next", <obs key>)`` (bootstrapping
+        rows that end without terminating) and, if present, ``"episode"`` ``[B, T]`` (named
+        in errors). Like TorchRL's losses, it can be called with keyword tensors instead of
+        a tensordict (``loss(features=..., next_reward=..., mask=...)``, nested keys joined
+        by ``"_"``); it then returns the tuple of :attr:`out_keys`.
+
+    Raises:
+        ValueError: in the constructor, for a hyperparameter out of range; in
+            :meth:`forward`, naming the key and the episode, for a batch with no real step,
+            a NaN or inf on a real step, a reward or target outside [0, 1], or a feature of
+            the wrong per-step shape (naming the expected and the found shape).
+        TypeError: a feature of the wrong dtype.
 
     Returns:
         a TensorDict with ``"loss_value"`` (differentiable) and the detached diagnostics
@@ -136,19 +199,21 @@ class TDQCLoss(LossModule):
     ) -> None:
         if loss_function not in ("l2", "bce"):
             raise ValueError(f"TDQCLoss: loss_function={loss_function!r}; expected 'l2' or 'bce'")
-        if isinstance(class_weights, str) and class_weights != "balanced":
-            raise ValueError(f"TDQCLoss: class_weights={class_weights!r}; expected 'balanced', a tensor or None")
-        if isinstance(class_weights, torch.Tensor) and class_weights.shape != (2,):
-            raise ValueError(
-                f"TDQCLoss: class_weights tensor has shape {tuple(class_weights.shape)}; expected [2] = [w_fail, w_succ]"
-            )
+        class_weights = check_class_weights(class_weights, "TDQCLoss")
+        if isinstance(sigma_ratio, bool) or not isinstance(sigma_ratio, (int, float)) or not (
+            math.isfinite(sigma_ratio) and sigma_ratio > 0
+        ):
+            raise ValueError(f"TDQCLoss: sigma_ratio={sigma_ratio!r}; expected a finite float > 0")
+        if not isinstance(delay_value, bool):
+            raise TypeError(f"TDQCLoss: delay_value={delay_value!r}; expected a bool")
         if not hasattr(value_network, "in_keys"):
             raise TypeError(f"TDQCLoss: value_network must be a TensorDict module, got {type(value_network).__name__}")
         super().__init__()
         self.loss_function = loss_function
         self.class_weights = class_weights
         self.delay_value = delay_value
-        self.sigma_ratio = sigma_ratio
+        self.sigma_ratio = float(sigma_ratio)
+        self.input_shape = getattr(value_network, "input_shape", None)
         self.num_bins = getattr(value_network, "num_bins", None)
         support = getattr(value_network, "support", None)
         self.register_buffer("support", None if support is None else support.detach().clone())
@@ -165,25 +230,57 @@ class TDQCLoss(LossModule):
         return keys
 
     # ------------------------------------------------------------------ estimator
-    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams) -> None:
+    def make_value_estimator(self, value_type=None, **hyperparams) -> "TDQCLoss":
         """Builds the target estimator (``TD0`` by default) with ``gamma = 1`` unless given.
 
-        ``TDLambda`` defaults to ``lmbda = 0.8`` (the paper) and falls back to the
-        non-vectorised recursion when ``gamma * lmbda < 1e-7`` (TorchRL's vectorised
-        version fails there). The network is never called by the estimator (next values
-        are passed in), so ``deactivate_vmap=True``.
+        ``value_type`` is what :meth:`torchrl.objectives.LossModule.make_value_estimator`
+        takes: a :class:`~torchrl.objectives.utils.ValueEstimators` member or its name
+        (``"td0"``, ``"td1"``, ``"tdlambda"``, any case), an estimator class (built with
+        ``hyperparams``) or an estimator instance (used as it is). Only TD(0), TD(1) and
+        TD(lambda) are supported. ``TDLambda`` defaults to ``lmbda = 0.8`` (the paper) and
+        falls back to the non-vectorised recursion when ``gamma * lmbda < 1e-7`` (TorchRL's
+        vectorised version fails there), whichever way it is named. The network is never
+        called by the estimator (next values are passed in), so ``deactivate_vmap=True``.
+
+        Raises:
+            ValueError: an unknown name, ``gamma`` outside (0, 1] or ``lmbda`` outside [0, 1].
+            NotImplementedError: an estimator other than TD(0), TD(1) or TD(lambda).
+
+        Returns:
+            self, for chaining.
         """
         if value_type is None:
             value_type = self.default_value_estimator
+        if isinstance(value_type, ValueEstimatorBase):
+            _check_estimator_class(type(value_type))
+            _check_gamma_lmbda(value_type.gamma, getattr(value_type, "lmbda", None))
+            LossModule.make_value_estimator(self, value_type)
+            self._forward_value_estimator_keys()
+            return self
+        if isinstance(value_type, type) and issubclass(value_type, ValueEstimatorBase):
+            kind = _check_estimator_class(value_type)
+        else:
+            kind = _estimator_enum(value_type)
+            if kind not in self.SUPPORTED_VALUE_ESTIMATORS:
+                raise NotImplementedError(
+                    f"TDQCLoss: value estimator {kind.name} is not supported; use one of "
+                    f"{[v.name for v in self.SUPPORTED_VALUE_ESTIMATORS]}"
+                )
         hyperparams.setdefault("gamma", 1.0)
         hyperparams.setdefault("deactivate_vmap", True)
-        if value_type == ValueEstimators.TDLambda:
+        if kind == ValueEstimators.TDLambda:
             hyperparams.setdefault("lmbda", 0.8)
-            if float(hyperparams["gamma"]) * float(hyperparams["lmbda"]) < 1e-7:
-                hyperparams.setdefault("vectorized", False)
+        _check_gamma_lmbda(hyperparams["gamma"], hyperparams.get("lmbda"))
+        if kind == ValueEstimators.TDLambda and float(hyperparams["gamma"]) * float(hyperparams["lmbda"]) < 1e-7:
+            hyperparams.setdefault("vectorized", False)
+        if isinstance(value_type, type):
+            hyperparams.setdefault("value_network", None)
+            LossModule.make_value_estimator(self, value_type, **hyperparams)
+            self._forward_value_estimator_keys()
+            return self
         dispatch_value_estimator(
             self,
-            value_type,
+            kind,
             supported=self.SUPPORTED_VALUE_ESTIMATORS,
             tensor_keys={
                 "value_target": self.tensor_keys.value_target,
@@ -194,6 +291,7 @@ class TDQCLoss(LossModule):
             },
             **hyperparams,
         )
+        return self
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         if self._value_estimator is not None:
@@ -211,15 +309,22 @@ class TDQCLoss(LossModule):
         if self._in_keys is None:
             keys = [
                 *self.value_network.in_keys,
+                *[("next", key) for key in self._obs_keys()],
                 ("next", self.tensor_keys.reward),
                 ("next", self.tensor_keys.done),
                 ("next", self.tensor_keys.terminated),
                 self.tensor_keys.mask,
             ]
-            if self.class_weights == "balanced":
-                keys += [self.tensor_keys.success, self.tensor_keys.is_init]
+            if self.class_weights is not None:
+                keys.append(self.tensor_keys.success)
+            if isinstance(self.class_weights, str):
+                keys.append(self.tensor_keys.is_init)
             self._in_keys = list(dict.fromkeys(keys))
         return self._in_keys
+
+    def _obs_keys(self) -> list[NestedKey]:
+        """The network's observation keys (not ``is_init`` nor a recurrent state)."""
+        return [k for k in self.value_network.in_keys if k != "is_init" and k not in self._recurrent_keys]
 
     # ------------------------------------------------------------------ helpers
     def _check_batch(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -241,7 +346,59 @@ class TDQCLoss(LossModule):
         steps = torch.arange(mask.shape[-1], device=mask.device)
         if not torch.equal(mask, steps < lengths.unsqueeze(-1)):
             raise ValueError(f"TDQCLoss: key {self.tensor_keys.mask!r}: padding must come after each row's real steps")
+        if not bool(mask.any()):
+            raise ValueError(
+                f"TDQCLoss: key {self.tensor_keys.mask!r} is False everywhere: the batch of "
+                f"{tuple(mask.shape)} holds no real step (all padding), so there is nothing to learn from"
+            )
+        self._check_inputs(tensordict, mask, keys)
         return mask
+
+    def _episode_name(self, tensordict: TensorDictBase, bad: torch.Tensor) -> str:
+        """``"episode <id>"`` (or ``"row <b>"``) of the first True of a ``[B, T]`` boolean."""
+        row, step = (int(i) for i in bad.nonzero()[0])
+        if "episode" in tensordict.keys():
+            return f"episode {int(tensordict.get('episode').reshape(bad.shape)[row, step])} (row {row}, step {step})"
+        return f"row {row}, step {step}"
+
+    def _check_inputs(self, tensordict: TensorDictBase, mask: torch.Tensor, keys) -> None:
+        """Per-step shapes, dtypes and values of the real steps, each error naming key and episode."""
+        batch = tuple(mask.shape)
+        obs_keys = self._obs_keys()
+        expected_dtype = next((p.dtype for p in self.value_network_params.values(True, True)), None)
+        for key in obs_keys:
+            if key not in keys:
+                raise ValueError(f"TDQCLoss: key {key!r} (read by the value network) not found in the batch")
+            value = tensordict.get(key)
+            if (
+                self.input_shape is not None
+                and len(obs_keys) == 1
+                and tuple(value.shape[2:]) != tuple(self.input_shape)
+            ):
+                raise ValueError(
+                    f"TDQCLoss: key {key!r} has per-step shape {tuple(value.shape[2:])} (batch shape "
+                    f"{tuple(value.shape)}); the value network expects {tuple(self.input_shape)}, i.e. "
+                    f"{(*batch, *self.input_shape)}"
+                )
+            if value.is_floating_point() and expected_dtype is not None and value.dtype != expected_dtype:
+                raise TypeError(
+                    f"TDQCLoss: key {key!r} has dtype {value.dtype}; the value network expects {expected_dtype}"
+                )
+        for key in [*obs_keys, ("next", self.tensor_keys.reward)]:
+            value = tensordict.get(key)
+            if not value.is_floating_point():
+                continue
+            bad = ~torch.isfinite(value.reshape(*batch, -1)).all(-1) & mask
+            if bad.any():
+                raise ValueError(f"TDQCLoss: key {key!r} is NaN or inf in {self._episode_name(tensordict, bad)}")
+        reward = tensordict.get(("next", self.tensor_keys.reward)).reshape(*batch, -1)
+        bad = ((reward < 0) | (reward > 1)).any(-1) & mask
+        if bad.any():
+            found = float(reward.reshape(*batch, -1)[bad][0, 0])
+            raise ValueError(
+                f"TDQCLoss: key {('next', self.tensor_keys.reward)!r} is {found} in "
+                f"{self._episode_name(tensordict, bad)}; a success reward lies in [0, 1]"
+            )
 
     def _network_input(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict.select(*self.value_network.in_keys, strict=False)
@@ -317,7 +474,7 @@ class TDQCLoss(LossModule):
         terminated = nxt(self.tensor_keys.terminated) | pad
         done = nxt(self.tensor_keys.done) | pad | row_end.unsqueeze(-1) | terminated
         estimator = self.value_estimator
-        if self.value_type == ValueEstimators.TD1 and bool(terminated[row_end.unsqueeze(-1)].all()):
+        if isinstance(estimator, TD1Estimator) and bool(terminated[row_end.unsqueeze(-1)].all()):
             next_value = torch.zeros_like(reward)  # Monte-Carlo: nothing is bootstrapped
         else:
             next_value = self._next_values(tensordict, net_in, mask, row_end).reshape(batch, time, 1)
@@ -332,6 +489,16 @@ class TDQCLoss(LossModule):
         )
         with torch.no_grad():
             target = estimator.value_estimate(estimator_in, next_value=next_value).reshape(batch, time, 1)
+        real = mask.unsqueeze(-1)
+        bad = (~torch.isfinite(target) | (target < -1e-4) | (target > 1 + 1e-4)) & real
+        if bad.any():
+            found = float(target[bad][0])
+            raise ValueError(
+                f"TDQCLoss: key {self.tensor_keys.value_target!r} is {found} in "
+                f"{self._episode_name(tensordict, bad.squeeze(-1))}; a target of P(success) lies in [0, 1] "
+                "(a NaN bootstrapped value, or gamma/rewards outside the contract)"
+            )
+        # rounding only: values outside [0, 1] by more than 1e-4 were refused above
         return torch.where(pad, torch.zeros_like(target), target.clamp(0.0, 1.0))
 
     def value_targets(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -339,7 +506,9 @@ class TDQCLoss(LossModule):
         mask = self._check_batch(tensordict)
         return self._targets(tensordict, self._clean_input(tensordict, mask), mask)
 
+    @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """The loss of a ``[B, T]`` batch of padded episodes (see the class docstring)."""
         mask = self._check_batch(tensordict)
         batch, time = mask.shape
         net_in = self._clean_input(tensordict, mask)

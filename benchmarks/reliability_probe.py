@@ -1,0 +1,672 @@
+"""Tries the bad inputs and faults of issue 10 against a checkout and counts the outcomes.
+
+    PYTHONPATH=/work/main python benchmarks/reliability_probe.py --root /work/main   # today's main
+    python benchmarks/reliability_probe.py --root .                                  # this branch
+
+Every case is classified as one of
+
+- ``clear``: a ValueError / TypeError / FileNotFoundError before any work, whose message names
+  what was wrong;
+- ``right``: the input is valid and the behaviour is the correct one;
+- ``deep``: an exception without a hint (wrong type, no name), or a clear one only after the
+  dataset was built / jobs ran ("late");
+- ``silent``: accepted, and the result is wrong;
+- ``data loss``: files on disk changed or deleted;
+- ``code run``: foreign code ran.
+
+The Ctrl-C case of ``collect_rollouts.py`` needs MetaWorld and a policy in the cache; it is
+run with ``--collect`` only (slow).
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import io
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from collections import Counter
+from pathlib import Path
+
+warnings.filterwarnings("ignore")
+
+parser = argparse.ArgumentParser()
+parser.add_argument("--root", default=".")
+parser.add_argument("--collect", action="store_true")
+parser.add_argument("--only", default=None)
+args = parser.parse_args()
+ROOT = Path(args.root).resolve()
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "trainers"))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from tensordict import NonTensorData, TensorDict  # noqa: E402
+
+import torchrl_tdqc  # noqa: E402
+
+assert Path(torchrl_tdqc.__file__).resolve().is_relative_to(ROOT), torchrl_tdqc.__file__
+from torchrl_tdqc.data import build_dataset, load_dataset, save_dataset, to_padded_episodes  # noqa: E402
+from torchrl_tdqc.data.synthetic import HiddenProgressTask  # noqa: E402
+
+TMP = Path(tempfile.mkdtemp(prefix="tdqc-probe-"))
+os.environ.setdefault("TORCHRL_TDQC_HOME", str(TMP / "home"))
+os.environ["WANDB_MODE"] = "offline"
+RESULTS: list[tuple[str, str, str]] = []
+
+
+def record(name: str, category: str, note: str = "") -> None:
+    RESULTS.append((name, category, note))
+    print(f"{category:10s} {name}: {note[:150]}", flush=True)
+
+
+def tree_bytes(path: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(path.rglob("*"))
+        if p.is_file()
+    }
+
+
+def classify_error(fn, *hints, types=(ValueError, TypeError, FileNotFoundError)):
+    """'clear' if fn raises an allowed error naming every hint, 'deep' for other errors, None if no error."""
+    try:
+        fn()
+    except types as err:
+        msg = str(err).lower()
+        missing = [h for h in hints if h.lower() not in msg]
+        return ("clear" if not missing else "deep"), f"{type(err).__name__}: {err}"[:300]
+    except Exception as err:  # noqa: BLE001
+        return "deep", f"{type(err).__name__}: {err}"[:300]
+    return None, "no error"
+
+
+def case(name):
+    def wrap(fn):
+        if args.only and args.only not in name:
+            return fn
+        try:
+            fn(name)
+        except Exception as err:  # noqa: BLE001  (a probe that breaks is a deep error of the code)
+            record(name, "deep", f"probe raised {type(err).__name__}: {err}")
+        return fn
+
+    return wrap
+
+
+def small_dataset(n_eps=12, tasks=3, seed=0):
+    return HiddenProgressTask(num_tasks=tasks).sample(n_eps, seed=seed)
+
+
+def saved(name, td=None, meta=None):
+    path = TMP / name
+    save_dataset(td if td is not None else small_dataset(), path, meta or {"tasks": ["a", "b", "c"]})
+    return path
+
+
+def data_file(path: Path, key: str = "features") -> Path:
+    hits = sorted(path.rglob(f"{key}.memmap"))
+    return hits[0]
+
+
+def _or_silent(result):
+    cat, note = result
+    return (cat or "silent"), note
+
+
+# ----------------------------------------------------------------------------------------- trainers
+_STATE = {"work": False}
+
+
+def run_trainer(overrides, script="offline_calibrate"):
+    """Runs a trainer in-process with tiny settings; records whether dataset/job work started."""
+    from hydra import compose, initialize_config_dir
+
+    import calibration_lib.inputs as inputs
+    import offline_calibrate
+
+    _STATE["work"] = False
+    real_build, real_job = inputs._build_synthetic, offline_calibrate.run_job
+
+    def spy(real):
+        def wrapped(*a, **k):
+            _STATE["work"] = True
+            return real(*a, **k)
+
+        return wrapped
+
+    inputs._build_synthetic, offline_calibrate.run_job = spy(real_build), spy(real_job)
+    os.environ["TORCHRL_TDQC_HOME"] = tempfile.mkdtemp(dir=TMP)  # a fresh cache: the dataset is built
+    run_dir = Path(tempfile.mkdtemp(dir=TMP))
+    small = ["logger=none", "launcher.num_workers=1", "progress=false", "train.epochs=1", "train.patience=1",
+             "train.batch_episodes=32", "train.model.rnn_hidden=8", "train.model.safe_hidden=8",
+             "train.model.mlp_hidden=8", "train.model.head_hidden=8", "methods=[constant,RNN-TDQC]",
+             "seeds.tuning=[0]", "seeds.eval=[1]", "tuning.grid.lr=[0.003]", "evaluation.alphas=[0.3]"]
+    base = ["dataset=synthetic", "dataset.num_episodes=120"] if not any(o.startswith("dataset=") for o in overrides) \
+        else []
+    try:
+        with initialize_config_dir(config_dir=str(ROOT / "trainers" / "config"), version_base=None):
+            cfg = compose("offline_calibrate", overrides=[f"run_dir={run_dir}", *base, *small, *overrides])
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            return offline_calibrate.run(cfg)
+    finally:
+        inputs._build_synthetic, offline_calibrate.run_job = real_build, real_job
+
+
+# ----------------------------------------------------------------------------------------- loading
+@case("load: pickled payload (load_dataset and offline_calibrate dataset=path)")
+def _(name):
+    path = saved("pickled")
+    marker = TMP / "PWNED"
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    evil = TensorDict({"evil": NonTensorData(Evil(), batch_size=[])}, [])
+    evil.memmap(TMP / "evil-src")
+    shutil.copytree(TMP / "evil-src" / "evil", path / "data" / "evil")
+    meta = json.loads((path / "data" / "meta.json").read_text())
+    meta["evil"] = {"type": "NonTensorData"}
+    (path / "data" / "meta.json").write_text(json.dumps(meta))
+    cat, note = classify_error(lambda: load_dataset(path), "evil")
+    cat2, note2 = classify_error(lambda: run_trainer(["dataset=path", f"dataset.path={path}"]), "evil")
+    if marker.exists():
+        record(name, "code run", "the payload ran")
+    else:
+        record(name, cat if cat == cat2 else "deep", note + " | " + note2)
+
+
+def _damaged(name, damage, hint_file=True):
+    path = saved(name.replace(" ", "_").replace(":", ""))
+    target = data_file(path)
+    damage(target)
+    before = tree_bytes(path)
+    cat, note = classify_error(lambda: load_dataset(path), target.name if hint_file else "")
+    cat2, note2 = classify_error(
+        lambda: run_trainer(["dataset=path", f"dataset.path={path}"]), target.name if hint_file else ""
+    )
+    after = tree_bytes(path)
+    if before != after:
+        return "data loss", "files on disk changed: " + note
+    if cat is None or cat2 is None:
+        return "silent", f"load_dataset: {note}; trainer: {note2}"
+    return (cat if cat == cat2 else "deep"), note + " | " + note2
+
+
+@case("load: truncated memmap")
+def _(name):
+    record(name, *_damaged(name, lambda f: f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])))
+
+
+@case("load: empty memmap")
+def _(name):
+    record(name, *_damaged(name, lambda f: f.write_bytes(b"")))
+
+
+@case("load: 0xff-damaged memmap (step_count)")
+def _(name):
+    def damage(f):
+        f = f.parent / "step_count.memmap"
+        raw = bytearray(f.read_bytes())
+        raw[8:16] = b"\xff" * 8
+        f.write_bytes(bytes(raw))
+        return f
+
+    path = saved("ff-ids")
+    target = damage(data_file(path))
+    cat, note = classify_error(lambda: load_dataset(path), target.name)
+    record(name, cat or "silent", note)
+
+
+@case("load: 0xff-damaged memmap (features)")
+def _(name):
+    def damage(f):
+        raw = bytearray(f.read_bytes())
+        raw[4:8] = b"\xff" * 4
+        f.write_bytes(bytes(raw))
+
+    record(name, *_damaged(name, damage))
+
+
+@case("load: loaded dataset is writable (td['features'][0,0] = 1)")
+def _(name):
+    path = saved("writable")
+    before = tree_bytes(path)
+    td, _ = load_dataset(path)
+    try:
+        td["features"][0, 0] = 1.0
+    except Exception as err:  # noqa: BLE001
+        record(name, "right", f"write refused: {type(err).__name__}")
+        return
+    del td
+    record(name, "right" if tree_bytes(path) == before else "data loss", "")
+
+
+@case("load: corrupt metadata.json")
+def _(name):
+    path = saved("corrupt-meta")
+    (path / "metadata.json").write_text("{not json")
+    record(name, *_or_silent(classify_error(lambda: load_dataset(path), "metadata.json")))
+
+
+@case("load: metadata.json is a JSON list")
+def _(name):
+    path = saved("list-meta")
+    (path / "metadata.json").write_text("[1, 2]")
+    record(name, *_or_silent(classify_error(lambda: load_dataset(path), "metadata.json")))
+
+
+@case("load: missing dataset folder")
+def _(name):
+    record(name, *_or_silent(classify_error(lambda: load_dataset(TMP / "nothing"), "nothing")))
+
+
+@case("load: task ids outside metadata['tasks']")
+def _(name):
+    path = saved("tasks-outside", meta={"tasks": ["only-one"]})
+    record(name, *_or_silent(classify_error(lambda: load_dataset(path), "task")))
+
+
+@case("load: num_episodes disagrees with the data")
+def _(name):
+    path = saved("num-eps")
+    meta = json.loads((path / "metadata.json").read_text())
+    meta["num_episodes"] += 5
+    (path / "metadata.json").write_text(json.dumps(meta))
+    record(name, *_or_silent(classify_error(lambda: load_dataset(path), "num_episodes")))
+
+
+# ----------------------------------------------------------------------------------------- saving
+@case("save: onto a folder of user files")
+def _(name):
+    user = TMP / "user-files"
+    user.mkdir()
+    (user / "thesis.tex").write_text("precious")
+    before = tree_bytes(user)
+    cat, note = classify_error(lambda: save_dataset(small_dataset(), user), "user-files")
+    if not user.exists() or tree_bytes(user) != before:
+        record(name, "data loss", "the user's files were deleted")
+    else:
+        record(name, cat or "silent", note)
+
+
+@case("save: crash between the renames leaves no dataset")
+def _(name):
+    path = saved("crash")
+    real = os.replace
+    calls = {"n": 0}
+
+    def flaky(src, dst):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise OSError("injected crash")
+        return real(src, dst)
+
+    lost = []
+    for k in range(1, 6):
+        calls["n"] = 0
+
+        def flaky_k(src, dst, k=k):
+            calls["n"] += 1
+            if calls["n"] == k:
+                raise OSError("injected crash")
+            return real(src, dst)
+
+        os.replace = flaky_k
+        try:
+            save_dataset(small_dataset(seed=k), path, {"tasks": ["a", "b", "c"]})
+        except OSError:
+            pass
+        finally:
+            os.replace = real
+        try:
+            load_dataset(path)
+        except Exception as err:  # noqa: BLE001
+            lost.append(f"step {k}: {type(err).__name__}")
+    record(name, "data loss" if lost else "right", "; ".join(lost))
+
+
+@case("save: failed save leaks .tmp folders")
+def _(name):
+    path = saved("leak")
+    bad = small_dataset()
+    import torchrl_tdqc.data.trajectories as traj
+
+    real = TensorDict.memmap
+
+    def boom(self, *a, **k):
+        real(self, *a, **k)
+        raise KeyboardInterrupt
+
+    TensorDict.memmap = boom
+    try:
+        save_dataset(bad, path, {})
+    except KeyboardInterrupt:
+        pass
+    finally:
+        TensorDict.memmap = real
+    leftovers = [p.name for p in path.parent.iterdir() if p.name.startswith(f".{path.name}.")]
+    # a killed save (SIGKILL) cannot clean up; the next save must
+    tmp = path.parent / f".{path.name}.tmp-999999-deadbeef"
+    tmp.mkdir()
+    (tmp / "junk").write_bytes(b"x" * 1000)
+    save_dataset(small_dataset(), path, {"tasks": ["a", "b", "c"]})
+    leftovers += [p.name for p in path.parent.iterdir() if p.name.startswith(f".{path.name}.")]
+    record(name, "data loss" if leftovers else "right", f"left: {leftovers}")
+    del traj
+
+
+@case("shards: damaged shard merged into the final dataset")
+def _(name):
+    try:
+        from envs import rollouts
+    except Exception as err:  # noqa: BLE001
+        record(name, "deep", f"envs import: {err}")
+        return
+    partial = TMP / "coll.partial"
+    partial.mkdir()
+    td = small_dataset(4).exclude("next")
+    td.set("episode_index", td.get("episode"))
+    writer = getattr(rollouts, "_write_shard", None)
+    if writer is not None:
+        writer(partial / "shard-00000", td)
+    else:
+        td.memmap(partial / "shard-00000")
+    f = data_file(partial / "shard-00000")
+    f.write_bytes(f.read_bytes()[:10])
+    cat, note = classify_error(lambda: rollouts._read_shards(partial), "shard-00000")
+    record(name, cat or "data loss", note)
+
+
+# ----------------------------------------------------------------------------------------- the loss
+def _loss_setup(**kwargs):
+    from torchrl_tdqc.modules import RecurrentSuccessPredictor
+    from torchrl_tdqc.objectives import TDQCLoss
+
+    torch.manual_seed(0)
+    eps = [
+        TensorDict({"features": torch.randn(t, 3), "task_id": torch.zeros(t, dtype=torch.long)}, [t]) for t in (5, 3)
+    ]
+    batch = to_padded_episodes(build_dataset(eps, labels=[1, 0]))
+    net = RecurrentSuccessPredictor("features", 3, hidden_size=8)
+    return TDQCLoss(net, **kwargs), batch, net
+
+
+@case("loss: make_value_estimator('tdlambda') gets lambda 0.8")
+def _(name):
+    from torchrl.objectives.utils import ValueEstimators
+
+    loss, batch, _ = _loss_setup(class_weights=None)
+    loss.make_value_estimator("tdlambda")
+    got = float(loss._value_estimator.lmbda if hasattr(loss._value_estimator, "lmbda") else -1)
+    loss2, _, _ = _loss_setup(class_weights=None)
+    loss2.make_value_estimator(ValueEstimators.TDLambda)
+    want = float(loss2._value_estimator.lmbda)
+    record(name, "right" if abs(got - 0.8) < 1e-6 and abs(want - 0.8) < 1e-6 else "silent", f"lmbda={got}")
+
+
+@case("loss: make_value_estimator('tdlambda', lmbda=0)")
+def _(name):
+    loss, batch, _ = _loss_setup(class_weights=None)
+    cat, note = classify_error(lambda: (loss.make_value_estimator("tdlambda", lmbda=0.0), loss(batch)))
+    record(name, "right" if cat is None else "deep", note)
+
+
+@case("loss: estimator instance")
+def _(name):
+    from torchrl.objectives.value import TD0Estimator
+
+    loss, batch, net = _loss_setup(class_weights=None)
+    cat, note = classify_error(lambda: (loss.make_value_estimator(TD0Estimator(gamma=1.0, value_network=None)),
+                                        loss(batch)))
+    record(name, "right" if cat is None else "deep", note)
+
+
+@case("loss: estimator class")
+def _(name):
+    from torchrl.objectives.value import TDLambdaEstimator
+
+    loss, batch, net = _loss_setup(class_weights=None)
+    cat, note = classify_error(lambda: (loss.make_value_estimator(TDLambdaEstimator, gamma=1.0, lmbda=0.5),
+                                        loss(batch)))
+    record(name, "right" if cat is None else "deep", note)
+
+
+for _label, _weights in (("list", [1.0, 2.0]), ("tuple", (1.0, 2.0)), ("float", 2.0), ("negative tensor", None)):
+
+    @case(f"loss: class_weights {_label}")
+    def _(name, w=_weights, label=_label):
+        if label == "negative tensor":
+            w = torch.tensor([-1.0, 1.0])
+        cat, note = classify_error(lambda: _loss_setup(class_weights=w), "class_weights")
+        record(name, cat or "silent", note)
+
+
+for _label, _kw in (("lmbda 1.5", ("tdlambda", {"lmbda": 1.5})), ("gamma 1.5", ("td0", {"gamma": 1.5}))):
+
+    @case(f"loss: {_label}")
+    def _(name, kw=_kw, label=_label):
+        loss, batch, _ = _loss_setup(class_weights=None)
+        cat, note = classify_error(lambda: loss.make_value_estimator(kw[0], **kw[1]), label.split()[0])
+        record(name, cat or "silent", note)
+
+
+@case("loss: sigma_ratio 0")
+def _(name):
+    cat, note = classify_error(lambda: _loss_setup(class_weights=None, sigma_ratio=0.0), "sigma")
+    record(name, cat or "silent", note)
+
+
+@case("loss: in_keys include 'success' with tensor class weights")
+def _(name):
+    loss, _, _ = _loss_setup(class_weights=torch.tensor([1.0, 2.0]))
+    record(name, "right" if "success" in loss.in_keys else "silent", str(loss.in_keys))
+
+
+@case("loss: in_keys include ('next', obs)")
+def _(name):
+    loss, _, _ = _loss_setup(class_weights=None)
+    record(name, "right" if ("next", "features") in loss.in_keys else "silent", str(loss.in_keys))
+
+
+@case("loss: all-padding batch")
+def _(name):
+    loss, batch, _ = _loss_setup(class_weights=None)
+    batch = batch.clone()
+    batch["mask"] = torch.zeros_like(batch["mask"])
+    cat, note = classify_error(lambda: loss(batch), "mask")
+    record(name, cat or "silent", note)
+
+
+@case("loss: NaN on a real step")
+def _(name):
+    loss, batch, _ = _loss_setup(class_weights=None)
+    batch = batch.clone()
+    batch["features"][0, 1, 0] = float("nan")
+    cat, note = classify_error(lambda: loss(batch), "features", "episode")
+    record(name, cat or "silent", note)
+
+
+@case("loss: reward 5")
+def _(name):
+    loss, batch, _ = _loss_setup(class_weights=None)
+    batch = batch.clone()
+    batch["next", "reward"][0, 4, 0] = 5.0
+    cat, note = classify_error(lambda: loss(batch), "reward", "episode")
+    record(name, cat or "silent", note)
+
+
+@case("loss: wrong feature size")
+def _(name):
+    loss, batch, _ = _loss_setup(class_weights=None)
+    batch = batch.clone()
+    batch["features"] = torch.randn(*batch.batch_size, 5)
+    record(name, *_or_silent(classify_error(lambda: loss(batch), "features", "5")))
+
+
+@case("loss: wrong feature dtype")
+def _(name):
+    loss, batch, _ = _loss_setup(class_weights=None)
+    batch = batch.clone()
+    batch["features"] = batch["features"].double()
+    record(name, *_or_silent(classify_error(lambda: loss(batch), "features", "float64")))
+
+
+@case("loss: keyword tensors (dispatch)")
+def _(name):
+    loss, batch, _ = _loss_setup(class_weights=None)
+    kwargs = {"_".join(k) if isinstance(k, tuple) else k: batch.get(k) for k in loss.in_keys if k in batch.keys(True)}
+    cat, note = classify_error(lambda: loss(**kwargs))
+    record(name, "right" if cat is None else "deep", note)
+
+
+@case("loss: unknown loss_function")
+def _(name):
+    record(name, *_or_silent(classify_error(lambda: _loss_setup(loss_function="mse"), "loss_function")))
+
+
+@case("loss: unknown class_weights string")
+def _(name):
+    record(name, *_or_silent(classify_error(lambda: _loss_setup(class_weights="inverse"), "class_weights")))
+
+
+@case("safe loss: class_weights list")
+def _(name):
+    from torchrl_tdqc.modules import MLPSuccessPredictor
+    from torchrl_tdqc.objectives import SafeCumulativeLoss
+
+    net = MLPSuccessPredictor("features", 3, hidden_size=8)
+    record(name, *_or_silent(classify_error(lambda: SafeCumulativeLoss(net, class_weights=[1.0, 2.0]),
+                                            "class_weights")))
+
+
+# ----------------------------------------------------------------------------------------- library, other
+@case("data: to_padded_episodes on an empty dataset")
+def _(name):
+    td = small_dataset(4)[:0]
+    record(name, *_or_silent(classify_error(lambda: to_padded_episodes(td), "empty")))
+
+
+@case("training: fit_predictor with an empty validation set")
+def _(name):
+    from torchrl_tdqc.training import fit_predictor
+
+    loss, batch, net = _loss_setup(class_weights=None)
+    cat, note = classify_error(lambda: fit_predictor(net, loss, batch, batch[:0], epochs=1, batch_size=2), "val")
+    record(name, cat or "silent", note)
+
+
+@case("conformal: NaN threshold gives no alarm")
+def _(name):
+    from torchrl_tdqc import conformal
+
+    scores = np.array([[0.1, 0.5, 0.9]])
+    mask = np.ones((1, 3), dtype=bool)
+    cat, note = classify_error(lambda: conformal.first_alarm(scores, mask, np.array([np.nan])), "nan")
+    record(name, cat or "silent", note)
+
+
+@case("conformal: NaN predictor output gives no alarm")
+def _(name):
+    from torchrl_tdqc import conformal
+
+    scores = np.array([[0.1, np.nan, 0.9]])
+    mask = np.ones((1, 3), dtype=bool)
+    cat, note = classify_error(lambda: conformal.first_alarm(scores, mask, np.array([0.5])), "nan")
+    record(name, cat or "silent", note)
+
+
+@case("conformal: alpha 1.5")
+def _(name):
+    from torchrl_tdqc import conformal
+
+    record(name, *_or_silent(classify_error(lambda: conformal.FunctionalConformalBand(1.5), "alpha")))
+
+
+def trainer_case(name, overrides, hints, check=None):
+    @case(name)
+    def _(n):
+        cat, note = classify_error(lambda: _STATE.update(out=run_trainer(overrides)), *hints)
+        if cat == "clear" and _STATE["work"]:
+            cat, note = "deep", "late: " + note
+        if cat is None:
+            cat = "right" if check is not None and check(_STATE["out"]) else "silent"
+        record(n, cat, note)
+
+
+trainer_case("trainer: seeds overlap", ["seeds.tuning=[1]", "seeds.eval=[1]"], ["seeds"])
+trainer_case("trainer: epochs=0", ["train.epochs=0"], ["epochs"])
+trainer_case("trainer: lr<0", ["train.lr=-1", "tuning.enabled=false"], ["lr"])
+trainer_case("trainer: batch_episodes=0", ["train.batch_episodes=0"], ["batch_episodes"])
+trainer_case("trainer: alphas outside (0,1)", ["evaluation.alphas=[1.5]"], ["alphas"])
+trainer_case("trainer: quantiles > 1", ["evaluation.quantiles=[0.0,1.5]"], ["quantiles"])
+trainer_case("trainer: failed_fractions 1.7", ["ablation.failed_fractions=[1.0,1.7]"], ["failed_fractions"])
+trainer_case("trainer: alphas too small for the calibration set", ["evaluation.alphas=[0.001]"], ["alpha"])
+trainer_case("trainer: example_method typo", ["evaluation.example_method=RNN-TQDC"], ["example_method"])
+trainer_case("trainer: unknown method", ["methods=[constant,RNN-TQDC]"], ["RNN-TQDC"])
+trainer_case("trainer: missing dataset.path", ["dataset=path", f"dataset.path={TMP}/none"], ["dataset.path"])
+trainer_case("trainer: dataset=synthetic experiment=ci (metadata from a ListConfig)",
+             ["experiment=ci", "dataset=synthetic", "dataset.num_episodes=120"], [],
+             check=lambda out: "summary" in out)
+
+
+@case("trainer: wandb logger writes under the run folder only")
+def _(name):
+    home = TMP / "fakehome"
+    home.mkdir(exist_ok=True)
+    run_dir = TMP / "wandb-run"
+    code = (
+        "import sys; sys.path.insert(0, %r); from pathlib import Path;"
+        "from calibration_lib.loggers import make_logger;"
+        "lg = make_logger({'backend': 'wandb', 'offline': True, 'project': 'p'}, Path(%r), exp_name='x');"
+        "lg.log_scalar('a', 1.0, step=0); lg.experiment.finish()"
+    ) % (str(ROOT / "trainers"), str(run_dir))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("WANDB_")}
+    env.update(HOME=str(home), WANDB_MODE="offline", PYTHONPATH=str(ROOT), XDG_CACHE_HOME="", XDG_DATA_HOME="",
+               XDG_CONFIG_HOME="")
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    outside = [str(p.relative_to(home)) for p in home.rglob("*") if p.is_file()]
+    if proc.returncode != 0:
+        record(name, "deep", proc.stderr[-300:])
+    else:
+        record(name, "right" if not outside else "silent", f"outside the run folder: {outside[:4]}")
+
+
+# ----------------------------------------------------------------------------------------- collection
+if args.collect:
+
+    @case("collect: Ctrl-C stops within a few seconds")
+    def _(name):
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        cmd = [sys.executable, str(ROOT / "trainers" / "collect_rollouts.py"), "size=ci", "progress=false",
+               "num_episodes=40", "shard_size=1"]
+        proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+        time.sleep(40)
+        proc.send_signal(signal.SIGINT)
+        t0 = time.time()
+        try:
+            proc.wait(timeout=60)
+            waited = time.time() - t0
+            record(name, "right" if waited < 10 else "deep", f"stopped {waited:.1f} s after SIGINT")
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            record(name, "deep", "still running 60 s after SIGINT (SIGKILL needed)")
+
+
+counts = Counter(cat for _, cat, _ in RESULTS)
+print()
+print(f"{len(RESULTS)} cases: " + ", ".join(f"{counts[c]} {c}" for c in
+                                           ("clear", "right", "deep", "silent", "data loss", "code run")))
+(TMP / "results.json").write_text(json.dumps(RESULTS, indent=1))
+print(f"details: {TMP / 'results.json'}")
+shutil.rmtree(TMP / "home", ignore_errors=True)

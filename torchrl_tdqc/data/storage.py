@@ -1,0 +1,449 @@
+"""Safe storage of memory-mapped tensordicts: atomic writes, verified read-only loads.
+
+Everything this library (and the benchmark's cache) writes to disk goes through
+:func:`atomic_dir` or :func:`atomic_file`: the content is written under a temporary name
+beside its destination and swapped into place only when complete, so a crash (an exception,
+Ctrl-C, ``kill -9``) leaves either the previous version or the new one, never a mix.
+A destination that exists is replaced only when ``may_replace`` says this library wrote it;
+anything else (a folder of the user's files) is an error and nothing is touched.
+
+A folder of tensors (:func:`save_tensors`) is tensordict's memmap layout (``meta.json`` files
+and one ``.memmap`` file per leaf) plus a ``manifest.json`` that records every file's byte
+count and SHA-256. :func:`load_tensors` (and :func:`torchrl_tdqc.data.load_dataset`) read
+it without tensordict's loader: ``meta.json`` is parsed as JSON only, a non-tensor entry (a
+pickle) is refused instead of being unpickled, every file is checked against the manifest
+and against the byte count its shape and dtype imply, and leaves are mapped copy-on-write
+(``torch.from_file(shared=False)``), so writing into a loaded tensor never reaches the file.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import errno
+import hashlib
+import json
+import os
+import shutil
+import uuid
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+__all__ = [
+    "MANIFEST_FILE",
+    "StorageError",
+    "atomic_dir",
+    "atomic_file",
+    "is_written_by_us",
+    "read_json",
+    "recover",
+    "save_tensors",
+    "load_tensors",
+    "write_manifest",
+    "verify_manifest",
+    "read_memmap",
+    "warn_unverified",
+]
+
+MANIFEST_FILE = "manifest.json"
+_FORMAT = "torchrl_tdqc"
+_MANIFEST_VERSION = 1
+_TD_META = "meta.json"
+_TD_TYPE = "<class 'tensordict._td.TensorDict'>"
+_CHUNK = 1 << 22
+_WARNED: set[str] = set()
+
+
+class StorageError(ValueError):
+    """A stored file is missing, damaged or not what this library wrote; the message names it."""
+
+
+# ----------------------------------------------------------------------------------------
+# Atomic writes
+# ----------------------------------------------------------------------------------------
+def _step(name: str) -> None:
+    """A point between two steps of a write (tests inject crashes here)."""
+
+
+def _tmp_name(path: Path, kind: str) -> Path:
+    return path.parent / f".{path.name}.{kind}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+
+
+def _siblings(path: Path, kind: str) -> list[Path]:
+    if not path.parent.is_dir():
+        return []
+    return sorted(path.parent.glob(f".{path.name}.{kind}-*"))
+
+
+def _owner_pid(sibling: Path) -> int | None:
+    try:
+        return int(sibling.name.rsplit(".", 1)[-1].split("-")[1])
+    except (IndexError, ValueError):
+        return None
+
+
+def recover(path: str | os.PathLike) -> None:
+    """Finishes or undoes a write of ``path`` that a dead process left behind.
+
+    A swap interrupted between its two renames leaves the previous version as
+    ``.<name>.old-<pid>-*``: it is moved back when ``path`` is missing, else removed.
+    Temporary ``.<name>.tmp-<pid>-*`` folders of dead processes are removed.
+    """
+    path = Path(path)
+    for kind in ("old", "tmp"):
+        for sibling in _siblings(path, kind):
+            pid = _owner_pid(sibling)
+            if pid is not None and pid != os.getpid() and _pid_alive(pid):
+                continue
+            if kind == "old" and not path.exists():
+                os.replace(sibling, path)
+                warnings.warn(f"{path}: restored the previous version that an interrupted save left at {sibling.name}")
+            else:
+                _remove(sibling)
+
+
+def _libc():
+    name = ctypes.util.find_library("c")
+    return ctypes.CDLL(name, use_errno=True) if name else None
+
+
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swaps two paths (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported."""
+    libc = _libc()
+    fn = getattr(libc, "renameat2", None) if libc is not None else None
+    if fn is None:
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if fn(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _put_in_place(tmp: Path, path: Path) -> None:
+    if not path.exists():
+        os.replace(tmp, path)
+        return
+    # path always holds a complete version: an atomic exchange where the OS has one, else two
+    # renames whose interruption recover() undoes on the next open
+    if _exchange(tmp, path):
+        _step("swapped")
+        _remove(tmp)
+        return
+    old = _tmp_name(path, "old")
+    os.replace(path, old)
+    _step("moved old aside")
+    os.replace(tmp, path)
+    _step("swapped")
+    _remove(old)
+
+
+def _check_replaceable(path: Path, may_replace: Callable[[Path], bool] | None, what: str) -> None:
+    if not path.exists() and not path.is_symlink():
+        return
+    if path.is_dir() and not any(path.iterdir()):
+        return  # an empty folder holds nothing to lose
+    if may_replace is None or not may_replace(path):
+        found = sorted(p.name for p in path.iterdir())[:5] if path.is_dir() else [path.name]
+        raise FileExistsError(
+            f"{path} exists and is not a {what} written by torchrl_tdqc (it holds {found}); nothing was "
+            "written or deleted: choose another path, or move it away yourself"
+        )
+
+
+@contextlib.contextmanager
+def atomic_dir(
+    path: str | os.PathLike, *, may_replace: Callable[[Path], bool] | None = None, what: str = "folder"
+) -> Iterator[Path]:
+    """Yields an empty temporary folder that replaces ``path`` when the block ends without error.
+
+    If the block raises (or the process is interrupted), the temporary folder is removed and
+    ``path`` is untouched. An existing ``path`` is replaced only if it is an empty folder or
+    ``may_replace(path)`` is True; otherwise :class:`FileExistsError` is raised before
+    anything is written.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> root = pathlib.Path(tempfile.mkdtemp())
+        >>> with atomic_dir(root / "out") as tmp:
+        ...     _ = (tmp / "a.txt").write_text("hi")
+        >>> (root / "out" / "a.txt").read_text()
+        'hi'
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    recover(path)
+    _check_replaceable(path, may_replace, what)
+    tmp = _tmp_name(path, "tmp")
+    tmp.mkdir()
+    try:
+        yield tmp
+        _step("written")
+        _check_replaceable(path, may_replace, what)
+        _put_in_place(tmp, path)
+    finally:
+        _remove(tmp)
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
+    """Yields a temporary file name; the file replaces ``path`` (one rename) when the block ends.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> target = pathlib.Path(tempfile.mkdtemp()) / "x.txt"
+        >>> with atomic_file(target) as tmp:
+        ...     _ = tmp.write_text("done")
+        >>> target.read_text()
+        'done'
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a folder; expected a file path (nothing was written)")
+    tmp = _tmp_name(path, "tmp")
+    try:
+        yield tmp
+        _step("written")
+        os.replace(tmp, path)
+    finally:
+        _remove(tmp)
+
+
+# ----------------------------------------------------------------------------------------
+# Manifests
+# ----------------------------------------------------------------------------------------
+def read_json(path: Path, *, expect: type = dict) -> Any:
+    """Parses a JSON file; errors name the file (corrupt JSON, a list where an object is expected)."""
+    try:
+        value = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path} is missing") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise StorageError(f"{path} is not valid JSON ({err}); the file is damaged") from None
+    if not isinstance(value, expect):
+        raise StorageError(f"{path} holds a JSON {type(value).__name__}; expected a JSON {expect.__name__}")
+    return value
+
+
+def _digest(path: Path) -> str:
+    sha = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(_CHUNK):
+            sha.update(chunk)
+    return sha.hexdigest()
+
+
+def _files(root: Path) -> list[Path]:
+    return sorted(p for p in root.rglob("*") if p.is_file() and p != root / MANIFEST_FILE)
+
+
+def write_manifest(root: str | os.PathLike, kind: str) -> Path:
+    """Records every file under ``root`` (byte count and SHA-256) in ``root/manifest.json``."""
+    root = Path(root)
+    files = {
+        p.relative_to(root).as_posix(): {"bytes": p.stat().st_size, "sha256": _digest(p)} for p in _files(root)
+    }
+    manifest = {"format": _FORMAT, "kind": kind, "version": _MANIFEST_VERSION, "files": files}
+    (root / MANIFEST_FILE).write_text(json.dumps(manifest, indent=1, sort_keys=True))
+    return root / MANIFEST_FILE
+
+
+def is_written_by_us(root: str | os.PathLike, kind: str) -> bool:
+    """Whether ``root/manifest.json`` marks ``root`` as a ``kind`` folder this library wrote."""
+    try:
+        manifest = read_json(Path(root) / MANIFEST_FILE)
+    except (FileNotFoundError, StorageError, OSError):
+        return False
+    return manifest.get("format") == _FORMAT and manifest.get("kind") == kind
+
+
+def verify_manifest(root: str | os.PathLike, kind: str) -> bool:
+    """Checks ``root`` against its manifest; returns False if it has none (written before manifests).
+
+    Raises:
+        StorageError: naming the file that is missing, unlisted, of another size or whose
+            checksum differs from the one recorded at save time.
+    """
+    root = Path(root)
+    if not (root / MANIFEST_FILE).exists():
+        return False
+    manifest = read_json(root / MANIFEST_FILE)
+    if manifest.get("format") != _FORMAT or manifest.get("kind") != kind or not isinstance(
+        manifest.get("files"), dict
+    ):
+        raise StorageError(f"{root / MANIFEST_FILE} is not a torchrl_tdqc {kind} manifest")
+    if manifest.get("version") != _MANIFEST_VERSION:
+        raise StorageError(
+            f"{root / MANIFEST_FILE} has version {manifest.get('version')}; this library reads {_MANIFEST_VERSION}"
+        )
+    listed = manifest["files"]
+    for p in _files(root):
+        if p.relative_to(root).as_posix() not in listed:
+            raise StorageError(f"{p}: a file the {kind} was not saved with; it was added later (not loaded)")
+    for name, entry in listed.items():
+        p = root / name
+        if not p.is_file():
+            raise StorageError(f"{p} is missing (the {kind} was saved with it)")
+        size = p.stat().st_size
+        if size != entry["bytes"]:
+            raise StorageError(f"{p} has {size} bytes; it was saved with {entry['bytes']} (truncated or damaged)")
+        if _digest(p) != entry["sha256"]:
+            raise StorageError(f"{p}: its SHA-256 differs from the one recorded at save time (the bytes are damaged)")
+    return True
+
+
+def warn_unverified(root: Path, kind: str, how: str) -> None:
+    """Warns once per folder that it has no manifest (written before checksums were recorded)."""
+    if str(root) not in _WARNED:
+        _WARNED.add(str(root))
+        warnings.warn(
+            f"{root}: this {kind} was written without checksums (before torchrl_tdqc recorded them); file sizes "
+            f"are checked but bit damage cannot be detected. {how}",
+            UserWarning,
+            stacklevel=3,
+        )
+
+
+# ----------------------------------------------------------------------------------------
+# Tensors: a read-only, size-checked, pickle-free reader of tensordict's memmap layout
+# ----------------------------------------------------------------------------------------
+_DTYPES = {str(d): d for d in (
+    torch.float16, torch.bfloat16, torch.float32, torch.float64, torch.uint8, torch.int8, torch.int16,
+    torch.int32, torch.int64, torch.bool, torch.complex64, torch.complex128,
+)}
+
+
+def _leaf(file: Path, entry: dict, meta_file: Path) -> torch.Tensor:
+    dtype, shape = _DTYPES.get(str(entry.get("dtype"))), entry.get("shape")
+    if dtype is None or not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
+        raise StorageError(f"{meta_file}: entry for {file.name} has dtype {entry.get('dtype')!r} and shape "
+                           f"{shape!r}; expected a tensor dtype and a list of sizes")
+    if entry.get("is_nested"):
+        raise StorageError(f"{meta_file}: {file.name} is a nested tensor, which datasets do not hold")
+    numel = 1
+    for s in shape:
+        numel *= s
+    expected = numel * torch.empty((), dtype=dtype).element_size()
+    size = file.stat().st_size if file.is_file() else None
+    if numel == 0 and size in (None, 0):
+        return torch.empty(shape, dtype=dtype)
+    if size != expected:
+        raise StorageError(
+            f"{file} has {'no file' if size is None else f'{size} bytes'}; its declared shape {shape} and dtype "
+            f"{dtype} need {expected} bytes (truncated or damaged)"
+        )
+    # shared=False: a private copy-on-write mapping of a file opened read-only
+    return torch.from_file(str(file), shared=False, size=numel, dtype=dtype).reshape(shape)
+
+
+def _safe_child(folder: Path, name: str, meta_file: Path) -> Path:
+    if not name or "/" in name or "\\" in name or name in (".", ".."):
+        raise StorageError(f"{meta_file}: entry name {name!r} is not a plain file name")
+    return folder / name
+
+
+def read_memmap(folder: str | os.PathLike) -> TensorDict:
+    """Reads a tensordict memmap folder read-only; never unpickles, never writes.
+
+    Raises:
+        StorageError: naming the file, for a non-tensor (pickled) entry, a file whose size
+            does not match its declared shape and dtype, a file the layout does not list,
+            or a ``meta.json`` that is not valid JSON.
+    """
+    folder = Path(folder)
+    meta_file = folder / _TD_META
+    if not meta_file.is_file():
+        raise StorageError(f"{meta_file} is missing: {folder} is not a memory-mapped tensordict")
+    meta = read_json(meta_file)
+    if meta.get("_type") != _TD_TYPE:
+        raise StorageError(f"{meta_file}: type {meta.get('_type')!r} is not a plain TensorDict (not loaded)")
+    batch_size = meta.get("shape")
+    if not isinstance(batch_size, list):
+        raise StorageError(f"{meta_file}: 'shape' is {batch_size!r}; expected a list")
+    out = TensorDict({}, batch_size=batch_size)
+    expected_files = {_TD_META, MANIFEST_FILE}
+    for key, entry in meta.items():
+        if key in ("shape", "device", "_type") or not isinstance(entry, dict):
+            continue
+        if "type" in entry:
+            if entry["type"] != "TensorDict":
+                raise StorageError(
+                    f"{meta_file}: entry {key!r} is a {entry['type']} (pickled Python objects are never loaded: "
+                    "they can run code)"
+                )
+            child = _safe_child(folder, key, meta_file)
+            out.set(key, read_memmap(child))
+            expected_files.add(key)
+            continue
+        file = _safe_child(folder, f"{key}.memmap", meta_file)
+        out.set(key, _leaf(file, entry, meta_file))
+        expected_files.add(file.name)
+    for p in folder.iterdir():
+        if p.name not in expected_files:
+            raise StorageError(f"{p}: not part of the tensordict described by {meta_file} (not loaded)")
+    return out
+
+
+def save_tensors(td: TensorDictBase, path: str | os.PathLike) -> Path:
+    """Writes ``td`` memory-mapped to the folder ``path`` atomically, with a manifest.
+
+    ``path`` must be absent or a folder written by :func:`save_tensors`.
+
+    Examples:
+        >>> import tempfile, pathlib, torch
+        >>> from tensordict import TensorDict
+        >>> path = save_tensors(TensorDict({"x": torch.arange(3)}, [3]), pathlib.Path(tempfile.mkdtemp()) / "t")
+        >>> load_tensors(path)["x"].tolist()
+        [0, 1, 2]
+    """
+    path = Path(path)
+    with atomic_dir(path, may_replace=lambda p: is_written_by_us(p, "tensors"), what="tensor folder") as tmp:
+        td.memmap(tmp, existsok=True)
+        _step("tensors written")
+        write_manifest(tmp, "tensors")
+    return path
+
+
+def load_tensors(path: str | os.PathLike, *, writable: bool = False) -> TensorDict:
+    """Reads a folder written by :func:`save_tensors` (or a plain tensordict memmap folder), verified.
+
+    Keyword Args:
+        writable (bool): return an in-memory copy that can be changed; by default the tensors
+            map the files copy-on-write (writes stay in memory, the files never change).
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"load_tensors: no folder at {path}")
+    if not verify_manifest(path, "tensors"):
+        warn_unverified(path, "tensor folder", "Delete it to have it rebuilt with checksums.")
+    td = read_memmap(path)
+    return td.clone() if writable else td
