@@ -76,13 +76,13 @@ def tree_bytes(path: Path) -> dict[str, str]:
     }
 
 
-def classify_error(fn, *hints, types=(ValueError, TypeError, FileNotFoundError)):
+def classify_error(fn, *hints, types=(ValueError, TypeError, FileNotFoundError, FileExistsError)):
     """'clear' if fn raises an allowed error naming every hint, 'deep' for other errors, None if no error."""
     try:
         fn()
     except types as err:
         msg = str(err).lower()
-        missing = [h for h in hints if h.lower() not in msg]
+        missing = [h for h in hints if not any(alt.lower() in msg for alt in h.split("|"))]
         return ("clear" if not missing else "deep"), f"{type(err).__name__}: {err}"[:300]
     except Exception as err:  # noqa: BLE001
         return "deep", f"{type(err).__name__}: {err}"[:300]
@@ -186,7 +186,7 @@ def _(name):
 
 
 def _damaged(name, damage, hint_file=True):
-    path = saved(name.replace(" ", "_").replace(":", ""))
+    path = saved("".join(ch if ch.isalnum() else "_" for ch in name))
     target = data_file(path)
     damage(target)
     before = tree_bytes(path)
@@ -272,8 +272,10 @@ def _(name):
 
 @case("load: task ids outside metadata['tasks']")
 def _(name):
-    path = saved("tasks-outside", meta={"tasks": ["only-one"]})
-    record(name, *_or_silent(classify_error(lambda: load_dataset(path), "task")))
+    cat, note = classify_error(lambda: saved("tasks-outside", meta={"tasks": ["only-one"]}), "task")
+    if cat is None:
+        cat, note = classify_error(lambda: load_dataset(TMP / "tasks-outside"), "task")
+    record(name, cat or "silent", note)
 
 
 @case("load: num_episodes disagrees with the data")
@@ -282,6 +284,8 @@ def _(name):
     meta = json.loads((path / "metadata.json").read_text())
     meta["num_episodes"] += 5
     (path / "metadata.json").write_text(json.dumps(meta))
+    if (path / "manifest.json").exists():  # as a dataset written before manifests (else: a size mismatch)
+        (path / "manifest.json").unlink()
     record(name, *_or_silent(classify_error(lambda: load_dataset(path), "num_episodes")))
 
 
@@ -571,7 +575,7 @@ def _(name):
 
     scores = np.array([[0.1, 0.5, 0.9]])
     mask = np.ones((1, 3), dtype=bool)
-    cat, note = classify_error(lambda: conformal.first_alarm(scores, mask, np.array([np.nan])), "nan")
+    cat, note = classify_error(lambda: conformal.first_alarm(scores, mask, np.array([np.nan])), "nan|non-finite")
     record(name, cat or "silent", note)
 
 
@@ -581,7 +585,7 @@ def _(name):
 
     scores = np.array([[0.1, np.nan, 0.9]])
     mask = np.ones((1, 3), dtype=bool)
-    cat, note = classify_error(lambda: conformal.first_alarm(scores, mask, np.array([0.5])), "nan")
+    cat, note = classify_error(lambda: conformal.first_alarm(scores, mask, np.array([0.5])), "nan|non-finite")
     record(name, cat or "silent", note)
 
 

@@ -595,6 +595,12 @@ class EarlyStoppingMonitor(TensorDictModuleBase):
             )
         tensordict = self.predictor(tensordict)
         failure = 1.0 - tensordict.get(self.value_key)
+        if not bool(torch.isfinite(failure).all()):
+            # NaN > band is False: a broken predictor would silently never stop the episode
+            raise ValueError(
+                f"EarlyStoppingMonitor: the predictor wrote NaN or inf to {self.value_key!r}; no stop decision can "
+                "be made from it"
+            )
         step = tensordict.get(self.step_count_key)
         if step.dim() == failure.dim() - 1:
             step = step.unsqueeze(-1)

@@ -155,6 +155,8 @@ def fit_predictor(
             raise ValueError(f"fit_predictor: {name} must be [B, T] padded episodes")
         if "mask" not in padded.keys():
             raise ValueError(f"fit_predictor: {name} has no 'mask' (use to_padded_episodes)")
+        if padded.batch_size[0] == 0 or not bool(padded.get("mask").any()):
+            raise ValueError(f"fit_predictor: {name} holds no episode (batch_size {tuple(padded.batch_size)})")
     if epochs < 1 or batch_size < 1:
         raise ValueError(f"fit_predictor: epochs={epochs}, batch_size={batch_size}; expected >= 1")
     score_fn = val_score or (lambda net, padded: stepwise_brier(predict_padded(net, padded), padded))

@@ -45,6 +45,7 @@ from calibration_lib.inputs import prepare_dataset  # noqa: E402
 from calibration_lib.loggers import make_logger  # noqa: E402
 from calibration_lib.methods import METHODS, MethodSpec, resolve_methods  # noqa: E402
 from calibration_lib.training import build_predictor, fit_learned  # noqa: E402
+from calibration_lib.validation import check_action_search_config  # noqa: E402
 from envs.bc import BCConfig, load_or_train_policy  # noqa: E402
 from envs.cache import cache_home  # noqa: E402
 from envs.factory import EpisodeSpec, make_schedule_env, variation_seed  # noqa: E402
@@ -364,17 +365,13 @@ def plot_success_vs_compute(path: Path, summary, methods, temperature: float, ti
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(1)
     started = time.perf_counter()
-    run_dir = Path(cfg.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    check_action_search_config(cfg)
     methods = parse_methods(cfg.methods)
     seeds = [int(s) for s in cfg.seeds]
-    if not seeds or len(set(seeds)) != len(seeds):
-        raise ValueError(f"seeds={seeds}: expected distinct seeds")
-    for key in ("episodes_per_task", "max_steps"):
-        if int(cfg[key]) < 1:
-            raise ValueError(f"{key}={cfg[key]}; expected >= 1")
     if cfg.predictors_from is not None and not Path(str(cfg.predictors_from)).expanduser().is_dir():
         raise FileNotFoundError(f"predictors_from={cfg.predictors_from}: no such run folder")
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
     logger = make_logger(cfg.logger, run_dir, exp_name=f"action_search-{run_dir.name}")
 
     policy, dataset, metadata, dataset_path = load_inputs(cfg)

@@ -17,6 +17,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from calibration_lib.validation import check_collect_config
 from envs.bc import BCConfig
 from envs.datasets import rollout_dataset
 from torchrl_tdqc.data import load_dataset
@@ -26,6 +27,7 @@ from torchrl_tdqc.data import load_dataset
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(1)
     start = time.perf_counter()
+    check_collect_config(cfg)
     try:
         path = _collect(cfg)
     except KeyboardInterrupt:

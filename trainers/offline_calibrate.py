@@ -39,6 +39,7 @@ from calibration_lib.launchers import make_launcher
 from calibration_lib.loggers import log_results, log_text, make_logger
 from calibration_lib.methods import paired_methods, resolve_methods
 from calibration_lib.protocol import eval_jobs, select_hparams, tuning_jobs
+from calibration_lib.validation import check_offline_calibrate_config
 from calibration_lib.report import build_report
 
 
@@ -60,19 +61,18 @@ def run(cfg: DictConfig) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     print(f"[offline_calibrate] run folder: {run_dir}", flush=True)
 
-    # 0. inputs, all checked before any training
+    # 0. the whole config first, then the inputs, all checked before any training
+    check_offline_calibrate_config(cfg)
     specs = resolve_methods(cfg.methods)
     names = [s.name for s in specs]
     failed_methods = [s.name for s in resolve_methods(cfg.ablation.failed_methods)] if any(
         float(f) < 1.0 for f in cfg.ablation.failed_fractions) else []
-    missing = sorted(set(failed_methods) - set(names))
-    if missing:
-        raise ValueError(f"ablation.failed_methods {missing} are not in methods {names}: add them to methods")
     from envs.cache import cache_home
 
     dataset = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home())
     index, metadata, shapes = check_dataset(dataset, specs)
-    check_protocol(index, tuning_seeds=cfg.seeds.tuning, eval_seeds=cfg.seeds.eval, split=cfg.split, path=dataset)
+    check_protocol(index, tuning_seeds=cfg.seeds.tuning, eval_seeds=cfg.seeds.eval, split=cfg.split, path=dataset,
+                   alphas=list(cfg.evaluation.alphas), fit_fraction=float(cfg.evaluation.get("fit_fraction", 0.5)))
     cross = {}
     if cfg.cross_suite:
         cross_path = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home(),

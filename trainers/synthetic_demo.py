@@ -22,6 +22,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.objectives.utils import ValueEstimators
 
+from calibration_lib.validation import check_synthetic_demo_config
 from torchrl_tdqc.data import to_padded_episodes
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
 from torchrl_tdqc.modules import RecurrentSuccessPredictor
@@ -60,6 +61,7 @@ def train_method(name: str, cfg: DictConfig, splits: dict, seed: int):
 
 @hydra.main(version_base=None, config_path="config", config_name="synthetic_demo")
 def main(cfg: DictConfig) -> None:
+    check_synthetic_demo_config(cfg, list(METHODS))
     torch.set_num_threads(int(cfg.threads))
     task = HiddenProgressTask(num_tasks=cfg.task.num_tasks,
                               horizons=None if cfg.task.horizons is None else tuple(cfg.task.horizons),

@@ -9,9 +9,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import sys
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_tdqc.conformal import FunctionalConformalBand, min_calibration_size
 from torchrl_tdqc.data import EpisodeIndex, load_dataset, save_dataset, split_by_task
 
 from .methods import MethodSpec
@@ -34,8 +38,10 @@ def _build_synthetic(dcfg: Mapping[str, Any], path: Path) -> Path:
         policy_seed=int(dcfg.get("policy_seed", 0)),
     )
     td = task.sample(int(dcfg["num_episodes"]), seed=int(dcfg["seed"]))
+    # plain JSON: a hydra config holds ListConfig / DictConfig values
+    config = OmegaConf.to_container(dcfg, resolve=True) if isinstance(dcfg, DictConfig) else dict(dcfg)
     meta = {"kind": "synthetic", "tasks": [f"synthetic-{k}" for k in range(task.num_tasks)],
-            "config": {k: dcfg[k] for k in dcfg}}
+            "config": json.loads(json.dumps(config, default=str))}
     return save_dataset(td, path, meta)
 
 
@@ -122,8 +128,16 @@ def check_protocol(
     eval_seeds: Sequence[int],
     split: Mapping[str, float],
     path: str | Path,
+    alphas: Sequence[float] = (),
+    fit_fraction: float = 0.5,
 ) -> None:
-    """Seeds and splits: disjoint tuning/evaluation seeds, enough tasks, both classes to train on."""
+    """Seeds and splits: disjoint tuning/evaluation seeds, enough tasks, both classes to train on.
+
+    An alpha that no split of this dataset can calibrate (split B of the band would need more
+    successful episodes than the dataset holds) is an error; one that only some evaluation
+    seeds' val-seen successes are too few for is announced here, before any job (the jobs skip
+    it on those seeds and list it under ``conformal.skipped``).
+    """
     tuning_seeds, eval_seeds = [int(s) for s in tuning_seeds], [int(s) for s in eval_seeds]
     if not eval_seeds:
         raise ValueError("seeds.eval is empty: list at least one evaluation seed (the paper uses 19)")
@@ -146,6 +160,7 @@ def check_protocol(
     from tensordict import TensorDict
 
     n = len(index)
+    n_success_total = int((index.success > 0.5).sum())
     stub = TensorDict(
         {
             "episode": index.episode,
@@ -160,9 +175,32 @@ def check_protocol(
         except ValueError as err:
             raise ValueError(f"seed {seed}: {err} (dataset at {path}); collect more episodes per task") from None
         labels = result.train.get("success").reshape(-1)
+        if seed in eval_seeds and alphas:
+            _check_alphas(alphas, fit_fraction, result.val_seen, seed, n_success_total, path)
         if labels.min() == labels.max():
             only = "successes" if float(labels[0]) == 1.0 else "failures"
             raise ValueError(
                 f"seed {seed}: the training episodes of seen tasks {result.seen_tasks} are all {only}; "
                 "a success predictor needs both outcomes: collect more episodes or tasks"
             )
+
+
+def _check_alphas(alphas, fit_fraction, val_seen, seed, n_success_total, path) -> None:
+    def feasible(alpha: float, n: int) -> bool:
+        # the same rule as the jobs' conformal_metrics
+        return n >= 2 and FunctionalConformalBand(alpha, fit_fraction=fit_fraction).split_sizes(n)[1] >= \
+            min_calibration_size(alpha)
+
+    impossible = [a for a in alphas if not feasible(float(a), n_success_total)]
+    if impossible:
+        raise ValueError(
+            f"evaluation.alphas {impossible}: the conformal band at alpha={impossible[0]} needs at least "
+            f"{min_calibration_size(float(impossible[0]))} successful episodes in its calibration split, but the "
+            f"dataset at {path} holds {n_success_total} successful episodes in all; use larger alphas"
+        )
+    n_val = int((val_seen.get("success").reshape(-1) > 0.5).sum())
+    skipped = [a for a in alphas if not feasible(float(a), n_val)]
+    if skipped:
+        print(f"[offline_calibrate] warning: seed {seed}: {n_val} val-seen successes are too few for the conformal "
+              f"band at alphas {skipped}; they are skipped on this seed (see conformal.skipped in results.json)",
+              file=sys.stderr, flush=True)

@@ -6,6 +6,7 @@ metrics, the tables as text.
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -18,6 +19,13 @@ def make_logger(cfg: Mapping[str, Any], run_dir: Path, exp_name: str) -> Logger 
     """``WandbLogger`` (``offline: true`` by default), ``CSVLogger`` or ``None``, writing under ``run_dir``."""
     backend = cfg.get("backend", "wandb")
     if backend == "wandb":
+        # wandb keeps logs, artifacts and settings under ~/.cache, ~/.local/share and ~/.config
+        # unless told otherwise: keep everything of this run in its folder
+        root = Path(run_dir) / "wandb"
+        for name, sub in (("WANDB_DIR", ""), ("WANDB_CACHE_DIR", "cache"), ("WANDB_DATA_DIR", "data"),
+                          ("WANDB_CONFIG_DIR", "config"), ("WANDB_ARTIFACT_DIR", "artifacts")):
+            (root / sub).mkdir(parents=True, exist_ok=True)
+            os.environ[name] = str(root / sub) if sub else str(Path(run_dir))
         return WandbLogger(exp_name=exp_name, offline=bool(cfg.get("offline", True)), save_dir=str(run_dir),
                            project=cfg.get("project", "torchrl-tdqc"), log_env_packages=False)
     if backend == "csv":

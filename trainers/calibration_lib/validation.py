@@ -1,0 +1,307 @@
+"""Whole-config checks of the trainers, run before any dataset, policy or job work.
+
+Each trainer calls its one function first (:func:`check_offline_calibrate_config`,
+:func:`check_action_search_config`, :func:`check_collect_config`,
+:func:`check_synthetic_demo_config`); every failure is a ``ValueError`` naming the config
+key, the value found and what is expected, so a typo costs seconds, not a built dataset.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+__all__ = [
+    "check_offline_calibrate_config",
+    "check_action_search_config",
+    "check_collect_config",
+    "check_synthetic_demo_config",
+    "check_train_settings",
+]
+
+
+def _fail(key: str, value: Any, expected: str) -> None:
+    raise ValueError(f"{key}={value!r}: expected {expected}")
+
+
+def _number(key: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(float(value)):
+        _fail(key, value, "a finite number")
+    return float(value)
+
+
+def positive_int(key: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        _fail(key, value, "an int >= 1")
+    return int(value)
+
+
+def positive(key: str, value: Any) -> float:
+    if _number(key, value) <= 0:
+        _fail(key, value, "a number > 0")
+    return float(value)
+
+
+def non_negative(key: str, value: Any) -> float:
+    if _number(key, value) < 0:
+        _fail(key, value, "a number >= 0")
+    return float(value)
+
+
+def open_unit(key: str, value: Any) -> float:
+    if not 0 < _number(key, value) < 1:
+        _fail(key, value, "a number in the open interval (0, 1)")
+    return float(value)
+
+
+def _list(key: str, value: Any, *, empty_ok: bool = False) -> list:
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+        _fail(key, value, "a list")
+    if not value and not empty_ok:
+        _fail(key, list(value), "a non-empty list")
+    return list(value)
+
+
+def _seeds(key: str, value: Any, *, empty_ok: bool = False) -> list[int]:
+    seeds = _list(key, value, empty_ok=empty_ok)
+    for s in seeds:
+        if isinstance(s, bool) or not isinstance(s, int):
+            _fail(key, seeds, "a list of int seeds")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"{key}={seeds} repeats a seed")
+    return seeds
+
+
+def _quantiles(key: str, value: Any) -> None:
+    for q in _list(key, value):
+        if not 0 <= _number(key, q) <= 1:
+            _fail(key, list(value), "quantiles in [0, 1]")
+
+
+def check_train_settings(train: Mapping[str, Any], prefix: str = "train") -> None:
+    """``epochs``, ``patience``, ``batch_episodes`` (or ``batch_size``) >= 1; ``lr`` > 0; the rest in range."""
+    for name in ("epochs", "batch_episodes", "batch_size", "target_update_interval"):
+        if train.get(name) is not None:
+            positive_int(f"{prefix}.{name}", train[name])
+    if train.get("patience") is not None:
+        positive_int(f"{prefix}.patience", train["patience"])
+    if train.get("min_epochs") is not None and (isinstance(train["min_epochs"], bool) or
+                                                not isinstance(train["min_epochs"], int) or train["min_epochs"] < 0):
+        _fail(f"{prefix}.min_epochs", train["min_epochs"], "an int >= 0")
+    if "lr" in train:
+        positive(f"{prefix}.lr", train["lr"])
+    if train.get("weight_decay") is not None:
+        non_negative(f"{prefix}.weight_decay", train["weight_decay"])
+    if train.get("grad_clip") is not None:
+        positive(f"{prefix}.grad_clip", train["grad_clip"])
+    if train.get("class_weights") not in (None, "balanced"):
+        _fail(f"{prefix}.class_weights", train["class_weights"], "null or 'balanced'")
+    for name, size in dict(train.get("model") or {}).items():
+        positive_int(f"{prefix}.model.{name}", size)
+
+
+def _check_grid(grid: Mapping[str, Any] | None) -> None:
+    for name, values in dict(grid or {}).items():
+        values = _list(f"tuning.grid.{name}", values)
+        # a grid point overrides a train setting: the same ranges apply
+        for value in values:
+            check_train_settings({name: value}, prefix=f"tuning.grid.{name}[]")
+
+
+def _check_split(split: Mapping[str, Any]) -> None:
+    for name in ("unseen_fraction", "train_fraction"):
+        if name in split:
+            open_unit(f"split.{name}", split[name])
+
+
+def _check_tasks(key: str, suite: str, tasks: Any) -> None:
+    from envs.suites import SUITES
+
+    if suite not in SUITES:
+        _fail(key.rsplit(".", 1)[0] + ".suite", suite, f"one of {sorted(SUITES)}")
+    if tasks is None:
+        return
+    tasks = _list(key, tasks)
+    unknown = [t for t in tasks if t not in SUITES[suite]]
+    if unknown:
+        raise ValueError(f"{key}: unknown task(s) {unknown} for suite {suite!r}; known tasks are {list(SUITES[suite])}")
+    if len(set(tasks)) != len(tasks):
+        raise ValueError(f"{key}={tasks} repeats a task")
+
+
+def _check_dataset(dcfg: Mapping[str, Any]) -> None:
+    kind = dcfg.get("kind")
+    if kind == "metaworld":
+        _check_tasks("dataset.tasks", str(dcfg.get("suite")), dcfg.get("tasks"))
+        for name in ("num_episodes", "max_steps", "num_workers"):
+            if name in dcfg:
+                positive_int(f"dataset.{name}", dcfg[name])
+    elif kind == "synthetic":
+        for name in ("num_tasks", "num_episodes", "obs_dim", "action_dims", "vocab", "top_k"):
+            if name in dcfg:
+                positive_int(f"dataset.{name}", dcfg[name])
+        if "noise" in dcfg:
+            non_negative("dataset.noise", dcfg["noise"])
+    elif kind == "path":
+        if not str(dcfg.get("path", "")).strip():
+            _fail("dataset.path", dcfg.get("path"), "a dataset folder")
+    else:
+        _fail("dataset.kind", kind, "'metaworld', 'synthetic' or 'path'")
+
+
+def _planned_episodes(dcfg: Mapping[str, Any]) -> int | None:
+    """How many episodes the dataset config asks for (None for an existing folder)."""
+    if dcfg.get("kind") == "synthetic":
+        return int(dcfg["num_episodes"])
+    if dcfg.get("kind") == "metaworld":
+        from envs.suites import SUITES
+
+        tasks = dcfg.get("tasks") or SUITES[str(dcfg["suite"])]
+        return int(dcfg["num_episodes"]) * len(tasks)
+    return None
+
+
+def _check_alphas_against_plan(alphas: Sequence[float], fit_fraction: float, dcfg: Mapping[str, Any]) -> None:
+    from torchrl_tdqc.conformal import FunctionalConformalBand, min_calibration_size
+
+    total = _planned_episodes(dcfg)
+    if total is None:
+        return
+    for alpha in alphas:
+        # even if every planned episode were a calibration success
+        n_b = FunctionalConformalBand(float(alpha), fit_fraction=float(fit_fraction)).split_sizes(max(total, 2))[1]
+        if n_b < min_calibration_size(float(alpha)):
+            raise ValueError(
+                f"evaluation.alphas: alpha={alpha} needs at least {min_calibration_size(float(alpha))} successful "
+                f"episodes in the band's calibration split, more than the {total} episodes the dataset config plans "
+                "in all; use larger alphas or collect more episodes"
+            )
+
+
+def _check_logger(lcfg: Mapping[str, Any]) -> None:
+    if lcfg.get("backend", "wandb") not in ("wandb", "csv", "none", None, ""):
+        _fail("logger.backend", lcfg.get("backend"), "'wandb', 'csv' or 'none'")
+
+
+def check_offline_calibrate_config(cfg: Mapping[str, Any]) -> None:
+    """Every setting of ``offline_calibrate.yaml`` that can be checked without data.
+
+    Methods (and ``ablation.failed_methods``, ``evaluation.example_method``) must be known
+    registry names, seeds disjoint, fractions, alphas and quantiles in range, hyperparameters
+    positive, the dataset's tasks known. Alphas too small for the data are checked once the
+    dataset's episode index is known (:func:`calibration_lib.inputs.check_protocol`).
+    """
+    from .methods import resolve_methods
+
+    specs = resolve_methods(cfg["methods"])
+    names = [s.name for s in specs]
+    tuning = _seeds("seeds.tuning", cfg["seeds"]["tuning"], empty_ok=True)
+    evaluation = _seeds("seeds.eval", cfg["seeds"]["eval"])
+    overlap = sorted(set(tuning) & set(evaluation))
+    if overlap:
+        raise ValueError(
+            f"seeds {overlap} are both tuning and evaluation seeds; the protocol keeps them apart "
+            "(hyperparameters chosen on tuning seeds are frozen for the evaluation seeds)"
+        )
+    _check_split(cfg["split"])
+    check_train_settings(cfg["train"])
+    if cfg["tuning"].get("enabled"):
+        _check_grid(cfg["tuning"].get("grid"))
+    ev = cfg["evaluation"]
+    _quantiles("evaluation.quantiles", ev["quantiles"])
+    if ev.get("ece_bins") is not None:
+        positive_int("evaluation.ece_bins", ev["ece_bins"])
+    for alpha in _list("evaluation.alphas", ev["alphas"]):
+        open_unit("evaluation.alphas[]", alpha)
+    for name in ("fit_fraction", "example_alpha"):
+        if ev.get(name) is not None:
+            open_unit(f"evaluation.{name}", ev[name])
+    _check_alphas_against_plan(ev["alphas"], ev.get("fit_fraction", 0.5), cfg["dataset"])
+    example = ev.get("example_method")
+    if example is not None:
+        try:
+            example_name = resolve_methods([example])[0].name
+        except ValueError as err:
+            raise ValueError(f"evaluation.example_method={example!r}: {err}") from None
+        if example_name not in names:
+            raise ValueError(f"evaluation.example_method={example!r} is not among the methods run {names}")
+    fractions = _list("ablation.failed_fractions", cfg["ablation"]["failed_fractions"])
+    for f in fractions:
+        if not 0 < _number("ablation.failed_fractions", f) <= 1:
+            _fail("ablation.failed_fractions", fractions, "fractions in (0, 1] (1.0 keeps every failed episode)")
+    if any(float(f) < 1 for f in fractions):
+        missing = sorted({s.name for s in resolve_methods(cfg["ablation"]["failed_methods"])} - set(names))
+        if missing:
+            raise ValueError(f"ablation.failed_methods {missing} are not in methods {names}: add them to methods")
+    _check_dataset(cfg["dataset"])
+    if cfg.get("cross_suite") is not None:
+        from envs.suites import SUITES
+
+        if str(cfg["cross_suite"]) not in SUITES:
+            _fail("cross_suite", cfg["cross_suite"], f"null or one of {sorted(SUITES)}")
+        if cfg["dataset"].get("kind") == "path":
+            raise ValueError("cross_suite needs dataset=mt10 (MetaWorld) or dataset=synthetic: a dataset folder "
+                             "(dataset=path) has no second suite")
+    launcher = cfg.get("launcher") or {}
+    if launcher.get("num_workers") is not None:
+        positive_int("launcher.num_workers", launcher["num_workers"])
+    _check_logger(cfg.get("logger") or {})
+
+
+def check_action_search_config(cfg: Mapping[str, Any]) -> None:
+    """Every setting of ``action_search.yaml`` that can be checked without data or a policy."""
+    _seeds("seeds", cfg["seeds"])
+    for name in ("episodes_per_task", "max_steps"):
+        positive_int(name, cfg[name])
+    if isinstance(cfg.get("variation_seed_offset"), bool) or not isinstance(cfg.get("variation_seed_offset", 0), int):
+        _fail("variation_seed_offset", cfg.get("variation_seed_offset"), "an int")
+    split = cfg["split"]
+    if isinstance(split.get("seed"), bool) or not isinstance(split.get("seed"), int):
+        _fail("split.seed", split.get("seed"), "an int")
+    _check_split(split)
+    check_train_settings(cfg["train"])
+    _quantiles("quantiles", cfg["quantiles"])
+    positive_int("search.num_candidates", cfg["search"]["num_candidates"])
+    positive("search.temperature", cfg["search"]["temperature"])
+    if cfg["dataset"].get("kind") == "metaworld" and cfg.get("tasks") is not None:
+        _check_tasks("tasks", str(cfg["dataset"].get("suite")), cfg["tasks"])
+    _check_dataset(cfg["dataset"])
+    _check_logger(cfg.get("logger") or {})
+
+
+def check_collect_config(cfg: Mapping[str, Any]) -> None:
+    """``collect_rollouts.yaml``: suite and tasks known, counts >= 1, before the policy is built."""
+    _check_tasks("tasks", str(cfg["suite"]), cfg.get("tasks"))
+    for name in ("num_episodes", "max_steps", "num_workers", "frames_per_batch", "shard_size"):
+        positive_int(name, cfg[name])
+    policy = cfg.get("policy") or {}
+    if policy.get("suite") is not None and str(policy["suite"]) != str(cfg["suite"]):
+        raise ValueError(
+            f"policy.suite={policy['suite']!r} but suite={cfg['suite']!r}: the rollouts need a policy trained on "
+            "their own suite (its task one-hot is per suite)"
+        )
+    for name in ("num_demos", "steps", "batch_size"):
+        if policy.get(name) is not None:
+            positive_int(f"policy.{name}", policy[name])
+    if policy.get("lr") is not None:
+        positive("policy.lr", policy["lr"])
+    if policy.get("action_noise") is not None:
+        non_negative("policy.action_noise", policy["action_noise"])
+
+
+def check_synthetic_demo_config(cfg: Mapping[str, Any], methods: Sequence[str]) -> None:
+    """``synthetic_demo.yaml``: known methods, positive sizes and hyperparameters, lambda in [0, 1]."""
+    unknown = [m for m in _list("methods", cfg["methods"]) if m not in methods]
+    if unknown:
+        raise ValueError(f"methods: unknown method(s) {unknown}; expected some of {sorted(methods)}")
+    _seeds("seeds", cfg["seeds"])
+    positive_int("task.num_tasks", cfg["task"]["num_tasks"])
+    non_negative("task.noise", cfg["task"]["noise"])
+    for name in ("train_episodes", "val_episodes", "test_episodes"):
+        positive_int(f"data.{name}", cfg["data"][name])
+    positive_int("model.hidden_size", cfg["model"]["hidden_size"])
+    check_train_settings(cfg["train"])
+    if not 0 <= _number("lmbda", cfg["lmbda"]) <= 1:
+        _fail("lmbda", cfg["lmbda"], "a number in [0, 1]")
+    positive_int("num_bins", cfg["num_bins"])
+    positive_int("threads", cfg["threads"])
