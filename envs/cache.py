@@ -1,8 +1,8 @@
 """The benchmark's cache: demonstrations, policies and datasets, built once and reused.
 
 Everything lives under ``$TORCHRL_TDQC_HOME`` (default ``~/.cache/torchrl_tdqc``).
-Writes are atomic (the library's :func:`~torchrl_tdqc.data.storage.atomic_dir` and
-:func:`~torchrl_tdqc.data.storage.atomic_file`): a file or folder is written under a
+Writes are atomic (the library's :func:`~torchrl_tdqc.data.atomic_dir` and
+:func:`~torchrl_tdqc.data.atomic_file`): a file or folder is written under a
 temporary name beside its destination and swapped into place, so an interrupted build
 leaves nothing half-written.
 """

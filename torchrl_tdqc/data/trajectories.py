@@ -526,7 +526,7 @@ def save_dataset(td: TensorDictBase, path: str | os.PathLike, metadata: dict[str
     """Validates, then writes a dataset memory-mapped with a JSON metadata file and a manifest.
 
     The dataset is written under a temporary name beside ``path`` and swapped into place in
-    one atomic step (see :func:`~torchrl_tdqc.data.storage.atomic_dir`), so an interrupted
+    one atomic step (see :func:`~torchrl_tdqc.data.atomic_dir`), so an interrupted
     save leaves the previous dataset at ``path`` intact and no temporary folder behind. The
     manifest (``manifest.json``) records every file's byte count and SHA-256 for
     :func:`load_dataset` to check.
@@ -600,7 +600,7 @@ def load_dataset(
 
     Raises:
         FileNotFoundError: no dataset at ``path``.
-        ValueError: (:class:`~torchrl_tdqc.data.storage.StorageError`) naming the damaged,
+        ValueError: (:class:`~torchrl_tdqc.data.StorageError`) naming the damaged,
             missing or foreign file, or metadata that disagrees with the data.
     """
     path = Path(path)
