@@ -491,38 +491,35 @@ def _(name):
     record(name, cat or "silent", note)
 
 
-@case("loss: NaN on a real step")
-def _(name):
-    loss, batch, _ = _loss_setup(class_weights=None)
-    batch = batch.clone()
-    batch["features"][0, 1, 0] = float("nan")
-    cat, note = classify_error(lambda: loss(batch), "features", "episode")
-    record(name, cat or "silent", note)
+def _set_nan(b):
+    b["features"][0, 1, 0] = float("nan")
 
 
-@case("loss: reward 5")
-def _(name):
-    loss, batch, _ = _loss_setup(class_weights=None)
-    batch = batch.clone()
-    batch["next", "reward"][0, 4, 0] = 5.0
-    cat, note = classify_error(lambda: loss(batch), "reward", "episode")
-    record(name, cat or "silent", note)
+def _set_reward(b):
+    b["next", "reward"][0, 4, 0] = 5.0
 
 
-@case("loss: wrong feature size")
-def _(name):
-    loss, batch, _ = _loss_setup(class_weights=None)
-    batch = batch.clone()
-    batch["features"] = torch.randn(*batch.batch_size, 5)
-    record(name, *_or_silent(classify_error(lambda: loss(batch), "features", "5")))
+def _widen(b):
+    b["features"] = torch.randn(*b.batch_size, 5)
 
 
-@case("loss: wrong feature dtype")
-def _(name):
-    loss, batch, _ = _loss_setup(class_weights=None)
-    batch = batch.clone()
-    batch["features"] = batch["features"].double()
-    record(name, *_or_silent(classify_error(lambda: loss(batch), "features", "float64")))
+def _to_double(b):
+    b["features"] = b["features"].double()
+
+
+for _label, _edit, _hints in (
+    ("NaN on a real step", _set_nan, ("features", "episode")),
+    ("reward 5", _set_reward, ("reward", "episode")),
+    ("wrong feature size", _widen, ("features", "5")),
+    ("wrong feature dtype", _to_double, ("features", "float64")),
+):
+
+    @case(f"loss: {_label}")
+    def _(name, edit=_edit, hints=_hints):
+        loss, batch, _ = _loss_setup(class_weights=None)
+        batch = batch.clone()
+        edit(batch)
+        record(name, *_or_silent(classify_error(lambda: loss(batch), *hints)))
 
 
 @case("loss: keyword tensors (dispatch)")

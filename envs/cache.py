@@ -15,7 +15,8 @@ from typing import Any
 
 import torch
 
-from torchrl_tdqc.data.storage import atomic_dir, atomic_file
+from torchrl_tdqc.data.storage import atomic_dir as _atomic_dir
+from torchrl_tdqc.data.storage import atomic_file
 
 __all__ = ["cache_home", "cache_path", "announce", "atomic_dir", "atomic_torch_save"]
 
@@ -41,6 +42,22 @@ def cache_path(*parts: str) -> Path:
 def announce(message: str) -> None:
     """Says on stderr that something is being (re)built, so a slow first run is not a surprise."""
     print(f"[torchrl_tdqc] {message}", file=sys.stderr, flush=True)
+
+
+def atomic_dir(path: str | os.PathLike):
+    """The library's :func:`~torchrl_tdqc.data.atomic_dir` for a cache folder: an existing folder is
+    replaced only if it lies under :func:`cache_home` (the cache's own); elsewhere it is left alone.
+
+    Examples:
+        >>> import os, tempfile
+        >>> os.environ["TORCHRL_TDQC_HOME"] = tempfile.mkdtemp()
+        >>> with atomic_dir(cache_path("out")) as tmp:
+        ...     _ = (tmp / "a.txt").write_text("hi")
+        >>> cache_path("out", "a.txt").read_text()
+        'hi'
+    """
+    home = cache_home().resolve()
+    return _atomic_dir(path, may_replace=lambda p: p.resolve().is_relative_to(home), what="cache folder")
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:

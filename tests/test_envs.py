@@ -234,6 +234,7 @@ def test_cache_home_and_atomic_writes(tmp_path, monkeypatch):
     assert cache_home() == tmp_path / "home" and cache_path("a", "b") == tmp_path / "home" / "a" / "b"
     monkeypatch.delenv("TORCHRL_TDQC_HOME")
     assert str(cache_home()).endswith(".cache/torchrl_tdqc")
+    monkeypatch.setenv("TORCHRL_TDQC_HOME", str(tmp_path))
     target = tmp_path / "out"
     with atomic_dir(target) as tmp:
         (tmp / "x").write_text("1")
@@ -244,3 +245,9 @@ def test_cache_home_and_atomic_writes(tmp_path, monkeypatch):
     # the failed write left the previous folder intact and no temporary behind
     assert (target / "x").read_text() == "1"
     assert [p.name for p in tmp_path.iterdir()] == ["out"]
+    # a folder outside the cache is not the cache's to replace
+    monkeypatch.setenv("TORCHRL_TDQC_HOME", str(tmp_path / "elsewhere"))
+    with pytest.raises(FileExistsError):
+        with atomic_dir(target):
+            pass
+    assert (target / "x").read_text() == "1"

@@ -381,7 +381,6 @@ def _no_work(monkeypatch):
     (["evaluation.quantiles=[0.0,1.5]"], "evaluation.quantiles"),
     (["ablation.failed_fractions=[1.0,1.7]"], "ablation.failed_fractions"),
     (["evaluation.example_method=RNN-TQDC"], "example_method"),
-    (["methods=[constant]", "evaluation.example_method=RNN-TDQC"], "example_method"),
     (["dataset.tasks=[push-v3,no-such-task]"], "no-such-task"),
     (["split.unseen_fraction=1.5"], "split.unseen_fraction"),
 ])
@@ -435,8 +434,11 @@ def test_wandb_writes_under_the_run_folder_only(tmp_path):
 
 
 # ------------------------------------------------------------------------------------- collection
-def test_ctrl_c_stops_collection_within_seconds_and_resumes(tmp_path):
-    """SIGINT to the process group (what Ctrl-C does) during a 2-worker collection."""
+def test_ctrl_c_stops_collection_within_seconds_leaving_whole_shards(tmp_path):
+    """SIGINT to the process group (what Ctrl-C does) during a 2-worker collection.
+
+    That a rerun then resumes to the uninterrupted dataset is tested in test_envs.py.
+    """
     metaworld = pytest.importorskip("metaworld")  # noqa: F841
     policy_dir = Path(os.environ.get("TORCHRL_TDQC_HOME", "~/.cache/torchrl_tdqc")).expanduser() / "policies"
     home = tmp_path / "home"

@@ -618,7 +618,9 @@ def load_dataset(
         extra = sorted(p.name for p in path.iterdir() if p.name not in (_DATA_DIR, _METADATA_FILE))
         if extra:
             raise StorageError(f"load_dataset: {path / extra[0]} is not part of a dataset (not loaded)")
-        warn_unverified(path, "dataset", "Re-save it with save_dataset(*load_dataset(path)) to record them.")
+        warn_unverified(
+            path, "dataset", "To record them: td, meta = load_dataset(path, writable=True); save_dataset(td, path, meta)."
+        )
     td = read_memmap(path / _DATA_DIR)
     if td.batch_dims != 1 or "episode" not in td.keys() or "task_id" not in td.keys():
         raise StorageError(f"load_dataset: {path / _DATA_DIR} is not a flat dataset with 'episode' and 'task_id'")

@@ -219,12 +219,11 @@ def check_offline_calibrate_config(cfg: Mapping[str, Any]) -> None:
     _check_alphas_against_plan(ev["alphas"], ev.get("fit_fraction", 0.5), cfg["dataset"])
     example = ev.get("example_method")
     if example is not None:
+        # a known method that is not run falls back to the first method drawn; a typo is an error
         try:
-            example_name = resolve_methods([example])[0].name
+            resolve_methods([example])
         except ValueError as err:
             raise ValueError(f"evaluation.example_method={example!r}: {err}") from None
-        if example_name not in names:
-            raise ValueError(f"evaluation.example_method={example!r} is not among the methods run {names}")
     fractions = _list("ablation.failed_fractions", cfg["ablation"]["failed_fractions"])
     for f in fractions:
         if not 0 < _number("ablation.failed_fractions", f) <= 1:
@@ -240,8 +239,8 @@ def check_offline_calibrate_config(cfg: Mapping[str, Any]) -> None:
         if str(cfg["cross_suite"]) not in SUITES:
             _fail("cross_suite", cfg["cross_suite"], f"null or one of {sorted(SUITES)}")
         if cfg["dataset"].get("kind") == "path":
-            raise ValueError("cross_suite needs dataset=mt10 (MetaWorld) or dataset=synthetic: a dataset folder "
-                             "(dataset=path) has no second suite")
+            raise ValueError(f"cross_suite={cfg['cross_suite']!r} needs dataset=mt10 (MetaWorld) or dataset=synthetic: "
+                             "a dataset folder (dataset=path) has no second suite")
     launcher = cfg.get("launcher") or {}
     if launcher.get("num_workers") is not None:
         positive_int("launcher.num_workers", launcher["num_workers"])
