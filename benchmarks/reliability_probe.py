@@ -647,13 +647,17 @@ if args.collect:
 
     @case("collect: Ctrl-C stops within a few seconds")
     def _(name):
-        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        home = TMP / "collect-home"
+        (home / "policies").mkdir(parents=True)
+        for f in (Path(os.environ["TORCHRL_TDQC_HOME"]) / "policies").glob("mt10-n2-*"):
+            shutil.copy(f, home / "policies" / f.name)  # the CI policy, if cached: training it is not the case
+        env = dict(os.environ, PYTHONPATH=str(ROOT), TORCHRL_TDQC_HOME=str(home), TORCHRL_TDQC_RUNS=str(TMP / "runs"))
         cmd = [sys.executable, str(ROOT / "trainers" / "collect_rollouts.py"), "size=ci", "progress=false",
-               "num_episodes=40", "shard_size=1"]
+               "num_episodes=200", "shard_size=1"]
         proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                 start_new_session=True)
-        time.sleep(40)
-        proc.send_signal(signal.SIGINT)
+        time.sleep(45)
+        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole process group
         t0 = time.time()
         try:
             proc.wait(timeout=60)

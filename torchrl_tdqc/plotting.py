@@ -2,14 +2,14 @@
 and one episode's failure score with its conformal band.
 
 Every function draws on a fresh :class:`matplotlib.figure.Figure` with the Agg canvas (no
-display, no global ``pyplot`` state), writes the file atomically (a temporary name, then a
-rename) and returns its path. The format follows the path's suffix (``.png``, ``.pdf``, ...).
+display, no global ``pyplot`` state), writes the file atomically
+(:func:`torchrl_tdqc.data.atomic_file`) and returns its path. The format follows the path's
+suffix (``.png``, ``.pdf``, ...).
 """
 from __future__ import annotations
 
 import math
 import os
-import uuid
 from pathlib import Path
 from typing import Mapping, Sequence, Union
 
@@ -19,6 +19,7 @@ from matplotlib.figure import Figure
 from scipy.stats import spearmanr
 
 from torchrl_tdqc.conformal import AlphaSweep, FunctionalConformalBand
+from torchrl_tdqc.data.storage import atomic_file
 from torchrl_tdqc.metrics import ArrayLike, SequentialBrier, _to_numpy
 
 __all__ = [
@@ -35,15 +36,12 @@ def _save(fig: Figure, path: str | os.PathLike, dpi: int, description: str = "")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(fig)
-    tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex[:8]}{path.suffix}")
     # The numbers behind a figure ride in its metadata, so a file can be checked without eyes.
     metadata = {".png": {"Description": description}, ".pdf": {"Subject": description}}.get(path.suffix.lower())
-    try:
-        fig.savefig(tmp, dpi=dpi, bbox_inches="tight", metadata=metadata if description else None)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_file(path) as tmp:
+        # the temporary name has no suffix: the format comes from the destination's
+        fig.savefig(tmp, format=path.suffix.lstrip(".").lower() or None, dpi=dpi, bbox_inches="tight",
+                    metadata=metadata if description else None)
     return path
 
 
