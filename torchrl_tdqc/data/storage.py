@@ -32,6 +32,7 @@ from typing import Any, Callable, Iterator
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict._utils_key_json import _encode_key_for_filesystem
 
 __all__ = [
     "MANIFEST_FILE",
@@ -365,9 +366,11 @@ def _leaf(file: Path, entry: dict, meta_file: Path) -> torch.Tensor:
     return torch.from_file(str(file), shared=False, size=numel, dtype=dtype).reshape(shape)
 
 
-def _safe_child(folder: Path, name: str, meta_file: Path) -> Path:
-    if not name or "/" in name or "\\" in name or name in (".", ".."):
-        raise StorageError(f"{meta_file}: entry name {name!r} is not a plain file name")
+def _safe_child(folder: Path, key: str, meta_file: Path, suffix: str = "") -> Path:
+    # tensordict's own file-name encoding of a key (percent-escapes "/", spaces, ...)
+    name = _encode_key_for_filesystem(key) + suffix
+    if not key or "/" in name or "\\" in name or name in (".", ".."):
+        raise StorageError(f"{meta_file}: entry name {key!r} is not a plain file name")
     return folder / name
 
 
@@ -402,9 +405,9 @@ def read_memmap(folder: str | os.PathLike) -> TensorDict:
                 )
             child = _safe_child(folder, key, meta_file)
             out.set(key, read_memmap(child))
-            expected_files.add(key)
+            expected_files.add(child.name)
             continue
-        file = _safe_child(folder, f"{key}.memmap", meta_file)
+        file = _safe_child(folder, key, meta_file, ".memmap")
         out.set(key, _leaf(file, entry, meta_file))
         expected_files.add(file.name)
     for p in folder.iterdir():
