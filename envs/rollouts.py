@@ -156,7 +156,11 @@ def _shutdown(collector: MultiSyncCollector) -> None:
     weight-sync schemes' ``__del__`` starts a queue feeder thread and hangs (>60 s); shutting
     them down here, while the interpreter runs, makes Ctrl-C stop within seconds.
     """
+    threads = torch.get_num_threads()
     collector.shutdown(timeout=2.0, raise_on_error=False)
+    # torchrl's shutdown raises the thread count by the workers'; a process that builds its
+    # dataset before training would then train (and round) differently from one that loads it
+    torch.set_num_threads(threads)
     for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
         with contextlib.suppress(Exception):
             scheme.shutdown()
