@@ -1,0 +1,192 @@
+"""Writing a dataset one episode at a time, in the layout :func:`~torchrl_tdqc.data.save_dataset` writes.
+
+:func:`~torchrl_tdqc.data.save_dataset` needs the whole dataset in memory. Imported VLA
+rollouts do not fit (OpenVLA's hidden states are ``7 x 4096`` floats, ~115 KB, per step), so
+:class:`StreamingDatasetWriter` takes whole episodes one by one: each is built into the
+trajectory contract (:func:`~torchrl_tdqc.data.build_dataset`), validated, and its rows are
+appended with plain file writes to one raw file per key (the bytes of a memory-mapped
+tensor are exactly its row-major data). Memory therefore stays at about one episode,
+whatever the dataset's size: the written rows sit in the OS page cache, not in the process.
+
+:meth:`StreamingDatasetWriter.finalize` lays out the memory-mapped TensorDict for the final
+number of steps (sparse files, no data copied), moves the raw files into it, writes
+``metadata.json`` with the fields ``save_dataset`` adds, and renames the folder into place.
+Until then everything lives in a temporary folder beside the target: an error, an
+interrupted run or :meth:`~StreamingDatasetWriter.abort` leaves an existing dataset at the
+target untouched.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+from torchrl_tdqc.data.trajectories import FORMAT_VERSION, build_dataset, validate_trajectories
+
+__all__ = ["StreamingDatasetWriter"]
+
+_DATA_DIR = "data"
+_METADATA_FILE = "metadata.json"
+
+
+def _raw_name(key: NestedKey) -> str:
+    return "--".join(key) if isinstance(key, tuple) else key
+
+
+class StreamingDatasetWriter:
+    """Builds a dataset folder episode by episode with bounded memory.
+
+    The folder it writes loads with :func:`~torchrl_tdqc.data.load_dataset` and holds, key by
+    key, what ``save_dataset(build_dataset(episodes, labels=..., task_ids=...), path, metadata)``
+    would hold.
+
+    Args:
+        path (str or PathLike): the dataset folder to write. If it exists it must be a dataset
+            (``data/`` and ``metadata.json``); it is replaced only by :meth:`finalize`.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_tdqc.data import load_dataset
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     with StreamingDatasetWriter(f"{d}/ds") as writer:
+        ...         for t, label in ((3, 1.0), (2, 0.0)):
+        ...             _ = writer.append(TensorDict({"features": torch.ones(t, 4)}, [t]), label=label, task_id=0)
+        ...         _ = writer.finalize({"tasks": ["reach"]})
+        ...     td, meta = load_dataset(f"{d}/ds")
+        ...     td.batch_size, meta["num_episodes"], td["next", "reward"].squeeze(-1).tolist()
+        (torch.Size([5]), 2, [0.0, 0.0, 1.0, 0.0, 0.0])
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        if self.path.exists() and not (
+            (self.path / _METADATA_FILE).is_file() and (self.path / _DATA_DIR).is_dir()
+        ):
+            raise ValueError(
+                f"StreamingDatasetWriter: {self.path} exists and is not a dataset folder (no {_METADATA_FILE} "
+                f"and {_DATA_DIR}/); refusing to replace it: choose another output folder"
+            )
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = self.path.parent / f".{self.path.name}.tmp-{uuid.uuid4().hex[:8]}"
+        (self._tmp / "raw").mkdir(parents=True)
+        self._files: dict[NestedKey, Any] = {}
+        self._spec: dict[NestedKey, tuple[torch.Size, torch.dtype]] = {}
+        self._template: TensorDictBase | None = None
+        self.num_steps = 0
+        self.num_episodes = 0
+        self._labels: list[float] = []
+        self._closed = False
+
+    def __enter__(self) -> StreamingDatasetWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if not self._closed:
+            self.abort()
+
+    def append(self, episode: TensorDictBase, *, label: float, task_id: int) -> int:
+        """Adds one whole episode ``[T]``; returns its id in the dataset (0, 1, ... in order).
+
+        The episode's top-level per-step entries are kept; the contract's keys are added as
+        :func:`~torchrl_tdqc.data.build_dataset` adds them. Every episode must carry the same
+        keys with the same per-step shapes and dtypes as the first.
+
+        Raises:
+            ValueError: the episode fails the trajectory contract or differs from the first in
+                its keys, shapes or dtypes; nothing of it is written.
+        """
+        if self._closed:
+            raise RuntimeError("StreamingDatasetWriter: already finalized or aborted")
+        steps = build_dataset([episode], labels=[label], task_ids=[task_id], first_episode_id=self.num_episodes)
+        validate_trajectories(steps)
+        spec = {key: (value.shape[1:], value.dtype)
+                for key, value in steps.items(include_nested=True, leaves_only=True)}
+        if self._template is None:
+            self._spec = spec
+            self._template = steps[:1].clone()
+            for key in spec:
+                self._files[key] = open(self._tmp / "raw" / _raw_name(key), "wb")
+        elif spec != self._spec:
+            diff = sorted(
+                (str(k), spec.get(k), self._spec.get(k)) for k in set(spec) | set(self._spec)
+                if spec.get(k) != self._spec.get(k)
+            )
+            raise ValueError(
+                f"StreamingDatasetWriter: episode {self.num_episodes} differs from the first episode in "
+                f"(key, its (shape, dtype), the first's): {diff}"
+            )
+        for key, handle in self._files.items():
+            value = steps.get(key).contiguous()
+            handle.write(value.reshape(-1).view(torch.uint8).numpy().tobytes())
+        self.num_steps += steps.batch_size[0]
+        self.num_episodes += 1
+        self._labels.append(float(label))
+        return self.num_episodes - 1
+
+    def finalize(self, metadata: dict[str, Any] | None = None) -> Path:
+        """Lays out the memory-mapped dataset, writes ``metadata.json`` and renames it into place.
+
+        ``metadata`` gets the fields ``save_dataset`` adds (``format_version``, ``num_steps``,
+        ``num_episodes``, ``success_rate``).
+
+        Returns:
+            the dataset folder.
+        """
+        if self._closed:
+            raise RuntimeError("StreamingDatasetWriter: already finalized or aborted")
+        if self._template is None:
+            self.abort()
+            raise ValueError(f"StreamingDatasetWriter: no episode was appended; nothing written to {self.path}")
+        metadata = dict(metadata or {})
+        try:
+            json.dumps(metadata)
+        except TypeError as err:
+            self.abort()
+            raise TypeError(f"StreamingDatasetWriter: metadata is not JSON-serialisable: {err}") from None
+        try:
+            for handle in self._files.values():
+                handle.close()
+            layout = self._template.expand(self.num_steps).memmap_like(self._tmp / _DATA_DIR)
+            targets = {key: Path(layout.get(key).filename) for key in self._spec}
+            del layout
+            for key, target in targets.items():
+                raw = self._tmp / "raw" / _raw_name(key)
+                if raw.stat().st_size != target.stat().st_size:
+                    raise RuntimeError(f"StreamingDatasetWriter: {key}: {raw.stat().st_size} bytes written, "
+                                       f"{target.stat().st_size} expected")
+                os.replace(raw, target)
+            metadata.update(
+                format_version=FORMAT_VERSION,
+                num_steps=self.num_steps,
+                num_episodes=self.num_episodes,
+                # as save_dataset computes it: the float32 mean of the episodes' labels
+                success_rate=float(torch.tensor(self._labels, dtype=torch.float32).mean()),
+            )
+            (self._tmp / "raw").rmdir()
+            (self._tmp / _METADATA_FILE).write_text(json.dumps(metadata, indent=2, sort_keys=True))
+            old = None
+            if self.path.exists():
+                old = self.path.parent / f".{self.path.name}.old-{uuid.uuid4().hex[:8]}"
+                os.replace(self.path, old)
+            os.replace(self._tmp, self.path)
+            if old is not None:
+                shutil.rmtree(old, ignore_errors=True)
+        finally:
+            self._closed = True
+            shutil.rmtree(self._tmp, ignore_errors=True)
+        return self.path
+
+    def abort(self) -> None:
+        """Drops everything written so far; the target folder is left as it was."""
+        for handle in self._files.values():
+            handle.close()
+        shutil.rmtree(self._tmp, ignore_errors=True)
+        self._closed = True
