@@ -33,7 +33,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from calibration_lib.figures import draw_figures
-from calibration_lib.inputs import check_dataset, check_protocol, prepare_dataset
+from calibration_lib.inputs import check_dataset, check_protocol, methods_with_inputs, prepare_dataset
 from calibration_lib.jobs import run_job
 from calibration_lib.launchers import make_launcher
 from calibration_lib.loggers import log_results, log_text, make_logger
@@ -63,13 +63,17 @@ def run(cfg: DictConfig) -> dict:
 
     # 0. the whole config first, then the inputs, all checked before any training
     check_offline_calibrate_config(cfg)
+    from envs.cache import cache_home
+
     specs = resolve_methods(cfg.methods)
+    dataset = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home())
+    specs, skipped = methods_with_inputs(specs, dataset, missing=str(cfg.dataset.get("missing_inputs", "error")))
+    for name, why in skipped.items():
+        print(f"[offline_calibrate] skipping {name}: {why}", flush=True)
     names = [s.name for s in specs]
     failed_methods = [s.name for s in resolve_methods(cfg.ablation.failed_methods)] if any(
         float(f) < 1.0 for f in cfg.ablation.failed_fractions) else []
-    from envs.cache import cache_home
-
-    dataset = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home())
+    failed_methods = [m for m in failed_methods if m not in skipped]
     index, metadata, shapes = check_dataset(dataset, specs)
     check_protocol(index, tuning_seeds=cfg.seeds.tuning, eval_seeds=cfg.seeds.eval, split=cfg.split, path=dataset,
                    alphas=list(cfg.evaluation.alphas), fit_fraction=float(cfg.evaluation.get("fit_fraction", 0.5)))
@@ -131,6 +135,7 @@ def run(cfg: DictConfig) -> dict:
         "dataset": {"path": str(dataset), "num_episodes": len(index), "metadata": metadata, "cross": cross},
         "seeds": {"tuning": list(cfg.seeds.tuning), "eval": list(cfg.seeds.eval)},
         "hparams": hparams,
+        "skipped_methods": skipped,
         "tuning": tuning_table,
         "summary": summary,
         "figures": figures,

@@ -20,7 +20,7 @@ from torchrl_tdqc.data import EpisodeIndex, load_dataset, save_dataset, split_by
 
 from .methods import MethodSpec
 
-__all__ = ["prepare_dataset", "check_dataset", "check_protocol", "required_keys"]
+__all__ = ["prepare_dataset", "check_dataset", "check_protocol", "required_keys", "methods_with_inputs"]
 
 
 def _synthetic_path(dcfg: Mapping[str, Any], cache_root: Path) -> Path:
@@ -97,6 +97,40 @@ def required_keys(specs: Sequence[MethodSpec]) -> list[str]:
         elif spec.in_key is not None:
             keys.append(spec.in_key)
     return list(dict.fromkeys(keys))
+
+
+def methods_with_inputs(
+    specs: Sequence[MethodSpec], path: str | Path, *, missing: str = "error"
+) -> tuple[list[MethodSpec], dict[str, str]]:
+    """The methods whose signals the dataset at ``path`` has, and ``{method: why it is skipped}``.
+
+    With ``missing="error"`` every method is kept (:func:`check_dataset` then names the missing
+    key); with ``"skip"`` (imported datasets: not every policy records every signal) the others
+    are dropped with a reason, and it is an error only when none is left.
+    """
+    if missing not in ("error", "skip"):
+        raise ValueError(f"dataset.missing_inputs={missing!r}; expected 'error' or 'skip'")
+    if missing == "error":
+        return list(specs), {}
+    try:
+        td, _ = load_dataset(path, validate=False)
+    except (FileNotFoundError, ValueError):
+        return list(specs), {}  # check_dataset says what is wrong with it
+    keys = set(td.keys(include_nested=True, leaves_only=True))
+    kept, skipped = [], {}
+    for spec in specs:
+        absent = [k for k in required_keys([spec]) if k not in keys]
+        if not absent:
+            kept.append(spec)
+            continue
+        why = f"needs {absent[0]!r}, which the dataset at {path} does not have ('{absent[0]}': missing)"
+        if absent[0] == "features":
+            why += "; a white-box method reads the policy's hidden states (import them with features=mean or flat)"
+        skipped[spec.name] = why
+    if not kept:
+        raise ValueError("no chosen method has its inputs in the dataset: "
+                         + "; ".join(f"{name} {why}" for name, why in skipped.items()))
+    return kept, skipped
 
 
 def check_dataset(path: str | Path, specs: Sequence[MethodSpec]) -> tuple[EpisodeIndex, dict[str, Any], dict]:
