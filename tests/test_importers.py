@@ -172,6 +172,29 @@ def test_safe_load_rebuilds_tensors_arrays_and_containers(tmp_path, protocol):
     assert out["f"] == 2.5 and out["i"] == 3 and out["l"] == [1, (2, 3)] and out["set"] == {1, 2} and out["b"] == b"xy"
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16, torch.bfloat16, torch.int64,
+                                   torch.int32, torch.int16, torch.int8, torch.uint8, torch.bool])
+def test_tensor_storages_are_read_as_torch_reads_them(tmp_path, dtype):
+    base = (torch.randn(6, 5, generator=torch.Generator().manual_seed(0)) * 10).to(dtype)
+    for value in (base, base[:, 1], base.t(), base[2:4], torch.empty(0, 3, dtype=dtype)):
+        path = tmp_path / "t.pkl"
+        path.write_bytes(pickle.dumps({"x": value}))
+        reference = pickle.loads(path.read_bytes())["x"]  # torch's own rebuild of this file
+        out = safe_load(path)["x"]
+        assert out.dtype == reference.dtype and out.shape == reference.shape and torch.equal(out, reference)
+        assert out.stride() == reference.stride()
+
+
+def test_streaming_writer_rejects_nan_naming_the_key_and_episode(tmp_path):
+    with StreamingDatasetWriter(tmp_path / "ds") as writer:
+        writer.append(TensorDict({"features": torch.zeros(3, 4)}, [3]), label=1.0, task_id=0)
+        bad = torch.zeros(2, 4)
+        bad[1, 2] = float("nan")
+        with pytest.raises(ValueError, match=r"key 'features': NaN or inf in episode 1"):
+            writer.append(TensorDict({"features": bad}, [2]), label=0.0, task_id=0)
+    assert not (tmp_path / "ds").exists()
+
+
 def test_bfloat16_records_load_without_ml_dtypes(tmp_path):
     write_records_fixture(tmp_path, layout="pi0fast", tasks=1, episodes_per_task=1, lengths=(1, 1))
     record = next((tmp_path / "policy_records").glob("*meta.pkl"))

@@ -105,8 +105,21 @@ class StreamingDatasetWriter:
         """
         if self._closed:
             raise RuntimeError("StreamingDatasetWriter: already finalized or aborted")
-        steps = build_dataset([episode], labels=[label], task_ids=[task_id], first_episode_id=self.num_episodes)
-        validate_trajectories(steps)
+        if episode.batch_dims != 1:
+            raise ValueError(f"StreamingDatasetWriter: episode batch_size {tuple(episode.batch_size)}; expected [T]")
+        # the contract's keys from build_dataset on the keys alone, the signals by reference: no
+        # copy of the (large) signals is made on the way to the file
+        contract = build_dataset([episode.select()], labels=[label], task_ids=[task_id],
+                                 first_episode_id=self.num_episodes)
+        steps = episode.exclude("next", "collector")
+        steps.update(contract)
+        # the contract's checks; the signals' NaN/inf check (the only one validate_trajectories makes
+        # on them) in chunks, as a whole-tensor isfinite would double the memory of a large entry
+        validate_trajectories(steps.select(*contract.keys(include_nested=True, leaves_only=True)))
+        for key, value in steps.items(include_nested=True, leaves_only=True):
+            if value.is_floating_point() and not all(bool(torch.isfinite(p).all()) for p in
+                                                     value.reshape(-1).split(1 << 16)):
+                raise ValueError(f"validate_trajectories: key {key!r}: NaN or inf in episode {self.num_episodes}")
         spec = {key: (value.shape[1:], value.dtype)
                 for key, value in steps.items(include_nested=True, leaves_only=True)}
         if self._template is None:
@@ -125,7 +138,7 @@ class StreamingDatasetWriter:
             )
         for key, handle in self._files.items():
             value = steps.get(key).contiguous()
-            handle.write(value.reshape(-1).view(torch.uint8).numpy().tobytes())
+            handle.write(memoryview(value.reshape(-1).view(torch.uint8).numpy()))
         self.num_steps += steps.batch_size[0]
         self.num_episodes += 1
         self._labels.append(float(label))

@@ -126,9 +126,18 @@ def as_tensor(value: Any, what: str, path: Path, *, dtype: torch.dtype = torch.f
         tensor = tensor.to(dtype)
     except (TypeError, ValueError, RuntimeError) as err:
         raise RolloutImportError(path, f"{what} is not numeric: {err}") from None
-    if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+    if not all_finite(tensor):
         raise RolloutImportError(path, f"{what} holds NaN or inf")
     return tensor
+
+
+def all_finite(tensor: torch.Tensor, chunk: int = 1 << 16) -> bool:
+    """Whether a tensor has no NaN or inf, checked in chunks (``isfinite`` on the whole of a
+    large tensor makes full-size temporaries)."""
+    if not tensor.is_floating_point():
+        return True
+    flat = tensor.reshape(-1)
+    return all(bool(torch.isfinite(part).all()) for part in flat.split(chunk))
 
 
 def pool_features(hidden: torch.Tensor, pooling: str, *, ignore_zero_rows: bool = False) -> torch.Tensor | None:
@@ -274,6 +283,7 @@ def write_dataset(
                 how_top_k.add(episode.top_k_source)
             episodes.append({**episode.source, "task_id": tasks[episode.task], "success": bool(episode.success),
                              "length": length})
+            del episode, td  # before the next episode is read: memory holds one episode, not two
         if not episodes:
             raise ValueError(f"no episode could be imported ({len(skipped)} skipped): "
                              + "; ".join(f"{s['file']}: {s['reason']}" for s in skipped[:3]))

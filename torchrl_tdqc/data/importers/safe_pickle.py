@@ -23,6 +23,7 @@ import collections
 import io
 import os
 import pickle
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -36,10 +37,74 @@ class UnsafePickleError(pickle.UnpicklingError):
     """A pickle names a global outside :data:`ALLOWED_GLOBALS`; nothing it asked for was run."""
 
 
+_LEGACY_MAGIC = 0x1950A86A20F9469CFC6C
+_LEGACY_PROTOCOL = 1001
+_STORAGE_DTYPES = {
+    f"{name}Storage": dtype
+    for name, dtype in (
+        ("Float", torch.float32), ("Double", torch.float64), ("Half", torch.float16), ("BFloat16", torch.bfloat16),
+        ("Long", torch.int64), ("Int", torch.int32), ("Short", torch.int16), ("Char", torch.int8),
+        ("Byte", torch.uint8), ("Bool", torch.bool),
+    )
+}
+
+
+class _NotLegacy(Exception):
+    pass
+
+
+class _StorageHeader(pickle.Unpickler):
+    """Reads the small header pickles of torch's legacy storage format; knows only storage types."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        if module == "torch" and name in _STORAGE_DTYPES:
+            return _STORAGE_DTYPES[name]
+        raise _NotLegacy(f"{module}.{name}")
+
+    def persistent_load(self, pid: Any) -> Any:
+        self.pid = pid
+        return pid
+
+
+def _legacy_storage_view(data: bytes) -> torch.storage.TypedStorage:
+    # torch's legacy format (what _load_from_bytes receives): four small pickles (magic number,
+    # protocol, system info, the storage's persistent id), the list of keys, then per key an
+    # int64 element count and the raw bytes. The storage is a zero-copy view of ``data``.
+    f = io.BytesIO(data)
+    header = _StorageHeader(f)
+    if header.load() != _LEGACY_MAGIC or header.load() != _LEGACY_PROTOCOL:
+        raise _NotLegacy("not torch's legacy format")
+    info = header.load()
+    if not isinstance(info, dict) or not info.get("little_endian", False):
+        raise _NotLegacy("not little-endian")
+    pid = header.load()
+    if not (isinstance(pid, tuple) and len(pid) >= 5 and pid[0] == "storage" and isinstance(pid[1], torch.dtype)):
+        raise _NotLegacy("not a single storage")
+    dtype, key = pid[1], pid[2]
+    if header.load() != [key]:
+        raise _NotLegacy("more than one storage")
+    numel = int.from_bytes(f.read(8), "little")
+    nbytes = numel * torch.empty((), dtype=dtype).element_size()
+    offset = f.tell()
+    if offset + nbytes > len(data):
+        raise pickle.UnpicklingError(f"a torch storage of {nbytes} bytes, {len(data) - offset} left: truncated")
+    if nbytes == 0:
+        raw = torch.empty(0, dtype=torch.uint8)
+    else:
+        with warnings.catch_warnings():  # the bytes are only read, never written through the view
+            warnings.simplefilter("ignore")
+            raw = torch.frombuffer(data, dtype=torch.uint8, count=nbytes, offset=offset)
+    return torch.storage.TypedStorage(wrap_storage=raw.untyped_storage(), dtype=dtype, _internal=True)
+
+
 def _load_storage_from_bytes(data: bytes) -> Any:
-    # torch.storage._load_from_bytes without weights_only=False: the inner pickle is itself
-    # read by torch's restricted unpickler
-    return torch.load(io.BytesIO(data), weights_only=True)
+    # torch.storage._load_from_bytes without its torch.load(weights_only=False): the legacy
+    # layout is parsed here (a view, so a tensor costs its size once, not twice), anything
+    # else goes through torch's own restricted unpickler
+    try:
+        return _legacy_storage_view(data)
+    except _NotLegacy:
+        return torch.load(io.BytesIO(data), weights_only=True)
 
 
 class _BFloat16:
