@@ -49,7 +49,11 @@ def _plan(tasks: int, episodes_per_task: int, lengths: tuple[int, int], seed: in
 
 
 def _token_logits(rng: np.random.Generator, length: int, dims: int, success: bool, vocab: int = 256) -> np.ndarray:
-    sharpness = (3.0 if success else 1.5) * (1 + 0.3 * rng.standard_normal((length, dims, 1)))
+    # an episode-level confidence (most of the spread) that drifts with the outcome as the
+    # episode goes on, plus per-step noise: informative, far from separable at the start
+    progress = np.linspace(0, 1, length).reshape(-1, 1, 1)
+    sharpness = (2.0 * (1 + 0.3 * rng.standard_normal()) + (0.5 if success else -0.5) * progress
+                 + 0.3 * rng.standard_normal((length, dims, 1)))
     return (rng.standard_normal((length, dims, vocab)) * np.abs(sharpness)).astype(np.float32)
 
 
