@@ -67,10 +67,12 @@ def test_streaming_writer_matches_save_dataset_field_by_field(tmp_path):
     assert set(got.keys(True, True)) == set(ref.keys(True, True))
     for key in ref.keys(True, True):
         assert got[key].dtype == ref[key].dtype and torch.equal(got[key], ref[key]), key
-    # the memory-mapped layout itself (file names, sizes, meta.json files) is the same
+    # the folders themselves are the same, byte for byte: memory-mapped layout, metadata.json
+    # and the checksum manifest
     def files(root):
         return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
-    assert files(tmp_path / "streamed" / "data") == files(tmp_path / "saved" / "data")
+    assert files(tmp_path / "streamed") == files(tmp_path / "saved")
+    assert (tmp_path / "streamed" / "manifest.json").is_file()
 
 
 def test_streaming_writer_leaves_an_existing_dataset_until_finalize(tmp_path):
@@ -88,8 +90,9 @@ def test_streaming_writer_leaves_an_existing_dataset_until_finalize(tmp_path):
 def test_streaming_writer_refuses_to_replace_a_folder_that_is_not_a_dataset(tmp_path):
     (tmp_path / "rollouts").mkdir()
     (tmp_path / "rollouts" / "task0--ep0--succ1.csv").write_text("x")
-    with pytest.raises(ValueError, match=r"is not a dataset folder .*refusing"):
+    with pytest.raises(FileExistsError, match=r"rollouts exists and is not a dataset written by torchrl_tdqc"):
         StreamingDatasetWriter(tmp_path / "rollouts")
+    assert [p.name for p in (tmp_path / "rollouts").iterdir()] == ["task0--ep0--succ1.csv"]
 
 
 # ----------------------------------------------------------------------------------------

@@ -8,12 +8,13 @@ appended with plain file writes to one raw file per key (the bytes of a memory-m
 tensor are exactly its row-major data). Memory therefore stays at about one episode,
 whatever the dataset's size: the written rows sit in the OS page cache, not in the process.
 
-:meth:`StreamingDatasetWriter.finalize` lays out the memory-mapped TensorDict for the final
-number of steps (sparse files, no data copied), moves the raw files into it, writes
-``metadata.json`` with the fields ``save_dataset`` adds, and renames the folder into place.
-Until then everything lives in a temporary folder beside the target: an error, an
-interrupted run or :meth:`~StreamingDatasetWriter.abort` leaves an existing dataset at the
-target untouched.
+:meth:`StreamingDatasetWriter.finalize` then does what ``save_dataset`` does, in the same
+:func:`~torchrl_tdqc.data.atomic_dir`: it lays out the memory-mapped TensorDict for the
+final number of steps (sparse files), moves the raw files into it (no copy), writes
+``metadata.json`` with the fields ``save_dataset`` adds and the checksum manifest, and swaps
+the folder into place. Until then the rows live in a staging folder beside the target: an
+error, an interrupted run or :meth:`~StreamingDatasetWriter.abort` leaves an existing
+dataset at the target untouched (a killed run's staging folder is removed by the next writer).
 """
 from __future__ import annotations
 
@@ -28,12 +29,22 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from torchrl_tdqc.data.trajectories import FORMAT_VERSION, build_dataset, validate_trajectories
+from torchrl_tdqc.data import storage
+from torchrl_tdqc.data.storage import atomic_dir, write_manifest
+from torchrl_tdqc.data.trajectories import (
+    _DATA_DIR,
+    _METADATA_FILE,
+    FORMAT_VERSION,
+    EpisodeIndex,
+    _check_metadata_tasks,
+    _is_dataset,
+    build_dataset,
+    validate_trajectories,
+)
 
 __all__ = ["StreamingDatasetWriter"]
 
-_DATA_DIR = "data"
-_METADATA_FILE = "metadata.json"
+_STAGING = "stream"
 
 
 def _raw_name(key: NestedKey) -> str:
@@ -48,8 +59,9 @@ class StreamingDatasetWriter:
     would hold.
 
     Args:
-        path (str or PathLike): the dataset folder to write. If it exists it must be a dataset
-            (``data/`` and ``metadata.json``); it is replaced only by :meth:`finalize`.
+        path (str or PathLike): the dataset folder to write. It must be absent, empty or a
+            dataset this library wrote (else :class:`FileExistsError`, before any work); it is
+            replaced only by :meth:`finalize`.
 
     Examples:
         >>> import tempfile, torch
@@ -67,23 +79,34 @@ class StreamingDatasetWriter:
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
-        if self.path.exists() and not (
-            (self.path / _METADATA_FILE).is_file() and (self.path / _DATA_DIR).is_dir()
-        ):
-            raise ValueError(
-                f"StreamingDatasetWriter: {self.path} exists and is not a dataset folder (no {_METADATA_FILE} "
-                f"and {_DATA_DIR}/); refusing to replace it: choose another output folder"
-            )
+        # the rule save_dataset applies, checked before any work: only a dataset this library
+        # wrote (or an empty folder) may be replaced
+        storage._check_replaceable(self.path, _is_dataset, "dataset")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.path.parent / f".{self.path.name}.tmp-{uuid.uuid4().hex[:8]}"
-        (self._tmp / "raw").mkdir(parents=True)
+        self._remove_stale_staging()
+        # the raw rows wait here (not in atomic_dir's own temporary folder, which exists only
+        # while finalize lays the dataset out)
+        self._tmp = self.path.parent / f".{self.path.name}.{_STAGING}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self._tmp.mkdir()
         self._files: dict[NestedKey, Any] = {}
         self._spec: dict[NestedKey, tuple[torch.Size, torch.dtype]] = {}
         self._template: TensorDictBase | None = None
         self.num_steps = 0
         self.num_episodes = 0
         self._labels: list[float] = []
+        self._task_ids: list[int] = []
+        self._lengths: list[int] = []
         self._closed = False
+
+    def _remove_stale_staging(self) -> None:
+        # what a killed import left behind (its process is gone)
+        for folder in self.path.parent.glob(f".{self.path.name}.{_STAGING}-*"):
+            try:
+                pid = int(folder.name.rsplit(f".{_STAGING}-", 1)[1].split("-")[0])
+            except (IndexError, ValueError):
+                continue
+            if pid != os.getpid() and not storage._pid_alive(pid):
+                shutil.rmtree(folder, ignore_errors=True)
 
     def __enter__(self) -> StreamingDatasetWriter:
         return self
@@ -126,7 +149,7 @@ class StreamingDatasetWriter:
             self._spec = spec
             self._template = steps[:1].clone()
             for key in spec:
-                self._files[key] = open(self._tmp / "raw" / _raw_name(key), "wb")
+                self._files[key] = open(self._tmp / _raw_name(key), "wb")
         elif spec != self._spec:
             diff = sorted(
                 (str(k), spec.get(k), self._spec.get(k)) for k in set(spec) | set(self._spec)
@@ -142,6 +165,8 @@ class StreamingDatasetWriter:
         self.num_steps += steps.batch_size[0]
         self.num_episodes += 1
         self._labels.append(float(label))
+        self._task_ids.append(int(task_id))
+        self._lengths.append(int(steps.batch_size[0]))
         return self.num_episodes - 1
 
     def finalize(self, metadata: dict[str, Any] | None = None) -> Path:
@@ -158,40 +183,48 @@ class StreamingDatasetWriter:
         if self._template is None:
             self.abort()
             raise ValueError(f"StreamingDatasetWriter: no episode was appended; nothing written to {self.path}")
+        if metadata is not None and not isinstance(metadata, dict):
+            self.abort()
+            raise TypeError(f"StreamingDatasetWriter: metadata is a {type(metadata).__name__}; expected a dict")
         metadata = dict(metadata or {})
         try:
             json.dumps(metadata)
-        except TypeError as err:
+        except (TypeError, ValueError) as err:
             self.abort()
             raise TypeError(f"StreamingDatasetWriter: metadata is not JSON-serialisable: {err}") from None
+        lengths = torch.tensor(self._lengths)
+        index = EpisodeIndex(
+            episode=torch.arange(self.num_episodes), start=torch.cumsum(lengths, 0) - lengths, length=lengths,
+            task_id=torch.tensor(self._task_ids), success=torch.tensor(self._labels, dtype=torch.float32),
+        )
+        try:
+            _check_metadata_tasks(metadata, index, "StreamingDatasetWriter")
+        except ValueError:
+            self.abort()
+            raise
+        metadata.update(
+            format_version=FORMAT_VERSION,
+            num_steps=self.num_steps,
+            num_episodes=self.num_episodes,
+            # as save_dataset computes it: the float32 mean of the episodes' labels
+            success_rate=float(index.success.mean()),
+        )
         try:
             for handle in self._files.values():
                 handle.close()
-            layout = self._template.expand(self.num_steps).memmap_like(self._tmp / _DATA_DIR)
-            targets = {key: Path(layout.get(key).filename) for key in self._spec}
-            del layout
-            for key, target in targets.items():
-                raw = self._tmp / "raw" / _raw_name(key)
-                if raw.stat().st_size != target.stat().st_size:
-                    raise RuntimeError(f"StreamingDatasetWriter: {key}: {raw.stat().st_size} bytes written, "
-                                       f"{target.stat().st_size} expected")
-                os.replace(raw, target)
-            metadata.update(
-                format_version=FORMAT_VERSION,
-                num_steps=self.num_steps,
-                num_episodes=self.num_episodes,
-                # as save_dataset computes it: the float32 mean of the episodes' labels
-                success_rate=float(torch.tensor(self._labels, dtype=torch.float32).mean()),
-            )
-            (self._tmp / "raw").rmdir()
-            (self._tmp / _METADATA_FILE).write_text(json.dumps(metadata, indent=2, sort_keys=True))
-            old = None
-            if self.path.exists():
-                old = self.path.parent / f".{self.path.name}.old-{uuid.uuid4().hex[:8]}"
-                os.replace(self.path, old)
-            os.replace(self._tmp, self.path)
-            if old is not None:
-                shutil.rmtree(old, ignore_errors=True)
+            # save_dataset's own atomic swap and manifest; the rows are moved in, not copied
+            with atomic_dir(self.path, may_replace=_is_dataset, what="dataset") as tmp:
+                layout = self._template.expand(self.num_steps).memmap_like(tmp / _DATA_DIR)
+                targets = {key: Path(layout.get(key).filename) for key in self._spec}
+                del layout
+                for key, target in targets.items():
+                    raw = self._tmp / _raw_name(key)
+                    if raw.stat().st_size != target.stat().st_size:
+                        raise RuntimeError(f"StreamingDatasetWriter: {key}: {raw.stat().st_size} bytes written, "
+                                           f"{target.stat().st_size} expected")
+                    os.replace(raw, target)
+                (tmp / _METADATA_FILE).write_text(json.dumps(metadata, indent=2, sort_keys=True))
+                write_manifest(tmp, "dataset")
         finally:
             self._closed = True
             shutil.rmtree(self._tmp, ignore_errors=True)
