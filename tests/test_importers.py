@@ -398,6 +398,18 @@ def test_franka_names_are_matched_by_episode_and_global_step(tmp_path):
     assert [e["source_episode"] for e in meta["episodes"]] == [w.source_episode for w in written]
 
 
+def test_full_length_only_keeps_each_tasks_longest_episodes(tmp_path):
+    written = write_records_fixture(tmp_path / "src", layout="pi0fast", tasks=3, episodes_per_task=6,
+                                    lengths=(3, 5), franka_names=True)
+    summary = import_pi0_fast(tmp_path / "src", tmp_path / "out", match="filename", full_length_only=True)
+    longest = {t: max(w.length for w in written if w.task == t) for t in range(3)}
+    kept = [w for w in written if w.length == longest[w.task]]
+    assert [e["file"] for e in summary.metadata["episodes"]] == [f"{w.name}.pkl" for w in kept]
+    assert sorted(summary.metadata["not_full_length"]) == sorted(f"{w.name}.pkl" for w in written
+                                                                 if w.length != longest[w.task])
+    assert summary.metadata["task_min_steps"] == [longest[t] for t in range(3)]
+
+
 def test_records_that_do_not_add_up_are_errors(tmp_path):
     write_records_fixture(tmp_path / "src", layout="univla", tasks=2, episodes_per_task=2)
     extra = tmp_path / "src" / "policy_records" / "999999_meta.pkl"

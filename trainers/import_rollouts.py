@@ -28,9 +28,10 @@ def run(cfg: DictConfig):
     options = dict(features=str(cfg.features), top_k_kind=str(cfg.top_k_kind), top_k_logits=str(cfg.top_k_logits),
                    on_error=str(cfg.on_error), progress=bool(cfg.progress))
     if cfg.format != "openvla":
-        options.update(match=str(cfg.match), feature_key=cfg.feature_key)
-    elif cfg.feature_key is not None or cfg.match != "order":
-        raise ValueError("feature_key and match apply to the env_records/policy_records formats, not format=openvla")
+        options.update(match=str(cfg.match), feature_key=cfg.feature_key, full_length_only=bool(cfg.full_length_only))
+    elif cfg.feature_key is not None or cfg.match != "order" or cfg.full_length_only:
+        raise ValueError("feature_key, match and full_length_only apply to the env_records/policy_records formats "
+                         "(pi0, pi0fast, univla), not to format=openvla")
     summary = import_rollouts(str(cfg.format), str(cfg.src), str(cfg.out), **options)
     print(summary.table())
     print(f"[import_rollouts] wrote {summary.path} ({time.perf_counter() - start:.1f} s); calibrate with\n"

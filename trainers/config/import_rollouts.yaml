@@ -9,6 +9,7 @@ out: ???                # the dataset folder to write (replaced atomically if it
 features: mean          # hidden states per step: mean (over tokens / horizon), flat (all kept) or none
 feature_key: null       # pi0 / pi0fast / univla: the policy-record entry to read (null: the format's default)
 match: order            # pi0 / pi0fast / univla: order (sorted files, model_infer_times) or filename (Franka)
+full_length_only: false # pi0 / pi0fast / univla: per task, only the longest episodes (SAFE's real-robot rule)
 top_k_kind: auto        # what top-k entries hold: auto (detected and recorded), probs or logits
 top_k_logits: refuse    # logits with no top-1 probability: refuse, or renormalise over the top k (recorded)
 on_error: raise         # raise: the first bad episode stops (out untouched); skip: skipped and listed

@@ -190,6 +190,7 @@ def import_records(
     features: Literal["mean", "flat", "none"] = "mean",
     feature_key: str | None = None,
     match: Literal["order", "filename"] = "order",
+    full_length_only: bool = False,
     top_k_kind: Literal["auto", "probs", "logits"] = "auto",
     top_k_logits: Literal["refuse", "renormalise"] = "refuse",
     on_error: Literal["raise", "skip"] = "raise",
@@ -207,7 +208,11 @@ def import_records(
             or ``"none"``.
         feature_key: the record entry to read features from (default: the layout's).
         match: ``"order"`` (natural sort order and ``model_infer_times``) or ``"filename"``
-            (the Franka variant's names).
+            (the Franka variant's names). With ``"order"`` an unreadable env record stops the
+            import even with ``on_error="skip"``: every later episode's records depend on it.
+        full_length_only: keep, per task, only the episodes of the task's longest length (SAFE's
+            rule for real-robot rollouts, which stop early only when cut short); the others are
+            listed in ``metadata["not_full_length"]``.
         top_k_kind, top_k_logits: how top-k entries are read (see
             :func:`~torchrl_tdqc.data.importers.top_k_probabilities`).
         on_error: ``"raise"`` or ``"skip"`` (bad episodes listed in the metadata).
@@ -236,6 +241,9 @@ def import_records(
     if match not in ("order", "filename"):
         raise ValueError(f"match={match!r}; expected 'order' or 'filename'")
     pairs = (_match_by_order if match == "order" else _match_by_filename)(env_paths, policy_paths)
+    dropped = []
+    if full_length_only:
+        pairs, dropped = _full_length(pairs)
     return write_dataset(
         pairs,
         lambda pair: _episode(*pair, layout, features=features, top_k_kind=top_k_kind, top_k_logits=top_k_logits),
@@ -246,5 +254,21 @@ def import_records(
         desc=f"import {layout.name}",
         metadata={"kind": "imported", "format": layout.name, "source": str(src.resolve()),
                   "features": {"pooling": features, "from": layout.feature_key},
-                  "step": "one policy call (an action chunk)"},
+                  "step": "one policy call (an action chunk)",
+                  "full_length_only": bool(full_length_only), "not_full_length": dropped},
     )
+
+
+def _full_length(pairs: list[tuple[Path, list[Path]]]) -> tuple[list[tuple[Path, list[Path]]], list[str]]:
+    """SAFE's rule for real-robot data: per task (by description), only the episodes of the longest length."""
+    tasks = []
+    for env_path, _ in pairs:
+        env = load_record(env_path)
+        require(env, ["task_description"], env_path)
+        tasks.append(str(env["task_description"]))
+    longest: dict[str, int] = {}
+    for task, (_, calls) in zip(tasks, pairs):
+        longest[task] = max(longest.get(task, 0), len(calls))
+    kept = [pair for task, pair in zip(tasks, pairs) if len(pair[1]) == longest[task]]
+    dropped = [pair[0].name for task, pair in zip(tasks, pairs) if len(pair[1]) != longest[task]]
+    return kept, dropped
