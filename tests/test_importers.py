@@ -284,6 +284,16 @@ def test_top10_logits_without_a_top1_probability_are_refused_or_renormalised_wit
     np.testing.assert_allclose(probs[0].numpy(), p[:4].numpy(), atol=1e-6)
 
 
+def test_ambiguous_top_k_entries_need_to_be_named():
+    # small logits that pass for probabilities, but disagree with the top-1 probability
+    values = torch.tensor([[0.4, 0.3, 0.2]])
+    with pytest.raises(RolloutImportError, match=r"look like probabilities, but .* top_k_kind=probs or top_k_kind=logits"):
+        top_k_probabilities(values, Path("x.pkl"), max_prob=torch.tensor([0.9]))
+    probs, how = top_k_probabilities(values, Path("x.pkl"), kind="logits", max_prob=torch.tensor([0.2]))
+    assert how == "logits+max_prob"
+    np.testing.assert_allclose(probs.numpy(), 0.2 * np.exp(values.numpy() - 0.4), atol=1e-6)
+
+
 def _rewrite_pkl(path, **changes):
     record = pickle.loads(path.read_bytes())
     for key, value in changes.items():

@@ -200,6 +200,12 @@ def top_k_probabilities(
         if not _looks_like_probs(values):
             raise RolloutImportError(path, "top-k entries are not probabilities (outside [0, 1], unsorted or "
                                            "summing past 1) although top_k_kind='probs'")
+        if kind == "auto" and max_prob is not None and (values[..., 0] - max_prob).abs().max() > 0.05:
+            # small logits can pass for probabilities: the top-1 probability tells them apart
+            raise RolloutImportError(
+                path, f"the top-k entries look like probabilities, but their first column differs from the "
+                      f"chosen-token probabilities by up to {float((values[..., 0] - max_prob).abs().max()):.3f}: "
+                      "pass top_k_kind=probs or top_k_kind=logits to say which they are")
         return values, "probs"
     ordered = values.sort(-1, descending=True).values
     if max_prob is not None:

@@ -255,6 +255,10 @@ def import_records(
         metadata={"kind": "imported", "format": layout.name, "source": str(src.resolve()),
                   "features": {"pooling": features, "from": layout.feature_key},
                   "step": "one policy call (an action chunk)",
+                  "token_entropy": ("softmax of the full logits" if layout.logits_key else
+                                    "the stored top-k probabilities only" if layout.top_k_key else None),
+                  "chosen_token": ("the argmax of the logits (greedy decoding assumed)" if layout.logits_key else
+                                   layout.probs_key),
                   "full_length_only": bool(full_length_only), "not_full_length": dropped},
     )
 
