@@ -18,7 +18,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_tdqc.data import build_dataset, load_dataset, save_dataset
+from torchrl_tdqc.data import build_dataset, load_dataset, save_dataset, to_padded_episodes
 from torchrl_tdqc.data.importers import (
     RolloutImportError,
     UnsafePickleError,
@@ -254,6 +254,11 @@ def test_task_min_steps_follow_safes_rule(tmp_path):
     meta = import_openvla(tmp_path / "src", tmp_path / "out").metadata
     reference = task_min_steps(written)  # min episode length over each task's rollouts
     assert meta["task_min_steps"] == [reference[t] for t in range(4)]
+    # and the T_k the metrics use, from the imported data itself
+    from torchrl_tdqc.metrics import task_min_lengths
+
+    padded = to_padded_episodes(load_dataset(tmp_path / "out")[0])
+    assert task_min_lengths(padded["mask"].numpy(), padded["task_id"][:, 0].numpy()) == reference
     for t, stats in enumerate(meta["task_stats"]):
         lengths = [w.length for w in written if w.task == t]
         assert (stats["min_length"], stats["max_length"], stats["episodes"]) == (min(lengths), max(lengths), 5)
