@@ -22,24 +22,24 @@ few seconds.
 #
 # A dataset is a folder written by :func:`~torchrl_tdqc.data.save_dataset` (or by the
 # streaming :class:`~torchrl_tdqc.data.writer.StreamingDatasetWriter` the importers use): a
-# memory-mapped ``[N_steps]`` TensorDict plus ``metadata.json``. Episodes are contiguous, and
-# each step carries
+# memory-mapped ``[N_steps]`` TensorDict, ``metadata.json`` and a checksum manifest.
+# Episodes are contiguous, and each step carries
 #
-# ==============================  ==============  =========================================
-# key                             per step        meaning
-# ==============================  ==============  =========================================
-# ``"episode"``                   int64 ``[]``    the episode's id
-# ``"task_id"``                   int64 ``[]``    index into ``metadata["tasks"]``
-# ``"step_count"``, ``"is_init"`` ``[]``, ``[1]`` the step within the episode, True at t = 0
-# ``"success"``                   float ``[1]``   the episode's label, on every step
-# ``("next", "reward")``          float ``[1]``   the label on the last step, 0 elsewhere
-# ``("next", "done")`` ...        bool ``[1]``    True on the last step only
-# ``"chosen_token_probs"``        ``[D]``         the chosen action tokens' probabilities
-# ``"token_entropy"``             ``[D]``         their entropies
-# ``"token_probs"``               ``[D, K]``      top-k probabilities per action token
-# ``"features"``                  ``[F]``         the policy's hidden states (pooled or flat)
-# ``"action"``                    ``[A]``         the action (or the flattened action chunk)
-# ==============================  ==============  =========================================
+# ===============================  ===============  ===========================================
+# key                              per step         meaning
+# ===============================  ===============  ===========================================
+# ``"episode"``                    int64 ``[]``     the episode's id
+# ``"task_id"``                    int64 ``[]``     index into ``metadata["tasks"]``
+# ``"step_count"``, ``"is_init"``  ``[]``, ``[1]``  the step within the episode, True at t = 0
+# ``"success"``                    float ``[1]``    the episode's label, on every step
+# ``("next", "reward")``           float ``[1]``    the label on the last step, 0 elsewhere
+# ``("next", "done")`` ...         bool ``[1]``     True on the last step only
+# ``"chosen_token_probs"``         ``[D]``          the chosen action tokens' probabilities
+# ``"token_entropy"``              ``[D]``          their entropies
+# ``"token_probs"``                ``[D, K]``       top-k probabilities per action token
+# ``"features"``                   ``[F]``          the policy's hidden states (pooled or flat)
+# ``"action"``                     ``[A]``          the action (or the flattened action chunk)
+# ===============================  ===============  ===========================================
 #
 # The signals decide which methods can run: the static scores read
 # ``"chosen_token_probs"`` or ``"token_entropy"``, the black-box RNNs ``"token_probs"``, the
