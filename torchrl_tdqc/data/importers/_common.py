@@ -290,6 +290,7 @@ def write_dataset(
             episodes.append({**episode.source, "task_id": tasks[episode.task], "success": bool(episode.success),
                              "length": length})
             del episode, td  # before the next episode is read: memory holds one episode, not two
+            _release_freed_memory()
         if not episodes:
             raise ValueError(f"no episode could be imported ({len(skipped)} skipped): "
                              + "; ".join(f"{s['file']}: {s['reason']}" for s in skipped[:3]))
@@ -317,6 +318,28 @@ def write_dataset(
     meta.update(num_episodes=writer.num_episodes, num_steps=writer.num_steps,
                 success_rate=sum(e["success"] for e in episodes) / len(episodes))
     return ImportSummary(path=path, metadata=meta, skipped=skipped)
+
+
+def _libc_malloc_trim() -> Callable[[int], int] | None:
+    try:
+        import ctypes
+        import ctypes.util
+
+        name = ctypes.util.find_library("c")
+        return getattr(ctypes.CDLL(name), "malloc_trim", None) if name else None
+    except OSError:
+        return None
+
+
+_MALLOC_TRIM = _libc_malloc_trim()
+
+
+def _release_freed_memory() -> None:
+    # glibc keeps a freed episode's buffers in its heap (its mmap threshold rises after the first
+    # large free), and a longer next episode cannot always reuse them: handing them back keeps the
+    # peak at about one episode instead of up to two
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
 
 
 def _plain(value: Any) -> Any:
