@@ -79,7 +79,9 @@ def load_or_train_policy(config: BCConfig | None = None, *, retrain: bool = Fals
     """The cached policy of ``config``; trained (and cached) first if missing or ``retrain``.
 
     Returns:
-        ``(policy, checkpoint_path)``; the policy is greedy (``temperature=None``).
+        ``(policy, checkpoint_path)``; the policy acts greedily unless run under
+        ``set_exploration_type(InteractionType.RANDOM)`` (a collector's default: pass
+        ``exploration_type`` to it, as :func:`envs.rollouts.collect_episodes` does).
     """
     config = config or BCConfig()
     path = policy_path(config)

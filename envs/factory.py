@@ -10,7 +10,8 @@ so every step written by a collector says which task and episode it belongs to.
 :func:`make_env` wraps it with :class:`~torchrl.envs.GymWrapper` and the two fixes of
 MetaWorld's wrapping (observation space taken from the env after a reset, the info
 float ``success`` read as float32 into ``"success"``), then ``DoubleToFloat``,
-``StepCounter`` and ``InitTracker``.
+TorchRL's ``SuccessReward`` (the reward is the sparse success flag, not MetaWorld's
+dense shaping reward), ``StepCounter`` and ``InitTracker``.
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ from torchrl.envs import (
     TransformedEnv,
     default_info_dict_reader,
 )
+from torchrl.envs.transforms import SuccessReward
 
 from envs.suites import SUITES, suite_tasks
 
@@ -245,7 +247,11 @@ def make_schedule_env(
     Returns:
         a :class:`~torchrl.envs.TransformedEnv` with entries ``"observation"`` ``[39]`` float32,
         ``"task_onehot"`` ``[n_tasks]``, ``"task_id"`` ``[]``, ``"episode_index"`` ``[]``,
-        ``"step_count"`` ``[1]``, ``"is_init"`` ``[1]`` and ``("next", "success")`` ``[1]``.
+        ``"step_count"`` ``[1]``, ``"is_init"`` ``[1]``, ``("next", "success")`` ``[1]`` and
+        ``("next", "reward")`` ``[1]`` = the success flag (``SuccessReward``). With
+        ``terminate_on_success`` the episode ends at its first success, so the reward is 0
+        on every step but the last, where it is the episode's label: the dataset
+        contract's terminal reward.
 
     Examples:
         >>> env = make_schedule_env("mt10", [EpisodeSpec("reach-v3", 1, 0), EpisodeSpec("push-v3", 2, 1)],
@@ -266,7 +272,9 @@ def make_schedule_env(
         base,
         # StepCounter before InitTracker: both write on reset, neither reads the other.
         DoubleToFloat(in_keys=["observation"]),
-    ).append_transform(StepCounter(max_steps=max_steps)).append_transform(InitTracker())
+    ).append_transform(SuccessReward(success_key="success", reward_key="reward")).append_transform(
+        StepCounter(max_steps=max_steps)
+    ).append_transform(InitTracker())
 
 
 def make_env(

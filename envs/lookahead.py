@@ -119,7 +119,7 @@ class Lookahead:
         state = save_state(raw, self._buffers.get(self.schedule.current_task))
         self._buffers[self.schedule.current_task] = state
         try:
-            obs, reward, _, raw_truncated, info = raw.step(np.asarray(action, dtype=np.float64).reshape(4))
+            obs, _, _, raw_truncated, info = raw.step(np.asarray(action, dtype=np.float64).reshape(4))
             steps = int(raw.curr_path_length)
         finally:
             restore_state(raw, state)
@@ -134,7 +134,8 @@ class Lookahead:
                 "task_onehot": torch.as_tensor(obs_dict["task_onehot"]),
                 "task_id": torch.as_tensor(obs_dict["task_id"]).reshape(1),
                 "episode_index": torch.as_tensor(obs_dict["episode_index"]).reshape(1),
-                "reward": torch.tensor([reward], dtype=torch.float32),
+                # The env's SuccessReward replaces MetaWorld's shaping reward by the success flag.
+                "reward": torch.tensor([success], dtype=torch.float32),
                 "success": torch.tensor([success], dtype=torch.float32),
                 "terminated": flag(terminated),
                 "truncated": flag(truncated),

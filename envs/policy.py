@@ -1,38 +1,61 @@
-"""A task-conditioned token policy: each action dimension is a categorical over 256 bins.
+"""A task-conditioned token policy as a TorchRL VLA: each action dimension is a categorical over 256 bins.
 
 Like OpenVLA's action tokens, each of the 4 action dimensions is discretised into
-``num_bins`` uniform bins on ``[-1, 1]``; the policy outputs one categorical per
-dimension, and the action executed is the chosen bin's centre. Its per-step signals —
-top-k token probabilities, entropies, the chosen tokens' probabilities, its penultimate
-activations — are what the calibrators read.
+``num_bins`` uniform bins on ``[-1, 1]`` (TorchRL's
+:class:`~torchrl.data.vla.UniformActionTokenizer`, the RT-2/OpenVLA scheme); the policy
+outputs one categorical per dimension, and the action executed is the chosen bin's
+centre. It is a :class:`~torchrl.modules.vla.VLAWrapperBase` with a token head (chunk
+size 1, state input, the task one-hot in place of a language instruction), so it
+writes TorchRL's VLA schema (``("vla_action", "tokens")``, ``("vla_action", "logits")``,
+``("vla_action", "log_probs")``, ``("vla_action", "chunk")``) and follows TorchRL's
+exploration type: greedy (argmax) unless ``InteractionType.RANDOM`` is set. Its
+per-step signals (top-k token probabilities, entropies, the chosen tokens'
+probabilities, from :func:`torchrl_tdqc.modules.token_signals`, and its penultimate
+activations) are what the calibrators read.
 """
 from __future__ import annotations
 
 import hashlib
+import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import InteractionType
+from tensordict.utils import NestedKey
+from torch import distributions as torch_dist
 from torch import nn
+from torchrl.data.vla import UniformActionTokenizer
+from torchrl.modules.vla import VLAWrapperBase
 
 from envs.cache import atomic_torch_save
+from torchrl_tdqc.modules.vla import token_signals
 
 __all__ = ["TokenPolicy", "tokenize", "checkpoint_hash"]
 
-_FORMAT = "envs.TokenPolicy/1"
+_FORMAT = "envs.TokenPolicy/2"
+#: The first format (a ``TensorDictModuleBase`` with a ``bin_centres`` buffer): still loaded.
+_FORMAT_V1 = "envs.TokenPolicy/1"
+
+
+def _tokenizer(num_bins: int) -> UniformActionTokenizer:
+    return UniformActionTokenizer(num_bins, low=-1.0, high=1.0)
 
 
 def tokenize(action: torch.Tensor, num_bins: int = 256) -> torch.Tensor:
     """Bin indices of actions in ``[-1, 1]``: ``clip(floor((a + 1) / 2 * num_bins), 0, num_bins - 1)``.
 
+    The encoding of :class:`~torchrl.data.vla.UniformActionTokenizer` on ``[-1, 1]``
+    (actions outside the range go to the end bins).
+
     Examples:
         >>> tokenize(torch.tensor([-1.0, 0.0, 1.0])).tolist()
         [0, 128, 255]
     """
-    return torch.clamp(torch.floor((action.clamp(-1, 1) + 1) / 2 * num_bins), 0, num_bins - 1).to(torch.int64)
+    return _tokenizer(num_bins).encode(action)
 
 
 def checkpoint_hash(path: str | os.PathLike) -> str:
@@ -40,12 +63,12 @@ def checkpoint_hash(path: str | os.PathLike) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
-class TokenPolicy(TensorDictModuleBase):
-    """A multi-task MLP policy over discretised actions, as a TensorDict module.
+class TokenPolicy(VLAWrapperBase):
+    """A multi-task MLP policy over discretised actions, as a TorchRL token-head VLA.
 
     The observation is normalised with the training mean and std, concatenated with
     the task one-hot, passed through an MLP (ReLU), and a linear head gives
-    ``action_dim x num_bins`` logits.
+    ``action_dim x num_bins`` logits (chunk size 1).
 
     Keyword Args:
         num_tasks (int): size of the task one-hot.
@@ -54,16 +77,27 @@ class TokenPolicy(TensorDictModuleBase):
         action_dim (int): action dimensions. Defaults to 4.
         num_bins (int): bins per dimension. Defaults to 256.
         top_k (int): probabilities kept in ``"token_probs"``. Defaults to 10.
-        temperature (float, optional): 0 or ``None`` acts greedily (argmax per dimension);
-            ``> 0`` samples each dimension from ``softmax(logits / temperature)``.
+        temperature (float): sampling temperature under ``InteractionType.RANDOM``: tokens
+            (and ``("vla_action", "log_probs")``) follow ``softmax(logits / temperature)``.
+            Greedy readouts ignore it. Defaults to 1.
+        default_interaction_type (InteractionType): the readout when no exploration
+            context is set (:func:`torchrl.envs.utils.set_exploration_type`). Defaults to
+            ``DETERMINISTIC`` (argmax per dimension).
         task_names (sequence of str, optional): names of the one-hot's tasks (checked on load).
+        state_key, task_key (NestedKey): the observation and task one-hot keys. Default to
+            ``"observation"`` and ``"task_onehot"``. The other keys are
+            :class:`~torchrl.modules.vla.VLAWrapperBase`'s (``set_keys``).
+        return_logits (bool): write ``("vla_action", "logits")``. Defaults to ``True``
+            (the search reads them).
 
     Reads ``"observation"`` ``[..., obs_dim]`` and ``"task_onehot"`` ``[..., num_tasks]``;
-    writes ``"action"`` ``[..., action_dim]`` (bin centres), ``"action_tokens"``
-    ``[..., action_dim]`` int64, ``"token_probs"`` ``[..., action_dim, top_k]`` (the model's
-    own probabilities at temperature 1, sorted descending), ``"token_entropy"``
-    ``[..., action_dim]``, ``"chosen_token_probs"`` ``[..., action_dim]`` and ``"features"``
-    ``[..., hidden_sizes[-1]]``.
+    writes ``"action"`` ``[..., action_dim]`` (bin centres), ``("vla_action", "tokens")``
+    ``[..., 1, action_dim]`` int64, ``("vla_action", "chunk")`` ``[..., 1, action_dim]``,
+    ``("vla_action", "log_probs")`` ``[...]`` (summed over the chunk's tokens),
+    ``("vla_action", "logits")`` ``[..., 1, action_dim, num_bins]``, ``"token_probs"``
+    ``[..., action_dim, top_k]`` (the model's own probabilities at temperature 1, sorted
+    descending), ``"token_entropy"`` ``[..., action_dim]``, ``"chosen_token_probs"``
+    ``[..., action_dim]`` and ``"features"`` ``[..., hidden_sizes[-1]]``.
 
     Examples:
         >>> import torch
@@ -74,12 +108,21 @@ class TokenPolicy(TensorDictModuleBase):
         >>> out = policy(td)
         >>> out["action"].shape, out["token_probs"].shape, out["features"].shape
         (torch.Size([3, 4]), torch.Size([3, 4, 10]), torch.Size([3, 64]))
+        >>> out["vla_action", "tokens"].shape, out["vla_action", "logits"].shape
+        (torch.Size([3, 1, 4]), torch.Size([3, 1, 4, 256]))
         >>> bool((out["token_probs"][..., :-1] >= out["token_probs"][..., 1:]).all())
         True
     """
 
-    in_keys = ["observation", "task_onehot"]
-    out_keys = ["action", "action_tokens", "token_probs", "token_entropy", "chosen_token_probs", "features"]
+    @dataclass
+    class _AcceptedKeys(VLAWrapperBase._AcceptedKeys):
+        """:class:`~torchrl.modules.vla.VLAWrapperBase`'s keys, the task one-hot and the signals."""
+
+        task: NestedKey = "task_onehot"
+        features: NestedKey = "features"
+        token_probs: NestedKey = "token_probs"
+        token_entropy: NestedKey = "token_entropy"
+        chosen_token_probs: NestedKey = "chosen_token_probs"
 
     def __init__(
         self,
@@ -90,10 +133,13 @@ class TokenPolicy(TensorDictModuleBase):
         action_dim: int = 4,
         num_bins: int = 256,
         top_k: int = 10,
-        temperature: float | None = None,
+        temperature: float = 1.0,
+        default_interaction_type: InteractionType = InteractionType.DETERMINISTIC,
         task_names: Sequence[str] | None = None,
+        state_key: NestedKey = "observation",
+        task_key: NestedKey = "task_onehot",
+        return_logits: bool = True,
     ) -> None:
-        super().__init__()
         if num_tasks < 1 or obs_dim < 1 or action_dim < 1 or num_bins < 2 or not hidden_sizes:
             raise ValueError(
                 f"TokenPolicy: bad sizes num_tasks={num_tasks}, obs_dim={obs_dim}, action_dim={action_dim}, "
@@ -103,6 +149,25 @@ class TokenPolicy(TensorDictModuleBase):
             raise ValueError(f"TokenPolicy: top_k={top_k}; expected in [1, num_bins={num_bins}]")
         if task_names is not None and len(task_names) != num_tasks:
             raise ValueError(f"TokenPolicy: {len(task_names)} task_names for num_tasks={num_tasks}")
+        if isinstance(temperature, bool) or not isinstance(temperature, (int, float)) or not (
+            math.isfinite(temperature) and temperature > 0
+        ):
+            raise ValueError(f"TokenPolicy: temperature={temperature!r}; expected a finite float > 0")
+        super().__init__(
+            action_dim=action_dim,
+            chunk_size=1,
+            action_head="tokens",
+            output_mode="both",
+            return_vla_action_container=False,
+            vocab_size=num_bins,
+            action_tokenizer=_tokenizer(num_bins),
+            return_logits=return_logits,
+            default_interaction_type=default_interaction_type,
+            image_key=None,
+            wrist_image_key=None,
+            state_key=state_key,
+        )
+        self.set_keys(task=task_key)
         self.config: dict[str, Any] = dict(
             num_tasks=int(num_tasks),
             obs_dim=int(obs_dim),
@@ -112,7 +177,7 @@ class TokenPolicy(TensorDictModuleBase):
             top_k=int(top_k),
             task_names=list(task_names) if task_names is not None else None,
         )
-        self.temperature = temperature
+        self.temperature = float(temperature)
         self.register_buffer("obs_mean", torch.zeros(obs_dim))
         self.register_buffer("obs_std", torch.ones(obs_dim))
         layers: list[nn.Module] = []
@@ -122,8 +187,19 @@ class TokenPolicy(TensorDictModuleBase):
             width = hidden
         self.trunk = nn.Sequential(*layers)
         self.head = nn.Linear(width, action_dim * num_bins)
-        centres = -1 + (2 * torch.arange(num_bins, dtype=torch.float32) + 1) / num_bins
-        self.register_buffer("bin_centres", centres)
+
+    def _update_keys(self) -> None:
+        # No image and no language instruction: the state and the task one-hot are the
+        # inputs (the base would list its image key), and the outputs are fixed by the
+        # token head with output_mode="both".
+        keys = self._tensor_keys
+        self.in_keys = [keys.state, keys.task]
+        self.out_keys = (
+            [keys.action, keys.action_chunk, keys.action_tokens]
+            + ([keys.log_probs] if self.return_log_probs else [])
+            + ([keys.action_logits] if self.return_logits else [])
+            + [keys.token_probs, keys.token_entropy, keys.chosen_token_probs, keys.features]
+        )
 
     # -- core --------------------------------------------------------------------------
     def set_normalization(self, mean: torch.Tensor, std: torch.Tensor, *, min_std: float = 1e-2) -> None:
@@ -138,32 +214,44 @@ class TokenPolicy(TensorDictModuleBase):
     def _logits(self, features: torch.Tensor) -> torch.Tensor:
         return self.head(features).unflatten(-1, (self.config["action_dim"], self.config["num_bins"]))
 
+    def _td_features(self, td: TensorDictBase) -> torch.Tensor:
+        return self._features(td.get(self._tensor_keys.state), td.get(self._tensor_keys.task))
+
+    def _action_logits(self, tensordict: TensorDictBase) -> torch.Tensor:
+        features = self._td_features(tensordict)
+        # The base forward asks this hook for the logits; the features are a by-product
+        # that forward() writes, handed over here rather than computed twice.
+        self._pending_features = features
+        return self._logits(features).unsqueeze(-3)
+
+    def _dist_from_logits(self, logits: torch.Tensor, mask: torch.Tensor | None = None) -> torch_dist.Distribution:
+        # Sampling (and the log-probs of what is sampled) follows softmax(logits / temperature);
+        # greedy readouts take the argmax of the raw logits, which the temperature does not move.
+        return super()._dist_from_logits(logits if self.temperature == 1.0 else logits / self.temperature, mask)
+
     def action_logits(self, td: TensorDictBase) -> torch.Tensor:
         """Logits ``[..., action_dim, num_bins]`` for the observations and tasks of ``td``."""
-        return self._logits(self._features(td.get("observation"), td.get("task_onehot")))
+        return self._logits(self._td_features(td))
 
     def decode(self, tokens: torch.Tensor) -> torch.Tensor:
         """Actions ``[..., action_dim]`` (bin centres) for tokens ``[..., action_dim]``."""
-        return self.bin_centres[tokens]
+        return self.action_tokenizer.decode(tokens)
 
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        features = self._features(td.get("observation"), td.get("task_onehot"))
-        logits = self._logits(features)
-        log_probs = torch.log_softmax(logits, -1)
-        probs = log_probs.exp()
-        if self.temperature:
-            sample_probs = torch.softmax(logits / self.temperature, -1)
-            tokens = torch.multinomial(sample_probs.reshape(-1, sample_probs.shape[-1]), 1)
-            tokens = tokens.reshape(logits.shape[:-1])
-        else:
-            tokens = logits.argmax(-1)
-        td.set("action", self.decode(tokens))
-        td.set("action_tokens", tokens)
-        td.set("token_probs", probs.topk(self.config["top_k"], dim=-1).values)
-        td.set("token_entropy", -(probs * log_probs).sum(-1))
-        td.set("chosen_token_probs", probs.gather(-1, tokens.unsqueeze(-1)).squeeze(-1))
-        td.set("features", features)
-        return td
+    def forward(self, tensordict: TensorDictBase, **kwargs) -> TensorDictBase:
+        keys = self._tensor_keys
+        out = super().forward(tensordict, **kwargs)
+        features = self.__dict__.pop("_pending_features")
+        if self.logits_only or kwargs.get("logits_only", False):
+            return out
+        logits = out.get(keys.action_logits) if self.return_logits else self._logits(features).unsqueeze(-3)
+        tokens = out.get(keys.action_tokens)
+        signals = token_signals(logits[..., 0, :, :], tokens[..., 0, :], top_k=self.config["top_k"])
+        out.set(keys.action, out.get(keys.action_chunk)[..., 0, :])
+        out.set(keys.token_probs, signals.token_probs)
+        out.set(keys.token_entropy, signals.token_entropy)
+        out.set(keys.chosen_token_probs, signals.chosen_token_probs)
+        out.set(keys.features, features)
+        return out
 
     # -- checkpoints -------------------------------------------------------------------
     def save(self, path: str | os.PathLike, *, extra: dict[str, Any] | None = None) -> Path:
@@ -177,13 +265,18 @@ class TokenPolicy(TensorDictModuleBase):
         if not path.is_file():
             raise FileNotFoundError(f"TokenPolicy: no checkpoint at {path}")
         payload = torch.load(path, map_location="cpu", weights_only=True)
-        if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
-            found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
-            raise ValueError(f"TokenPolicy: {path} is not a TokenPolicy checkpoint (format {found!r}, expected {_FORMAT!r})")
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        if found == _FORMAT_V1:
+            payload = dict(payload, state_dict=_state_dict_from_v1(payload["state_dict"], payload["config"], path))
+        elif found != _FORMAT:
+            raise ValueError(
+                f"TokenPolicy: {path} is not a TokenPolicy checkpoint (format {found!r}, expected {_FORMAT!r} "
+                f"or {_FORMAT_V1!r}); delete it and rebuild it with `python trainers/train_policy.py`"
+            )
         return payload
 
     def load_checkpoint(self, path: str | os.PathLike) -> "TokenPolicy":
-        """Loads weights saved by :meth:`save` into this policy.
+        """Loads weights saved by :meth:`save` (this format or the first one) into this policy.
 
         Raises:
             ValueError: naming each config field (sizes, task names) or weight whose
@@ -210,7 +303,30 @@ class TokenPolicy(TensorDictModuleBase):
         return self
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, *, temperature: float | None = None) -> "TokenPolicy":
-        """A policy built from the config stored in ``path``, with its weights."""
+    def from_checkpoint(cls, path: str | os.PathLike, **kwargs) -> "TokenPolicy":
+        """A policy built from the config stored in ``path``, with its weights.
+
+        Keyword arguments set what a checkpoint does not fix (``temperature``,
+        ``default_interaction_type``, keys, ``return_logits``).
+        """
         config = dict(cls._read(path)["config"])
-        return cls(**config, temperature=temperature).load_checkpoint(path)
+        return cls(**config, **kwargs).load_checkpoint(path)
+
+
+def _state_dict_from_v1(state: dict[str, torch.Tensor], config: dict[str, Any], path: Path) -> dict[str, torch.Tensor]:
+    """Maps a first-format state dict to this one.
+
+    The first format kept its own ``bin_centres`` buffer; the bins are now the
+    :class:`~torchrl.data.vla.UniformActionTokenizer`'s, whose centres are the same numbers
+    (checked here, exactly), so the buffer is replaced by the tokenizer's bounds.
+    """
+    state = dict(state)
+    centres = state.pop("bin_centres", None)
+    tokenizer = _tokenizer(int(config["num_bins"]))
+    if centres is None or not torch.equal(centres, tokenizer.decode(torch.arange(tokenizer.num_bins))):
+        raise ValueError(
+            f"TokenPolicy: {path} ({_FORMAT_V1}) has bin centres that are not the uniform bins on [-1, 1]; "
+            "delete it and rebuild it with `python trainers/train_policy.py`"
+        )
+    state.update({f"action_tokenizer.{name}": value for name, value in tokenizer.state_dict().items()})
+    return state

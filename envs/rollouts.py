@@ -24,6 +24,8 @@ from typing import Any, Iterator, Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import MultiSyncCollector
+from torchrl.data.vla import validate_vla_tensordict
+from torchrl.envs.utils import ExplorationType
 from tqdm.auto import tqdm
 
 from torchrl_tdqc.data import build_dataset, save_dataset
@@ -32,11 +34,28 @@ from envs.factory import MAX_STEPS, EpisodeSpec, make_schedule_env, variation_se
 from envs.policy import TokenPolicy
 from envs.suites import suite_tasks
 
-__all__ = ["episode_plan", "collect_episodes", "collect_dataset", "success_table"]
+__all__ = ["episode_plan", "collect_episodes", "collect_dataset", "success_table", "check_vla_schema"]
 
-# Top-level entries of a collector's output that the dataset does not keep: the
-# state-level done flags (always False at an observation) and the collector's bookkeeping.
-_DROP = ("done", "terminated", "truncated", "collector")
+# Entries of a collector's output that the dataset does not keep: the state-level done
+# flags (always False at an observation), the collector's bookkeeping and the VLA's full
+# logits (num_bins floats per action dimension and step; the top-k probabilities,
+# entropies and chosen-token probabilities summarise them for the predictors).
+_DROP = ("done", "terminated", "truncated", "collector", ("vla_action", "logits"))
+
+
+def check_vla_schema(episode: TensorDictBase, where: str) -> None:
+    """Checks a collected episode against TorchRL's VLA schema, as far as it applies.
+
+    MetaWorld gives a flat state (``"observation"`` ``[39]``) and no camera image, and
+    names its task by a one-hot (``"task_onehot"``) rather than a language instruction:
+    the schema's perception check reads the state at ``"observation"`` and no
+    instruction is required. The action must be present and finite.
+    """
+    issues = validate_vla_tensordict(
+        episode, state_key="observation", require_instruction=False, raise_on_error=False
+    )
+    if issues:
+        raise ValueError(f"{where}: the collected episode does not follow the VLA schema: {'; '.join(issues)}")
 
 
 def episode_plan(suite: str, tasks: Sequence[str] | None, num_episodes: int, seed: int) -> list[EpisodeSpec]:
@@ -84,6 +103,7 @@ def collect_episodes(
     terminate_on_success: bool = True,
     num_workers: int = 2,
     frames_per_batch: int = 500,
+    exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
 ) -> Iterator[TensorDict]:
     """Plays ``plan`` with ``policy`` and yields each finished episode ``[T]`` as it ends.
 
@@ -96,6 +116,9 @@ def collect_episodes(
         terminate_on_success (bool): end episodes at their first success.
         num_workers (int): collector worker processes.
         frames_per_batch (int): frames per collector batch, all workers together.
+        exploration_type (ExplorationType): the policy's readout in the collector.
+            Defaults to ``DETERMINISTIC`` (greedy token VLAs; a collector's own default is
+            ``RANDOM``, which samples).
     """
     plan = list(plan)
     if not plan:
@@ -118,6 +141,7 @@ def collect_episodes(
         split_trajs=False,
         cat_results="stack",
         num_threads=1,
+        exploration_type=exploration_type,
     )
     pending: list[list[TensorDictBase]] = [[] for _ in range(num_workers)]
     try:
@@ -141,7 +165,9 @@ def collect_episodes(
                     remaining[w].discard(index)
                     if index in wanted:
                         wanted.discard(index)
-                        yield episode.exclude(*_DROP).clone()
+                        episode = episode.exclude(*_DROP).clone()
+                        check_vla_schema(episode, "collect_episodes")
+                        yield episode
             if not wanted:
                 break
     finally:
@@ -297,6 +323,16 @@ def collect_dataset(
         raise RuntimeError(f"collect_dataset: episodes {sorted(set(range(len(plan))) - set(ids))} are missing")
     labels = [float(ep.get(("next", "success"))[-1]) for ep in done]
     dataset = build_dataset(done, labels=labels)
+    if terminate_on_success:
+        # The env's SuccessReward pays the success flag at every step; ending at the first
+        # success makes that the contract's terminal reward exactly (without it, a later
+        # success would be paid again, so the contract's reward is written by build_dataset).
+        env_reward = torch.cat([ep.get(("next", "reward")) for ep in done], 0)
+        if not torch.equal(env_reward.to(torch.float32), dataset.get(("next", "reward"))):
+            raise RuntimeError(
+                f"collect_dataset: the env's SuccessReward differs from the label-at-the-end reward in {partial_dir} "
+                "(shards from an older collection?); delete the folder and collect again"
+            )
     by_id = {spec.episode: spec for spec in plan}
     meta = dict(stamp)
     # The contract: "task_id" indexes metadata["tasks"]. Ids are suite indices (the policy's

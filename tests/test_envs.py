@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,7 +21,7 @@ from torchrl_tdqc.data import load_dataset, validate_trajectories
 
 TASKS = ["reach-v3", "drawer-close-v3"]
 MT10_IDS = {"reach-v3": 0, "drawer-close-v3": 5}
-SIGNALS = ["token_probs", "token_entropy", "chosen_token_probs", "features", "action", "action_tokens"]
+SIGNALS = ["token_probs", "token_entropy", "chosen_token_probs", "features", "action", ("vla_action", "tokens")]
 
 
 @pytest.fixture(scope="module")
@@ -139,23 +141,55 @@ def test_token_policy_outputs_are_its_own_probabilities(policy):
     td = TensorDict({"observation": torch.randn(6, 39), "task_onehot": torch.eye(10)[:6]}, [6])
     out = policy(td.clone())
     probs = torch.softmax(policy.action_logits(td), -1)
-    assert torch.equal(out["action_tokens"], probs.argmax(-1))
+    tokens = out["vla_action", "tokens"][:, 0]
+    assert torch.equal(tokens, probs.argmax(-1))
     assert torch.allclose(out["token_probs"], probs.sort(-1, descending=True).values[..., :10])
     assert torch.allclose(out["chosen_token_probs"], probs.max(-1).values)
     entropy = torch.distributions.Categorical(probs=probs).entropy()
     assert torch.allclose(out["token_entropy"], entropy, atol=1e-5)
-    assert torch.equal(out["action"], policy.decode(out["action_tokens"]))
-    assert torch.equal(tokenize(out["action"]), out["action_tokens"])
+    assert torch.equal(out["action"], policy.decode(tokens))
+    assert torch.equal(out["vla_action", "chunk"][:, 0], out["action"])
+    assert torch.equal(tokenize(out["action"]), tokens)
+    # The schema's log-prob is the sum of the chosen tokens' log-probabilities.
+    assert torch.allclose(out["vla_action", "log_probs"], probs.max(-1).values.log().sum(-1), atol=1e-5)
     assert out["features"].shape == (6, 32)
-    policy.temperature = 1.5
-    try:
+
+
+def test_token_policy_samples_only_under_random_exploration(policy):
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    td = TensorDict({"observation": torch.randn(1, 39).expand(4000, 39), "task_onehot": torch.eye(10)[[2] * 4000]}, [4000])
+    logits = policy.action_logits(td[:1])[0].detach()
+    greedy = policy(td.clone())["vla_action", "tokens"][:, 0]
+    assert (greedy == logits.argmax(-1)).all()
+    hot = TokenPolicy.from_checkpoint(policy.save(Path(tempfile.mkdtemp()) / "p.pt"), temperature=2.0)
+    with set_exploration_type(ExplorationType.RANDOM):
         torch.manual_seed(0)
-        sampled = policy(td.clone())
-        assert torch.allclose(
-            sampled["chosen_token_probs"], probs.gather(-1, sampled["action_tokens"].unsqueeze(-1)).squeeze(-1)
-        )
-    finally:
-        policy.temperature = None
+        sampled = hot(td.clone())
+    tokens = sampled["vla_action", "tokens"][:, 0]
+    probs = torch.softmax(logits, -1)
+    assert torch.allclose(
+        sampled["chosen_token_probs"], probs.gather(-1, tokens.T).T
+    )  # the model's own (temperature-1) probabilities of what was sampled
+    # The sampled tokens follow softmax(logits / 2): compare the first dimension's top bin frequency.
+    tempered = torch.softmax(logits / 2.0, -1)
+    top = int(tempered[0].argmax())
+    frequency = float((tokens[:, 0] == top).float().mean())
+    assert abs(frequency - float(tempered[0, top])) < 4 * (float(tempered[0, top]) / 4000) ** 0.5 + 1e-3
+    with pytest.raises(ValueError, match="temperature"):
+        TokenPolicy(num_tasks=10, temperature=0.0)
+
+
+def test_uniform_tokenizer_bins_are_the_policy_bins():
+    # The bins of the first TokenPolicy format: edges -1 + 2k/256, centres -1 + (2k + 1)/256.
+    policy = TokenPolicy(num_tasks=1)
+    centres = -1 + (2 * torch.arange(256, dtype=torch.float32) + 1) / 256
+    assert torch.equal(policy.decode(torch.arange(256)), centres)
+    edges = -1 + torch.arange(257, dtype=torch.float32) * (2 / 256)
+    below = torch.nextafter(edges, torch.tensor(-2.0))
+    values = torch.cat([edges, below, torch.linspace(-1.5, 1.5, 100_001)])
+    expected = torch.clamp(torch.floor((values.clamp(-1, 1) + 1) / 2 * 256), 0, 255).long()
+    assert torch.equal(tokenize(values), expected)
 
 
 def test_checkpoint_roundtrip_and_mismatch(tmp_path, policy):
@@ -169,8 +203,24 @@ def test_checkpoint_roundtrip_and_mismatch(tmp_path, policy):
     with pytest.raises(ValueError, match="hidden_sizes"):
         TokenPolicy(num_tasks=10, hidden_sizes=[64, 64]).load_checkpoint(path)
     torch.save({"weights": torch.zeros(1)}, tmp_path / "other.pt")
-    with pytest.raises(ValueError, match="not a TokenPolicy checkpoint"):
+    with pytest.raises(ValueError, match="not a TokenPolicy checkpoint.*train_policy.py"):
         TokenPolicy.from_checkpoint(tmp_path / "other.pt")
+
+
+def test_first_format_checkpoints_still_load(tmp_path, policy):
+    # The first format: no tokenizer, the bin centres as a buffer of the policy.
+    state = {k: v for k, v in policy.state_dict().items() if not k.startswith("action_tokenizer.")}
+    state["bin_centres"] = -1 + (2 * torch.arange(256, dtype=torch.float32) + 1) / 256
+    payload = {"format": "envs.TokenPolicy/1", "config": policy.config, "state_dict": state, "extra": {}}
+    torch.save(payload, tmp_path / "v1.pt")
+    loaded = TokenPolicy.from_checkpoint(tmp_path / "v1.pt")
+    td = TensorDict({"observation": torch.randn(5, 39), "task_onehot": torch.eye(10)[:5]}, [5])
+    for key in ("action", "token_probs", "features", ("vla_action", "tokens")):
+        assert torch.equal(loaded(td.clone())[key], policy(td.clone())[key])
+    state["bin_centres"] = torch.linspace(-1, 1, 256)
+    torch.save(payload, tmp_path / "v1-other-bins.pt")
+    with pytest.raises(ValueError, match="not the uniform bins.*train_policy.py"):
+        TokenPolicy.from_checkpoint(tmp_path / "v1-other-bins.pt")
 
 
 def test_demos_and_behaviour_cloning_fit_the_expert():
@@ -179,7 +229,7 @@ def test_demos_and_behaviour_cloning_fit_the_expert():
     assert (demos["task_id"] == 0).all()
     policy = train_token_policy(demos, BCConfig(steps=300, hidden_sizes=[64, 64]), progress=False)
     td = TensorDict({"observation": demos["observation"], "task_onehot": torch.eye(10)[demos["task_id"]]}, len(demos))
-    accuracy = (policy(td)["action_tokens"] == tokenize(demos["action"])).float().mean()
+    accuracy = (policy(td)["vla_action", "tokens"][:, 0] == tokenize(demos["action"])).float().mean()
     assert accuracy > 0.5  # chance is 1/256
 
 

@@ -12,14 +12,17 @@ Everything here is env-agnostic: the simulator is reached only through a
 """
 from __future__ import annotations
 
-import contextlib
 import math
-from typing import Callable, Iterator, Protocol, Sequence
+from typing import Callable
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules.vla import VLAWrapperBase
+
+from torchrl_tdqc.modules.vla import VLATokenSignals, check_token_vla, token_signals
 
 __all__ = ["Lookahead", "ValueGuidedPolicy", "SamplingTokenPolicy", "SELECTIONS"]
 
@@ -31,43 +34,6 @@ Lookahead = Callable[[TensorDictBase, torch.Tensor], TensorDictBase]
 ``actions`` is ``[M, A]``; the result is a TensorDict ``[M]`` with, for each candidate,
 the observation keys the policy reads at the next step, exactly as the env would emit
 them. The simulator must be left exactly as it was."""
-
-
-class _TokenPolicy(Protocol):
-    in_keys: Sequence[NestedKey]
-    out_keys: Sequence[NestedKey]
-
-    def __call__(self, td: TensorDictBase) -> TensorDictBase: ...
-
-    def action_logits(self, td: TensorDictBase) -> torch.Tensor: ...
-
-    def decode(self, tokens: torch.Tensor) -> torch.Tensor: ...
-
-
-@contextlib.contextmanager
-def _greedy(policy: _TokenPolicy) -> Iterator[None]:
-    """Run ``policy`` greedily (``temperature = None``) and restore its setting after."""
-    if not hasattr(policy, "temperature"):
-        yield
-        return
-    previous = policy.temperature
-    policy.temperature = None
-    try:
-        yield
-    finally:
-        policy.temperature = previous
-
-
-def _check_token_policy(policy: object) -> None:
-    for name in ("action_logits", "decode"):
-        if not callable(getattr(policy, name, None)):
-            raise TypeError(
-                f"policy must have a callable `{name}` (token-policy interface: "
-                f"action_logits(td) -> [..., D, K], decode(tokens) -> action); "
-                f"got {type(policy).__name__} without it."
-            )
-    if not callable(policy):
-        raise TypeError(f"policy must be callable on a TensorDict; got {type(policy).__name__}.")
 
 
 def _check_temperature(temperature: float, name: str = "temperature") -> float:
@@ -102,42 +68,85 @@ def _sample_tokens(
     return torch.multinomial(probs, num, replacement=True, generator=generator).T.contiguous()
 
 
-class _TokenActionWriter:
-    """Writes an executed token vector into the step's tensordict, consistently.
+class _TokenVLA:
+    """What the search needs from a token-head VLA: a greedy step, its logits, decoding.
 
-    The policy's greedy forward writes the action and its per-token summaries; when a
-    different token vector is executed, the action, the tokens and the chosen-token
-    probabilities must describe that vector, while the distribution-level keys
-    (top-K probs, entropy, features) are action-independent and stay.
+    Any :class:`~torchrl.modules.vla.VLAWrapperBase` with a token head, chunk size 1 and
+    an ``action_tokenizer`` works. It is run greedily (TorchRL's
+    ``ExplorationType.DETERMINISTIC``) with its logits written; when it does not write
+    the env action and the predictors' signals itself, a
+    :class:`~torchrl_tdqc.modules.VLATokenSignals` after it does.
+
+    When a token vector other than the greedy one is executed, the action, the tokens,
+    the chunk, the chosen-token probabilities and the log-probabilities must describe
+    that vector, while the distribution-level entries (top-K probs, entropy, features,
+    logits) are action-independent and stay.
     """
 
     def __init__(
         self,
+        policy: VLAWrapperBase,
         *,
-        policy: _TokenPolicy,
+        owner: str,
+        top_k: int,
         action_key: NestedKey,
-        action_tokens_key: NestedKey,
+        entropy_key: NestedKey,
         chosen_token_probs_key: NestedKey,
     ) -> None:
-        self.policy = policy
+        policy = check_token_vla(policy, owner)
+        if not policy.return_logits:
+            policy = policy.get_new_version(return_logits=True)
+        self.vla = policy
+        keys = policy.tensor_keys
         self.action_key = unravel_key(action_key)
-        self.action_tokens_key = unravel_key(action_tokens_key)
         self.chosen_token_probs_key = unravel_key(chosen_token_probs_key)
+        self.logits_key = unravel_key(keys.action_logits)
+        self.tokens_key = unravel_key(keys.action_tokens)
+        self.chunk_key = unravel_key(keys.action_chunk)
+        self.log_probs_key = unravel_key(keys.log_probs) if policy.return_log_probs else None
+        vla_out = [unravel_key(k) for k in policy.out_keys]
+        wanted = [self.action_key, unravel_key(entropy_key), self.chosen_token_probs_key]
+        self.signals = None
+        if not all(key in vla_out for key in wanted):
+            self.signals = VLATokenSignals.from_vla(
+                policy, top_k=top_k, write_action=self.action_key not in vla_out
+            ).set_keys(action=action_key, token_entropy=entropy_key, chosen_token_probs=chosen_token_probs_key)
+        self.in_keys = [unravel_key(k) for k in policy.in_keys]
+        extra = [] if self.signals is None else [k for k in self.signals.out_keys if k not in vla_out]
+        self.out_keys = vla_out + extra
+
+    def act(self, td: TensorDictBase) -> TensorDictBase:
+        """The greedy step: the VLA (and its signals) on ``td``."""
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = self.vla(td)
+        return td if self.signals is None else self.signals(td)
+
+    def logits(self, td: TensorDictBase) -> torch.Tensor:
+        """``[..., D, V]``: the logits of the (only) chunk step, after :meth:`act`."""
+        return td.get(self.logits_key)[..., 0, :, :]
+
+    def decode(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Actions ``[..., A]`` for tokens ``[..., D]``."""
+        return self.vla.action_tokenizer.decode(tokens)
 
     def write(self, td: TensorDictBase, tokens: torch.Tensor, logits: torch.Tensor) -> None:
-        """``tokens``: int64 ``[D]``; ``logits``: ``[D, K]`` at this step."""
-        action = self.policy.decode(tokens)
-        greedy_action = td.get(self.action_key, None)
-        if greedy_action is not None:
-            action = action.to(greedy_action.dtype).reshape(greedy_action.shape)
-        td.set(self.action_key, action)
-        if self.action_tokens_key in td.keys(True):
-            td.set(self.action_tokens_key, tokens.to(td.get(self.action_tokens_key).dtype))
+        """Makes ``td`` describe the executed ``tokens`` ``[D]`` (``logits``: ``[D, V]`` at this step)."""
+        action = self.decode(tokens)
+        greedy_action = td.get(self.action_key)
+        td.set(self.action_key, action.to(greedy_action.dtype).reshape(greedy_action.shape))
+        all_tokens = td.get(self.tokens_key).clone()
+        all_tokens[..., 0, :] = tokens.to(all_tokens.dtype)
+        td.set(self.tokens_key, all_tokens)
+        chunk = td.get(self.chunk_key, None)
+        if chunk is not None:
+            chunk = chunk.clone()
+            chunk[..., 0, :] = action.to(chunk.dtype)
+            td.set(self.chunk_key, chunk)
         if self.chosen_token_probs_key in td.keys(True):
-            # Same definition as the token policy: temperature-1 softmax of the logits.
-            probs = torch.softmax(logits.float(), dim=-1)
-            chosen = probs.gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
+            chosen = token_signals(logits, tokens, top_k=1).chosen_token_probs
             td.set(self.chosen_token_probs_key, chosen.to(td.get(self.chosen_token_probs_key).dtype))
+        if self.log_probs_key is not None:
+            self.vla.log_prob(td)
 
 
 class ValueGuidedPolicy(TensorDictModuleBase):
@@ -174,11 +183,14 @@ class ValueGuidedPolicy(TensorDictModuleBase):
 
     Args:
         (keyword only)
-        policy: a token policy: a TensorDict module reading the observation keys and
-            writing ``action_key`` when called, with ``action_logits(td) -> [..., D, K]``
-            and ``decode(tokens [..., D]) -> action [..., A]``. If it has a
-            ``temperature`` attribute, it is set to ``None`` (greedy) around each call
-            and restored after.
+        policy: any token-head :class:`~torchrl.modules.vla.VLAWrapperBase` with
+            ``chunk_size=1`` and an ``action_tokenizer`` (e.g. ``TinyVLA(action_head="tokens",
+            chunk_size=1, output_mode="both", action_tokenizer=...)``). It is run greedily
+            (``set_exploration_type(ExplorationType.DETERMINISTIC)``) with its logits
+            (``return_logits=True`` is set on a shallow copy if needed); the env action and
+            the predictors' signals (:class:`~torchrl_tdqc.modules.VLATokenSignals`) are
+            written after it unless the VLA writes them itself. Its keys are its own
+            (``policy.set_keys(...)``).
         lookahead: ``lookahead(td, actions [M, A]) -> TensorDict [M]`` of next
             observations, the simulator left exactly as before (see :data:`Lookahead`).
         predictor: a frozen TensorDict module writing ``value_key`` ``[..., 1]`` in
@@ -193,14 +205,17 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             candidate scores strictly higher. Default ``False`` (the paper: all M sampled).
         generator: optional ``torch.Generator`` for candidate sampling (else the global
             RNG, which ``torch.manual_seed`` fixes).
-        value_key, entropy_key, action_key, action_tokens_key, chosen_token_probs_key, searched_key, extra_sim_steps_key:
+        top_k: probabilities kept in ``"token_probs"`` when the signals are derived here.
+            Default 10.
+        value_key, entropy_key, action_key, chosen_token_probs_key, searched_key, extra_sim_steps_key:
             key names.
 
     Reads: the policy's and the predictor's in-keys (e.g. ``"observation"``,
     ``"task_onehot"``, ``"is_init"``, ``"recurrent_state"``).
 
     Writes (batch ``[]``): the policy's outputs (``"action"`` ``[A]`` replaced by the
-    executed candidate's, with ``"action_tokens"`` ``[D]`` and
+    executed candidate's, with ``("vla_action", "tokens")`` ``[1, D]``,
+    ``("vla_action", "chunk")``, ``("vla_action", "log_probs")`` and
     ``"chosen_token_probs"`` ``[D]`` to match), the predictor's outputs for the
     executed step (``"state_value"`` ``[1]``, ``("next", <state>)``), ``"searched"``
     bool ``[1]`` and ``"extra_sim_steps"`` int64 ``[1]`` (M when searched, else 0).
@@ -209,24 +224,24 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from tensordict.nn import TensorDictModule
-        >>> class Policy(TensorDictModule):
+        >>> from torchrl.data.vla import UniformActionTokenizer
+        >>> from torchrl.modules.vla import VLAWrapperBase
+        >>> class Policy(VLAWrapperBase):  # a linear token head on "observation"
         ...     def __init__(self):
-        ...         super().__init__(torch.nn.Linear(2, 2 * 5), ["observation"], ["action_tokens", "action"])
-        ...     def action_logits(self, td):
-        ...         return self.module(td["observation"]).unflatten(-1, (2, 5))
-        ...     def decode(self, tokens):
-        ...         return tokens.float() / 2 - 1
-        ...     def forward(self, td):
-        ...         td["action_tokens"] = self.action_logits(td).argmax(-1)
-        ...         td["action"] = self.decode(td["action_tokens"])
-        ...         return td
+        ...         super().__init__(input_mode="preprocessed", observation_key="observation",
+        ...                          action_dim=2, chunk_size=1, action_head="tokens", vocab_size=5,
+        ...                          output_mode="both", return_logits=True,
+        ...                          action_tokenizer=UniformActionTokenizer(5, low=-1.0, high=1.0))
+        ...         self.head = torch.nn.Linear(2, 2 * 5)
+        ...     def _predict(self, td):
+        ...         return self.head(td["observation"])
         >>> def lookahead(td, actions):  # a simulator where next obs = obs + action
         ...     return TensorDict({"observation": td["observation"] + actions}, [actions.shape[0]])
         >>> predictor = TensorDictModule(
         ...     lambda obs: torch.sigmoid(-obs.norm(dim=-1, keepdim=True)),
         ...     ["observation"], ["state_value"])
         >>> search = ValueGuidedPolicy(policy=Policy(), lookahead=lookahead, predictor=predictor,
-        ...                            num_candidates=4, temperature=1.5)
+        ...                            num_candidates=4, temperature=1.5, top_k=3)
         >>> out = search(TensorDict({"observation": torch.ones(2)}, []))
         >>> out["searched"], out["extra_sim_steps"]
         (tensor([True]), tensor([4]))
@@ -235,7 +250,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
     def __init__(
         self,
         *,
-        policy: _TokenPolicy,
+        policy: VLAWrapperBase,
         lookahead: Lookahead,
         predictor: TensorDictModuleBase | None = None,
         num_candidates: int = 10,
@@ -244,16 +259,23 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         selection: str = "value",
         include_greedy: bool = False,
         generator: torch.Generator | None = None,
+        top_k: int = 10,
         value_key: NestedKey = "state_value",
         entropy_key: NestedKey = "token_entropy",
         action_key: NestedKey = "action",
-        action_tokens_key: NestedKey = "action_tokens",
         chosen_token_probs_key: NestedKey = "chosen_token_probs",
         searched_key: NestedKey = "searched",
         extra_sim_steps_key: NestedKey = "extra_sim_steps",
     ) -> None:
         super().__init__()
-        _check_token_policy(policy)
+        vla = _TokenVLA(
+            policy,
+            owner=type(self).__name__,
+            top_k=top_k,
+            action_key=action_key,
+            entropy_key=entropy_key,
+            chosen_token_probs_key=chosen_token_probs_key,
+        )
         if not callable(lookahead):
             raise TypeError(f"lookahead must be callable (td, actions) -> TensorDict; got {lookahead!r}.")
         if isinstance(num_candidates, bool) or not isinstance(num_candidates, int):
@@ -292,7 +314,8 @@ class ValueGuidedPolicy(TensorDictModuleBase):
                 unravel_key(("next", k)) for k in self._state_keys
             ]
 
-        self.policy = policy
+        self._vla = vla
+        self.policy = vla.vla
         self.predictor = predictor
         self.lookahead = lookahead
         self.num_candidates = num_candidates
@@ -303,19 +326,11 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         self.entropy_key = unravel_key(entropy_key)
         self.searched_key = unravel_key(searched_key)
         self.extra_sim_steps_key = unravel_key(extra_sim_steps_key)
-        self._writer = _TokenActionWriter(
-            policy=policy,
-            action_key=action_key,
-            action_tokens_key=action_tokens_key,
-            chosen_token_probs_key=chosen_token_probs_key,
-        )
-        policy_in = [unravel_key(k) for k in getattr(policy, "in_keys", ())]
-        policy_out = [unravel_key(k) for k in getattr(policy, "out_keys", (action_key,))]
-        self._policy_in_keys = policy_in
-        in_keys = list(policy_in)
-        out_keys = list(policy_out)
+        self._policy_in_keys = vla.in_keys
+        in_keys = list(vla.in_keys)
+        out_keys = list(vla.out_keys)
         if predictor is not None:
-            in_keys += [k for k in self._predictor_in_keys if k not in in_keys and k not in policy_out]
+            in_keys += [k for k in self._predictor_in_keys if k not in in_keys and k not in vla.out_keys]
             out_keys += [k for k in self._predictor_out_keys if k not in out_keys]
         out_keys += [self.searched_key, self.extra_sim_steps_key]
         self.in_keys = in_keys
@@ -345,8 +360,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
     ) -> torch.Tensor:
         """Score the M looked-ahead candidates, ``[M]``; higher is better."""
         num = candidates.batch_size[0]
-        with _greedy(self.policy):
-            candidates = self.policy(candidates)
+        candidates = self._vla.act(candidates)
         if self.selection == "entropy":
             return -candidates.get(self.entropy_key).float().mean(-1)
         for key in self._state_keys:
@@ -359,23 +373,22 @@ class ValueGuidedPolicy(TensorDictModuleBase):
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         _check_unbatched(tensordict, type(self).__name__)
-        with _greedy(self.policy):
-            tensordict = self.policy(tensordict)
+        tensordict = self._vla.act(tensordict)
         predicted = None
         if self.predictor is not None:
             predicted = self._predict(tensordict)
             tensordict.update(predicted.select(*self._predictor_out_keys))
         search = predicted is None or self._search_needed(predicted.get(self.value_key))
         if search:
-            logits = self.policy.action_logits(tensordict)
+            logits = self._vla.logits(tensordict)
             tokens = _sample_tokens(logits, self.num_candidates, self.temperature, self.generator)
             if self.include_greedy:
                 tokens[0] = logits.argmax(-1)
-            actions = self.policy.decode(tokens)
+            actions = self._vla.decode(tokens)
             candidates = self.lookahead(tensordict, actions)
             self._check_candidates(candidates)
             best = int(torch.argmax(self._candidate_scores(tensordict, predicted, candidates)))
-            self._writer.write(tensordict, tokens[best], logits)
+            self._vla.write(tensordict, tokens[best], logits)
         tensordict.set(self.searched_key, torch.tensor([search]))
         tensordict.set(
             self.extra_sim_steps_key,
@@ -402,38 +415,41 @@ class ValueGuidedPolicy(TensorDictModuleBase):
 
 
 class SamplingTokenPolicy(TensorDictModuleBase):
-    """A token policy acting by plain temperature sampling (or greedily), no search.
+    """A token VLA acting by plain temperature sampling (or greedily), no search.
 
     The search experiment's unguided baselines: it writes the same
     ``"searched"`` (always False) and ``"extra_sim_steps"`` (always 0) entries as
-    :class:`ValueGuidedPolicy`, so every method is read by the same code. The policy's
+    :class:`ValueGuidedPolicy`, so every method is read by the same code. The VLA's
     greedy forward supplies its usual outputs; with a temperature, the executed
-    tokens are then drawn from ``softmax(logits / temperature)`` per dimension and
-    ``"action"``, ``"action_tokens"``, ``"chosen_token_probs"`` rewritten to match.
+    tokens are then drawn from ``softmax(logits / temperature)`` per dimension with
+    this module's own ``generator`` (so each baseline's draws are reproducible whatever
+    else uses the global RNG), and the action, tokens, chunk, log-probs and
+    ``"chosen_token_probs"`` rewritten to match.
 
     Args:
         (keyword only)
-        policy: a token policy (see :class:`ValueGuidedPolicy`).
+        policy: a token-head VLA (see :class:`ValueGuidedPolicy`).
         temperature: ``None`` for greedy argmax, else a float > 0.
         generator: optional ``torch.Generator`` for sampling.
-        action_key, action_tokens_key, chosen_token_probs_key, searched_key, extra_sim_steps_key:
+        top_k: probabilities kept in ``"token_probs"`` when the signals are derived here.
+        action_key, entropy_key, chosen_token_probs_key, searched_key, extra_sim_steps_key:
             key names.
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from tensordict.nn import TensorDictModule
-        >>> class Policy(TensorDictModule):
+        >>> from torchrl.data.vla import UniformActionTokenizer
+        >>> from torchrl.modules.vla import VLAWrapperBase
+        >>> class Policy(VLAWrapperBase):  # a linear token head on "observation"
         ...     def __init__(self):
-        ...         super().__init__(torch.nn.Linear(2, 2 * 5), ["observation"], ["action"])
-        ...     def action_logits(self, td):
-        ...         return self.module(td["observation"]).unflatten(-1, (2, 5))
-        ...     def decode(self, tokens):
-        ...         return tokens.float() / 2 - 1
-        ...     def forward(self, td):
-        ...         td["action"] = self.decode(self.action_logits(td).argmax(-1))
-        ...         return td
-        >>> sampler = SamplingTokenPolicy(policy=Policy(), temperature=1.5)
+        ...         super().__init__(input_mode="preprocessed", observation_key="observation",
+        ...                          action_dim=2, chunk_size=1, action_head="tokens", vocab_size=5,
+        ...                          output_mode="both", return_logits=True,
+        ...                          action_tokenizer=UniformActionTokenizer(5, low=-1.0, high=1.0))
+        ...         self.head = torch.nn.Linear(2, 2 * 5)
+        ...     def _predict(self, td):
+        ...         return self.head(td["observation"])
+        >>> sampler = SamplingTokenPolicy(policy=Policy(), temperature=1.5, top_k=3)
         >>> out = sampler(TensorDict({"observation": torch.ones(2)}, []))
         >>> out["action"].shape, out["extra_sim_steps"]
         (torch.Size([2]), tensor([0]))
@@ -442,43 +458,41 @@ class SamplingTokenPolicy(TensorDictModuleBase):
     def __init__(
         self,
         *,
-        policy: _TokenPolicy,
+        policy: VLAWrapperBase,
         temperature: float | None = None,
         generator: torch.Generator | None = None,
+        top_k: int = 10,
         action_key: NestedKey = "action",
-        action_tokens_key: NestedKey = "action_tokens",
+        entropy_key: NestedKey = "token_entropy",
         chosen_token_probs_key: NestedKey = "chosen_token_probs",
         searched_key: NestedKey = "searched",
         extra_sim_steps_key: NestedKey = "extra_sim_steps",
     ) -> None:
         super().__init__()
-        _check_token_policy(policy)
+        self._vla = _TokenVLA(
+            policy,
+            owner=type(self).__name__,
+            top_k=top_k,
+            action_key=action_key,
+            entropy_key=entropy_key,
+            chosen_token_probs_key=chosen_token_probs_key,
+        )
         self.temperature = None if temperature is None else _check_temperature(temperature)
-        self.policy = policy
+        self.policy = self._vla.vla
         self.generator = generator
         self.searched_key = unravel_key(searched_key)
         self.extra_sim_steps_key = unravel_key(extra_sim_steps_key)
-        self._writer = _TokenActionWriter(
-            policy=policy,
-            action_key=action_key,
-            action_tokens_key=action_tokens_key,
-            chosen_token_probs_key=chosen_token_probs_key,
-        )
-        self.in_keys = [unravel_key(k) for k in getattr(policy, "in_keys", ())]
-        self.out_keys = [unravel_key(k) for k in getattr(policy, "out_keys", (action_key,))] + [
-            self.searched_key,
-            self.extra_sim_steps_key,
-        ]
+        self.in_keys = list(self._vla.in_keys)
+        self.out_keys = list(self._vla.out_keys) + [self.searched_key, self.extra_sim_steps_key]
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         _check_unbatched(tensordict, type(self).__name__)
-        with _greedy(self.policy):
-            tensordict = self.policy(tensordict)
+        tensordict = self._vla.act(tensordict)
         if self.temperature is not None:
-            logits = self.policy.action_logits(tensordict)
+            logits = self._vla.logits(tensordict)
             tokens = _sample_tokens(logits, 1, self.temperature, self.generator)[0]
-            self._writer.write(tensordict, tokens, logits)
+            self._vla.write(tensordict, tokens, logits)
         tensordict.set(self.searched_key, torch.tensor([False]))
         tensordict.set(self.extra_sim_steps_key, torch.zeros(1, dtype=torch.int64))
         return tensordict

@@ -3,13 +3,18 @@ from torchrl_tdqc.modules.heads import ValueHead, value_support
 from torchrl_tdqc.modules.mlp import MLPSuccessPredictor
 from torchrl_tdqc.modules.recurrent import RecurrentSuccessPredictor
 from torchrl_tdqc.modules.static import STATIC_SCORES, StaticSuccessScorer, static_uncertainty
+from torchrl_tdqc.modules.vla import TokenSignals, VLATokenSignals, check_token_vla, token_signals
 
 __all__ = [
     "MLPSuccessPredictor",
     "RecurrentSuccessPredictor",
     "STATIC_SCORES",
     "StaticSuccessScorer",
+    "TokenSignals",
+    "VLATokenSignals",
     "ValueHead",
+    "check_token_vla",
     "static_uncertainty",
+    "token_signals",
     "value_support",
 ]

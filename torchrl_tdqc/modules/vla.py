@@ -1,0 +1,228 @@
+"""Predictor inputs from any token-head TorchRL VLA: top-k probabilities, entropy, chosen-token probabilities.
+
+A token-head :class:`~torchrl.modules.vla.VLAWrapperBase` (``action_head="tokens"``)
+writes its per-dimension token logits ``[..., H, D, V]`` under
+``("vla_action", "logits")`` (with ``return_logits=True``) and the executed tokens
+``[..., H, D]`` under ``("vla_action", "tokens")``. The black-box success predictors of
+this library read three summaries of that distribution, one per action dimension, at
+the chunk step that is executed now:
+
+* ``"token_probs"`` ``[..., D, K]``: the ``K`` largest token probabilities, sorted descending;
+* ``"token_entropy"`` ``[..., D]``: the entropy of each dimension's categorical (nats);
+* ``"chosen_token_probs"`` ``[..., D]``: the probability of the executed token.
+
+All three use the model's own distribution (``softmax(logits)``, temperature 1), whatever
+temperature the actions were sampled at. :func:`token_signals` computes them from
+tensors; :class:`VLATokenSignals` is the TensorDict module to put after the VLA.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey, unravel_key
+from torchrl.modules.vla import VLAWrapperBase
+
+__all__ = ["TokenSignals", "token_signals", "VLATokenSignals", "check_token_vla"]
+
+
+class TokenSignals(NamedTuple):
+    """The per-step predictor inputs of a token head (see :func:`token_signals`)."""
+
+    token_probs: torch.Tensor
+    token_entropy: torch.Tensor
+    chosen_token_probs: torch.Tensor | None
+
+
+def token_signals(logits: torch.Tensor, tokens: torch.Tensor | None = None, *, top_k: int = 10) -> TokenSignals:
+    """Top-k probabilities, entropy and chosen-token probabilities of per-dimension token logits.
+
+    Args:
+        logits: ``[..., D, V]`` unnormalised token logits, one categorical per action dimension.
+        tokens: ``[..., D]`` int64 executed tokens, optional.
+
+    Keyword Args:
+        top_k (int): probabilities kept per dimension, ``1 <= top_k <= V``. Defaults to 10.
+
+    Returns:
+        :class:`TokenSignals` with ``token_probs`` ``[..., D, top_k]`` (sorted descending),
+        ``token_entropy`` ``[..., D]`` and ``chosen_token_probs`` ``[..., D]`` (``None``
+        without ``tokens``).
+
+    Examples:
+        >>> import torch
+        >>> logits = torch.log(torch.tensor([[0.5, 0.3, 0.2]]))
+        >>> out = token_signals(logits, torch.tensor([1]), top_k=2)
+        >>> [round(p, 4) for p in out.token_probs[0].tolist()], round(float(out.chosen_token_probs), 4)
+        ([0.5, 0.3], 0.3)
+        >>> round(float(out.token_entropy), 4)  # -(0.5 ln 0.5 + 0.3 ln 0.3 + 0.2 ln 0.2)
+        1.0297
+    """
+    if not isinstance(logits, torch.Tensor) or logits.dim() < 2:
+        found = tuple(logits.shape) if isinstance(logits, torch.Tensor) else type(logits).__name__
+        raise ValueError(f"token_signals: logits must be a tensor [..., D, V], got {found}")
+    vocab = logits.shape[-1]
+    if isinstance(top_k, bool) or not isinstance(top_k, int) or not 1 <= top_k <= vocab:
+        raise ValueError(f"token_signals: top_k={top_k!r}; expected an int in [1, V={vocab}]")
+    if tokens is not None and tuple(tokens.shape) != tuple(logits.shape[:-1]):
+        raise ValueError(
+            f"token_signals: tokens shape {tuple(tokens.shape)} does not match logits {tuple(logits.shape)} "
+            f"(expected {tuple(logits.shape[:-1])})"
+        )
+    # One log-softmax serves all three summaries (and keeps them mutually consistent).
+    log_probs = torch.log_softmax(logits, -1)
+    probs = log_probs.exp()
+    chosen = None if tokens is None else probs.gather(-1, tokens.long().unsqueeze(-1)).squeeze(-1)
+    return TokenSignals(probs.topk(top_k, dim=-1).values, -(probs * log_probs).sum(-1), chosen)
+
+
+def check_token_vla(policy: object, owner: str, *, chunk_size_one: bool = True) -> VLAWrapperBase:
+    """``policy`` if it is a token-head VLA with a tokenizer (and, optionally, chunk size 1), else a clear error."""
+    if not isinstance(policy, VLAWrapperBase):
+        raise TypeError(
+            f"{owner}: policy must be a torchrl.modules.vla.VLAWrapperBase with a token head "
+            f"(e.g. TinyVLA(action_head='tokens', ...)); got {type(policy).__name__}"
+        )
+    if policy.action_head != "tokens":
+        raise ValueError(f"{owner}: the VLA's action_head is {policy.action_head!r}; a token head ('tokens') is needed")
+    if policy.action_tokenizer is None:
+        raise ValueError(
+            f"{owner}: the VLA has no action_tokenizer to decode tokens into actions; build it with "
+            "action_tokenizer=UniformActionTokenizer(...) (torchrl.data.vla)"
+        )
+    if chunk_size_one and policy.chunk_size != 1:
+        raise ValueError(
+            f"{owner}: the VLA's chunk_size is {policy.chunk_size}; this module re-plans at every step and "
+            "needs chunk_size=1"
+        )
+    return policy
+
+
+class VLATokenSignals(TensorDictModuleBase):
+    """Writes the predictors' per-step inputs from a token-head VLA's logits and tokens.
+
+    Put it after any token-head :class:`~torchrl.modules.vla.VLAWrapperBase` built with
+    ``return_logits=True`` (``TensorDictSequential(vla, VLATokenSignals.from_vla(vla))``):
+    the black-box predictors (``"token_probs"``, ``"token_entropy"``, ``"chosen_token_probs"``)
+    then work for that VLA as for any other. With ``write_action=True`` it also writes the
+    executed chunk step of ``("vla_action", "chunk")`` under ``"action"`` (``[..., A]``),
+    which is what a TorchRL env steps with.
+
+    Keyword Args:
+        top_k (int): probabilities kept per dimension. Defaults to 10.
+        chunk_step (int): the chunk position summarised (the executed one). Defaults to 0.
+        write_action (bool): also write ``"action"`` from the chunk. Defaults to ``False``.
+
+    Reads ``("vla_action", "logits")`` ``[..., H, D, V]`` and ``("vla_action", "tokens")``
+    ``[..., H, D]`` (and ``("vla_action", "chunk")`` ``[..., H, A]`` with ``write_action``);
+    writes ``"token_probs"`` ``[..., D, K]``, ``"token_entropy"`` ``[..., D]``,
+    ``"chosen_token_probs"`` ``[..., D]`` (and ``"action"`` ``[..., A]``). Keys are set with
+    :meth:`set_keys` or taken from a VLA by :meth:`from_vla`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> logits = torch.randn(3, 1, 4, 256)
+        >>> td = TensorDict({("vla_action", "logits"): logits,
+        ...                  ("vla_action", "tokens"): logits.argmax(-1)}, [3])
+        >>> out = VLATokenSignals(top_k=10)(td)
+        >>> out["token_probs"].shape, out["token_entropy"].shape, out["chosen_token_probs"].shape
+        (torch.Size([3, 4, 10]), torch.Size([3, 4]), torch.Size([3, 4]))
+        >>> bool((out["chosen_token_probs"] == out["token_probs"][..., 0]).all())  # greedy tokens
+        True
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read and written (see the class docstring)."""
+
+        action_logits: NestedKey = ("vla_action", "logits")
+        action_tokens: NestedKey = ("vla_action", "tokens")
+        action_chunk: NestedKey = ("vla_action", "chunk")
+        action: NestedKey = "action"
+        token_probs: NestedKey = "token_probs"
+        token_entropy: NestedKey = "token_entropy"
+        chosen_token_probs: NestedKey = "chosen_token_probs"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(self, *, top_k: int = 10, chunk_step: int = 0, write_action: bool = False) -> None:
+        super().__init__()
+        if isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 1:
+            raise ValueError(f"VLATokenSignals: top_k={top_k!r}; expected an int >= 1")
+        if isinstance(chunk_step, bool) or not isinstance(chunk_step, int) or chunk_step < 0:
+            raise ValueError(f"VLATokenSignals: chunk_step={chunk_step!r}; expected an int >= 0")
+        self.top_k = top_k
+        self.chunk_step = chunk_step
+        self.write_action = bool(write_action)
+        self._tensor_keys = self._AcceptedKeys()
+        self._update_keys()
+
+    @classmethod
+    def from_vla(cls, vla: VLAWrapperBase, **kwargs) -> "VLATokenSignals":
+        """A module reading the logits, tokens and chunk keys that ``vla`` writes."""
+        vla = check_token_vla(vla, "VLATokenSignals.from_vla", chunk_size_one=False)
+        if not vla.return_logits:
+            raise ValueError(
+                "VLATokenSignals.from_vla: the VLA does not write its logits; build it with return_logits=True "
+                "or use vla.get_new_version(return_logits=True)"
+            )
+        keys = vla.tensor_keys
+        return cls(**kwargs).set_keys(
+            action_logits=keys.action_logits,
+            action_tokens=keys.action_tokens,
+            action_chunk=keys.action_chunk,
+            action=keys.action,
+        )
+
+    @property
+    def tensor_keys(self) -> _AcceptedKeys:
+        return self._tensor_keys
+
+    def set_keys(self, **kwargs: NestedKey) -> "VLATokenSignals":
+        """Renames keys (fields of ``_AcceptedKeys``); returns ``self``."""
+        for key, value in kwargs.items():
+            if key not in self._AcceptedKeys.__dataclass_fields__:
+                raise ValueError(
+                    f"VLATokenSignals.set_keys: {key!r} is not an accepted key; "
+                    f"expected one of {list(self._AcceptedKeys.__dataclass_fields__)}"
+                )
+            setattr(self._tensor_keys, key, unravel_key(value))
+        self._update_keys()
+        return self
+
+    def _update_keys(self) -> None:
+        keys = self._tensor_keys
+        self.in_keys = [keys.action_logits, keys.action_tokens] + ([keys.action_chunk] if self.write_action else [])
+        self.out_keys = [keys.token_probs, keys.token_entropy, keys.chosen_token_probs] + (
+            [keys.action] if self.write_action else []
+        )
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = self._tensor_keys
+        logits = tensordict.get(keys.action_logits, None)
+        if logits is None:
+            raise KeyError(
+                f"VLATokenSignals: no logits at {keys.action_logits!r}; build the VLA with return_logits=True"
+            )
+        if logits.dim() < 3 or logits.shape[-3] <= self.chunk_step:
+            raise ValueError(
+                f"VLATokenSignals: logits {tuple(logits.shape)} are not [..., H, D, V] with H > chunk_step={self.chunk_step}"
+            )
+        tokens = tensordict.get(keys.action_tokens)[..., self.chunk_step, :]
+        signals = token_signals(logits[..., self.chunk_step, :, :], tokens, top_k=self.top_k)
+        tensordict.set(keys.token_probs, signals.token_probs)
+        tensordict.set(keys.token_entropy, signals.token_entropy)
+        tensordict.set(keys.chosen_token_probs, signals.chosen_token_probs)
+        if self.write_action:
+            chunk = tensordict.get(keys.action_chunk, None)
+            if chunk is None:
+                raise KeyError(
+                    f"VLATokenSignals(write_action=True): no action chunk at {keys.action_chunk!r}; build the VLA "
+                    "with output_mode='both' and an action_tokenizer"
+                )
+            tensordict.set(keys.action, chunk[..., self.chunk_step, :])
+        return tensordict
