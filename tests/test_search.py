@@ -15,10 +15,15 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, TransformedEnv
-from torchrl.envs.utils import check_env_specs
+from torchrl.data.vla import UniformActionTokenizer
+from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 from torchrl.modules import GRUModule, set_recurrent_mode
+from torchrl.modules.vla import TinyVLA, VLAWrapperBase
 
+from torchrl_tdqc.modules import token_signals
 from torchrl_tdqc.search import SamplingTokenPolicy, ValueGuidedPolicy
+
+TOP_K = 4  # the predictors' top-k token probabilities
 
 D, K = 2, 9  # action dimensions, bins per dimension
 SPEED = 0.25
@@ -80,39 +85,44 @@ class PointEnv(EnvBase):
         return TensorDict({"observation": torch.stack(next_obs)}, [actions.shape[0]])
 
 
-class TinyTokenPolicy(TensorDictModuleBase):
-    """A linear token policy following the envs.policy.TokenPolicy interface (D x K bins)."""
+class TinyTokenPolicy(VLAWrapperBase):
+    """A linear token-head TorchRL VLA on ``"observation"`` (D x K bins, chunk size 1).
+
+    It writes only TorchRL's VLA schema (tokens, chunk, logits, log-probs): the search
+    derives the predictors' signals and the env action itself.
+    """
 
     def __init__(self, seed: int = 0):
-        super().__init__()
+        super().__init__(
+            input_mode="preprocessed",
+            observation_key="observation",
+            action_dim=D,
+            chunk_size=1,
+            action_head="tokens",
+            vocab_size=K,
+            output_mode="both",
+            action_tokenizer=UniformActionTokenizer(K, low=-1.0, high=1.0),
+            return_logits=True,
+        )
         gen = torch.Generator().manual_seed(seed)
         self.weight = torch.nn.Parameter(torch.randn(2, D * K, generator=gen) * 3)
         self.bias = torch.nn.Parameter(torch.randn(D * K, generator=gen))
-        self.temperature = None
-        self.in_keys = ["observation"]
-        self.out_keys = ["action", "action_tokens", "token_probs", "token_entropy", "chosen_token_probs"]
         self.batch_shapes: list[tuple[int, ...]] = []
 
+    def _predict(self, td):
+        return td["observation"] @ self.weight + self.bias
+
     def action_logits(self, td):
-        return (td["observation"] @ self.weight + self.bias).unflatten(-1, (D, K))
+        """Test helper: the logits ``[..., D, K]``."""
+        return self._predict(td).unflatten(-1, (D, K))
 
     def decode(self, tokens):
+        """Test helper: bin centres, computed independently of the tokenizer."""
         return -1.0 + (tokens.float() + 0.5) * (2.0 / K)
 
-    def forward(self, td):
+    def forward(self, td, **kwargs):
         self.batch_shapes.append(tuple(td.batch_size))
-        logits = self.action_logits(td)
-        probs = logits.softmax(-1)
-        if self.temperature:
-            tokens = torch.distributions.Categorical(logits=logits / self.temperature).sample()
-        else:
-            tokens = logits.argmax(-1)
-        td["action_tokens"] = tokens
-        td["action"] = self.decode(tokens)
-        td["token_probs"] = probs.topk(4, dim=-1).values
-        td["token_entropy"] = -(probs * probs.log()).sum(-1)
-        td["chosen_token_probs"] = probs.gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
-        return td
+        return super().forward(td, **kwargs)
 
 
 class CountingModule(TensorDictModuleBase):
@@ -203,7 +213,7 @@ def test_rollout_executes_the_candidate_the_predictor_prefers():
     spy = SpyLookahead(env.base_env)
     policy = TinyTokenPolicy()
     search = ValueGuidedPolicy(
-        policy=policy, lookahead=spy, predictor=goal_predictor(), num_candidates=6, temperature=1.5
+        policy=policy, lookahead=spy, predictor=goal_predictor(), num_candidates=6, temperature=1.5, top_k=TOP_K
     )
     rollout = env.rollout(8, search)
     steps = rollout.batch_size[0]
@@ -214,11 +224,15 @@ def test_rollout_executes_the_candidate_the_predictor_prefers():
         best = int(torch.argmin((landing - GOAL).norm(dim=-1)))
         torch.testing.assert_close(rollout[t]["action"], actions[best])
         # The executed action's tokens and chosen-token probs describe it.
-        tokens = rollout[t]["action_tokens"]
+        tokens = rollout[t]["vla_action", "tokens"][0]
         torch.testing.assert_close(policy.decode(tokens), actions[best])
+        torch.testing.assert_close(rollout[t]["vla_action", "chunk"][0], actions[best])
         probs = policy.action_logits(rollout[t]).softmax(-1)
         torch.testing.assert_close(
             rollout[t]["chosen_token_probs"], probs.gather(-1, tokens[:, None]).squeeze(-1)
+        )
+        torch.testing.assert_close(
+            rollout[t]["vla_action", "log_probs"], probs.gather(-1, tokens[:, None]).log().sum()
         )
     # The env moved by exactly the executed actions: lookahead left no trace.
     torch.testing.assert_close(
@@ -226,7 +240,7 @@ def test_rollout_executes_the_candidate_the_predictor_prefers():
     )
     assert rollout["next", "step_count"].squeeze(-1).tolist() == list(range(1, steps + 1))
     # Guided search reaches the goal the greedy policy misses.
-    greedy = env.rollout(8, SamplingTokenPolicy(policy=policy))
+    greedy = env.rollout(8, SamplingTokenPolicy(policy=policy, top_k=TOP_K))
     assert not greedy["next", "terminated"].any()
     assert rollout["next", "terminated"][-1].item()
 
@@ -238,7 +252,7 @@ def test_recurrent_state_advances_on_executed_steps_only():
     env = make_env(primer_from=gru)
     spy = SpyLookahead(env.base_env)
     policy = TinyTokenPolicy(seed=3)
-    search = ValueGuidedPolicy(policy=policy, lookahead=spy, predictor=counting, num_candidates=5)
+    search = ValueGuidedPolicy(policy=policy, lookahead=spy, predictor=counting, num_candidates=5, top_k=TOP_K)
     rollout = env.rollout(8, search)
     steps = rollout.batch_size[0]
     rnn = gru.gru if hasattr(gru, "gru") else gru.lstm
@@ -255,7 +269,7 @@ def test_recurrent_state_advances_on_executed_steps_only():
     candidate_calls = [out for inp, out in counting.calls if inp.batch_size == (5,)]
     with torch.no_grad():
         for t, (actions, next_obs) in enumerate(spy.calls):
-            cand = policy(next_obs.clone())["token_probs"].flatten(-2)
+            cand = token_signals(policy.action_logits(next_obs), top_k=TOP_K).token_probs.flatten(-2)
             prefix, _ = rnn(executed_inputs[: t + 1].unsqueeze(0))
             values = []
             for i in range(actions.shape[0]):
@@ -279,7 +293,7 @@ def test_batched_candidate_queries_and_counters():
     env = make_env(primer_from=gru, max_steps=6)
     policy = TinyTokenPolicy(seed=5)
     lookahead = SpyLookahead(env.base_env)
-    search = ValueGuidedPolicy(policy=policy, lookahead=lookahead, predictor=counting, num_candidates=7)
+    search = ValueGuidedPolicy(policy=policy, lookahead=lookahead, predictor=counting, num_candidates=7, top_k=TOP_K)
     rollout = env.rollout(6, search)
     steps = rollout.batch_size[0]
     assert policy.batch_shapes == [(), (7,)] * steps
@@ -299,14 +313,18 @@ def test_infinite_threshold_never_searches_and_matches_greedy():
     policy = TinyTokenPolicy(seed=6)
     spy = SpyLookahead(env.base_env)
     search = ValueGuidedPolicy(
-        policy=policy, lookahead=spy, predictor=predictor, num_candidates=4, threshold=math.inf
+        policy=policy, lookahead=spy, predictor=predictor, num_candidates=4, threshold=math.inf, top_k=TOP_K
     )
-    guided = env.rollout(8, search)
-    greedy = env.rollout(8, SamplingTokenPolicy(policy=policy))
+    # Under RANDOM exploration (a collector's default) the search still reads the VLA greedily.
+    with set_exploration_type(ExplorationType.RANDOM):
+        guided = env.rollout(8, search)
+    greedy = env.rollout(8, SamplingTokenPolicy(policy=policy, top_k=TOP_K))
     assert spy.calls == []
     assert not guided["searched"].any() and guided["extra_sim_steps"].sum().item() == 0
     torch.testing.assert_close(guided["action"], greedy["action"])
-    torch.testing.assert_close(guided["action_tokens"], greedy["action_tokens"])
+    torch.testing.assert_close(guided["vla_action", "tokens"], greedy["vla_action", "tokens"])
+    logits = policy.action_logits(guided)
+    assert torch.equal(guided["vla_action", "tokens"][:, 0], logits.argmax(-1))
 
 
 def test_threshold_searches_exactly_when_predicted_failure_exceeds_it():
@@ -317,7 +335,7 @@ def test_threshold_searches_exactly_when_predicted_failure_exceeds_it():
     threshold = 0.95
     search = ValueGuidedPolicy(
         policy=TinyTokenPolicy(seed=1), lookahead=spy, predictor=predictor, num_candidates=3,
-        threshold=threshold,
+        threshold=threshold, top_k=TOP_K,
     )
     rollout = env.rollout(8, search)
     failure = 1 - predictor(rollout.select("observation").clone())["state_value"]
@@ -326,8 +344,6 @@ def test_threshold_searches_exactly_when_predicted_failure_exceeds_it():
     assert torch.equal(rollout["searched"], expected)
     assert torch.equal(rollout["extra_sim_steps"], expected.long() * 3)
     assert len(spy.calls) == int(expected.sum())
-    # The temperature setting of the wrapped policy is untouched.
-    assert search.policy.temperature is None
 
 
 def test_entropy_selection_picks_the_lowest_mean_entropy_candidate():
@@ -335,7 +351,7 @@ def test_entropy_selection_picks_the_lowest_mean_entropy_candidate():
     env = make_env()
     spy = SpyLookahead(env.base_env)
     policy = TinyTokenPolicy(seed=2)
-    search = ValueGuidedPolicy(policy=policy, lookahead=spy, selection="entropy", num_candidates=6)
+    search = ValueGuidedPolicy(policy=policy, lookahead=spy, selection="entropy", num_candidates=6, top_k=TOP_K)
     rollout = env.rollout(5, search)
     assert "state_value" not in rollout.keys()
     for t, (actions, next_obs) in enumerate(spy.calls):
@@ -350,7 +366,7 @@ def test_runs_inside_a_collector():
     env = make_env(primer_from=gru, max_steps=5)
     search = ValueGuidedPolicy(
         policy=TinyTokenPolicy(seed=4), lookahead=env.base_env.lookahead, predictor=predictor,
-        num_candidates=3,
+        num_candidates=3, top_k=TOP_K,
     )
     collector = Collector(env, search, frames_per_batch=10, total_frames=20)
     batches = list(collector)
@@ -369,21 +385,21 @@ def test_runs_inside_a_collector():
 def test_sampling_policy_draws_from_the_tempered_distribution():
     policy = TinyTokenPolicy(seed=0)
     gen = torch.Generator().manual_seed(0)
-    sampler = SamplingTokenPolicy(policy=policy, temperature=1.5, generator=gen)
+    sampler = SamplingTokenPolicy(policy=policy, temperature=1.5, generator=gen, top_k=TOP_K)
     td = TensorDict({"observation": torch.tensor([0.1, -0.2])}, [])
-    tokens = torch.stack([sampler(td.clone())["action_tokens"] for _ in range(3000)])
+    tokens = torch.stack([sampler(td.clone())["vla_action", "tokens"][0] for _ in range(3000)])
     expected = (policy.action_logits(td) / 1.5).softmax(-1)
     for d in range(D):
         freq = torch.bincount(tokens[:, d], minlength=K).float() / len(tokens)
         torch.testing.assert_close(freq, expected[d].detach(), atol=0.03, rtol=0)
-    greedy = SamplingTokenPolicy(policy=policy)(td.clone())
-    assert torch.equal(greedy["action_tokens"], policy.action_logits(td).argmax(-1))
+    greedy = SamplingTokenPolicy(policy=policy, top_k=TOP_K)(td.clone())
+    assert torch.equal(greedy["vla_action", "tokens"][0], policy.action_logits(td).argmax(-1))
     assert not greedy["searched"].item() and greedy["extra_sim_steps"].item() == 0
 
 
 def _search(**kwargs):
     env = make_env()
-    defaults = dict(policy=TinyTokenPolicy(), lookahead=env.base_env.lookahead, predictor=goal_predictor())
+    defaults = dict(policy=TinyTokenPolicy(), lookahead=env.base_env.lookahead, predictor=goal_predictor(), top_k=TOP_K)
     defaults.update(kwargs)
     return ValueGuidedPolicy(**defaults)
 
@@ -403,14 +419,20 @@ def _search(**kwargs):
         (dict(selection="beam"), ValueError, "selection"),
         (dict(threshold=float("nan")), ValueError, "threshold"),
         (dict(lookahead=None), TypeError, "lookahead"),
-        (dict(policy=torch.nn.Linear(2, 2)), TypeError, "action_logits"),
+        (dict(policy=torch.nn.Linear(2, 2)), TypeError, "VLAWrapperBase"),
+        (dict(policy=TinyVLA(action_dim=D, chunk_size=1)), ValueError, "token head"),
+        (dict(policy=TinyVLA(action_dim=D, chunk_size=1, action_head="tokens", vocab_size=K)), ValueError,
+         "action_tokenizer"),
+        (dict(policy=TinyVLA(action_dim=D, chunk_size=2, action_head="tokens", vocab_size=K,
+                             action_tokenizer=UniformActionTokenizer(K, low=-1.0, high=1.0))), ValueError,
+         "chunk_size"),
     ],
 )
 def test_bad_arguments(kwargs, error, match):
     with pytest.raises(error, match=match):
         _search(**kwargs)
     with pytest.raises((ValueError, TypeError), match="temperature"):
-        SamplingTokenPolicy(policy=TinyTokenPolicy(), temperature=0)
+        SamplingTokenPolicy(policy=TinyTokenPolicy(), temperature=0, top_k=TOP_K)
 
 
 def test_bad_inputs_are_named():
@@ -436,16 +458,18 @@ def test_include_greedy_keeps_greedy_unless_a_candidate_scores_higher():
     policy = TinyTokenPolicy(seed=1)
     flat = TensorDictModule(lambda obs: torch.full((*obs.shape[:-1], 1), 0.5), ["observation"], ["state_value"])
     spy = SpyLookahead(env.base_env)
-    search = ValueGuidedPolicy(policy=policy, lookahead=spy, predictor=flat, num_candidates=5, include_greedy=True)
+    search = ValueGuidedPolicy(
+        policy=policy, lookahead=spy, predictor=flat, num_candidates=5, include_greedy=True, top_k=TOP_K
+    )
     guided = env.rollout(8, search)
-    greedy = env.rollout(8, SamplingTokenPolicy(policy=policy))
+    greedy = env.rollout(8, SamplingTokenPolicy(policy=policy, top_k=TOP_K))
     # All candidates tie under a constant predictor: the first, greedy, one is executed.
     torch.testing.assert_close(guided["action"], greedy["action"])
     assert guided["searched"].all() and all(a.shape == (5, D) for a, _ in spy.calls)
     # With a discriminating predictor, the greedy action is candidate 0 and the best one is executed.
     spy = SpyLookahead(env.base_env)
     search = ValueGuidedPolicy(
-        policy=policy, lookahead=spy, predictor=goal_predictor(), num_candidates=5, include_greedy=True
+        policy=policy, lookahead=spy, predictor=goal_predictor(), num_candidates=5, include_greedy=True, top_k=TOP_K
     )
     rollout = env.rollout(8, search)
     for t, (actions, _) in enumerate(spy.calls):
