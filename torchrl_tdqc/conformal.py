@@ -486,8 +486,22 @@ class EarlyStoppingMonitor(TensorDictModuleBase):
     recurrent policy: the env needs ``InitTracker`` (``"is_init"``), ``StepCounter``
     (``"step_count"``) and the predictor's primer, which :meth:`make_tensordict_primer`
     returns; the recurrent state travels through ``("next", <state>)`` and ``step_mdp``.
-    Put the monitor before the actor in a ``TensorDictSequential``; ending the episode on
-    ``"stop"`` is the caller's choice (e.g. an env transform reading it).
+    Put the monitor after the policy in a ``TensorDictSequential`` (it reads the step's
+    policy signals); ending the episode on ``"stop"`` is the caller's choice (e.g. an env
+    transform reading it).
+
+    Any token-head TorchRL VLA (:class:`~torchrl.modules.vla.VLAWrapperBase`, e.g.
+    ``TinyVLA(action_head="tokens", return_logits=True)``) can be monitored by black-box
+    predictors: pass ``signals=VLATokenSignals.from_vla(vla)``
+    (:class:`~torchrl_tdqc.modules.VLATokenSignals`), which derives ``"token_probs"``,
+    ``"token_entropy"`` and ``"chosen_token_probs"`` from the VLA's logits before the
+    predictor runs.
+
+    With a GRU :class:`~torchrl_tdqc.modules.RecurrentSuccessPredictor` outside recurrent
+    mode, the step runs on plain tensors (:meth:`RecurrentSuccessPredictor.step`: the same
+    numbers, without TensorDict plumbing around the GRU cell); it writes the predictor's
+    ``"state_value_logits"``, ``"state_value"`` and next state, not its scratch entries
+    (``"tdqc_embedding"``, ``"tdqc_rnn_output"``). Other predictors run as TensorDict modules.
 
     With ``running_max=True`` the rule compares the running maximum of the failure score
     since the episode's first step (reset where ``"is_init"`` is True) with the band, for
@@ -499,6 +513,8 @@ class EarlyStoppingMonitor(TensorDictModuleBase):
         predictor (TensorDictModuleBase): the success predictor.
         band: a fitted :class:`FunctionalConformalBand`, a ``[T]`` tensor/array of ``delta_t``,
             or a scalar threshold (e.g. from :func:`split_conformal_threshold`).
+        signals (TensorDictModuleBase, optional): run before the predictor to derive its
+            inputs, e.g. ``VLATokenSignals.from_vla(vla)``. Defaults to ``None``.
         step_count_key (NestedKey): step counter written by ``StepCounter``. Defaults to
             ``"step_count"``.
         value_key (NestedKey): the predictor's output. Defaults to ``"state_value"``.
@@ -507,6 +523,9 @@ class EarlyStoppingMonitor(TensorDictModuleBase):
         running_max (bool): stop on the running max of the failure score. Defaults to ``False``.
         running_max_key (NestedKey): where the running max ``[..., 1]`` is kept. Defaults to
             ``"failure_score_max"``.
+
+    The keys (``step_count``, ``value``, ``failure_score``, ``band``, ``stop``,
+    ``running_max``, ``is_init``) can also be renamed with :meth:`set_keys`.
 
     Examples:
         >>> import torch
@@ -524,11 +543,26 @@ class EarlyStoppingMonitor(TensorDictModuleBase):
         (torch.Size([4, 1]), torch.bool)
     """
 
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read and written (see the class docstring)."""
+
+        step_count: NestedKey = "step_count"
+        value: NestedKey = "state_value"
+        failure_score: NestedKey = "failure_score"
+        band: NestedKey = "band"
+        stop: NestedKey = "stop"
+        running_max: NestedKey = "failure_score_max"
+        is_init: NestedKey = "is_init"
+
+    default_keys = _AcceptedKeys
+
     def __init__(
         self,
         *,
         predictor: TensorDictModuleBase,
         band: FunctionalConformalBand | torch.Tensor | np.ndarray | float,
+        signals: TensorDictModuleBase | None = None,
         step_count_key: NestedKey = "step_count",
         value_key: NestedKey = "state_value",
         failure_score_key: NestedKey = "failure_score",
@@ -541,8 +575,8 @@ class EarlyStoppingMonitor(TensorDictModuleBase):
         where = "EarlyStoppingMonitor: "
         if not isinstance(predictor, TensorDictModuleBase):
             raise TypeError(f"{where}predictor must be a TensorDictModuleBase, got {type(predictor).__name__}")
-        if value_key not in predictor.out_keys:
-            raise ValueError(f"{where}predictor writes {predictor.out_keys}, not value_key={value_key!r}")
+        if signals is not None and not isinstance(signals, TensorDictModuleBase):
+            raise TypeError(f"{where}signals must be a TensorDictModuleBase or None, got {type(signals).__name__}")
         if isinstance(band, FunctionalConformalBand):
             band._require_fit("EarlyStoppingMonitor")
             band = band.band()
@@ -551,21 +585,76 @@ class EarlyStoppingMonitor(TensorDictModuleBase):
         if values.numel() == 0 or torch.isnan(values).any():
             raise ValueError(f"{where}band: expected a non-empty band without NaN, got {tuple(values.shape)}")
         self.predictor = predictor
+        self.signals = signals
         self.register_buffer("band_values", values)
-        self.step_count_key = step_count_key
-        self.value_key = value_key
-        self.failure_score_key = failure_score_key
-        self.band_key = band_key
-        self.stop_key = stop_key
         self.running_max = bool(running_max)
-        self.running_max_key = running_max_key
-        in_keys = list(predictor.in_keys)
-        extra_in = [step_count_key] + (["is_init", running_max_key] if self.running_max else [])
+        self._tensor_keys = self._AcceptedKeys(
+            step_count=step_count_key,
+            value=value_key,
+            failure_score=failure_score_key,
+            band=band_key,
+            stop=stop_key,
+            running_max=running_max_key,
+        )
+        self._update_keys()
+
+    @property
+    def tensor_keys(self) -> _AcceptedKeys:
+        return self._tensor_keys
+
+    def set_keys(self, **kwargs: NestedKey) -> "EarlyStoppingMonitor":
+        """Renames keys (fields of ``_AcceptedKeys``); returns ``self``."""
+        for key, value in kwargs.items():
+            if key not in self._AcceptedKeys.__dataclass_fields__:
+                raise ValueError(
+                    f"EarlyStoppingMonitor.set_keys: {key!r} is not an accepted key; "
+                    f"expected one of {list(self._AcceptedKeys.__dataclass_fields__)}"
+                )
+            setattr(self._tensor_keys, key, value)
+        self._update_keys()
+        return self
+
+    def _update_keys(self) -> None:
+        keys = self._tensor_keys
+        predictor = self.predictor
+        if keys.value not in predictor.out_keys:
+            raise ValueError(
+                f"EarlyStoppingMonitor: predictor writes {predictor.out_keys}, not value_key={keys.value!r}"
+            )
+        # Attribute names of the first version, kept for callers that read them.
+        self.step_count_key, self.value_key, self.running_max_key = keys.step_count, keys.value, keys.running_max
+        self.failure_score_key, self.band_key, self.stop_key = keys.failure_score, keys.band, keys.stop
+        in_keys = list(self.signals.in_keys) if self.signals is not None else []
+        produced = list(self.signals.out_keys) if self.signals is not None else []
+        in_keys += [key for key in predictor.in_keys if key not in in_keys and key not in produced]
+        extra_in = [keys.step_count] + ([keys.is_init, keys.running_max] if self.running_max else [])
         in_keys += [key for key in extra_in if key not in in_keys]
         self.in_keys = in_keys
-        self.out_keys = list(predictor.out_keys) + [failure_score_key, band_key, stop_key]
+        self.out_keys = produced + list(predictor.out_keys) + [keys.failure_score, keys.band, keys.stop]
         if self.running_max:
-            self.out_keys += [running_max_key, ("next", running_max_key)]
+            self.out_keys += [keys.running_max, ("next", keys.running_max)]
+        self._fast = self._lean_step_keys()
+
+    def _lean_step_keys(self) -> tuple | None:
+        """The keys of the plain-tensor step of a GRU RecurrentSuccessPredictor, else ``None``."""
+        from torchrl_tdqc.modules.recurrent import RecurrentSuccessPredictor
+
+        predictor = self.predictor
+        if not isinstance(predictor, RecurrentSuccessPredictor) or predictor.rnn_type != "gru":
+            return None
+        embed, rnn, head, value_head = predictor.module
+        if value_head.out_keys[0] != self._tensor_keys.value:
+            return None
+        state_key = rnn.in_keys[1]
+        return (
+            predictor.in_key,
+            embed.module[0].ndims,
+            state_key,
+            rnn.in_keys[-1],
+            head.out_keys[0],
+            ("next", *((state_key,) if isinstance(state_key, str) else state_key)),
+            rnn,
+        )
 
     def make_tensordict_primer(self):
         """The predictor's primer (its own ``make_tensordict_primer()``, else those of its
@@ -589,32 +678,68 @@ class EarlyStoppingMonitor(TensorDictModuleBase):
         return own if primer is None else Compose(primer, own)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.step_count_key not in tensordict.keys(include_nested=True):
+        keys = self._tensor_keys
+        step = tensordict.get(keys.step_count, None)
+        if step is None:
             raise KeyError(
-                f"EarlyStoppingMonitor: {self.step_count_key!r} is missing; add torchrl.envs.StepCounter to the env"
+                f"EarlyStoppingMonitor: {keys.step_count!r} is missing; add torchrl.envs.StepCounter to the env"
             )
-        tensordict = self.predictor(tensordict)
-        failure = 1.0 - tensordict.get(self.value_key)
-        step = tensordict.get(self.step_count_key)
+        if self.signals is not None:
+            tensordict = self.signals(tensordict)
+        if self._fast is not None and not self._fast[-1].recurrent_mode:
+            value = self._lean_step(tensordict)
+        else:
+            tensordict = self.predictor(tensordict)
+            value = tensordict.get(keys.value)
+        failure = 1.0 - value
         if step.dim() == failure.dim() - 1:
             step = step.unsqueeze(-1)
-        index = step.clamp(0, self.band_values.numel() - 1).long()
-        band = self.band_values[index].to(failure.dtype)
-        tensordict.set(self.failure_score_key, failure)
-        tensordict.set(self.band_key, band)
+        index = step.clamp(0, self.band_values.numel() - 1)
+        band = self.band_values[index if index.dtype == torch.int64 else index.long()]
+        if band.dtype != failure.dtype:
+            band = band.to(failure.dtype)
+        tensordict.set(keys.failure_score, failure)
+        tensordict.set(keys.band, band)
         if self.running_max:
             failure = self._running_max(tensordict, failure)
-        tensordict.set(self.stop_key, failure > band)
+        tensordict.set(keys.stop, failure > band)
         return tensordict
 
+    def _lean_step(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The GRU predictor's step on plain tensors; writes its logits, value and next state."""
+        in_key, ndims, state_key, init_key, logits_key, next_state_key, _ = self._fast
+        batch = tensordict.batch_size
+        flat = len(batch) == 1  # the usual [B] step: no reshapes needed
+        inputs = tensordict.get(in_key)
+        is_init = tensordict.get(init_key)
+        hidden = tensordict.get(state_key, None)
+        if not flat:
+            inputs = inputs.reshape(-1, *inputs.shape[inputs.dim() - ndims:])
+            is_init = is_init.reshape(-1, 1)
+            if hidden is not None:
+                hidden = hidden.reshape(inputs.shape[0], *hidden.shape[-2:])
+        logits, value, next_hidden = self.predictor.step(inputs, hidden, is_init)
+        if not flat:
+            logits = logits.reshape(*batch, logits.shape[-1])
+            value = value.reshape(*batch, 1)
+            next_hidden = next_hidden.reshape(*batch, *next_hidden.shape[-2:])
+        tensordict.set(logits_key, logits)
+        tensordict.set(self._tensor_keys.value, value)
+        tensordict.set(next_state_key, next_hidden)
+        return value
+
     def _running_max(self, tensordict: TensorDictBase, failure: torch.Tensor) -> torch.Tensor:
-        if "is_init" not in tensordict.keys():
-            raise KeyError("EarlyStoppingMonitor(running_max=True): 'is_init' is missing; add torchrl.envs.InitTracker")
-        previous = tensordict.get(self.running_max_key, None)
+        keys = self._tensor_keys
+        is_init = tensordict.get(keys.is_init, None)
+        if is_init is None:
+            raise KeyError(
+                f"EarlyStoppingMonitor(running_max=True): {keys.is_init!r} is missing; add torchrl.envs.InitTracker"
+            )
+        previous = tensordict.get(keys.running_max, None)
         if previous is None:
             current = failure
         else:
-            current = torch.where(tensordict.get("is_init"), failure, torch.maximum(previous.to(failure.dtype), failure))
-        tensordict.set(self.running_max_key, current)
-        tensordict.set(("next", self.running_max_key), current)
+            current = torch.where(is_init, failure, torch.maximum(previous.to(failure.dtype), failure))
+        tensordict.set(keys.running_max, current)
+        tensordict.set(("next", keys.running_max), current)
         return current

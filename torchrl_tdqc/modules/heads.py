@@ -53,13 +53,14 @@ class ValueHead(TensorDictModuleBase):
         else:
             self.support = None
 
-    def forward(self, tensordict):
-        logits = tensordict.get(self.in_keys[0])
+    def value_of(self, logits: torch.Tensor) -> torch.Tensor:
+        """P(success) ``[..., 1]`` for logits ``[..., 1]`` or ``[..., m]``, on plain tensors."""
         if self.num_bins is None:
-            value = torch.sigmoid(logits)
-        else:
-            value = (torch.softmax(logits, -1) * self.support).sum(-1, keepdim=True)
-        tensordict.set(self.out_keys[0], value)
+            return torch.sigmoid(logits)
+        return (torch.softmax(logits, -1) * self.support).sum(-1, keepdim=True)
+
+    def forward(self, tensordict):
+        tensordict.set(self.out_keys[0], self.value_of(tensordict.get(self.in_keys[0])))
         return tensordict
 
 

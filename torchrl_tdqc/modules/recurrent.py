@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from typing import Literal, Sequence
 
+import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
@@ -31,7 +32,9 @@ class RecurrentSuccessPredictor(TensorDictSequential):
       ``InitTracker`` to the environment.
 
     The module writes intermediate entries (``"tdqc_embedding"``, ``"tdqc_rnn_output"``)
-    into its input; call it on a ``select(...)`` copy when that matters.
+    into its input; call it on a ``select(...)`` copy when that matters. :meth:`step` is the
+    same computation for one step on plain tensors, without the TensorDict plumbing (the
+    online monitor's lean path).
 
     Args:
         in_key (NestedKey): the per-step input, e.g. ``"token_probs"`` ``[..., D, K]`` or
@@ -136,6 +139,78 @@ class RecurrentSuccessPredictor(TensorDictSequential):
     @property
     def rnn_module(self) -> GRUModule | LSTMModule:
         return self.module[1]
+
+    @property
+    def in_key(self):
+        """The per-step input key."""
+        return self.module[0].in_keys[0]
+
+    def step(
+        self, inputs: torch.Tensor, hidden: torch.Tensor | None, is_init: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One step of a GRU predictor on plain tensors (the numbers of the TensorDict path).
+
+        Args:
+            inputs: ``[N, *input_shape]`` the per-step input.
+            hidden: ``[N, num_layers, hidden_size]`` the carried state, or ``None`` (zeros).
+            is_init: ``[N, 1]`` bool; where True the state restarts from zero.
+
+        Returns:
+            ``(logits [N, 1 or m], state_value [N, 1], next_hidden [N, num_layers, hidden_size])``.
+
+        Examples:
+            >>> import torch
+            >>> net = RecurrentSuccessPredictor("features", (5,), hidden_size=8)
+            >>> logits, value, h = net.step(torch.randn(3, 5), None, torch.ones(3, 1, dtype=torch.bool))
+            >>> value.shape, h.shape
+            (torch.Size([3, 1]), torch.Size([3, 1, 8]))
+        """
+        if self.rnn_type != "gru":
+            raise NotImplementedError("RecurrentSuccessPredictor.step: only the GRU predictor has a tensor step")
+        embed_layers, gru, cell_weights, head_layers, value_head = self._step_plan
+        # Layers are called through .forward: one step is a handful of small matmuls, and
+        # the per-call hook dispatch of nn.Module would cost about as much as the maths.
+        # (Module hooks therefore do not run on this path.)
+        x = inputs
+        for layer in embed_layers:
+            x = layer.forward(x)
+        if hidden is None:
+            hidden = x.new_zeros(x.shape[0], gru.num_layers, gru.hidden_size)
+        else:
+            hidden = torch.where(is_init.reshape(-1, 1, 1), 0, hidden)
+        if cell_weights is not None and (gru.dropout == 0 or not gru.training):
+            # torch.nn.GRU's own cell, one layer after the other, without its sequence wrapper.
+            states = []
+            for layer, names in enumerate(cell_weights):
+                x = torch.gru_cell(x, hidden[:, layer], *(getattr(gru, name) for name in names))
+                states.append(x)
+            next_hidden = states[0].unsqueeze(1) if len(states) == 1 else torch.stack(states, 1)
+        else:  # as GRUModule does for one step: time dim 1, layers first in the state
+            out, next_hidden = gru(x.unsqueeze(1), hidden.transpose(0, 1).contiguous())
+            x, next_hidden = out.squeeze(1), next_hidden.transpose(0, 1)
+        logits = x
+        for layer in head_layers:
+            logits = layer.forward(logits)
+        return logits, value_head.value_of(logits), next_hidden
+
+    @property
+    def _step_plan(self) -> tuple:
+        # Looked up once: TensorDictModule attribute access is slow next to a GRU step.
+        plan = self.__dict__.get("_step_plan_cache")
+        if plan is None:
+            embed, rnn, head, value_head = self.module
+            gru = rnn.gru
+            cell_weights = None
+            if isinstance(gru, nn.GRU) and gru.bias and not gru.bidirectional:
+                cell_weights = tuple(
+                    (f"weight_ih_l{k}", f"weight_hh_l{k}", f"bias_ih_l{k}", f"bias_hh_l{k}")
+                    for k in range(gru.num_layers)
+                )
+            head_module = head.module
+            head_layers = tuple(head_module) if isinstance(head_module, nn.Sequential) else (head_module,)
+            plan = (tuple(embed.module), gru, cell_weights, head_layers, value_head)
+            self.__dict__["_step_plan_cache"] = plan
+        return plan
 
     @property
     def support(self):
