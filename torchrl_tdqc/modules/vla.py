@@ -79,8 +79,10 @@ def token_signals(logits: torch.Tensor, tokens: torch.Tensor | None = None, *, t
     return TokenSignals(probs.topk(top_k, dim=-1).values, -(probs * log_probs).sum(-1), chosen)
 
 
-def check_token_vla(policy: object, owner: str, *, chunk_size_one: bool = True) -> VLAWrapperBase:
-    """``policy`` if it is a token-head VLA with a tokenizer (and, optionally, chunk size 1), else a clear error."""
+def check_token_vla(
+    policy: object, owner: str, *, chunk_size_one: bool = True, need_tokenizer: bool = True
+) -> VLAWrapperBase:
+    """``policy`` if it is a token-head VLA (with a tokenizer, chunk size 1, as asked), else a clear error."""
     if not isinstance(policy, VLAWrapperBase):
         raise TypeError(
             f"{owner}: policy must be a torchrl.modules.vla.VLAWrapperBase with a token head "
@@ -88,7 +90,7 @@ def check_token_vla(policy: object, owner: str, *, chunk_size_one: bool = True) 
         )
     if policy.action_head != "tokens":
         raise ValueError(f"{owner}: the VLA's action_head is {policy.action_head!r}; a token head ('tokens') is needed")
-    if policy.action_tokenizer is None:
+    if need_tokenizer and policy.action_tokenizer is None:
         raise ValueError(
             f"{owner}: the VLA has no action_tokenizer to decode tokens into actions; build it with "
             "action_tokenizer=UniformActionTokenizer(...) (torchrl.data.vla)"
@@ -164,7 +166,7 @@ class VLATokenSignals(TensorDictModuleBase):
     @classmethod
     def from_vla(cls, vla: VLAWrapperBase, **kwargs) -> "VLATokenSignals":
         """A module reading the logits, tokens and chunk keys that ``vla`` writes."""
-        vla = check_token_vla(vla, "VLATokenSignals.from_vla", chunk_size_one=False)
+        vla = check_token_vla(vla, "VLATokenSignals.from_vla", chunk_size_one=False, need_tokenizer=False)
         if not vla.return_logits:
             raise ValueError(
                 "VLATokenSignals.from_vla: the VLA does not write its logits; build it with return_logits=True "
