@@ -25,6 +25,7 @@ from typing import Any, Sequence
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import InteractionType
+from tensordict.nn.probabilistic import interaction_type
 from tensordict.utils import NestedKey
 from torch import distributions as torch_dist
 from torch import nn
@@ -187,6 +188,10 @@ class TokenPolicy(VLAWrapperBase):
             width = hidden
         self.trunk = nn.Sequential(*layers)
         self.head = nn.Linear(width, action_dim * num_bins)
+        # Not part of the state dict: the tokenizer's bin centres, for a one-op decode per step.
+        self.register_buffer(
+            "_bin_centres", self.action_tokenizer.decode(torch.arange(num_bins)), persistent=False
+        )
 
     def _update_keys(self) -> None:
         # No image and no language instruction: the state and the task one-hot are the
@@ -218,11 +223,7 @@ class TokenPolicy(VLAWrapperBase):
         return self._features(td.get(self._tensor_keys.state), td.get(self._tensor_keys.task))
 
     def _action_logits(self, tensordict: TensorDictBase) -> torch.Tensor:
-        features = self._td_features(tensordict)
-        # The base forward asks this hook for the logits; the features are a by-product
-        # that forward() writes, handed over here rather than computed twice.
-        self._pending_features = features
-        return self._logits(features).unsqueeze(-3)
+        return self._logits(self._td_features(tensordict)).unsqueeze(-3)
 
     def _dist_from_logits(self, logits: torch.Tensor, mask: torch.Tensor | None = None) -> torch_dist.Distribution:
         # Sampling (and the log-probs of what is sampled) follows softmax(logits / temperature);
@@ -237,21 +238,71 @@ class TokenPolicy(VLAWrapperBase):
         """Actions ``[..., action_dim]`` (bin centres) for tokens ``[..., action_dim]``."""
         return self.action_tokenizer.decode(tokens)
 
-    def forward(self, tensordict: TensorDictBase, **kwargs) -> TensorDictBase:
+    def forward(
+        self,
+        tensordict: TensorDictBase,
+        *,
+        tensordict_out: TensorDictBase | None = None,
+        logits_only: bool = False,
+        **kwargs,
+    ) -> TensorDictBase:
         keys = self._tensor_keys
-        out = super().forward(tensordict, **kwargs)
-        features = self.__dict__.pop("_pending_features")
-        if self.logits_only or kwargs.get("logits_only", False):
-            return out
-        logits = out.get(keys.action_logits) if self.return_logits else self._logits(features).unsqueeze(-3)
-        tokens = out.get(keys.action_tokens)
+        if (
+            logits_only
+            or self.logits_only
+            or tensordict_out is not None
+            or self.inplace is not True
+            or self.num_samples is not None
+            or tensordict.get(keys.action_mask, None) is not None
+        ):
+            # The base class's general path (masks, several samples, out-of-place outputs).
+            out = super().forward(tensordict, tensordict_out=tensordict_out, logits_only=logits_only, **kwargs)
+            if logits_only or self.logits_only:
+                return out
+            return self._write_signals(out, out.get(keys.action_tokens), self._td_features(tensordict))
+        # The per-step path: the same entries as the base class writes in place, without
+        # its intermediate output TensorDict (the policy runs at every env step).
+        features = self._td_features(tensordict)
+        logits = self._logits(features).unsqueeze(-3)
+        interaction = interaction_type()
+        if (self.default_interaction_type if interaction is None else interaction) == InteractionType.RANDOM:
+            dist = self._dist_from_logits(logits)
+            tokens = self._sample_tokens(dist, logits)
+            log_probs = self._log_prob_tokens(dist, tokens, logits) if self.return_log_probs else None
+        else:
+            tokens = logits.argmax(-1)
+            log_probs = None
+        # One log-softmax gives the signals and, at temperature 1, the greedy tokens' log-probs.
         signals = token_signals(logits[..., 0, :, :], tokens[..., 0, :], top_k=self.config["top_k"])
-        out.set(keys.action, out.get(keys.action_chunk)[..., 0, :])
-        out.set(keys.token_probs, signals.token_probs)
-        out.set(keys.token_entropy, signals.token_entropy)
-        out.set(keys.chosen_token_probs, signals.chosen_token_probs)
-        out.set(keys.features, features)
-        return out
+        if log_probs is None and self.return_log_probs:
+            if self.temperature == 1.0:
+                log_probs = signals.chosen_token_log_probs.unsqueeze(-2)
+            else:
+                tempered = torch.log_softmax(logits / self.temperature, -1)
+                log_probs = tempered.gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
+            if self.log_probs_mode == "sequence":
+                log_probs = log_probs.sum((-2, -1))
+        chunk = self._bin_centres[tokens]  # the tokenizer's decode, tabulated
+        tensordict.set(keys.action_chunk, chunk)
+        tensordict.set(keys.action_tokens, tokens)
+        if log_probs is not None:
+            tensordict.set(keys.log_probs, log_probs)
+        if self.return_logits:
+            tensordict.set(keys.action_logits, logits)
+        return self._write_signals(tensordict, tokens, features, signals=signals)
+
+    def _write_signals(self, td: TensorDictBase, tokens: torch.Tensor, features: torch.Tensor, *, signals=None):
+        """Writes the env action and the predictors' signals next to the schema entries."""
+        keys = self._tensor_keys
+        if signals is None:
+            logits = td.get(keys.action_logits) if self.return_logits else self._logits(features).unsqueeze(-3)
+            signals = token_signals(logits[..., 0, :, :], tokens[..., 0, :], top_k=self.config["top_k"])
+        td.set(keys.action, td.get(keys.action_chunk)[..., 0, :])
+        td.set(keys.token_probs, signals.token_probs)
+        td.set(keys.token_entropy, signals.token_entropy)
+        td.set(keys.chosen_token_probs, signals.chosen_token_probs)
+        td.set(keys.features, features)
+        return td
 
     # -- checkpoints -------------------------------------------------------------------
     def save(self, path: str | os.PathLike, *, extra: dict[str, Any] | None = None) -> Path:

@@ -29,6 +29,7 @@ from torchrl_tdqc.objectives import TDQCLoss
 from torchrl_tdqc.search import ValueGuidedPolicy
 from torchrl_tdqc.training import fit_predictor, predict_padded
 
+torch.set_num_threads(1)
 D, V, K = 2, 256, 10
 
 

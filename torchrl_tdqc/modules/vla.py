@@ -35,6 +35,7 @@ class TokenSignals(NamedTuple):
     token_probs: torch.Tensor
     token_entropy: torch.Tensor
     chosen_token_probs: torch.Tensor | None
+    chosen_token_log_probs: torch.Tensor | None
 
 
 def token_signals(logits: torch.Tensor, tokens: torch.Tensor | None = None, *, top_k: int = 10) -> TokenSignals:
@@ -49,8 +50,8 @@ def token_signals(logits: torch.Tensor, tokens: torch.Tensor | None = None, *, t
 
     Returns:
         :class:`TokenSignals` with ``token_probs`` ``[..., D, top_k]`` (sorted descending),
-        ``token_entropy`` ``[..., D]`` and ``chosen_token_probs`` ``[..., D]`` (``None``
-        without ``tokens``).
+        ``token_entropy`` ``[..., D]``, ``chosen_token_probs`` and ``chosen_token_log_probs``
+        ``[..., D]`` (``None`` without ``tokens``).
 
     Examples:
         >>> import torch
@@ -75,8 +76,9 @@ def token_signals(logits: torch.Tensor, tokens: torch.Tensor | None = None, *, t
     # One log-softmax serves all three summaries (and keeps them mutually consistent).
     log_probs = torch.log_softmax(logits, -1)
     probs = log_probs.exp()
-    chosen = None if tokens is None else probs.gather(-1, tokens.long().unsqueeze(-1)).squeeze(-1)
-    return TokenSignals(probs.topk(top_k, dim=-1).values, -(probs * log_probs).sum(-1), chosen)
+    chosen_log = None if tokens is None else log_probs.gather(-1, tokens.long().unsqueeze(-1)).squeeze(-1)
+    chosen = None if chosen_log is None else chosen_log.exp()  # the same numbers as gathering probs
+    return TokenSignals(probs.topk(top_k, dim=-1).values, -(probs * log_probs).sum(-1), chosen, chosen_log)
 
 
 def check_token_vla(
