@@ -26,6 +26,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from torchrl_tdqc._keys import KeyedModuleMixin
 from torchrl_tdqc.metrics import (
     ArrayLike,
     DetectionMetrics,
@@ -471,7 +472,7 @@ def sweep_alpha(
     )
 
 
-class EarlyStoppingMonitor(TensorDictModuleBase):
+class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
     """Online early stopping: a success predictor plus a band, step by step (paper Alg. 2).
 
     At each step it runs ``predictor`` (any TensorDict module writing ``"state_value"`` =
@@ -597,22 +598,6 @@ class EarlyStoppingMonitor(TensorDictModuleBase):
             running_max=running_max_key,
         )
         self._update_keys()
-
-    @property
-    def tensor_keys(self) -> _AcceptedKeys:
-        return self._tensor_keys
-
-    def set_keys(self, **kwargs: NestedKey) -> "EarlyStoppingMonitor":
-        """Renames keys (fields of ``_AcceptedKeys``); returns ``self``."""
-        for key, value in kwargs.items():
-            if key not in self._AcceptedKeys.__dataclass_fields__:
-                raise ValueError(
-                    f"EarlyStoppingMonitor.set_keys: {key!r} is not an accepted key; "
-                    f"expected one of {list(self._AcceptedKeys.__dataclass_fields__)}"
-                )
-            setattr(self._tensor_keys, key, value)
-        self._update_keys()
-        return self
 
     def _update_keys(self) -> None:
         keys = self._tensor_keys

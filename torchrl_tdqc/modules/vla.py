@@ -23,8 +23,10 @@ from typing import NamedTuple
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from tensordict.utils import NestedKey, unravel_key
+from tensordict.utils import NestedKey
 from torchrl.modules.vla import VLAWrapperBase
+
+from torchrl_tdqc._keys import KeyedModuleMixin
 
 __all__ = ["TokenSignals", "token_signals", "VLATokenSignals", "check_token_vla"]
 
@@ -105,7 +107,7 @@ def check_token_vla(
     return policy
 
 
-class VLATokenSignals(TensorDictModuleBase):
+class VLATokenSignals(KeyedModuleMixin, TensorDictModuleBase):
     """Writes the predictors' per-step inputs from a token-head VLA's logits and tokens.
 
     Put it after any token-head :class:`~torchrl.modules.vla.VLAWrapperBase` built with
@@ -181,22 +183,6 @@ class VLATokenSignals(TensorDictModuleBase):
             action_chunk=keys.action_chunk,
             action=keys.action,
         )
-
-    @property
-    def tensor_keys(self) -> _AcceptedKeys:
-        return self._tensor_keys
-
-    def set_keys(self, **kwargs: NestedKey) -> "VLATokenSignals":
-        """Renames keys (fields of ``_AcceptedKeys``); returns ``self``."""
-        for key, value in kwargs.items():
-            if key not in self._AcceptedKeys.__dataclass_fields__:
-                raise ValueError(
-                    f"VLATokenSignals.set_keys: {key!r} is not an accepted key; "
-                    f"expected one of {list(self._AcceptedKeys.__dataclass_fields__)}"
-                )
-            setattr(self._tensor_keys, key, unravel_key(value))
-        self._update_keys()
-        return self
 
     def _update_keys(self) -> None:
         keys = self._tensor_keys
