@@ -48,6 +48,7 @@ def torchrl_env_steps_per_s(task: str, steps: int, policy) -> float:
 
 def collector_steps_per_s(task: str, steps: int, policy, workers: int = 2) -> tuple[float, float]:
     from torchrl.collectors import MultiSyncCollector
+    from torchrl.envs.utils import ExplorationType
 
     from envs.factory import make_env
 
@@ -59,6 +60,7 @@ def collector_steps_per_s(task: str, steps: int, policy, workers: int = 2) -> tu
         frames_per_batch=frames_per_batch,
         total_frames=steps + frames_per_batch,
         num_threads=1,
+        exploration_type=ExplorationType.DETERMINISTIC,  # greedy, as envs.rollouts collects
     )
     iterator = iter(collector)
     next(iterator)
