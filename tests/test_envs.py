@@ -76,6 +76,19 @@ def test_episode_ends_at_max_steps_and_on_success():
             break
         td = td["next"]
     assert bool(td["next", "terminated"]) and float(td["next", "success"]) == 1.0 and t < 199
+    # SuccessReward: the reward is the success flag, paid once, at the (successful) last step.
+    assert float(td["next", "reward"]) == 1.0
+
+
+def test_collected_episodes_are_checked_against_the_vla_schema():
+    from envs.rollouts import check_vla_schema
+
+    episode = TensorDict({"observation": torch.zeros(3, 39), "action": torch.zeros(3, 4)}, [3])
+    check_vla_schema(episode, "here")
+    with pytest.raises(ValueError, match="here: .*missing action"):
+        check_vla_schema(episode.exclude("action"), "here")
+    with pytest.raises(ValueError, match="non-finite values in action"):
+        check_vla_schema(episode.set("action", torch.full((3, 4), float("nan"))), "here")
 
 
 def test_bad_arguments():
