@@ -14,6 +14,7 @@ never looked.
 from __future__ import annotations
 
 import copy
+from dataclasses import dataclass
 from typing import Any
 
 import mujoco
@@ -24,7 +25,7 @@ from torchrl.envs import EnvBase, GymWrapper, StepCounter, TransformedEnv
 
 from envs.factory import MetaWorldSchedule
 
-__all__ = ["SimState", "save_state", "restore_state", "schedule_of", "Lookahead"]
+__all__ = ["SimState", "save_state", "restore_state", "schedule_of", "Lookahead", "Continuation"]
 
 _SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 _ATTRIBUTES = (
@@ -80,6 +81,22 @@ def schedule_of(env: EnvBase) -> MetaWorldSchedule:
     return base._env
 
 
+@dataclass(frozen=True)
+class Continuation:
+    """The exact outcome of one action followed by greedy play (see :meth:`Lookahead.continuation`).
+
+    Attributes:
+        success: whether the episode reaches success before it ends.
+        end_step: the env's step count when it ends (at success, or at the step limit).
+        first_steps: ``[H]`` the next-step entries (``"observation"``, ``"task_onehot"``)
+            of the first ``H`` steps of the continuation (fewer if it ended sooner).
+    """
+
+    success: bool
+    end_step: int
+    first_steps: TensorDict
+
+
 class Lookahead:
     """One-step lookahead on a TorchRL MetaWorld env, leaving the env untouched.
 
@@ -114,10 +131,61 @@ class Lookahead:
         self.max_steps = min([self.schedule.max_steps] + [int(t.max_steps) for t in counters if t.max_steps])
         self.terminate_on_success = bool(self.schedule.current.get_wrapper_attr("terminate_on_success"))
 
-    def _preview(self, action: torch.Tensor) -> TensorDict:
+    def _save(self) -> tuple[Any, SimState]:
         raw = self.schedule.current.unwrapped
         state = save_state(raw, self._buffers.get(self.schedule.current_task))
         self._buffers[self.schedule.current_task] = state
+        return raw, state
+
+    def _policy_input(self, obs: np.ndarray) -> TensorDict:
+        obs_dict = self.schedule.observation_dict(obs)
+        return TensorDict(
+            {
+                "observation": torch.as_tensor(obs_dict["observation"]).to(torch.float32),
+                "task_onehot": torch.as_tensor(obs_dict["task_onehot"]),
+            },
+            [],
+        )
+
+    @torch.no_grad()
+    def continuation(self, action: torch.Tensor, policy: Any, *, record: int = 1) -> Continuation:
+        """Take ``action``, then act greedily with ``policy`` to the episode's end; restore the env.
+
+        MetaWorld and a greedy token policy are deterministic, so this is the exact
+        outcome of deviating to ``action`` here: the same episode as stepping the TorchRL
+        env with ``action`` and then ``policy`` (greedy) until done.
+
+        Args:
+            action: ``[4]`` the first action.
+            policy: a token policy (``action_logits(td) -> [D, K]`` over ``"observation"``
+                and ``"task_onehot"``, ``decode(tokens) -> [4]``), played by argmax.
+            record: how many of the continuation's first steps to return (``H``).
+        """
+        action = torch.as_tensor(action)
+        if action.shape != (4,):
+            raise ValueError(f"Lookahead.continuation: action shape {tuple(action.shape)}; expected (4,)")
+        if isinstance(record, bool) or not isinstance(record, int) or record < 1:
+            raise ValueError(f"Lookahead.continuation: record={record!r}; expected an int >= 1")
+        raw, state = self._save()
+        recorded, success = [], False
+        try:
+            while True:
+                obs, _, _, raw_truncated, info = raw.step(np.asarray(action, dtype=np.float64).reshape(4))
+                steps = int(raw.curr_path_length)
+                td = self._policy_input(obs)
+                if len(recorded) < record:
+                    recorded.append(td)
+                # Success at any step is the episode's success (the search experiment's metric).
+                success = float(info["success"]) > 0
+                if success or steps >= self.max_steps or bool(raw_truncated):
+                    break
+                action = policy.decode(policy.action_logits(td).argmax(-1))
+        finally:
+            restore_state(raw, state)
+        return Continuation(success=success, end_step=steps, first_steps=torch.stack(recorded, 0))
+
+    def _preview(self, action: torch.Tensor) -> TensorDict:
+        raw, state = self._save()
         try:
             obs, reward, _, raw_truncated, info = raw.step(np.asarray(action, dtype=np.float64).reshape(4))
             steps = int(raw.curr_path_length)

@@ -21,7 +21,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 
-__all__ = ["Lookahead", "ValueGuidedPolicy", "SamplingTokenPolicy", "SELECTIONS"]
+__all__ = ["Lookahead", "ValueGuidedPolicy", "SamplingTokenPolicy", "SELECTIONS", "candidate_tokens"]
 
 #: Candidate selection rules of :class:`ValueGuidedPolicy`.
 SELECTIONS = ("value", "entropy")
@@ -100,6 +100,47 @@ def _sample_tokens(
     """
     probs = torch.softmax(logits.float() / temperature, dim=-1)
     return torch.multinomial(probs, num, replacement=True, generator=generator).T.contiguous()
+
+
+def candidate_tokens(
+    logits: torch.Tensor,
+    num: int,
+    temperature: float,
+    *,
+    generator: torch.Generator | None = None,
+    include_greedy: bool = False,
+    dedupe: bool = False,
+) -> torch.Tensor:
+    """The candidate token vectors of one searched step, as :class:`ValueGuidedPolicy` draws them.
+
+    ``num`` vectors are sampled per dimension from ``softmax(logits / temperature)``;
+    with ``include_greedy`` the first is replaced by the greedy (argmax) vector; with
+    ``dedupe`` repeated vectors are dropped, keeping first occurrences in order (so the
+    greedy vector stays first), and fewer than ``num`` may remain.
+
+    Args:
+        logits: ``[D, K]`` the policy's token logits at this step.
+
+    Returns:
+        int64 ``[M, D]``, ``M = num`` (``M <= num`` with ``dedupe``).
+
+    Examples:
+        >>> import torch
+        >>> logits = torch.tensor([[5.0, 0.0], [0.0, 5.0]])
+        >>> candidate_tokens(logits, 6, 0.1, include_greedy=True, dedupe=True).tolist()
+        [[0, 1]]
+    """
+    if logits.dim() != 2:
+        raise ValueError(f"candidate_tokens: logits must be [D, K]; got shape {tuple(logits.shape)}.")
+    tokens = _sample_tokens(logits, num, temperature, generator)
+    if include_greedy:
+        tokens[0] = logits.argmax(-1)
+    if dedupe:
+        kept: dict[tuple[int, ...], int] = {}
+        for i, row in enumerate(tokens.tolist()):
+            kept.setdefault(tuple(row), i)
+        tokens = tokens[sorted(kept.values())]
+    return tokens
 
 
 class _TokenActionWriter:

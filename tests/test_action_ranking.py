@@ -1,0 +1,101 @@
+"""Exact continuation outcomes on real MetaWorld physics equal plain replays from a fresh env."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModuleBase
+
+from envs.action_ranking import probe_greedy_episode
+from envs.factory import make_env
+from envs.lookahead import Lookahead
+from torchrl_tdqc.search import SamplingTokenPolicy
+
+TASK, VARIATION = "reach-v3", 4
+
+
+class Reacher(TensorDictModuleBase):
+    """A token policy heading for the reach goal (so continuations can succeed): logits peak at
+    the bin nearest ``10 * (goal - hand)`` per dimension."""
+
+    in_keys = ["observation", "task_onehot"]
+    out_keys = ["action", "action_tokens", "token_probs", "token_entropy", "features"]
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("centres", -1 + (2 * torch.arange(256) + 1) / 256)
+
+    def action_logits(self, td):
+        obs = td["observation"]
+        target = torch.cat([(10 * (obs[..., 36:39] - obs[..., 0:3])).clamp(-1, 1), torch.zeros_like(obs[..., :1])], -1)
+        return -(self.centres - target.unsqueeze(-1)).abs() * 100
+
+    def decode(self, tokens):
+        return self.centres[tokens]
+
+    def forward(self, td):
+        logits = self.action_logits(td)
+        probs = torch.softmax(logits, -1)
+        td["action_tokens"] = logits.argmax(-1)
+        td["action"] = self.decode(td["action_tokens"])
+        td["token_probs"] = probs.topk(3, -1).values
+        td["token_entropy"] = -(probs * probs.clamp_min(1e-12).log()).sum(-1)
+        td["features"] = td["observation"][..., :3]
+        return td
+
+
+def _replay(max_steps, prefix, action, policy):
+    """A fresh env: the prefix's actions, ``action``, then greedy play until done."""
+    env = make_env(TASK, VARIATION, max_steps=max_steps)
+    td = env.reset()
+    observations = []
+    for a in [*prefix, action]:
+        td = env.step(td.set("action", a))
+        observations.append(td["next", "observation"])
+        if td["next", "done"]:
+            break
+        td = td["next"].clone()
+    else:
+        rollout = env.rollout(max_steps, SamplingTokenPolicy(policy=policy), tensordict=td, auto_reset=False)
+        observations += list(rollout["next", "observation"])
+        td = rollout[-1]
+    return bool(td["next", "success"]), int(td["next", "step_count"]), torch.stack(observations[len(prefix):])
+
+
+@pytest.mark.parametrize("max_steps, action", [(60, [1.0, -1.0, 0.0, 0.0]), (60, [-0.2, 0.3, 0.1, 1.0]), (12, [0.0, 0.0, 0.0, 0.0])])
+def test_continuation_equals_a_replay_from_a_fresh_env(max_steps, action):
+    policy = Reacher()
+    env = make_env(TASK, VARIATION, max_steps=max_steps)
+    td = env.reset()
+    prefix = []
+    for _ in range(5):
+        td = SamplingTokenPolicy(policy=policy)(td)
+        prefix.append(td["action"].clone())
+        td = env.step(td)["next"].clone()
+    look = Lookahead(env)
+    before = look(torch.zeros(4))
+    result = look.continuation(torch.tensor(action), policy, record=3)
+    success, end_step, observations = _replay(max_steps, prefix, torch.tensor(action), policy)
+    assert (result.success, result.end_step) == (success, end_step)
+    assert success == (max_steps == 60)  # the reacher reaches within 60 steps, not within 12
+    assert torch.equal(result.first_steps["observation"], observations[:3])
+    # The env is left exactly where it was.
+    assert torch.equal(look(torch.zeros(4))["observation"], before["observation"])
+
+
+def test_probing_leaves_the_greedy_episode_unchanged_and_greedy_rows_match_it():
+    policy = Reacher()
+    plain = make_env(TASK, VARIATION, max_steps=40).rollout(40, SamplingTokenPolicy(policy=policy))
+    probed = probe_greedy_episode(
+        make_env(TASK, VARIATION, max_steps=40), policy, num_candidates=4, temperature=1.5, probe_every=7,
+        generator=torch.Generator().manual_seed(0), include_greedy=True, dedupe=True, depth=2,
+    )
+    assert torch.equal(probed.steps["next", "observation"], plain["next", "observation"])
+    assert probed.success == bool(plain["next", "success"].any())
+    assert [p.step for p in probed.probes] == list(range(0, len(plain), 7))
+    for p in probed.probes:
+        assert p.outcome[0] == float(probed.success)  # greedy's continuation is the episode itself
+        assert torch.equal(p.tokens[0], p.tokens[1])  # include_greedy: candidate 0 is greedy
+        assert len({tuple(r) for r in p.tokens[1:].tolist()}) == len(p.tokens) - 1  # dedupe
+        assert all(la.batch_size[0] <= 2 and "token_probs" in la.keys() for la in p.lookahead)
+    with pytest.raises(ValueError, match="probe_every"):
+        probe_greedy_episode(make_env(TASK, VARIATION, max_steps=5), policy, num_candidates=2, temperature=1.0, probe_every=0)
