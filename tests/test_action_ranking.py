@@ -99,3 +99,26 @@ def test_probing_leaves_the_greedy_episode_unchanged_and_greedy_rows_match_it():
         assert all(la.batch_size[0] <= 2 and "token_probs" in la.keys() for la in p.lookahead)
     with pytest.raises(ValueError, match="probe_every"):
         probe_greedy_episode(make_env(TASK, VARIATION, max_steps=5), policy, num_candidates=2, temperature=1.0, probe_every=0)
+
+
+def test_ranking_script_guides_and_summary():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "trainers"))
+    import action_ranking
+
+    assert action_ranking.parse_guides(["rnn-tdqc", "random"]) == (["RNN-TDQC", "random"], ["RNN-TDQC"])
+    for names, match in [([], "empty"), (["max_prob"], "learned"), (["SAFE-MLP"], "learned"), (["beam"], "neither"),
+                         (["random", "random"], "repeated")]:
+        with pytest.raises(ValueError, match=match):
+            action_ranking.parse_guides(names)
+    # Two states of one failed greedy episode: at step 0 candidate 2 rescues it; the guide ranks it first.
+    rows = []
+    for state, step, outcomes, scores in [(0, 0, [0, 0, 1], [0.2, 0.1, 0.9]), (1, 70, [0, 0, 0], [0.3, 0.2, 0.1])]:
+        for r, (o, s) in enumerate(zip(outcomes, scores)):
+            rows.append(dict(state=state, step=step, episode="0/t/0", is_greedy=r == 0, outcome=float(o), **{"score/g": s}))
+    summary = action_ranking.summarise_group(rows, ["g"], early_step=60)
+    assert (summary["greedy"], summary["oracle"], summary["headroom"]["rescuable"]) == (0.0, 1.0, 1)
+    assert summary["guides"]["g"] == dict(auc=1.0, pairs=1, auc_states=1, auc_early=1.0, pairs_early=1,
+                                          one_deviation=1.0, deviated=1.0)
