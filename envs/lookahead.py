@@ -184,13 +184,7 @@ class Lookahead:
             restore_state(raw, state)
         return Continuation(success=success, end_step=steps, first_steps=torch.stack(recorded, 0))
 
-    def _preview(self, action: torch.Tensor) -> TensorDict:
-        raw, state = self._save()
-        try:
-            obs, reward, _, raw_truncated, info = raw.step(np.asarray(action, dtype=np.float64).reshape(4))
-            steps = int(raw.curr_path_length)
-        finally:
-            restore_state(raw, state)
+    def _entry(self, obs, reward, raw_truncated, info, steps: int) -> TensorDict:
         success = float(info["success"])
         terminated = self.terminate_on_success and success > 0
         truncated = steps >= self.max_steps or bool(raw_truncated)
@@ -212,6 +206,36 @@ class Lookahead:
             [],
         )
 
+    def _preview(self, action: torch.Tensor) -> TensorDict:
+        raw, state = self._save()
+        try:
+            obs, reward, _, raw_truncated, info = raw.step(np.asarray(action, dtype=np.float64).reshape(4))
+            steps = int(raw.curr_path_length)
+        finally:
+            restore_state(raw, state)
+        return self._entry(obs, reward, raw_truncated, info, steps)
+
+    @torch.no_grad()
+    def deep(self, action: torch.Tensor, policy: Any, depth: int) -> TensorDict:
+        """``action``, then ``depth - 1`` greedy steps of ``policy``: each step's next entries ``[depth]``.
+
+        A continuation that ends sooner (``"done"``) repeats its last entry to fill ``[depth]``;
+        the env is restored after.
+        """
+        raw, state = self._save()
+        entries: list[TensorDict] = []
+        try:
+            while len(entries) < depth:
+                obs, reward, _, raw_truncated, info = raw.step(np.asarray(action, dtype=np.float64).reshape(4))
+                entries.append(self._entry(obs, reward, raw_truncated, info, int(raw.curr_path_length)))
+                if bool(entries[-1]["done"]):
+                    break
+                action = policy.decode(policy.action_logits(entries[-1]).argmax(-1))
+        finally:
+            restore_state(raw, state)
+        entries += [entries[-1]] * (depth - len(entries))
+        return torch.stack(entries, 0)
+
     def __call__(self, action: torch.Tensor) -> TensorDict:
         """The next step's entries for one action ``[4]``, without changing the env."""
         action = torch.as_tensor(action)
@@ -219,9 +243,17 @@ class Lookahead:
             raise ValueError(f"Lookahead: action shape {tuple(action.shape)}; expected (4,)")
         return self._preview(action)
 
-    def batch(self, actions: torch.Tensor) -> TensorDict:
-        """The next step's entries ``[M]`` for each of ``M`` candidate actions ``[M, 4]``."""
+    def batch(self, actions: torch.Tensor, *, policy: Any = None, depth: int = 1) -> TensorDict:
+        """The next step's entries ``[M]`` for each of ``M`` candidate actions ``[M, 4]``.
+
+        With ``depth > 1``, each candidate is followed by ``depth - 1`` greedy steps of
+        ``policy`` (see :meth:`deep`) and the result is ``[M, depth]``.
+        """
         actions = torch.as_tensor(actions)
         if actions.dim() != 2 or actions.shape[-1] != 4:
             raise ValueError(f"Lookahead.batch: actions shape {tuple(actions.shape)}; expected (M, 4)")
-        return torch.stack([self._preview(a) for a in actions], 0)
+        if depth == 1:
+            return torch.stack([self._preview(a) for a in actions], 0)
+        if policy is None:
+            raise ValueError(f"Lookahead.batch: depth={depth} needs the greedy policy that plays the extra steps")
+        return torch.stack([self.deep(a, policy, depth) for a in actions], 0)

@@ -30,10 +30,13 @@ class MetaWorldLookahead:
         env: a TorchRL env from :func:`envs.factory.make_env` or
             :func:`envs.factory.make_schedule_env` (extra transforms such as a predictor's
             primer may be appended).
+        policy: the token policy playing the greedy steps of a deeper lookahead.
+        depth: lookahead depth H: each candidate, then ``H - 1`` greedy steps. Default 1.
 
-    Returns (when called): a TensorDict ``[M]`` with the entries the env would write under
-    ``"next"`` for each candidate: ``"observation"`` ``[39]`` float32, ``"task_onehot"``,
-    ``"reward"``, ``"success"``, ``"done"``, ``"step_count"``, ...
+    Returns (when called): a TensorDict ``[M]`` (``[M, H]`` when ``depth = H > 1``) with the
+    entries the env would write under ``"next"`` for each candidate (and step):
+    ``"observation"`` ``[39]`` float32, ``"task_onehot"``, ``"reward"``, ``"success"``,
+    ``"done"``, ``"step_count"``, ...
 
     Examples:
         >>> import torch
@@ -46,24 +49,34 @@ class MetaWorldLookahead:
         (torch.Size([3]), torch.Size([3, 39]))
     """
 
-    def __init__(self, env: EnvBase) -> None:
+    def __init__(self, env: EnvBase, *, policy: TensorDictModuleBase | None = None, depth: int = 1) -> None:
+        if isinstance(depth, bool) or not isinstance(depth, int) or depth < 1:
+            raise ValueError(f"MetaWorldLookahead: depth={depth!r}; expected an int >= 1")
+        if depth > 1 and policy is None:
+            raise ValueError(f"MetaWorldLookahead: depth={depth} needs the policy that plays the greedy steps")
         self._lookahead = Lookahead(env)
+        self.policy = policy
+        self.depth = depth
 
     def __call__(self, td: TensorDictBase, actions: torch.Tensor) -> TensorDictBase:
-        return self._lookahead.batch(actions)
+        return self._lookahead.batch(actions, policy=self.policy, depth=self.depth)
 
 
 def value_guided_policy(
     env: EnvBase,
     policy: TensorDictModuleBase,
     predictor: TensorDictModuleBase | None = None,
+    *,
+    depth: int = 1,
     **kwargs,
 ) -> ValueGuidedPolicy:
-    """A :class:`~torchrl_tdqc.search.ValueGuidedPolicy` looking ahead in ``env``.
+    """A :class:`~torchrl_tdqc.search.ValueGuidedPolicy` looking ahead ``depth`` steps in ``env``.
 
     Keyword arguments go to :class:`~torchrl_tdqc.search.ValueGuidedPolicy`
-    (``num_candidates``, ``temperature``, ``threshold``, ``selection``, ``generator``).
+    (``num_candidates``, ``temperature``, ``threshold``, ``selection``, ``include_greedy``,
+    ``dedupe``, ``search_until_step``, ``generator``).
     A recurrent predictor needs its primer on ``env``
     (``env.append_transform(predictor.make_tensordict_primer())``).
     """
-    return ValueGuidedPolicy(policy=policy, predictor=predictor, lookahead=MetaWorldLookahead(env), **kwargs)
+    lookahead = MetaWorldLookahead(env, policy=policy, depth=depth)
+    return ValueGuidedPolicy(policy=policy, predictor=predictor, lookahead=lookahead, **kwargs)

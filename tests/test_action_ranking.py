@@ -122,3 +122,27 @@ def test_ranking_script_guides_and_summary():
     assert (summary["greedy"], summary["oracle"], summary["headroom"]["rescuable"]) == (0.0, 1.0, 1)
     assert summary["guides"]["g"] == dict(auc=1.0, pairs=1, auc_states=1, auc_early=1.0, pairs_early=1,
                                           one_deviation=1.0, deviated=1.0)
+
+
+def test_deep_lookahead_equals_stepping_the_env_and_counts_every_step():
+    from envs.search import MetaWorldLookahead, value_guided_policy
+
+    policy = Reacher()
+    env = make_env(TASK, VARIATION, max_steps=30)
+    td = env.reset()
+    actions = torch.tensor([[1.0, -1.0, 0.0, 0.0], [-0.5, 0.5, 0.2, 0.0]])
+    deep = MetaWorldLookahead(env, policy=policy, depth=3)(td, actions)
+    assert deep.batch_size == (2, 3)
+    for m in range(2):
+        twin = make_env(TASK, VARIATION, max_steps=30)
+        step = twin.reset().set("action", actions[m])
+        for h in range(3):
+            step = twin.step(step)
+            for key in ("observation", "reward", "done", "step_count"):
+                assert torch.equal(deep[m, h][key], step["next", key]), (m, h, key)
+            step = SamplingTokenPolicy(policy=policy)(step["next"].clone())
+    search = value_guided_policy(env, policy, None, selection="entropy", num_candidates=3, depth=2, dedupe=False)
+    rollout = env.rollout(4, search)
+    assert rollout["extra_sim_steps"].squeeze(-1).tolist() == [6, 6, 6, 6]
+    with pytest.raises(ValueError, match="needs the policy"):
+        MetaWorldLookahead(env, depth=2)

@@ -32,8 +32,8 @@ def test_parse_methods_kinds_and_thresholds():
     [
         ([], "empty"),
         (["beam"], "neither"),
-        (["max_prob"], "recurrent predictor"),
-        (["SAFE-MLP"], "recurrent predictor"),
+        (["max_prob"], "learned predictor"),
+        (["SAFE-MLP"], "learned predictor"),
         (["RNN-TDQC@high"], "not a number"),
         (["RNN-TDQC@1.5"], r"\[0, 1\]"),
         (["greedy", "greedy"], "repeated"),

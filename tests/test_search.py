@@ -18,7 +18,7 @@ from torchrl.envs import Compose, EnvBase, InitTracker, StepCounter, Transformed
 from torchrl.envs.utils import check_env_specs
 from torchrl.modules import GRUModule, set_recurrent_mode
 
-from torchrl_tdqc.search import SamplingTokenPolicy, ValueGuidedPolicy
+from torchrl_tdqc.search import SamplingTokenPolicy, ValueGuidedPolicy, candidate_tokens
 
 D, K = 2, 9  # action dimensions, bins per dimension
 SPEED = 0.25
@@ -452,3 +452,117 @@ def test_include_greedy_keeps_greedy_unless_a_candidate_scores_higher():
         torch.testing.assert_close(actions[0], policy.decode(policy.action_logits(rollout[t]).argmax(-1)))
         landing = rollout[t]["observation"] + SPEED * actions
         torch.testing.assert_close(rollout[t]["action"], actions[int(torch.argmin((landing - GOAL).norm(dim=-1)))])
+
+
+# ----------------------------------------------------------------------------- levers
+class DeepLookahead:
+    """Each candidate, then ``depth - 1`` greedy steps of ``policy``, on a PointEnv; ``[M, depth]``."""
+
+    def __init__(self, env, policy, depth):
+        self.env, self.policy, self.depth = env, policy, depth
+        self.calls: list[torch.Tensor] = []
+
+    def __call__(self, td, actions):
+        self.calls.append(actions.clone())
+        pos, t = self.env.sim_state()
+        rows = []
+        for action in actions:
+            obs, done = [], []
+            for h in range(self.depth):
+                out = self.env._step(TensorDict({"action": action}, []))
+                obs.append(out["observation"])
+                done.append(out["done"])
+                if out["done"]:
+                    obs += [obs[-1]] * (self.depth - h - 1)
+                    done += [done[-1]] * (self.depth - h - 1)
+                    break
+                action = self.policy.decode(self.policy.action_logits(out).argmax(-1))
+            self.env.pos, self.env.t = pos.clone(), t
+            rows.append(TensorDict({"observation": torch.stack(obs), "done": torch.stack(done)}, [self.depth]))
+        return torch.stack(rows, 0)
+
+
+def test_candidate_tokens_dedupe_keeps_first_occurrences_in_order():
+    logits = torch.randn(D, K)
+    gen = torch.Generator().manual_seed(0)
+    raw = candidate_tokens(logits, 30, 0.3, generator=torch.Generator().manual_seed(0))
+    unique = candidate_tokens(logits, 30, 0.3, generator=gen, dedupe=True)
+    expected = []
+    for row in raw.tolist():
+        if row not in expected:
+            expected.append(row)
+    assert unique.tolist() == expected and len(expected) < 30
+    greedy_first = candidate_tokens(logits, 30, 0.3, generator=torch.Generator().manual_seed(0), include_greedy=True,
+                                    dedupe=True)
+    assert greedy_first[0].tolist() == logits.argmax(-1).tolist()
+
+
+def test_dedupe_looks_ahead_each_distinct_candidate_once():
+    torch.manual_seed(9)
+    env = make_env()
+    spy = SpyLookahead(env.base_env)
+    search = ValueGuidedPolicy(policy=TinyTokenPolicy(seed=2), lookahead=spy, predictor=goal_predictor(),
+                               num_candidates=8, temperature=0.3, dedupe=True)
+    rollout = env.rollout(8, search)
+    sizes = [len(a) for a, _ in spy.calls]
+    assert all(len({tuple(r) for r in a.tolist()}) == len(a) for a, _ in spy.calls)
+    assert min(sizes) < 8  # at temperature 0.3 duplicates occur and are dropped
+    assert rollout["extra_sim_steps"].squeeze(-1).tolist() == sizes
+
+
+def test_depth_two_reads_the_guide_after_a_greedy_step_and_counts_both_steps():
+    torch.manual_seed(10)
+    env = make_env(max_steps=6)
+    policy = TinyTokenPolicy(seed=4)
+    deep = DeepLookahead(env.base_env, policy, depth=2)
+    search = ValueGuidedPolicy(policy=policy, lookahead=deep, predictor=goal_predictor(), num_candidates=5)
+    rollout = env.rollout(6, search)
+    steps = rollout.batch_size[0]
+    for t, actions in enumerate(deep.calls):
+        # Independent arithmetic: land with the candidate, then with the greedy action there.
+        first = rollout[t]["observation"] + SPEED * actions
+        greedy = policy.decode(policy.action_logits(TensorDict({"observation": first}, [5])).argmax(-1))
+        second = first + SPEED * greedy.clamp(-1, 1)
+        remaining = 6 - t  # steps before the episode's cap: the last step's lookahead ends after one
+        landing = second if remaining >= 2 else first
+        torch.testing.assert_close(rollout[t]["action"], actions[int(torch.argmin((landing - GOAL).norm(dim=-1)))])
+    expected = [5 * min(2, 6 - t) for t in range(steps)]
+    assert rollout["extra_sim_steps"].squeeze(-1).tolist() == expected
+
+
+def test_depth_scores_equal_a_recurrent_recomputation_of_the_lookahead():
+    from torchrl_tdqc.search_diagnostics import continuation_values
+
+    torch.manual_seed(11)
+    predictor, gru = recurrent_predictor(seed=3)
+    counting = CountingModule(predictor)
+    env = make_env(primer_from=gru, max_steps=12)
+    policy = TinyTokenPolicy(seed=7)
+    deep = DeepLookahead(env.base_env, policy, depth=3)
+    search = ValueGuidedPolicy(policy=policy, lookahead=deep, predictor=counting, num_candidates=4)
+    rollout = env.rollout(5, search)
+    for t, actions in enumerate(deep.calls):
+        looked = DeepLookahead(env.base_env, policy, 3)  # recompute the lookahead from the executed state
+        env.base_env.pos, env.base_env.t = rollout[t]["observation"].clone(), t
+        candidates = policy(looked(rollout[t], actions))
+        values = continuation_values(predictor, rollout[: t + 1].select("token_probs"), candidates.select("token_probs"))
+        torch.testing.assert_close(rollout[t]["action"], actions[int(values.argmax())])
+    assert rollout["extra_sim_steps"].squeeze(-1).tolist() == [12] * 5
+
+
+def test_search_until_step_searches_early_steps_only():
+    torch.manual_seed(12)
+    env = make_env()
+    spy = SpyLookahead(env.base_env)
+    search = ValueGuidedPolicy(policy=TinyTokenPolicy(seed=1), lookahead=spy, predictor=goal_predictor(),
+                               num_candidates=3, search_until_step=2)
+    rollout = env.rollout(8, search)
+    steps = rollout["step_count"].squeeze(-1)
+    assert rollout["searched"].squeeze(-1).tolist() == (steps <= 2).tolist()
+    assert rollout["extra_sim_steps"].squeeze(-1).tolist() == [3 if s <= 2 else 0 for s in steps.tolist()]
+    assert len(spy.calls) == 3
+    with pytest.raises(ValueError, match="search_until_step"):
+        _search(search_until_step=-1)
+    no_counter = _search(search_until_step=3)
+    with pytest.raises(ValueError, match="StepCounter"):
+        no_counter(TensorDict({"observation": torch.zeros(2)}, []))

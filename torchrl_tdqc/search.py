@@ -30,7 +30,9 @@ Lookahead = Callable[[TensorDictBase, torch.Tensor], TensorDictBase]
 """``lookahead(td, actions) -> next_td``: ``td`` is the current step (batch ``[]``),
 ``actions`` is ``[M, A]``; the result is a TensorDict ``[M]`` with, for each candidate,
 the observation keys the policy reads at the next step, exactly as the env would emit
-them. The simulator must be left exactly as it was."""
+them. A lookahead ``H`` steps deep (the candidate, then ``H - 1`` greedy steps) returns
+``[M, H]`` instead, with ``"done"`` ``[M, H, 1]`` where a continuation ended early (the
+entries after it are ignored). The simulator must be left exactly as it was."""
 
 
 class _TokenPolicy(Protocol):
@@ -203,6 +205,12 @@ class ValueGuidedPolicy(TensorDictModuleBase):
 
        the best-scoring candidate is executed (ties: the first).
 
+    The lookahead may also look ``H`` steps deep (the candidate, then ``H - 1`` greedy
+    steps), returning ``[M, H]``: the predictor is then advanced through the ``H`` steps
+    and read at the last one (or at the first step whose ``"done"`` is set, when the
+    lookahead reports one), and every looked-ahead step up to there counts in
+    ``"extra_sim_steps"``.
+
     A recurrent predictor (TorchRL ``GRUModule``/``LSTMModule`` conventions: reads
     ``"is_init"`` and its state keys, writes ``("next", <state>)``) advances its state
     in the tensordict on the executed step only: the candidates are scored from a copy,
@@ -232,9 +240,13 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         include_greedy: make the greedy action the first of the M candidates (M - 1
             are sampled), so the search departs from the greedy policy only when another
             candidate scores strictly higher. Default ``False`` (the paper: all M sampled).
+        dedupe: drop repeated candidate token vectors before the lookahead (fewer than M
+            may be tried; see :func:`candidate_tokens`). Default ``False``.
+        search_until_step: search only while the step count (``step_count_key``, a
+            TorchRL ``StepCounter``'s) is ``<= search_until_step``; ``None``: at every step.
         generator: optional ``torch.Generator`` for candidate sampling (else the global
             RNG, which ``torch.manual_seed`` fixes).
-        value_key, entropy_key, action_key, action_tokens_key, chosen_token_probs_key, searched_key, extra_sim_steps_key:
+        value_key, entropy_key, action_key, action_tokens_key, chosen_token_probs_key, searched_key, extra_sim_steps_key, step_count_key, done_key:
             key names.
 
     Reads: the policy's and the predictor's in-keys (e.g. ``"observation"``,
@@ -244,7 +256,8 @@ class ValueGuidedPolicy(TensorDictModuleBase):
     executed candidate's, with ``"action_tokens"`` ``[D]`` and
     ``"chosen_token_probs"`` ``[D]`` to match), the predictor's outputs for the
     executed step (``"state_value"`` ``[1]``, ``("next", <state>)``), ``"searched"``
-    bool ``[1]`` and ``"extra_sim_steps"`` int64 ``[1]`` (M when searched, else 0).
+    bool ``[1]`` and ``"extra_sim_steps"`` int64 ``[1]`` (the looked-ahead steps: M
+    for a one-step lookahead when searched, else 0).
 
     Examples:
         >>> import torch
@@ -284,6 +297,8 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         threshold: float | None = None,
         selection: str = "value",
         include_greedy: bool = False,
+        dedupe: bool = False,
+        search_until_step: int | None = None,
         generator: torch.Generator | None = None,
         value_key: NestedKey = "state_value",
         entropy_key: NestedKey = "token_entropy",
@@ -292,9 +307,15 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         chosen_token_probs_key: NestedKey = "chosen_token_probs",
         searched_key: NestedKey = "searched",
         extra_sim_steps_key: NestedKey = "extra_sim_steps",
+        step_count_key: NestedKey = "step_count",
+        done_key: NestedKey = "done",
     ) -> None:
         super().__init__()
         _check_token_policy(policy)
+        if search_until_step is not None and (
+            isinstance(search_until_step, bool) or not isinstance(search_until_step, int) or search_until_step < 0
+        ):
+            raise ValueError(f"search_until_step must be an int >= 0 or None; got {search_until_step!r}.")
         if not callable(lookahead):
             raise TypeError(f"lookahead must be callable (td, actions) -> TensorDict; got {lookahead!r}.")
         if isinstance(num_candidates, bool) or not isinstance(num_candidates, int):
@@ -340,6 +361,10 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         self.threshold = threshold
         self.selection = selection
         self.include_greedy = bool(include_greedy)
+        self.dedupe = bool(dedupe)
+        self.search_until_step = search_until_step
+        self.step_count_key = unravel_key(step_count_key)
+        self.done_key = unravel_key(done_key)
         self.generator = generator
         self.entropy_key = unravel_key(entropy_key)
         self.searched_key = unravel_key(searched_key)
@@ -375,27 +400,55 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             raise ValueError(f"predictor input keys {missing} missing from the tensordict.{hint}")
         return self.predictor(td.select(*self._predictor_in_keys))
 
-    def _search_needed(self, value: torch.Tensor) -> bool:
-        if self.threshold is None:
+    def _search_needed(self, td: TensorDictBase, value: torch.Tensor | None) -> bool:
+        if self.search_until_step is not None:
+            step = td.get(self.step_count_key, None)
+            if step is None:
+                raise ValueError(
+                    f"search_until_step needs the step count {self.step_count_key!r} in the tensordict "
+                    f"(a TorchRL StepCounter on the env)."
+                )
+            if int(step.reshape(-1)[0]) > self.search_until_step:
+                return False
+        if self.threshold is None or value is None:
             return True
         failure = 1.0 - float(value.reshape(-1)[0])
         return failure > self.threshold
 
+    def _last_steps(self, candidates: TensorDictBase) -> torch.Tensor:
+        """Per candidate of ``[M, H]``, the index of its last looked-ahead step ``[M]``."""
+        num, depth = candidates.batch_size
+        done = candidates.get(self.done_key, None)
+        if done is None or depth == 1:
+            return torch.full((num,), depth - 1, dtype=torch.int64)
+        done = done.reshape(num, depth).bool().clone()
+        done[:, -1] = True
+        return done.int().argmax(-1)
+
     def _candidate_scores(
-        self, td: TensorDictBase, predicted: TensorDictBase | None, candidates: TensorDictBase
+        self, td: TensorDictBase, predicted: TensorDictBase | None, candidates: TensorDictBase, last: torch.Tensor
     ) -> torch.Tensor:
-        """Score the M looked-ahead candidates, ``[M]``; higher is better."""
-        num = candidates.batch_size[0]
-        with _greedy(self.policy):
-            candidates = self.policy(candidates)
+        """Score the M looked-ahead candidates ``[M, H]``, ``[M]``; higher is better."""
+        num, depth = candidates.batch_size
+        rows = torch.arange(num)
         if self.selection == "entropy":
-            return -candidates.get(self.entropy_key).float().mean(-1)
-        for key in self._state_keys:
-            state = predicted.get(unravel_key(("next", key)))
-            candidates.set(key, state.expand(num, *state.shape).clone())
-        # The candidates continue the current episode: no hidden-state reset.
-        candidates.set("is_init", torch.zeros(num, 1, dtype=torch.bool))
-        return self._predict(candidates).get(self.value_key).reshape(num)
+            with _greedy(self.policy):
+                final = self.policy(candidates[rows, last])
+            return -final.get(self.entropy_key).float().mean(-1)
+        states = {key: predicted.get(unravel_key(("next", key))) for key in self._state_keys}
+        states = {key: state.expand(num, *state.shape).clone() for key, state in states.items()}
+        values = []
+        for h in range(depth):
+            with _greedy(self.policy):
+                step = self.policy(candidates[:, h])
+            for key, state in states.items():
+                step.set(key, state)
+            # The candidates continue the current episode: no hidden-state reset.
+            step.set("is_init", torch.zeros(num, 1, dtype=torch.bool))
+            out = self._predict(step)
+            values.append(out.get(self.value_key).reshape(num))
+            states = {key: out.get(unravel_key(("next", key))) for key in self._state_keys}
+        return torch.stack(values, -1)[rows, last]
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -406,27 +459,30 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         if self.predictor is not None:
             predicted = self._predict(tensordict)
             tensordict.update(predicted.select(*self._predictor_out_keys))
-        search = predicted is None or self._search_needed(predicted.get(self.value_key))
+        search = self._search_needed(tensordict, None if predicted is None else predicted.get(self.value_key))
+        extra_steps = 0
         if search:
             logits = self.policy.action_logits(tensordict)
-            tokens = _sample_tokens(logits, self.num_candidates, self.temperature, self.generator)
-            if self.include_greedy:
-                tokens[0] = logits.argmax(-1)
+            tokens = candidate_tokens(
+                logits, self.num_candidates, self.temperature, generator=self.generator,
+                include_greedy=self.include_greedy, dedupe=self.dedupe,
+            )
             actions = self.policy.decode(tokens)
             candidates = self.lookahead(tensordict, actions)
-            self._check_candidates(candidates)
-            best = int(torch.argmax(self._candidate_scores(tensordict, predicted, candidates)))
+            self._check_candidates(candidates, len(tokens))
+            if candidates.batch_dims == 1:
+                candidates = candidates.unsqueeze(1)
+            last = self._last_steps(candidates)
+            best = int(torch.argmax(self._candidate_scores(tensordict, predicted, candidates, last)))
             self._writer.write(tensordict, tokens[best], logits)
+            extra_steps = int((last + 1).sum())
         tensordict.set(self.searched_key, torch.tensor([search]))
-        tensordict.set(
-            self.extra_sim_steps_key,
-            torch.tensor([self.num_candidates if search else 0], dtype=torch.int64),
-        )
+        tensordict.set(self.extra_sim_steps_key, torch.tensor([extra_steps], dtype=torch.int64))
         return tensordict
 
-    def _check_candidates(self, candidates: TensorDictBase) -> None:
-        if not isinstance(candidates, TensorDictBase) or tuple(candidates.batch_size) != (
-            self.num_candidates,
+    def _check_candidates(self, candidates: TensorDictBase, num: int) -> None:
+        if not isinstance(candidates, TensorDictBase) or candidates.batch_dims not in (1, 2) or (
+            candidates.batch_size[0] != num
         ):
             found = (
                 f"batch_size {list(candidates.batch_size)}"
@@ -434,8 +490,8 @@ class ValueGuidedPolicy(TensorDictModuleBase):
                 else type(candidates).__name__
             )
             raise ValueError(
-                f"lookahead must return a TensorDict with batch_size [{self.num_candidates}] "
-                f"(one next observation per candidate); got {found}."
+                f"lookahead must return a TensorDict with batch_size [{num}] (one next observation per "
+                f"candidate) or [{num}, H] (H looked-ahead steps per candidate); got {found}."
             )
         missing = [k for k in self._policy_in_keys if k not in candidates.keys(True)]
         if missing:

@@ -238,6 +238,9 @@ def main(cfg: DictConfig) -> None:
                 rows += new_rows
                 episodes += new_episodes
                 blocks.update(1)
+                if not cfg.progress:
+                    print(f"seed {seed} {group} {task}: {len(new_episodes)} episodes, "
+                          f"{len({r['state'] for r in new_rows})} states ({time.perf_counter() - started:.0f} s)", flush=True)
     blocks.close()
 
     early_step = int(cfg.early_step)

@@ -113,10 +113,11 @@ def parse_methods(names: Sequence[str]) -> list[SearchMethod]:
                     f"methods: {name!r} is neither 'greedy', 'temperature', 'probs_entropy' nor a "
                     f"predictor method[@threshold]: {error}"
                 ) from None
-            if spec.predictor not in ("gru", "lstm") or not spec.has_brier:
+            if not spec.trained or not spec.has_brier:
                 raise ValueError(
-                    f"methods: {name!r}: guided search needs a recurrent predictor of P(success) "
-                    f"(e.g. RNN-TDQC, RNN-BCE, SAFE-RNN-TDQC); {spec.name} is a {spec.family} {spec.predictor} method"
+                    f"methods: {name!r}: guided search needs a learned predictor of P(success) "
+                    f"(e.g. RNN-TDQC, RNN-BCE, SAFE-RNN-TDQC, SAFE-MLP-TDQC); {spec.name} is a {spec.family} "
+                    f"{spec.predictor} method"
                 )
             value = None
             if threshold:
@@ -222,9 +223,12 @@ def make_actor(method: SearchMethod, policy, predictors, env, generator, cfg: Di
         return SamplingTokenPolicy(policy=policy)
     if method.kind == "sample":
         return SamplingTokenPolicy(policy=policy, temperature=float(search.temperature), generator=generator)
+    until = search.get("search_until_step")
     common = dict(
-        policy=policy, lookahead=MetaWorldLookahead(env), num_candidates=int(search.num_candidates),
-        temperature=float(search.temperature), include_greedy=bool(search.include_greedy), generator=generator,
+        policy=policy, lookahead=MetaWorldLookahead(env, policy=policy, depth=int(search.get("depth", 1))),
+        num_candidates=int(search.num_candidates), temperature=float(search.temperature),
+        include_greedy=bool(search.include_greedy), dedupe=bool(search.get("dedupe", False)),
+        search_until_step=None if until is None else int(until), generator=generator,
     )
     if method.kind == "entropy":
         return ValueGuidedPolicy(selection="entropy", **common)
@@ -432,7 +436,10 @@ def main(cfg: DictConfig) -> None:
     header = (
         f"Unseen tasks {tasks} (split seed {cfg.split.seed}), seeds {seeds}, {cfg.episodes_per_task} episodes "
         f"per task and seed, max {cfg.max_steps} steps, M = {cfg.search.num_candidates}, "
-        f"temperature {temperature:g}{', greedy action among the candidates' if cfg.search.include_greedy else ''}. "
+        f"temperature {temperature:g}{', greedy action among the candidates' if cfg.search.include_greedy else ''}"
+        f"{', duplicate candidates dropped' if cfg.search.get('dedupe') else ''}"
+        f"{f', lookahead depth {cfg.search.depth}' if int(cfg.search.get('depth', 1)) > 1 else ''}"
+        f"{f', search only at steps <= {cfg.search.search_until_step}' if cfg.search.get('search_until_step') is not None else ''}. "
         f"Success: mean ± standard error over seeds."
     )
     lines = [f"# Value-guided action search\n\n{header}\n\n{table}\n\n## Paired differences (a - b)\n",

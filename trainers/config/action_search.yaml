@@ -38,6 +38,9 @@ search:
   num_candidates: 10    # M (the paper)
   temperature: 1.5      # tau (the paper)
   include_greedy: false # true: the greedy action is candidate 0 (M - 1 sampled); the paper samples all M
+  dedupe: false         # true: repeated candidate token vectors are looked ahead once (the authors' code drops them)
+  depth: 1              # lookahead depth H: the candidate, then H - 1 greedy steps; the guide is read at the end
+  search_until_step: null  # an int: search only at steps <= it (the diagnostic's headroom is early); null: every step
 
 # greedy | temperature | probs_entropy | <predictor method> | <predictor method>@<failure threshold>
 methods:
