@@ -7,9 +7,10 @@ from typing import Sequence
 
 from envs.bc import BCConfig, load_or_train_policy
 from envs.cache import announce, cache_path
+from envs.diversity import ActionDiversity, DiverseTokenPolicy
 from envs.factory import MAX_STEPS
 from envs.policy import checkpoint_hash
-from envs.rollouts import collect_dataset
+from envs.rollouts import collect_dataset, episode_plan
 from envs.suites import suite_tasks
 
 __all__ = ["dataset_path", "rollout_dataset"]
@@ -23,8 +24,12 @@ def dataset_path(
     num_episodes: int = 50,
     seed: int = 0,
     max_steps: int = MAX_STEPS,
+    diversity: ActionDiversity | None = None,
 ) -> Path:
     """Where the dataset of these settings is cached (the policy's own suite drives the actions).
+
+    An active ``diversity`` (a share of non-greedy episodes) adds its settings to the name;
+    a greedy collection keeps the name it always had.
 
     Examples:
         >>> dataset_path("mt10").name
@@ -33,8 +38,9 @@ def dataset_path(
     policy_config = policy_config or BCConfig(suite=suite)
     all_tasks = suite_tasks(suite)
     which = "all" if tasks is None or list(tasks) == list(all_tasks) else "+".join(t.removesuffix("-v3") for t in tasks)
+    behaviour = f"-{diversity.name()}" if diversity is not None and diversity.active else ""
     return cache_path(
-        "datasets", f"{suite}-{which}-ep{num_episodes}-seed{seed}-max{max_steps}-by-{policy_config.name()}"
+        "datasets", f"{suite}-{which}-ep{num_episodes}-seed{seed}-max{max_steps}{behaviour}-by-{policy_config.name()}"
     )
 
 
@@ -51,6 +57,7 @@ def rollout_dataset(
     shard_size: int = 10,
     offline: bool = False,
     progress: bool = True,
+    diversity: ActionDiversity | None = None,
 ) -> Path:
     """The cached rollout dataset of the policy of ``policy_config`` on ``suite``; collected if missing.
 
@@ -63,6 +70,9 @@ def rollout_dataset(
         tasks, num_episodes, seed, max_steps: the plan and env (see :func:`envs.rollouts.collect_dataset`).
         num_workers, frames_per_batch, shard_size: the collector and the resumable shards.
         offline (bool): never build anything; a missing dataset raises ``FileNotFoundError``.
+        diversity (ActionDiversity, optional): play a seeded share of the episodes off the
+            greedy policy (:class:`envs.diversity.DiverseTokenPolicy`); the settings and the
+            diverse episodes' ids go into the metadata (``"action_diversity"``).
 
     Returns:
         the dataset folder, readable with :func:`torchrl_tdqc.data.load_dataset`.
@@ -79,13 +89,21 @@ def rollout_dataset(
             f"{suite!r}; the task one-hot is per suite, so train a policy on {suite!r} (BCConfig(suite={suite!r}))"
         )
     path = dataset_path(
-        suite, policy_config=policy_config, tasks=tasks, num_episodes=num_episodes, seed=seed, max_steps=max_steps
+        suite, policy_config=policy_config, tasks=tasks, num_episodes=num_episodes, seed=seed, max_steps=max_steps,
+        diversity=diversity,
     )
     if (path / "metadata.json").is_file():
         return path
     if offline:
         raise FileNotFoundError(f"rollout_dataset: no dataset at {path} and offline=True (run python trainers/collect_rollouts.py)")
     actor, checkpoint = load_or_train_policy(policy_config)
+    metadata = dict(policy_checkpoint=str(checkpoint), bc_config=asdict(policy_config))
+    if diversity is not None and diversity.active:
+        plan = episode_plan(suite, tasks, num_episodes, seed)
+        metadata["action_diversity"] = dict(
+            diversity.to_dict(), diverse_episodes=sorted(s.episode for s in plan if diversity.is_diverse(s.episode))
+        )
+        actor = DiverseTokenPolicy(policy=actor, diversity=diversity)
     announce(f"building rollout dataset {path.name} at {path}")
     collect_dataset(
         actor,
@@ -99,7 +117,7 @@ def rollout_dataset(
         frames_per_batch=frames_per_batch,
         shard_size=shard_size,
         policy_hash=checkpoint_hash(checkpoint),
-        metadata=dict(policy_checkpoint=str(checkpoint), bc_config=asdict(policy_config)),
+        metadata=metadata,
         progress=progress,
     )
     return path

@@ -3,6 +3,7 @@
     python trainers/collect_rollouts.py             # mt10, 50 episodes per task
     python trainers/collect_rollouts.py size=ci     # two tasks, three short episodes each
     python trainers/collect_rollouts.py suite=mt5x  # the cross-suite set (its own policy)
+    python trainers/collect_rollouts.py diversity.share=0.5 diversity.step_prob=0.1  # half the episodes perturbed
 
 Steps: load or train the policy (envs.bc) -> play num_episodes seeded variations per
 task with a 2-worker TorchRL collector -> atomic shards -> the dataset, saved with
@@ -18,6 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from envs.bc import BCConfig
 from envs.datasets import rollout_dataset
+from envs.diversity import ActionDiversity
 from torchrl_tdqc.data import load_dataset
 
 
@@ -36,6 +38,7 @@ def main(cfg: DictConfig) -> None:
         frames_per_batch=cfg.frames_per_batch,
         shard_size=cfg.shard_size,
         progress=cfg.progress,
+        diversity=ActionDiversity(**OmegaConf.to_container(cfg.diversity, resolve=True)) if cfg.get("diversity") else None,
     )
     td, meta = load_dataset(path)
     print(

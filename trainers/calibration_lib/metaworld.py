@@ -17,18 +17,21 @@ def metaworld_dataset(dcfg: Mapping[str, Any], *, offline: bool, suite: str | No
 
     ``dcfg`` keys: ``suite``, ``tasks`` (``None``: all of the suite's; ignored for another
     suite), ``num_episodes`` per task, ``seed``, ``max_steps``, ``policy`` (``envs.bc.BCConfig``
-    fields; the policy is trained on the dataset's suite), ``num_workers``.
+    fields; the policy is trained on the dataset's suite), ``num_workers``, ``diversity``
+    (``envs.diversity.ActionDiversity`` fields, or ``None`` for greedy rollouts).
     """
     from envs.bc import BCConfig
     from envs.datasets import dataset_path, rollout_dataset
+    from envs.diversity import ActionDiversity
 
     main_suite = str(dcfg["suite"])
     suite = suite or main_suite
     tasks = dcfg.get("tasks") if suite == main_suite else None
     tasks = list(tasks) if tasks else None
     policy = BCConfig(suite=suite, **dict(dcfg.get("policy") or {}))
+    diversity = dcfg.get("diversity")
     kwargs = dict(policy_config=policy, tasks=tasks, num_episodes=int(dcfg["num_episodes"]), seed=int(dcfg["seed"]),
-                  max_steps=int(dcfg["max_steps"]))
+                  max_steps=int(dcfg["max_steps"]), diversity=ActionDiversity(**dict(diversity)) if diversity else None)
     if offline:
         path = dataset_path(suite, **kwargs)
         if not (path / "metadata.json").is_file():

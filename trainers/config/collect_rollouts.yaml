@@ -17,6 +17,12 @@ frames_per_batch: 1000
 shard_size: 10          # episodes per atomic shard (at most this many are redone after a crash)
 progress: true
 
+diversity:              # action diversity (envs.diversity.ActionDiversity); share 0: greedy rollouts
+  share: 0.0            # fraction of episodes played off the greedy policy (seeded)
+  temperature: 1.5      # sampling temperature of their sampled steps
+  step_prob: 1.0        # per-step probability of sampling in such an episode (1: temperature sampling throughout)
+  seed: 0
+
 policy:                 # the BC config of the acting policy (see train_policy.yaml)
   suite: ${suite}
   num_demos: 5

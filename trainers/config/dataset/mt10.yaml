@@ -9,3 +9,4 @@ seed: 0
 max_steps: 500
 num_workers: 2
 policy: {}           # envs.bc.BCConfig overrides (num_demos, hidden_sizes, steps, seed)
+diversity: null      # or {share, temperature, step_prob, seed} (envs.diversity.ActionDiversity): non-greedy episodes
