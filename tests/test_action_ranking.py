@@ -118,7 +118,7 @@ def test_ranking_script_guides_and_summary():
     for state, step, outcomes, scores in [(0, 0, [0, 0, 1], [0.2, 0.1, 0.9]), (1, 70, [0, 0, 0], [0.3, 0.2, 0.1])]:
         for r, (o, s) in enumerate(zip(outcomes, scores)):
             rows.append(dict(state=state, step=step, episode="0/t/0", is_greedy=r == 0, outcome=float(o), **{"score/g": s}))
-    summary = action_ranking.summarise_group(rows, ["g"], early_step=60)
+    summary = action_ranking.summarise_group(rows, ["score/g"], early_step=60)
     assert (summary["greedy"], summary["oracle"], summary["headroom"]["rescuable"]) == (0.0, 1.0, 1)
     assert summary["guides"]["g"] == dict(auc=1.0, pairs=1, auc_states=1, auc_early=1.0, pairs_early=1,
                                           one_deviation=1.0, deviated=1.0)

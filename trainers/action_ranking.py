@@ -45,6 +45,8 @@ from calibration_lib.methods import METHODS, resolve_methods  # noqa: E402
 from envs.action_ranking import probe_greedy_episode  # noqa: E402
 from envs.factory import EpisodeSpec, make_schedule_env, variation_seed  # noqa: E402
 from envs.suites import suite_tasks  # noqa: E402
+from torchrl.modules import set_recurrent_mode  # noqa: E402
+
 from torchrl_tdqc.data import split_by_task  # noqa: E402
 from torchrl_tdqc.search_diagnostics import (  # noqa: E402
     continuation_values,
@@ -84,25 +86,56 @@ def parse_guides(names: Sequence[str]) -> tuple[list[str], list[str]]:
     return guides, learned
 
 
-def guide_scores(probe, history, guides: Sequence[str], predictors: dict, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """Each guide's score ``[1 + M]`` of the probe's rows (higher = predicted success)."""
+def score_column(guide: str, depth: int) -> str:
+    """The ``states.csv`` column of a guide's score after a ``depth``-step lookahead."""
+    return f"score/{guide}" + ("" if depth == 1 else f"@H{depth}")
+
+
+def guide_scores(probe, history, guides: Sequence[str], predictors: dict, rng: np.random.Generator,
+                 depths: Sequence[int]) -> dict[str, np.ndarray]:
+    """Each guide's score ``[1 + M]`` of the probe's rows (higher = predicted success), per lookahead depth.
+
+    At depth ``H`` a guide reads the first ``H`` steps of each row's continuation (fewer
+    where it ended sooner), as :class:`~torchrl_tdqc.search.ValueGuidedPolicy` with an
+    ``H``-deep lookahead does.
+    """
     scores: dict[str, np.ndarray] = {}
     rows = len(probe.lookahead)
-    for name in guides:
-        if name == "random":
-            scores[name] = rng.random(rows)
-        elif name == "probs_entropy":
-            # The search's "probs entropy" selection: minus the mean token entropy at the last looked-ahead step.
-            scores[name] = np.array([-float(la["token_entropy"][-1].float().mean()) for la in probe.lookahead])
-        else:
-            values = np.empty(rows)
-            # Rows whose lookaheads have the same length are scored in one batched forward.
-            for length in sorted({la.batch_size[0] for la in probe.lookahead}):
-                index = [r for r, la in enumerate(probe.lookahead) if la.batch_size[0] == length]
-                candidates = torch.stack([probe.lookahead[r] for r in index], 0)
-                values[index] = continuation_values(predictors[name], history, candidates).numpy()
-            scores[name] = values
+    for depth in depths:
+        looked = [la[:depth] for la in probe.lookahead]
+        for name in guides:
+            if name == "random":
+                values = rng.random(rows)
+            elif name == "probs_entropy":
+                # The search's "probs entropy" selection: minus the mean token entropy at the last looked-ahead step.
+                values = np.array([-float(la["token_entropy"][-1].float().mean()) for la in looked])
+            else:
+                values = np.empty(rows)
+                # Rows whose lookaheads have the same length are scored in one batched forward.
+                for length in sorted({la.batch_size[0] for la in looked}):
+                    index = [r for r, la in enumerate(looked) if la.batch_size[0] == length]
+                    candidates = torch.stack([looked[r] for r in index], 0)
+                    values[index] = continuation_values(predictors[name], history, candidates).numpy()
+            scores[score_column(name, depth)] = values
     return scores
+
+
+def candidate_sets(tokens: torch.Tensor) -> dict[str, np.ndarray]:
+    """Which rows of a probe (row 0 greedy, rows ``1..M`` sampled) each candidate set holds, ``[1 + M]`` bool.
+
+    - ``"sampled"``: the M sampled candidates (the paper's, and the search's default);
+    - ``"greedy+dedupe"``: ``search.include_greedy=true search.dedupe=true``: the greedy action
+      and the first M - 1 samples, repeated token vectors dropped.
+    """
+    num = tokens.shape[0]
+    sampled = np.arange(num) >= 1
+    seen, greedy_dedupe = set(), np.zeros(num, dtype=bool)
+    for r in range(num - 1):  # row 0 (greedy) then samples 1..M-1: what include_greedy draws
+        key = tuple(tokens[r].tolist())
+        if key not in seen:
+            seen.add(key)
+            greedy_dedupe[r] = True
+    return {"sampled": sampled, "greedy+dedupe": greedy_dedupe}
 
 
 def probe_task(task: str, group: str, suite: str, policy, predictors: dict, guides, seed: int, state_offset: int,
@@ -116,52 +149,74 @@ def probe_task(task: str, group: str, suite: str, policy, predictors: dict, guid
     generator = torch.Generator().manual_seed(seed * 1_000_003 + task_index)
     rng = np.random.default_rng([seed, task_index])
     search = cfg.search
+    depths = sorted({int(d) for d in cfg.depths})
     rows, episodes = [], []
     state_id = state_offset
     try:
         for i, v in enumerate(variations):
             probed = probe_greedy_episode(
                 env, policy, num_candidates=int(search.num_candidates), temperature=float(search.temperature),
-                probe_every=int(cfg.probe_every), generator=generator, include_greedy=bool(search.include_greedy),
-                dedupe=bool(search.get("dedupe", False)), depth=int(search.get("depth", 1)),
+                probe_every=int(cfg.probe_every), generator=generator, include_greedy=False,
+                dedupe=False, depth=max(depths),
                 max_probe_step=cfg.get("max_probe_step"),
             )
             episodes.append(dict(seed=seed, group=group, task=task, episode=i, variation_seed=v,
                                  success=float(probed.success), length=int(probed.steps.batch_size[0])))
             for probe in probed.probes:
                 history = probed.steps[: probe.step + 1]
-                scores = guide_scores(probe, history, guides, predictors, rng)
+                scores = guide_scores(probe, history, guides, predictors, rng, depths)
+                sets = candidate_sets(probe.tokens)
                 for r in range(len(probe.lookahead)):
                     row = dict(seed=seed, group=group, task=task, episode=f"{seed}/{task}/{i}", step=probe.step,
                                state=state_id, row=r, is_greedy=r == 0, outcome=float(probe.outcome[r]),
                                end_step=int(probe.end_step[r]))
-                    row.update({f"score/{g}": float(scores[g][r]) for g in guides})
+                    row.update({f"in/{name}": bool(member[r]) for name, member in sets.items()})
+                    row.update({column: float(values[r]) for column, values in scores.items()})
                     rows.append(row)
                 state_id += 1
+            if not probed.probes:
+                continue
+            # Calibration for the deployed policy: each guide's Brier over this greedy episode's steps.
+            for g in guides:
+                if g in predictors:
+                    with set_recurrent_mode(True), torch.no_grad():
+                        steps = probed.steps.select(*[k for k in probed.steps.keys() if k != "next"]).unsqueeze(0)
+                        values = predictors[g](steps.clone()).get("state_value").reshape(-1)
+                    episodes[-1][f"brier/{g}"] = float(((values - float(probed.success)) ** 2).mean())
     finally:
         env.close()
     return rows, episodes
 
 
-def summarise_group(rows: list[dict], guides: Sequence[str], early_step: int) -> dict[str, Any]:
-    """Headroom, oracle and greedy success, and each guide's ranking AUC and one-deviation success."""
+def summarise_group(rows: list[dict], columns: Sequence[str], early_step: int, candidate_set: str = "sampled") -> dict[str, Any]:
+    """Headroom, oracle and greedy success, and each score column's ranking AUC and one-deviation success.
+
+    ``candidate_set`` names the ``in/<set>`` column that says which rows are the search's
+    candidates (see :func:`candidate_sets`); row 0 of each state is always the greedy action.
+    """
+    member = f"in/{candidate_set}"
+    rows = [r for r in rows if r["is_greedy"] or r.get(member, not r["is_greedy"])]
     col = lambda key: np.array([r[key] for r in rows])  # noqa: E731
     outcome, state, is_greedy, episode, step = col("outcome"), col("state"), col("is_greedy"), col("episode"), col("step")
-    candidates = ~is_greedy
+    # The greedy action's continuation row; candidates are the set's rows (the greedy vector among them when included).
+    candidates = np.array([r.get(member, not r["is_greedy"]) for r in rows])
+    table = np.concatenate([np.flatnonzero(is_greedy), np.flatnonzero(candidates)])
+    flags = np.concatenate([np.ones(int(is_greedy.sum()), bool), np.zeros(int(candidates.sum()), bool)])
     early = candidates & (step <= early_step)
-    oracle = deviation_success(outcome, state, is_greedy, episode, step)
+    oracle = deviation_success(outcome[table], state[table], flags, episode[table], step[table])
     summary: dict[str, Any] = dict(
         episodes=oracle.episodes, states=int(len(np.unique(state))), greedy=oracle.greedy, oracle=oracle.success,
-        headroom=vars(search_headroom(outcome, state, is_greedy)), guides={},
+        headroom=vars(search_headroom(outcome[table], state[table], flags)), guides={},
     )
-    for g in guides:
-        score = col(f"score/{g}")
+    for column in columns:
+        score = col(column)
         auc = ranking_auc(score[candidates], outcome[candidates], state[candidates])
         auc_early = ranking_auc(score[early], outcome[early], state[early])
-        deviation = deviation_success(outcome, state, is_greedy, episode, step, score)
-        summary["guides"][g] = dict(auc=auc.auc, pairs=auc.pairs, auc_states=auc.states, auc_early=auc_early.auc,
-                                    pairs_early=auc_early.pairs, one_deviation=deviation.success,
-                                    deviated=deviation.deviated)
+        deviation = deviation_success(outcome[table], state[table], flags, episode[table], step[table], score[table])
+        summary["guides"][column.removeprefix("score/")] = dict(
+            auc=auc.auc, pairs=auc.pairs, auc_states=auc.states, auc_early=auc_early.auc, pairs_early=auc_early.pairs,
+            one_deviation=deviation.success, deviated=deviation.deviated,
+        )
     return summary
 
 
@@ -169,7 +224,7 @@ def _f(value: float, digits: int = 2) -> str:
     return "n/a" if value is None or np.isnan(value) else f"{value:.{digits}f}"
 
 
-def report_markdown(summaries: dict[str, dict], guides: Sequence[str], header: str, early_step: int) -> str:
+def report_markdown(summaries: dict[str, dict], header: str, early_step: int) -> str:
     lines = [f"# Action-ranking diagnostic\n\n{header}\n", "## Headroom and upper bound\n",
              "| Tasks | episodes | probed states | greedy success | oracle success (one deviation) | "
              "states greedy fails, a candidate succeeds | states greedy succeeds, a candidate fails | "
@@ -183,8 +238,7 @@ def report_markdown(summaries: dict[str, dict], guides: Sequence[str], header: s
               f"| Tasks | Guide | ranking AUC (pairs) | AUC at step <= {early_step} (pairs) | one-deviation success | "
               "episodes deviated |", "|---|---|---|---|---|---|"]
     for group, s in summaries.items():
-        for g in guides:
-            r = s["guides"][g]
+        for g, r in s["guides"].items():
             lines.append(f"| {group} | {g} | {_f(r['auc'])} ({r['pairs']}) | {_f(r['auc_early'])} ({r['pairs_early']}) | "
                          f"{_f(r['one_deviation'])} | {100 * r['deviated']:.0f}% |")
     return "\n".join(lines) + "\n"
@@ -231,9 +285,16 @@ def main(cfg: DictConfig) -> None:
             predictors, training[str(seed)] = action_search.train_predictors(learned, split, seed, cfg)
             shapes = {n: split.train.get(METHODS[n].in_key).shape[1:] for n in learned}
             action_search.save_predictors(predictors, shapes, seed, cfg, run_dir)
+        seed_guides = list(guides)
+        for extra in cfg.get("extra_guides") or []:
+            # The same methods trained another way (e.g. to convergence), scored side by side.
+            loaded = action_search.load_predictors(list(extra.methods), seed, str(extra["from"]))
+            for name, net in loaded.items():
+                predictors[f"{name}[{extra.label}]"] = net
+                seed_guides.append(f"{name}[{extra.label}]")
         for group in groups:
             for task in tasks[group]:
-                new_rows, new_episodes = probe_task(task, group, suite, policy, predictors, guides, seed,
+                new_rows, new_episodes = probe_task(task, group, suite, policy, predictors, seed_guides, seed,
                                                     len({r["state"] for r in rows}), cfg)
                 rows += new_rows
                 episodes += new_episodes
@@ -244,17 +305,34 @@ def main(cfg: DictConfig) -> None:
     blocks.close()
 
     early_step = int(cfg.early_step)
-    summaries = {g: summarise_group([r for r in rows if r["group"] == g], guides, early_step)
-                 for g in groups if any(r["group"] == g for r in rows)}
+    guides = guides + [f"{m}[{e.label}]" for e in cfg.get("extra_guides") or [] for m in e.methods]
+    learned = [g for g in guides if g not in UNTRAINED_GUIDES]
+    columns = [score_column(g, d) for d in sorted({int(d) for d in cfg.depths}) for g in guides]
+    summaries = {
+        f"{g}, {candidate_set}": summarise_group([r for r in rows if r["group"] == g], columns, early_step, candidate_set)
+        for candidate_set in ("sampled", "greedy+dedupe") for g in groups if any(r["group"] == g for r in rows)
+    }
+    for name, summary in summaries.items():
+        group = name.split(",")[0]
+        for g in learned:
+            briers = [e[f"brier/{g}"] for e in episodes if e["group"] == group and f"brier/{g}" in e]
+            summary.setdefault("greedy_episode_brier", {})[g] = float(np.mean(briers)) if briers else float("nan")
     search = cfg.search
     header = (
         f"Greedy episodes on the {' and '.join(groups)} tasks of split seed {cfg.split.seed} ({tasks}), seeds {seeds}, "
         f"{cfg.episodes_per_task} episodes per task and seed (variation seed offset {cfg.variation_seed_offset}), "
         f"max {cfg.max_steps} steps; states every {cfg.probe_every} steps; M = {search.num_candidates} candidates at "
-        f"temperature {float(search.temperature):g}, greedy among them: {bool(search.include_greedy)}, duplicates "
-        f"dropped: {bool(search.get('dedupe', False))}, lookahead depth {int(search.get('depth', 1))}."
+        f"temperature {float(search.temperature):g}; candidate sets 'sampled' (the M samples) and 'greedy+dedupe' "
+        f"(the greedy action and M - 1 samples, repeats dropped); guides read after a lookahead of depth H "
+        f"(`@H<k>`; none: H = 1)."
     )
-    markdown = report_markdown(summaries, guides, header, early_step)
+    markdown = report_markdown(summaries, header, early_step)
+    brier_lines = ["\n## Guides' Brier over the probed greedy episodes' steps (calibration for the deployed policy)\n",
+                   "| Tasks | " + " | ".join(learned) + " |", "|---|" + "---|" * len(learned)]
+    for name, summary in summaries.items():
+        if name.endswith("sampled"):
+            brier_lines.append(f"| {name.split(',')[0]} | " + " | ".join(_f(summary["greedy_episode_brier"][g], 3) for g in learned) + " |")
+    markdown += "\n".join(brier_lines) + "\n" if learned else ""
     (run_dir / "results.md").write_text(markdown)
     action_search.write_csv(run_dir / "states.csv", rows)
     action_search.write_csv(run_dir / "episodes.csv", episodes)

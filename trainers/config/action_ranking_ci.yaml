@@ -14,6 +14,8 @@ episodes_per_task: 1
 probe_every: 10
 max_probe_step: null
 early_step: 60
+depths: [1, 2]
+extra_guides: []
 
 hydra:
   run:
