@@ -215,6 +215,45 @@ class Lookahead:
             restore_state(raw, state)
         return self._entry(obs, reward, raw_truncated, info, steps)
 
+    def _preview_batch(self, actions: torch.Tensor) -> TensorDict:
+        """:meth:`_preview` of every action, from one saved state and into one TensorDict ``[M]``.
+
+        The per-candidate TensorDicts and their stacking cost a large share of a raw
+        MetaWorld step: here each entry is gathered as numbers and tensorised once.
+        """
+        raw, state = self._save()
+        obs, rewards, successes, truncs, steps = [], [], [], [], []
+        for action in np.asarray(actions, dtype=np.float64):
+            try:
+                o, reward, _, raw_truncated, info = raw.step(action)
+                steps.append(int(raw.curr_path_length))
+            finally:
+                restore_state(raw, state)
+            obs.append(o)
+            rewards.append(reward)
+            successes.append(float(info["success"]))
+            truncs.append(steps[-1] >= self.max_steps or bool(raw_truncated))
+        num = len(obs)
+        first = self.schedule.observation_dict(obs[0])
+        success = torch.tensor(successes, dtype=torch.float32).unsqueeze(-1)
+        terminated = (success > 0) & self.terminate_on_success
+        truncated = torch.tensor(truncs).unsqueeze(-1)
+        return TensorDict(
+            {
+                "observation": torch.as_tensor(np.stack(obs)).to(torch.float32),
+                "task_onehot": torch.as_tensor(first["task_onehot"]).expand(num, -1).clone(),
+                "task_id": torch.as_tensor(first["task_id"]).reshape(1).expand(num, 1).clone(),
+                "episode_index": torch.as_tensor(first["episode_index"]).reshape(1).expand(num, 1).clone(),
+                "reward": torch.tensor(rewards, dtype=torch.float32).unsqueeze(-1),
+                "success": success,
+                "terminated": terminated,
+                "truncated": truncated,
+                "done": terminated | truncated,
+                "step_count": torch.tensor(steps, dtype=torch.int64).unsqueeze(-1),
+            },
+            [num],
+        )
+
     @torch.no_grad()
     def deep(self, action: torch.Tensor, policy: Any, depth: int) -> TensorDict:
         """``action``, then ``depth - 1`` greedy steps of ``policy``: each step's next entries ``[depth]``.
@@ -253,7 +292,7 @@ class Lookahead:
         if actions.dim() != 2 or actions.shape[-1] != 4:
             raise ValueError(f"Lookahead.batch: actions shape {tuple(actions.shape)}; expected (M, 4)")
         if depth == 1:
-            return torch.stack([self._preview(a) for a in actions], 0)
+            return self._preview_batch(actions)
         if policy is None:
             raise ValueError(f"Lookahead.batch: depth={depth} needs the greedy policy that plays the extra steps")
         return torch.stack([self.deep(a, policy, depth) for a in actions], 0)
