@@ -560,7 +560,7 @@ def test_search_until_step_searches_early_steps_only():
     steps = rollout["step_count"].squeeze(-1)
     assert rollout["searched"].squeeze(-1).tolist() == (steps <= 2).tolist()
     assert rollout["extra_sim_steps"].squeeze(-1).tolist() == [3 if s <= 2 else 0 for s in steps.tolist()]
-    assert len(spy.calls) == 3
+    assert len(spy.calls) == 3 and "step_count" in search.in_keys
     with pytest.raises(ValueError, match="search_until_step"):
         _search(search_until_step=-1)
     no_counter = _search(search_until_step=3)

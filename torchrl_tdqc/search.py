@@ -383,6 +383,8 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         if predictor is not None:
             in_keys += [k for k in self._predictor_in_keys if k not in in_keys and k not in policy_out]
             out_keys += [k for k in self._predictor_out_keys if k not in out_keys]
+        if search_until_step is not None and self.step_count_key not in in_keys:
+            in_keys.append(self.step_count_key)
         out_keys += [self.searched_key, self.extra_sim_steps_key]
         self.in_keys = in_keys
         self.out_keys = out_keys
