@@ -121,7 +121,7 @@ def test_ranking_script_guides_and_summary():
     summary = action_ranking.summarise_group(rows, ["score/g"], early_step=60)
     assert (summary["greedy"], summary["oracle"], summary["headroom"]["rescuable"]) == (0.0, 1.0, 1)
     assert summary["guides"]["g"] == dict(auc=1.0, pairs=1, auc_states=1, auc_early=1.0, pairs_early=1,
-                                          one_deviation=1.0, deviated=1.0)
+                                          one_deviation=1.0, deviated=1.0, top_rescues=1.0, random_rescues=0.5)
 
 
 def test_deep_lookahead_equals_stepping_the_env_and_counts_every_step():

@@ -8,7 +8,13 @@ from sklearn.metrics import roc_auc_score
 from tensordict import TensorDict
 
 from torchrl_tdqc.modules import MLPSuccessPredictor, RecurrentSuccessPredictor
-from torchrl_tdqc.search_diagnostics import continuation_values, deviation_success, ranking_auc, search_headroom
+from torchrl_tdqc.search_diagnostics import (
+    continuation_values,
+    deviation_success,
+    ranking_auc,
+    search_headroom,
+    top_choice_success,
+)
 
 
 def _random_table(rng, states=12, candidates=6):
@@ -127,3 +133,20 @@ def test_continuation_values_equal_step_by_step_recurrence():
     assert torch.allclose(continuation_values(mlp, history, candidates), last)
     with pytest.raises(ValueError, match=r"\[C, H\]"):
         continuation_values(net, history, candidates[:, 0])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_top_choice_success_by_hand(seed):
+    table = _random_table(np.random.default_rng(seed))
+    top, chance, states = top_choice_success(table["score"], table["outcome"], table["state"])
+    expected_top, expected_chance = [], []
+    for s in np.unique(table["state"]):
+        mine = np.flatnonzero(table["state"] == s)
+        best = max(mine, key=lambda r: (table["score"][r], -r))  # highest score, first row on ties
+        expected_top.append(table["outcome"][best])
+        expected_chance.append(table["outcome"][mine].mean())
+    assert states == len(expected_top)
+    assert top == pytest.approx(np.mean(expected_top)) and chance == pytest.approx(np.mean(expected_chance))
+    # A guide scoring the exact outcome always picks a success where one exists.
+    exact = top_choice_success(table["outcome"], table["outcome"], table["state"])[0]
+    assert exact == pytest.approx(np.mean([table["outcome"][table["state"] == s].max() for s in np.unique(table["state"])]))

@@ -38,6 +38,7 @@ __all__ = [
     "ranking_auc",
     "search_headroom",
     "deviation_success",
+    "top_choice_success",
     "continuation_values",
 ]
 
@@ -267,6 +268,38 @@ def deviation_success(outcome, state, is_greedy, episode, step, score=None, *, m
         episodes=len(successes), greedy=float(np.mean(greedy_successes)), success=float(np.mean(successes)),
         deviated=float(np.mean(deviations)),
     )
+
+
+def top_choice_success(score, outcome, state) -> tuple[float, float, int]:
+    """How often a guide's top-scored candidate succeeds, against picking one at random.
+
+    Restricted by the caller to the states that matter (e.g. those where greedy's
+    continuation fails and some candidate's succeeds), this is the share of them a
+    search would rescue by executing its first choice.
+
+    Args:
+        score, outcome, state: ``[N]`` as in :func:`ranking_auc` (the candidates only).
+
+    Returns:
+        ``(top, chance, states)``: the mean outcome of each state's highest-scored
+        candidate (ties: the first row), the mean share of succeeding candidates per
+        state (a random choice's expectation), and the number of states.
+
+    Examples:
+        >>> top_choice_success([0.1, 0.9, 0.5, 0.2], [0, 1, 0, 1], [0, 0, 1, 1])
+        (0.5, 0.5, 2)
+    """
+    score = _as_1d("score", score, dtype=float)
+    outcome = _outcomes(outcome, len(score))
+    state = _as_1d("state", state, len(score))
+    tops, chances = [], []
+    for s in np.unique(state):
+        rows = np.flatnonzero(state == s)
+        tops.append(outcome[rows[int(np.argmax(score[rows]))]])
+        chances.append(outcome[rows].mean())
+    if not tops:
+        return float("nan"), float("nan"), 0
+    return float(np.mean(tops)), float(np.mean(chances)), len(tops)
 
 
 @torch.no_grad()

@@ -53,6 +53,7 @@ from torchrl_tdqc.search_diagnostics import (  # noqa: E402
     deviation_success,
     ranking_auc,
     search_headroom,
+    top_choice_success,
 )
 
 #: Guides that need no training.
@@ -203,6 +204,10 @@ def summarise_group(rows: list[dict], columns: Sequence[str], early_step: int, c
     table = np.concatenate([np.flatnonzero(is_greedy), np.flatnonzero(candidates)])
     flags = np.concatenate([np.ones(int(is_greedy.sum()), bool), np.zeros(int(candidates.sum()), bool)])
     early = candidates & (step <= early_step)
+    # The states a search can rescue: greedy's continuation fails and some candidate's succeeds.
+    greedy_fails = {s for s, o, g in zip(state, outcome, is_greedy) if g and o == 0}
+    good_states = {s for s, o, c in zip(state, outcome, candidates) if c and o == 1}
+    rescuable = candidates & np.isin(state, sorted(greedy_fails & good_states))
     oracle = deviation_success(outcome[table], state[table], flags, episode[table], step[table])
     summary: dict[str, Any] = dict(
         episodes=oracle.episodes, states=int(len(np.unique(state))), greedy=oracle.greedy, oracle=oracle.success,
@@ -213,11 +218,29 @@ def summarise_group(rows: list[dict], columns: Sequence[str], early_step: int, c
         auc = ranking_auc(score[candidates], outcome[candidates], state[candidates])
         auc_early = ranking_auc(score[early], outcome[early], state[early])
         deviation = deviation_success(outcome[table], state[table], flags, episode[table], step[table], score[table])
+        top, chance, _ = top_choice_success(score[rescuable], outcome[rescuable], state[rescuable])
         summary["guides"][column.removeprefix("score/")] = dict(
             auc=auc.auc, pairs=auc.pairs, auc_states=auc.states, auc_early=auc_early.auc, pairs_early=auc_early.pairs,
-            one_deviation=deviation.success, deviated=deviation.deviated,
+            one_deviation=deviation.success, deviated=deviation.deviated, top_rescues=top, random_rescues=chance,
         )
     return summary
+
+
+def _read_table(path: Path) -> list[dict]:
+    """A ``states.csv`` / ``episodes.csv`` written by this script, with its numbers and flags typed back."""
+    import csv
+
+    def parse(key: str, value: str):
+        if key == "is_greedy" or key.startswith("in/"):
+            return value == "True"
+        if key in ("seed", "step", "state", "row", "end_step", "length", "variation_seed"):
+            return int(value)
+        if key in ("outcome", "success") or key.startswith(("score/", "brier/")):
+            return float(value)
+        return value
+
+    with path.open(newline="") as f:
+        return [{k: parse(k, v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
 def _f(value: float, digits: int = 2) -> str:
@@ -235,12 +258,14 @@ def report_markdown(summaries: dict[str, dict], header: str, early_step: int) ->
                      f"{h['rescuable']} ({100 * h['rescuable_share']:.1f}%) | {h['at_risk']} ({100 * h['at_risk_share']:.1f}%) | "
                      f"{100 * h['good_candidate_share']:.1f}% |")
     lines += ["\n## Guides: within-state ranking AUC and one-deviation success\n",
-              f"| Tasks | Guide | ranking AUC (pairs) | AUC at step <= {early_step} (pairs) | one-deviation success | "
-              "episodes deviated |", "|---|---|---|---|---|---|"]
+              f"| Tasks | Guide | ranking AUC (pairs) | AUC at step <= {early_step} (pairs) | top choice succeeds at "
+              "rescuable states (random choice) | one-deviation success | episodes deviated |",
+              "|---|---|---|---|---|---|---|"]
     for group, s in summaries.items():
         for g, r in s["guides"].items():
             lines.append(f"| {group} | {g} | {_f(r['auc'])} ({r['pairs']}) | {_f(r['auc_early'])} ({r['pairs_early']}) | "
-                         f"{_f(r['one_deviation'])} | {100 * r['deviated']:.0f}% |")
+                         f"{_f(r['top_rescues'])} ({_f(r['random_rescues'])}) | {_f(r['one_deviation'])} | "
+                         f"{100 * r['deviated']:.0f}% |")
     return "\n".join(lines) + "\n"
 
 
@@ -263,46 +288,53 @@ def main(cfg: DictConfig) -> None:
     if cfg.predictors_from is not None and not Path(str(cfg.predictors_from)).expanduser().is_dir():
         raise FileNotFoundError(f"predictors_from={cfg.predictors_from}: no such run folder")
 
-    policy, dataset, metadata, dataset_path = action_search.load_inputs(cfg)
-    split = split_by_task(dataset, seed=int(cfg.split.seed), unseen_fraction=float(cfg.split.unseen_fraction),
-                          train_fraction=float(cfg.split.train_fraction))
-    suite = str(metadata.get("suite") or cfg.dataset.get("suite"))
-    names = list(suite_tasks(suite))
-    tasks = {"seen": [names[k] for k in split.seen_tasks], "unseen": [names[k] for k in split.unseen_tasks]}
-    if cfg.tasks is not None:
-        tasks = {g: [t for t in ts if t in set(cfg.tasks)] for g, ts in tasks.items()}
-    print(f"run folder: {run_dir}\ntasks (split seed {cfg.split.seed}): {tasks}\nguides: {guides}")
+    if cfg.get("summarise_from") is not None:
+        # Re-read a run's table (its outcomes and scores): the report's metrics without the simulator.
+        source = Path(str(cfg.summarise_from)).expanduser()
+        rows, episodes = _read_table(source / "states.csv"), _read_table(source / "episodes.csv")
+        previous = json.loads((source / "results.json").read_text())
+        tasks, dataset_path, training = previous["tasks"], previous["dataset"], previous["predictor_training"]
+    else:
+        policy, dataset, metadata, dataset_path = action_search.load_inputs(cfg)
+        split = split_by_task(dataset, seed=int(cfg.split.seed), unseen_fraction=float(cfg.split.unseen_fraction),
+                              train_fraction=float(cfg.split.train_fraction))
+        suite = str(metadata.get("suite") or cfg.dataset.get("suite"))
+        names = list(suite_tasks(suite))
+        tasks = {"seen": [names[k] for k in split.seen_tasks], "unseen": [names[k] for k in split.unseen_tasks]}
+        if cfg.tasks is not None:
+            tasks = {g: [t for t in ts if t in set(cfg.tasks)] for g, ts in tasks.items()}
+        print(f"run folder: {run_dir}\ntasks (split seed {cfg.split.seed}): {tasks}\nguides: {guides}")
 
-    rows: list[dict] = []
-    episodes: list[dict] = []
-    training: dict[str, Any] = {}
-    blocks = tqdm(total=len(seeds) * sum(len(tasks[g]) for g in groups), desc="seeds x tasks", disable=not cfg.progress)
-    for seed in seeds:
-        if cfg.predictors_from is not None:
-            predictors = action_search.load_predictors(learned, seed, str(cfg.predictors_from))
-            training[str(seed)] = f"loaded from {cfg.predictors_from}"
-        else:
-            predictors, training[str(seed)] = action_search.train_predictors(learned, split, seed, cfg)
-            shapes = {n: split.train.get(METHODS[n].in_key).shape[1:] for n in learned}
-            action_search.save_predictors(predictors, shapes, seed, cfg, run_dir)
-        seed_guides = list(guides)
-        for extra in cfg.get("extra_guides") or []:
-            # The same methods trained another way (e.g. to convergence), scored side by side.
-            loaded = action_search.load_predictors(list(extra.methods), seed, str(extra["from"]))
-            for name, net in loaded.items():
-                predictors[f"{name}[{extra.label}]"] = net
-                seed_guides.append(f"{name}[{extra.label}]")
-        for group in groups:
-            for task in tasks[group]:
-                new_rows, new_episodes = probe_task(task, group, suite, policy, predictors, seed_guides, seed,
-                                                    len({r["state"] for r in rows}), cfg)
-                rows += new_rows
-                episodes += new_episodes
-                blocks.update(1)
-                if not cfg.progress:
-                    print(f"seed {seed} {group} {task}: {len(new_episodes)} episodes, "
-                          f"{len({r['state'] for r in new_rows})} states ({time.perf_counter() - started:.0f} s)", flush=True)
-    blocks.close()
+        rows: list[dict] = []
+        episodes: list[dict] = []
+        training: dict[str, Any] = {}
+        blocks = tqdm(total=len(seeds) * sum(len(tasks[g]) for g in groups), desc="seeds x tasks", disable=not cfg.progress)
+        for seed in seeds:
+            if cfg.predictors_from is not None:
+                predictors = action_search.load_predictors(learned, seed, str(cfg.predictors_from))
+                training[str(seed)] = f"loaded from {cfg.predictors_from}"
+            else:
+                predictors, training[str(seed)] = action_search.train_predictors(learned, split, seed, cfg)
+                shapes = {n: split.train.get(METHODS[n].in_key).shape[1:] for n in learned}
+                action_search.save_predictors(predictors, shapes, seed, cfg, run_dir)
+            seed_guides = list(guides)
+            for extra in cfg.get("extra_guides") or []:
+                # The same methods trained another way (e.g. to convergence), scored side by side.
+                loaded = action_search.load_predictors(list(extra.methods), seed, str(extra["from"]))
+                for name, net in loaded.items():
+                    predictors[f"{name}[{extra.label}]"] = net
+                    seed_guides.append(f"{name}[{extra.label}]")
+            for group in groups:
+                for task in tasks[group]:
+                    new_rows, new_episodes = probe_task(task, group, suite, policy, predictors, seed_guides, seed,
+                                                        len({r["state"] for r in rows}), cfg)
+                    rows += new_rows
+                    episodes += new_episodes
+                    blocks.update(1)
+                    if not cfg.progress:
+                        print(f"seed {seed} {group} {task}: {len(new_episodes)} episodes, "
+                              f"{len({r['state'] for r in new_rows})} states ({time.perf_counter() - started:.0f} s)", flush=True)
+        blocks.close()
 
     early_step = int(cfg.early_step)
     guides = guides + [f"{m}[{e.label}]" for e in cfg.get("extra_guides") or [] for m in e.methods]

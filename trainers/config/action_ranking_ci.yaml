@@ -16,6 +16,7 @@ max_probe_step: null
 early_step: 60
 depths: [1, 2]
 extra_guides: []
+summarise_from: null
 
 hydra:
   run:
