@@ -14,6 +14,7 @@ never looked.
 from __future__ import annotations
 
 import copy
+from dataclasses import dataclass
 from typing import Any
 
 import mujoco
@@ -24,7 +25,7 @@ from torchrl.envs import EnvBase, GymWrapper, StepCounter, TransformedEnv
 
 from envs.factory import MetaWorldSchedule
 
-__all__ = ["SimState", "save_state", "restore_state", "schedule_of", "Lookahead"]
+__all__ = ["SimState", "save_state", "restore_state", "schedule_of", "Lookahead", "Continuation"]
 
 _SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 _ATTRIBUTES = (
@@ -80,6 +81,22 @@ def schedule_of(env: EnvBase) -> MetaWorldSchedule:
     return base._env
 
 
+@dataclass(frozen=True)
+class Continuation:
+    """The exact outcome of one action followed by greedy play (see :meth:`Lookahead.continuation`).
+
+    Attributes:
+        success: whether the episode reaches success before it ends.
+        end_step: the env's step count when it ends (at success, or at the step limit).
+        first_steps: ``[H]`` the next-step entries (``"observation"``, ``"task_onehot"``)
+            of the first ``H`` steps of the continuation (fewer if it ended sooner).
+    """
+
+    success: bool
+    end_step: int
+    first_steps: TensorDict
+
+
 class Lookahead:
     """One-step lookahead on a TorchRL MetaWorld env, leaving the env untouched.
 
@@ -114,15 +131,60 @@ class Lookahead:
         self.max_steps = min([self.schedule.max_steps] + [int(t.max_steps) for t in counters if t.max_steps])
         self.terminate_on_success = bool(self.schedule.current.get_wrapper_attr("terminate_on_success"))
 
-    def _preview(self, action: torch.Tensor) -> TensorDict:
+    def _save(self) -> tuple[Any, SimState]:
         raw = self.schedule.current.unwrapped
         state = save_state(raw, self._buffers.get(self.schedule.current_task))
         self._buffers[self.schedule.current_task] = state
+        return raw, state
+
+    def _policy_input(self, obs: np.ndarray) -> TensorDict:
+        obs_dict = self.schedule.observation_dict(obs)
+        return TensorDict(
+            {
+                "observation": torch.as_tensor(obs_dict["observation"]).to(torch.float32),
+                "task_onehot": torch.as_tensor(obs_dict["task_onehot"]),
+            },
+            [],
+        )
+
+    @torch.no_grad()
+    def continuation(self, action: torch.Tensor, policy: Any, *, record: int = 1) -> Continuation:
+        """Take ``action``, then act greedily with ``policy`` to the episode's end; restore the env.
+
+        MetaWorld and a greedy token policy are deterministic, so this is the exact
+        outcome of deviating to ``action`` here: the same episode as stepping the TorchRL
+        env with ``action`` and then ``policy`` (greedy) until done.
+
+        Args:
+            action: ``[4]`` the first action.
+            policy: a token policy (``action_logits(td) -> [D, K]`` over ``"observation"``
+                and ``"task_onehot"``, ``decode(tokens) -> [4]``), played by argmax.
+            record: how many of the continuation's first steps to return (``H``).
+        """
+        action = torch.as_tensor(action)
+        if action.shape != (4,):
+            raise ValueError(f"Lookahead.continuation: action shape {tuple(action.shape)}; expected (4,)")
+        if isinstance(record, bool) or not isinstance(record, int) or record < 1:
+            raise ValueError(f"Lookahead.continuation: record={record!r}; expected an int >= 1")
+        raw, state = self._save()
+        recorded, success = [], False
         try:
-            obs, _, _, raw_truncated, info = raw.step(np.asarray(action, dtype=np.float64).reshape(4))
-            steps = int(raw.curr_path_length)
+            while True:
+                obs, _, _, raw_truncated, info = raw.step(np.asarray(action, dtype=np.float64).reshape(4))
+                steps = int(raw.curr_path_length)
+                td = self._policy_input(obs)
+                if len(recorded) < record:
+                    recorded.append(td)
+                # Success at any step is the episode's success (the search experiment's metric).
+                success = float(info["success"]) > 0
+                if success or steps >= self.max_steps or bool(raw_truncated):
+                    break
+                action = policy.decode(policy.action_logits(td).argmax(-1))
         finally:
             restore_state(raw, state)
+        return Continuation(success=success, end_step=steps, first_steps=torch.stack(recorded, 0))
+
+    def _entry(self, obs, raw_truncated, info, steps: int) -> TensorDict:
         success = float(info["success"])
         terminated = self.terminate_on_success and success > 0
         truncated = steps >= self.max_steps or bool(raw_truncated)
@@ -145,6 +207,74 @@ class Lookahead:
             [],
         )
 
+    def _preview(self, action: torch.Tensor) -> TensorDict:
+        raw, state = self._save()
+        try:
+            obs, _, _, raw_truncated, info = raw.step(np.asarray(action, dtype=np.float64).reshape(4))
+            steps = int(raw.curr_path_length)
+        finally:
+            restore_state(raw, state)
+        return self._entry(obs, raw_truncated, info, steps)
+
+    def _preview_batch(self, actions: torch.Tensor) -> TensorDict:
+        """:meth:`_preview` of every action, from one saved state and into one TensorDict ``[M]``.
+
+        The per-candidate TensorDicts and their stacking cost a large share of a raw
+        MetaWorld step: here each entry is gathered as numbers and tensorised once.
+        """
+        raw, state = self._save()
+        obs, successes, truncs, steps = [], [], [], []
+        for action in np.asarray(actions, dtype=np.float64):
+            try:
+                o, _, _, raw_truncated, info = raw.step(action)
+                steps.append(int(raw.curr_path_length))
+            finally:
+                restore_state(raw, state)
+            obs.append(o)
+            successes.append(float(info["success"]))
+            truncs.append(steps[-1] >= self.max_steps or bool(raw_truncated))
+        num = len(obs)
+        first = self.schedule.observation_dict(obs[0])
+        success = torch.tensor(successes, dtype=torch.float32).unsqueeze(-1)
+        terminated = (success > 0) & self.terminate_on_success
+        truncated = torch.tensor(truncs).unsqueeze(-1)
+        return TensorDict(
+            {
+                "observation": torch.as_tensor(np.stack(obs)).to(torch.float32),
+                "task_onehot": torch.as_tensor(first["task_onehot"]).expand(num, -1).clone(),
+                "task_id": torch.as_tensor(first["task_id"]).reshape(1).expand(num, 1).clone(),
+                "episode_index": torch.as_tensor(first["episode_index"]).reshape(1).expand(num, 1).clone(),
+                "reward": success.clone(),  # SuccessReward: the reward is the success flag
+                "success": success,
+                "terminated": terminated,
+                "truncated": truncated,
+                "done": terminated | truncated,
+                "step_count": torch.tensor(steps, dtype=torch.int64).unsqueeze(-1),
+            },
+            [num],
+        )
+
+    @torch.no_grad()
+    def deep(self, action: torch.Tensor, policy: Any, depth: int) -> TensorDict:
+        """``action``, then ``depth - 1`` greedy steps of ``policy``: each step's next entries ``[depth]``.
+
+        A continuation that ends sooner (``"done"``) repeats its last entry to fill ``[depth]``;
+        the env is restored after.
+        """
+        raw, state = self._save()
+        entries: list[TensorDict] = []
+        try:
+            while len(entries) < depth:
+                obs, _, _, raw_truncated, info = raw.step(np.asarray(action, dtype=np.float64).reshape(4))
+                entries.append(self._entry(obs, raw_truncated, info, int(raw.curr_path_length)))
+                if bool(entries[-1]["done"]):
+                    break
+                action = policy.decode(policy.action_logits(entries[-1]).argmax(-1))
+        finally:
+            restore_state(raw, state)
+        entries += [entries[-1]] * (depth - len(entries))
+        return torch.stack(entries, 0)
+
     def __call__(self, action: torch.Tensor) -> TensorDict:
         """The next step's entries for one action ``[4]``, without changing the env."""
         action = torch.as_tensor(action)
@@ -152,9 +282,17 @@ class Lookahead:
             raise ValueError(f"Lookahead: action shape {tuple(action.shape)}; expected (4,)")
         return self._preview(action)
 
-    def batch(self, actions: torch.Tensor) -> TensorDict:
-        """The next step's entries ``[M]`` for each of ``M`` candidate actions ``[M, 4]``."""
+    def batch(self, actions: torch.Tensor, *, policy: Any = None, depth: int = 1) -> TensorDict:
+        """The next step's entries ``[M]`` for each of ``M`` candidate actions ``[M, 4]``.
+
+        With ``depth > 1``, each candidate is followed by ``depth - 1`` greedy steps of
+        ``policy`` (see :meth:`deep`) and the result is ``[M, depth]``.
+        """
         actions = torch.as_tensor(actions)
         if actions.dim() != 2 or actions.shape[-1] != 4:
             raise ValueError(f"Lookahead.batch: actions shape {tuple(actions.shape)}; expected (M, 4)")
-        return torch.stack([self._preview(a) for a in actions], 0)
+        if depth == 1:
+            return self._preview_batch(actions)
+        if policy is None:
+            raise ValueError(f"Lookahead.batch: depth={depth} needs the greedy policy that plays the extra steps")
+        return torch.stack([self.deep(a, policy, depth) for a in actions], 0)

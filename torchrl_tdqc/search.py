@@ -24,7 +24,7 @@ from torchrl.modules.vla import VLAWrapperBase
 
 from torchrl_tdqc.modules.vla import VLATokenSignals, check_token_vla, token_signals
 
-__all__ = ["Lookahead", "ValueGuidedPolicy", "SamplingTokenPolicy", "SELECTIONS"]
+__all__ = ["Lookahead", "ValueGuidedPolicy", "SamplingTokenPolicy", "SELECTIONS", "candidate_tokens"]
 
 #: Candidate selection rules of :class:`ValueGuidedPolicy`.
 SELECTIONS = ("value", "entropy")
@@ -33,7 +33,9 @@ Lookahead = Callable[[TensorDictBase, torch.Tensor], TensorDictBase]
 """``lookahead(td, actions) -> next_td``: ``td`` is the current step (batch ``[]``),
 ``actions`` is ``[M, A]``; the result is a TensorDict ``[M]`` with, for each candidate,
 the observation keys the policy reads at the next step, exactly as the env would emit
-them. The simulator must be left exactly as it was."""
+them. A lookahead ``H`` steps deep (the candidate, then ``H - 1`` greedy steps) returns
+``[M, H]`` instead, with ``"done"`` ``[M, H, 1]`` where a continuation ended early (the
+entries after it are ignored). The simulator must be left exactly as it was."""
 
 
 def _check_temperature(temperature: float, name: str = "temperature") -> float:
@@ -66,6 +68,47 @@ def _sample_tokens(
     """
     probs = torch.softmax(logits.float() / temperature, dim=-1)
     return torch.multinomial(probs, num, replacement=True, generator=generator).T.contiguous()
+
+
+def candidate_tokens(
+    logits: torch.Tensor,
+    num: int,
+    temperature: float,
+    *,
+    generator: torch.Generator | None = None,
+    include_greedy: bool = False,
+    dedupe: bool = False,
+) -> torch.Tensor:
+    """The candidate token vectors of one searched step, as :class:`ValueGuidedPolicy` draws them.
+
+    ``num`` vectors are sampled per dimension from ``softmax(logits / temperature)``;
+    with ``include_greedy`` the first is replaced by the greedy (argmax) vector; with
+    ``dedupe`` repeated vectors are dropped, keeping first occurrences in order (so the
+    greedy vector stays first), and fewer than ``num`` may remain.
+
+    Args:
+        logits: ``[D, K]`` the policy's token logits at this step.
+
+    Returns:
+        int64 ``[M, D]``, ``M = num`` (``M <= num`` with ``dedupe``).
+
+    Examples:
+        >>> import torch
+        >>> logits = torch.tensor([[5.0, 0.0], [0.0, 5.0]])
+        >>> candidate_tokens(logits, 6, 0.1, include_greedy=True, dedupe=True).tolist()
+        [[0, 1]]
+    """
+    if logits.dim() != 2:
+        raise ValueError(f"candidate_tokens: logits must be [D, K]; got shape {tuple(logits.shape)}.")
+    tokens = _sample_tokens(logits, num, temperature, generator)
+    if include_greedy:
+        tokens[0] = logits.argmax(-1)
+    if dedupe:
+        kept: dict[tuple[int, ...], int] = {}
+        for i, row in enumerate(tokens.tolist()):
+            kept.setdefault(tuple(row), i)
+        tokens = tokens[sorted(kept.values())]
+    return tokens
 
 
 class _TokenVLA:
@@ -171,6 +214,12 @@ class ValueGuidedPolicy(TensorDictModuleBase):
 
        the best-scoring candidate is executed (ties: the first).
 
+    The lookahead may also look ``H`` steps deep (the candidate, then ``H - 1`` greedy
+    steps), returning ``[M, H]``: the predictor is then advanced through the ``H`` steps
+    and read at the last one (or at the first step whose ``"done"`` is set, when the
+    lookahead reports one), and every looked-ahead step up to there counts in
+    ``"extra_sim_steps"``.
+
     A recurrent predictor (TorchRL ``GRUModule``/``LSTMModule`` conventions: reads
     ``"is_init"`` and its state keys, writes ``("next", <state>)``) advances its state
     in the tensordict on the executed step only: the candidates are scored from a copy,
@@ -203,11 +252,15 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         include_greedy: make the greedy action the first of the M candidates (M - 1
             are sampled), so the search departs from the greedy policy only when another
             candidate scores strictly higher. Default ``False`` (the paper: all M sampled).
+        dedupe: drop repeated candidate token vectors before the lookahead (fewer than M
+            may be tried; see :func:`candidate_tokens`). Default ``False``.
+        search_until_step: search only while the step count (``step_count_key``, a
+            TorchRL ``StepCounter``'s) is ``<= search_until_step``; ``None``: at every step.
         generator: optional ``torch.Generator`` for candidate sampling (else the global
             RNG, which ``torch.manual_seed`` fixes).
         top_k: probabilities kept in ``"token_probs"`` when the signals are derived here.
             Default 10.
-        value_key, entropy_key, action_key, chosen_token_probs_key, searched_key, extra_sim_steps_key:
+        value_key, entropy_key, action_key, chosen_token_probs_key, searched_key, extra_sim_steps_key, step_count_key, done_key:
             key names.
 
     Reads: the policy's and the predictor's in-keys (e.g. ``"observation"``,
@@ -218,7 +271,8 @@ class ValueGuidedPolicy(TensorDictModuleBase):
     ``("vla_action", "chunk")``, ``("vla_action", "log_probs")`` and
     ``"chosen_token_probs"`` ``[D]`` to match), the predictor's outputs for the
     executed step (``"state_value"`` ``[1]``, ``("next", <state>)``), ``"searched"``
-    bool ``[1]`` and ``"extra_sim_steps"`` int64 ``[1]`` (M when searched, else 0).
+    bool ``[1]`` and ``"extra_sim_steps"`` int64 ``[1]`` (the looked-ahead steps: M
+    for a one-step lookahead when searched, else 0).
 
     Examples:
         >>> import torch
@@ -258,6 +312,8 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         threshold: float | None = None,
         selection: str = "value",
         include_greedy: bool = False,
+        dedupe: bool = False,
+        search_until_step: int | None = None,
         generator: torch.Generator | None = None,
         top_k: int = 10,
         value_key: NestedKey = "state_value",
@@ -266,6 +322,8 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         chosen_token_probs_key: NestedKey = "chosen_token_probs",
         searched_key: NestedKey = "searched",
         extra_sim_steps_key: NestedKey = "extra_sim_steps",
+        step_count_key: NestedKey = "step_count",
+        done_key: NestedKey = "done",
     ) -> None:
         super().__init__()
         vla = _TokenVLA(
@@ -276,6 +334,10 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             entropy_key=entropy_key,
             chosen_token_probs_key=chosen_token_probs_key,
         )
+        if search_until_step is not None and (
+            isinstance(search_until_step, bool) or not isinstance(search_until_step, int) or search_until_step < 0
+        ):
+            raise ValueError(f"search_until_step must be an int >= 0 or None; got {search_until_step!r}.")
         if not callable(lookahead):
             raise TypeError(f"lookahead must be callable (td, actions) -> TensorDict; got {lookahead!r}.")
         if isinstance(num_candidates, bool) or not isinstance(num_candidates, int):
@@ -322,6 +384,10 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         self.threshold = threshold
         self.selection = selection
         self.include_greedy = bool(include_greedy)
+        self.dedupe = bool(dedupe)
+        self.search_until_step = search_until_step
+        self.step_count_key = unravel_key(step_count_key)
+        self.done_key = unravel_key(done_key)
         self.generator = generator
         self.entropy_key = unravel_key(entropy_key)
         self.searched_key = unravel_key(searched_key)
@@ -332,6 +398,8 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         if predictor is not None:
             in_keys += [k for k in self._predictor_in_keys if k not in in_keys and k not in vla.out_keys]
             out_keys += [k for k in self._predictor_out_keys if k not in out_keys]
+        if search_until_step is not None and self.step_count_key not in in_keys:
+            in_keys.append(self.step_count_key)
         out_keys += [self.searched_key, self.extra_sim_steps_key]
         self.in_keys = in_keys
         self.out_keys = out_keys
@@ -349,26 +417,53 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             raise ValueError(f"predictor input keys {missing} missing from the tensordict.{hint}")
         return self.predictor(td.select(*self._predictor_in_keys))
 
-    def _search_needed(self, value: torch.Tensor) -> bool:
-        if self.threshold is None:
+    def _search_needed(self, td: TensorDictBase, value: torch.Tensor | None) -> bool:
+        if self.search_until_step is not None:
+            step = td.get(self.step_count_key, None)
+            if step is None:
+                raise ValueError(
+                    f"search_until_step needs the step count {self.step_count_key!r} in the tensordict "
+                    f"(a TorchRL StepCounter on the env)."
+                )
+            if int(step.reshape(-1)[0]) > self.search_until_step:
+                return False
+        if self.threshold is None or value is None:
             return True
         failure = 1.0 - float(value.reshape(-1)[0])
         return failure > self.threshold
 
+    def _last_steps(self, candidates: TensorDictBase) -> torch.Tensor:
+        """Per candidate of ``[M, H]``, the index of its last looked-ahead step ``[M]``."""
+        num, depth = candidates.batch_size
+        done = candidates.get(self.done_key, None)
+        if done is None or depth == 1:
+            return torch.full((num,), depth - 1, dtype=torch.int64)
+        done = done.reshape(num, depth).bool().clone()
+        done[:, -1] = True
+        return done.int().argmax(-1)
+
     def _candidate_scores(
-        self, td: TensorDictBase, predicted: TensorDictBase | None, candidates: TensorDictBase
+        self, td: TensorDictBase, predicted: TensorDictBase | None, candidates: TensorDictBase, last: torch.Tensor
     ) -> torch.Tensor:
-        """Score the M looked-ahead candidates, ``[M]``; higher is better."""
-        num = candidates.batch_size[0]
-        candidates = self._vla.act(candidates)
+        """Score the M looked-ahead candidates ``[M, H]``, ``[M]``; higher is better."""
+        num, depth = candidates.batch_size
+        rows = torch.arange(num)
         if self.selection == "entropy":
-            return -candidates.get(self.entropy_key).float().mean(-1)
-        for key in self._state_keys:
-            state = predicted.get(unravel_key(("next", key)))
-            candidates.set(key, state.expand(num, *state.shape).clone())
-        # The candidates continue the current episode: no hidden-state reset.
-        candidates.set("is_init", torch.zeros(num, 1, dtype=torch.bool))
-        return self._predict(candidates).get(self.value_key).reshape(num)
+            final = self._vla.act(candidates[rows, last])
+            return -final.get(self.entropy_key).float().mean(-1)
+        states = {key: predicted.get(unravel_key(("next", key))) for key in self._state_keys}
+        states = {key: state.expand(num, *state.shape).clone() for key, state in states.items()}
+        values = []
+        for h in range(depth):
+            step = self._vla.act(candidates[:, h])
+            for key, state in states.items():
+                step.set(key, state)
+            # The candidates continue the current episode: no hidden-state reset.
+            step.set("is_init", torch.zeros(num, 1, dtype=torch.bool))
+            out = self._predict(step)
+            values.append(out.get(self.value_key).reshape(num))
+            states = {key: out.get(unravel_key(("next", key))) for key in self._state_keys}
+        return torch.stack(values, -1)[rows, last]
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -378,27 +473,30 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         if self.predictor is not None:
             predicted = self._predict(tensordict)
             tensordict.update(predicted.select(*self._predictor_out_keys))
-        search = predicted is None or self._search_needed(predicted.get(self.value_key))
+        search = self._search_needed(tensordict, None if predicted is None else predicted.get(self.value_key))
+        extra_steps = 0
         if search:
             logits = self._vla.logits(tensordict)
-            tokens = _sample_tokens(logits, self.num_candidates, self.temperature, self.generator)
-            if self.include_greedy:
-                tokens[0] = logits.argmax(-1)
+            tokens = candidate_tokens(
+                logits, self.num_candidates, self.temperature, generator=self.generator,
+                include_greedy=self.include_greedy, dedupe=self.dedupe,
+            )
             actions = self._vla.decode(tokens)
             candidates = self.lookahead(tensordict, actions)
-            self._check_candidates(candidates)
-            best = int(torch.argmax(self._candidate_scores(tensordict, predicted, candidates)))
+            self._check_candidates(candidates, len(tokens))
+            if candidates.batch_dims == 1:
+                candidates = candidates.unsqueeze(1)
+            last = self._last_steps(candidates)
+            best = int(torch.argmax(self._candidate_scores(tensordict, predicted, candidates, last)))
             self._vla.write(tensordict, tokens[best], logits)
+            extra_steps = int((last + 1).sum())
         tensordict.set(self.searched_key, torch.tensor([search]))
-        tensordict.set(
-            self.extra_sim_steps_key,
-            torch.tensor([self.num_candidates if search else 0], dtype=torch.int64),
-        )
+        tensordict.set(self.extra_sim_steps_key, torch.tensor([extra_steps], dtype=torch.int64))
         return tensordict
 
-    def _check_candidates(self, candidates: TensorDictBase) -> None:
-        if not isinstance(candidates, TensorDictBase) or tuple(candidates.batch_size) != (
-            self.num_candidates,
+    def _check_candidates(self, candidates: TensorDictBase, num: int) -> None:
+        if not isinstance(candidates, TensorDictBase) or candidates.batch_dims not in (1, 2) or (
+            candidates.batch_size[0] != num
         ):
             found = (
                 f"batch_size {list(candidates.batch_size)}"
@@ -406,8 +504,8 @@ class ValueGuidedPolicy(TensorDictModuleBase):
                 else type(candidates).__name__
             )
             raise ValueError(
-                f"lookahead must return a TensorDict with batch_size [{self.num_candidates}] "
-                f"(one next observation per candidate); got {found}."
+                f"lookahead must return a TensorDict with batch_size [{num}] (one next observation per "
+                f"candidate) or [{num}, H] (H looked-ahead steps per candidate); got {found}."
             )
         missing = [k for k in self._policy_in_keys if k not in candidates.keys(True)]
         if missing:

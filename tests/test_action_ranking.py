@@ -1,0 +1,157 @@
+"""Exact continuation outcomes on real MetaWorld physics equal plain replays from a fresh env."""
+from __future__ import annotations
+
+import pytest
+import torch
+from torchrl.data.vla import UniformActionTokenizer
+from torchrl.modules.vla import VLAWrapperBase
+
+from envs.action_ranking import probe_greedy_episode
+from envs.factory import make_env
+from envs.lookahead import Lookahead
+from torchrl_tdqc.modules import token_signals
+from torchrl_tdqc.search import SamplingTokenPolicy
+
+TASK, VARIATION = "reach-v3", 4
+
+
+class Reacher(VLAWrapperBase):
+    """A token-head TorchRL VLA heading for the reach goal (so continuations can succeed): logits
+    peak at the bin nearest ``10 * (goal - hand)`` per dimension. Besides the VLA schema it
+    writes the predictors' signals and features, as the MetaWorld token policy does."""
+
+    def __init__(self):
+        super().__init__(
+            input_mode="preprocessed", observation_key="observation", action_dim=4, chunk_size=1,
+            action_head="tokens", vocab_size=256, output_mode="both", return_logits=True,
+            action_tokenizer=UniformActionTokenizer(256, low=-1.0, high=1.0),
+        )
+        self.register_buffer("centres", -1 + (2 * torch.arange(256) + 1) / 256)
+        self.out_keys = [*self.out_keys, "action", "token_probs", "token_entropy", "chosen_token_probs", "features"]
+
+    def action_logits(self, td):
+        obs = td["observation"]
+        target = torch.cat([(10 * (obs[..., 36:39] - obs[..., 0:3])).clamp(-1, 1), torch.zeros_like(obs[..., :1])], -1)
+        return -(self.centres - target.unsqueeze(-1)).abs() * 100
+
+    def decode(self, tokens):
+        return self.centres[tokens]
+
+    def _predict(self, td):
+        return self.action_logits(td).flatten(-2)
+
+    def forward(self, td, **kwargs):
+        td = super().forward(td, **kwargs)
+        tokens = td["vla_action", "tokens"][..., 0, :]
+        signals = token_signals(self.action_logits(td), tokens, top_k=3)
+        td["action"] = self.decode(tokens)
+        td["token_probs"] = signals.token_probs
+        td["token_entropy"] = signals.token_entropy
+        td["chosen_token_probs"] = signals.chosen_token_probs
+        td["features"] = td["observation"][..., :3]
+        return td
+
+
+def _replay(max_steps, prefix, action, policy):
+    """A fresh env: the prefix's actions, ``action``, then greedy play until done."""
+    env = make_env(TASK, VARIATION, max_steps=max_steps)
+    td = env.reset()
+    observations = []
+    for a in [*prefix, action]:
+        td = env.step(td.set("action", a))
+        observations.append(td["next", "observation"])
+        if td["next", "done"]:
+            break
+        td = td["next"].clone()
+    else:
+        rollout = env.rollout(max_steps, SamplingTokenPolicy(policy=policy), tensordict=td, auto_reset=False)
+        observations += list(rollout["next", "observation"])
+        td = rollout[-1]
+    return bool(td["next", "success"]), int(td["next", "step_count"]), torch.stack(observations[len(prefix):])
+
+
+@pytest.mark.parametrize("max_steps, action", [(60, [1.0, -1.0, 0.0, 0.0]), (60, [-0.2, 0.3, 0.1, 1.0]), (12, [0.0, 0.0, 0.0, 0.0])])
+def test_continuation_equals_a_replay_from_a_fresh_env(max_steps, action):
+    policy = Reacher()
+    env = make_env(TASK, VARIATION, max_steps=max_steps)
+    td = env.reset()
+    prefix = []
+    for _ in range(5):
+        td = SamplingTokenPolicy(policy=policy)(td)
+        prefix.append(td["action"].clone())
+        td = env.step(td)["next"].clone()
+    look = Lookahead(env)
+    before = look(torch.zeros(4))
+    result = look.continuation(torch.tensor(action), policy, record=3)
+    success, end_step, observations = _replay(max_steps, prefix, torch.tensor(action), policy)
+    assert (result.success, result.end_step) == (success, end_step)
+    assert success == (max_steps == 60)  # the reacher reaches within 60 steps, not within 12
+    assert torch.equal(result.first_steps["observation"], observations[:3])
+    # The env is left exactly where it was.
+    assert torch.equal(look(torch.zeros(4))["observation"], before["observation"])
+
+
+def test_probing_leaves_the_greedy_episode_unchanged_and_greedy_rows_match_it():
+    policy = Reacher()
+    plain = make_env(TASK, VARIATION, max_steps=40).rollout(40, SamplingTokenPolicy(policy=policy))
+    probed = probe_greedy_episode(
+        make_env(TASK, VARIATION, max_steps=40), policy, num_candidates=4, temperature=1.5, probe_every=7,
+        generator=torch.Generator().manual_seed(0), include_greedy=True, dedupe=True, depth=2,
+    )
+    assert torch.equal(probed.steps["next", "observation"], plain["next", "observation"])
+    assert probed.success == bool(plain["next", "success"].any())
+    assert [p.step for p in probed.probes] == list(range(0, len(plain), 7))
+    for p in probed.probes:
+        assert p.outcome[0] == float(probed.success)  # greedy's continuation is the episode itself
+        assert torch.equal(p.tokens[0], p.tokens[1])  # include_greedy: candidate 0 is greedy
+        assert len({tuple(r) for r in p.tokens[1:].tolist()}) == len(p.tokens) - 1  # dedupe
+        assert all(la.batch_size[0] <= 2 and "token_probs" in la.keys() for la in p.lookahead)
+    with pytest.raises(ValueError, match="probe_every"):
+        probe_greedy_episode(make_env(TASK, VARIATION, max_steps=5), policy, num_candidates=2, temperature=1.0, probe_every=0)
+
+
+def test_ranking_script_guides_and_summary():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "trainers"))
+    import action_ranking
+
+    assert action_ranking.parse_guides(["rnn-tdqc", "random"]) == (["RNN-TDQC", "random"], ["RNN-TDQC"])
+    for names, match in [([], "empty"), (["max_prob"], "learned"), (["SAFE-MLP"], "learned"), (["beam"], "neither"),
+                         (["random", "random"], "repeated")]:
+        with pytest.raises(ValueError, match=match):
+            action_ranking.parse_guides(names)
+    # Two states of one failed greedy episode: at step 0 candidate 2 rescues it; the guide ranks it first.
+    rows = []
+    for state, step, outcomes, scores in [(0, 0, [0, 0, 1], [0.2, 0.1, 0.9]), (1, 70, [0, 0, 0], [0.3, 0.2, 0.1])]:
+        for r, (o, s) in enumerate(zip(outcomes, scores)):
+            rows.append(dict(state=state, step=step, episode="0/t/0", is_greedy=r == 0, outcome=float(o), **{"score/g": s}))
+    summary = action_ranking.summarise_group(rows, ["score/g"], early_step=60)
+    assert (summary["greedy"], summary["oracle"], summary["headroom"]["rescuable"]) == (0.0, 1.0, 1)
+    assert summary["guides"]["g"] == dict(auc=1.0, pairs=1, auc_states=1, auc_early=1.0, pairs_early=1,
+                                          one_deviation=1.0, deviated=1.0, top_rescues=1.0, random_rescues=0.5)
+
+
+def test_deep_lookahead_equals_stepping_the_env_and_counts_every_step():
+    from envs.search import MetaWorldLookahead, value_guided_policy
+
+    policy = Reacher()
+    env = make_env(TASK, VARIATION, max_steps=30)
+    td = env.reset()
+    actions = torch.tensor([[1.0, -1.0, 0.0, 0.0], [-0.5, 0.5, 0.2, 0.0]])
+    deep = MetaWorldLookahead(env, policy=policy, depth=3)(td, actions)
+    assert deep.batch_size == (2, 3)
+    for m in range(2):
+        twin = make_env(TASK, VARIATION, max_steps=30)
+        step = twin.reset().set("action", actions[m])
+        for h in range(3):
+            step = twin.step(step)
+            for key in ("observation", "reward", "done", "step_count"):
+                assert torch.equal(deep[m, h][key], step["next", key]), (m, h, key)
+            step = SamplingTokenPolicy(policy=policy)(step["next"].clone())
+    search = value_guided_policy(env, policy, None, selection="entropy", num_candidates=3, depth=2, dedupe=False)
+    rollout = env.rollout(4, search)
+    assert rollout["extra_sim_steps"].squeeze(-1).tolist() == [6, 6, 6, 6]
+    with pytest.raises(ValueError, match="needs the policy"):
+        MetaWorldLookahead(env, depth=2)
