@@ -13,6 +13,7 @@ from sklearn.metrics import brier_score_loss, roc_auc_score
 
 from torchrl_tdqc.metrics import (
     brier_decomposition,
+    brier_skill_over_task_rate,
     detection_metrics,
     episode_lengths,
     expected_calibration_error,
@@ -67,6 +68,46 @@ def test_sequential_brier_matches_sklearn(seed):
     for k in range(3):
         sel = tasks == k
         assert res.stop_time_per_task[k] == pytest.approx(brier_score_loss(labels[sel], stop_vec[sel]), abs=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_brier_skill_over_task_rate_matches_sklearn(seed):
+    prob, mask, labels, tasks, lengths = make_batch(seed)
+    t_min = {k: int(lengths[tasks == k].min()) for k in range(3)}
+    stop_vec = np.array([prob[i, t_min[tasks[i]] - 1] for i in range(len(labels))])
+    given = {0: 0.3, 2: 0.8}  # task 1 gets its oracle rate
+    rates = {0: 0.3, 1: labels[tasks == 1].mean(), 2: 0.8}
+    base_vec = np.array([rates[k] for k in tasks])
+    res = brier_skill_over_task_rate(prob, mask, labels, tasks, base_rate=given)
+    assert res.oracle_tasks == [1]
+    assert res.brier == pytest.approx(brier_score_loss(labels, stop_vec), abs=1e-12)
+    assert res.base_brier == pytest.approx(brier_score_loss(labels, base_vec), abs=1e-12)
+    assert res.skill == pytest.approx(1 - brier_score_loss(labels, stop_vec) / brier_score_loss(labels, base_vec))
+    for k in range(3):
+        sel = tasks == k
+        expected = 1 - brier_score_loss(labels[sel], stop_vec[sel]) / brier_score_loss(labels[sel], base_vec[sel])
+        assert res.per_task[k] == pytest.approx(expected, abs=1e-12)
+
+
+def test_brier_skill_by_hand_and_its_fixed_points():
+    mask = np.ones((4, 2), dtype=bool)
+    labels, tasks = np.array([1, 0, 1, 1]), np.array([0, 0, 1, 1])
+    # stop time is step 1; task 0: errors 0.2^2 + 0.4^2 = 0.2 against 0.5^2 * 2 = 0.5 (oracle rate 0.5);
+    # task 1: errors 0.1^2 * 2 = 0.02 against the given rate 0.6: 0.4^2 * 2 = 0.32
+    prob = np.array([[0.0, 0.8], [0.0, 0.4], [0.0, 0.9], [0.0, 0.9]])
+    res = brier_skill_over_task_rate(prob, mask, labels, tasks, base_rate={1: 0.6})
+    assert res.brier == pytest.approx(0.22 / 4) and res.base_brier == pytest.approx(0.82 / 4)
+    assert res.skill == pytest.approx(1 - 0.22 / 0.82)
+    assert res.per_task == pytest.approx({0: 1 - 0.2 / 0.5, 1: 1 - 0.02 / 0.32})
+    # the oracle per-task rate itself has skill 0; a perfect predictor has skill 1
+    rate = np.where(tasks == 0, 0.5, 1.0)[:, None].repeat(2, 1)
+    assert brier_skill_over_task_rate(rate, mask, labels, tasks).per_task[0] == pytest.approx(0.0)
+    perfect = labels[:, None].repeat(2, 1).astype(float)
+    assert brier_skill_over_task_rate(perfect, mask, labels, tasks, base_rate={0: 0.5, 1: 0.6}).skill == 1.0
+    # a one-class task under its oracle rate has nothing to beat: nan
+    assert math.isnan(brier_skill_over_task_rate(perfect, mask, labels, tasks).per_task[1])
+    with pytest.raises(ValueError, match="base_rate must lie in"):
+        brier_skill_over_task_rate(perfect, mask, labels, tasks, base_rate={0: 1.5})
 
 
 def test_sequential_brier_external_min_length_is_clamped():

@@ -315,3 +315,60 @@ def test_conformal_example_is_a_failure_the_band_stops():
     out = conformal_metrics(calibration_score, calibration, test_score, test, alphas=[0.2], fit_fraction=0.5,
                             seed=0, example_alpha=0.2)
     assert out["example"]["episode"] == 10 and out["example"]["stopped_at"] is None
+
+
+def _informed_dataset(tmp_path: Path) -> Path:
+    """Synthetic episodes whose ``"features"`` carry the outcome (plus noise) at every step."""
+    from torchrl_tdqc.data import save_dataset
+
+    td = HiddenProgressTask(num_tasks=4).sample(240, seed=0)
+    generator = torch.Generator().manual_seed(0)
+    label = td["success"].reshape(-1, 1)
+    noise = torch.randn(td["features"].shape, generator=generator)
+    td.set("features", noise + 4.0 * label * torch.ones_like(td["features"][:1]))
+    return save_dataset(td, tmp_path / "informed")
+
+
+def test_within_task_metrics_see_signal_and_the_reference_matches_sklearn(tmp_path):
+    folder = _informed_dataset(tmp_path)
+    methods = ["constant", "first_step_logistic", "SAFE-MLP-BCE"]
+    cfg = compose_cfg(tmp_path, *SMALL, "dataset=path", f"dataset.path={folder}", f"methods=[{','.join(methods)}]",
+                      "seeds.tuning=[]", "seeds.eval=[1,2]", "train.epochs=6", "train.model.mlp_hidden=16")
+    out = offline_calibrate.run(cfg)
+    evals = {(r["seed"], r["method"]): r for r in out["jobs"]["eval"]}
+    td, _ = load_dataset(folder)
+    for seed in (1, 2):
+        split = split_by_task(td, seed, **cfg.split)
+        train, val = to_padded_episodes(split.train), to_padded_episodes(split.val_seen)
+        # the reference, recomputed directly: one standardised logistic regression per seen task on step 0
+        from sklearn.linear_model import LogisticRegression
+        from sklearn.pipeline import make_pipeline
+        from sklearn.preprocessing import StandardScaler
+
+        aucs = []
+        for k in split.seen_tasks:
+            tr, va = train["task_id"][:, 0] == k, val["task_id"][:, 0] == k
+            y_va = val["success"][va, 0, 0].numpy()
+            if y_va.min() == y_va.max():
+                continue
+            clf = make_pipeline(StandardScaler(), LogisticRegression(C=1.0, max_iter=2000))
+            clf.fit(train["features"][tr, 0].numpy(), train["success"][tr, 0, 0].numpy())
+            aucs.append(roc_auc_score(1 - y_va, 1 - clf.predict_proba(val["features"][va, 0].numpy())[:, 1]))
+        seen = evals[(seed, "first_step_logistic")]["splits"]["val_seen"]
+        assert seen["roc_auc_task_mean"] == pytest.approx(np.mean(aucs), abs=1e-9)
+        # given the outcome-relevant input, both the reference and a learned predictor find it within tasks
+        assert seen["roc_auc_task_mean"] > 0.97
+        assert evals[(seed, "SAFE-MLP-BCE")]["splits"]["val_seen"]["roc_auc_task_mean"] > 0.95
+        for method in ("first_step_logistic", "SAFE-MLP-BCE"):
+            for name in ("val_seen", "unseen"):
+                assert evals[(seed, method)]["splits"][name]["brier_skill_task"] > 0.5, (method, name)
+        # the constant predictor knows nothing within a task: chance ROC-AUC, no skill over the oracle rate
+        constant = evals[(seed, "constant")]["splits"]
+        assert constant["unseen"]["roc_auc_task_mean"] == pytest.approx(0.5)
+        assert constant["unseen"]["brier_skill_task"] <= 0.0
+    run = tmp_path / "run"
+    for name in ("brier_skill_task_table.md", "pooled_vs_within_task.md", "roc_auc_task_mean_table.md"):
+        assert (run / name).is_file(), name
+    side = (run / "pooled_vs_within_task.md").read_text()
+    assert "Step-0 features, logistic regression" in side and "Brier skill over task rate" in side
+    assert "pooled_vs_within_task" in out["summary"] and "brier_skill_task_table" in out["summary"]

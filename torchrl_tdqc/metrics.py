@@ -34,6 +34,7 @@ from sklearn.metrics import brier_score_loss, roc_auc_score
 __all__ = [
     "ArrayLike",
     "SequentialBrier",
+    "TaskBrierSkill",
     "RocAuc",
     "ReliabilityDiagram",
     "BrierDecomposition",
@@ -45,6 +46,7 @@ __all__ = [
     "scores_at",
     "running_max",
     "sequential_brier",
+    "brier_skill_over_task_rate",
     "roc_auc_at_min_length",
     "reliability_diagram",
     "expected_calibration_error",
@@ -370,6 +372,101 @@ def sequential_brier(
         stop_time=_brier(stop, labels),
         stop_time_per_task={k: _brier(stop[tasks == k], labels[tasks == k]) for k in task_list},
         task_min_length={int(k): int(v) for k, v in task_min_length.items()},
+    )
+
+
+@dataclass
+class TaskBrierSkill:
+    """Brier skill over each task's base rate: what a predictor adds beyond knowing the task.
+
+    Attributes:
+        skill: ``1 - brier / base_brier`` (``nan`` when ``base_brier == 0``); > 0 means the
+            predictor beats the per-task base-rate predictor, 0 ties it, < 0 loses to it.
+        brier: Brier of the predictor at the chosen time, over all episodes.
+        base_brier: Brier of the predictor that outputs ``base_rate[task of i]`` for episode ``i``.
+        per_task: ``{task: 1 - brier_k / base_brier_k}`` (``nan`` where ``base_brier_k == 0``).
+        base_rate: ``{task: the rate used}``.
+        oracle_tasks: tasks whose rate was taken from the evaluated episodes themselves.
+    """
+
+    skill: float
+    brier: float
+    base_brier: float
+    per_task: dict[int, float]
+    base_rate: dict[int, float]
+    oracle_tasks: list[int]
+
+
+def _skill(brier: float, base: float) -> float:
+    return 1.0 - brier / base if base > 0 else math.nan
+
+
+def brier_skill_over_task_rate(
+    success_prob: ArrayLike,
+    mask: ArrayLike,
+    success: ArrayLike,
+    task_id: ArrayLike | None = None,
+    *,
+    base_rate: Mapping[int, float] | None = None,
+    at: float | str = "stop",
+    task_min_length: Mapping[int, int] | None = None,
+) -> TaskBrierSkill:
+    """Brier skill score against the per-task base-rate predictor, at one time.
+
+    ``skill = 1 - sum_i (f_i(t_i) - y_i)^2 / sum_i (r_{k(i)} - y_i)^2`` with ``t_i`` as in
+    :func:`scores_at` and ``r_k`` the base rate of task ``k``. Unlike a skill over one pooled
+    rate, a predictor gets no credit for telling easy tasks from hard ones: it must read the
+    episode.
+
+    Which rate: ``base_rate[k]`` where given (for tasks seen in training, their training
+    success rate: what a monitor of that task knows beforehand). A task missing from
+    ``base_rate`` (or all tasks, with ``None``) gets the *oracle* rate, the success rate of its
+    evaluated episodes: no method knows it for an unseen task, so ``skill > 0`` there means the
+    history adds more than knowing the task's true rate. The oracle rate is the best constant
+    per task, so on those tasks ``skill <= 0`` for any predictor constant within a task.
+
+    Args:
+        success_prob: ``[B, T]`` (or ``[B, T, 1]``) P(success) in [0, 1].
+        mask: ``[B, T]`` bool padding mask.
+        success: ``[B]`` labels in {0, 1}.
+        task_id: ``[B]`` task ids; ``None``: one task.
+
+    Keyword Args:
+        base_rate: ``{task: rate in [0, 1]}``; tasks not in it get the oracle rate.
+        at: ``"stop"`` (each task's minimum length, the default), ``"end"`` or a time quantile.
+        task_min_length: ``{task: T_k}`` for ``"stop"``; defaults to this batch's minimum.
+
+    Examples:
+        >>> import numpy as np
+        >>> prob = np.array([[0.9], [0.1], [0.6], [0.4]])
+        >>> mask = np.ones((4, 1), dtype=bool)
+        >>> res = brier_skill_over_task_rate(prob, mask, np.array([1, 0, 1, 0]), np.array([0, 0, 1, 1]))
+        >>> round(res.skill, 4), res.oracle_tasks   # squared errors 0.02 + 0.32 against 0.5 + 0.5
+        (0.66, [0, 1])
+        >>> round(brier_skill_over_task_rate(prob, mask, np.array([1, 0, 1, 0]), np.array([0, 0, 1, 1]),
+        ...                                  base_rate={0: 0.5, 1: 0.9}).per_task[1], 4)   # 0.32 vs 0.82
+        0.6098
+    """
+    fn = "brier_skill_over_task_rate"
+    prob, mask, lengths, labels, tasks = _validate(fn, "success_prob", success_prob, mask, success, task_id, True)
+    prob = _gather(prob, _time_index(lengths, tasks, at, task_min_length, f"{fn}: "))
+    task_list = [int(k) for k in np.unique(tasks)]
+    given = {} if base_rate is None else {int(k): float(v) for k, v in base_rate.items()}
+    bad = {k: v for k, v in given.items() if not 0.0 <= v <= 1.0}
+    if bad:
+        raise ValueError(f"{fn}: base_rate must lie in [0, 1], got {bad}")
+    oracle = [k for k in task_list if k not in given]
+    rates = {k: given[k] if k in given else float(labels[tasks == k].mean()) for k in task_list}
+    base = np.array([rates[int(k)] for k in tasks])
+    squared, base_squared = (prob - labels) ** 2, (base - labels) ** 2
+    return TaskBrierSkill(
+        skill=_skill(float(squared.mean()), float(base_squared.mean())),
+        brier=float(squared.mean()),
+        base_brier=float(base_squared.mean()),
+        per_task={k: _skill(float(squared[tasks == k].mean()), float(base_squared[tasks == k].mean()))
+                  for k in task_list},
+        base_rate=rates,
+        oracle_tasks=oracle,
     )
 
 

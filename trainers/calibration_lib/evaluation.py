@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -17,6 +17,7 @@ from tensordict import TensorDictBase
 from torchrl_tdqc.conformal import FunctionalConformalBand, min_calibration_size, sweep_alpha
 from torchrl_tdqc.metrics import (
     brier_decomposition,
+    brier_skill_over_task_rate,
     expected_calibration_error,
     roc_auc_at_min_length,
     sequential_brier,
@@ -55,6 +56,7 @@ def split_metrics(
     *,
     quantiles: Sequence[float],
     ece_bins: int = 12,
+    base_rate: Mapping[int, float] | None = None,
 ) -> dict[str, Any]:
     """Every number of one split.
 
@@ -62,8 +64,14 @@ def split_metrics(
     ``brier_q`` ``{q: Brier}``, ``ece_stop``, ``ece_q``, ``calibration``/``refinement`` (the
     two-term decomposition at stop time), ``roc_auc`` (pooled ROC-AUC of the max failure score
     before each task's minimum length, failure = positive), ``roc_auc_task_mean``,
-    ``roc_auc_by_end``, ``num_episodes``, ``success_rate``. Brier and ECE entries are absent
-    without ``success_prob`` (SAFE-MLP). A one-class split gives ``nan`` ROC-AUC.
+    ``roc_auc_task_mean_first_step`` and ``roc_auc_task_mean_at_stop`` (within tasks, the score at step 0
+    and at the stop time rather than the max so far), ``roc_auc_per_task``, ``roc_auc_by_end``, ``num_episodes``, ``success_rate``, and ``brier_skill_task`` (Brier skill at
+    stop time over each task's base rate, :func:`~torchrl_tdqc.metrics.brier_skill_over_task_rate`;
+    ``base_rate`` gives the rates of the tasks seen in training, the seen-train per-task success
+    rates; tasks not in it, the unseen ones, get the oracle rate of the evaluated episodes, so a
+    positive skill there means the history adds more than knowing the task's true rate). Brier
+    and ECE entries are absent without ``success_prob`` (SAFE-MLP). A one-class split gives
+    ``nan`` ROC-AUC.
     """
     mask, success, task = arrays["mask"], arrays["success"], arrays["task_id"]
     out: dict[str, Any] = {"num_episodes": int(len(success)), "success_rate": float(success.mean())}
@@ -80,13 +88,24 @@ def split_metrics(
         decomposition = brier_decomposition(success_prob, mask, success, task, at="stop", num_bins=ece_bins)
         out["calibration"] = decomposition.calibration
         out["refinement"] = decomposition.refinement
+        skill = brier_skill_over_task_rate(success_prob, mask, success, task, base_rate=base_rate)
+        out["brier_skill_task"] = _clean(skill.skill)
+        # per-task entries only where defined (a one-class task under its oracle rate has none)
+        out["brier_skill_task_per_task"] = {str(k): float(v) for k, v in skill.per_task.items() if math.isfinite(v)}
+        out["base_rate_oracle_tasks"] = [int(k) for k in skill.oracle_tasks]
     with warnings.catch_warnings():
         # a split with one class gives nan, recorded as such
         warnings.simplefilter("ignore", UserWarning)
         roc = roc_auc_at_min_length(failure_score, mask, success, task, quantiles=quantiles)
     out["roc_auc"] = _clean(roc.pooled)
     out["roc_auc_task_mean"] = _clean(roc.task_mean)
+    out["roc_auc_per_task"] = {str(k): float(v) for k, v in roc.per_task.items() if math.isfinite(v)}  # both outcomes
     out["roc_auc_by_end"] = _clean(roc.by_end_pooled)
+    # within tasks, the score *at* the first and the last common step instead of the max so far:
+    # tells whether the running max (an early high score) or the predictor limits the ranking
+    for q, name in ((0.0, "first_step"), (1.0, "at_stop")):
+        if q in roc.at_quantile_task_mean:
+            out[f"roc_auc_task_mean_{name}"] = _clean(roc.at_quantile_task_mean[q])
     out["task_min_length"] = {str(k): v for k, v in roc.task_min_length.items()}
     return out
 

@@ -33,6 +33,7 @@ from torchrl_tdqc.training import predict_padded
 
 from .evaluation import conformal_metrics, cumulative_score, split_arrays, split_metrics
 from .methods import METHODS, MethodSpec
+from .reference import fit_first_step_reference
 from .training import fit_learned
 
 __all__ = ["Job", "run_job", "dataset_cache_clear"]
@@ -154,6 +155,17 @@ def _fit_untrained(spec: MethodSpec, train: TensorDictBase):
     return score, {}
 
 
+def _fit_reference(spec: MethodSpec, train: TensorDictBase, seed: int):
+    """The first-step reference, fitted per task on the training episodes (see :mod:`calibration_lib.reference`)."""
+    predict = fit_first_step_reference(spec.reference_model, spec.in_key, train, seed=seed)
+
+    def score(padded: TensorDictBase) -> _Scored:
+        prob = predict(padded)
+        return _Scored(prob, 1.0 - prob)
+
+    return score, {"reference": f"{spec.reference_model} on step-0 {spec.in_key}, one classifier per task"}
+
+
 def _learned_scorer(spec: MethodSpec, predictor: torch.nn.Module):
     def score(padded: TensorDictBase) -> _Scored:
         value = predict_padded(predictor, padded)
@@ -193,6 +205,8 @@ def run_job(job: Job) -> dict[str, Any]:
             quantiles=quantiles, progress=job.progress, desc=f"seed {job.seed} {job.label}",
         )
         score = _learned_scorer(spec, predictor)
+    elif spec.family == "reference":
+        score, training = _fit_reference(spec, train, seed=job.seed)
     else:
         score, training = _fit_untrained(spec, train)
 
@@ -205,9 +219,12 @@ def run_job(job: Job) -> dict[str, Any]:
             sets[f"cross:{suite}"] = (cross, split_arrays(cross))
 
     scored = {name: score(padded) for name, (padded, _) in sets.items()}
+    # the seen-train per-task rates; unseen tasks are not in them (their skill uses the oracle rate)
+    train_labels, train_tasks = train.get("success")[:, 0].reshape(-1).float(), train.get("task_id")[:, 0].reshape(-1)
+    seen_rates = {int(k): float(train_labels[train_tasks == k].mean()) for k in torch.unique(train_tasks).tolist()}
     splits = {
         name: split_metrics(scored[name].success_prob, scored[name].failure_score, arrays, quantiles=quantiles,
-                            ece_bins=ece_bins)
+                            ece_bins=ece_bins, base_rate=seen_rates if name == "val_seen" else None)
         for name, (_, arrays) in sets.items()
     }
     result: dict[str, Any] = {

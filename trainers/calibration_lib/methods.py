@@ -11,6 +11,8 @@ Families:
   paper's Brier figure);
 - ``"static"``: one of the five token-probability scores, mapped to P(success) by
   :class:`~torchrl_tdqc.modules.StaticSuccessScorer` (isotonic map fitted on training steps);
+- ``"reference"``: the first-step reference (:mod:`calibration_lib.reference`), a per-task
+  scikit-learn classifier on step 0's inputs, a yardstick for the within-task table;
 - ``"learned"``: a predictor trained on the training episodes, with a loss described by
   ``estimator`` (``"td0"``: TDQC, ``"td1"``: Monte-Carlo, the BCE baselines,
   ``"td_lambda"``), ``loss_function`` and ``num_bins`` (categorical TD), or
@@ -24,6 +26,7 @@ from typing import Iterable, Literal
 __all__ = [
     "MethodSpec",
     "METHODS",
+    "REFERENCE_GROUP",
     "MAIN_METHODS",
     "ABLATION_METHODS",
     "resolve_methods",
@@ -38,11 +41,12 @@ class MethodSpec:
     Attributes:
         name: registry name (used in configs, file names and ``results.json``).
         display: the paper's name, used in tables and figures.
-        family: ``"constant"``, ``"static"`` or ``"learned"``.
+        family: ``"constant"``, ``"static"``, ``"reference"`` or ``"learned"``.
         group: the table section the method sits in.
         in_key: the per-step signal the method reads (``None`` for the constant predictor).
         predictor: ``"gru"``, ``"lstm"`` or ``"mlp"`` for learned methods.
         static_kind: the static score (one of ``torchrl_tdqc.modules.STATIC_SCORES``).
+        reference_model: the first-step reference's classifier (``"logistic"`` or ``"forest"``).
         loss: ``"tdqc"`` (:class:`~torchrl_tdqc.objectives.TDQCLoss`) or ``"safe_cumulative"``.
         estimator: ``"td0"``, ``"td1"`` or ``"td_lambda"`` (TDQC loss only).
         loss_function: ``"l2"`` or ``"bce"`` (TDQC loss only).
@@ -60,11 +64,12 @@ class MethodSpec:
 
     name: str
     display: str
-    family: Literal["constant", "static", "learned"]
+    family: Literal["constant", "static", "reference", "learned"]
     group: str
     in_key: str | None = None
     predictor: Literal["gru", "lstm", "mlp"] | None = None
     static_kind: str | None = None
+    reference_model: str | None = None
     loss: Literal["tdqc", "safe_cumulative"] | None = None
     estimator: Literal["td0", "td1", "td_lambda"] | None = None
     loss_function: Literal["l2", "bce"] | None = None
@@ -83,6 +88,8 @@ class MethodSpec:
 
 
 _STATIC = "Static Predictors"
+#: The table group of the first-step references (never bold: they are yardsticks, not monitors).
+REFERENCE_GROUP = "Reference (per task, first step only)"
 _WHITE = "Learned Predictors (white box)"
 _BLACK = "Learned predictors (black box)"
 _ABLATION = "Ablations of RNN-TDQC (black box)"
@@ -90,6 +97,11 @@ _ABLATION = "Ablations of RNN-TDQC (black box)"
 
 def _static(name: str, display: str) -> MethodSpec:
     return MethodSpec(name=name, display=display, family="static", group=_STATIC, in_key="token_probs", static_kind=name)
+
+
+def _reference(name: str, display: str, in_key: str, model: str) -> MethodSpec:
+    return MethodSpec(name=name, display=display, family="reference", group=REFERENCE_GROUP, in_key=in_key,
+                      reference_model=model)
 
 
 def _safe_rnn(name: str, display: str, **kwargs) -> MethodSpec:
@@ -118,6 +130,8 @@ _ALL: tuple[MethodSpec, ...] = (
     _static("running_avg_prob", "Running Avg prob."),
     _static("avg_entropy", "Avg entropy"),
     _static("running_avg_entropy", "Running Avg entropy"),
+    _reference("first_step_logistic", "Step-0 features, logistic regression", "features", "logistic"),
+    _reference("first_step_forest", "Step-0 observation, random forest", "observation", "forest"),
     _safe_rnn("SAFE-RNN", "SAFE-RNN", estimator="td1", loss_function="bce"),
     _safe_rnn("SAFE-RNN-TDQC", "SAFE-RNN-TDQC (Ours)", estimator="td0", loss_function="l2", twin="SAFE-RNN"),
     _mlp("SAFE-MLP", "SAFE-MLP", loss="safe_cumulative", has_brier=False, select_by="roc_auc"),

@@ -16,7 +16,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 from scipy import stats
 
-from .methods import METHODS, MethodSpec
+from .methods import METHODS, REFERENCE_GROUP, MethodSpec
 
 __all__ = [
     "SPLIT_TITLES",
@@ -31,6 +31,9 @@ __all__ = [
     "spearman_ece_vs_brier",
     "failed_fraction_table",
 ]
+
+# Rows that are never bold: the baseline and the first-step references are yardsticks, not monitors.
+_NOT_RANKED = ("Baseline", REFERENCE_GROUP)
 
 #: Column titles of the evaluated splits.
 SPLIT_TITLES = {"val_seen": "Seen", "unseen": "Unseen"}
@@ -112,7 +115,7 @@ def table_markdown(
     """A markdown table in the paper's layout: group | method | one column per split; best in bold."""
     bests = {}
     for split in splits:
-        means = [r[split][0] for r in rows if r[split] is not None and r["group"] not in ("Baseline",)]
+        means = [r[split][0] for r in rows if r[split] is not None and r["group"] not in _NOT_RANKED]
         means = _finite(means)
         if means:
             bests[split] = min(means) if best == "min" else max(means)
@@ -125,7 +128,7 @@ def table_markdown(
         cells = []
         for split in splits:
             text = _cell(r[split], digits)
-            if r[split] is not None and split in bests and r["group"] != "Baseline" and (
+            if r[split] is not None and split in bests and r["group"] not in _NOT_RANKED and (
                 round(r[split][0], digits) == round(bests[split], digits)
             ):
                 text = f"**{text}**"
@@ -315,6 +318,41 @@ def _fraction_variant(fraction: float) -> str | None:
     return None if fraction >= 1.0 else f"failed_fraction={fraction:g}"
 
 
+def pooled_within_markdown(
+    results: Sequence[Mapping[str, Any]], methods: Sequence[str], splits: Sequence[str]
+) -> tuple[str, list[dict[str, Any]]]:
+    """Pooled and within-task numbers side by side, per split: ROC-AUC x 100 pooled | within
+    tasks, Brier | Brier skill over the per-task base rate (seed means ± std)."""
+    columns = (("roc_auc", 100.0, 2), ("roc_auc_task_mean", 100.0, 2), ("brier_stop", 1.0, 3),
+               ("brier_skill_task", 1.0, 3))
+    tables = {metric: metric_table(results, metric, methods, splits, scale=scale) for metric, scale, _ in columns}
+    titles = ("ROC-AUC pooled ↑", "ROC-AUC within tasks ↑", "Brier ↓", "Brier skill over task rate ↑")
+    header = "| | Method | " + " | ".join(f"{split_title(s)}: {t}" for s in splits for t in titles) + " |"
+    lines = [
+        "**Pooled against within-task numbers** (ROC-AUC x 100 at the per-task minimum length, pooled and "
+        "averaged over tasks with both outcomes; Brier at stop time and its skill over each task's base "
+        "rate: the seen-train rate on seen tasks, the oracle rate of the evaluated episodes on unseen ones; "
+        "mean ± std over evaluation seeds)",
+        "",
+        header,
+        "|---|---|" + "---|" * (len(splits) * len(columns)),
+    ]
+    rows, previous_group = [], None
+    for i, name in enumerate(methods):
+        spec = METHODS[name]
+        group = spec.group if spec.group != previous_group else ""
+        previous_group = spec.group
+        cells, row = [], {"method": name, "display": spec.display, "group": spec.group}
+        for split in splits:
+            for metric, _, digits in columns:
+                cell = tables[metric][i][split]
+                row[f"{split}:{metric}"] = cell
+                cells.append(_cell(cell, digits))
+        rows.append(row)
+        lines.append(f"| {group} | {spec.display} | " + " | ".join(cells) + " |")
+    return "\n".join(lines), rows
+
+
 # ----------------------------------------------------------------------------------------
 # The whole report
 # ----------------------------------------------------------------------------------------
@@ -381,6 +419,23 @@ def build_report(
                              "length, averaged over tasks with both outcomes)", arrow="↑", digits=2, best="max")
     files["roc_auc_task_mean_table.md"] = task_md + "\n"
     files["roc_auc_task_mean_table.csv"] = table_csv(task_rows, splits, metric="roc_auc_task_mean_x100")
+    skill_rows = metric_table(results, "brier_skill_task", methods, splits)
+    skill_md = table_markdown(skill_rows, splits, title="Brier skill over each task's base rate at stop time "
+                              "(1 - Brier / Brier of the per-task rate: seen-train rate on seen tasks, oracle rate "
+                              "of the evaluated episodes on unseen tasks; > 0: the history adds to knowing the "
+                              "task)", arrow="↑", digits=3, best="max")
+    files["brier_skill_task_table.md"] = skill_md + "\n"
+    files["brier_skill_task_table.csv"] = table_csv(skill_rows, splits, metric="brier_skill_task")
+    side_md, side_rows = pooled_within_markdown(results, methods, splits)
+    files["pooled_vs_within_task.md"] = side_md + "\n"
+    # which score the within-task ranking is read from: the running max, or the score at one step
+    timing_rows = {name: metric_table(results, f"roc_auc_task_mean_{name}", methods, splits, scale=100.0)
+                   for name in ("first_step", "at_stop")}
+    files["roc_auc_task_mean_by_time.md"] = "\n\n".join(
+        table_markdown(rows, splits, title=f"ROC-AUC x 100 within tasks, score {what} (not the max so far)",
+                       arrow="↑", digits=2, best="max")
+        for rows, what in ((timing_rows["first_step"], "at step 0"), (timing_rows["at_stop"], "at the stop time"))
+    ) + "\n"
     tests = paired_tests(results, pairs, splits)
     tests_md = tests_markdown(tests)
     files["paired_tests.md"] = tests_md + "\n"
@@ -394,11 +449,15 @@ def build_report(
         f"Spearman rho, ECE vs sequential Brier over (method, split, quantile) seed means: "
         f"{ece_brier['rho']:.3f} (p = {_p(ece_brier['p_value'])}, {len(ece_brier['points'])} points)"
     )
-    sections = [brier_md, roc_md, task_md, tests_md, corr_md, ece_md]
+    sections = [brier_md, roc_md, task_md, skill_md, side_md, tests_md, corr_md, ece_md]
     summary: dict[str, Any] = {
         "brier_table": brier_rows,
         "roc_auc_table": roc_rows,
         "roc_auc_task_mean_table": task_rows,
+        "brier_skill_task_table": skill_rows,
+        "pooled_vs_within_task": side_rows,
+        "roc_auc_task_mean_first_step_table": timing_rows["first_step"],
+        "roc_auc_task_mean_at_stop_table": timing_rows["at_stop"],
         "paired_tests": tests,
         "spearman_roc_auc_vs_brier": roc_brier,
         "spearman_ece_vs_brier": ece_brier,

@@ -20,6 +20,8 @@ methods:
   - running_avg_prob
   - avg_entropy
   - running_avg_entropy
+  - first_step_logistic    # references for the within-task table: a per-task classifier on step 0 alone
+  - first_step_forest
   - SAFE-RNN
   - SAFE-RNN-TDQC
   - SAFE-MLP

@@ -1,0 +1,120 @@
+"""The first-step reference: a per-task classifier on an episode's first step alone.
+
+Not a monitor (it never updates after step 0) but a yardstick for the within-task table: with
+deterministic physics and a greedy policy an episode's outcome is a function of its initial
+state, so a plain scikit-learn classifier on step-0 inputs shows how much within-task signal
+there is to find. One classifier per task:
+
+- a task with training episodes (a seen task) is fitted on them and predicts the evaluated
+  episodes (val-seen): the same split as every other method;
+- a task without training episodes (unseen, cross-suite) is cross-validated within its
+  evaluated episodes (stratified ``k``-fold, ``k = min(5, smaller class size)``, shuffled with
+  the job's seed): it uses those tasks' labels, which no monitor has, so on unseen tasks the
+  row is an upper reference, not a competitor.
+
+A task with one outcome only (in training, or among its evaluated episodes when
+cross-validated) gets that outcome's rate, constant. The prediction is held over the whole
+episode: ``[B, T]`` P(success) equal to the step-0 prediction.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from sklearn.ensemble import RandomForestClassifier
+from sklearn.linear_model import LogisticRegression
+from sklearn.model_selection import StratifiedKFold
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+from tensordict import TensorDictBase
+
+__all__ = ["REFERENCE_MODELS", "make_classifier", "first_step_inputs", "fit_first_step_reference"]
+
+#: The classifiers a reference method can name.
+REFERENCE_MODELS = ("logistic", "forest")
+
+
+def make_classifier(model: str, seed: int):
+    """A fresh scikit-learn classifier: standardised L2 logistic regression, or a random forest."""
+    if model == "logistic":
+        return make_pipeline(StandardScaler(), LogisticRegression(C=1.0, max_iter=2000))
+    if model == "forest":
+        return RandomForestClassifier(n_estimators=200, min_samples_leaf=2, random_state=seed, n_jobs=1)
+    raise ValueError(f"reference model {model!r}; expected one of {REFERENCE_MODELS}")
+
+
+def first_step_inputs(padded: TensorDictBase, in_key: str) -> np.ndarray:
+    """``[B, D]``: ``padded[in_key]`` at step 0, flattened (padded episodes start at step 0)."""
+    values = padded.get(in_key)[:, 0]
+    return values.reshape(values.shape[0], -1).double().numpy()
+
+
+def _labels_tasks(padded: TensorDictBase) -> tuple[np.ndarray, np.ndarray]:
+    return (padded.get("success")[:, 0].reshape(-1).numpy().astype(np.int64),
+            padded.get("task_id")[:, 0].reshape(-1).numpy().astype(np.int64))
+
+
+def _fit(model: str, seed: int, x_fit: np.ndarray, y_fit: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """``x -> P(success)`` of a classifier fitted on one task (its rate when one outcome only)."""
+    if y_fit.min() == y_fit.max():
+        rate = float(y_fit[0])
+        return lambda x: np.full(len(x), rate)
+    clf = make_classifier(model, seed).fit(x_fit, y_fit)
+    column = list(clf.classes_).index(1)
+    return lambda x: clf.predict_proba(x)[:, column]
+
+
+def _cross_validated(model: str, seed: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    smaller = int(min(y.sum(), len(y) - y.sum()))
+    if smaller < 2:
+        return np.full(len(y), float(y.mean()))
+    out = np.empty(len(y))
+    folds = StratifiedKFold(n_splits=min(5, smaller), shuffle=True, random_state=seed)
+    for fit, held in folds.split(x, y):
+        out[held] = _fit(model, seed, x[fit], y[fit])(x[held])
+    return out
+
+
+def fit_first_step_reference(
+    model: str, in_key: str, train: TensorDictBase, *, seed: int
+) -> Callable[[TensorDictBase], np.ndarray]:
+    """Fits one classifier per training task; returns ``padded -> [B, T] P(success)``.
+
+    Args:
+        model: ``"logistic"`` or ``"forest"`` (:func:`make_classifier`).
+        in_key: the per-step input read at step 0 (``"features"``, ``"token_probs"``, ``"observation"``).
+        train: ``[B, T]`` padded training episodes.
+
+    Keyword Args:
+        seed: seeds the forest and the cross-validation folds.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> x = torch.randn(40, 3, 2); y = (x[:, 0, 0] > 0).float()
+        >>> td = TensorDict({"features": x, "success": y[:, None].expand(40, 3),
+        ...                  "task_id": torch.zeros(40, 3, dtype=torch.int64)}, [40, 3])
+        >>> predict = fit_first_step_reference("logistic", "features", td[:30], seed=0)
+        >>> prob = predict(td[30:])
+        >>> prob.shape, bool(((prob[:, 0] > 0.5) == (y[30:].numpy() > 0)).mean() >= 0.8)
+        ((10, 3), True)
+    """
+    if model not in REFERENCE_MODELS:
+        raise ValueError(f"reference model {model!r}; expected one of {REFERENCE_MODELS}")
+    x_train = first_step_inputs(train, in_key)
+    y_train, t_train = _labels_tasks(train)
+    fitted = {int(k): _fit(model, seed, x_train[t_train == k], y_train[t_train == k]) for k in np.unique(t_train)}
+
+    def predict(padded: TensorDictBase) -> np.ndarray:
+        x = first_step_inputs(padded, in_key)
+        y, tasks = _labels_tasks(padded)
+        prob = np.empty(len(y))
+        for k in np.unique(tasks):
+            rows = tasks == k
+            if int(k) in fitted:
+                prob[rows] = fitted[int(k)](x[rows])
+            else:
+                prob[rows] = _cross_validated(model, seed, x[rows], y[rows])
+        return np.repeat(prob[:, None], padded.batch_size[1], axis=1)
+
+    return predict
