@@ -23,10 +23,17 @@ class BCConfig:
 
     The defaults are the honest difficulty knobs that give a VLA-like success mix on
     mt10: few demonstrations, a small MLP, a short training run.
+
+    ``task_num_demos`` (``{task: n}``) gives some tasks another number of demonstrations than
+    ``num_demos`` (what a deployment has when some tasks were demonstrated less): task ``k``
+    trains on the first ``n`` of its demonstrations (MetaWorld's training variations in order,
+    as :func:`envs.demos.record_demos` plays them). ``steps`` is the checkpoint: fewer steps is
+    an earlier policy. Both are in :meth:`name`, so a policy's cache key says how it was made.
     """
 
     suite: str = "mt10"
     num_demos: int = 5
+    task_num_demos: dict[str, int] = field(default_factory=dict)
     action_noise: float = 0.0
     hidden_sizes: list[int] = field(default_factory=lambda: [64, 64])
     steps: int = 3000
@@ -35,12 +42,39 @@ class BCConfig:
     weight_decay: float = 0.01
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        # plain containers (a Hydra config passes DictConfig/ListConfig), so asdict() is JSON-ready
+        self.task_num_demos = {str(k): int(v) for k, v in dict(self.task_num_demos or {}).items()}
+        self.hidden_sizes = [int(h) for h in self.hidden_sizes]
+
     def name(self) -> str:
         hidden = "x".join(map(str, self.hidden_sizes))
+        # only a non-default per-task count extends the name, so existing caches keep their keys
+        per_task = "".join(f"-{t.removesuffix('-v3')}{n}" for t, n in sorted(self.task_demo_counts().items())
+                           if n != self.num_demos)
         return (
-            f"{self.suite}-n{self.num_demos}-noise{self.action_noise:g}-mlp{hidden}-steps{self.steps}"
+            f"{self.suite}-n{self.num_demos}{per_task}-noise{self.action_noise:g}-mlp{hidden}-steps{self.steps}"
             f"-bs{self.batch_size}-lr{self.lr:g}-wd{self.weight_decay:g}-seed{self.seed}"
         )
+
+    def task_demo_counts(self) -> dict[str, int]:
+        """``{task: demonstrations}`` for every task of the suite; checks ``task_num_demos``.
+
+        Examples:
+            >>> BCConfig(task_num_demos={"reach-v3": 2}).task_demo_counts()["reach-v3"]
+            2
+        """
+        tasks = suite_tasks(self.suite)
+        unknown = sorted(set(self.task_num_demos) - set(tasks))
+        if unknown:
+            raise ValueError(f"BCConfig.task_num_demos: unknown tasks {unknown} for suite {self.suite!r}; "
+                             f"expected some of {list(tasks)}")
+        counts = {t: int(self.task_num_demos.get(t, self.num_demos)) for t in tasks}
+        bad = {t: n for t, n in counts.items() if not 1 <= n <= 50}
+        if bad or not 1 <= int(self.num_demos) <= 50:
+            raise ValueError(f"BCConfig: demonstrations per task must lie in [1, 50], got num_demos="
+                             f"{self.num_demos} and task_num_demos {bad}")
+        return counts
 
 
 def train_token_policy(demos: TensorDictBase, config: BCConfig, *, progress: bool = True) -> TokenPolicy:
@@ -70,6 +104,23 @@ def train_token_policy(demos: TensorDictBase, config: BCConfig, *, progress: boo
     return policy
 
 
+def _select_demos(config: BCConfig) -> TensorDictBase:
+    """The demonstrations of ``config``: the first ``n_k`` demos of each task ``k``."""
+    counts = config.task_demo_counts()
+    most = max(counts.values())
+    demos = load_demos(config.suite, num_demos=most, action_noise=config.action_noise)
+    if all(n == most for n in counts.values()):
+        return demos
+    # demo ids run task by task, in recording order: the rank of a demo within its task
+    task_id, demo = demos["task_id"], demos["demo"]
+    first_demo = torch.zeros(int(task_id.max()) + 1, dtype=torch.int64)
+    for k in torch.unique(task_id).tolist():
+        first_demo[k] = demo[task_id == k].min()
+    rank = demo - first_demo[task_id]
+    limit = torch.tensor([counts[t] for t in suite_tasks(config.suite)], dtype=torch.int64)
+    return demos[rank < limit[task_id]]
+
+
 def policy_path(config: BCConfig) -> Path:
     """Where the policy of ``config`` is cached."""
     return cache_path("policies", config.name() + ".pt")
@@ -85,7 +136,7 @@ def load_or_train_policy(config: BCConfig | None = None, *, retrain: bool = Fals
     path = policy_path(config)
     if retrain or not path.is_file():
         announce(f"building token policy {config.name()} at {path}")
-        demos = load_demos(config.suite, num_demos=config.num_demos, action_noise=config.action_noise)
+        demos = _select_demos(config)
         torch.set_num_threads(1)
         policy = train_token_policy(demos, config)
         policy.save(path, extra={"bc_config": json.loads(json.dumps(asdict(config)))})

@@ -23,8 +23,13 @@ def dataset_path(
     num_episodes: int = 50,
     seed: int = 0,
     max_steps: int = MAX_STEPS,
+    obs_noise: float = 0.0,
+    action_noise: float = 0.0,
 ) -> Path:
     """Where the dataset of these settings is cached (the policy's own suite drives the actions).
+
+    Deployment noise extends the name (``-obsnoise0.01``, ``-actnoise0.1``) only when it is on,
+    so a noise-free dataset keeps its key.
 
     Examples:
         >>> dataset_path("mt10").name
@@ -33,8 +38,10 @@ def dataset_path(
     policy_config = policy_config or BCConfig(suite=suite)
     all_tasks = suite_tasks(suite)
     which = "all" if tasks is None or list(tasks) == list(all_tasks) else "+".join(t.removesuffix("-v3") for t in tasks)
+    noise = (f"-obsnoise{float(obs_noise):g}" if obs_noise else "") + (
+        f"-actnoise{float(action_noise):g}" if action_noise else "")
     return cache_path(
-        "datasets", f"{suite}-{which}-ep{num_episodes}-seed{seed}-max{max_steps}-by-{policy_config.name()}"
+        "datasets", f"{suite}-{which}-ep{num_episodes}-seed{seed}-max{max_steps}{noise}-by-{policy_config.name()}"
     )
 
 
@@ -51,6 +58,8 @@ def rollout_dataset(
     shard_size: int = 10,
     offline: bool = False,
     progress: bool = True,
+    obs_noise: float = 0.0,
+    action_noise: float = 0.0,
 ) -> Path:
     """The cached rollout dataset of the policy of ``policy_config`` on ``suite``; collected if missing.
 
@@ -63,6 +72,8 @@ def rollout_dataset(
         tasks, num_episodes, seed, max_steps: the plan and env (see :func:`envs.rollouts.collect_dataset`).
         num_workers, frames_per_batch, shard_size: the collector and the resumable shards.
         offline (bool): never build anything; a missing dataset raises ``FileNotFoundError``.
+        obs_noise, action_noise (float): deployment sensor and actuation noise
+            (:class:`envs.factory.MetaWorldSchedule`); in the cache key and the metadata.
 
     Returns:
         the dataset folder, readable with :func:`torchrl_tdqc.data.load_dataset`.
@@ -79,7 +90,8 @@ def rollout_dataset(
             f"{suite!r}; the task one-hot is per suite, so train a policy on {suite!r} (BCConfig(suite={suite!r}))"
         )
     path = dataset_path(
-        suite, policy_config=policy_config, tasks=tasks, num_episodes=num_episodes, seed=seed, max_steps=max_steps
+        suite, policy_config=policy_config, tasks=tasks, num_episodes=num_episodes, seed=seed, max_steps=max_steps,
+        obs_noise=obs_noise, action_noise=action_noise,
     )
     if (path / "metadata.json").is_file():
         return path
@@ -101,5 +113,7 @@ def rollout_dataset(
         policy_hash=checkpoint_hash(checkpoint),
         metadata=dict(policy_checkpoint=str(checkpoint), bc_config=asdict(policy_config)),
         progress=progress,
+        obs_noise=obs_noise,
+        action_noise=action_noise,
     )
     return path

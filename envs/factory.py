@@ -126,6 +126,13 @@ class MetaWorldSchedule(gym.Env):
         repeat (bool): once the schedule is played, ``True`` plays its last entry again
             with the same index (a fixed-variation env), ``False`` plays it again with
             ``"episode_index"`` = -1 (surplus episodes a collector can drop).
+        obs_noise (float): deployment sensor noise: std of Gaussian noise added to every
+            observation the env returns (what the policy sees and the dataset stores). 0: none.
+        action_noise (float): deployment actuation noise: std of Gaussian noise added to the
+            action before MetaWorld executes it (clipped to ``[-1, 1]``). 0: none.
+
+    The noise of an episode is drawn from a generator seeded by its variation seed, so the same
+    schedule and actions give the same episodes, noise included.
     """
 
     metadata = {"render_modes": []}
@@ -138,7 +145,14 @@ class MetaWorldSchedule(gym.Env):
         terminate_on_success: bool = True,
         max_steps: int = MAX_STEPS,
         repeat: bool = True,
+        obs_noise: float = 0.0,
+        action_noise: float = 0.0,
     ) -> None:
+        for name, value in (("obs_noise", obs_noise), ("action_noise", action_noise)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= float(value) < np.inf:
+                raise ValueError(f"MetaWorldSchedule: {name}={value!r}; expected a finite float >= 0")
+        self.obs_noise, self.action_noise = float(obs_noise), float(action_noise)
+        self._noise_rng = np.random.default_rng(0)
         self.suite_tasks = suite_tasks(suite)
         self.suite = suite
         self.schedule = list(schedule)
@@ -197,6 +211,12 @@ class MetaWorldSchedule(gym.Env):
         env = self.envs[spec.task]
         env.unwrapped.set_task(sample_variation(env.unwrapped, spec.variation_seed))
 
+    def _observe(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        obs = np.asarray(obs, dtype=np.float64)
+        if self.obs_noise > 0:
+            obs = obs + self._noise_rng.normal(0.0, self.obs_noise, size=obs.shape)
+        return self.observation_dict(obs)
+
     def observation_dict(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         """The dict observation for a raw 39-d MetaWorld observation of the current episode."""
         task_id = self.suite_tasks.index(self.current_task)
@@ -218,14 +238,20 @@ class MetaWorldSchedule(gym.Env):
             self._set_variation(spec)
         else:  # the last variation stays set (MetaWorld freezes it): play it again
             self.current_index = self.schedule[-1].episode if self.repeat else -1
+        # the noise stream is the episode's own (seeded by its variation): a replay replays its noise
+        spec = self.schedule[min(self._position, len(self.schedule) - 1)]
+        self._noise_rng = np.random.default_rng([int(spec.variation_seed), 0x6E6F697365])
         obs, _ = self.current.reset()
-        return self.observation_dict(obs), {"success": np.zeros(1, dtype=np.float32)}
+        return self._observe(obs), {"success": np.zeros(1, dtype=np.float32)}
 
     def step(self, action):
-        obs, reward, terminated, truncated, info = self.current.step(np.asarray(action, dtype=np.float64))
+        action = np.asarray(action, dtype=np.float64)
+        if self.action_noise > 0:
+            action = np.clip(action + self._noise_rng.normal(0.0, self.action_noise, size=action.shape), -1.0, 1.0)
+        obs, reward, terminated, truncated, info = self.current.step(action)
         # Fix 2: MetaWorld's success is a Python float; TorchRL's info reader needs a typed array.
         info = {"success": np.array([info["success"]], dtype=np.float32)}
-        return self.observation_dict(obs), float(reward), bool(terminated), bool(truncated), info
+        return self._observe(obs), float(reward), bool(terminated), bool(truncated), info
 
     def close(self) -> None:
         for env in self.envs.values():
@@ -239,8 +265,12 @@ def make_schedule_env(
     terminate_on_success: bool = True,
     max_steps: int = MAX_STEPS,
     repeat: bool = False,
+    obs_noise: float = 0.0,
+    action_noise: float = 0.0,
 ) -> TransformedEnv:
     """A TorchRL env playing ``schedule`` (see :class:`MetaWorldSchedule`), one episode per reset.
+
+    ``obs_noise`` and ``action_noise`` are the deployment noise of :class:`MetaWorldSchedule`.
 
     Returns:
         a :class:`~torchrl.envs.TransformedEnv` with entries ``"observation"`` ``[39]`` float32,
@@ -256,7 +286,8 @@ def make_schedule_env(
     if not isinstance(max_steps, int) or not 1 <= max_steps <= MAX_STEPS:
         raise ValueError(f"make_env: max_steps={max_steps!r}; expected an int in [1, {MAX_STEPS}]")
     gym_env = MetaWorldSchedule(
-        suite, schedule, terminate_on_success=terminate_on_success, max_steps=max_steps, repeat=repeat
+        suite, schedule, terminate_on_success=terminate_on_success, max_steps=max_steps, repeat=repeat,
+        obs_noise=obs_noise, action_noise=action_noise,
     )
     base = GymWrapper(gym_env, device="cpu")
     base.set_info_dict_reader(

@@ -84,6 +84,8 @@ def collect_episodes(
     terminate_on_success: bool = True,
     num_workers: int = 2,
     frames_per_batch: int = 500,
+    obs_noise: float = 0.0,
+    action_noise: float = 0.0,
 ) -> Iterator[TensorDict]:
     """Plays ``plan`` with ``policy`` and yields each finished episode ``[T]`` as it ends.
 
@@ -96,6 +98,7 @@ def collect_episodes(
         terminate_on_success (bool): end episodes at their first success.
         num_workers (int): collector worker processes.
         frames_per_batch (int): frames per collector batch, all workers together.
+        obs_noise, action_noise (float): deployment noise (see :class:`envs.factory.MetaWorldSchedule`).
     """
     plan = list(plan)
     if not plan:
@@ -104,7 +107,8 @@ def collect_episodes(
     shares = [plan[w::num_workers] for w in range(num_workers)]
     env_fns = [
         partial(
-            make_schedule_env, suite, share, max_steps=max_steps, terminate_on_success=terminate_on_success, repeat=False
+            make_schedule_env, suite, share, max_steps=max_steps, terminate_on_success=terminate_on_success, repeat=False,
+            obs_noise=obs_noise, action_noise=action_noise,
         )
         for share in shares
     ]
@@ -148,7 +152,7 @@ def collect_episodes(
         collector.shutdown()
 
 
-def _stamp(suite, tasks, num_episodes, seed, max_steps, terminate_on_success, policy_hash) -> dict[str, Any]:
+def _stamp(suite, tasks, num_episodes, seed, max_steps, terminate_on_success, policy_hash, deployment) -> dict[str, Any]:
     return dict(
         suite=suite,
         tasks=list(tasks),
@@ -157,6 +161,7 @@ def _stamp(suite, tasks, num_episodes, seed, max_steps, terminate_on_success, po
         max_steps=max_steps,
         terminate_on_success=terminate_on_success,
         policy_hash=policy_hash,
+        deployment=dict(deployment),
     )
 
 
@@ -187,6 +192,8 @@ def collect_dataset(
     metadata: dict[str, Any] | None = None,
     max_new_episodes: int | None = None,
     progress: bool = True,
+    obs_noise: float = 0.0,
+    action_noise: float = 0.0,
 ) -> Path | None:
     """Collects ``num_episodes`` labelled episodes per task and saves them as a dataset.
 
@@ -209,6 +216,8 @@ def collect_dataset(
         max_new_episodes (int, optional): stop after saving about this many new episodes
             (rounded up to whole shards), leaving the collection resumable; ``None`` runs to the end.
         progress (bool): show a tqdm bar with episodes and success rate.
+        obs_noise, action_noise (float): deployment noise (see :class:`envs.factory.MetaWorldSchedule`),
+            recorded in the metadata under ``"deployment"``.
 
     Returns:
         the dataset folder, or ``None`` if the collection stopped at ``max_new_episodes``.
@@ -229,11 +238,13 @@ def collect_dataset(
         raise ValueError(f"collect_dataset: shard_size={shard_size}; expected >= 1")
     path = Path(path)
     partial_dir = path.parent / f"{path.name}.partial"
-    stamp = _stamp(suite, tasks, num_episodes, seed, max_steps, terminate_on_success, policy_hash)
+    deployment = dict(obs_noise=float(obs_noise), action_noise=float(action_noise))
+    stamp = _stamp(suite, tasks, num_episodes, seed, max_steps, terminate_on_success, policy_hash, deployment)
     partial_dir.mkdir(parents=True, exist_ok=True)
     stamp_file = partial_dir / "collection.json"
     if stamp_file.is_file():
         previous = json.loads(stamp_file.read_text())
+        previous.setdefault("deployment", dict(obs_noise=0.0, action_noise=0.0))  # stamps from before the knob
         if previous != stamp:
             diff = {k: (previous.get(k), v) for k, v in stamp.items() if previous.get(k) != v}
             raise ValueError(
@@ -272,6 +283,7 @@ def collect_dataset(
             terminate_on_success=terminate_on_success,
             num_workers=num_workers,
             frames_per_batch=frames_per_batch,
+            **deployment,
         )
         for episode in episodes:
             buffer.append(episode)
@@ -326,8 +338,12 @@ def success_table(
     max_steps: int = MAX_STEPS,
     num_workers: int = 2,
     progress: bool = True,
+    obs_noise: float = 0.0,
+    action_noise: float = 0.0,
 ) -> dict[str, float]:
     """Success rate per task over ``num_episodes`` seeded variations (nothing is saved).
+
+    ``obs_noise`` and ``action_noise`` are the deployment noise of :func:`collect_dataset`.
 
     Returns:
         ``{task: success rate}`` in the suite's order, plus ``"overall"``.
@@ -337,7 +353,8 @@ def success_table(
     wins = {task: 0.0 for task in tasks}
     by_id = {spec.episode: spec.task for spec in plan}
     bar = tqdm(total=len(plan), desc=f"evaluate {suite}", unit="ep", disable=not progress)
-    for episode in collect_episodes(policy, plan, suite=suite, max_steps=max_steps, num_workers=num_workers):
+    for episode in collect_episodes(policy, plan, suite=suite, max_steps=max_steps, num_workers=num_workers,
+                                    obs_noise=obs_noise, action_noise=action_noise):
         wins[by_id[int(episode.get("episode_index")[0])]] += float(episode.get(("next", "success"))[-1])
         bar.update(1)
     bar.close()

@@ -244,3 +244,70 @@ def test_cache_home_and_atomic_writes(tmp_path, monkeypatch):
     # the failed write left the previous folder intact and no temporary behind
     assert (target / "x").read_text() == "1"
     assert [p.name for p in tmp_path.iterdir()] == ["out"]
+
+
+# -- graded-suite knobs ------------------------------------------------------------------
+def _expert_successes(obs_noise: float, action_noise: float, seeds=range(6), steps=80) -> list[float]:
+    """The scripted reach expert through the schedule env, one seeded variation per episode."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from envs.factory import MetaWorldSchedule
+
+    env = MetaWorldSchedule("mt10", [EpisodeSpec("reach-v3", variation_seed(7, "reach-v3", i), i) for i in seeds],
+                            max_steps=steps, obs_noise=obs_noise, action_noise=action_noise)
+    expert, outcomes, first_obs = ENV_POLICY_MAP["reach-v3"](), [], []
+    for _ in seeds:
+        obs, _ = env.reset()
+        first_obs.append(obs["observation"])
+        success = 0.0
+        for _ in range(steps):
+            obs, _, terminated, truncated, info = env.step(np.clip(expert.get_action(obs["observation"]), -1, 1))
+            success = max(success, float(info["success"][0]))
+            if terminated or truncated:
+                break
+        outcomes.append(success)
+    env.close()
+    return outcomes, np.stack(first_obs)
+
+
+def test_deployment_noise_lowers_success_and_is_seeded():
+    clean, clean_obs = _expert_successes(0.0, 0.0)
+    noisy, noisy_obs = _expert_successes(0.1, 0.0)
+    assert sum(clean) == len(clean)  # the expert reaches every goal without noise
+    assert sum(noisy) < sum(clean)   # a sensor noise of 0.1 (the goal is within 0.05) makes it miss
+    assert not np.allclose(clean_obs, noisy_obs)
+    again, again_obs = _expert_successes(0.1, 0.0)  # the noise is a function of the variation seed
+    assert again == noisy and np.array_equal(again_obs, noisy_obs)
+    shaky, _ = _expert_successes(0.0, 1.0)
+    assert sum(shaky) < sum(clean)
+    with pytest.raises(ValueError, match="obs_noise=-0.1"):
+        make_schedule_env("mt10", [EpisodeSpec("reach-v3", 1, 0)], obs_noise=-0.1)
+
+
+def test_knobs_are_in_the_cache_keys_and_the_metadata(tmp_path, policy):
+    from envs.datasets import dataset_path
+
+    default = BCConfig()
+    fewer = BCConfig(task_num_demos={"door-open-v3": 1, "reach-v3": 5})  # reach-v3 at the default count
+    assert fewer.name() == default.name().replace("-n5-", "-n5-door-open1-")
+    assert fewer.task_demo_counts()["door-open-v3"] == 1 and fewer.task_demo_counts()["push-v3"] == 5
+    with pytest.raises(ValueError, match="unknown tasks \\['door-opn-v3'\\]"):
+        BCConfig(task_num_demos={"door-opn-v3": 1}).name()
+    assert dataset_path("mt10").name == dataset_path("mt10", obs_noise=0.0).name
+    assert dataset_path("mt10", obs_noise=0.01, action_noise=0.2).name.startswith(
+        "mt10-all-ep50-seed0-max500-obsnoise0.01-actnoise0.2-by-")
+    path = collect_dataset(policy, tmp_path / "noisy", suite="mt10", tasks=["reach-v3"], num_episodes=1, max_steps=4,
+                           progress=False, obs_noise=0.01, action_noise=0.2)
+    _, meta = load_dataset(path)
+    assert meta["deployment"] == {"obs_noise": 0.01, "action_noise": 0.2}
+
+
+def test_per_task_demo_counts_select_each_tasks_first_demos(monkeypatch):
+    import envs.bc as bc
+
+    demos = record_demos("mt10", num_demos=3, tasks=["reach-v3", "push-v3"], extra_steps=1)
+    monkeypatch.setattr(bc, "load_demos", lambda suite, num_demos, action_noise: demos)
+    chosen = bc._select_demos(BCConfig(num_demos=3, task_num_demos={"reach-v3": 1, "push-v3": 2}))
+    reach_first = demos[demos["demo"] == 0]
+    assert sorted(torch.unique(chosen["demo"]).tolist()) == [0, 3, 4]  # reach's first, push's first two
+    assert torch.equal(chosen[chosen["task_id"] == 0]["observation"], reach_first["observation"])

@@ -17,7 +17,8 @@ def metaworld_dataset(dcfg: Mapping[str, Any], *, offline: bool, suite: str | No
 
     ``dcfg`` keys: ``suite``, ``tasks`` (``None``: all of the suite's; ignored for another
     suite), ``num_episodes`` per task, ``seed``, ``max_steps``, ``policy`` (``envs.bc.BCConfig``
-    fields; the policy is trained on the dataset's suite), ``num_workers``.
+    fields; the policy is trained on the dataset's suite), ``deployment`` (``obs_noise``,
+    ``action_noise``: the deployment noise of ``envs.factory.MetaWorldSchedule``), ``num_workers``.
     """
     from envs.bc import BCConfig
     from envs.datasets import dataset_path, rollout_dataset
@@ -26,9 +27,16 @@ def metaworld_dataset(dcfg: Mapping[str, Any], *, offline: bool, suite: str | No
     suite = suite or main_suite
     tasks = dcfg.get("tasks") if suite == main_suite else None
     tasks = list(tasks) if tasks else None
-    policy = BCConfig(suite=suite, **dict(dcfg.get("policy") or {}))
+    overrides = dict(dcfg.get("policy") or {})
+    if suite != main_suite:  # per-task demo counts name the main suite's tasks
+        overrides.pop("task_num_demos", None)
+    policy = BCConfig(suite=suite, **overrides)
+    deployment = dict(dcfg.get("deployment") or {})
+    unknown = sorted(set(deployment) - {"obs_noise", "action_noise"})
+    if unknown:
+        raise ValueError(f"dataset.deployment: unknown keys {unknown}; expected obs_noise, action_noise")
     kwargs = dict(policy_config=policy, tasks=tasks, num_episodes=int(dcfg["num_episodes"]), seed=int(dcfg["seed"]),
-                  max_steps=int(dcfg["max_steps"]))
+                  max_steps=int(dcfg["max_steps"]), **{k: float(v) for k, v in deployment.items()})
     if offline:
         path = dataset_path(suite, **kwargs)
         if not (path / "metadata.json").is_file():
