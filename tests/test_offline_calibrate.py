@@ -372,3 +372,18 @@ def test_within_task_metrics_see_signal_and_the_reference_matches_sklearn(tmp_pa
     side = (run / "pooled_vs_within_task.md").read_text()
     assert "Step-0 features, logistic regression" in side and "Brier skill over task rate" in side
     assert "pooled_vs_within_task" in out["summary"] and "brier_skill_task_table" in out["summary"]
+
+
+def test_early_stopping_can_select_on_the_within_task_roc_auc(tmp_path):
+    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "logger=none", "methods=[RNN-TDQC,SAFE-MLP]", "seeds.tuning=[]",
+                      "seeds.eval=[1]", "train.select_by=roc_auc_task_mean")
+    out = offline_calibrate.run(cfg)
+    for job in out["jobs"]["eval"]:
+        training = job["training"]
+        assert training["selected_by"] == "val_seen roc_auc_task_mean"
+        # the restored weights are the best epoch's: their val-seen within-task ROC-AUC is the recorded best
+        assert training["best_val"] == pytest.approx(job["splits"]["val_seen"]["roc_auc_task_mean"])
+    bad = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "logger=none", "methods=[RNN-TDQC]", "seeds.tuning=[]",
+                      "seeds.eval=[1]", "train.select_by=accuracy")
+    with pytest.raises(ValueError, match=r"train.select_by='accuracy'; expected null"):
+        offline_calibrate.run(bad)

@@ -40,6 +40,7 @@ from calibration_lib.loggers import log_results, log_text, make_logger
 from calibration_lib.methods import paired_methods, resolve_methods
 from calibration_lib.protocol import eval_jobs, select_hparams, tuning_jobs
 from calibration_lib.report import build_report
+from calibration_lib.training import SELECTION_METRICS
 
 
 def _json_safe(value):
@@ -63,6 +64,9 @@ def run(cfg: DictConfig) -> dict:
     # 0. inputs, all checked before any training
     specs = resolve_methods(cfg.methods)
     names = [s.name for s in specs]
+    select_by = cfg.train.get("select_by")
+    if select_by is not None and select_by not in SELECTION_METRICS:
+        raise ValueError(f"train.select_by={select_by!r}; expected null (the method's own) or one of {SELECTION_METRICS}")
     failed_methods = [s.name for s in resolve_methods(cfg.ablation.failed_methods)] if any(
         float(f) < 1.0 for f in cfg.ablation.failed_fractions) else []
     missing = sorted(set(failed_methods) - set(names))
@@ -103,7 +107,8 @@ def run(cfg: DictConfig) -> dict:
         if cfg.tuning.enabled and len(cfg.seeds.tuning):
             jobs = tuning_jobs(specs, cfg.seeds.tuning, OmegaConf.to_container(cfg.tuning.grid), **common)
             tune_results = launcher.map(run_job, jobs, desc="tuning")
-        hparams, tuning_table = select_hparams(specs, tune_results, default={"lr": float(cfg.train.lr)})
+        hparams, tuning_table = select_hparams(specs, tune_results, default={"lr": float(cfg.train.lr)},
+                                               select_by=select_by)
         log_results(logger, tune_results, phase="tune")
         # 2. evaluation on the evaluation seeds
         jobs = eval_jobs(specs, cfg.seeds.eval, hparams, failed_fractions=list(cfg.ablation.failed_fractions),

@@ -57,12 +57,14 @@ def tuning_jobs(
 
 
 def select_hparams(
-    specs: Sequence[MethodSpec], results: Sequence[Mapping[str, Any]], default: Mapping[str, Any]
+    specs: Sequence[MethodSpec], results: Sequence[Mapping[str, Any]], default: Mapping[str, Any],
+    select_by: str | None = None,
 ) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
     """Frozen hyperparameters per method, and the tuning table (every grid point's mean score).
 
     Methods without tuning results (untrained ones, or tuning disabled) get ``default`` for
-    learned methods and ``{}`` otherwise.
+    learned methods and ``{}`` otherwise. ``select_by`` (``train.select_by``) replaces each
+    method's own metric, as it does for early stopping (``"brier"`` only for methods with a Brier).
     """
     chosen: dict[str, dict[str, Any]] = {}
     table: list[dict[str, Any]] = []
@@ -78,7 +80,8 @@ def select_hparams(
         if not rows:
             chosen[spec.name] = dict(default)
             continue
-        metric = "brier_stop" if spec.select_by == "brier" else "roc_auc"
+        chosen_by = select_by if select_by is not None and (select_by != "brier" or spec.has_brier) else spec.select_by
+        metric = "brier_stop" if chosen_by == "brier" else chosen_by
         points: list[dict[str, Any]] = []
         for r in rows:
             if r["hparams"] not in points:
@@ -88,7 +91,7 @@ def select_hparams(
             values = [r["splits"]["val_seen"][metric] for r in rows if r["hparams"] == point]
             finite = [v for v in values if not math.isnan(v)]
             mean = float(np.mean(finite)) if finite else math.nan
-            score = mean if spec.select_by == "brier" else -mean
+            score = mean if chosen_by == "brier" else -mean
             table.append({"method": spec.name, "hparams": dict(point), "metric": f"val_seen {metric}",
                           "mean": mean, "seeds": [int(r["seed"]) for r in rows if r["hparams"] == point]})
             if not math.isnan(score) and score < best_score:

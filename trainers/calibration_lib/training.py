@@ -27,7 +27,7 @@ from torchrl_tdqc.training import fit_predictor, predict_padded
 from .evaluation import cumulative_score, split_metrics
 from .methods import MethodSpec
 
-__all__ = ["build_predictor", "build_loss", "fit_learned"]
+__all__ = ["SELECTION_METRICS", "build_predictor", "build_loss", "fit_learned"]
 
 
 def build_predictor(spec: MethodSpec, input_shape: Sequence[int], model: Mapping[str, Any]) -> torch.nn.Module:
@@ -70,8 +70,23 @@ def build_loss(spec: MethodSpec, predictor: torch.nn.Module, *, class_weights: s
     return loss
 
 
-def _selection_score(spec: MethodSpec, val_arrays: Mapping[str, np.ndarray], quantiles: Sequence[float]):
-    """``(predictor, val) -> float`` to minimise: val-seen Brier at stop time, or -ROC-AUC (SAFE-MLP)."""
+#: What early stopping (and the tuning grid) can select on, each turned into a score to minimise.
+SELECTION_METRICS = ("brier", "roc_auc", "roc_auc_task_mean")
+
+
+def _selection_metric(spec: MethodSpec, override: str | None) -> str:
+    metric = override or spec.select_by
+    if metric not in SELECTION_METRICS:
+        raise ValueError(f"train.select_by={metric!r}; expected null (the method's own) or one of {SELECTION_METRICS}")
+    if metric == "brier" and not spec.has_brier:
+        return spec.select_by  # SAFE-MLP outputs no probability: it keeps its ROC-AUC
+    return metric
+
+
+def _selection_score(spec: MethodSpec, val_arrays: Mapping[str, np.ndarray], quantiles: Sequence[float],
+                     metric: str = "brier"):
+    """``(predictor, val) -> float`` to minimise: val-seen Brier at stop time, or minus a val-seen
+    ROC-AUC (pooled, or within tasks: ``roc_auc_task_mean``, which no base-rate guess can raise)."""
 
     def score(predictor: torch.nn.Module, val: TensorDictBase) -> float:
         value = predict_padded(predictor, val)
@@ -81,7 +96,7 @@ def _selection_score(spec: MethodSpec, val_arrays: Mapping[str, np.ndarray], qua
         else:
             metrics = split_metrics(None, cumulative_score(value, val).double().numpy(), val_arrays,
                                     quantiles=quantiles)
-        chosen = metrics["brier_stop"] if spec.select_by == "brier" else -metrics["roc_auc"]
+        chosen = metrics["brier_stop"] if metric == "brier" else -metrics[metric]
         return math.inf if math.isnan(chosen) else float(chosen)
 
     return score
@@ -114,7 +129,8 @@ def fit_learned(
     Keyword Args:
         hparams: the tuned hyperparameters (``lr``, or any ``settings`` key to override).
         settings: ``epochs``, ``patience``, ``batch_episodes``, ``weight_decay``,
-            ``target_update_interval``, ``class_weights``, ``grad_clip`` and ``model`` sizes.
+            ``target_update_interval``, ``class_weights``, ``grad_clip``, ``model`` sizes and
+            ``select_by`` (``None``: the method's own metric; else one of :data:`SELECTION_METRICS`).
         seed: seeds the episode shuffling.
 
     Returns:
@@ -123,6 +139,7 @@ def fit_learned(
         ``best_epoch`` (0: the untrained network was best) and ``epochs_run``.
     """
     cfg = {**settings, **hparams}
+    metric = _selection_metric(spec, cfg.get("select_by"))
     input_shape = train.get(spec.in_key).shape[2:]
     predictor = build_predictor(spec, input_shape, cfg["model"])
     loss = build_loss(spec, predictor, class_weights=cfg.get("class_weights") or None)
@@ -141,16 +158,16 @@ def fit_learned(
                 epochs=int(cfg["epochs"]), lr=float(cfg["lr"]), weight_decay=float(cfg["weight_decay"]),
                 batch_size=int(cfg["batch_episodes"]), patience=int(cfg["patience"]),
                 target_update_interval=int(cfg["target_update_interval"]), max_grad_norm=cfg.get("grad_clip"),
-                seed=int(seed), val_score=_selection_score(spec, val_arrays, quantiles), callback=on_epoch,
+                seed=int(seed), val_score=_selection_score(spec, val_arrays, quantiles, metric), callback=on_epoch,
             )
     finally:
         bar.close()
     predictor.eval()
-    best = result.best_val if spec.select_by == "brier" else -result.best_val
+    best = result.best_val if metric == "brier" else -result.best_val
     return predictor, {
         "history": result.history,
         "best_epoch": int(result.best_epoch),
         "epochs_run": len(result.history),
-        "selected_by": f"val_seen {'brier_stop' if spec.select_by == 'brier' else 'roc_auc'}",
+        "selected_by": f"val_seen {'brier_stop' if metric == 'brier' else metric}",
         "best_val": float(best),
     }

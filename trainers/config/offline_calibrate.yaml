@@ -60,6 +60,8 @@ train:
   class_weights: null   # the paper weights rollouts by inverse class frequency ("balanced"); weights move the
                         # loss minimiser away from P(success), so the calibration runs leave them off
   grad_clip: 1.0
+  select_by: null       # early stopping on: null (each method's own: val-seen Brier, SAFE-MLP its ROC-AUC),
+                        # brier, roc_auc (pooled) or roc_auc_task_mean (within tasks)
   model:                # sized for 2 CPU cores (reference-notes §3: a 256 GRU is ~7x a 64 one)
     rnn_hidden: 32      # black-box GRU (paper: 256 hidden GRU + 512 MLP head)
     safe_hidden: 32     # SAFE-LSTM (paper: 256)
