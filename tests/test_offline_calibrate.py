@@ -387,3 +387,11 @@ def test_early_stopping_can_select_on_the_within_task_roc_auc(tmp_path):
                       "seeds.eval=[1]", "train.select_by=accuracy")
     with pytest.raises(ValueError, match=r"train.select_by='accuracy'; expected null"):
         offline_calibrate.run(bad)
+
+
+def test_graded_suite_knobs_reach_the_dataset_key(tmp_path, no_training):
+    cfg = compose_cfg(tmp_path, "logger=none", "dataset=mt10_graded", "offline=true")
+    with pytest.raises(FileNotFoundError) as err:
+        offline_calibrate.run(cfg)
+    # the deployment noise and the per-task demonstration counts are in the cache key
+    assert "-obsnoise0.01-by-mt10-n5-" in str(err.value) and "door-open1" in str(err.value)
