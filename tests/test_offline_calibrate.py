@@ -395,3 +395,20 @@ def test_graded_suite_knobs_reach_the_dataset_key(tmp_path, no_training):
         offline_calibrate.run(cfg)
     # the deployment noise and the per-task demonstration counts are in the cache key
     assert "-obsnoise0.01-by-mt10-n5-" in str(err.value) and "door-open1" in str(err.value)
+
+
+def test_task_input_appends_the_task_one_hot(tmp_path):
+    from calibration_lib.jobs import _padded
+
+    td = HiddenProgressTask(num_tasks=3).sample(12, seed=0)
+    spec = METHODS["RNN-TDQC"]
+    plain, informed = _padded(td, spec), _padded(td, spec, num_tasks=3)
+    x = plain["token_probs"]
+    assert informed["token_probs"].shape == (*x.shape[:2], x.shape[2] * x.shape[3] + 3)
+    assert torch.equal(informed["token_probs"][..., :-3], x.flatten(2))
+    assert torch.equal(informed["token_probs"][..., -3:].argmax(-1), plain["task_id"])
+    assert (_padded(td, spec, num_tasks=3, other_suite=True)["token_probs"][..., -3:] == 0).all()
+    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "logger=none", "methods=[RNN-TDQC,SAFE-MLP-BCE]",
+                      "seeds.tuning=[]", "seeds.eval=[1]", "train.task_input=true")
+    out = offline_calibrate.run(cfg)
+    assert {j["method"] for j in out["jobs"]["eval"]} == {"RNN-TDQC", "SAFE-MLP-BCE"}

@@ -111,8 +111,19 @@ def _keys_for(spec: MethodSpec) -> list:
     return keys
 
 
-def _padded(td: TensorDictBase, spec: MethodSpec) -> TensorDictBase:
-    return to_padded_episodes(td.select(*_keys_for(spec)).to_tensordict())
+def _padded(td: TensorDictBase, spec: MethodSpec, num_tasks: int = 0, other_suite: bool = False) -> TensorDictBase:
+    """``[B, T]`` episodes with the method's keys; with ``num_tasks`` > 0 a learned method's input
+    gains the task one-hot (flattened input, then ``num_tasks`` entries): the task a monitor is
+    asked about is known at deployment, and the predictors otherwise share one model across tasks.
+    Another suite's ids mean other tasks: its episodes get an all-zero one-hot."""
+    padded = to_padded_episodes(td.select(*_keys_for(spec)).to_tensordict())
+    if num_tasks and spec.trained:
+        x = padded.get(spec.in_key)
+        onehot = torch.nn.functional.one_hot(padded.get("task_id").clamp(0, num_tasks - 1), num_tasks).to(x.dtype)
+        if other_suite:
+            onehot = torch.zeros_like(onehot)
+        padded.set(spec.in_key, torch.cat([x.flatten(2), onehot], dim=-1))
+    return padded
 
 
 def job_seed(seed: int, method: str) -> int:
@@ -195,7 +206,9 @@ def run_job(job: Job) -> dict[str, Any]:
     train_td = split.train
     if job.failed_fraction < 1.0:
         train_td = keep_failed_fraction(train_td, job.failed_fraction, seed=job.seed)
-    train, val = _padded(train_td, spec), _padded(split.val_seen, spec)
+    # the one-hot spans every task id of the dataset, so seen and unseen tasks get distinct entries
+    num_tasks = int(_dataset(job.dataset).get("task_id").max()) + 1 if job.train.get("task_input") else 0
+    train, val = _padded(train_td, spec, num_tasks), _padded(split.val_seen, spec, num_tasks)
     val_arrays = split_arrays(val)
 
     training: dict[str, Any] = {}
@@ -212,10 +225,10 @@ def run_job(job: Job) -> dict[str, Any]:
 
     sets = {"val_seen": (val, val_arrays)}
     if job.phase == "eval":
-        unseen = _padded(split.unseen, spec)
+        unseen = _padded(split.unseen, spec, num_tasks)
         sets["unseen"] = (unseen, split_arrays(unseen))
         for suite, path in sorted(job.cross_datasets.items()):
-            cross = _padded(_dataset(path), spec)
+            cross = _padded(_dataset(path), spec, num_tasks, other_suite=True)
             sets[f"cross:{suite}"] = (cross, split_arrays(cross))
 
     scored = {name: score(padded) for name, (padded, _) in sets.items()}

@@ -62,6 +62,7 @@ train:
   grad_clip: 1.0
   select_by: null       # early stopping on: null (each method's own: val-seen Brier, SAFE-MLP its ROC-AUC),
                         # brier, roc_auc (pooled) or roc_auc_task_mean (within tasks)
+  task_input: false     # true: learned predictors also read the task one-hot (their input, flattened, + one-hot)
   model:                # sized for 2 CPU cores (reference-notes §3: a 256 GRU is ~7x a 64 one)
     rnn_hidden: 32      # black-box GRU (paper: 256 hidden GRU + 512 MLP head)
     safe_hidden: 32     # SAFE-LSTM (paper: 256)
