@@ -1,7 +1,10 @@
 # @package _global_
 # CI: the same code path on two MetaWorld tasks (one seen, one unseen per seed), a short
 # policy and dataset, tiny networks, one tuning and two evaluation seeds. A few minutes on
-# 2 cores from an empty cache.
+# 2 cores from an empty cache. The plain mt10 dataset whatever the default suite is: the two tasks
+# below are mixed under its policy, and its demonstrations are the cheapest to record.
+defaults:
+  - override /dataset: mt10
 dataset:
   tasks: [push-v3, peg-insert-side-v3]   # both have successes and failures with the default policy
   num_episodes: 16
