@@ -25,11 +25,14 @@ def dataset_path(
     seed: int = 0,
     max_steps: int = MAX_STEPS,
     diversity: ActionDiversity | None = None,
+    obs_noise: float = 0.0,
+    action_noise: float = 0.0,
 ) -> Path:
     """Where the dataset of these settings is cached (the policy's own suite drives the actions).
 
     An active ``diversity`` (a share of non-greedy episodes) adds its settings to the name;
-    a greedy collection keeps the name it always had.
+    a greedy collection keeps the name it always had. Deployment noise extends the name
+    (``-obsnoise0.01``, ``-actnoise0.1``) only when it is on, so a noise-free dataset keeps its key.
 
     Examples:
         >>> dataset_path("mt10").name
@@ -39,8 +42,11 @@ def dataset_path(
     all_tasks = suite_tasks(suite)
     which = "all" if tasks is None or list(tasks) == list(all_tasks) else "+".join(t.removesuffix("-v3") for t in tasks)
     behaviour = f"-{diversity.name()}" if diversity is not None and diversity.active else ""
+    noise = (f"-obsnoise{float(obs_noise):g}" if obs_noise else "") + (
+        f"-actnoise{float(action_noise):g}" if action_noise else "")
     return cache_path(
-        "datasets", f"{suite}-{which}-ep{num_episodes}-seed{seed}-max{max_steps}{behaviour}-by-{policy_config.name()}"
+        "datasets",
+        f"{suite}-{which}-ep{num_episodes}-seed{seed}-max{max_steps}{noise}{behaviour}-by-{policy_config.name()}",
     )
 
 
@@ -58,6 +64,8 @@ def rollout_dataset(
     offline: bool = False,
     progress: bool = True,
     diversity: ActionDiversity | None = None,
+    obs_noise: float = 0.0,
+    action_noise: float = 0.0,
 ) -> Path:
     """The cached rollout dataset of the policy of ``policy_config`` on ``suite``; collected if missing.
 
@@ -73,6 +81,8 @@ def rollout_dataset(
         diversity (ActionDiversity, optional): play a seeded share of the episodes off the
             greedy policy (:class:`envs.diversity.DiverseTokenPolicy`); the settings and the
             diverse episodes' ids go into the metadata (``"action_diversity"``).
+        obs_noise, action_noise (float): deployment sensor and actuation noise
+            (:class:`envs.factory.MetaWorldSchedule`); in the cache key and the metadata.
 
     Returns:
         the dataset folder, readable with :func:`torchrl_tdqc.data.load_dataset`.
@@ -90,7 +100,7 @@ def rollout_dataset(
         )
     path = dataset_path(
         suite, policy_config=policy_config, tasks=tasks, num_episodes=num_episodes, seed=seed, max_steps=max_steps,
-        diversity=diversity,
+        diversity=diversity, obs_noise=obs_noise, action_noise=action_noise,
     )
     if (path / "metadata.json").is_file():
         return path
@@ -119,5 +129,7 @@ def rollout_dataset(
         policy_hash=checkpoint_hash(checkpoint),
         metadata=metadata,
         progress=progress,
+        obs_noise=obs_noise,
+        action_noise=action_noise,
     )
     return path

@@ -41,6 +41,7 @@ from calibration_lib.methods import paired_methods, resolve_methods
 from calibration_lib.protocol import eval_jobs, select_hparams, tuning_jobs
 from calibration_lib.validation import check_offline_calibrate_config
 from calibration_lib.report import build_report
+from calibration_lib.training import SELECTION_METRICS
 
 
 def _json_safe(value):
@@ -71,6 +72,9 @@ def run(cfg: DictConfig) -> dict:
     for name, why in skipped.items():
         print(f"[offline_calibrate] skipping {name}: {why}", flush=True)
     names = [s.name for s in specs]
+    select_by = cfg.train.get("select_by")
+    if select_by is not None and select_by not in SELECTION_METRICS:
+        raise ValueError(f"train.select_by={select_by!r}; expected null (the method's own) or one of {SELECTION_METRICS}")
     failed_methods = [s.name for s in resolve_methods(cfg.ablation.failed_methods)] if any(
         float(f) < 1.0 for f in cfg.ablation.failed_fractions) else []
     failed_methods = [m for m in failed_methods if m not in skipped]
@@ -107,7 +111,8 @@ def run(cfg: DictConfig) -> dict:
         if cfg.tuning.enabled and len(cfg.seeds.tuning):
             jobs = tuning_jobs(specs, cfg.seeds.tuning, OmegaConf.to_container(cfg.tuning.grid), **common)
             tune_results = launcher.map(run_job, jobs, desc="tuning")
-        hparams, tuning_table = select_hparams(specs, tune_results, default={"lr": float(cfg.train.lr)})
+        hparams, tuning_table = select_hparams(specs, tune_results, default={"lr": float(cfg.train.lr)},
+                                               select_by=select_by)
         log_results(logger, tune_results, phase="tune")
         # 2. evaluation on the evaluation seeds
         jobs = eval_jobs(specs, cfg.seeds.eval, hparams, failed_fractions=list(cfg.ablation.failed_fractions),

@@ -33,6 +33,7 @@ from torchrl_tdqc.training import predict_padded
 
 from .evaluation import conformal_metrics, cumulative_score, split_arrays, split_metrics
 from .methods import METHODS, MethodSpec
+from .reference import fit_first_step_reference
 from .training import fit_learned
 
 __all__ = ["Job", "run_job", "dataset_cache_clear"]
@@ -110,8 +111,19 @@ def _keys_for(spec: MethodSpec) -> list:
     return keys
 
 
-def _padded(td: TensorDictBase, spec: MethodSpec) -> TensorDictBase:
-    return to_padded_episodes(td.select(*_keys_for(spec)).to_tensordict())
+def _padded(td: TensorDictBase, spec: MethodSpec, num_tasks: int = 0, other_suite: bool = False) -> TensorDictBase:
+    """``[B, T]`` episodes with the method's keys; with ``num_tasks`` > 0 a learned method's input
+    gains the task one-hot (flattened input, then ``num_tasks`` entries): the task a monitor is
+    asked about is known at deployment, and the predictors otherwise share one model across tasks.
+    Another suite's ids mean other tasks: its episodes get an all-zero one-hot."""
+    padded = to_padded_episodes(td.select(*_keys_for(spec)).to_tensordict())
+    if num_tasks and spec.trained:
+        x = padded.get(spec.in_key)
+        onehot = torch.nn.functional.one_hot(padded.get("task_id").clamp(0, num_tasks - 1), num_tasks).to(x.dtype)
+        if other_suite:
+            onehot = torch.zeros_like(onehot)
+        padded.set(spec.in_key, torch.cat([x.flatten(2), onehot], dim=-1))
+    return padded
 
 
 def job_seed(seed: int, method: str) -> int:
@@ -154,6 +166,17 @@ def _fit_untrained(spec: MethodSpec, train: TensorDictBase):
     return score, {}
 
 
+def _fit_reference(spec: MethodSpec, train: TensorDictBase, seed: int):
+    """The first-step reference, fitted per task on the training episodes (see :mod:`calibration_lib.reference`)."""
+    predict = fit_first_step_reference(spec.reference_model, spec.in_key, train, seed=seed)
+
+    def score(padded: TensorDictBase) -> _Scored:
+        prob = predict(padded)
+        return _Scored(prob, 1.0 - prob)
+
+    return score, {"reference": f"{spec.reference_model} on step-0 {spec.in_key}, one classifier per task"}
+
+
 def _learned_scorer(spec: MethodSpec, predictor: torch.nn.Module):
     def score(padded: TensorDictBase) -> _Scored:
         value = predict_padded(predictor, padded)
@@ -183,7 +206,9 @@ def run_job(job: Job) -> dict[str, Any]:
     train_td = split.train
     if job.failed_fraction < 1.0:
         train_td = keep_failed_fraction(train_td, job.failed_fraction, seed=job.seed)
-    train, val = _padded(train_td, spec), _padded(split.val_seen, spec)
+    # the one-hot spans every task id of the dataset, so seen and unseen tasks get distinct entries
+    num_tasks = int(_dataset(job.dataset).get("task_id").max()) + 1 if job.train.get("task_input") else 0
+    train, val = _padded(train_td, spec, num_tasks), _padded(split.val_seen, spec, num_tasks)
     val_arrays = split_arrays(val)
 
     training: dict[str, Any] = {}
@@ -193,21 +218,26 @@ def run_job(job: Job) -> dict[str, Any]:
             quantiles=quantiles, progress=job.progress, desc=f"seed {job.seed} {job.label}",
         )
         score = _learned_scorer(spec, predictor)
+    elif spec.family == "reference":
+        score, training = _fit_reference(spec, train, seed=job.seed)
     else:
         score, training = _fit_untrained(spec, train)
 
     sets = {"val_seen": (val, val_arrays)}
     if job.phase == "eval":
-        unseen = _padded(split.unseen, spec)
+        unseen = _padded(split.unseen, spec, num_tasks)
         sets["unseen"] = (unseen, split_arrays(unseen))
         for suite, path in sorted(job.cross_datasets.items()):
-            cross = _padded(_dataset(path), spec)
+            cross = _padded(_dataset(path), spec, num_tasks, other_suite=True)
             sets[f"cross:{suite}"] = (cross, split_arrays(cross))
 
     scored = {name: score(padded) for name, (padded, _) in sets.items()}
+    # the seen-train per-task rates; unseen tasks are not in them (their skill uses the oracle rate)
+    train_labels, train_tasks = train.get("success")[:, 0].reshape(-1).float(), train.get("task_id")[:, 0].reshape(-1)
+    seen_rates = {int(k): float(train_labels[train_tasks == k].mean()) for k in torch.unique(train_tasks).tolist()}
     splits = {
         name: split_metrics(scored[name].success_prob, scored[name].failure_score, arrays, quantiles=quantiles,
-                            ece_bins=ece_bins)
+                            ece_bins=ece_bins, base_rate=seen_rates if name == "val_seen" else None)
         for name, (_, arrays) in sets.items()
     }
     result: dict[str, Any] = {
