@@ -27,18 +27,9 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 from torchrl_tdqc._keys import KeyedModuleMixin
-from torchrl_tdqc.metrics import (
-    ArrayLike,
-    DetectionMetrics,
-    _check_labels,
-    _check_mask,
-    _check_scores,
-    _check_task_ids,
-    _pad_with_last,
-    _to_numpy,
-    detection_metrics,
-    first_alarm,
-)
+from torchrl_tdqc.metrics.detection import DetectionMetrics, detection_metrics, first_alarm
+from torchrl_tdqc.metrics.indexing import pad_with_last
+from torchrl_tdqc.metrics.validation import ArrayLike, to_numpy, validate_episodes
 
 __all__ = [
     "conformal_rank",
@@ -120,7 +111,7 @@ def split_conformal_threshold(
     """
     where = "split_conformal_threshold: "
     alpha = _check_alpha(alpha, where)
-    values = _to_numpy("scores", scores).astype(np.float64)
+    values = to_numpy("scores", scores).astype(np.float64)
     if values.ndim != 1 or values.shape[0] == 0:
         raise ValueError(f"{where}scores: expected a non-empty [N] array, got shape {tuple(values.shape)}")
     if not np.isfinite(values).all():
@@ -298,15 +289,11 @@ class FunctionalConformalBand:
                 (the message says how many successful episodes are needed).
         """
         where = "FunctionalConformalBand.fit: "
-        curves = _check_scores("failure_score", failure_score, where)
-        mask_np = _to_numpy("mask", mask)
-        if mask_np.ndim == 3 and mask_np.shape[-1] == 1:
-            mask_np = mask_np[..., 0]
-        lengths = _check_mask(mask_np, curves.shape, where)
-        if not np.isfinite(curves[mask_np.astype(bool)]).all():
-            raise ValueError(f"{where}failure_score: non-finite values on unpadded steps")
-        if success is not None:
-            keep = _check_labels(success, curves.shape[0], where) == 1
+        curves, _, lengths, labels, _ = validate_episodes(
+            "FunctionalConformalBand.fit", "failure_score", failure_score, mask, success, None, False
+        )
+        if labels is not None:
+            keep = labels == 1
             curves, lengths = curves[keep], lengths[keep]
         n = curves.shape[0]
         needed = min_calibration_size(self.alpha)
@@ -319,7 +306,7 @@ class FunctionalConformalBand:
                 f"fit_fraction={self.fit_fraction})"
             )
         horizon = int(lengths.max())
-        curves = _pad_with_last(curves[:, :horizon], lengths)
+        curves = pad_with_last(curves[:, :horizon], lengths)
         order = np.random.default_rng(self.seed).permutation(n)
         mu, modulation, width = functional_band_arrays(
             curves[order[:n_a]], curves[order[n_a:]], self.alpha, min_modulation=self.min_modulation
@@ -581,7 +568,7 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         if isinstance(band, FunctionalConformalBand):
             band._require_fit("EarlyStoppingMonitor")
             band = band.band()
-        values = torch.as_tensor(np.asarray(_to_numpy("band", band), dtype=np.float64))
+        values = torch.as_tensor(np.asarray(to_numpy("band", band), dtype=np.float64))
         values = values.to(torch.get_default_dtype()).reshape(-1)
         if values.numel() == 0 or torch.isnan(values).any():
             raise ValueError(f"{where}band: expected a non-empty band without NaN, got {tuple(values.shape)}")

@@ -20,7 +20,8 @@ from scipy.stats import spearmanr
 
 from torchrl_tdqc.conformal import AlphaSweep, FunctionalConformalBand
 from torchrl_tdqc.data.storage import atomic_file
-from torchrl_tdqc.metrics import ArrayLike, SequentialBrier, _to_numpy
+from torchrl_tdqc.metrics import ArrayLike, SequentialBrier
+from torchrl_tdqc.metrics.validation import to_numpy
 
 __all__ = [
     "plot_brier_by_quantile",
@@ -155,8 +156,8 @@ def plot_roc_auc_vs_brier(
         >>> out.suffix
         '.png'
     """
-    x = _to_numpy("brier", brier).astype(np.float64).reshape(-1)
-    y = _to_numpy("roc_auc", roc_auc).astype(np.float64).reshape(-1)
+    x = to_numpy("brier", brier).astype(np.float64).reshape(-1)
+    y = to_numpy("roc_auc", roc_auc).astype(np.float64).reshape(-1)
     if x.shape != y.shape:
         raise ValueError(f"plot_roc_auc_vs_brier: brier has {x.size} points, roc_auc {y.size}")
     labels = np.array(["all"] * x.size if groups is None else list(groups), dtype=object)
@@ -265,7 +266,7 @@ def plot_episode_band(
         >>> out.exists()
         True
     """
-    score = _to_numpy("failure_score", failure_score).astype(np.float64).reshape(-1)
+    score = to_numpy("failure_score", failure_score).astype(np.float64).reshape(-1)
     if score.size == 0 or not np.isfinite(score).all():
         raise ValueError("plot_episode_band: failure_score must be a non-empty finite [T] curve")
     mean = None
@@ -273,7 +274,7 @@ def plot_episode_band(
         values = band.band(score.size)
         mean = band.mean_[np.minimum(np.arange(score.size), band.mean_.size - 1)]
     else:
-        values = _to_numpy("band", band).astype(np.float64).reshape(-1)
+        values = to_numpy("band", band).astype(np.float64).reshape(-1)
         if values.size == 0:
             raise ValueError("plot_episode_band: band is empty")
         values = values[np.minimum(np.arange(score.size), values.size - 1)]
