@@ -29,7 +29,7 @@ from torchrl.data.vla import validate_vla_tensordict
 from torchrl.envs.utils import ExplorationType
 from tqdm.auto import tqdm
 
-from torchrl_tdqc.data import atomic_file, build_dataset, load_tensors, save_dataset, save_tensors
+from torchrl_tdqc.data import atomic_file, build_dataset, load_tensors, save_dataset, save_tensors, segment_bounds
 from torchrl_tdqc.data.storage import read_json
 from envs.factory import MAX_STEPS, EpisodeSpec, make_schedule_env, variation_seed
 from envs.policy import TokenPolicy
@@ -90,9 +90,8 @@ def episode_plan(suite: str, tasks: Sequence[str] | None, num_episodes: int, see
 
 def _episode_pieces(steps: TensorDictBase) -> list[TensorDictBase]:
     """Cuts one worker's consecutive steps at every ``is_init``."""
-    starts = steps.get("is_init").reshape(-1).nonzero().reshape(-1).tolist()
-    bounds = ([0] if not starts or starts[0] != 0 else []) + starts + [len(steps)]
-    return [steps[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    first, length = segment_bounds(steps.get("is_init"))
+    return [steps[a : a + n] for a, n in zip(first.tolist(), length.tolist())]
 
 
 def collect_episodes(

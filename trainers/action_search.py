@@ -47,12 +47,12 @@ from calibration_lib.methods import METHODS, MethodSpec, resolve_methods  # noqa
 from calibration_lib.training import build_predictor, fit_learned  # noqa: E402
 from calibration_lib.validation import check_action_search_config  # noqa: E402
 from envs.bc import BCConfig, load_or_train_policy  # noqa: E402
-from envs.cache import cache_home  # noqa: E402
+from envs.cache import atomic_torch_save, cache_home  # noqa: E402
 from envs.factory import EpisodeSpec, make_schedule_env, variation_seed  # noqa: E402
 from envs.policy import TokenPolicy  # noqa: E402
 from envs.search import MetaWorldLookahead  # noqa: E402
 from envs.suites import suite_tasks  # noqa: E402
-from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes  # noqa: E402
+from torchrl_tdqc.data import atomic_file, load_dataset, split_by_task, to_padded_episodes  # noqa: E402
 from torchrl_tdqc.search import SamplingTokenPolicy, ValueGuidedPolicy  # noqa: E402
 
 _PREDICTOR_FORMAT = "action_search.predictor/1"
@@ -178,9 +178,7 @@ def save_predictors(predictors: dict, shapes: dict, seed: int, cfg: DictConfig, 
     for name, net in predictors.items():
         payload = dict(format=_PREDICTOR_FORMAT, method=name, input_shape=list(shapes[name]), model=model,
                        state_dict=net.state_dict())
-        tmp = folder / f".{name}.pt.tmp"
-        torch.save(payload, tmp)
-        tmp.replace(folder / f"{name}.pt")
+        atomic_torch_save(payload, folder / f"{name}.pt")
 
 
 def load_predictors(names: Sequence[str], seed: int, source: str) -> dict:
@@ -359,9 +357,8 @@ def plot_success_vs_compute(path: Path, summary, methods, temperature: float, ti
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=130)
-    tmp.replace(path)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=130)
 
 
 # ----------------------------------------------------------------------------- main

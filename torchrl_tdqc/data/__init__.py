@@ -1,4 +1,5 @@
 """Labelled trajectory datasets in TorchRL's TED layout, and their safe storage."""
+from torchrl_tdqc._segments import segment_bounds
 from torchrl_tdqc.data.storage import StorageError, atomic_dir, atomic_file, load_tensors, save_tensors
 from torchrl_tdqc.data.trajectories import (
     FORMAT_VERSION,
@@ -24,6 +25,7 @@ __all__ = [
     "atomic_file",
     "load_tensors",
     "save_tensors",
+    "segment_bounds",
     "FORMAT_VERSION",
     "REQUIRED_KEYS",
     "EpisodeIndex",

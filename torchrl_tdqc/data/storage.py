@@ -42,6 +42,7 @@ __all__ = [
     "is_written_by_us",
     "read_json",
     "recover",
+    "staging_dir",
     "save_tensors",
     "load_tensors",
     "write_manifest",
@@ -113,16 +114,40 @@ def recover(path: str | os.PathLike) -> None:
     Temporary ``.<name>.tmp-<pid>-*`` folders of dead processes are removed.
     """
     path = Path(path)
-    for kind in ("old", "tmp"):
-        for sibling in _siblings(path, kind):
-            pid = _owner_pid(sibling)
-            if pid is not None and pid != os.getpid() and _pid_alive(pid):
-                continue
-            if kind == "old" and not path.exists():
-                os.replace(sibling, path)
-                warnings.warn(f"{path}: restored the previous version that an interrupted save left at {sibling.name}")
-            else:
-                _remove(sibling)
+    for sibling in _left_by_dead(path, "old"):
+        if not path.exists():
+            os.replace(sibling, path)
+            warnings.warn(f"{path}: restored the previous version that an interrupted save left at {sibling.name}")
+        else:
+            _remove(sibling)
+    for sibling in _left_by_dead(path, "tmp"):
+        _remove(sibling)
+
+
+def _left_by_dead(path: Path, kind: str) -> list[Path]:
+    """``.<name>.<kind>-<pid>-*`` siblings of ``path`` whose process is gone (or unknown)."""
+    alive = lambda pid: pid is not None and pid != os.getpid() and _pid_alive(pid)  # noqa: E731
+    return [sibling for sibling in _siblings(path, kind) if not alive(_owner_pid(sibling))]
+
+
+def staging_dir(path: str | os.PathLike, kind: str = "stream") -> Path:
+    """A new empty folder ``.<name>.<kind>-<pid>-*`` beside ``path``, for data that waits
+    there before an :func:`atomic_dir` write; folders of that kind that dead processes left
+    are removed first. The caller removes the folder when done.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> staging = staging_dir(Path(tempfile.mkdtemp()) / "dataset")
+        >>> staging.name.startswith(".dataset.stream-"), staging.is_dir()
+        (True, True)
+    """
+    path = Path(path)
+    for sibling in _left_by_dead(path, kind):
+        _remove(sibling)
+    folder = _tmp_name(path, kind)
+    folder.mkdir()
+    return folder
 
 
 def _libc():

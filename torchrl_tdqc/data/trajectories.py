@@ -1,7 +1,8 @@
 """The trajectory contract: build, validate, store, load and split labelled rollouts.
 
 A calibration dataset is a flat :class:`~tensordict.TensorDict` of steps ``[N_steps]``
-in TorchRL's TED layout, episodes contiguous (see ``DESIGN.md``):
+in TorchRL's TED layout, episodes contiguous (the whole contract, with the padding rules and
+the files beside the tensors, is in the docs: :ref:`data-format`):
 
 ==============================  =========================  =============================================
 key                             dtype, shape per step      meaning
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -35,6 +37,7 @@ from torchrl.collectors.utils import split_trajectories
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
 
+from torchrl_tdqc._segments import id_changes, segment_bounds
 from torchrl_tdqc.data import storage
 from torchrl_tdqc.data.storage import (
     StorageError,
@@ -206,13 +209,15 @@ def episodes_from_rollout(
         )
     ids = rollout.get(trajectory_key).reshape(-1)
     done = rollout.get(done_key).reshape(len(ids), -1).any(-1)
-    episodes = []
-    for traj in torch.unique_consecutive(ids):
-        rows = (ids == traj).nonzero().squeeze(-1)
-        if not done[rows[-1]] or (rows[1:] - rows[:-1] != 1).any():
-            continue
-        episodes.append(rollout[rows])
-    return episodes
+    first, length = segment_bounds(id_changes(ids))
+    run_ids = ids[first].tolist()
+    # an id in two runs is an episode the batch interleaved with another: not complete here
+    split = {traj for traj, runs in Counter(run_ids).items() if runs > 1}
+    return [
+        rollout[a : a + n]
+        for a, n, traj in zip(first.tolist(), length.tolist(), run_ids)
+        if traj not in split and done[a + n - 1]
+    ]
 
 
 # ----------------------------------------------------------------------------------------
@@ -235,10 +240,9 @@ class EpisodeIndex:
 def episode_index(td: TensorDictBase) -> EpisodeIndex:
     """Episode ids, first rows, lengths, task ids and labels of a contiguous dataset."""
     ids = td.get("episode").reshape(-1)
-    episode, length = torch.unique_consecutive(ids, return_counts=True)
-    start = torch.cumsum(length, 0) - length
+    start, length = segment_bounds(id_changes(ids))
     return EpisodeIndex(
-        episode=episode,
+        episode=ids[start],
         start=start,
         length=length,
         task_id=td.get("task_id").reshape(-1)[start],

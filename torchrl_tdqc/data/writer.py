@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +29,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_tdqc.data import storage
-from torchrl_tdqc.data.storage import atomic_dir, write_manifest
+from torchrl_tdqc.data.storage import atomic_dir, staging_dir, write_manifest
 from torchrl_tdqc.data.trajectories import (
     _DATA_DIR,
     _METADATA_FILE,
@@ -83,11 +82,9 @@ class StreamingDatasetWriter:
         # wrote (or an empty folder) may be replaced
         storage._check_replaceable(self.path, _is_dataset, "dataset")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._remove_stale_staging()
         # the raw rows wait here (not in atomic_dir's own temporary folder, which exists only
-        # while finalize lays the dataset out)
-        self._tmp = self.path.parent / f".{self.path.name}.{_STAGING}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        self._tmp.mkdir()
+        # while finalize lays the dataset out); what a killed import left behind is removed
+        self._tmp = staging_dir(self.path, _STAGING)
         self._files: dict[NestedKey, Any] = {}
         self._spec: dict[NestedKey, tuple[torch.Size, torch.dtype]] = {}
         self._template: TensorDictBase | None = None
@@ -97,16 +94,6 @@ class StreamingDatasetWriter:
         self._task_ids: list[int] = []
         self._lengths: list[int] = []
         self._closed = False
-
-    def _remove_stale_staging(self) -> None:
-        # what a killed import left behind (its process is gone)
-        for folder in self.path.parent.glob(f".{self.path.name}.{_STAGING}-*"):
-            try:
-                pid = int(folder.name.rsplit(f".{_STAGING}-", 1)[1].split("-")[0])
-            except (IndexError, ValueError):
-                continue
-            if pid != os.getpid() and not storage._pid_alive(pid):
-                shutil.rmtree(folder, ignore_errors=True)
 
     def __enter__(self) -> StreamingDatasetWriter:
         return self

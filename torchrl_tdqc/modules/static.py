@@ -30,19 +30,12 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from torchrl_tdqc._segments import segment_mean
+
 __all__ = ["STATIC_SCORES", "StaticSuccessScorer", "static_uncertainty"]
 
 STATIC_SCORES = ("max_prob", "avg_prob", "running_avg_prob", "avg_entropy", "running_avg_entropy")
 _EPS = 1e-6
-
-
-def _running_mean(x: torch.Tensor, is_init: torch.Tensor) -> torch.Tensor:
-    """Mean of ``x[..., j]`` over ``j <= t`` since the latest ``is_init`` (time = last dim)."""
-    steps = torch.arange(x.shape[-1], device=x.device).expand_as(x)
-    start = torch.where(is_init, steps, torch.zeros_like(steps)).cummax(-1).values
-    total = x.cumsum(-1)
-    before = (total - x).gather(-1, start)
-    return (total - before) / (steps - start + 1).to(x.dtype)
 
 
 def static_uncertainty(
@@ -80,7 +73,7 @@ def static_uncertainty(
                 f"static_uncertainty: kind={kind!r} needs is_init of shape {tuple(score.shape)} "
                 f"(time = last batch dim), got {None if is_init is None else tuple(is_init.shape)}"
             )
-        score = _running_mean(score, is_init)
+        score = segment_mean(score, is_init)
     return score
 
 
