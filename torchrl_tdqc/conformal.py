@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 import torch
@@ -210,7 +210,8 @@ class FunctionalConformalBand:
 
     Keyword Args:
         fit_fraction: share of the calibration episodes in split A (mean and modulation);
-            the rest (split B) sets the width. Defaults to 0.5.
+            the rest (split B) sets the width. Defaults to 0.5 (SAFE's evaluation code uses
+            0.3: pass ``fit_fraction=0.3`` for its convention).
         seed: seed of the A/B split.
         min_modulation: floor of the modulation ``s(t)`` (see :func:`functional_band_arrays`).
 
@@ -346,6 +347,9 @@ def evaluate_band(
     mask: ArrayLike,
     success: ArrayLike,
     task_id: ArrayLike | None = None,
+    *,
+    horizon: str = "episode",
+    task_min_length: Mapping[int, int] | None = None,
 ) -> tuple[np.ndarray, DetectionMetrics]:
     """Applies a band (or a scalar threshold) to offline failure-score curves.
 
@@ -355,7 +359,12 @@ def evaluate_band(
         failure_score: ``[B, T]`` failure scores of test episodes.
         mask: ``[B, T]`` bool padding mask.
         success: ``[B]`` labels in {0, 1}.
-        task_id: ``[B]`` task ids for per-task rates.
+        task_id: ``[B]`` task ids for per-task rates (and for each task's ``T_k``).
+
+    Keyword Args:
+        horizon, task_min_length: which alarms count, as in
+            :func:`~torchrl_tdqc.metrics.detection_metrics` (``"stop"``: SAFE's "by earliest
+            stop", alarms cut at each task's minimum length ``T_k``).
 
     Returns:
         ``(alarm_step [B], metrics)``: the first alarm step (``-1``: none) and the detection
@@ -373,7 +382,7 @@ def evaluate_band(
         band._require_fit("evaluate_band")
         band = band.band()
     alarm = first_alarm(failure_score, mask, band)
-    return alarm, detection_metrics(alarm, mask, success, task_id)
+    return alarm, detection_metrics(alarm, mask, success, task_id, horizon=horizon, task_min_length=task_min_length)
 
 
 @dataclass
@@ -407,6 +416,8 @@ def sweep_alpha(
     test_task_id: ArrayLike | None = None,
     fit_fraction: float = 0.5,
     seed: int = 0,
+    horizon: str = "episode",
+    test_task_min_length: Mapping[int, int] | None = None,
 ) -> AlphaSweep:
     """Fits one band per ``alpha`` on calibration curves and measures TPR/FPR on test curves.
 
@@ -423,6 +434,10 @@ def sweep_alpha(
         calibration_success: ``[B_c]`` labels; only successes are used when given.
         test_task_id: ``[B]`` task ids (for per-task rates inside each band's metrics).
         fit_fraction, seed: passed to :class:`FunctionalConformalBand` (same split for every alpha).
+            ``fit_fraction`` is the share of calibration episodes in split A (mean and
+            modulation): 0.5 here; SAFE's evaluation code uses 0.3.
+        horizon, test_task_min_length: which alarms count on the test curves, see
+            :func:`evaluate_band` (``"stop"`` with ``test_task_id``: SAFE's "by earliest stop").
 
     Examples:
         >>> import numpy as np
@@ -444,7 +459,8 @@ def sweep_alpha(
         band = FunctionalConformalBand(alpha, fit_fraction=fit_fraction, seed=seed)
         bands.append(band.fit(calibration_score, calibration_mask, calibration_success))
     for band in bands:
-        _, metrics = evaluate_band(band, test_score, test_mask, test_success, test_task_id)
+        _, metrics = evaluate_band(band, test_score, test_mask, test_success, test_task_id, horizon=horizon,
+                                   task_min_length=test_task_min_length)
         rows.append(metrics)
     column = lambda name: np.array([getattr(r, name) for r in rows], dtype=np.float64)  # noqa: E731
     return AlphaSweep(

@@ -8,7 +8,14 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from torchrl_tdqc.metrics.indexing import DEFAULT_QUANTILES, gather_steps, quantile_indices, stop_indices, time_indices
+from torchrl_tdqc.metrics.indexing import (
+    DEFAULT_QUANTILES,
+    check_time_index,
+    gather_steps,
+    quantile_indices,
+    stop_indices,
+    time_indices,
+)
 from torchrl_tdqc.metrics.validation import ArrayLike, check_quantiles, validate_episodes
 
 __all__ = ["SequentialBrier", "TaskBrierSkill", "sequential_brier", "brier_skill_over_task_rate"]
@@ -47,6 +54,7 @@ def sequential_brier(
     *,
     quantiles: Sequence[float] = DEFAULT_QUANTILES,
     task_min_length: Mapping[int, int] | None = None,
+    time_index: str = "project",
 ) -> SequentialBrier:
     """Sequential Brier score at time quantiles and at each task's minimum length.
 
@@ -62,7 +70,11 @@ def sequential_brier(
 
     Keyword Args:
         quantiles: time quantiles in [0, 1]. Defaults to ``(0, .2, .4, .6, .8, 1.0)``.
-        task_min_length: ``{task: T_k}`` for the stop time; defaults to this batch's minimum.
+        task_min_length: ``{task: T_k}`` for the stop time; defaults to this batch's minimum
+            (pass :func:`~torchrl_tdqc.metrics.task_min_lengths` of all of a task's rollouts
+            for SAFE's convention).
+        time_index: ``"project"`` (``t_i = min(floor(q T_i), T_i - 1)``) or ``"safe"``
+            (``t_i = round((T_i - 1) q)``), see :func:`~torchrl_tdqc.metrics.quantile_indices`.
 
     Examples:
         >>> import numpy as np
@@ -74,13 +86,14 @@ def sequential_brier(
     """
     fn = "sequential_brier: "
     quantiles = check_quantiles(quantiles, fn)
+    check_time_index(time_index, fn)
     prob, mask, lengths, labels, tasks = validate_episodes(
         "sequential_brier", "success_prob", success_prob, mask, success, task_id, True
     )
     if task_min_length is None:
         task_min_length = {int(k): int(lengths[tasks == k].min()) for k in np.unique(tasks)}
     stop = gather_steps(prob, stop_indices(lengths, tasks, task_min_length))
-    at_q = {q: gather_steps(prob, quantile_indices(lengths, q)) for q in quantiles}
+    at_q = {q: gather_steps(prob, quantile_indices(lengths, q, time_index=time_index)) for q in quantiles}
     task_list = [int(k) for k in np.unique(tasks)]
     return SequentialBrier(
         quantiles=quantiles,
@@ -127,6 +140,7 @@ def brier_skill_over_task_rate(
     base_rate: Mapping[int, float] | None = None,
     at: float | str = "stop",
     task_min_length: Mapping[int, int] | None = None,
+    time_index: str = "project",
 ) -> TaskBrierSkill:
     """Brier skill score against the per-task base-rate predictor, at one time.
 
@@ -152,6 +166,7 @@ def brier_skill_over_task_rate(
         base_rate: ``{task: rate in [0, 1]}``; tasks not in it get the oracle rate.
         at: ``"stop"`` (each task's minimum length, the default), ``"end"`` or a time quantile.
         task_min_length: ``{task: T_k}`` for ``"stop"``; defaults to this batch's minimum.
+        time_index: the quantile convention for a quantile ``at`` (see :func:`sequential_brier`).
 
     Examples:
         >>> import numpy as np
@@ -166,7 +181,7 @@ def brier_skill_over_task_rate(
     """
     fn = "brier_skill_over_task_rate"
     prob, mask, lengths, labels, tasks = validate_episodes(fn, "success_prob", success_prob, mask, success, task_id, True)
-    prob = gather_steps(prob, time_indices(lengths, tasks, at, task_min_length, f"{fn}: "))
+    prob = gather_steps(prob, time_indices(lengths, tasks, at, task_min_length, f"{fn}: ", time_index))
     task_list = [int(k) for k in np.unique(tasks)]
     given = {} if base_rate is None else {int(k): float(v) for k, v in base_rate.items()}
     bad = {k: v for k, v in given.items() if not 0.0 <= v <= 1.0}

@@ -51,11 +51,12 @@ def _select(
     task_id: ArrayLike | None,
     at: float | str,
     task_min_length: Mapping[int, int] | None,
+    time_index: str,
 ) -> tuple[np.ndarray, np.ndarray]:
     prob, mask, lengths, labels, tasks = validate_episodes(fn, "success_prob", success_prob, mask, success, task_id, True)
     if isinstance(at, str) and at == "all":
         return prob[mask], np.repeat(labels, lengths)
-    return gather_steps(prob, time_indices(lengths, tasks, at, task_min_length, f"{fn}: ")), labels
+    return gather_steps(prob, time_indices(lengths, tasks, at, task_min_length, f"{fn}: ", time_index)), labels
 
 
 def _bin_assignments(prob: np.ndarray, num_bins: int, binning: str, fn: str) -> np.ndarray:
@@ -102,6 +103,7 @@ def reliability_diagram(
     num_bins: int = 12,
     binning: str = "width",
     task_min_length: Mapping[int, int] | None = None,
+    time_index: str = "project",
 ) -> ReliabilityDiagram:
     """Reliability-diagram data of success probabilities at one time.
 
@@ -118,6 +120,8 @@ def reliability_diagram(
         binning: ``"width"`` (equal-width bins on [0, 1], ``bin = min(floor(p K), K - 1)``) or
             ``"mass"`` (equal-count bins by rank).
         task_min_length: ``{task: T_k}`` for ``at="stop"``.
+        time_index: the quantile convention for a quantile ``at``: ``"project"``
+            (``min(floor(q T_i), T_i - 1)``) or ``"safe"`` (``round((T_i - 1) q)``).
 
     Examples:
         >>> import numpy as np
@@ -126,7 +130,9 @@ def reliability_diagram(
         >>> rd.mean_prob.tolist(), rd.success_rate.tolist(), rd.count.tolist()
         ([0.125, 0.9], [0.5, 1.0], [2, 1])
     """
-    prob, labels = _select("reliability_diagram", success_prob, mask, success, task_id, at, task_min_length)
+    prob, labels = _select(
+        "reliability_diagram", success_prob, mask, success, task_id, at, task_min_length, time_index
+    )
     return _reliability(prob, labels, num_bins, binning, "reliability_diagram")
 
 
@@ -140,6 +146,7 @@ def expected_calibration_error(
     num_bins: int = 12,
     binning: str = "width",
     task_min_length: Mapping[int, int] | None = None,
+    time_index: str = "project",
 ) -> float:
     """ECE ``= sum_b (n_b / N) |mean prob_b - success rate_b|`` of success probabilities.
 
@@ -151,7 +158,9 @@ def expected_calibration_error(
         >>> round(expected_calibration_error(prob, mask, np.array([0, 1, 1]), num_bins=2), 4)
         0.2833
     """
-    prob, labels = _select("expected_calibration_error", success_prob, mask, success, task_id, at, task_min_length)
+    prob, labels = _select(
+        "expected_calibration_error", success_prob, mask, success, task_id, at, task_min_length, time_index
+    )
     rd = _reliability(prob, labels, num_bins, binning, "expected_calibration_error")
     return float(np.sum(rd.count / rd.total * np.abs(rd.mean_prob - rd.success_rate)))
 
@@ -189,6 +198,7 @@ def brier_decomposition(
     num_bins: int = 12,
     binning: str = "width",
     task_min_length: Mapping[int, int] | None = None,
+    time_index: str = "project",
 ) -> BrierDecomposition:
     """Calibration + refinement decomposition of the Brier score at one time.
 
@@ -201,7 +211,9 @@ def brier_decomposition(
         >>> d.calibration, d.refinement, d.brier
         (0.0, 0.25, 0.25)
     """
-    prob, labels = _select("brier_decomposition", success_prob, mask, success, task_id, at, task_min_length)
+    prob, labels = _select(
+        "brier_decomposition", success_prob, mask, success, task_id, at, task_min_length, time_index
+    )
     rd = _reliability(prob, labels, num_bins, binning, "brier_decomposition")
     weight = rd.count / rd.total
     calibration = float(np.sum(weight * (rd.mean_prob - rd.success_rate) ** 2))

@@ -6,9 +6,11 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
+from typing import Mapping
 
 import numpy as np
 
+from torchrl_tdqc.metrics.indexing import stop_indices
 from torchrl_tdqc.metrics.validation import (
     ArrayLike,
     check_labels,
@@ -18,7 +20,12 @@ from torchrl_tdqc.metrics.validation import (
     validate_episodes,
 )
 
-__all__ = ["DetectionMetrics", "first_alarm", "detection_metrics"]
+__all__ = ["DETECTION_HORIZONS", "DetectionMetrics", "first_alarm", "detection_metrics"]
+
+#: Which steps of an episode count for detection: ``"episode"`` (all of them; detection time
+#: over the episode's own length) or ``"stop"`` (SAFE's "by earliest stop": only steps before
+#: the task's minimum length ``T_k``, detection time over ``min(T_k, T_i)``).
+DETECTION_HORIZONS = ("episode", "stop")
 
 
 def first_alarm(failure_score: ArrayLike, mask: ArrayLike, threshold: ArrayLike | float) -> np.ndarray:
@@ -64,8 +71,9 @@ class DetectionMetrics:
         tnr: ``1 - fpr``.
         fnr: ``1 - tpr``.
         balanced_accuracy: ``(tpr + tnr) / 2``.
-        mean_detection_time: mean over *failed* episodes of ``t_alarm / T_i`` (``t_alarm``
-            0-based), 1.0 for a failed episode with no alarm.
+        mean_detection_time: mean over *failed* episodes of ``t_alarm / H_i`` (``t_alarm``
+            0-based; ``H_i = T_i``, or ``min(T_k, T_i)`` with ``horizon="stop"``), 1.0 for a
+            failed episode with no alarm.
         num_failures, num_successes: class counts.
         per_task: ``{task: DetectionMetrics}`` when task ids were given.
     """
@@ -105,6 +113,9 @@ def detection_metrics(
     mask: ArrayLike,
     success: ArrayLike,
     task_id: ArrayLike | None = None,
+    *,
+    horizon: str = "episode",
+    task_min_length: Mapping[int, int] | None = None,
 ) -> DetectionMetrics:
     """TPR, FPR, TNR, FNR, balanced accuracy and mean detection time of alarms.
 
@@ -115,6 +126,14 @@ def detection_metrics(
         success: ``[B]`` labels in {0, 1}.
         task_id: ``[B]`` task ids; when given, ``per_task`` holds the same metrics per task.
 
+    Keyword Args:
+        horizon: ``"episode"`` (default): an alarm anywhere in the episode counts and the
+            detection time is ``t_alarm / T_i``. ``"stop"``: SAFE's "by earliest stop"
+            variant: only alarms at ``t_alarm < min(T_k, T_i)`` count (``T_k`` = the task's
+            minimum length), and the detection time is ``t_alarm / min(T_k, T_i)``.
+        task_min_length: ``{task: T_k}`` for ``horizon="stop"``; defaults to this batch's
+            minimum per task (SAFE takes it over all of a task's rollouts).
+
     A class with no episode gives ``nan`` for its rates (with a warning).
 
     Examples:
@@ -123,8 +142,14 @@ def detection_metrics(
         >>> m = detection_metrics(np.array([5, -1, 2, -1]), mask, np.array([0, 0, 1, 1]))
         >>> m.tpr, m.fpr, m.balanced_accuracy, m.mean_detection_time
         (0.5, 0.5, 0.5, 0.75)
+        >>> s = detection_metrics(np.array([5, -1, 2, -1]), mask, np.array([0, 0, 1, 1]), horizon="stop",
+        ...                       task_min_length={0: 4})   # alarms at t >= 4 no longer count
+        >>> s.tpr, s.fpr, s.mean_detection_time
+        (0.0, 0.5, 1.0)
     """
     where = "detection_metrics: "
+    if horizon not in DETECTION_HORIZONS:
+        raise ValueError(f"{where}horizon: expected one of {DETECTION_HORIZONS}, got {horizon!r}")
     lengths = check_mask(to_numpy("mask", mask), where=where)
     alarm = to_numpy("alarm_step", alarm_step)
     if alarm.ndim != 1 or alarm.shape[0] != lengths.shape[0]:
@@ -135,6 +160,10 @@ def detection_metrics(
         raise ValueError(f"{where}alarm_step: each entry must be -1 or a step within its episode")
     labels = check_labels(success, lengths.shape[0], where)
     tasks = check_task_ids(task_id, lengths.shape[0], where)
+    if horizon == "stop":
+        # SAFE cuts the alarm mask at T_k: what happens after the task's minimum length is unseen
+        lengths = stop_indices(lengths, tasks, task_min_length) + 1
+        alarm = np.where(alarm < lengths, alarm, -1)
     if labels.min() == labels.max():
         warnings.warn(f"{where}only {'successes' if labels[0] else 'failures'} given; the other class's rates are nan")
     result = _rates(alarm, lengths, labels)

@@ -7,6 +7,12 @@ Time indices are 0-based; ``T_i`` is the length of episode ``i``:
 * "stop time": ``T_k`` = the shortest episode length of task ``k`` and
   ``t_i = min(T_k, T_i) - 1``, i.e. the last step that every episode of the task has
   (the clamp only matters when ``T_k`` comes from elsewhere, e.g. computed over all splits).
+
+SAFE's evaluation code reads a quantile at ``t_i = round((T_i - 1) * q)`` instead: every
+function that takes a quantile also takes ``time_index="safe"`` for it (the default,
+``"project"``, is the rule above). Where ``T_k`` comes from is the caller's choice: pass
+``task_min_length=task_min_lengths(mask_all, task_id_all)`` computed on all of a task's
+rollouts (SAFE's convention) instead of the evaluated batch's own minimum (the default).
 """
 from __future__ import annotations
 
@@ -18,6 +24,8 @@ from torchrl_tdqc.metrics.validation import ArrayLike, check_mask, check_task_id
 
 __all__ = [
     "DEFAULT_QUANTILES",
+    "TIME_INDEX_CONVENTIONS",
+    "check_time_index",
     "episode_lengths",
     "task_min_lengths",
     "quantile_indices",
@@ -31,6 +39,10 @@ __all__ = [
 ]
 
 DEFAULT_QUANTILES = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+#: How a time quantile ``q`` becomes a step of an episode of length ``T``:
+#: ``"project"``: ``min(floor(q T), T - 1)``; ``"safe"``: ``round((T - 1) q)`` (half to even,
+#: as Python's ``round``, which SAFE's evaluation code calls).
+TIME_INDEX_CONVENTIONS = ("project", "safe")
 
 
 def episode_lengths(mask: ArrayLike) -> np.ndarray:
@@ -52,9 +64,27 @@ def task_min_lengths(mask: ArrayLike, task_id: ArrayLike | None = None) -> dict[
     return {int(k): int(lengths[tasks == k].min()) for k in np.unique(tasks)}
 
 
-def quantile_indices(lengths: np.ndarray, q: float) -> np.ndarray:
-    """``t_i = min(floor(q * T_i), T_i - 1)`` for each episode (0-based)."""
+def check_time_index(time_index: str, where: str = "") -> str:
+    """Validates a time-index convention name (one of :data:`TIME_INDEX_CONVENTIONS`)."""
+    if time_index not in TIME_INDEX_CONVENTIONS:
+        raise ValueError(f"{where}time_index: expected one of {TIME_INDEX_CONVENTIONS}, got {time_index!r}")
+    return time_index
+
+
+def quantile_indices(lengths: np.ndarray, q: float, *, time_index: str = "project") -> np.ndarray:
+    """The step read at time quantile ``q`` of each episode ``[B]`` (0-based).
+
+    ``time_index="project"``: ``t_i = min(floor(q * T_i), T_i - 1)``; ``"safe"``:
+    ``t_i = round((T_i - 1) * q)``, rounding half to even (SAFE's evaluation code).
+
+    Examples:
+        >>> quantile_indices([10, 10, 4], 0.5).tolist(), quantile_indices([10, 10, 4], 0.5, time_index="safe").tolist()
+        ([5, 5, 2], [4, 4, 2])
+    """
+    check_time_index(time_index, "quantile_indices: ")
     lengths = np.asarray(lengths, dtype=np.int64)
+    if time_index == "safe":
+        return np.rint((lengths - 1) * q).astype(np.int64)
     return np.minimum(np.floor(q * lengths).astype(np.int64), lengths - 1)
 
 
@@ -94,6 +124,7 @@ def scores_at(
     *,
     at: float | str = "stop",
     task_min_length: Mapping[int, int] | None = None,
+    time_index: str = "project",
 ) -> np.ndarray:
     """One score per episode ``[B]`` at a chosen time.
 
@@ -106,6 +137,8 @@ def scores_at(
         at: a time quantile ``q`` in [0, 1] (``t_i = min(floor(q T_i), T_i - 1)``), or
             ``"stop"`` (``t_i = min(T_k, T_i) - 1``), or ``"end"`` (``t_i = T_i - 1``).
         task_min_length: ``{task: T_k}`` to use for ``"stop"`` instead of this batch's minimum.
+        time_index: how a quantile ``at`` becomes a step: ``"project"`` (above) or ``"safe"``
+            (``round((T_i - 1) q)``); see :func:`quantile_indices`.
 
     Examples:
         >>> import numpy as np
@@ -115,7 +148,7 @@ def scores_at(
         ([1.0, 4.0], [1.0, 4.0])
     """
     score, mask, lengths, _, tasks = validate_episodes("scores_at", "score", score, mask, None, task_id, False)
-    return gather_steps(score, time_indices(lengths, tasks, at, task_min_length, "scores_at: "))
+    return gather_steps(score, time_indices(lengths, tasks, at, task_min_length, "scores_at: ", time_index))
 
 
 def time_indices(
@@ -124,12 +157,15 @@ def time_indices(
     at: float | str,
     task_min_length: Mapping[int, int] | None,
     where: str,
+    time_index: str = "project",
 ) -> np.ndarray:
     """The step ``[B]`` each episode is read at for ``at`` (a quantile, ``"stop"`` or ``"end"``).
 
     ``lengths`` and ``tasks`` are ``[B]``; ``task_min_length`` is ``{task: T_k}`` for ``"stop"``
-    (``None``: this batch's minimum); ``where`` prefixes errors. See :func:`scores_at`.
+    (``None``: this batch's minimum); ``where`` prefixes errors; ``time_index`` is the
+    quantile convention (:func:`quantile_indices`). See :func:`scores_at`.
     """
+    check_time_index(time_index, where)
     if isinstance(at, str):
         if at == "stop":
             return stop_indices(lengths, tasks, task_min_length)
@@ -138,7 +174,7 @@ def time_indices(
         raise ValueError(f"{where}at: expected a quantile in [0, 1], 'stop' or 'end', got {at!r}")
     if not 0.0 <= float(at) <= 1.0:
         raise ValueError(f"{where}at: a time quantile must lie in [0, 1], got {at}")
-    return quantile_indices(lengths, float(at))
+    return quantile_indices(lengths, float(at), time_index=time_index)
 
 
 def running_max(score: ArrayLike, mask: ArrayLike) -> np.ndarray:

@@ -10,7 +10,14 @@ from typing import Mapping, Sequence
 import numpy as np
 from sklearn.metrics import roc_auc_score
 
-from torchrl_tdqc.metrics.indexing import DEFAULT_QUANTILES, gather_steps, prefix_max, quantile_indices, stop_indices
+from torchrl_tdqc.metrics.indexing import (
+    DEFAULT_QUANTILES,
+    check_time_index,
+    gather_steps,
+    prefix_max,
+    quantile_indices,
+    stop_indices,
+)
 from torchrl_tdqc.metrics.validation import ArrayLike, check_quantiles, validate_episodes
 
 __all__ = ["RocAuc", "roc_auc_at_min_length"]
@@ -69,6 +76,7 @@ def roc_auc_at_min_length(
     *,
     quantiles: Sequence[float] = DEFAULT_QUANTILES,
     task_min_length: Mapping[int, int] | None = None,
+    time_index: str = "project",
 ) -> RocAuc:
     """ROC-AUC of failure detection at each task's minimum length (failure = positive).
 
@@ -86,7 +94,13 @@ def roc_auc_at_min_length(
 
     Keyword Args:
         quantiles: the quantiles of ``T_k`` for the instantaneous variant.
-        task_min_length: ``{task: T_k}``; defaults to this batch's minimum per task.
+        task_min_length: ``{task: T_k}``; defaults to this batch's minimum per task. SAFE takes
+            ``T_k`` over all of a task's rollouts before the split: pass
+            :func:`~torchrl_tdqc.metrics.task_min_lengths` of the whole dataset for that.
+        time_index: the instantaneous variant's step, ``"project"``:
+            ``min(floor(q T_k), T_k - 1, T_i - 1)``, or ``"safe"``: ``round((min(T_k, T_i) - 1) q)``
+            (SAFE's ``round((T_k - 1) q)``; ``T_k <= T_i`` whenever ``T_k`` is a minimum over
+            rollouts that include episode ``i``).
 
     Examples:
         >>> import numpy as np
@@ -98,6 +112,7 @@ def roc_auc_at_min_length(
     """
     fn = "roc_auc_at_min_length: "
     quantiles = check_quantiles(quantiles, fn)
+    check_time_index(time_index, fn)
     score, mask, lengths, labels, tasks = validate_episodes(
         "roc_auc_at_min_length", "failure_score", failure_score, mask, success, task_id, False
     )
@@ -107,7 +122,7 @@ def roc_auc_at_min_length(
     at_min = prefix_max(score, mask, stop)
     by_end = prefix_max(score, mask, lengths - 1)
     t_k = stop + 1  # min(T_k, T_i)
-    at_q = {q: gather_steps(score, quantile_indices(t_k, q)) for q in quantiles}
+    at_q = {q: gather_steps(score, quantile_indices(t_k, q, time_index=time_index)) for q in quantiles}
     task_list = [int(k) for k in np.unique(tasks)]
 
     one_class = [k for k in task_list if labels[tasks == k].min() == labels[tasks == k].max()]
