@@ -120,7 +120,7 @@ def test_mlp_predictor_is_per_step_and_flattens_token_probs():
 
 
 def _static_reference(kind, probs, entropy, is_init):
-    """Per-row numpy recomputation of the five scores of reference-notes §1."""
+    """Per-row numpy recomputation of the five static scores (docs/evaluation.rst, Methods)."""
     probs, entropy = probs.numpy().astype(np.float64), entropy.numpy().astype(np.float64)
     surprise = -np.log(probs)
     per_step = {

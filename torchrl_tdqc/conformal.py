@@ -6,9 +6,10 @@ threshold: an alarm is raised at step ``t`` when ``failure_score[t] > delta_t``.
 * :func:`split_conformal_threshold`: one scalar threshold from per-episode scores, with the
   finite-sample ``(n + 1)`` quantile.
 * :class:`FunctionalConformalBand`: the paper's one-sided functional band (appendix
-  "Functional Conformal Prediction", after Diquigiovanni et al. 2021) with the
-  corrections of ``reference-notes.md``: deviations ``D_j = max_t (x_j(t) - mu(t)) / s(t)``
-  (failure scores *above* the mean are what an alarm is about) and the finite-sample
+  "Functional Conformal Prediction", after Diquigiovanni et al. 2021) with two corrections
+  to the authors' code (see the docs' :ref:`evaluation-conventions`): deviations
+  ``D_j = max_t (x_j(t) - mu(t)) / s(t)`` (failure scores *above* the mean are what an
+  alarm is about) and the finite-sample
   ``ceil((|B| + 1)(1 - alpha))``-th smallest ``D_j``.
 * :class:`EarlyStoppingMonitor`: a TensorDict module that runs a success predictor step by
   step and writes ``"stop"`` when the failure score crosses the band (paper Algorithm 2).

@@ -1,6 +1,6 @@
 """Static uncertainty scores of the policy's tokens, mapped to P(success) by isotonic regression.
 
-The five baselines of the paper (reference-notes §1), per step ``t`` with ``D`` action
+The five baselines of the paper (the docs' :ref:`methods` section), per step ``t`` with ``D`` action
 dimensions, ``p_t^i`` the probability of the chosen token of dimension ``i`` and ``H_t^i``
 its entropy:
 

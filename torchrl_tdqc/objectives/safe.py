@@ -1,4 +1,4 @@
-"""SAFE-MLP's cumulative failure-score loss (reference-notes §2)."""
+"""SAFE-MLP's cumulative failure-score loss (the docs' :ref:`methods` section)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
