@@ -1,7 +1,9 @@
 """Tries the bad inputs and faults of issue 10 against a checkout and counts the outcomes.
 
-    PYTHONPATH=/work/main python benchmarks/reliability_probe.py --root /work/main   # today's main
-    python benchmarks/reliability_probe.py --root .                                  # this branch
+    PYTHONPATH=/work/main python benchmarks/reliability_probe.py --root /work/main   # another checkout
+    python benchmarks/reliability_probe.py --root .                                  # this (installed) one
+
+``torchrl_tdqc`` must import from ``--root`` (an editable install of it, or ``PYTHONPATH=<root>``).
 
 Every case is classified as one of
 
@@ -44,8 +46,6 @@ parser.add_argument("--collect", action="store_true")
 parser.add_argument("--only", default=None)
 args = parser.parse_args()
 ROOT = Path(args.root).resolve()
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "trainers"))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -53,7 +53,9 @@ from tensordict import NonTensorData, TensorDict  # noqa: E402
 
 import torchrl_tdqc  # noqa: E402
 
-assert Path(torchrl_tdqc.__file__).resolve().is_relative_to(ROOT), torchrl_tdqc.__file__
+if not Path(torchrl_tdqc.__file__).resolve().is_relative_to(ROOT):
+    raise SystemExit(f"torchrl_tdqc imports from {torchrl_tdqc.__file__}, not from --root {ROOT}: "
+                     f"run with PYTHONPATH={ROOT}")
 from torchrl_tdqc.data import build_dataset, load_dataset, save_dataset, to_padded_episodes  # noqa: E402
 from torchrl_tdqc.data.synthetic import HiddenProgressTask  # noqa: E402
 
@@ -130,11 +132,19 @@ def run_trainer(overrides, script="offline_calibrate"):
     """Runs a trainer in-process with tiny settings; records whether dataset/job work started."""
     from hydra import compose, initialize_config_dir
 
-    import calibration_lib.inputs as inputs
-    import offline_calibrate
+    import importlib.util
+
+    import envs.experiment_data as inputs
+    import torchrl_tdqc.protocol as protocol
+
+    if "offline_calibrate" not in sys.modules:  # a script, not a package: loaded by its path
+        spec = importlib.util.spec_from_file_location("offline_calibrate", ROOT / "trainers" / "offline_calibrate.py")
+        sys.modules["offline_calibrate"] = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(sys.modules["offline_calibrate"])
+    offline_calibrate = sys.modules["offline_calibrate"]
 
     _STATE["work"] = False
-    real_build, real_job = inputs._build_synthetic, offline_calibrate.run_job
+    real_build, real_job = inputs._build_synthetic, protocol.run_job
 
     def spy(real):
         def wrapped(*a, **k):
@@ -143,7 +153,7 @@ def run_trainer(overrides, script="offline_calibrate"):
 
         return wrapped
 
-    inputs._build_synthetic, offline_calibrate.run_job = spy(real_build), spy(real_job)
+    inputs._build_synthetic, protocol.run_job = spy(real_build), spy(real_job)
     os.environ["TORCHRL_TDQC_HOME"] = tempfile.mkdtemp(dir=TMP)  # a fresh cache: the dataset is built
     run_dir = Path(tempfile.mkdtemp(dir=TMP))
     small = ["logger=none", "launcher.num_workers=1", "progress=false", "train.epochs=1", "train.patience=1",
@@ -158,7 +168,7 @@ def run_trainer(overrides, script="offline_calibrate"):
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
             return offline_calibrate.run(cfg)
     finally:
-        inputs._build_synthetic, offline_calibrate.run_job = real_build, real_job
+        inputs._build_synthetic, protocol.run_job = real_build, real_job
 
 
 # ----------------------------------------------------------------------------------------- loading
@@ -626,11 +636,10 @@ def _(name):
     home.mkdir(exist_ok=True)
     run_dir = TMP / "wandb-run"
     code = (
-        "import sys; sys.path.insert(0, %r); from pathlib import Path;"
-        "from calibration_lib.loggers import make_logger;"
+        "from pathlib import Path; from torchrl_tdqc.loggers import make_logger;"
         "lg = make_logger({'backend': 'wandb', 'offline': True, 'project': 'p'}, Path(%r), exp_name='x');"
         "lg.log_scalar('a', 1.0, step=0); lg.experiment.finish()"
-    ) % (str(ROOT / "trainers"), str(run_dir))
+    ) % (str(run_dir),)
     env = {k: v for k, v in os.environ.items() if not k.startswith("WANDB_")}
     env.update(HOME=str(home), WANDB_MODE="offline", PYTHONPATH=str(ROOT), XDG_CACHE_HOME="", XDG_DATA_HOME="",
                XDG_CONFIG_HOME="")

@@ -10,14 +10,13 @@ the pages under ``docs/auto_tutorials``; each tutorial's run time is printed in 
 """
 from __future__ import annotations
 
+import importlib.util
 import os
 import sys
 import warnings
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "docs"))
 
 # Tutorials run on CPU, one thread each, offline (wandb never reaches the network), with
 # the benchmark's cache under $TORCHRL_TDQC_HOME (CI sets it) or a folder beside the build.
@@ -27,7 +26,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 import torchrl_tdqc  # noqa: E402
-from tdqc_sphinx import SavedFigureScraper, init_signature  # noqa: E402
+# the docs' own Sphinx helpers sit beside this file; loaded by path (docs/ is not a package)
+_spec = importlib.util.spec_from_file_location("tdqc_sphinx", ROOT / "docs" / "tdqc_sphinx.py")
+tdqc_sphinx = sys.modules["tdqc_sphinx"] = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(tdqc_sphinx)
+SavedFigureScraper, init_signature = tdqc_sphinx.SavedFigureScraper, tdqc_sphinx.init_signature
 
 project = "torchrl-tdqc"
 author = "torchrl-tdqc developers"

@@ -2,18 +2,14 @@
 from __future__ import annotations
 
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from trainer_scripts import load_trainer
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "trainers"))
-
-import action_search  # noqa: E402
+action_search = load_trainer("action_search")
 
 
 def test_parse_methods_kinds_and_thresholds():
@@ -127,8 +123,7 @@ def test_primers_are_shared_per_key_and_conflicts_are_named():
 def test_saved_predictors_reload_identically(tmp_path):
     from omegaconf import OmegaConf
 
-    from calibration_lib.methods import METHODS
-    from calibration_lib.training import build_predictor
+    from torchrl_tdqc.methods import METHODS, build_predictor
 
     model = dict(rnn_hidden=8, safe_hidden=8, mlp_hidden=8, head_hidden=8)
     cfg = OmegaConf.create(dict(train=dict(model=model)))

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,14 +15,13 @@ import torch
 from hydra import compose, initialize_config_dir
 from sklearn.metrics import brier_score_loss, roc_auc_score
 
-TRAINERS = Path(__file__).resolve().parents[1] / "trainers"
-sys.path.insert(0, str(TRAINERS))
+from trainer_scripts import TRAINERS, load_trainer
 
-import offline_calibrate  # noqa: E402
-from calibration_lib.methods import METHODS, resolve_methods  # noqa: E402
+from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes
+from torchrl_tdqc.data.synthetic import HiddenProgressTask
+from torchrl_tdqc.methods import METHODS, resolve_methods
 
-from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes  # noqa: E402
-from torchrl_tdqc.data.synthetic import HiddenProgressTask  # noqa: E402
+offline_calibrate = load_trainer("offline_calibrate")
 
 SYNTHETIC = ["dataset=synthetic", "dataset.num_episodes=160"]
 SMALL = [
@@ -56,7 +54,9 @@ def no_training(monkeypatch):
     def fail(job):
         raise AssertionError(f"a job started: {job.label}")
 
-    monkeypatch.setattr(offline_calibrate, "run_job", fail)
+    import torchrl_tdqc.protocol
+
+    monkeypatch.setattr(torchrl_tdqc.protocol, "run_job", fail)
 
 
 def _episode_arrays(padded):
@@ -249,7 +249,7 @@ def test_monte_carlo_target_is_torchrl_td1(tmp_path):
     """The BCE baselines' TD(lambda = 1) recursion gives TorchRL's TD1 loss exactly."""
     from torchrl.objectives.utils import ValueEstimators
 
-    from calibration_lib.training import build_loss, build_predictor
+    from torchrl_tdqc.methods import build_loss, build_predictor
     from torchrl_tdqc.objectives import TDQCLoss
 
     padded = to_padded_episodes(HiddenProgressTask(num_tasks=3, top_k=5).sample(24, seed=3))
@@ -291,7 +291,7 @@ def test_cross_suite_of_a_dataset_folder_stops_before_training(tmp_path, no_trai
 
 
 def test_conformal_example_is_a_failure_the_band_stops():
-    from calibration_lib.evaluation import conformal_metrics
+    from torchrl_tdqc.evaluation import conformal_metrics
 
     rng = np.random.default_rng(0)
     T = 30
@@ -398,7 +398,7 @@ def test_graded_suite_knobs_reach_the_dataset_key(tmp_path, no_training):
 
 
 def test_task_input_appends_the_task_one_hot(tmp_path):
-    from calibration_lib.jobs import _padded
+    from torchrl_tdqc.jobs import _padded
 
     td = HiddenProgressTask(num_tasks=3).sample(12, seed=0)
     spec = METHODS["RNN-TDQC"]

@@ -36,11 +36,10 @@ from torchrl_tdqc.data.synthetic import HiddenProgressTask
 from torchrl_tdqc.modules import MLPSuccessPredictor, RecurrentSuccessPredictor
 from torchrl_tdqc.objectives import SafeCumulativeLoss, TDQCLoss
 
-ROOT = Path(__file__).resolve().parents[1]
-TRAINERS = ROOT / "trainers"
-sys.path.insert(0, str(TRAINERS))
+from trainer_scripts import TRAINERS, load_trainer
 
-import offline_calibrate  # noqa: E402
+ROOT = TRAINERS.parent
+offline_calibrate = load_trainer("offline_calibrate")
 
 
 def tree(path: Path) -> dict[str, str]:
@@ -391,25 +390,25 @@ def test_offline_calibrate_checks_the_whole_config_first(tmp_path, monkeypatch, 
 
 
 def test_other_trainers_check_their_configs():
-    from calibration_lib.validation import check_action_search_config, check_collect_config
+    from envs.config_checks import check_action_search_config, check_collect_config
 
     with initialize_config_dir(config_dir=str(TRAINERS / "config"), version_base=None):
         search = compose("action_search", overrides=["run_dir=/tmp/unused", "search.temperature=0"])
         collect = compose("collect_rollouts", overrides=["tasks=[reach-v3,nope-v3]"])
-        demo = compose("synthetic_demo", overrides=["methods=[td0,td9]", "run_dir=/tmp/unused"])
+        demo = compose("synthetic_demo", overrides=["methods=[RNN-TDQC,td9]", "run_dir=/tmp/unused"])
     with pytest.raises(ValueError, match="search.temperature"):
         check_action_search_config(search)
     with pytest.raises(ValueError, match="nope-v3"):
         check_collect_config(collect)
-    import synthetic_demo
+    from envs.config_checks import check_synthetic_demo_config
 
     with pytest.raises(ValueError, match="td9"):
-        synthetic_demo.check_synthetic_demo_config(demo, list(synthetic_demo.METHODS))
+        check_synthetic_demo_config(demo)
 
 
 def test_synthetic_dataset_with_ci_overrides_has_json_metadata(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCHRL_TDQC_HOME", str(tmp_path / "home"))
-    from calibration_lib.inputs import prepare_dataset
+    from envs.experiment_data import prepare_dataset
 
     cfg = compose_cfg(tmp_path, "experiment=ci", "dataset=synthetic", "dataset.num_episodes=60")
     path = prepare_dataset(cfg.dataset, offline=False, cache_root=tmp_path / "home")
@@ -421,8 +420,7 @@ def test_wandb_writes_under_the_run_folder_only(tmp_path):
     home = tmp_path / "home"
     home.mkdir()
     code = (
-        f"import sys; sys.path.insert(0, {str(TRAINERS)!r}); from pathlib import Path;"
-        "from calibration_lib.loggers import make_logger;"
+        "from pathlib import Path; from torchrl_tdqc.loggers import make_logger;"
         f"lg = make_logger({{'backend': 'wandb', 'offline': True, 'project': 'p'}}, Path({str(tmp_path / 'run')!r}),"
         " exp_name='x'); lg.log_scalar('a', 1.0, step=0); lg.experiment.finish()"
     )

@@ -38,17 +38,14 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import action_search  # noqa: E402
-from calibration_lib.methods import METHODS, resolve_methods  # noqa: E402
-from envs.action_ranking import probe_greedy_episode  # noqa: E402
-from envs.factory import EpisodeSpec, make_schedule_env, variation_seed  # noqa: E402
-from envs.suites import suite_tasks  # noqa: E402
-from torchrl.modules import set_recurrent_mode  # noqa: E402
-
-from torchrl_tdqc.data import split_by_task  # noqa: E402
-from torchrl_tdqc.search_diagnostics import (  # noqa: E402
+import action_search  # a sibling script: this diagnostic reuses its inputs and predictors
+from envs.action_ranking import probe_greedy_episode
+from envs.factory import EpisodeSpec, make_schedule_env, variation_seed
+from envs.suites import suite_tasks
+from torchrl.modules import set_recurrent_mode
+from torchrl_tdqc.data import split_by_task
+from torchrl_tdqc.methods import METHODS, resolve_methods
+from torchrl_tdqc.search_diagnostics import (
     continuation_values,
     deviation_success,
     ranking_auc,

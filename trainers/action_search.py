@@ -36,24 +36,23 @@ import hydra
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torchrl.record.loggers import generate_exp_name
 from tqdm.auto import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from calibration_lib.evaluation import split_arrays  # noqa: E402
-from calibration_lib.inputs import prepare_dataset  # noqa: E402
-from calibration_lib.loggers import make_logger  # noqa: E402
-from calibration_lib.methods import METHODS, MethodSpec, resolve_methods  # noqa: E402
-from calibration_lib.training import build_predictor, fit_learned  # noqa: E402
-from calibration_lib.validation import check_action_search_config  # noqa: E402
-from envs.bc import BCConfig, load_or_train_policy  # noqa: E402
-from envs.cache import cache_home  # noqa: E402
-from envs.factory import EpisodeSpec, make_schedule_env, variation_seed  # noqa: E402
-from envs.policy import TokenPolicy  # noqa: E402
-from envs.search import MetaWorldLookahead  # noqa: E402
-from envs.suites import suite_tasks  # noqa: E402
-from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes  # noqa: E402
-from torchrl_tdqc.search import SamplingTokenPolicy, ValueGuidedPolicy  # noqa: E402
+from envs.bc import BCConfig, load_or_train_policy
+from envs.cache import cache_home
+from envs.config_checks import check_action_search_config
+from envs.experiment_data import prepare_dataset
+from envs.factory import EpisodeSpec, make_schedule_env, variation_seed
+from envs.policy import TokenPolicy
+from envs.search import MetaWorldLookahead
+from envs.suites import suite_tasks
+from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes
+from torchrl_tdqc.evaluation import split_arrays
+from torchrl_tdqc.loggers import make_logger
+from torchrl_tdqc.methods import METHODS, MethodSpec, build_predictor, resolve_methods
+from torchrl_tdqc.search import SamplingTokenPolicy, ValueGuidedPolicy
+from torchrl_tdqc.training import fit_learned
 
 _PREDICTOR_FORMAT = "action_search.predictor/1"
 
@@ -162,7 +161,7 @@ def train_predictors(names: Sequence[str], split: Any, seed: int, cfg: DictConfi
         start = time.perf_counter()
         net, summary = fit_learned(
             METHODS[name], train, val, split_arrays(val), hparams={"lr": settings["lr"]}, settings=settings,
-            seed=seed, quantiles=list(cfg.quantiles), progress=bool(cfg.progress), desc=f"seed {seed} {name}",
+            seed=seed, progress=bool(cfg.progress), desc=f"seed {seed} {name}",
         )
         predictors[name] = net.eval().requires_grad_(False)
         summary.pop("history")
@@ -376,7 +375,7 @@ def main(cfg: DictConfig) -> None:
         raise FileNotFoundError(f"predictors_from={cfg.predictors_from}: no such run folder")
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    logger = make_logger(cfg.logger, run_dir, exp_name=f"action_search-{run_dir.name}")
+    logger = make_logger(cfg.logger, run_dir, exp_name=generate_exp_name("action_search", run_dir.name))
 
     policy, dataset, metadata, dataset_path = load_inputs(cfg)
     timings = {"inputs": round(time.perf_counter() - started, 1), "training": 0.0, "evaluation": 0.0}

@@ -18,8 +18,8 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from calibration_lib.validation import check_collect_config
 from envs.bc import BCConfig
+from envs.config_checks import check_collect_config
 from envs.datasets import rollout_dataset
 from envs.diversity import ActionDiversity
 from torchrl_tdqc.data import load_dataset

@@ -6,7 +6,7 @@
     python trainers/offline_calibrate.py experiment=failed_fraction | cross_suite | td_ablation
     python trainers/offline_calibrate.py dataset=synthetic    # no simulator: exact-value synthetic task
 
-Protocol (the paper's section 6 and appendix; reference-notes §1):
+Protocol (the paper's section 6 and appendix; :mod:`torchrl_tdqc.protocol` runs steps 1-2):
 
 0. build or load the token policy and its labelled rollouts (``trainers/collect_rollouts.py``'s
    cache) and check every input before any training;
@@ -22,8 +22,6 @@ Protocol (the paper's section 6 and appendix; reference-notes §1):
 """
 from __future__ import annotations
 
-import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -31,27 +29,18 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torchrl.record.loggers import generate_exp_name
 
-from calibration_lib.figures import draw_figures
-from calibration_lib.inputs import check_dataset, check_protocol, methods_with_inputs, prepare_dataset
-from calibration_lib.jobs import run_job
-from calibration_lib.launchers import make_launcher
-from calibration_lib.loggers import log_results, log_text, make_logger
-from calibration_lib.methods import paired_methods, resolve_methods
-from calibration_lib.protocol import eval_jobs, select_hparams, tuning_jobs
-from calibration_lib.validation import check_offline_calibrate_config
-from calibration_lib.report import build_report
-from calibration_lib.training import SELECTION_METRICS
-
-
-def _json_safe(value):
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    return value
+from envs.cache import cache_home
+from envs.config_checks import check_offline_calibrate_config
+from envs.experiment_data import prepare_dataset
+from torchrl_tdqc.figures import draw_figures
+from torchrl_tdqc.inputs import check_dataset, check_protocol, methods_with_inputs
+from torchrl_tdqc.launchers import make_launcher
+from torchrl_tdqc.loggers import log_results, log_text, make_logger
+from torchrl_tdqc.methods import paired_methods, resolve_methods
+from torchrl_tdqc.protocol import run_protocol
+from torchrl_tdqc.report import build_report, write_json
 
 
 def run(cfg: DictConfig) -> dict:
@@ -64,17 +53,12 @@ def run(cfg: DictConfig) -> dict:
 
     # 0. the whole config first, then the inputs, all checked before any training
     check_offline_calibrate_config(cfg)
-    from envs.cache import cache_home
-
     specs = resolve_methods(cfg.methods)
     dataset = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home())
     specs, skipped = methods_with_inputs(specs, dataset, missing=str(cfg.dataset.get("missing_inputs", "error")))
     for name, why in skipped.items():
         print(f"[offline_calibrate] skipping {name}: {why}", flush=True)
     names = [s.name for s in specs]
-    select_by = cfg.train.get("select_by")
-    if select_by is not None and select_by not in SELECTION_METRICS:
-        raise ValueError(f"train.select_by={select_by!r}; expected null (the method's own) or one of {SELECTION_METRICS}")
     failed_methods = [s.name for s in resolve_methods(cfg.ablation.failed_methods)] if any(
         float(f) < 1.0 for f in cfg.ablation.failed_fractions) else []
     failed_methods = [m for m in failed_methods if m not in skipped]
@@ -93,34 +77,25 @@ def run(cfg: DictConfig) -> dict:
     print(f"[offline_calibrate] dataset: {dataset} ({len(index)} episodes, "
           f"{len(set(index.task_id.tolist()))} tasks, success rate {float(index.success.mean()):.3f})", flush=True)
 
+    # 1-2. tuning on the tuning seeds, frozen, then evaluation on the evaluation seeds
     launcher = make_launcher(OmegaConf.to_container(cfg.launcher, resolve=True), progress=bool(cfg.progress))
-    logger = make_logger(cfg.logger, run_dir, exp_name=f"offline_calibrate-{run_dir.name}")
+    logger = make_logger(cfg.logger, run_dir, exp_name=generate_exp_name("offline_calibrate", run_dir.name))
     if logger is not None:
         logger.log_hparams(OmegaConf.to_container(cfg, resolve=True))
-    common = dict(
-        dataset=str(dataset),
-        cross_datasets=cross,
-        split=OmegaConf.to_container(cfg.split),
-        train=OmegaConf.to_container(cfg.train),
-        evaluation=OmegaConf.to_container(cfg.evaluation),
-        progress=bool(cfg.progress) and launcher.in_process,
-    )
     try:
-        # 1. tuning on the tuning seeds, then frozen
-        tune_results = []
-        if cfg.tuning.enabled and len(cfg.seeds.tuning):
-            jobs = tuning_jobs(specs, cfg.seeds.tuning, OmegaConf.to_container(cfg.tuning.grid), **common)
-            tune_results = launcher.map(run_job, jobs, desc="tuning")
-        hparams, tuning_table = select_hparams(specs, tune_results, default={"lr": float(cfg.train.lr)},
-                                               select_by=select_by)
-        log_results(logger, tune_results, phase="tune")
-        # 2. evaluation on the evaluation seeds
-        jobs = eval_jobs(specs, cfg.seeds.eval, hparams, failed_fractions=list(cfg.ablation.failed_fractions),
-                         failed_methods=failed_methods, **common)
-        results = launcher.map(run_job, jobs, desc="evaluation")
-        log_results(logger, results, phase="eval")
+        outcome = run_protocol(
+            specs, str(dataset), tuning_seeds=cfg.seeds.tuning, eval_seeds=cfg.seeds.eval,
+            grid=OmegaConf.to_container(cfg.tuning.grid) if cfg.tuning.enabled else None,
+            split=OmegaConf.to_container(cfg.split), train=OmegaConf.to_container(cfg.train),
+            evaluation=OmegaConf.to_container(cfg.evaluation), cross_datasets=cross,
+            failed_fractions=list(cfg.ablation.failed_fractions), failed_methods=failed_methods,
+            launcher=launcher, progress=bool(cfg.progress),
+        )
     finally:
         launcher.close()
+    results = outcome.eval_results
+    log_results(logger, outcome.tune_results, phase="tune")
+    log_results(logger, results, phase="eval")
 
     # 3. report
     splits = ["val_seen", "unseen"] + [f"cross:{s}" for s in sorted(cross)]
@@ -139,20 +114,20 @@ def run(cfg: DictConfig) -> dict:
         "config": OmegaConf.to_container(cfg, resolve=True),
         "dataset": {"path": str(dataset), "num_episodes": len(index), "metadata": metadata, "cross": cross},
         "seeds": {"tuning": list(cfg.seeds.tuning), "eval": list(cfg.seeds.eval)},
-        "hparams": hparams,
+        "hparams": outcome.hparams,
         "skipped_methods": skipped,
-        "tuning": tuning_table,
+        "tuning": outcome.tuning_table,
         "summary": summary,
         "figures": figures,
-        "jobs": {"tune": tune_results, "eval": results},
+        "jobs": {"tune": outcome.tune_results, "eval": results},
         "seconds": time.perf_counter() - started,
     }
-    (run_dir / "results.json").write_text(json.dumps(_json_safe(output), indent=1, default=str))
+    write_json(run_dir / "results.json", output)
     (run_dir / "report.md").write_text(markdown)
     if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "finish"):
         logger.experiment.finish()
     print(markdown, flush=True)
-    print(f"[offline_calibrate] chosen hyperparameters: {hparams}", flush=True)
+    print(f"[offline_calibrate] chosen hyperparameters: {outcome.hparams}", flush=True)
     print(f"[offline_calibrate] wrote {run_dir}/results.json, report.md, tables (*.md, *.csv) and "
           f"{len(figures)} figures in {run_dir}/figures ({output['seconds']:.0f} s)", flush=True)
     return output

@@ -208,19 +208,16 @@ for name in ("constant", "RNN-BCE", "RNN-TDQC"):
 # The experiment's tables
 # -----------------------
 #
-# ``trainers/offline_calibrate.py`` runs that protocol: one job per (seed, method), each a pure
-# function of a :class:`calibration_lib.jobs.Job` (split, fit with early stopping on the
-# val-seen Brier at stop time, evaluate), then the tables of
-# :mod:`calibration_lib.report`. Here the same job function and table code run on three
+# ``trainers/offline_calibrate.py`` runs that protocol (:func:`torchrl_tdqc.protocol.run_protocol`):
+# one job per (seed, method), each a pure function of a :class:`torchrl_tdqc.jobs.Job` (split,
+# fit with early stopping on the val-seen Brier at stop time, evaluate), then the tables of
+# :mod:`torchrl_tdqc.report`. Here the same job function and table code run on three
 # evaluation seeds, with the settings above, for the constant predictor, the static
 # "max prob." score (an isotonic map of the policy's own confidence, fitted on the training
 # episodes) and the two calibrators.
 
-import envs  # noqa: E402  (the repository root holds envs/ and trainers/)
-
-sys.path.insert(0, str(Path(envs.__file__).resolve().parents[1] / "trainers"))
-from calibration_lib.jobs import Job, run_job  # noqa: E402
-from calibration_lib.report import metric_table, table_markdown  # noqa: E402
+from torchrl_tdqc.jobs import Job, run_job  # noqa: E402
+from torchrl_tdqc.report import metric_table, table_markdown  # noqa: E402
 
 METHODS = ["constant", "max_prob", "RNN-BCE", "RNN-TDQC"]
 EVAL_SEEDS = [1, 2, 3]

@@ -1,7 +1,7 @@
 # python trainers/offline_calibrate.py [experiment=default|paper|ci|failed_fraction|cross_suite|ece] [key=value ...]
 #
 # The paper's calibration experiment (its Tables 1-2, Brier-by-quantile, ROC-AUC-vs-Brier and
-# conformal TPR/FPR figures) on the MetaWorld benchmark. Protocol (reference-notes §1):
+# conformal TPR/FPR figures) on the MetaWorld benchmark. Protocol (torchrl_tdqc.protocol):
 # each seed draws a task split (split_by_task); every method is trained on the seen tasks'
 # training episodes and selected/early-stopped on val-seen only; hyperparameters are chosen
 # on the tuning seeds' val-seen Brier, then frozen for the evaluation seeds.
@@ -12,7 +12,7 @@ defaults:
   - _self_
   - experiment: default
 
-# Registry names (trainers/calibration_lib/methods.py) or the paper's names ("Max prob.").
+# Registry names (torchrl_tdqc/methods.py) or the paper's names ("Max prob.").
 methods:
   - constant
   - max_prob
@@ -63,7 +63,7 @@ train:
   select_by: null       # early stopping on: null (each method's own: val-seen Brier, SAFE-MLP its ROC-AUC),
                         # brier, roc_auc (pooled) or roc_auc_task_mean (within tasks)
   task_input: false     # true: learned predictors also read the task one-hot (their input, flattened, + one-hot)
-  model:                # sized for 2 CPU cores (reference-notes §3: a 256 GRU is ~7x a 64 one)
+  model:                # sized for 2 CPU cores (python benchmarks/bench_training.py --hidden 256: a paper-sized GRU)
     rnn_hidden: 32      # black-box GRU (paper: 256 hidden GRU + 512 MLP head)
     safe_hidden: 32     # SAFE-LSTM (paper: 256)
     mlp_hidden: 64      # SAFE-MLP (paper: 256)

@@ -13,8 +13,9 @@ data:
   val_episodes: 300
   test_episodes: 1000
 model:
-  in_key: features        # or token_probs (black box)
-  hidden_size: 32
+  in_key: features        # the signal every method reads here (or token_probs: black box)
+  rnn_hidden: 32
+  head_hidden: 32
 train:
   epochs: 25
   lr: 0.003
@@ -24,9 +25,8 @@ train:
   weight_decay: 0.01
   target_update_interval: 10
   class_weights: null     # balanced weights move the minimiser away from P(success)
-methods: [td0, mc_bce, td_lambda, categorical]
-lmbda: 0.8
-num_bins: 21
+# registry names (torchrl_tdqc.methods): TD(0), Monte-Carlo BCE, TD(lambda = 0.8), categorical TD (21 bins)
+methods: [RNN-TDQC, RNN-BCE, RNN-TDQC-lambda0.8, RNN-TDQC-categorical]
 seeds: [0]                # each seed draws new data, initialisation and batch order
 threads: 1
 run_dir: ${hydra:runtime.output_dir}

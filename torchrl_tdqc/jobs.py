@@ -3,9 +3,10 @@
 A :class:`Job` is a plain, picklable description; :func:`run_job` is a pure function of it
 (it seeds torch from the job and uses one thread), so the local and the Ray launcher give
 the same numbers. It returns a plain dict (JSON-serialisable) with every number of the
-job, which the driver aggregates (:mod:`calibration_lib.report`) and logs.
+job, which the driver aggregates (:mod:`torchrl_tdqc.report`) and logs.
 
-The steps follow the paper's protocol (reference-notes §1):
+The steps follow the paper's protocol (its section 6 and appendix; the protocol is laid out
+in the documentation's Architecture page and :mod:`torchrl_tdqc.protocol`):
 
 1. ``split_by_task(dataset, seed)``: seen/unseen tasks, train/val-seen episodes, the same
    split for every method of a seed; optionally keep only a fraction of the failed
@@ -28,15 +29,12 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_tdqc.data import keep_failed_fraction, load_dataset, split_by_task, to_padded_episodes
+from torchrl_tdqc.evaluation import conformal_metrics, cumulative_score, split_arrays, split_metrics
+from torchrl_tdqc.methods import METHODS, MethodSpec
+from torchrl_tdqc.reference import fit_first_step_reference
+from torchrl_tdqc.training import fit_learned, predict_padded
 
-from torchrl_tdqc.training import predict_padded
-
-from .evaluation import conformal_metrics, cumulative_score, split_arrays, split_metrics
-from .methods import METHODS, MethodSpec
-from .reference import fit_first_step_reference
-from .training import fit_learned
-
-__all__ = ["Job", "run_job", "dataset_cache_clear"]
+__all__ = ["Job", "run_job", "job_seed", "dataset_cache_clear"]
 
 _CONTRACT_KEYS = (
     "episode",
@@ -58,7 +56,7 @@ class Job:
     Attributes:
         phase: ``"tune"`` (val-seen numbers only, for hyperparameter selection) or ``"eval"``.
         seed: the split seed (also seeds the network initialisation and batch sampling).
-        method: a registry name of :data:`~calibration_lib.methods.METHODS`.
+        method: a registry name of :data:`~torchrl_tdqc.methods.METHODS`.
         hparams: the method's hyperparameters (``lr``, ...); empty for untrained methods.
         dataset: path of the dataset (``torchrl_tdqc.data.save_dataset`` format).
         cross_datasets: ``{suite: path}`` of datasets evaluated whole as extra unseen sets.
@@ -103,12 +101,7 @@ def _dataset(path: str) -> TensorDictBase:
 
 
 def _keys_for(spec: MethodSpec) -> list:
-    keys = list(_CONTRACT_KEYS)
-    if spec.family == "static":
-        keys.append("chosen_token_probs" if spec.static_kind.endswith("prob") else "token_entropy")
-    elif spec.in_key is not None:
-        keys.append(spec.in_key)
-    return keys
+    return list(_CONTRACT_KEYS) + ([spec.signal_key] if spec.signal_key is not None else [])
 
 
 def _padded(td: TensorDictBase, spec: MethodSpec, num_tasks: int = 0, other_suite: bool = False) -> TensorDictBase:
@@ -167,7 +160,7 @@ def _fit_untrained(spec: MethodSpec, train: TensorDictBase):
 
 
 def _fit_reference(spec: MethodSpec, train: TensorDictBase, seed: int):
-    """The first-step reference, fitted per task on the training episodes (see :mod:`calibration_lib.reference`)."""
+    """The first-step reference, fitted per task on the training episodes (see :mod:`torchrl_tdqc.reference`)."""
     predict = fit_first_step_reference(spec.reference_model, spec.in_key, train, seed=seed)
 
     def score(padded: TensorDictBase) -> _Scored:
@@ -192,7 +185,7 @@ def run_job(job: Job) -> dict[str, Any]:
     """Runs one job; returns ``{"phase", "seed", "method", "hparams", "variant", "splits", ...}``.
 
     ``splits`` maps ``"val_seen"``, ``"unseen"`` (evaluation phase) and ``"cross:<suite>"`` to
-    :func:`~calibration_lib.evaluation.split_metrics` dicts; ``"training"`` holds the epoch
+    :func:`~torchrl_tdqc.evaluation.split_metrics` dicts; ``"training"`` holds the epoch
     history and the stopping epoch; ``"conformal"`` the alpha sweep on unseen tasks.
     """
     start = time.perf_counter()
@@ -215,7 +208,7 @@ def run_job(job: Job) -> dict[str, Any]:
     if spec.trained:
         predictor, training = fit_learned(
             spec, train, val, val_arrays, hparams=job.hparams, settings=job.train, seed=job_seed(job.seed, job.method),
-            quantiles=quantiles, progress=job.progress, desc=f"seed {job.seed} {job.label}",
+            progress=job.progress, desc=f"seed {job.seed} {job.label}",
         )
         score = _learned_scorer(spec, predictor)
     elif spec.family == "reference":

@@ -11,17 +11,29 @@ Families:
   paper's Brier figure);
 - ``"static"``: one of the five token-probability scores, mapped to P(success) by
   :class:`~torchrl_tdqc.modules.StaticSuccessScorer` (isotonic map fitted on training steps);
-- ``"reference"``: the first-step reference (:mod:`calibration_lib.reference`), a per-task
+- ``"reference"``: the first-step reference (:mod:`torchrl_tdqc.reference`), a per-task
   scikit-learn classifier on step 0's inputs, a yardstick for the within-task table;
 - ``"learned"``: a predictor trained on the training episodes, with a loss described by
   ``estimator`` (``"td0"``: TDQC, ``"td1"``: Monte-Carlo, the BCE baselines,
   ``"td_lambda"``), ``loss_function`` and ``num_bins`` (categorical TD), or
   ``loss="safe_cumulative"`` (SAFE-MLP, whose score is not a probability: ROC-AUC only).
+
+A spec owns everything a protocol needs to know about its method: the dataset key it reads
+(:attr:`MethodSpec.signal_key`), how its network and loss are built (:func:`build_predictor`,
+:func:`build_loss`) and the validation metric that selects its hyperparameters and early-stops
+it (:func:`selection_metric`). Nothing here knows a simulator: any dataset with the trajectory
+contract's keys and the method's signal can be used.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Literal
+from typing import Any, Iterable, Literal, Mapping, Sequence
+
+import torch
+from torchrl.objectives.utils import ValueEstimators
+
+from torchrl_tdqc.modules import MLPSuccessPredictor, RecurrentSuccessPredictor
+from torchrl_tdqc.objectives import SafeCumulativeLoss, TDQCLoss
 
 __all__ = [
     "MethodSpec",
@@ -29,8 +41,13 @@ __all__ = [
     "REFERENCE_GROUP",
     "MAIN_METHODS",
     "ABLATION_METHODS",
+    "SELECTION_METRICS",
     "resolve_methods",
     "paired_methods",
+    "selection_metric",
+    "selection_key",
+    "build_predictor",
+    "build_loss",
 ]
 
 
@@ -84,7 +101,20 @@ class MethodSpec:
 
     @property
     def trained(self) -> bool:
+        """Whether the method is a network trained with a loss (the tuning grid applies to it)."""
         return self.family == "learned"
+
+    @property
+    def signal_key(self) -> str | None:
+        """The dataset key the method reads (``None`` for the constant predictor).
+
+        A static score reads the chosen tokens' probabilities (``*_prob`` scores) or the
+        per-dimension token entropies (``*_entropy`` scores); every other method reads
+        :attr:`in_key`.
+        """
+        if self.family == "static":
+            return "chosen_token_probs" if self.static_kind.endswith("prob") else "token_entropy"
+        return self.in_key
 
 
 _STATIC = "Static Predictors"
@@ -105,7 +135,7 @@ def _reference(name: str, display: str, in_key: str, model: str) -> MethodSpec:
 
 
 def _safe_rnn(name: str, display: str, **kwargs) -> MethodSpec:
-    # SAFE-LSTM: a linear projection, a 1-layer LSTM, a linear head (reference-notes §1).
+    # SAFE-LSTM: a linear projection, a 1-layer LSTM, a linear head (SAFE's own architecture).
     return MethodSpec(
         name=name, display=display, family="learned", group=_WHITE, in_key="features", predictor="lstm",
         loss="tdqc", projection_layers=1, linear_head=True, **kwargs,
@@ -200,3 +230,85 @@ def paired_methods(specs: Iterable[MethodSpec]) -> list[tuple[str, str]]:
     """``(TDQC method, its BCE twin)`` pairs with both present, for the paired test over seeds."""
     names = {s.name for s in specs}
     return [(s.name, s.twin) for s in specs if s.twin is not None and s.twin in names]
+
+
+#: What early stopping and the tuning grid can select on (Brier: lower is better; ROC-AUCs: higher).
+SELECTION_METRICS = ("brier", "roc_auc", "roc_auc_task_mean")
+
+
+def selection_metric(spec: MethodSpec, override: str | None = None) -> str:
+    """The validation metric that selects ``spec``'s hyperparameters and its early-stopping epoch.
+
+    ``override`` (a config's ``train.select_by``) replaces the method's own metric, except
+    ``"brier"`` for a method without a probability (SAFE-MLP keeps its ROC-AUC).
+
+    Examples:
+        >>> selection_metric(METHODS["RNN-TDQC"]), selection_metric(METHODS["SAFE-MLP"], "brier")
+        ('brier', 'roc_auc')
+        >>> selection_metric(METHODS["RNN-TDQC"], "roc_auc_task_mean")
+        'roc_auc_task_mean'
+    """
+    metric = override or spec.select_by
+    if metric not in SELECTION_METRICS:
+        raise ValueError(f"train.select_by={metric!r}; expected null (the method's own) or one of {SELECTION_METRICS}")
+    if metric == "brier" and not spec.has_brier:
+        return spec.select_by
+    return metric
+
+
+def selection_key(metric: str) -> str:
+    """The key of a split's metrics that ``metric`` reads (the Brier is read at stop time)."""
+    return "brier_stop" if metric == "brier" else metric
+
+
+def build_predictor(spec: MethodSpec, input_shape: Sequence[int], model: Mapping[str, Any]) -> torch.nn.Module:
+    """The method's network, sized by ``model`` (``rnn_hidden``, ``safe_hidden``, ``mlp_hidden``, ``head_hidden``).
+
+    Args:
+        spec: a learned method.
+        input_shape: the per-step shape of ``spec.in_key`` (``[B, T, *input_shape]`` episodes).
+        model: the sizes.
+
+    Examples:
+        >>> net = build_predictor(METHODS["RNN-TDQC"], [7, 5], {"rnn_hidden": 8, "head_hidden": 8})
+        >>> net.in_keys[0], net.out_keys[-1]
+        ('token_probs', 'state_value')
+    """
+    shape = tuple(int(s) for s in input_shape)
+    if spec.predictor == "mlp":
+        return MLPSuccessPredictor(spec.in_key, shape, hidden_size=int(model["mlp_hidden"]), num_layers=2,
+                                   num_bins=spec.num_bins)
+    if spec.predictor == "lstm":
+        hidden = int(model["safe_hidden"])
+        return RecurrentSuccessPredictor(
+            spec.in_key, shape, hidden_size=hidden, rnn="lstm", projection_layers=spec.projection_layers,
+            head_hidden=0 if spec.linear_head else int(model["head_hidden"]), num_bins=spec.num_bins,
+        )
+    if spec.predictor == "gru":
+        return RecurrentSuccessPredictor(
+            spec.in_key, shape, hidden_size=int(model["rnn_hidden"]), rnn="gru",
+            projection_layers=spec.projection_layers, head_hidden=int(model["head_hidden"]), num_bins=spec.num_bins,
+        )
+    raise ValueError(f"build_predictor: method {spec.name!r} has no predictor")
+
+
+def build_loss(spec: MethodSpec, predictor: torch.nn.Module, *, class_weights: str | None) -> torch.nn.Module:
+    """``TDQCLoss`` with the spec's estimator (gamma = 1) and distance, or ``SafeCumulativeLoss``.
+
+    The Monte-Carlo target (``estimator="td1"``, the BCE baselines) is TorchRL's TD(lambda)
+    estimator at lambda = 1: every episode ends terminated, so it equals the TD(1) return
+    bit for bit, and the recursion is about 8x faster than the vectorised O(T^2) estimators
+    at T = 500. It needs no target network.
+    """
+    if spec.loss == "safe_cumulative":
+        return SafeCumulativeLoss(predictor, class_weights=class_weights)
+    loss = TDQCLoss(
+        predictor, loss_function=spec.loss_function, class_weights=class_weights,
+        delay_value=spec.estimator != "td1",
+    )
+    if spec.estimator == "td0":
+        loss.make_value_estimator(ValueEstimators.TD0, gamma=1.0)
+    else:
+        lmbda = 1.0 if spec.estimator == "td1" else float(spec.lmbda)
+        loss.make_value_estimator(ValueEstimators.TDLambda, gamma=1.0, lmbda=lmbda, vectorized=False)
+    return loss

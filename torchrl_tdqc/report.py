@@ -1,6 +1,6 @@
 """From per-(seed, method) results to the paper's tables, paired tests and correlations.
 
-Inputs are the plain dicts returned by :func:`calibration_lib.jobs.run_job` (evaluation
+Inputs are the plain dicts returned by :func:`torchrl_tdqc.jobs.run_job` (evaluation
 phase); everything here is arithmetic on them, no training. Means and standard
 deviations are over evaluation seeds; the standard deviation is the sample one
 (``ddof=1``), ``nan`` with a single seed.
@@ -9,14 +9,17 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
+from pathlib import Path
 from collections import defaultdict
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 from scipy import stats
 
-from .methods import METHODS, REFERENCE_GROUP, MethodSpec
+from torchrl_tdqc.methods import METHODS, REFERENCE_GROUP, MethodSpec
+from torchrl_tdqc.stats import paired_wilcoxon
 
 __all__ = [
     "SPLIT_TITLES",
@@ -30,6 +33,8 @@ __all__ = [
     "quantile_table",
     "spearman_ece_vs_brier",
     "failed_fraction_table",
+    "build_report",
+    "write_json",
 ]
 
 # Rows that are never bold: the baseline and the first-step references are yardsticks, not monitors.
@@ -153,13 +158,6 @@ def table_csv(rows: Sequence[Mapping[str, Any]], splits: Sequence[str], *, metri
 # ----------------------------------------------------------------------------------------
 # Paired tests over seeds
 # ----------------------------------------------------------------------------------------
-def _wilcoxon(x: Sequence[float], y: Sequence[float], alternative: str) -> float:
-    diff = np.asarray(x, dtype=float) - np.asarray(y, dtype=float)
-    if len(diff) == 0 or np.all(diff == 0):
-        return math.nan
-    return float(stats.wilcoxon(x, y, alternative=alternative).pvalue)
-
-
 def paired_tests(
     results: Sequence[Mapping[str, Any]],
     pairs: Sequence[tuple[str, str]],
@@ -194,8 +192,8 @@ def paired_tests(
                         "n": len(seeds),
                         "mean_difference": float(np.mean(np.subtract(x, y))) if seeds else math.nan,
                         "wins": int(wins),
-                        "p_two_sided": _wilcoxon(x, y, "two-sided") if seeds else math.nan,
-                        "p_one_sided": _wilcoxon(x, y, better) if seeds else math.nan,
+                        "p_two_sided": paired_wilcoxon(x, y, alternative="two-sided") if seeds else math.nan,
+                        "p_one_sided": paired_wilcoxon(x, y, alternative=better) if seeds else math.nan,
                         "alternative": f"TDQC {'<' if better == 'less' else '>'} twin",
                     }
                 )
@@ -470,3 +468,21 @@ def build_report(
         summary["failed_fraction_table"] = ff_rows
         sections.append(ff_md)
     return "\n\n".join(sections) + "\n", summary, files
+
+
+def _json_safe(value: Any) -> Any:
+    # JSON has no nan: an undefined number (a one-class split's ROC-AUC) is written as null
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def write_json(path: str | Path, content: Mapping[str, Any]) -> Path:
+    """Writes ``content`` as indented JSON, non-finite numbers as ``null``; returns the path."""
+    path = Path(path)
+    path.write_text(json.dumps(_json_safe(content), indent=1, default=str))
+    return path

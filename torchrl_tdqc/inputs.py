@@ -1,102 +1,25 @@
-"""Everything the experiment reads, checked before any training starts.
+"""Everything the protocol reads, checked before any training starts.
 
-:func:`prepare_dataset` finds (or builds) the dataset a ``dataset`` config asks for;
 :func:`check_dataset` loads and validates it against the trajectory contract and the
 chosen methods' signals; :func:`check_protocol` checks the seeds and every seed's split.
 Each failure is a ``ValueError`` (or ``FileNotFoundError``) that says what to do.
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import sys
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from omegaconf import DictConfig, OmegaConf
-
 from torchrl_tdqc.conformal import FunctionalConformalBand, min_calibration_size
-from torchrl_tdqc.data import EpisodeIndex, load_dataset, save_dataset, split_by_task
+from torchrl_tdqc.data import EpisodeIndex, load_dataset, split_by_task
+from torchrl_tdqc.methods import MethodSpec
 
-from .methods import MethodSpec
-
-__all__ = ["prepare_dataset", "check_dataset", "check_protocol", "required_keys", "methods_with_inputs"]
-
-
-def _synthetic_path(dcfg: Mapping[str, Any], cache_root: Path) -> Path:
-    params = {k: dcfg[k] for k in sorted(dcfg) if k not in ("kind",)}
-    digest = hashlib.sha1(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()[:10]
-    return cache_root / "datasets" / f"synthetic-{digest}"
-
-
-def _build_synthetic(dcfg: Mapping[str, Any], path: Path) -> Path:
-    from torchrl_tdqc.data.synthetic import HiddenProgressTask
-
-    task = HiddenProgressTask(
-        num_tasks=int(dcfg["num_tasks"]), obs_dim=int(dcfg["obs_dim"]), noise=float(dcfg["noise"]),
-        action_dims=int(dcfg["action_dims"]), vocab=int(dcfg["vocab"]), top_k=int(dcfg["top_k"]),
-        policy_seed=int(dcfg.get("policy_seed", 0)),
-    )
-    td = task.sample(int(dcfg["num_episodes"]), seed=int(dcfg["seed"]))
-    # plain JSON: a hydra config holds ListConfig / DictConfig values
-    config = OmegaConf.to_container(dcfg, resolve=True) if isinstance(dcfg, DictConfig) else dict(dcfg)
-    meta = {"kind": "synthetic", "tasks": [f"synthetic-{k}" for k in range(task.num_tasks)],
-            "config": json.loads(json.dumps(config, default=str))}
-    return save_dataset(td, path, meta)
-
-
-def prepare_dataset(dcfg: Mapping[str, Any], *, offline: bool, cache_root: Path, suite: str | None = None) -> Path:
-    """The folder of the dataset ``dcfg`` describes, building it first when needed and allowed.
-
-    ``dcfg["kind"]``:
-
-    - ``"path"``: an existing dataset folder at ``dcfg["path"]``;
-    - ``"synthetic"``: :class:`~torchrl_tdqc.data.synthetic.HiddenProgressTask` samples, cached
-      under ``cache_root/datasets`` (built in seconds, no simulator); with ``suite``, a second
-      synthetic set with another token projection and other draws (the cross-suite stand-in);
-    - ``"metaworld"``: the token policy's labelled rollouts on a suite, built through
-      ``trainers/collect_rollouts.py``'s cache (``suite`` overrides ``dcfg["suite"]``, for the
-      cross-suite set). With ``offline`` a missing cache is an error.
-    """
-    kind = dcfg.get("kind")
-    if kind == "path":
-        if suite is not None:
-            raise ValueError(
-                f"cross_suite={suite!r} needs dataset=mt10 (MetaWorld) or dataset=synthetic: a dataset folder "
-                "(dataset=path) has no second suite"
-            )
-        path = Path(str(dcfg["path"])).expanduser()
-        if not path.exists():
-            raise FileNotFoundError(
-                f"dataset.path={str(path)!r} does not exist; point it at a folder written by "
-                "torchrl_tdqc.data.save_dataset (e.g. by python trainers/collect_rollouts.py)"
-            )
-        return path
-    if kind == "synthetic":
-        if suite is not None:
-            # another "suite" of the synthetic family: a different token projection and draws
-            salt = int(hashlib.sha1(suite.encode()).hexdigest()[:6], 16)
-            dcfg = {**dcfg, "policy_seed": salt, "seed": int(dcfg["seed"]) + salt}
-        path = _synthetic_path(dcfg, cache_root)
-        if not path.exists():
-            _build_synthetic(dcfg, path)
-        return path
-    if kind == "metaworld":
-        from .metaworld import metaworld_dataset
-
-        return metaworld_dataset(dcfg, offline=offline, suite=suite)
-    raise ValueError(f"dataset.kind={kind!r}; expected 'metaworld', 'synthetic' or 'path'")
+__all__ = ["check_dataset", "check_protocol", "required_keys", "methods_with_inputs"]
 
 
 def required_keys(specs: Sequence[MethodSpec]) -> list[str]:
     """The per-step signals the methods read (beyond the contract's keys)."""
-    keys = []
-    for spec in specs:
-        if spec.family == "static":
-            keys.append("chosen_token_probs" if spec.static_kind.endswith("prob") else "token_entropy")
-        elif spec.in_key is not None:
-            keys.append(spec.in_key)
-    return list(dict.fromkeys(keys))
+    return list(dict.fromkeys(spec.signal_key for spec in specs if spec.signal_key is not None))
 
 
 def methods_with_inputs(

@@ -1,5 +1,7 @@
 """Whole-config checks of the trainers, run before any dataset, policy or job work.
 
+They live beside the benchmark because they know its suites and task names (``envs.suites``).
+
 Each trainer calls its one function first (:func:`check_offline_calibrate_config`,
 :func:`check_action_search_config`, :func:`check_collect_config`,
 :func:`check_synthetic_demo_config`); every failure is a ``ValueError`` naming the config
@@ -10,6 +12,9 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
+
+from torchrl_tdqc.loggers import LOGGER_BACKENDS
+from torchrl_tdqc.methods import SELECTION_METRICS, resolve_methods
 
 __all__ = [
     "check_offline_calibrate_config",
@@ -94,6 +99,9 @@ def check_train_settings(train: Mapping[str, Any], prefix: str = "train") -> Non
         non_negative(f"{prefix}.weight_decay", train["weight_decay"])
     if train.get("grad_clip") is not None:
         positive(f"{prefix}.grad_clip", train["grad_clip"])
+    if train.get("select_by") is not None and train["select_by"] not in SELECTION_METRICS:
+        raise ValueError(f"{prefix}.select_by={train['select_by']!r}; expected null (the method's own) or one of "
+                         f"{SELECTION_METRICS}")
     if train.get("class_weights") not in (None, "balanced"):
         _fail(f"{prefix}.class_weights", train["class_weights"], "null or 'balanced'")
     for name, size in dict(train.get("model") or {}).items():
@@ -179,8 +187,8 @@ def _check_alphas_against_plan(alphas: Sequence[float], fit_fraction: float, dcf
 
 
 def _check_logger(lcfg: Mapping[str, Any]) -> None:
-    if lcfg.get("backend", "wandb") not in ("wandb", "csv", "none", None, ""):
-        _fail("logger.backend", lcfg.get("backend"), "'wandb', 'csv' or 'none'")
+    if lcfg.get("backend", "wandb") not in (*LOGGER_BACKENDS, None, ""):
+        _fail("logger.backend", lcfg.get("backend"), f"one of {LOGGER_BACKENDS}")
 
 
 def check_offline_calibrate_config(cfg: Mapping[str, Any]) -> None:
@@ -189,10 +197,8 @@ def check_offline_calibrate_config(cfg: Mapping[str, Any]) -> None:
     Methods (and ``ablation.failed_methods``, ``evaluation.example_method``) must be known
     registry names, seeds disjoint, fractions, alphas and quantiles in range, hyperparameters
     positive, the dataset's tasks known. Alphas too small for the data are checked once the
-    dataset's episode index is known (:func:`calibration_lib.inputs.check_protocol`).
+    dataset's episode index is known (:func:`torchrl_tdqc.inputs.check_protocol`).
     """
-    from .methods import resolve_methods
-
     specs = resolve_methods(cfg["methods"])
     names = [s.name for s in specs]
     tuning = _seeds("seeds.tuning", cfg["seeds"]["tuning"], empty_ok=True)
@@ -288,19 +294,19 @@ def check_collect_config(cfg: Mapping[str, Any]) -> None:
         non_negative("policy.action_noise", policy["action_noise"])
 
 
-def check_synthetic_demo_config(cfg: Mapping[str, Any], methods: Sequence[str]) -> None:
-    """``synthetic_demo.yaml``: known methods, positive sizes and hyperparameters, lambda in [0, 1]."""
-    unknown = [m for m in _list("methods", cfg["methods"]) if m not in methods]
-    if unknown:
-        raise ValueError(f"methods: unknown method(s) {unknown}; expected some of {sorted(methods)}")
+def check_synthetic_demo_config(cfg: Mapping[str, Any]) -> None:
+    """``synthetic_demo.yaml``: known recurrent learned methods, positive sizes and hyperparameters."""
+    for spec in resolve_methods(_list("methods", cfg["methods"])):
+        if not spec.trained or spec.predictor != "gru":
+            raise ValueError(f"methods: {spec.name!r} is a {spec.family} {spec.predictor or ''} method; the demo "
+                             "trains the registry's GRU methods (RNN-TDQC, RNN-BCE, RNN-TDQC-lambda0.5/0.8, "
+                             "RNN-TDQC-categorical)")
     _seeds("seeds", cfg["seeds"])
     positive_int("task.num_tasks", cfg["task"]["num_tasks"])
     non_negative("task.noise", cfg["task"]["noise"])
     for name in ("train_episodes", "val_episodes", "test_episodes"):
         positive_int(f"data.{name}", cfg["data"][name])
-    positive_int("model.hidden_size", cfg["model"]["hidden_size"])
+    for name in ("rnn_hidden", "head_hidden"):
+        positive_int(f"model.{name}", cfg["model"][name])
     check_train_settings(cfg["train"])
-    if not 0 <= _number("lmbda", cfg["lmbda"]) <= 1:
-        _fail("lmbda", cfg["lmbda"], "a number in [0, 1]")
-    positive_int("num_bins", cfg["num_bins"])
     positive_int("threads", cfg["threads"])

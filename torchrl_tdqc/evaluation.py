@@ -1,4 +1,4 @@
-"""Scores of a fitted method over padded episodes, and every metric of one evaluated split.
+"""Scores of a fitted method over padded episodes, every metric of one evaluated split, and the early-stopping score.
 
 ``[B, T]`` in, plain numbers out: what a (seed, method) job reports for one split
 (val-seen, unseen, a cross-suite set). Success probabilities feed the Brier/ECE columns,
@@ -15,16 +15,20 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_tdqc.conformal import FunctionalConformalBand, min_calibration_size, sweep_alpha
+from sklearn.metrics import roc_auc_score
+
 from torchrl_tdqc.metrics import (
     brier_decomposition,
     brier_skill_over_task_rate,
+    episode_lengths,
     expected_calibration_error,
     roc_auc_at_min_length,
     sequential_brier,
+    stop_indices,
 )
 from torchrl_tdqc.objectives import cumulative_failure_score
 
-__all__ = ["split_arrays", "cumulative_score", "split_metrics", "conformal_metrics"]
+__all__ = ["split_arrays", "cumulative_score", "split_metrics", "SelectionScore", "conformal_metrics"]
 
 
 def split_arrays(padded: TensorDictBase) -> dict[str, np.ndarray]:
@@ -108,6 +112,86 @@ def split_metrics(
             out[f"roc_auc_task_mean_{name}"] = _clean(roc.at_quantile_task_mean[q])
     out["task_min_length"] = {str(k): v for k, v in roc.task_min_length.items()}
     return out
+
+
+class SelectionScore:
+    """The early-stopping score of a job: its selection metric alone, on the val-seen episodes.
+
+    :func:`split_metrics` computes every number of a split (ECE at each quantile, the Brier
+    decomposition, three ROC-AUC variants); early stopping reads one of them after every
+    epoch. This computes only that one, with the same arithmetic (the same numbers to the
+    last digit), from indices built once per job: each episode's stop time
+    ``min(T_k, T_i) - 1`` (``T_k``: its task's shortest val-seen episode) and the steps
+    before it.
+
+    Keyword Args:
+        metric: ``"brier"`` (Brier at stop time), ``"roc_auc"`` (pooled ROC-AUC of the max
+            failure score before the stop time) or ``"roc_auc_task_mean"`` (its mean over the
+            tasks with both outcomes); see :func:`~torchrl_tdqc.methods.selection_metric`.
+        has_brier: whether the predictor's ``state_value`` is P(success); otherwise its
+            failure score is SAFE-MLP's cumulative score (:func:`cumulative_score`) and the
+            metric must be a ROC-AUC.
+        arrays: :func:`split_arrays` of the val-seen episodes.
+
+    Calling it with ``(state_value, val)``, the predictor's ``[B, T]`` output on ``val`` (the
+    ``[B, T]`` padded val-seen episodes, e.g. :func:`~torchrl_tdqc.training.predict_padded`),
+    returns the value to minimise: the Brier, or minus the ROC-AUC; ``inf`` where undefined.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> mask = torch.tensor([[True, True, True], [True, True, False]])
+        >>> val = TensorDict({"mask": mask, "success": torch.tensor([[1.0] * 3, [0.0] * 3]),
+        ...                   "task_id": torch.zeros(2, 3, dtype=torch.long),
+        ...                   "episode": torch.tensor([[0] * 3, [1] * 3])}, [2, 3])
+        >>> prob = torch.tensor([[0.5, 0.8, 0.9], [0.5, 0.4, 0.0]])
+        >>> score = SelectionScore(metric="brier", has_brier=True, arrays=split_arrays(val))
+        >>> round(score(prob, val), 4)  # stop time t = 1 for both: ((0.8 - 1)^2 + 0.4^2) / 2
+        0.1
+        >>> SelectionScore(metric="roc_auc", has_brier=True, arrays=split_arrays(val))(prob, val)
+        -1.0
+    """
+
+    def __init__(self, *, metric: str, has_brier: bool, arrays: Mapping[str, np.ndarray]) -> None:
+        if metric not in ("brier", "roc_auc", "roc_auc_task_mean"):
+            raise ValueError(f"SelectionScore: metric={metric!r}; expected 'brier', 'roc_auc' or 'roc_auc_task_mean'")
+        if metric == "brier" and not has_brier:
+            raise ValueError("SelectionScore: metric='brier' needs a predictor of P(success) (has_brier=True)")
+        self.metric, self.has_brier = metric, has_brier
+        mask = np.asarray(arrays["mask"], dtype=bool)
+        self._labels = np.asarray(arrays["success"], dtype=np.int64)
+        tasks = np.asarray(arrays["task_id"], dtype=np.int64)
+        self._stop = stop_indices(episode_lengths(mask), tasks)
+        self._rows = np.arange(mask.shape[0])
+        self._mask = mask
+        self._before_stop = mask & (np.arange(mask.shape[1])[None, :] <= self._stop[:, None])
+        self._task_rows = [tasks == k for k in np.unique(tasks)]
+
+    def _auc(self, failure: np.ndarray, rows: np.ndarray | slice = slice(None)) -> float:
+        labels = self._labels[rows]
+        if labels.min() == labels.max():
+            return math.nan
+        return float(roc_auc_score(1 - labels, failure[rows]))
+
+    def __call__(self, state_value: torch.Tensor, val: TensorDictBase) -> float:
+        value = state_value.reshape(val.batch_size)
+        if self.has_brier:
+            prob = value.double().numpy()
+            failure = 1.0 - prob
+        else:
+            failure = cumulative_score(value, val).double().numpy()
+        if not np.isfinite(failure[self._mask]).all():
+            raise ValueError("SelectionScore: the predictor gave non-finite values on unpadded val-seen steps")
+        if self.metric == "brier":
+            chosen = float(np.mean((prob[self._rows, self._stop] - self._labels) ** 2))
+        else:
+            at_stop = np.where(self._before_stop, failure, -np.inf).max(axis=1)
+            if self.metric == "roc_auc":
+                chosen = -self._auc(at_stop)
+            else:
+                per_task = [v for v in (self._auc(at_stop, rows) for rows in self._task_rows) if not math.isnan(v)]
+                chosen = -float(np.mean(per_task)) if per_task else math.nan
+        return math.inf if math.isnan(chosen) else chosen
 
 
 def conformal_metrics(

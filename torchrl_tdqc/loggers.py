@@ -10,14 +10,35 @@ import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from torchrl.record.loggers import CSVLogger, Logger, WandbLogger
+from torchrl.record.loggers import Logger, get_logger
 
-__all__ = ["make_logger", "log_results", "log_text"]
+__all__ = ["LOGGER_BACKENDS", "make_logger", "log_results", "log_text"]
+
+#: The ``logger.backend`` values a trainer config may name.
+LOGGER_BACKENDS = ("wandb", "csv", "none")
 
 
 def make_logger(cfg: Mapping[str, Any], run_dir: Path, exp_name: str) -> Logger | None:
-    """``WandbLogger`` (``offline: true`` by default), ``CSVLogger`` or ``None``, writing under ``run_dir``."""
+    """TorchRL's ``get_logger``: ``WandbLogger`` (``offline: true`` by default), ``CSVLogger`` or ``None``.
+
+    Everything is written under ``run_dir``: wandb's run, cache, data, config and artifact
+    folders (``<run_dir>/wandb/...``), or the CSV files (``<run_dir>/logs/<exp_name>/``).
+
+    Args:
+        cfg: a ``logger`` config (``backend``, and for wandb ``project``, ``offline``).
+        run_dir: the run folder.
+        exp_name: the experiment name (e.g. from ``torchrl.record.loggers.generate_exp_name``).
+
+    Examples:
+        >>> import tempfile
+        >>> logger = make_logger({"backend": "csv"}, Path(tempfile.mkdtemp()), exp_name="demo")
+        >>> logger.log_scalar("loss", 0.5, step=0)
+        >>> type(logger).__name__, make_logger({"backend": "none"}, Path("."), exp_name="demo")
+        ('CSVLogger', None)
+    """
     backend = cfg.get("backend", "wandb")
+    if backend in ("none", None, ""):
+        return None
     if backend == "wandb":
         # wandb keeps logs, artifacts and settings under ~/.cache, ~/.local/share and ~/.config
         # unless told otherwise: keep everything of this run in its folder
@@ -26,13 +47,11 @@ def make_logger(cfg: Mapping[str, Any], run_dir: Path, exp_name: str) -> Logger 
                           ("WANDB_CONFIG_DIR", "config"), ("WANDB_ARTIFACT_DIR", "artifacts")):
             (root / sub).mkdir(parents=True, exist_ok=True)
             os.environ[name] = str(root / sub) if sub else str(Path(run_dir))
-        return WandbLogger(exp_name=exp_name, offline=bool(cfg.get("offline", True)), save_dir=str(run_dir),
-                           project=cfg.get("project", "torchrl-tdqc"), log_env_packages=False)
+        return get_logger("wandb", str(run_dir), exp_name, wandb_kwargs=dict(
+            offline=bool(cfg.get("offline", True)), project=cfg.get("project", "torchrl-tdqc"), log_env_packages=False))
     if backend == "csv":
-        return CSVLogger(exp_name=exp_name, log_dir=str(run_dir / "logs"))
-    if backend in ("none", None, ""):
-        return None
-    raise ValueError(f"logger.backend={backend!r}; expected 'wandb', 'csv' or 'none'")
+        return get_logger("csv", str(Path(run_dir) / "logs"), exp_name)
+    raise ValueError(f"logger.backend={backend!r}; expected one of {LOGGER_BACKENDS}")
 
 
 def log_results(logger: Logger | None, results: Sequence[Mapping[str, Any]], *, phase: str) -> None:

@@ -1,13 +1,17 @@
-"""Where the (seed, method) jobs run: in this process, or as Ray tasks on a Ray cluster.
+"""Where the (seed, method) jobs run: in this process, over local worker processes, or on Ray.
 
 A launcher maps a job function over a list of jobs and returns the results in the jobs'
 order. Jobs are pure functions of their arguments (each seeds torch itself and uses one
-thread), so both launchers give the same numbers for the same jobs.
+thread), so every launcher gives the same numbers for the same jobs. The two pooled
+launchers share one code path over the ``multiprocessing.Pool`` interface: a spawned
+``multiprocessing`` pool on this machine, ``ray.util.multiprocessing.Pool`` on a Ray cluster.
 
 Ray stays optional: it is imported only when a :class:`RayLauncher` is built.
 """
 from __future__ import annotations
 
+import functools
+import multiprocessing
 import sys
 from typing import Any, Callable, Protocol, Sequence
 
@@ -35,13 +39,29 @@ def _label(job: Any) -> str:
     return str(getattr(job, "label", job))
 
 
+def _indexed(fn: Callable[[Any], Any], item: tuple[int, Any]) -> tuple[int, Any]:
+    index, job = item
+    return index, fn(job)
+
+
+def _pool_map(pool: Any, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str, progress: bool) -> list[Any]:
+    """``fn`` over ``jobs`` on a ``multiprocessing.Pool``-like ``pool``, in the jobs' order, with a bar."""
+    results: dict[int, Any] = {}
+    with tqdm(total=len(jobs), desc=desc, disable=not progress, file=sys.stderr) as bar:
+        for index, result in pool.imap_unordered(functools.partial(_indexed, fn), list(enumerate(jobs))):
+            results[index] = result
+            bar.set_postfix_str(f"seed {_seed_of(jobs[index])} {_label(jobs[index])}")
+            bar.update(1)
+    return [results[i] for i in range(len(jobs))]
+
+
 class LocalLauncher:
     """Runs the jobs on this machine: in this process, or over ``num_workers`` worker processes.
 
     With one worker the jobs run one after the other with a bar over seeds, one over the
-    seed's methods (and the jobs' own epoch bars); with more, a pool of spawned processes
-    runs them side by side (one thread each) under a bar over jobs. The numbers are the same
-    either way: every job seeds itself.
+    seed's methods (and the jobs' own epoch bars); with more, a spawned ``multiprocessing``
+    pool runs them side by side (one thread each) under a bar over jobs. The numbers are
+    the same either way: every job seeds itself.
 
     Keyword Args:
         num_workers (int): worker processes; 1 runs in this process. Defaults to 1.
@@ -67,7 +87,9 @@ class LocalLauncher:
     def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str) -> list[Any]:
         jobs = list(jobs)
         if not self.in_process and len(jobs) > 1:
-            return self._pool_map(fn, jobs, desc)
+            with multiprocessing.get_context("spawn").Pool(min(self.num_workers, len(jobs))) as pool:
+                return _pool_map(pool, fn, jobs, progress=self.progress,
+                                 desc=f"{desc}: (seed, method) jobs on {self.num_workers} workers")
         seeds: list[Any] = []
         for job in jobs:
             if _seed_of(job) not in seeds:
@@ -82,39 +104,20 @@ class LocalLauncher:
                 results[i] = fn(jobs[i])
         return [results[i] for i in range(len(jobs))]
 
-    def _pool_map(self, fn: Callable[[Any], Any], jobs: list[Any], desc: str) -> list[Any]:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        results: dict[int, Any] = {}
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=self.num_workers, mp_context=context) as pool, tqdm(
-            total=len(jobs), desc=f"{desc}: (seed, method) jobs on {self.num_workers} workers",
-            disable=not self.progress, file=sys.stderr,
-        ) as bar:
-            futures = {pool.submit(fn, job): i for i, job in enumerate(jobs)}
-            for future in as_completed(futures):
-                i = futures[future]
-                results[i] = future.result()
-                bar.set_postfix_str(f"seed {_seed_of(jobs[i])} {_label(jobs[i])}")
-                bar.update(1)
-        return [results[i] for i in range(len(jobs))]
-
     def close(self) -> None:
         pass
 
 
 class RayLauncher:
-    """Runs each job as a Ray task (``num_cpus_per_job`` CPUs each) and gathers them in order.
+    """Runs the jobs on a Ray cluster through ``ray.util.multiprocessing.Pool`` (``num_cpus_per_job`` CPUs each).
 
     Keyword Args:
         address (str, optional): the cluster to join (``"auto"``, ``"ray://host:10001"``);
             ``None`` starts a local Ray instance with ``num_cpus`` CPUs.
         num_cpus (int, optional): CPUs of the local instance (ignored with an address).
-        num_cpus_per_job (float): CPUs reserved by each task. Defaults to 1.
+        num_cpus_per_job (float): CPUs reserved by each pool worker. Defaults to 1.
         runtime_env (dict, optional): Ray runtime environment (e.g. ``pip``/``env_vars`` on a
-            remote cluster). The job code of ``trainers/calibration_lib`` is shipped by value,
-            so workers only need ``torchrl_tdqc`` installed.
+            remote cluster). Workers need ``torchrl_tdqc`` installed: the job function is the library's.
         progress (bool): a bar over finished jobs.
     """
 
@@ -131,15 +134,11 @@ class RayLauncher:
     ) -> None:
         try:
             import ray
+            from ray.util.multiprocessing import Pool
         except ImportError as err:  # pragma: no cover - exercised only without the extra
             raise ImportError(
                 "launcher=ray needs Ray: pip install -c constraints.txt -e '.[ray]' (or use launcher=local)"
             ) from err
-        from ray import cloudpickle  # Ray serialises with its own vendored cloudpickle
-
-        # Workers (on a cluster, or started from another folder) cannot import the trainers'
-        # folder: ship its code by value with each task.
-        cloudpickle.register_pickle_by_value(sys.modules[__name__.rpartition(".")[0]])
         self._ray = ray
         self._started_here = not ray.is_initialized()
         if self._started_here:
@@ -152,6 +151,8 @@ class RayLauncher:
                 kwargs["runtime_env"] = dict(runtime_env)
             ray.init(**kwargs)
         self.num_cpus_per_job = float(num_cpus_per_job)
+        workers = max(1, int(ray.cluster_resources().get("CPU", 1) // self.num_cpus_per_job))
+        self._pool = Pool(processes=workers, ray_remote_args={"num_cpus": self.num_cpus_per_job})
         self.progress = progress
 
     @property
@@ -159,23 +160,11 @@ class RayLauncher:
         return False
 
     def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str) -> list[Any]:
-        ray = self._ray
-        remote = ray.remote(num_cpus=self.num_cpus_per_job, max_retries=0)(fn)
-        refs = [remote.remote(job) for job in jobs]
-        position = {ref: i for i, ref in enumerate(refs)}
-        results: dict[int, Any] = {}
-        pending = list(refs)
-        with tqdm(total=len(refs), desc=f"{desc}: (seed, method) jobs on Ray", disable=not self.progress,
-                  file=sys.stderr) as bar:
-            while pending:
-                done, pending = ray.wait(pending, num_returns=1)
-                for ref in done:
-                    results[position[ref]] = ray.get(ref)
-                    bar.set_postfix_str(_label(jobs[position[ref]]))
-                    bar.update(1)
-        return [results[i] for i in range(len(refs))]
+        return _pool_map(self._pool, fn, list(jobs), desc=f"{desc}: (seed, method) jobs on Ray",
+                         progress=self.progress)
 
     def close(self) -> None:
+        self._pool.terminate()
         if self._started_here and self._ray.is_initialized():
             self._ray.shutdown()
 

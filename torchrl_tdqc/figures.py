@@ -24,8 +24,8 @@ from torchrl_tdqc.plotting import (
     plot_roc_auc_vs_brier,
 )
 
-from .methods import METHODS
-from .report import split_title
+from torchrl_tdqc.methods import METHODS
+from torchrl_tdqc.report import split_title
 
 __all__ = ["draw_figures"]
 

@@ -1,0 +1,107 @@
+"""The paper's protocol from plain Python on a synthetic dataset: no trainer script, no simulator."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from sklearn.metrics import brier_score_loss
+
+from torchrl_tdqc.data import load_dataset, save_dataset, split_by_task
+from torchrl_tdqc.data.synthetic import HiddenProgressTask
+from torchrl_tdqc.inputs import check_dataset, check_protocol
+from torchrl_tdqc.methods import METHODS, resolve_methods, selection_metric
+from torchrl_tdqc.protocol import run_protocol
+from torchrl_tdqc.report import build_report
+
+SPLIT = {"unseen_fraction": 0.25, "train_fraction": 0.6}
+TRAIN = {"epochs": 2, "patience": 2, "batch_episodes": 16, "lr": 3e-3, "weight_decay": 0.01,
+         "target_update_interval": 2, "grad_clip": 1.0, "class_weights": None,
+         "model": {"rnn_hidden": 8, "safe_hidden": 8, "mlp_hidden": 8, "head_hidden": 8}}
+EVALUATION = {"quantiles": [0.0, 0.5, 1.0], "ece_bins": 5, "alphas": [0.3], "fit_fraction": 0.5, "example_alpha": 0.3}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    td = HiddenProgressTask(num_tasks=4).sample(120, seed=0)
+    return str(save_dataset(td, tmp_path_factory.mktemp("protocol") / "ds", {"tasks": ["a", "b", "c", "d"]}))
+
+
+def test_protocol_library_imports_no_trainer_and_no_simulator():
+    code = ("import sys, torchrl_tdqc.protocol, torchrl_tdqc.report, torchrl_tdqc.figures, torchrl_tdqc.inputs, "
+            "torchrl_tdqc.launchers, torchrl_tdqc.loggers; "
+            "files = [getattr(m, '__file__', None) or '' for m in list(sys.modules.values())]; "
+            "print(any('/trainers/' in f for f in files), 'metaworld' in sys.modules, 'envs' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300)
+    assert out.stdout.split() == ["False", "False", "False"]
+
+
+def test_protocol_tunes_on_tuning_seeds_and_evaluates_on_eval_seeds(dataset):
+    specs = resolve_methods(["constant", "max_prob", "RNN-BCE", "RNN-TDQC", "RNN-TDQC-lambda0.5"])
+    index, _, _ = check_dataset(dataset, specs)
+    check_protocol(index, tuning_seeds=[0], eval_seeds=[1, 2], split=SPLIT, path=dataset, alphas=[0.3])
+    out = run_protocol(specs, dataset, tuning_seeds=[0], eval_seeds=[1, 2], split=SPLIT, train=TRAIN,
+                       evaluation=EVALUATION, grid={"lr": [1e-3, 3e-3]})
+
+    # tuning: learned methods only, on the tuning seed, val-seen only; the ablation reuses RNN-TDQC's choice
+    assert {(r["seed"], r["method"]) for r in out.tune_results} == {(0, "RNN-BCE"), (0, "RNN-TDQC")}
+    assert all(set(r["splits"]) == {"val_seen"} for r in out.tune_results)
+    for name in ("RNN-BCE", "RNN-TDQC"):
+        rows = [r for r in out.tune_results if r["method"] == name]
+        best = min(rows, key=lambda r: r["splits"]["val_seen"]["brier_stop"])
+        assert out.hparams[name] == best["hparams"]
+    assert out.hparams["RNN-TDQC-lambda0.5"] == out.hparams["RNN-TDQC"]
+    assert out.hparams["constant"] == {} and out.hparams["max_prob"] == {}
+
+    # evaluation: every method on every evaluation seed, the split of split_by_task
+    assert [(r["seed"], r["method"]) for r in out.eval_results] == [(s, m.name) for s in (1, 2) for m in specs]
+    td, _ = load_dataset(dataset)
+    for res in out.eval_results:
+        split = split_by_task(td, res["seed"], **SPLIT)
+        assert res["unseen_tasks"] == list(split.unseen_tasks)
+        assert res["splits"]["val_seen"]["num_episodes"] == split.val_seen.get("episode").unique().numel()
+        if res["method"] == "constant":
+            # a constant prediction has the same Brier at every step: scikit-learn's over the val-seen episodes
+            labels = split.val_seen.get("success")[split.val_seen.get("is_init").reshape(-1)].reshape(-1).numpy()
+            rate = np.full(len(labels), res["train_success_rate"])
+            assert res["splits"]["val_seen"]["brier_stop"] == pytest.approx(brier_score_loss(labels, rate), abs=1e-12)
+        if METHODS[res["method"]].trained:
+            history = res["training"]["history"]
+            assert 1 <= len(history) <= TRAIN["epochs"] and res["training"]["selected_by"] == "val_seen brier_stop"
+
+    markdown, summary, _ = build_report(out.eval_results, methods=[s.name for s in specs],
+                                        splits=["val_seen", "unseen"], pairs=[("RNN-TDQC", "RNN-BCE")])
+    row = next(r for r in summary["brier_table"] if r["method"] == "RNN-TDQC")
+    seeds = [r["splits"]["val_seen"]["brier_stop"] for r in out.eval_results if r["method"] == "RNN-TDQC"]
+    assert row["val_seen"][0] == pytest.approx(np.mean(seeds)) and row["val_seen"][2] == 2
+    assert "RNN-TDQC" in markdown
+
+
+def test_selection_metric_rule():
+    assert selection_metric(METHODS["SAFE-MLP"]) == "roc_auc"
+    assert selection_metric(METHODS["SAFE-MLP"], "brier") == "roc_auc"  # no probability: keeps its ROC-AUC
+    assert selection_metric(METHODS["RNN-BCE"], "roc_auc_task_mean") == "roc_auc_task_mean"
+    with pytest.raises(ValueError, match="select_by"):
+        selection_metric(METHODS["RNN-BCE"], "ece")
+
+
+@pytest.mark.parametrize("metric,has_brier", [("brier", True), ("roc_auc", True), ("roc_auc_task_mean", True),
+                                              ("roc_auc", False), ("roc_auc_task_mean", False)])
+def test_selection_score_is_split_metrics_number_to_the_last_digit(metric, has_brier):
+    """Early stopping reads one number; it must be exactly the one the full split metrics report."""
+    import torch
+
+    from torchrl_tdqc.data import to_padded_episodes
+    from torchrl_tdqc.evaluation import SelectionScore, cumulative_score, split_arrays, split_metrics
+
+    val = to_padded_episodes(HiddenProgressTask(num_tasks=3).sample(60, seed=3))
+    arrays = split_arrays(val)
+    value = torch.rand(val.batch_size, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    score = SelectionScore(metric=metric, has_brier=has_brier, arrays=arrays)(value, val)
+    if has_brier:
+        full = split_metrics(value.numpy(), 1.0 - value.numpy(), arrays, quantiles=[0.0, 0.5, 1.0])
+    else:
+        full = split_metrics(None, cumulative_score(value, val).numpy(), arrays, quantiles=[0.0, 0.5, 1.0])
+    expected = full["brier_stop"] if metric == "brier" else -full[metric]
+    assert score == expected
