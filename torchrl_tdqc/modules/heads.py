@@ -5,6 +5,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.modules import MLP
 
 __all__ = ["ValueHead", "value_support"]
 
@@ -91,8 +92,8 @@ def input_size(input_shape) -> tuple[int, int]:
 
 
 def projection(in_features: int, width: int, layers: int) -> list[nn.Module]:
-    """``(Linear, LayerNorm, ReLU) x layers``: the black-box RNN's input projection."""
-    out: list[nn.Module] = []
-    for i in range(layers):
-        out += [nn.Linear(in_features if i == 0 else width, width), nn.LayerNorm(width), nn.ReLU()]
-    return out
+    """``(Linear, LayerNorm, ReLU) x layers``, a ``torchrl.modules.MLP``: the recurrent predictor's input projection."""
+    if layers == 0:
+        return []
+    return [MLP(in_features=in_features, out_features=width, num_cells=[width] * (layers - 1), activation_class=nn.ReLU,
+                norm_class=nn.LayerNorm, norm_kwargs={"normalized_shape": width}, activate_last_layer=True)]

@@ -6,6 +6,7 @@ from typing import Sequence
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.modules import MLP
 
 from torchrl_tdqc.modules.heads import FlattenLast, ValueHead, input_size
 
@@ -56,14 +57,10 @@ class MLPSuccessPredictor(TensorDictSequential):
         if num_bins is not None and (not isinstance(num_bins, int) or num_bins < 2):
             raise ValueError(f"MLPSuccessPredictor: num_bins={num_bins!r}; expected None or an int >= 2")
         flat, ndims = input_size(input_shape)
-        layers: list[nn.Module] = [FlattenLast(ndims)]
-        width = flat
-        for _ in range(num_layers):
-            layers += [nn.Linear(width, hidden_size), nn.ReLU()]
-            width = hidden_size
-        layers.append(nn.Linear(width, 1 if num_bins is None else num_bins))
+        mlp = MLP(in_features=flat, out_features=1 if num_bins is None else num_bins,
+                  num_cells=[hidden_size] * num_layers, activation_class=nn.ReLU)
         super().__init__(
-            TensorDictModule(nn.Sequential(*layers), in_keys=[in_key], out_keys=["state_value_logits"]),
+            TensorDictModule(nn.Sequential(FlattenLast(ndims), mlp), in_keys=[in_key], out_keys=["state_value_logits"]),
             ValueHead(num_bins=num_bins, out_key=out_key),
         )
         self.num_bins = num_bins

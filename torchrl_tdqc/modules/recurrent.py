@@ -7,7 +7,7 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.modules import GRUModule, LSTMModule
+from torchrl.modules import MLP, GRUModule, LSTMModule
 
 from torchrl_tdqc.modules.heads import FlattenLast, ValueHead, input_size, projection
 
@@ -122,7 +122,7 @@ class RecurrentSuccessPredictor(TensorDictSequential):
             )
         out_dim = 1 if num_bins is None else num_bins
         if head_hidden:
-            head = nn.Sequential(nn.Linear(hidden_size, head_hidden), nn.ReLU(), nn.Linear(head_hidden, out_dim))
+            head = MLP(in_features=hidden_size, out_features=out_dim, num_cells=[head_hidden], activation_class=nn.ReLU)
         else:
             head = nn.Linear(hidden_size, out_dim)
         super().__init__(
