@@ -16,10 +16,9 @@ from collections import defaultdict
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
-from scipy import stats
 
 from torchrl_tdqc.methods import METHODS, REFERENCE_GROUP, MethodSpec
-from torchrl_tdqc.stats import paired_wilcoxon
+from torchrl_tdqc.stats import paired_wilcoxon, spearman
 
 __all__ = [
     "SPLIT_TITLES",
@@ -240,10 +239,7 @@ def spearman_roc_vs_brier(
             b, r = mean_std(brier.get(m, {}).get(s, {}).values())[0], mean_std(roc.get(m, {}).get(s, {}).values())[0]
             if not (math.isnan(b) or math.isnan(r)):
                 points.append({"method": m, "split": s, "brier": b, "roc_auc": r})
-    rho, p = (math.nan, math.nan)
-    if len(points) >= 3:
-        res = stats.spearmanr([q["brier"] for q in points], [q["roc_auc"] for q in points])
-        rho, p = float(res.statistic), float(res.pvalue)
+    rho, p = spearman([q["brier"] for q in points], [q["roc_auc"] for q in points])
     return {"points": points, "rho": rho, "p_value": p}
 
 
@@ -282,10 +278,7 @@ def spearman_ece_vs_brier(
                 e = ece.get(m, {}).get(s, {}).get(q)
                 if e is not None and not (math.isnan(b) or math.isnan(e[0])):
                     points.append({"method": m, "split": s, "quantile": float(q), "brier": b, "ece": e[0]})
-    rho, p = (math.nan, math.nan)
-    if len(points) >= 3:
-        res = stats.spearmanr([q["brier"] for q in points], [q["ece"] for q in points])
-        rho, p = float(res.statistic), float(res.pvalue)
+    rho, p = spearman([q["brier"] for q in points], [q["ece"] for q in points])
     return {"points": points, "rho": rho, "p_value": p}
 
 

@@ -1,7 +1,8 @@
-"""Paired tests over seeds: is one method better than another on the same splits?
+"""The report's tests: paired tests over seeds, and rank correlations between metrics.
 
 Every evaluation seed gives both methods the same split, so their per-seed numbers are
-paired; the tests here take the two paired sequences ``x[i]``, ``y[i]`` (seed ``i``).
+paired; :func:`paired_wilcoxon` takes the two paired sequences ``x[i]``, ``y[i]`` (seed ``i``).
+:func:`spearman` asks whether two metrics rank (method, split) points alike.
 """
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from typing import Literal, Sequence
 import numpy as np
 from scipy import stats
 
-__all__ = ["paired_wilcoxon"]
+__all__ = ["paired_wilcoxon", "spearman"]
 
 
 def paired_wilcoxon(
@@ -40,3 +41,20 @@ def paired_wilcoxon(
     if len(diff) == 0 or np.all(diff == 0):
         return math.nan
     return float(stats.wilcoxon(x, y, alternative=alternative).pvalue)
+
+
+def spearman(x: Sequence[float], y: Sequence[float]) -> tuple[float, float]:
+    """``(rho, p-value)`` of scipy's Spearman rank correlation; ``(nan, nan)`` with fewer than 3 points.
+
+    Examples:
+        >>> spearman([0.1, 0.2, 0.3, 0.4], [4.0, 3.0, 2.0, 1.0])[0]
+        -1.0
+        >>> spearman([0.1, 0.2], [1.0, 2.0])
+        (nan, nan)
+    """
+    if len(x) != len(y):
+        raise ValueError(f"spearman: x has {len(x)} values and y {len(y)}; expected one pair per point")
+    if len(x) < 3:
+        return math.nan, math.nan
+    res = stats.spearmanr(x, y)
+    return float(res.statistic), float(res.pvalue)
