@@ -86,7 +86,7 @@ def main() -> None:
         start = time.perf_counter()
         results = [run_job(job) for job in jobs]
         timings[name] = time.perf_counter() - start
-        histories[name] = [(r["training"]["best_epoch"], [h["val"] for h in r["training"]["history"]])
+        histories[name] = [(r.training["best_epoch"], [h["val"] for h in r.training["history"]])
                            for r in results]
     training.SelectionScore = SelectionScore
     dataset_cache_clear()

@@ -305,16 +305,16 @@ def test_conformal_example_is_a_failure_the_band_stops():
             "episode": np.array([10, 11, 12, 13]), "task_id": np.zeros(4, dtype=np.int64)}
     out = conformal_metrics(calibration_score, calibration, test_score, test, alphas=[0.2], fit_fraction=0.5,
                             seed=0, example_alpha=0.2)
-    example = out["example"]
-    assert example["episode"] == 11 and example["success"] == 0
-    assert example["stopped_at"] == 12
-    assert example["failure_score"][example["stopped_at"]] > example["band"][example["stopped_at"]]
+    example = out.example
+    assert example.episode == 11 and example.success == 0
+    assert example.stopped_at == 12
+    assert example.failure_score[example.stopped_at] > example.band[example.stopped_at]
 
     # no failure crosses: the first failed episode, marked as never stopped
     test_score[1, 12:] = 0.0
     out = conformal_metrics(calibration_score, calibration, test_score, test, alphas=[0.2], fit_fraction=0.5,
                             seed=0, example_alpha=0.2)
-    assert out["example"]["episode"] == 10 and out["example"]["stopped_at"] is None
+    assert out.example.episode == 10 and out.example.stopped_at is None
 
 
 def _informed_dataset(tmp_path: Path) -> Path:

@@ -45,35 +45,35 @@ def test_protocol_tunes_on_tuning_seeds_and_evaluates_on_eval_seeds(dataset):
                        evaluation=EVALUATION, grid={"lr": [1e-3, 3e-3]})
 
     # tuning: learned methods only, on the tuning seed, val-seen only; the ablation reuses RNN-TDQC's choice
-    assert {(r["seed"], r["method"]) for r in out.tune_results} == {(0, "RNN-BCE"), (0, "RNN-TDQC")}
-    assert all(set(r["splits"]) == {"val_seen"} for r in out.tune_results)
+    assert {(r.seed, r.method) for r in out.tune_results} == {(0, "RNN-BCE"), (0, "RNN-TDQC")}
+    assert all(set(r.splits) == {"val_seen"} for r in out.tune_results)
     for name in ("RNN-BCE", "RNN-TDQC"):
-        rows = [r for r in out.tune_results if r["method"] == name]
-        best = min(rows, key=lambda r: r["splits"]["val_seen"]["brier_stop"])
-        assert out.hparams[name] == best["hparams"]
+        rows = [r for r in out.tune_results if r.method == name]
+        best = min(rows, key=lambda r: r.splits["val_seen"]["brier_stop"])
+        assert out.hparams[name] == best.hparams
     assert out.hparams["RNN-TDQC-lambda0.5"] == out.hparams["RNN-TDQC"]
     assert out.hparams["constant"] == {} and out.hparams["max_prob"] == {}
 
     # evaluation: every method on every evaluation seed, the split of split_by_task
-    assert [(r["seed"], r["method"]) for r in out.eval_results] == [(s, m.name) for s in (1, 2) for m in specs]
+    assert [(r.seed, r.method) for r in out.eval_results] == [(s, m.name) for s in (1, 2) for m in specs]
     td, _ = load_dataset(dataset)
     for res in out.eval_results:
-        split = split_by_task(td, res["seed"], **SPLIT)
-        assert res["unseen_tasks"] == list(split.unseen_tasks)
-        assert res["splits"]["val_seen"]["num_episodes"] == split.val_seen.get("episode").unique().numel()
-        if res["method"] == "constant":
+        split = split_by_task(td, res.seed, **SPLIT)
+        assert res.unseen_tasks == list(split.unseen_tasks)
+        assert res.splits["val_seen"]["num_episodes"] == split.val_seen.get("episode").unique().numel()
+        if res.method == "constant":
             # a constant prediction has the same Brier at every step: scikit-learn's over the val-seen episodes
             labels = split.val_seen.get("success")[split.val_seen.get("is_init").reshape(-1)].reshape(-1).numpy()
-            rate = np.full(len(labels), res["train_success_rate"])
-            assert res["splits"]["val_seen"]["brier_stop"] == pytest.approx(brier_score_loss(labels, rate), abs=1e-12)
-        if METHODS[res["method"]].trained:
-            history = res["training"]["history"]
-            assert 1 <= len(history) <= TRAIN["epochs"] and res["training"]["selected_by"] == "val_seen brier_stop"
+            rate = np.full(len(labels), res.train_success_rate)
+            assert res.splits["val_seen"]["brier_stop"] == pytest.approx(brier_score_loss(labels, rate), abs=1e-12)
+        if METHODS[res.method].trained:
+            history = res.training["history"]
+            assert 1 <= len(history) <= TRAIN["epochs"] and res.training["selected_by"] == "val_seen brier_stop"
 
     markdown, summary, _ = build_report(out.eval_results, methods=[s.name for s in specs],
                                         splits=["val_seen", "unseen"], pairs=[("RNN-TDQC", "RNN-BCE")])
     row = next(r for r in summary["brier_table"] if r["method"] == "RNN-TDQC")
-    seeds = [r["splits"]["val_seen"]["brier_stop"] for r in out.eval_results if r["method"] == "RNN-TDQC"]
+    seeds = [r.splits["val_seen"]["brier_stop"] for r in out.eval_results if r.method == "RNN-TDQC"]
     assert row["val_seen"][0] == pytest.approx(np.mean(seeds)) and row["val_seen"][2] == 2
     assert "RNN-TDQC" in markdown
 

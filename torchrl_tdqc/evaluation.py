@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -28,7 +29,15 @@ from torchrl_tdqc.metrics import (
 )
 from torchrl_tdqc.objectives import cumulative_failure_score
 
-__all__ = ["split_arrays", "cumulative_score", "split_metrics", "SelectionScore", "conformal_metrics"]
+__all__ = [
+    "split_arrays",
+    "cumulative_score",
+    "split_metrics",
+    "SelectionScore",
+    "BandExample",
+    "ConformalResult",
+    "conformal_metrics",
+]
 
 
 def split_arrays(padded: TensorDictBase) -> dict[str, np.ndarray]:
@@ -82,11 +91,11 @@ def split_metrics(
     if success_prob is not None:
         brier = sequential_brier(success_prob, mask, success, task, quantiles=quantiles)
         out["brier_stop"] = brier.stop_time
-        out["brier_q"] = {f"{q:g}": v for q, v in brier.pooled.items()}
-        out["brier_stop_per_task"] = {str(k): v for k, v in brier.stop_time_per_task.items()}
+        out["brier_q"] = dict(brier.pooled)
+        out["brier_stop_per_task"] = dict(brier.stop_time_per_task)
         out["ece_stop"] = expected_calibration_error(success_prob, mask, success, task, at="stop", num_bins=ece_bins)
         out["ece_q"] = {
-            f"{q:g}": expected_calibration_error(success_prob, mask, success, task, at=float(q), num_bins=ece_bins)
+            float(q): expected_calibration_error(success_prob, mask, success, task, at=float(q), num_bins=ece_bins)
             for q in quantiles
         }
         decomposition = brier_decomposition(success_prob, mask, success, task, at="stop", num_bins=ece_bins)
@@ -95,7 +104,7 @@ def split_metrics(
         skill = brier_skill_over_task_rate(success_prob, mask, success, task, base_rate=base_rate)
         out["brier_skill_task"] = _clean(skill.skill)
         # per-task entries only where defined (a one-class task under its oracle rate has none)
-        out["brier_skill_task_per_task"] = {str(k): float(v) for k, v in skill.per_task.items() if math.isfinite(v)}
+        out["brier_skill_task_per_task"] = {int(k): float(v) for k, v in skill.per_task.items() if math.isfinite(v)}
         out["base_rate_oracle_tasks"] = [int(k) for k in skill.oracle_tasks]
     with warnings.catch_warnings():
         # a split with one class gives nan, recorded as such
@@ -103,14 +112,14 @@ def split_metrics(
         roc = roc_auc_at_min_length(failure_score, mask, success, task, quantiles=quantiles)
     out["roc_auc"] = _clean(roc.pooled)
     out["roc_auc_task_mean"] = _clean(roc.task_mean)
-    out["roc_auc_per_task"] = {str(k): float(v) for k, v in roc.per_task.items() if math.isfinite(v)}  # both outcomes
+    out["roc_auc_per_task"] = {int(k): float(v) for k, v in roc.per_task.items() if math.isfinite(v)}  # both outcomes
     out["roc_auc_by_end"] = _clean(roc.by_end_pooled)
     # within tasks, the score *at* the first and the last common step instead of the max so far:
     # tells whether the running max (an early high score) or the predictor limits the ranking
     for q, name in ((0.0, "first_step"), (1.0, "at_stop")):
         if q in roc.at_quantile_task_mean:
             out[f"roc_auc_task_mean_{name}"] = _clean(roc.at_quantile_task_mean[q])
-    out["task_min_length"] = {str(k): v for k, v in roc.task_min_length.items()}
+    out["task_min_length"] = dict(roc.task_min_length)
     return out
 
 
@@ -194,6 +203,39 @@ class SelectionScore:
         return math.inf if math.isnan(chosen) else chosen
 
 
+@dataclass
+class BandExample:
+    """One test episode with its failure-score curve ``[T_i]`` and the band ``[T_i]`` it was checked against."""
+
+    episode: int
+    task_id: int
+    success: int
+    alpha: float
+    stopped_at: int | None
+    failure_score: list[float]
+    band: list[float]
+
+
+@dataclass
+class ConformalResult:
+    """The functional band's alarm rates on one test split, against alpha.
+
+    Attributes:
+        alphas: the fitted alphas ``[A]`` (those split B of the band has enough successes for).
+        tpr, fpr: ``[A]`` share of failed / successful test episodes stopped.
+        detection_time: ``[A]`` mean first-alarm step of the stopped failures.
+        skipped: the asked-for alphas that could not be fitted.
+        example: one test episode and its band (``None`` when no alpha could be fitted).
+    """
+
+    alphas: list[float] = field(default_factory=list)
+    tpr: list[float] = field(default_factory=list)
+    fpr: list[float] = field(default_factory=list)
+    detection_time: list[float] = field(default_factory=list)
+    skipped: list[float] = field(default_factory=list)
+    example: BandExample | None = None
+
+
 def conformal_metrics(
     calibration_score: np.ndarray,
     calibration: dict[str, np.ndarray],
@@ -204,7 +246,7 @@ def conformal_metrics(
     fit_fraction: float,
     seed: int,
     example_alpha: float,
-) -> dict[str, Any]:
+) -> ConformalResult:
     """TPR/FPR/detection time on the test split against alpha, and one test episode with its band.
 
     The functional band is fitted on the *successful* calibration (val-seen) episodes' failure
@@ -221,19 +263,14 @@ def conformal_metrics(
         return n_b >= min_calibration_size(alpha)
 
     usable = [a for a in alphas if feasible(a)]
-    out: dict[str, Any] = {"alphas": [], "tpr": [], "fpr": [], "detection_time": [], "skipped": sorted(set(alphas) - set(usable))}
+    skipped = sorted(set(alphas) - set(usable))
     if not usable:
-        return out
+        return ConformalResult(skipped=skipped)
     sweep = sweep_alpha(
         calibration_score, calibration["mask"], test_score, test["mask"], test["success"],
         alphas=usable, calibration_success=calibration["success"], fit_fraction=fit_fraction, seed=seed,
     )
-    out.update(
-        alphas=[float(a) for a in sweep.alphas],
-        tpr=[_clean(v) for v in sweep.tpr],
-        fpr=[_clean(v) for v in sweep.fpr],
-        detection_time=[_clean(v) for v in sweep.mean_detection_time],
-    )
+
     index = int(np.argmin([abs(a - example_alpha) for a in usable]))
     band = sweep.bands[index]
     alarms = band.alarms(test_score, test["mask"])
@@ -242,13 +279,12 @@ def conformal_metrics(
     # an episode the band stops shows what the monitor does; failing that, a missed failure
     row = int(stopped[0]) if stopped.size else int(failed[0]) if failed.size else 0
     length = int(test["mask"][row].sum())
-    out["example"] = {
-        "episode": int(test["episode"][row]),
-        "task_id": int(test["task_id"][row]),
-        "success": int(test["success"][row]),
-        "alpha": float(usable[index]),
-        "stopped_at": int(alarms[row]) if alarms[row] >= 0 else None,
-        "failure_score": [float(v) for v in test_score[row, :length]],
-        "band": [float(v) for v in band.band(length)],
-    }
-    return out
+    example = BandExample(
+        episode=int(test["episode"][row]), task_id=int(test["task_id"][row]), success=int(test["success"][row]),
+        alpha=float(usable[index]), stopped_at=int(alarms[row]) if alarms[row] >= 0 else None,
+        failure_score=[float(v) for v in test_score[row, :length]], band=[float(v) for v in band.band(length)],
+    )
+    return ConformalResult(
+        alphas=[float(a) for a in sweep.alphas], tpr=[_clean(v) for v in sweep.tpr], fpr=[_clean(v) for v in sweep.fpr],
+        detection_time=[_clean(v) for v in sweep.mean_detection_time], skipped=skipped, example=example,
+    )

@@ -17,6 +17,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from torchrl_tdqc.conformal import AlphaSweep
+from torchrl_tdqc.evaluation import BandExample, ConformalResult
+from torchrl_tdqc.jobs import JobResult
 from torchrl_tdqc.plotting import (
     plot_brier_by_quantile,
     plot_detection_vs_alpha,
@@ -30,18 +32,18 @@ from torchrl_tdqc.report import split_title
 __all__ = ["draw_figures"]
 
 
-def _main(results: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
-    return [r for r in results if r.get("variant") is None and r["phase"] == "eval"]
+def _main(results: Sequence[JobResult]) -> list[JobResult]:
+    return [r for r in results if r.variant is None and r.phase == "eval"]
 
 
-def _mean_sweep(sweeps: Sequence[Mapping[str, Any]]) -> AlphaSweep | None:
+def _mean_sweep(sweeps: Sequence[ConformalResult]) -> AlphaSweep | None:
     """Seed-mean TPR/FPR/detection time over sweeps that share their alphas."""
-    sweeps = [s for s in sweeps if s.get("alphas")]
+    sweeps = [s for s in sweeps if s.alphas]
     if not sweeps:
         return None
-    alphas = sweeps[0]["alphas"]
-    sweeps = [s for s in sweeps if s["alphas"] == alphas]
-    mean = lambda key: np.nanmean(np.array([s[key] for s in sweeps], dtype=np.float64), axis=0)  # noqa: E731
+    alphas = sweeps[0].alphas
+    sweeps = [s for s in sweeps if s.alphas == alphas]
+    mean = lambda key: np.nanmean(np.array([getattr(s, key) for s in sweeps], dtype=np.float64), axis=0)  # noqa: E731
     tpr, fpr = mean("tpr"), mean("fpr")
     return AlphaSweep(
         alphas=np.asarray(alphas, dtype=np.float64), tpr=tpr, fpr=fpr, tnr=1 - fpr, fnr=1 - tpr,
@@ -49,14 +51,14 @@ def _mean_sweep(sweeps: Sequence[Mapping[str, Any]]) -> AlphaSweep | None:
     )
 
 
-def _outcome(example: Mapping[str, Any]) -> str:
-    label = "succeeded" if example["success"] else "failed"
-    stop = example.get("stopped_at")
+def _outcome(example: BandExample) -> str:
+    label = "succeeded" if example.success else "failed"
+    stop = example.stopped_at
     return f"episode {label}, " + ("never stopped" if stop is None else f"stopped at step {stop}")
 
 
 def draw_figures(
-    results: Sequence[Mapping[str, Any]],
+    results: Sequence[JobResult],
     methods: Sequence[str],
     splits: Sequence[str],
     out_dir: str | Path,
@@ -72,9 +74,9 @@ def draw_figures(
         constant = None
         for name in methods:
             runs = [
-                {float(q): v for q, v in r["splits"][split]["brier_q"].items()}
+                dict(r.splits[split]["brier_q"])
                 for r in results
-                if r["method"] == name and split in r["splits"] and "brier_q" in r["splits"][split]
+                if r.method == name and split in r.splits and "brier_q" in r.splits[split]
             ]
             if not runs:
                 continue
@@ -91,11 +93,11 @@ def draw_figures(
 
     brier, roc, groups = [], [], []
     for r in results:
-        spec = METHODS[r["method"]]
+        spec = METHODS[r.method]
         if not (spec.trained and spec.has_brier):
             continue
         for split in splits:
-            values = r["splits"].get(split, {})
+            values = r.splits.get(split, {})
             if "brier_stop" in values:
                 brier.append(values["brier_stop"])
                 roc.append(values["roc_auc"])
@@ -108,11 +110,11 @@ def draw_figures(
 
     ece, brier_q, ece_groups = [], [], []
     for r in results:
-        spec = METHODS[r["method"]]
+        spec = METHODS[r.method]
         if not spec.has_brier:
             continue
         for split in splits:
-            values = r["splits"].get(split, {})
+            values = r.splits.get(split, {})
             for q, b in values.get("brier_q", {}).items():
                 ece.append(values["ece_q"][q])
                 brier_q.append(b)
@@ -127,7 +129,7 @@ def draw_figures(
     for split in splits:
         sweeps = {}
         for name in methods:
-            runs = [r["conformal"][split] for r in results if r["method"] == name and split in r.get("conformal", {})]
+            runs = [r.conformal[split] for r in results if r.method == name and split in r.conformal]
             sweep = _mean_sweep(runs)
             # the TDQC methods and their BCE twins (the ablations would crowd the figure)
             if sweep is not None and (METHODS[name].twin or any(s.twin == name for s in METHODS.values())) and (
@@ -140,17 +142,17 @@ def draw_figures(
                 title=f"Functional CP early stopping on {split_title(split)} tasks (mean over seeds)",
             ))
 
-    candidates = [r for r in results if "unseen" in r.get("conformal", {}) and "example" in r["conformal"]["unseen"]]
-    preferred = [r for r in candidates if r["method"] == example_method] or [
-        r for r in candidates if METHODS[r["method"]].trained
+    candidates = [r for r in results if "unseen" in r.conformal and r.conformal["unseen"].example is not None]
+    preferred = [r for r in candidates if r.method == example_method] or [
+        r for r in candidates if METHODS[r.method].trained
     ] or candidates
     if preferred:
-        r = min(preferred, key=lambda r: r["seed"])
-        ex = r["conformal"]["unseen"]["example"]
+        r = min(preferred, key=lambda r: r.seed)
+        ex = r.conformal["unseen"].example
         paths["episode_band"] = str(plot_episode_band(
-            np.asarray(ex["failure_score"]), np.asarray(ex["band"]), out_dir / "episode_band.png",
-            success=bool(ex["success"]),
-            title=f"{METHODS[r['method']].display}, seed {r['seed']}, unseen episode {ex['episode']} "
-                  f"(task {ex['task_id']}), alpha={ex['alpha']:g}\n{_outcome(ex)}",
+            np.asarray(ex.failure_score), np.asarray(ex.band), out_dir / "episode_band.png",
+            success=bool(ex.success),
+            title=f"{METHODS[r.method].display}, seed {r.seed}, unseen episode {ex.episode} "
+                  f"(task {ex.task_id}), alpha={ex.alpha:g}\n{_outcome(ex)}",
         ))
     return paths

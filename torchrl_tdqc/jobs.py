@@ -2,8 +2,9 @@
 
 A :class:`Job` is a plain, picklable description; :func:`run_job` is a pure function of it
 (it seeds torch from the job and uses one thread), so the local and the Ray launcher give
-the same numbers. It returns a plain dict (JSON-serialisable) with every number of the
-job, which the driver aggregates (:mod:`torchrl_tdqc.report`) and logs.
+the same numbers. It returns a :class:`JobResult` with every number of the job, which the
+driver aggregates (:mod:`torchrl_tdqc.report`), logs, and serialises once at the end
+(:func:`torchrl_tdqc.report.write_json`).
 
 The steps follow the paper's protocol (its section 6 and appendix; the protocol is laid out
 in the documentation's Architecture page and :mod:`torchrl_tdqc.protocol`):
@@ -29,12 +30,12 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_tdqc.data import keep_failed_fraction, load_dataset, split_by_task, to_padded_episodes
-from torchrl_tdqc.evaluation import conformal_metrics, cumulative_score, split_arrays, split_metrics
+from torchrl_tdqc.evaluation import ConformalResult, conformal_metrics, cumulative_score, split_arrays, split_metrics
 from torchrl_tdqc.methods import METHODS, MethodSpec
 from torchrl_tdqc.reference import fit_first_step_reference
 from torchrl_tdqc.training import fit_learned, predict_padded
 
-__all__ = ["Job", "run_job", "job_seed", "dataset_cache_clear"]
+__all__ = ["Job", "JobResult", "run_job", "job_seed", "dataset_cache_clear"]
 
 _CONTRACT_KEYS = (
     "episode",
@@ -86,6 +87,40 @@ class Job:
         hp = ",".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in sorted(self.hparams.items()))
         extra = f" [{self.variant}]" if self.variant else ""
         return f"{self.method}{' ' + hp if hp else ''}{extra}"
+
+
+@dataclass
+class JobResult:
+    """What one (seed, method) job measured.
+
+    Attributes:
+        phase, seed, method, hparams, variant, failed_fraction: the :class:`Job`'s.
+        seen_tasks, unseen_tasks: the split's task ids.
+        num_train_episodes: training episodes (after the failed-episode ablation's cut).
+        train_success_rate: their success rate.
+        splits: ``{split: metrics}``: :func:`~torchrl_tdqc.evaluation.split_metrics` of
+            ``"val_seen"``, and in the evaluation phase ``"unseen"`` and ``"cross:<suite>"``.
+        training: the fit's summary (learned methods: per-epoch ``history``, ``best_epoch``,
+            ``epochs_run``, ``selected_by``, ``best_val``; others what they fitted).
+        conformal: ``{split: ConformalResult}`` of the functional band on every split but
+            val-seen (main evaluation jobs only).
+        seconds: wall time of the job.
+    """
+
+    phase: str
+    seed: int
+    method: str
+    hparams: dict[str, Any]
+    variant: str | None
+    failed_fraction: float
+    seen_tasks: list[int]
+    unseen_tasks: list[int]
+    num_train_episodes: int
+    train_success_rate: float
+    splits: dict[str, dict[str, Any]]
+    training: dict[str, Any]
+    conformal: dict[str, ConformalResult] = field(default_factory=dict)
+    seconds: float = 0.0
 
 
 def dataset_cache_clear() -> None:
@@ -181,13 +216,8 @@ def _learned_scorer(spec: MethodSpec, predictor: torch.nn.Module):
     return score
 
 
-def run_job(job: Job) -> dict[str, Any]:
-    """Runs one job; returns ``{"phase", "seed", "method", "hparams", "variant", "splits", ...}``.
-
-    ``splits`` maps ``"val_seen"``, ``"unseen"`` (evaluation phase) and ``"cross:<suite>"`` to
-    :func:`~torchrl_tdqc.evaluation.split_metrics` dicts; ``"training"`` holds the epoch
-    history and the stopping epoch; ``"conformal"`` the alpha sweep on unseen tasks.
-    """
+def run_job(job: Job) -> JobResult:
+    """Runs one job: split, fit on the training episodes, evaluate; see :class:`JobResult`."""
     start = time.perf_counter()
     torch.set_num_threads(1)
     torch.manual_seed(job_seed(job.seed, job.method))
@@ -233,44 +263,19 @@ def run_job(job: Job) -> dict[str, Any]:
                             ece_bins=ece_bins, base_rate=seen_rates if name == "val_seen" else None)
         for name, (_, arrays) in sets.items()
     }
-    result: dict[str, Any] = {
-        "phase": job.phase,
-        "seed": int(job.seed),
-        "method": job.method,
-        "hparams": dict(job.hparams),
-        "variant": job.variant,
-        "failed_fraction": float(job.failed_fraction),
-        "seen_tasks": list(split.seen_tasks),
-        "unseen_tasks": list(split.unseen_tasks),
-        "num_train_episodes": int(train.batch_size[0]),
-        "train_success_rate": float(train.get("success")[:, 0].float().mean()),
-        "splits": splits,
-        "training": training,
-    }
+    result = JobResult(
+        phase=job.phase, seed=int(job.seed), method=job.method, hparams=dict(job.hparams), variant=job.variant,
+        failed_fraction=float(job.failed_fraction), seen_tasks=[int(k) for k in split.seen_tasks],
+        unseen_tasks=[int(k) for k in split.unseen_tasks], num_train_episodes=int(train.batch_size[0]),
+        train_success_rate=float(train.get("success")[:, 0].float().mean()), splits=splits, training=training,
+    )
     if job.phase == "eval" and job.variant is None:
-        conformal = {}
         for name in [n for n in sets if n != "val_seen"]:
-            conformal[name] = conformal_metrics(
+            result.conformal[name] = conformal_metrics(
                 scored["val_seen"].failure_score, val_arrays, scored[name].failure_score, sets[name][1],
                 alphas=[float(a) for a in job.evaluation["alphas"]],
                 fit_fraction=float(job.evaluation.get("fit_fraction", 0.5)), seed=job.seed,
                 example_alpha=float(job.evaluation.get("example_alpha", 0.1)),
             )
-        result["conformal"] = conformal
-    result["seconds"] = time.perf_counter() - start
-    return _plain(result)
-
-
-def _plain(value: Any) -> Any:
-    """JSON-ready copy: numpy scalars to floats, non-finite floats kept as float nan."""
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, (np.floating, float)):
-        return float(value)
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, torch.Tensor):
-        return _plain(value.tolist())
-    return value
+    result.seconds = time.perf_counter() - start
+    return result

@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 from torchrl.record.loggers import Logger, get_logger
+
+if TYPE_CHECKING:  # the loggers need no job code at run time
+    from torchrl_tdqc.jobs import JobResult
 
 __all__ = ["LOGGER_BACKENDS", "make_logger", "log_results", "log_text"]
 
@@ -54,22 +57,22 @@ def make_logger(cfg: Mapping[str, Any], run_dir: Path, exp_name: str) -> Logger 
     raise ValueError(f"logger.backend={backend!r}; expected one of {LOGGER_BACKENDS}")
 
 
-def log_results(logger: Logger | None, results: Sequence[Mapping[str, Any]], *, phase: str) -> None:
+def log_results(logger: Logger | None, results: Sequence[JobResult], *, phase: str) -> None:
     """Epoch curves (``<phase>/<method>/seed<k>/...`` by epoch) and final split metrics (by seed)."""
     if logger is None:
         return
     for r in results:
-        tag = f"{phase}/{r['method']}" + (f"[{r['variant']}]" if r.get("variant") else "")
-        if phase == "tune" and r["hparams"]:
-            tag += "/" + ",".join(f"{k}={v}" for k, v in sorted(r["hparams"].items()))
-        for record in r["training"].get("history", []):
+        tag = f"{phase}/{r.method}" + (f"[{r.variant}]" if r.variant else "")
+        if phase == "tune" and r.hparams:
+            tag += "/" + ",".join(f"{k}={v}" for k, v in sorted(r.hparams.items()))
+        for record in r.training.get("history", []):
             for key in ("train_loss", "val"):
                 if key in record:
-                    logger.log_scalar(f"{tag}/seed{r['seed']}/{key}", float(record[key]), step=int(record["epoch"]))
-        for split, values in r["splits"].items():
+                    logger.log_scalar(f"{tag}/seed{r.seed}/{key}", float(record[key]), step=int(record["epoch"]))
+        for split, values in r.splits.items():
             for key in ("brier_stop", "roc_auc", "ece_stop"):
                 if key in values:
-                    logger.log_scalar(f"{tag}/{split}/{key}", float(values[key]), step=int(r["seed"]))
+                    logger.log_scalar(f"{tag}/{split}/{key}", float(values[key]), step=int(r.seed))
 
 
 def log_text(logger: Logger | None, name: str, text: str) -> None:

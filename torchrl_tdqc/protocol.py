@@ -22,7 +22,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from torchrl_tdqc.jobs import Job, run_job
+from torchrl_tdqc.jobs import Job, JobResult, run_job
 from torchrl_tdqc.launchers import Launcher, LocalLauncher
 from torchrl_tdqc.methods import MethodSpec, selection_key, selection_metric
 
@@ -64,7 +64,7 @@ def tuning_jobs(
 
 
 def select_hparams(
-    specs: Sequence[MethodSpec], results: Sequence[Mapping[str, Any]], default: Mapping[str, Any],
+    specs: Sequence[MethodSpec], results: Sequence[JobResult], default: Mapping[str, Any],
     select_by: str | None = None,
 ) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
     """Frozen hyperparameters per method, and the tuning table (every grid point's mean score).
@@ -83,7 +83,7 @@ def select_hparams(
         if spec.hparams_from in names:
             chosen[spec.name] = dict(chosen[spec.hparams_from])
             continue
-        rows = [r for r in results if r["method"] == spec.name]
+        rows = [r for r in results if r.method == spec.name]
         if not rows:
             chosen[spec.name] = dict(default)
             continue
@@ -91,16 +91,16 @@ def select_hparams(
         metric = selection_key(chosen_by)
         points: list[dict[str, Any]] = []
         for r in rows:
-            if r["hparams"] not in points:
-                points.append(r["hparams"])
+            if r.hparams not in points:
+                points.append(r.hparams)
         best, best_score = None, math.inf
         for point in points:
-            values = [r["splits"]["val_seen"][metric] for r in rows if r["hparams"] == point]
+            values = [r.splits["val_seen"][metric] for r in rows if r.hparams == point]
             finite = [v for v in values if not math.isnan(v)]
             mean = float(np.mean(finite)) if finite else math.nan
             score = mean if chosen_by == "brier" else -mean
             table.append({"method": spec.name, "hparams": dict(point), "metric": f"val_seen {metric}",
-                          "mean": mean, "seeds": [int(r["seed"]) for r in rows if r["hparams"] == point]})
+                          "mean": mean, "seeds": [int(r.seed) for r in rows if r.hparams == point]})
             if not math.isnan(score) and score < best_score:
                 best, best_score = point, score
         chosen[spec.name] = dict(best if best is not None else points[0])
@@ -146,8 +146,8 @@ class ProtocolResult:
 
     hparams: dict[str, dict[str, Any]]
     tuning_table: list[dict[str, Any]] = field(default_factory=list)
-    tune_results: list[dict[str, Any]] = field(default_factory=list)
-    eval_results: list[dict[str, Any]] = field(default_factory=list)
+    tune_results: list[JobResult] = field(default_factory=list)
+    eval_results: list[JobResult] = field(default_factory=list)
 
 
 def run_protocol(
@@ -199,7 +199,7 @@ def run_protocol(
         ...     train={"epochs": 1, "patience": 1, "batch_episodes": 16, "lr": 1e-3, "weight_decay": 0.0,
         ...            "target_update_interval": 2, "model": {"rnn_hidden": 8, "head_hidden": 8}},
         ...     evaluation={"quantiles": [0.0, 1.0], "alphas": [0.3]})
-        >>> result.hparams, [r["method"] for r in result.eval_results]
+        >>> result.hparams, [r.method for r in result.eval_results]
         ({'constant': {}, 'RNN-TDQC': {'lr': 0.001}}, ['constant', 'RNN-TDQC'])
     """
     launcher = launcher if launcher is not None else LocalLauncher(progress=False)

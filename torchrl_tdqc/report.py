@@ -1,6 +1,6 @@
 """From per-(seed, method) results to the paper's tables, paired tests and correlations.
 
-Inputs are the plain dicts returned by :func:`torchrl_tdqc.jobs.run_job` (evaluation
+Inputs are the :class:`~torchrl_tdqc.jobs.JobResult` of :func:`torchrl_tdqc.jobs.run_job` (evaluation
 phase); everything here is arithmetic on them, no training. Means and standard
 deviations are over evaluation seeds; the standard deviation is the sample one
 (``ddof=1``), ``nan`` with a single seed.
@@ -8,6 +8,7 @@ deviations are over evaluation seeds; the standard deviation is the sample one
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -16,7 +17,9 @@ from collections import defaultdict
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
+import torch
 
+from torchrl_tdqc.jobs import JobResult
 from torchrl_tdqc.methods import METHODS, REFERENCE_GROUP, MethodSpec
 from torchrl_tdqc.stats import paired_wilcoxon, spearman
 
@@ -33,6 +36,7 @@ __all__ = [
     "spearman_ece_vs_brier",
     "failed_fraction_table",
     "build_report",
+    "plain",
     "write_json",
 ]
 
@@ -64,7 +68,7 @@ def mean_std(values: Sequence[float]) -> tuple[float, float, int]:
     return float(np.mean(vals)), std, len(vals)
 
 
-def collect(results: Sequence[Mapping[str, Any]], metric: str, *, variant: str | None = None) -> dict:
+def collect(results: Sequence[JobResult], metric: str, *, variant: str | None = None) -> dict:
     """``{method: {split: {seed: value}}}`` of one metric of the evaluation results.
 
     ``metric`` is a key of each split's metrics (``"brier_stop"``, ``"roc_auc"``, ...);
@@ -72,16 +76,16 @@ def collect(results: Sequence[Mapping[str, Any]], metric: str, *, variant: str |
     """
     out: dict[str, dict[str, dict[int, float]]] = defaultdict(lambda: defaultdict(dict))
     for res in results:
-        if res.get("variant") != variant:
+        if res.variant != variant:
             continue
-        for split, values in res["splits"].items():
+        for split, values in res.splits.items():
             if metric in values:
-                out[res["method"]][split][int(res["seed"])] = values[metric]
+                out[res.method][split][int(res.seed)] = values[metric]
     return out
 
 
 def metric_table(
-    results: Sequence[Mapping[str, Any]],
+    results: Sequence[JobResult],
     metric: str,
     methods: Sequence[str],
     splits: Sequence[str],
@@ -158,7 +162,7 @@ def table_csv(rows: Sequence[Mapping[str, Any]], splits: Sequence[str], *, metri
 # Paired tests over seeds
 # ----------------------------------------------------------------------------------------
 def paired_tests(
-    results: Sequence[Mapping[str, Any]],
+    results: Sequence[JobResult],
     pairs: Sequence[tuple[str, str]],
     splits: Sequence[str],
     *,
@@ -222,7 +226,7 @@ def tests_markdown(tests: Sequence[Mapping[str, Any]]) -> str:
 # Correlations
 # ----------------------------------------------------------------------------------------
 def spearman_roc_vs_brier(
-    results: Sequence[Mapping[str, Any]], methods: Sequence[str], splits: Sequence[str]
+    results: Sequence[JobResult], methods: Sequence[str], splits: Sequence[str]
 ) -> dict[str, Any]:
     """Spearman rho between ROC-AUC and Brier at stop time over (learned method, split) seed means.
 
@@ -244,19 +248,19 @@ def spearman_roc_vs_brier(
 
 
 def quantile_table(
-    results: Sequence[Mapping[str, Any]], metric: str, methods: Sequence[str], splits: Sequence[str]
+    results: Sequence[JobResult], metric: str, methods: Sequence[str], splits: Sequence[str]
 ) -> dict[str, dict[str, dict[str, tuple[float, float, int]]]]:
     """``{method: {split: {q: (mean, std, n)}}}`` of a per-quantile metric (``"brier_q"``, ``"ece_q"``)."""
     out: dict[str, dict[str, dict[str, tuple[float, float, int]]]] = {}
     for res in results:
-        if res.get("variant") is not None or res["method"] not in methods:
+        if res.variant is not None or res.method not in methods:
             continue
         for split in splits:
-            per_q = res["splits"].get(split, {}).get(metric)
+            per_q = res.splits.get(split, {}).get(metric)
             if per_q is None:
                 continue
             for q, v in per_q.items():
-                out.setdefault(res["method"], {}).setdefault(split, {}).setdefault(q, []).append(v)
+                out.setdefault(res.method, {}).setdefault(split, {}).setdefault(q, []).append(v)
     return {
         m: {s: {q: mean_std(v) for q, v in per_q.items()} for s, per_q in per_split.items()}
         for m, per_split in out.items()
@@ -264,7 +268,7 @@ def quantile_table(
 
 
 def spearman_ece_vs_brier(
-    results: Sequence[Mapping[str, Any]], methods: Sequence[str], splits: Sequence[str]
+    results: Sequence[JobResult], methods: Sequence[str], splits: Sequence[str]
 ) -> dict[str, Any]:
     """Spearman rho between ECE and sequential Brier over (method, split, time quantile) seed means."""
     brier = quantile_table(results, "brier_q", methods, splits)
@@ -283,7 +287,7 @@ def spearman_ece_vs_brier(
 
 
 def failed_fraction_table(
-    results: Sequence[Mapping[str, Any]], methods: Sequence[str], fractions: Sequence[float], split: str = "unseen"
+    results: Sequence[JobResult], methods: Sequence[str], fractions: Sequence[float], split: str = "unseen"
 ) -> tuple[str, list[dict[str, Any]]]:
     """The paper's failed-trajectory ablation: Brier and ROC-AUC on ``split`` per kept fraction."""
     rows = []
@@ -310,7 +314,7 @@ def _fraction_variant(fraction: float) -> str | None:
 
 
 def pooled_within_markdown(
-    results: Sequence[Mapping[str, Any]], methods: Sequence[str], splits: Sequence[str]
+    results: Sequence[JobResult], methods: Sequence[str], splits: Sequence[str]
 ) -> tuple[str, list[dict[str, Any]]]:
     """Pooled and within-task numbers side by side, per split: ROC-AUC x 100 pooled | within
     tasks, Brier | Brier skill over the per-task base rate (seed means ± std)."""
@@ -348,7 +352,7 @@ def pooled_within_markdown(
 # The whole report
 # ----------------------------------------------------------------------------------------
 def ece_quantile_markdown(
-    results: Sequence[Mapping[str, Any]], methods: Sequence[str], splits: Sequence[str]
+    results: Sequence[JobResult], methods: Sequence[str], splits: Sequence[str]
 ) -> tuple[str, str]:
     """Brier and ECE by time quantile side by side (seed means), markdown and CSV."""
     brier = quantile_table(results, "brier_q", methods, splits)
@@ -369,7 +373,7 @@ def ece_quantile_markdown(
         if not qs:
             continue
         lines += [f"*{split_title(split)}* (cells: Brier / ECE)", "",
-                  "| Method | " + " | ".join(f"q={q}" for q in qs) + " |", "|---|" + "---|" * len(qs)]
+                  "| Method | " + " | ".join(f"q={q:g}" for q in qs) + " |", "|---|" + "---|" * len(qs)]
         for m in methods:
             if m not in brier or split not in brier[m]:
                 continue
@@ -377,14 +381,14 @@ def ece_quantile_markdown(
             for q in qs:
                 b, e = brier[m][split].get(q), ece[m][split].get(q)
                 cells.append(f"{b[0]:.3f} / {e[0]:.3f}")
-                writer.writerow([m, split, q, f"{b[0]:.6f}", f"{b[1]:.6f}", f"{e[0]:.6f}", f"{e[1]:.6f}", b[2]])
+                writer.writerow([m, split, f"{q:g}", f"{b[0]:.6f}", f"{b[1]:.6f}", f"{e[0]:.6f}", f"{e[1]:.6f}", b[2]])
             lines.append(f"| {METHODS[m].display} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines), buf.getvalue()
 
 
 def build_report(
-    results: Sequence[Mapping[str, Any]],
+    results: Sequence[JobResult],
     *,
     methods: Sequence[str],
     splits: Sequence[str],
@@ -463,19 +467,49 @@ def build_report(
     return "\n\n".join(sections) + "\n", summary, files
 
 
+def _key(key: Any) -> str:
+    # a time quantile reads as the config wrote it: 0, 0.2, 1
+    return f"{key:g}" if isinstance(key, float) else str(key)
+
+
+def plain(value: Any) -> Any:
+    """``value`` with every dataclass (:class:`~torchrl_tdqc.jobs.JobResult`, ...) as a dict of its
+    fields, numpy and torch scalars and arrays as Python numbers and lists, and dict keys as strings
+    (quantiles ``0``, ``0.2``); ``nan`` stays ``nan``. The one conversion results go through, at the edge.
+
+    Examples:
+        >>> import numpy as np
+        >>> plain({"brier_q": {0.0: np.float64(0.25), 1.0: 0.5}, "per_task": {3: [np.int64(1)]}})
+        {'brier_q': {'0': 0.25, '1': 0.5}, 'per_task': {'3': [1]}}
+    """
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        return {_key(k): plain(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [plain(v) for v in value]
+    if isinstance(value, tuple):
+        return tuple(plain(v) for v in value)
+    if isinstance(value, (np.ndarray, torch.Tensor)):
+        return plain(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
 def _json_safe(value: Any) -> Any:
     # JSON has no nan: an undefined number (a one-class split's ROC-AUC) is written as null
     if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
+        return {k: _json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [_json_safe(v) for v in value]
     return value
 
 
-def write_json(path: str | Path, content: Mapping[str, Any]) -> Path:
-    """Writes ``content`` as indented JSON, non-finite numbers as ``null``; returns the path."""
+def write_json(path: str | Path, content: Any) -> Path:
+    """Writes :func:`plain` ``(content)`` as indented JSON, non-finite numbers as ``null``; returns the path."""
     path = Path(path)
-    path.write_text(json.dumps(_json_safe(content), indent=1, default=str))
+    path.write_text(json.dumps(_json_safe(plain(content)), indent=1, default=str))
     return path

@@ -40,7 +40,7 @@ from torchrl_tdqc.launchers import make_launcher
 from torchrl_tdqc.loggers import log_results, log_text, make_logger
 from torchrl_tdqc.methods import paired_methods, resolve_methods
 from torchrl_tdqc.protocol import run_protocol
-from torchrl_tdqc.report import build_report, write_json
+from torchrl_tdqc.report import build_report, plain, write_json
 
 
 def run(cfg: DictConfig) -> dict:
@@ -109,7 +109,7 @@ def run(cfg: DictConfig) -> dict:
             log_text(logger, name, text)
     figures = draw_figures(results, names, splits, run_dir / "figures",
                            example_method=cfg.evaluation.get("example_method"))
-    output = {
+    output = plain({
         "command": " ".join(sys.argv),
         "config": OmegaConf.to_container(cfg, resolve=True),
         "dataset": {"path": str(dataset), "num_episodes": len(index), "metadata": metadata, "cross": cross},
@@ -121,7 +121,7 @@ def run(cfg: DictConfig) -> dict:
         "figures": figures,
         "jobs": {"tune": outcome.tune_results, "eval": results},
         "seconds": time.perf_counter() - started,
-    }
+    })
     write_json(run_dir / "results.json", output)
     (run_dir / "report.md").write_text(markdown)
     if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "finish"):

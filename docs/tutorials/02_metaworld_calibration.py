@@ -240,7 +240,7 @@ results = [
 ]
 print(f"{len(results)} jobs in {time.perf_counter() - tick:.0f} s")
 for res in results[:: len(METHODS)]:
-    print(f"seed {res['seed']}: unseen tasks {[names[k] for k in res['unseen_tasks']]}")
+    print(f"seed {res.seed}: unseen tasks {[names[k] for k in res.unseen_tasks]}")
 
 splits = ["val_seen", "unseen"]
 print(table_markdown(metric_table(results, "brier_stop", METHODS, splits), splits,
