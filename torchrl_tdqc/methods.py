@@ -33,6 +33,7 @@ import torch
 from torchrl.objectives.utils import ValueEstimators
 
 from torchrl_tdqc.modules import MLPSuccessPredictor, RecurrentSuccessPredictor
+from torchrl_tdqc.modules.static import static_signal
 from torchrl_tdqc.objectives import SafeCumulativeLoss, TDQCLoss
 
 __all__ = [
@@ -113,7 +114,7 @@ class MethodSpec:
         :attr:`in_key`.
         """
         if self.family == "static":
-            return "chosen_token_probs" if self.static_kind.endswith("prob") else "token_entropy"
+            return static_signal(self.static_kind)
         return self.in_key
 
 

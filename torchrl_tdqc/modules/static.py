@@ -30,10 +30,23 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-__all__ = ["STATIC_SCORES", "StaticSuccessScorer", "static_uncertainty"]
+__all__ = ["STATIC_SCORES", "StaticSuccessScorer", "static_signal", "static_uncertainty"]
 
 STATIC_SCORES = ("max_prob", "avg_prob", "running_avg_prob", "avg_entropy", "running_avg_entropy")
 _EPS = 1e-6
+
+
+def static_signal(kind: str) -> str:
+    """The per-step signal a static score reads: the chosen tokens' probabilities for the
+    ``*_prob`` kinds, the per-dimension token entropies for the ``*_entropy`` kinds.
+
+    Examples:
+        >>> static_signal("running_avg_prob"), static_signal("avg_entropy")
+        ('chosen_token_probs', 'token_entropy')
+    """
+    if kind not in STATIC_SCORES:
+        raise ValueError(f"static score kind={kind!r}; expected one of {STATIC_SCORES}")
+    return "chosen_token_probs" if kind.endswith("prob") else "token_entropy"
 
 
 def _running_mean(x: torch.Tensor, is_init: torch.Tensor) -> torch.Tensor:
@@ -65,7 +78,7 @@ def static_uncertainty(
     """
     if kind not in STATIC_SCORES:
         raise ValueError(f"static_uncertainty: kind={kind!r}; expected one of {STATIC_SCORES}")
-    if kind.endswith("prob"):
+    if static_signal(kind) == "chosen_token_probs":
         if chosen_token_probs is None:
             raise ValueError(f"static_uncertainty: kind={kind!r} needs chosen_token_probs [..., D]")
         surprise = -torch.log(chosen_token_probs.clamp_min(_EPS))
@@ -127,7 +140,7 @@ class StaticSuccessScorer(TensorDictModuleBase):
         if kind not in STATIC_SCORES:
             raise ValueError(f"StaticSuccessScorer: kind={kind!r}; expected one of {STATIC_SCORES}")
         self.kind = kind
-        self.signal_key = chosen_probs_key if kind.endswith("prob") else entropy_key
+        self.signal_key = chosen_probs_key if static_signal(kind) == "chosen_token_probs" else entropy_key
         self.mask_key = mask_key
         self.label_key = label_key
         self.in_keys = [self.signal_key] + (["is_init"] if kind.startswith("running") else [])
@@ -149,8 +162,7 @@ class StaticSuccessScorer(TensorDictModuleBase):
             if "is_init" not in tensordict.keys():
                 raise ValueError(f"StaticSuccessScorer({self.kind}): key 'is_init' not in the input")
             is_init = tensordict.get("is_init").reshape(tensordict.batch_size)
-        key = "chosen_token_probs" if self.kind.endswith("prob") else "token_entropy"
-        return static_uncertainty(self.kind, **{key: signal}, is_init=is_init)
+        return static_uncertainty(self.kind, **{static_signal(self.kind): signal}, is_init=is_init)
 
     def fit(self, padded: TensorDictBase) -> "StaticSuccessScorer":
         """Fits the isotonic map on every real step of ``[B, T]`` training episodes; returns ``self``."""
