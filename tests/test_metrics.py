@@ -185,6 +185,53 @@ def test_min_length_removes_the_length_leak():
     assert res.pooled == pytest.approx(0.75)
 
 
+def _readout_case():
+    # one task, T_k = 4 (stop index 3); padding holds 99 so any leak of it would show
+    score = np.full((4, 6), 99.0)
+    score[0, :6] = [0.9, 0.2, 0.2, 0.3, 0.4, 0.5]  # failure with an early spike
+    score[1, :4] = [0.1, 0.6, 0.7, 0.8]  # failure
+    score[2, :5] = [0.8, 0.3, 0.2, 0.1, 0.0]  # success with an early spike
+    score[3, :4] = [0.2, 0.4, 0.5, 0.5]  # success
+    mask = np.arange(6)[None, :] < np.array([6, 4, 5, 4])[:, None]
+    return score, mask, np.array([0, 0, 1, 1])
+
+
+@pytest.mark.parametrize(
+    "readout, window, at_min, by_end",
+    [
+        # at step 3: max so far 0.9, 0.8 | 0.8, 0.5 -> pairs 1 + 1 + 0.5 + 1; by end the same maxima
+        ("max_so_far", 10, 3.5 / 4, 3.5 / 4),
+        # at step 3: 0.3, 0.8 | 0.1, 0.5 -> 1 + 0 + 1 + 1; by end 0.5, 0.8 | 0.0, 0.5 -> 1 + 0.5 + 1 + 1
+        ("at_time", 10, 3 / 4, 3.5 / 4),
+        # steps 0-3 mean: 0.4, 0.55 | 0.35, 0.4 -> 1 + 0.5 + 1 + 1; by end (steps 2-5, 0-3, 1-4, 0-3):
+        # 0.35, 0.55 | 0.15, 0.4 -> 1 + 0 + 1 + 1
+        ("smoothed", 4, 3.5 / 4, 3 / 4),
+        # a window longer than the prefix averages what there is: steps 0-3 again at the stop time
+        ("smoothed", 10, 3.5 / 4, None),
+        # steps 1-3: 0.233, 0.7 | 0.2, 0.467 -> 1 + 0 + 1 + 1
+        ("smoothed", 3, 3 / 4, None),
+    ],
+)
+def test_roc_auc_readouts_by_hand(readout, window, at_min, by_end):
+    score, mask, labels = _readout_case()
+    res = roc_auc_at_min_length(score, mask, labels, readout=readout, window=window)
+    assert res.pooled == pytest.approx(at_min)
+    assert res.task_mean == pytest.approx(at_min)
+    if by_end is not None:
+        assert res.by_end_pooled == pytest.approx(by_end)
+    # the instantaneous variant does not depend on the readout
+    default = roc_auc_at_min_length(score, mask, labels)
+    assert res.at_quantile_pooled == default.at_quantile_pooled
+
+
+@pytest.mark.parametrize("kwargs, match", [({"readout": "max"}, "readout='max'"), ({"window": 0}, "window=0"),
+                                           ({"window": 2.5}, "window=2.5"), ({"window": True}, "window=True")])
+def test_roc_auc_readout_bad_input(kwargs, match):
+    score, mask, labels = _readout_case()
+    with pytest.raises(ValueError, match=match):
+        roc_auc_at_min_length(score, mask, labels, **kwargs)
+
+
 def test_one_class_gives_nan_and_warning():
     score, mask, _, tasks, _ = make_batch(0)
     labels = np.ones(len(tasks), dtype=int)

@@ -45,6 +45,7 @@ __all__ = [
     "stop_indices",
     "scores_at",
     "running_max",
+    "READOUTS",
     "sequential_brier",
     "brier_skill_over_task_rate",
     "roc_auc_at_min_length",
@@ -225,6 +226,24 @@ def _prefix_max(score: np.ndarray, mask: np.ndarray, upto: np.ndarray) -> np.nda
     steps = np.arange(score.shape[1])[None, :]
     keep = mask & (steps <= upto[:, None])
     return np.where(keep, score, -np.inf).max(axis=1)
+
+
+#: How :func:`roc_auc_at_min_length` reads one score per episode at a step ``t_i``.
+READOUTS = ("max_so_far", "at_time", "smoothed")
+
+
+def _readout(score: np.ndarray, mask: np.ndarray, upto: np.ndarray, readout: str, window: int) -> np.ndarray:
+    """One score per episode at step ``upto_i``: the running max, the score itself, or its
+    trailing mean over the last ``window`` real steps (fewer at the start of the episode)."""
+    if readout == "max_so_far":
+        return _prefix_max(score, mask, upto)
+    if readout == "at_time":
+        return _gather(score, upto)
+    # cumulative sums over real steps only, so padding never enters a mean
+    csum = np.concatenate([np.zeros((score.shape[0], 1)), np.cumsum(np.where(mask, score, 0.0), axis=1)], axis=1)
+    start = np.maximum(upto - window + 1, 0)
+    rows = np.arange(score.shape[0])
+    return (csum[rows, upto + 1] - csum[rows, start]) / (upto + 1 - start)
 
 
 def scores_at(
@@ -481,9 +500,10 @@ class RocAuc:
     A set with one class only gives ``nan`` (with a warning).
 
     Attributes:
-        pooled: per-episode score ``max_{t < T_k} failure_score`` (``T_k`` clamped to ``T_i``), pooled.
+        pooled: per-episode score ``max_{t < T_k} failure_score`` (``T_k`` clamped to ``T_i``), pooled
+            (another ``readout`` of :func:`roc_auc_at_min_length` replaces the max).
         task_mean, per_task: the same, per task and averaged over tasks.
-        by_end_pooled, by_end_task_mean, by_end_per_task: max over the whole episode.
+        by_end_pooled, by_end_task_mean, by_end_per_task: the same readout at the episode's last step.
         at_quantile_pooled, at_quantile_task_mean, at_quantile_per_task: the instantaneous score at
             ``t_i = min(floor(q T_k), T_k - 1, T_i - 1)``, per quantile ``q``.
         task_min_length: ``{task: T_k}``.
@@ -526,13 +546,22 @@ def roc_auc_at_min_length(
     *,
     quantiles: Sequence[float] = DEFAULT_QUANTILES,
     task_min_length: Mapping[int, int] | None = None,
+    readout: str = "max_so_far",
+    window: int = 10,
 ) -> RocAuc:
     """ROC-AUC of failure detection at each task's minimum length (failure = positive).
 
-    For task ``k`` with shortest episode length ``T_k``, each episode's score is the max
-    failure score over ``t < min(T_k, T_i)``. This removes the leak that successful episodes
-    are shorter. Variants: max over the whole episode ("by end") and the instantaneous
+    For task ``k`` with shortest episode length ``T_k``, each episode's score is read at
+    ``t_i = min(T_k, T_i) - 1``; by default (``readout="max_so_far"``) it is the max failure
+    score over ``t <= t_i``. This removes the leak that successful episodes are shorter.
+    Variants: the same readout at the episode's last step ("by end") and the instantaneous
     score at ``t_i = min(floor(q T_k), T_k - 1, T_i - 1)``.
+
+    The running max makes one early high score final: a predictor whose first outputs are
+    noisy ranks episodes by that noise. ``readout="at_time"`` reads the score at ``t_i``
+    itself, ``readout="smoothed"`` its trailing mean over the last ``window`` steps up to
+    ``t_i`` (fewer where the episode is shorter); they change ``pooled``, ``task_mean``,
+    ``per_task`` and the "by end" entries, not the instantaneous ``at_quantile_*`` ones.
 
     Args:
         failure_score: ``[B, T]`` (or ``[B, T, 1]``) failure scores, higher = more likely to
@@ -544,6 +573,12 @@ def roc_auc_at_min_length(
     Keyword Args:
         quantiles: the quantiles of ``T_k`` for the instantaneous variant.
         task_min_length: ``{task: T_k}``; defaults to this batch's minimum per task.
+        readout: ``"max_so_far"`` (default), ``"at_time"`` or ``"smoothed"`` (see above).
+        window: the trailing window of ``readout="smoothed"``, in steps (>= 1). Defaults to 10.
+
+    Raises:
+        ValueError: an unknown ``readout`` or a ``window`` that is not an int >= 1 (besides
+            the input checks shared by every metric).
 
     Examples:
         >>> import numpy as np
@@ -552,8 +587,14 @@ def roc_auc_at_min_length(
         >>> res = roc_auc_at_min_length(score, mask, np.array([0, 1, 1]))
         >>> res.pooled, res.by_end_pooled
         (1.0, 0.75)
+        >>> roc_auc_at_min_length(score, mask, np.array([0, 1, 1]), readout="at_time").pooled
+        0.0
     """
     fn = "roc_auc_at_min_length: "
+    if readout not in READOUTS:
+        raise ValueError(f"{fn}readout={readout!r}; expected one of {READOUTS}")
+    if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1:
+        raise ValueError(f"{fn}window={window!r}; expected an int >= 1 (steps of the smoothed readout)")
     quantiles = _check_quantiles(quantiles, fn)
     score, mask, lengths, labels, tasks = _validate(
         "roc_auc_at_min_length", "failure_score", failure_score, mask, success, task_id, False
@@ -561,8 +602,8 @@ def roc_auc_at_min_length(
     if task_min_length is None:
         task_min_length = {int(k): int(lengths[tasks == k].min()) for k in np.unique(tasks)}
     stop = stop_indices(lengths, tasks, task_min_length)
-    at_min = _prefix_max(score, mask, stop)
-    by_end = _prefix_max(score, mask, lengths - 1)
+    at_min = _readout(score, mask, stop, readout, int(window))
+    by_end = _readout(score, mask, lengths - 1, readout, int(window))
     t_k = stop + 1  # min(T_k, T_i)
     at_q = {q: _gather(score, quantile_indices(t_k, q)) for q in quantiles}
     task_list = [int(k) for k in np.unique(tasks)]
@@ -583,10 +624,10 @@ def roc_auc_at_min_length(
     pt_end = per_task(by_end)
     pt_q = {q: per_task(v) for q, v in at_q.items()}
     return RocAuc(
-        pooled=_auc(at_min, labels, "max before min length, pooled"),
+        pooled=_auc(at_min, labels, f"{readout} score at min length, pooled"),
         task_mean=_nanmean(list(pt.values())),
         per_task=pt,
-        by_end_pooled=_auc(by_end, labels, "max by end, pooled"),
+        by_end_pooled=_auc(by_end, labels, f"{readout} score by end, pooled"),
         by_end_task_mean=_nanmean(list(pt_end.values())),
         by_end_per_task=pt_end,
         at_quantile_pooled={q: _auc(v, labels, f"score at quantile {q}, pooled") for q, v in at_q.items()},
