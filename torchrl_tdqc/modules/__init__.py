@@ -1,5 +1,5 @@
 """Success predictors as TensorDict modules: each writes ``"state_value"`` = P(success) in (0, 1)."""
-from torchrl_tdqc.modules.heads import ValueHead, value_support
+from torchrl_tdqc.modules.heads import ValueHead, start_head_at, value_support
 from torchrl_tdqc.modules.mlp import MLPSuccessPredictor
 from torchrl_tdqc.modules.recurrent import RecurrentSuccessPredictor
 from torchrl_tdqc.modules.static import STATIC_SCORES, StaticSuccessScorer, static_uncertainty
@@ -14,6 +14,7 @@ __all__ = [
     "VLATokenSignals",
     "ValueHead",
     "check_token_vla",
+    "start_head_at",
     "static_uncertainty",
     "token_signals",
     "value_support",

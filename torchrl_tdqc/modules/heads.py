@@ -1,12 +1,16 @@
 """Value heads: from a network's raw output to ``"state_value"`` = P(success) in (0, 1)."""
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-__all__ = ["ValueHead", "value_support"]
+from torchrl_tdqc.objectives.hl_gauss import hl_gauss_projection
+
+__all__ = ["ValueHead", "value_support", "start_head_at"]
 
 
 def value_support(num_bins: int) -> torch.Tensor:
@@ -62,6 +66,66 @@ class ValueHead(TensorDictModuleBase):
     def forward(self, tensordict):
         tensordict.set(self.out_keys[0], self.value_of(tensordict.get(self.in_keys[0])))
         return tensordict
+
+
+def start_head_at(predictor: nn.Module, value: float, *, sigma_ratio: float = 0.75) -> nn.Module:
+    """Makes a success predictor output P(success) ~= ``value`` for every input, in place.
+
+    The last ``nn.Linear`` before the :class:`ValueHead` gets zero weights and the bias of
+    the constant answer: ``logit(value)`` for a scalar head; for a categorical head the log
+    of the HL-Gauss projection of ``value`` (floored at 1e-6), the distribution the
+    categorical loss pulls towards with the same ``sigma_ratio``. Training then starts from
+    the constant predictor instead of a near-uniform distribution over the bins, whose mean
+    (0.5) a categorical head moves only slowly: Adam moves each logit by about the learning
+    rate per step, and a peaked distribution needs large logit changes to shift its mean.
+
+    Args:
+        predictor: a module holding one :class:`ValueHead` after its output layer, e.g.
+            :class:`~torchrl_tdqc.modules.RecurrentSuccessPredictor` or
+            :class:`~torchrl_tdqc.modules.MLPSuccessPredictor`.
+        value: the starting P(success), in (0, 1) (e.g. the training success rate).
+
+    Keyword Args:
+        sigma_ratio (float): HL-Gauss ``sigma / bin width`` of a categorical head (use the
+            loss's). Defaults to 0.75.
+
+    Raises:
+        ValueError: ``value`` outside (0, 1), or a predictor without one ``ValueHead`` after a
+            linear layer of the head's width.
+
+    Returns:
+        the predictor.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_tdqc.modules import MLPSuccessPredictor
+        >>> net = start_head_at(MLPSuccessPredictor("features", 3, num_bins=21), 0.7)
+        >>> out = net(TensorDict({"features": torch.randn(4, 3)}, [4]))
+        >>> [round(v, 4) for v in out["state_value"].squeeze(-1).tolist()]
+        [0.7, 0.7, 0.7, 0.7]
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 < float(value) < 1.0:
+        raise ValueError(f"start_head_at: value={value!r}; expected a float in (0, 1)")
+    heads = [m for m in predictor.modules() if isinstance(m, ValueHead)]
+    linears = [m for m in predictor.modules() if isinstance(m, nn.Linear)]
+    width = None if len(heads) != 1 else (1 if heads[0].num_bins is None else heads[0].num_bins)
+    if width is None or not linears or linears[-1].out_features != width:
+        raise ValueError(
+            f"start_head_at: {type(predictor).__name__} must hold one ValueHead after a linear output layer of "
+            f"its width; found {len(heads)} ValueHead(s) and {len(linears)} nn.Linear layer(s)"
+        )
+    head, last = heads[0], linears[-1]
+    value = float(value)
+    with torch.no_grad():
+        if head.num_bins is None:
+            bias = torch.full((1,), math.log(value / (1.0 - value)))
+        else:
+            probs = hl_gauss_projection(torch.tensor([value]), head.support, sigma_ratio=sigma_ratio)
+            bias = probs.reshape(-1).clamp_min(1e-6).log()
+        last.weight.zero_()
+        last.bias.copy_(bias.to(last.bias))
+    return predictor
 
 
 class FlattenLast(nn.Module):

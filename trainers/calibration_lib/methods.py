@@ -52,6 +52,7 @@ class MethodSpec:
         loss_function: ``"l2"`` or ``"bce"`` (TDQC loss only).
         lmbda: the TD(lambda) trace parameter.
         num_bins: value bins of a categorical head (categorical TD).
+        sigma_ratio: HL-Gauss ``sigma / bin width`` of a categorical head's targets.
         projection_layers: input projection blocks of a recurrent predictor.
         linear_head: a linear head instead of the MLP head (SAFE-LSTM).
         has_brier: whether the method outputs a probability (a Brier entry).
@@ -75,6 +76,7 @@ class MethodSpec:
     loss_function: Literal["l2", "bce"] | None = None
     lmbda: float | None = None
     num_bins: int | None = None
+    sigma_ratio: float = 0.75
     projection_layers: int = 2
     linear_head: bool = False
     has_brier: bool = True
@@ -143,8 +145,10 @@ _ALL: tuple[MethodSpec, ...] = (
            lmbda=0.5, twin="RNN-BCE", hparams_from="RNN-TDQC"),
     _black("RNN-TDQC-lambda0.8", "RNN-TD(lambda=0.8)", _ABLATION, estimator="td_lambda", loss_function="l2",
            lmbda=0.8, twin="RNN-BCE", hparams_from="RNN-TDQC"),
+    # sigma = 2 bin widths (0.1 in probability), not the 0.75 of HL-Gauss's authors: at 0.75 the head's
+    # output stayed one constant on mt10 at the default budget (tuning seed 0, val-seen)
     _black("RNN-TDQC-categorical", "RNN-TDQC categorical (HL-Gauss, 21 bins)", _ABLATION, estimator="td0",
-           loss_function="l2", num_bins=21, twin="RNN-BCE", hparams_from="RNN-TDQC"),
+           loss_function="l2", num_bins=21, sigma_ratio=2.0, twin="RNN-BCE", hparams_from="RNN-TDQC"),
 )
 
 #: Every method, by registry name, in table order.

@@ -20,7 +20,7 @@ from tensordict import TensorDictBase
 from torchrl.objectives.utils import ValueEstimators
 from tqdm.auto import tqdm
 
-from torchrl_tdqc.modules import MLPSuccessPredictor, RecurrentSuccessPredictor
+from torchrl_tdqc.modules import MLPSuccessPredictor, RecurrentSuccessPredictor, start_head_at
 from torchrl_tdqc.objectives import SafeCumulativeLoss, TDQCLoss
 from torchrl_tdqc.training import fit_predictor, predict_padded
 
@@ -57,7 +57,7 @@ def build_loss(spec: MethodSpec, predictor: torch.nn.Module, *, class_weights: s
     # the Monte-Carlo target needs no target network
     loss = TDQCLoss(
         predictor, loss_function=spec.loss_function, class_weights=class_weights,
-        delay_value=spec.estimator != "td1",
+        delay_value=spec.estimator != "td1", sigma_ratio=spec.sigma_ratio,
     )
     if spec.estimator == "td0":
         loss.make_value_estimator(ValueEstimators.TD0, gamma=1.0)
@@ -142,6 +142,11 @@ def fit_learned(
     metric = _selection_metric(spec, cfg.get("select_by"))
     input_shape = train.get(spec.in_key).shape[2:]
     predictor = build_predictor(spec, input_shape, cfg["model"])
+    if spec.num_bins is not None:
+        # a categorical head started near uniform spends the budget drifting to the base rate
+        # and stays one constant; started at the training success rate it learns (start_head_at)
+        rate = float(train.get("success")[:, 0].float().mean())
+        start_head_at(predictor, min(max(rate, 0.01), 0.99), sigma_ratio=spec.sigma_ratio)
     loss = build_loss(spec, predictor, class_weights=cfg.get("class_weights") or None)
     bar = tqdm(total=int(cfg["epochs"]), desc=f"{desc}: epochs", leave=False, disable=not progress, file=sys.stderr)
 
