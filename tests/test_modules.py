@@ -20,6 +20,7 @@ from torchrl_tdqc.modules import (
     RecurrentSuccessPredictor,
     StaticSuccessScorer,
     ValueHead,
+    start_head_at,
     static_uncertainty,
     value_support,
 )
@@ -107,6 +108,37 @@ def test_categorical_head_is_the_expectation_over_linspace():
     with set_recurrent_mode(True):
         td = net(episodes().select(*net.in_keys, strict=False))
     assert td["state_value_logits"].shape[-1] == 21 and td["state_value"].shape[-1] == 1
+
+
+@pytest.mark.parametrize("num_bins, sigma_ratio", [(None, 0.75), (21, 0.75), (21, 2.0), (5, 0.75)])
+def test_start_head_at_makes_every_output_the_value(num_bins, sigma_ratio):
+    torch.manual_seed(0)
+    net = RecurrentSuccessPredictor("features", 4, hidden_size=8, num_bins=num_bins)
+    start_head_at(net, 0.7, sigma_ratio=sigma_ratio)
+    with set_recurrent_mode(True):
+        value = net(episodes().select(*net.in_keys, strict=False))["state_value"]
+    # the mean of the (floored) HL-Gauss projection of 0.7: a Gaussian sum over the bins, by hand
+    if num_bins is None:
+        expected = 0.7
+    else:
+        z = torch.linspace(0, 1, num_bins, dtype=torch.float64)
+        w = 1 / (num_bins - 1)
+        edges = torch.cat([z - w / 2, z[-1:] + w / 2])
+        cdf = torch.tensor([0.5 * (1 + math.erf((e - 0.7) / (sigma_ratio * w * math.sqrt(2)))) for e in edges.tolist()])
+        probs = (cdf[1:] - cdf[:-1]) / (cdf[-1] - cdf[0])
+        probs = probs.clamp_min(1e-6)
+        expected = float((probs / probs.sum() * z).sum())
+    torch.testing.assert_close(value, torch.full_like(value, expected), atol=1e-5, rtol=0)
+    assert abs(expected - 0.7) < 0.01
+
+
+def test_start_head_at_rejects_bad_values_and_modules():
+    net = MLPSuccessPredictor("features", 3, num_bins=5)
+    for bad in (0.0, 1.0, -0.1, True, "0.5"):
+        with pytest.raises(ValueError, match="value="):
+            start_head_at(net, bad)
+    with pytest.raises(ValueError, match="one ValueHead"):
+        start_head_at(torch.nn.Linear(3, 1), 0.5)
 
 
 def test_mlp_predictor_is_per_step_and_flattens_token_probs():

@@ -15,7 +15,7 @@ from torchrl.objectives import HardUpdate, SoftUpdate
 from torchrl.objectives.utils import ValueEstimators
 
 from torchrl_tdqc.data import build_dataset, episode_replay_buffer, to_padded_episodes
-from torchrl_tdqc.modules import MLPSuccessPredictor, RecurrentSuccessPredictor, ValueHead
+from torchrl_tdqc.modules import MLPSuccessPredictor, RecurrentSuccessPredictor, ValueHead, start_head_at
 from torchrl_tdqc.objectives import (
     SafeCumulativeLoss,
     TDQCLoss,
@@ -207,6 +207,38 @@ def test_categorical_loss_is_cross_entropy_against_hl_gauss_of_td0_target():
     assert out["loss_value"].item() == pytest.approx(ce[mask].mean().item(), rel=1e-5)
     values = net(batch.select("features").clone())["state_value"].squeeze(-1)
     torch.testing.assert_close(target.squeeze(-1)[0, :3], values[0, 1:4], atol=1e-6, rtol=0)
+
+
+def test_categorical_td_started_at_the_rate_learns_a_case_with_a_known_answer():
+    # Every step shows x ~ N(+-1, 0.3): success iff x > 0, so P(success | history) is 1 or 0 at
+    # every step, while the constant answer (the rate, 0.75) has Brier 0.1875. The categorical
+    # TD head as the calibration experiment trains it (start_head_at the training rate,
+    # HL-Gauss sigma = 2 bins) must leave that constant for the known answer.
+    from torchrl_tdqc.training import fit_predictor, predict_padded, stepwise_brier
+
+    def episodes(seed, n=32, length=5):
+        g = torch.Generator().manual_seed(seed)
+        labels = [int(i % 4 != 0) for i in range(n)]
+        eps = []
+        for y in labels:
+            x = torch.randn(length, 2, generator=g) * 0.3
+            x[:, 0] += 2 * y - 1
+            eps.append(TensorDict({"features": x, "task_id": torch.zeros(length, dtype=torch.long)}, [length]))
+        return to_padded_episodes(build_dataset(eps, labels=labels))
+
+    train, val = episodes(0), episodes(1)
+    torch.manual_seed(0)
+    net = start_head_at(RecurrentSuccessPredictor("features", 2, hidden_size=8, num_bins=21), 0.75, sigma_ratio=2.0)
+    start = predict_padded(net, val)
+    mask, success = val["mask"], val["success"][:, 0, 0].bool()
+    assert float((start[mask] - 0.75).abs().max()) < 0.01
+    loss = TDQCLoss(net, class_weights=None, sigma_ratio=2.0)
+    fit_predictor(net, loss, train, val, epochs=40, lr=3e-3, batch_size=8, patience=None, target_update_interval=2,
+                  seed=0)
+    value = predict_padded(net, val)
+    assert stepwise_brier(value, val) < 0.5 * 0.1875
+    succ, fail = value[success][mask[success]].mean(), value[~success][mask[~success]].mean()
+    assert succ - fail > 0.3
 
 
 def test_set_keys_renames_every_key():
