@@ -106,12 +106,13 @@ def split_metrics(
     for q, name in ((0.0, "first_step"), (1.0, "at_stop")):
         if q in roc.at_quantile_task_mean:
             out[f"roc_auc_task_mean_{name}"] = _clean(roc.at_quantile_task_mean[q])
-    # and the trailing 10-step mean at the stop time (roc_auc_at_min_length's readout="smoothed")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        smoothed = roc_auc_at_min_length(failure_score, mask, success, task, quantiles=(), readout="smoothed")
-    out["roc_auc_smoothed"] = _clean(smoothed.pooled)
-    out["roc_auc_task_mean_smoothed"] = _clean(smoothed.task_mean)
+    # the other readouts at the stop time (roc_auc_at_min_length's readout): the score itself, its trailing 10-step mean
+    for readout in ("at_time", "smoothed"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            other = roc_auc_at_min_length(failure_score, mask, success, task, quantiles=(), readout=readout)
+        out[f"roc_auc_{readout}"] = _clean(other.pooled)
+        out[f"roc_auc_task_mean_{readout}"] = _clean(other.task_mean)
     out["task_min_length"] = {str(k): v for k, v in roc.task_min_length.items()}
     return out
 
