@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence, Union
+from typing import Literal, Mapping, Sequence, Union
 
 import numpy as np
 import torch
@@ -546,7 +546,7 @@ def roc_auc_at_min_length(
     *,
     quantiles: Sequence[float] = DEFAULT_QUANTILES,
     task_min_length: Mapping[int, int] | None = None,
-    readout: str = "max_so_far",
+    readout: Literal["max_so_far", "at_time", "smoothed"] = "max_so_far",
     window: int = 10,
 ) -> RocAuc:
     """ROC-AUC of failure detection at each task's minimum length (failure = positive).
