@@ -23,6 +23,7 @@ from tqdm.auto import tqdm
 
 from torchrl_tdqc.evaluation import SelectionScore
 from torchrl_tdqc.methods import MethodSpec, build_loss, build_predictor, selection_key, selection_metric
+from torchrl_tdqc.modules import start_head_at
 from torchrl_tdqc.metrics import sequential_brier
 
 __all__ = ["FitResult", "fit_predictor", "fit_learned", "predict_padded", "quantile_brier", "stepwise_brier"]
@@ -271,6 +272,11 @@ def fit_learned(
     metric = selection_metric(spec, cfg.get("select_by"))
     input_shape = train.get(spec.in_key).shape[2:]
     predictor = build_predictor(spec, input_shape, cfg["model"])
+    if spec.num_bins is not None:
+        # a categorical head started near uniform spends the budget drifting to the base rate
+        # and stays one constant; started at the training success rate it learns (start_head_at)
+        rate = float(train.get("success")[:, 0].float().mean())
+        start_head_at(predictor, min(max(rate, 0.01), 0.99), sigma_ratio=spec.sigma_ratio)
     loss = build_loss(spec, predictor, class_weights=cfg.get("class_weights") or None)
     # the selection metric alone, from indices built once (every epoch scores val-seen once)
     score = SelectionScore(metric=metric, has_brier=spec.has_brier, arrays=val_arrays)

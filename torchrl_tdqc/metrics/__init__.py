@@ -49,7 +49,7 @@ from torchrl_tdqc.metrics.indexing import (
     stop_indices,
     task_min_lengths,
 )
-from torchrl_tdqc.metrics.roc import RocAuc, roc_auc_at_min_length
+from torchrl_tdqc.metrics.roc import READOUTS, RocAuc, roc_auc_at_min_length
 from torchrl_tdqc.metrics.validation import ArrayLike
 
 __all__ = [
@@ -69,6 +69,7 @@ __all__ = [
     "sequential_brier",
     "brier_skill_over_task_rate",
     "roc_auc_at_min_length",
+    "READOUTS",
     "reliability_diagram",
     "expected_calibration_error",
     "brier_decomposition",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Literal, Mapping, Sequence
 
 import numpy as np
 from sklearn.metrics import roc_auc_score
@@ -20,7 +20,10 @@ from torchrl_tdqc.metrics.indexing import (
 )
 from torchrl_tdqc.metrics.validation import ArrayLike, check_quantiles, validate_episodes
 
-__all__ = ["RocAuc", "roc_auc_at_min_length"]
+__all__ = ["READOUTS", "RocAuc", "roc_auc_at_min_length"]
+
+#: How :func:`roc_auc_at_min_length` reads one score per episode at a step ``t_i``.
+READOUTS = ("max_so_far", "at_time", "smoothed")
 
 
 @dataclass
@@ -31,9 +34,10 @@ class RocAuc:
     A set with one class only gives ``nan`` (with a warning).
 
     Attributes:
-        pooled: per-episode score ``max_{t < T_k} failure_score`` (``T_k`` clamped to ``T_i``), pooled.
+        pooled: per-episode score ``max_{t < T_k} failure_score`` (``T_k`` clamped to ``T_i``), pooled
+            (another ``readout`` of :func:`roc_auc_at_min_length` replaces the max).
         task_mean, per_task: the same, per task and averaged over tasks.
-        by_end_pooled, by_end_task_mean, by_end_per_task: max over the whole episode.
+        by_end_pooled, by_end_task_mean, by_end_per_task: the same readout at the episode's last step.
         at_quantile_pooled, at_quantile_task_mean, at_quantile_per_task: the instantaneous score at
             ``t_i = min(floor(q T_k), T_k - 1, T_i - 1)``, per quantile ``q``.
         task_min_length: ``{task: T_k}``.
@@ -63,6 +67,20 @@ def _auc(failure: np.ndarray, labels: np.ndarray, what: str | None) -> float:
     return float(roc_auc_score(is_failure, failure))
 
 
+def _readout(score: np.ndarray, mask: np.ndarray, upto: np.ndarray, readout: str, window: int) -> np.ndarray:
+    """One score per episode at step ``upto_i``: the running max, the score itself, or its
+    trailing mean over the last ``window`` real steps (fewer at the start of the episode)."""
+    if readout == "max_so_far":
+        return prefix_max(score, mask, upto)
+    if readout == "at_time":
+        return gather_steps(score, upto)
+    # cumulative sums over real steps only, so padding never enters a mean
+    csum = np.concatenate([np.zeros((score.shape[0], 1)), np.cumsum(np.where(mask, score, 0.0), axis=1)], axis=1)
+    start = np.maximum(upto - window + 1, 0)
+    rows = np.arange(score.shape[0])
+    return (csum[rows, upto + 1] - csum[rows, start]) / (upto + 1 - start)
+
+
 def _nanmean(values: Sequence[float]) -> float:
     values = [v for v in values if not math.isnan(v)]
     return float(np.mean(values)) if values else math.nan
@@ -77,13 +95,22 @@ def roc_auc_at_min_length(
     quantiles: Sequence[float] = DEFAULT_QUANTILES,
     task_min_length: Mapping[int, int] | None = None,
     time_index: str = "project",
+    readout: Literal["max_so_far", "at_time", "smoothed"] = "max_so_far",
+    window: int = 10,
 ) -> RocAuc:
     """ROC-AUC of failure detection at each task's minimum length (failure = positive).
 
-    For task ``k`` with shortest episode length ``T_k``, each episode's score is the max
-    failure score over ``t < min(T_k, T_i)``. This removes the leak that successful episodes
-    are shorter. Variants: max over the whole episode ("by end") and the instantaneous
+    For task ``k`` with shortest episode length ``T_k``, each episode's score is read at
+    ``t_i = min(T_k, T_i) - 1``; by default (``readout="max_so_far"``) it is the max failure
+    score over ``t <= t_i``. This removes the leak that successful episodes are shorter.
+    Variants: the same readout at the episode's last step ("by end") and the instantaneous
     score at ``t_i = min(floor(q T_k), T_k - 1, T_i - 1)``.
+
+    The running max makes one early high score final: a predictor whose first outputs are
+    noisy ranks episodes by that noise. ``readout="at_time"`` reads the score at ``t_i``
+    itself, ``readout="smoothed"`` its trailing mean over the last ``window`` steps up to
+    ``t_i`` (fewer where the episode is shorter); they change ``pooled``, ``task_mean``,
+    ``per_task`` and the "by end" entries, not the instantaneous ``at_quantile_*`` ones.
 
     Args:
         failure_score: ``[B, T]`` (or ``[B, T, 1]``) failure scores, higher = more likely to
@@ -101,6 +128,12 @@ def roc_auc_at_min_length(
             ``min(floor(q T_k), T_k - 1, T_i - 1)``, or ``"safe"``: ``round((min(T_k, T_i) - 1) q)``
             (SAFE's ``round((T_k - 1) q)``; ``T_k <= T_i`` whenever ``T_k`` is a minimum over
             rollouts that include episode ``i``).
+        readout: ``"max_so_far"`` (default), ``"at_time"`` or ``"smoothed"`` (see above).
+        window: the trailing window of ``readout="smoothed"``, in steps (>= 1). Defaults to 10.
+
+    Raises:
+        ValueError: an unknown ``readout`` or ``time_index``, or a ``window`` that is not an
+            int >= 1 (besides the input checks shared by every metric).
 
     Examples:
         >>> import numpy as np
@@ -109,8 +142,14 @@ def roc_auc_at_min_length(
         >>> res = roc_auc_at_min_length(score, mask, np.array([0, 1, 1]))
         >>> res.pooled, res.by_end_pooled
         (1.0, 0.75)
+        >>> roc_auc_at_min_length(score, mask, np.array([0, 1, 1]), readout="at_time").pooled
+        0.0
     """
     fn = "roc_auc_at_min_length: "
+    if readout not in READOUTS:
+        raise ValueError(f"{fn}readout={readout!r}; expected one of {READOUTS}")
+    if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1:
+        raise ValueError(f"{fn}window={window!r}; expected an int >= 1 (steps of the smoothed readout)")
     quantiles = check_quantiles(quantiles, fn)
     check_time_index(time_index, fn)
     score, mask, lengths, labels, tasks = validate_episodes(
@@ -119,8 +158,8 @@ def roc_auc_at_min_length(
     if task_min_length is None:
         task_min_length = {int(k): int(lengths[tasks == k].min()) for k in np.unique(tasks)}
     stop = stop_indices(lengths, tasks, task_min_length)
-    at_min = prefix_max(score, mask, stop)
-    by_end = prefix_max(score, mask, lengths - 1)
+    at_min = _readout(score, mask, stop, readout, int(window))
+    by_end = _readout(score, mask, lengths - 1, readout, int(window))
     t_k = stop + 1  # min(T_k, T_i)
     at_q = {q: gather_steps(score, quantile_indices(t_k, q, time_index=time_index)) for q in quantiles}
     task_list = [int(k) for k in np.unique(tasks)]
@@ -141,10 +180,10 @@ def roc_auc_at_min_length(
     pt_end = per_task(by_end)
     pt_q = {q: per_task(v) for q, v in at_q.items()}
     return RocAuc(
-        pooled=_auc(at_min, labels, "max before min length, pooled"),
+        pooled=_auc(at_min, labels, f"{readout} score at min length, pooled"),
         task_mean=_nanmean(list(pt.values())),
         per_task=pt,
-        by_end_pooled=_auc(by_end, labels, "max by end, pooled"),
+        by_end_pooled=_auc(by_end, labels, f"{readout} score by end, pooled"),
         by_end_task_mean=_nanmean(list(pt_end.values())),
         by_end_per_task=pt_end,
         at_quantile_pooled={q: _auc(v, labels, f"score at quantile {q}, pooled") for q, v in at_q.items()},
