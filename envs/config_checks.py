@@ -13,6 +13,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from torchrl_tdqc.evaluation import evaluation_conventions
 from torchrl_tdqc.loggers import LOGGER_BACKENDS
 from torchrl_tdqc.methods import SELECTION_METRICS, resolve_methods
 
@@ -223,6 +224,10 @@ def check_offline_calibrate_config(cfg: Mapping[str, Any]) -> None:
         if ev.get(name) is not None:
             open_unit(f"evaluation.{name}", ev[name])
     _check_alphas_against_plan(ev["alphas"], ev.get("fit_fraction", 0.5), cfg["dataset"])
+    conventions = ev.get("conventions")
+    if conventions is not None and not isinstance(conventions, Mapping):
+        raise ValueError(f"evaluation.conventions={conventions!r}; expected a mapping of convention: choice")
+    evaluation_conventions(None if conventions is None else dict(conventions))
     example = ev.get("example_method")
     if example is not None:
         # a known method that is not run falls back to the first method drawn; a typo is an error

@@ -105,3 +105,37 @@ def test_selection_score_is_split_metrics_number_to_the_last_digit(metric, has_b
         full = split_metrics(None, cumulative_score(value, val).numpy(), arrays, quantiles=[0.0, 0.5, 1.0])
     expected = full["brier_stop"] if metric == "brier" else -full[metric]
     assert score == expected
+
+
+def test_evaluation_conventions_reach_every_job(dataset):
+    """SAFE's conventions as config values: T_k over all of a task's rollouts, its quantile step."""
+    from torchrl_tdqc.data import to_padded_episodes
+    from torchrl_tdqc.evaluation import evaluation_conventions
+    from torchrl_tdqc.metrics import task_min_lengths
+
+    td, _ = load_dataset(dataset)
+    padded = to_padded_episodes(td)
+    every = task_min_lengths(padded.get("mask").numpy(), padded.get("task_id")[:, 0].numpy())
+    specs = resolve_methods(["max_prob"])
+    runs = {}
+    for name, conventions in {"project": None, "safe": {"task_min_length": "dataset", "time_index": "safe",
+                                                          "detection_horizon": "stop"}}.items():
+        evaluation = dict(EVALUATION, conventions=conventions)
+        runs[name] = run_protocol(specs, dataset, tuning_seeds=[0], eval_seeds=[1], split=SPLIT, train=TRAIN,
+                                  evaluation=evaluation, grid={"lr": [1e-3]}).eval_results[0]
+    split = split_by_task(td, 1, **SPLIT)
+    val = to_padded_episodes(split.val_seen)
+    own = task_min_lengths(val.get("mask").numpy(), val.get("task_id")[:, 0].numpy())
+    # the project's T_k: the evaluated split's shortest episode; SAFE's: the task's shortest over the dataset
+    assert runs["project"].splits["val_seen"]["task_min_length"] == own
+    safe = runs["safe"].splits["val_seen"]["task_min_length"]
+    assert {k: safe[k] for k in own} == {k: every[k] for k in own}
+    assert any(own[k] != every[k] for k in own), "the fixture must have a split whose minimum differs"
+    assert runs["safe"].splits["val_seen"]["brier_q"] != runs["project"].splits["val_seen"]["brier_q"]
+
+    assert evaluation_conventions(None) == {"task_min_length": "split", "time_index": "project",
+                                            "detection_horizon": "episode"}
+    with pytest.raises(ValueError, match="evaluation.conventions.time_index='SAFE'"):
+        evaluation_conventions({"time_index": "SAFE"})
+    with pytest.raises(ValueError, match="unknown keys"):
+        evaluation_conventions({"min_length": "dataset"})

@@ -33,6 +33,8 @@ __all__ = [
     "split_arrays",
     "cumulative_score",
     "split_metrics",
+    "evaluation_conventions",
+    "CONVENTIONS",
     "SelectionScore",
     "BandExample",
     "ConformalResult",
@@ -62,6 +64,36 @@ def _clean(value: float) -> float:
     return float(value) if value is not None and math.isfinite(float(value)) else math.nan
 
 
+#: The evaluation conventions and their choices, the project's first (the tables' default); the
+#: others are SAFE's: T_k over all of a task's rollouts before the split, the quantile step
+#: round((T_k - 1) q), alarms after T_k not counted ("by earliest stop").
+CONVENTIONS: dict[str, tuple[str, ...]] = {
+    "task_min_length": ("split", "dataset"),
+    "time_index": ("project", "safe"),
+    "detection_horizon": ("episode", "stop"),
+}
+
+
+def evaluation_conventions(conventions: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The evaluation conventions with the project's defaults filled in, checked.
+
+    Examples:
+        >>> evaluation_conventions({"time_index": "safe"})
+        {'task_min_length': 'split', 'time_index': 'safe', 'detection_horizon': 'episode'}
+    """
+    given = dict(conventions or {})
+    unknown = sorted(set(given) - set(CONVENTIONS))
+    if unknown:
+        raise ValueError(f"evaluation.conventions: unknown keys {unknown}; expected some of {sorted(CONVENTIONS)}")
+    out = {}
+    for key, choices in CONVENTIONS.items():
+        value = given.get(key, choices[0])
+        if value not in choices:
+            raise ValueError(f"evaluation.conventions.{key}={value!r}; expected one of {choices}")
+        out[key] = value
+    return out
+
+
 def split_metrics(
     success_prob: np.ndarray | None,
     failure_score: np.ndarray,
@@ -70,6 +102,8 @@ def split_metrics(
     quantiles: Sequence[float],
     ece_bins: int = 12,
     base_rate: Mapping[int, float] | None = None,
+    task_min_length: Mapping[int, int] | None = None,
+    time_index: str = "project",
 ) -> dict[str, Any]:
     """Every number of one split.
 
@@ -85,23 +119,28 @@ def split_metrics(
     positive skill there means the history adds more than knowing the task's true rate). Brier
     and ECE entries are absent without ``success_prob`` (SAFE-MLP). A one-class split gives
     ``nan`` ROC-AUC.
+
+    ``task_min_length`` (``{task: T_k}``, default: this split's minimum per task) and ``time_index``
+    (``"project"`` or SAFE's ``"safe"``) are the evaluation conventions of every stop-time and
+    quantile-time number (see the docs' Evaluation conventions).
     """
     mask, success, task = arrays["mask"], arrays["success"], arrays["task_id"]
+    conv = {"task_min_length": task_min_length, "time_index": time_index}
     out: dict[str, Any] = {"num_episodes": int(len(success)), "success_rate": float(success.mean())}
     if success_prob is not None:
-        brier = sequential_brier(success_prob, mask, success, task, quantiles=quantiles)
+        brier = sequential_brier(success_prob, mask, success, task, quantiles=quantiles, **conv)
         out["brier_stop"] = brier.stop_time
         out["brier_q"] = dict(brier.pooled)
         out["brier_stop_per_task"] = dict(brier.stop_time_per_task)
-        out["ece_stop"] = expected_calibration_error(success_prob, mask, success, task, at="stop", num_bins=ece_bins)
+        out["ece_stop"] = expected_calibration_error(success_prob, mask, success, task, at="stop", num_bins=ece_bins, **conv)
         out["ece_q"] = {
-            float(q): expected_calibration_error(success_prob, mask, success, task, at=float(q), num_bins=ece_bins)
+            float(q): expected_calibration_error(success_prob, mask, success, task, at=float(q), num_bins=ece_bins, **conv)
             for q in quantiles
         }
-        decomposition = brier_decomposition(success_prob, mask, success, task, at="stop", num_bins=ece_bins)
+        decomposition = brier_decomposition(success_prob, mask, success, task, at="stop", num_bins=ece_bins, **conv)
         out["calibration"] = decomposition.calibration
         out["refinement"] = decomposition.refinement
-        skill = brier_skill_over_task_rate(success_prob, mask, success, task, base_rate=base_rate)
+        skill = brier_skill_over_task_rate(success_prob, mask, success, task, base_rate=base_rate, **conv)
         out["brier_skill_task"] = _clean(skill.skill)
         # per-task entries only where defined (a one-class task under its oracle rate has none)
         out["brier_skill_task_per_task"] = {int(k): float(v) for k, v in skill.per_task.items() if math.isfinite(v)}
@@ -109,7 +148,7 @@ def split_metrics(
     with warnings.catch_warnings():
         # a split with one class gives nan, recorded as such
         warnings.simplefilter("ignore", UserWarning)
-        roc = roc_auc_at_min_length(failure_score, mask, success, task, quantiles=quantiles)
+        roc = roc_auc_at_min_length(failure_score, mask, success, task, quantiles=quantiles, **conv)
     out["roc_auc"] = _clean(roc.pooled)
     out["roc_auc_task_mean"] = _clean(roc.task_mean)
     out["roc_auc_per_task"] = {int(k): float(v) for k, v in roc.per_task.items() if math.isfinite(v)}  # both outcomes
@@ -123,7 +162,7 @@ def split_metrics(
     for readout in ("at_time", "smoothed"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
-            other = roc_auc_at_min_length(failure_score, mask, success, task, quantiles=(), readout=readout)
+            other = roc_auc_at_min_length(failure_score, mask, success, task, quantiles=(), readout=readout, **conv)
         out[f"roc_auc_{readout}"] = _clean(other.pooled)
         out[f"roc_auc_task_mean_{readout}"] = _clean(other.task_mean)
     out["task_min_length"] = dict(roc.task_min_length)
@@ -253,6 +292,8 @@ def conformal_metrics(
     fit_fraction: float,
     seed: int,
     example_alpha: float,
+    horizon: str = "episode",
+    test_task_min_length: Mapping[int, int] | None = None,
 ) -> ConformalResult:
     """TPR/FPR/detection time on the test split against alpha, and one test episode with its band.
 
@@ -260,6 +301,8 @@ def conformal_metrics(
     curves; alphas that split B is too small for are skipped and listed under ``skipped``.
     The example, at ``example_alpha`` (or the nearest fitted alpha), is the test set's first
     failed episode that the band stops, else its first failed episode, else its first episode.
+    ``horizon="stop"`` (with ``test_task_min_length``) is SAFE's "by earliest stop" detection:
+    alarms after the task's minimum length do not count (see :func:`~torchrl_tdqc.conformal.sweep_alpha`).
     """
     n_success = int(calibration["success"].sum())
 
@@ -276,6 +319,7 @@ def conformal_metrics(
     sweep = sweep_alpha(
         calibration_score, calibration["mask"], test_score, test["mask"], test["success"],
         alphas=usable, calibration_success=calibration["success"], fit_fraction=fit_fraction, seed=seed,
+        horizon=horizon, test_task_min_length=test_task_min_length,
     )
 
     index = int(np.argmin([abs(a - example_alpha) for a in usable]))

@@ -30,8 +30,16 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_tdqc.data import keep_failed_fraction, load_dataset, split_by_task, to_padded_episodes
-from torchrl_tdqc.evaluation import ConformalResult, conformal_metrics, cumulative_score, split_arrays, split_metrics
+from torchrl_tdqc.evaluation import (
+    ConformalResult,
+    conformal_metrics,
+    cumulative_score,
+    evaluation_conventions,
+    split_arrays,
+    split_metrics,
+)
 from torchrl_tdqc.methods import METHODS, MethodSpec
+from torchrl_tdqc.metrics import task_min_lengths
 from torchrl_tdqc.reference import fit_first_step_reference
 from torchrl_tdqc.training import fit_learned, predict_padded
 
@@ -233,6 +241,12 @@ def run_job(job: Job) -> JobResult:
     num_tasks = int(_dataset(job.dataset).get("task_id").max()) + 1 if job.train.get("task_input") else 0
     train, val = _padded(train_td, spec, num_tasks), _padded(split.val_seen, spec, num_tasks)
     val_arrays = split_arrays(val)
+    conventions = evaluation_conventions(job.evaluation.get("conventions"))
+    min_length = None
+    if conventions["task_min_length"] == "dataset":
+        # SAFE's T_k: the task's shortest rollout over the whole dataset, before the split
+        every = split_arrays(_padded(_dataset(job.dataset), spec, num_tasks))
+        min_length = task_min_lengths(every["mask"], every["task_id"])
 
     training: dict[str, Any] = {}
     if spec.trained:
@@ -260,7 +274,9 @@ def run_job(job: Job) -> JobResult:
     seen_rates = {int(k): float(train_labels[train_tasks == k].mean()) for k in torch.unique(train_tasks).tolist()}
     splits = {
         name: split_metrics(scored[name].success_prob, scored[name].failure_score, arrays, quantiles=quantiles,
-                            ece_bins=ece_bins, base_rate=seen_rates if name == "val_seen" else None)
+                            ece_bins=ece_bins, base_rate=seen_rates if name == "val_seen" else None,
+                            task_min_length=None if name.startswith("cross:") else min_length,
+                            time_index=conventions["time_index"])
         for name, (_, arrays) in sets.items()
     }
     result = JobResult(
@@ -276,6 +292,8 @@ def run_job(job: Job) -> JobResult:
                 alphas=[float(a) for a in job.evaluation["alphas"]],
                 fit_fraction=float(job.evaluation.get("fit_fraction", 0.5)), seed=job.seed,
                 example_alpha=float(job.evaluation.get("example_alpha", 0.1)),
+                horizon=conventions["detection_horizon"],
+                test_task_min_length=None if name.startswith("cross:") else min_length,
             )
     result.seconds = time.perf_counter() - start
     return result

@@ -76,6 +76,10 @@ evaluation:
   fit_fraction: 0.5
   example_alpha: 0.1
   example_method: RNN-TDQC      # whose unseen episode + band is drawn
+  conventions:                  # docs/evaluation.rst, Evaluation conventions: the project's (default) or SAFE's
+    task_min_length: split      # T_k over the evaluated split's episodes (split) or all of the task's rollouts (dataset: SAFE)
+    time_index: project         # quantile step min(floor(q T_k), T_k - 1) (project) or round((T_k - 1) q) (safe)
+    detection_horizon: episode  # alarms count until the episode's end (episode) or only up to T_k (stop: SAFE's "by earliest stop")
 
 ablation:
   failed_fractions: [1.0]       # e.g. [1.0, 0.6, 0.3, 0.1]: share of failed training episodes kept
