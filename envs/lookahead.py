@@ -59,13 +59,21 @@ def save_state(raw_env: Any, into: SimState | None = None) -> SimState:
     return into
 
 
-def restore_state(raw_env: Any, state: SimState) -> None:
-    """Puts an unwrapped MetaWorld env back in ``state``."""
+def restore_state(raw_env: Any, state: SimState, *, forward: bool = True) -> None:
+    """Puts an unwrapped MetaWorld env back in ``state``.
+
+    ``forward=False`` restores the integration state and the attributes only, leaving
+    MuJoCo's derived quantities (positions of bodies and sites, contacts) stale: exact when
+    the next thing done is a MetaWorld ``step``, whose ``mj_step`` recomputes them from the
+    integration state before integrating (a batch of lookaheads from one state), and
+    cheaper by one ``mj_forward``.
+    """
     mujoco.mj_setState(raw_env.model, raw_env.data, state.physics, _SPEC)
-    mujoco.mj_forward(raw_env.model, raw_env.data)
-    # mj_forward leaves the integration state alone in practice; setting it again makes
-    # that a guarantee rather than an assumption.
-    mujoco.mj_setState(raw_env.model, raw_env.data, state.physics, _SPEC)
+    if forward:
+        mujoco.mj_forward(raw_env.model, raw_env.data)
+        # mj_forward leaves the integration state alone in practice; setting it again makes
+        # that a guarantee rather than an assumption.
+        mujoco.mj_setState(raw_env.model, raw_env.data, state.physics, _SPEC)
     for name, value in state.attributes.items():
         setattr(raw_env, name, copy.copy(value))
 
@@ -224,12 +232,16 @@ class Lookahead:
         """
         raw, state = self._save()
         obs, successes, truncs, steps = [], [], [], []
-        for action in np.asarray(actions, dtype=np.float64):
+        actions = np.asarray(actions, dtype=np.float64)
+        for i, action in enumerate(actions):
             try:
                 o, _, _, raw_truncated, info = raw.step(action)
                 steps.append(int(raw.curr_path_length))
-            finally:
+            except BaseException:
                 restore_state(raw, state)
+                raise
+            # Between candidates the next step recomputes the derived quantities itself.
+            restore_state(raw, state, forward=i == len(actions) - 1)
             obs.append(o)
             successes.append(float(info["success"]))
             truncs.append(steps[-1] >= self.max_steps or bool(raw_truncated))

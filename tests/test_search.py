@@ -282,8 +282,9 @@ def test_recurrent_state_advances_on_executed_steps_only():
             torch.testing.assert_close(scored["recurrent_state"][:, -1], prefix[0, -1].expand(5, -1))
             torch.testing.assert_close(scored["state_value"].squeeze(-1), values)
             torch.testing.assert_close(rollout[t]["action"], actions[int(values.argmax())])
-    # One predictor forward over M candidates per searched step, not M.
-    assert counting.batch_shapes == [(), (5,)] * steps
+    # One predictor forward over M candidates per searched step, not M; after the first
+    # step the executed candidate's lookahead forward is the step's own.
+    assert counting.batch_shapes == [()] + [(5,)] * steps
 
 
 def test_batched_candidate_queries_and_counters():
@@ -296,14 +297,36 @@ def test_batched_candidate_queries_and_counters():
     search = ValueGuidedPolicy(policy=policy, lookahead=lookahead, predictor=counting, num_candidates=7, top_k=TOP_K)
     rollout = env.rollout(6, search)
     steps = rollout.batch_size[0]
-    assert policy.batch_shapes == [(), (7,)] * steps
-    assert counting.batch_shapes == [(), (7,)] * steps
+    # One policy and one predictor forward per searched step: the executed candidate's
+    # lookahead forward serves as the next step's.
+    assert policy.batch_shapes == [()] + [(7,)] * steps
+    assert counting.batch_shapes == [()] + [(7,)] * steps
     assert all(a.shape == (7, D) for a, _ in lookahead.calls) and len(lookahead.calls) == steps
     assert rollout["searched"].shape == (steps, 1) and rollout["searched"].all()
     assert rollout["extra_sim_steps"].dtype == torch.int64
     assert rollout["extra_sim_steps"].sum().item() == 7 * steps
     # Only P(success) and the carried state come back from the predictor.
     assert not {"embed", "pred_in"} & set(rollout.keys())
+
+
+def test_kept_next_step_forwards_equal_fresh_ones_and_need_the_same_inputs():
+    torch.manual_seed(3)
+    predictor, gru = recurrent_predictor(seed=1)
+    env = make_env(primer_from=gru, max_steps=6)
+    policy = TinyTokenPolicy(seed=5)
+    search = ValueGuidedPolicy(policy=policy, lookahead=env.base_env.lookahead, predictor=predictor,
+                               num_candidates=7, top_k=TOP_K)
+    rollout = env.rollout(6, search)
+    # The policy signals written at each step are a fresh greedy forward on that step's inputs.
+    fresh = token_signals(policy.action_logits(rollout), top_k=TOP_K)
+    torch.testing.assert_close(rollout["token_probs"], fresh.token_probs)
+    torch.testing.assert_close(rollout["token_entropy"], fresh.token_entropy)
+    # A step whose inputs differ from the kept ones (here: another observation) runs the policy itself.
+    td = env.reset()
+    search(td.clone())
+    policy.batch_shapes.clear()
+    search(td.set("observation", td["observation"] + 0.5))
+    assert policy.batch_shapes[0] == ()
 
 
 def test_infinite_threshold_never_searches_and_matches_greedy():

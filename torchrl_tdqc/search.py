@@ -377,6 +377,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             ]
 
         self._vla = vla
+        self._next_step: tuple[TensorDictBase, TensorDictBase] | None = None
         self.policy = vla.vla
         self.predictor = predictor
         self.lookahead = lookahead
@@ -444,16 +445,21 @@ class ValueGuidedPolicy(TensorDictModuleBase):
 
     def _candidate_scores(
         self, td: TensorDictBase, predicted: TensorDictBase | None, candidates: TensorDictBase, last: torch.Tensor
-    ) -> torch.Tensor:
-        """Score the M looked-ahead candidates ``[M, H]``, ``[M]``; higher is better."""
+    ) -> tuple[torch.Tensor, TensorDictBase, TensorDictBase | None]:
+        """Score the M looked-ahead candidates ``[M, H]``, ``[M]``; higher is better.
+
+        Also returns the policy's and the predictor's outputs ``[M]`` at each candidate's
+        first looked-ahead step (the predictor's is ``None`` for entropy selection).
+        """
         num, depth = candidates.batch_size
         rows = torch.arange(num)
         if self.selection == "entropy":
             final = self._vla.act(candidates[rows, last])
-            return -final.get(self.entropy_key).float().mean(-1)
+            first = final if depth == 1 else self._vla.act(candidates[:, 0])
+            return -final.get(self.entropy_key).float().mean(-1), first, None
         states = {key: predicted.get(unravel_key(("next", key))) for key in self._state_keys}
         states = {key: state.expand(num, *state.shape).clone() for key, state in states.items()}
-        values = []
+        values, first = [], None
         for h in range(depth):
             step = self._vla.act(candidates[:, h])
             for key, state in states.items():
@@ -461,18 +467,53 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             # The candidates continue the current episode: no hidden-state reset.
             step.set("is_init", torch.zeros(num, 1, dtype=torch.bool))
             out = self._predict(step)
+            if h == 0:
+                first = (step, out)
             values.append(out.get(self.value_key).reshape(num))
             states = {key: out.get(unravel_key(("next", key))) for key in self._state_keys}
-        return torch.stack(values, -1)[rows, last]
+        return torch.stack(values, -1)[rows, last], *first
+
+    def _remember_next_step(self, policy_out: TensorDictBase, predictor_out: TensorDictBase | None) -> None:
+        """Keeps the executed candidate's next-step forwards, with the inputs they were computed from.
+
+        The executed candidate's first looked-ahead step is the env's next step, where the
+        policy and the predictor would otherwise run again on the same inputs (the policy
+        and the predictor are functions of their in-keys).
+        """
+        input_keys = list(self._policy_in_keys)
+        outputs = policy_out.select(*self._vla.out_keys, strict=False)
+        if predictor_out is not None:
+            input_keys += [k for k in self._predictor_in_keys if k not in self._vla.out_keys and k not in input_keys]
+            outputs.update(predictor_out.select(*self._predictor_out_keys))
+        self._next_step = (policy_out.select(*input_keys), outputs)
+
+    def _recall_next_step(self, td: TensorDictBase) -> TensorDictBase | None:
+        """The outputs kept by :meth:`_remember_next_step` if ``td`` holds exactly their inputs, else ``None``."""
+        kept, self._next_step = self._next_step, None
+        if kept is None:
+            return None
+        inputs, outputs = kept
+        for key, value in inputs.items(True, True):
+            current = td.get(key, None)
+            if current is None or current.shape != value.shape or not torch.equal(current, value):
+                return None
+        return outputs
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         _check_unbatched(tensordict, type(self).__name__)
-        tensordict = self._vla.act(tensordict)
+        kept = self._recall_next_step(tensordict)
         predicted = None
-        if self.predictor is not None:
-            predicted = self._predict(tensordict)
-            tensordict.update(predicted.select(*self._predictor_out_keys))
+        if kept is not None:
+            # Computed by the last searched step's lookahead from exactly these inputs.
+            tensordict.update(kept)
+            if self.predictor is not None:
+                predicted = kept.select(*self._predictor_out_keys)
+        else:
+            tensordict = self._vla.act(tensordict)
+            if self.predictor is not None:
+                predicted = self._predict(tensordict)
+                tensordict.update(predicted.select(*self._predictor_out_keys))
         search = self._search_needed(tensordict, None if predicted is None else predicted.get(self.value_key))
         extra_steps = 0
         if search:
@@ -487,8 +528,10 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             if candidates.batch_dims == 1:
                 candidates = candidates.unsqueeze(1)
             last = self._last_steps(candidates)
-            best = int(torch.argmax(self._candidate_scores(tensordict, predicted, candidates, last)))
+            scores, policy_out, predictor_out = self._candidate_scores(tensordict, predicted, candidates, last)
+            best = int(torch.argmax(scores))
             self._vla.write(tensordict, tokens[best], logits)
+            self._remember_next_step(policy_out[best], None if predictor_out is None else predictor_out[best])
             extra_steps = int((last + 1).sum())
         tensordict.set(self.searched_key, torch.tensor([search]))
         tensordict.set(self.extra_sim_steps_key, torch.tensor([extra_steps], dtype=torch.int64))

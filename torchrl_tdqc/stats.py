@@ -1,0 +1,79 @@
+"""Paired significance tests for comparing two methods on the same episodes.
+
+When two methods are played on the same seeded episodes (same task variation, same
+seed), their binary outcomes are paired: only the episodes where they disagree carry
+information about which is better. :func:`mcnemar_exact` is the exact McNemar test on
+those discordant pairs: under the null hypothesis that both methods succeed equally
+often, each discordant episode is a fair coin flip, so the number won by method A is
+``Binomial(b + c, 1/2)`` and the two-sided p-value is
+``min(1, 2 * P(X <= min(b, c)))``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["McNemarResult", "mcnemar_exact"]
+
+
+@dataclass(frozen=True)
+class McNemarResult:
+    """The exact McNemar test of two methods' paired 0/1 outcomes.
+
+    Attributes:
+        b: episodes where A succeeds and B fails.
+        c: episodes where A fails and B succeeds.
+        n: matched episodes in all (concordant ones included).
+        difference: ``(b - c) / n``, A's success rate minus B's over the matched episodes.
+        p_value: two-sided exact binomial p-value of ``b`` among ``b + c`` at 1/2 (1.0 when
+            ``b + c == 0``).
+    """
+
+    b: int
+    c: int
+    n: int
+    difference: float
+    p_value: float
+
+
+def _binary(name: str, value) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.ndim != 1:
+        raise ValueError(f"mcnemar_exact: {name} must be one-dimensional [N] paired outcomes; got shape {array.shape}.")
+    if not np.isin(array, (0.0, 1.0)).all():
+        raise ValueError(f"mcnemar_exact: {name} must hold 0/1 outcomes; got values {np.unique(array)[:5].tolist()}.")
+    return array.astype(bool)
+
+
+def mcnemar_exact(a, b) -> McNemarResult:
+    """Exact two-sided McNemar test of paired binary outcomes ``a`` and ``b``.
+
+    Args:
+        a: ``[N]`` method A's outcome (0/1, bool or float) per matched episode.
+        b: ``[N]`` method B's outcome on the same episodes, in the same order.
+
+    Returns:
+        :class:`McNemarResult` with the discordant counts and the p-value.
+
+    Examples:
+        >>> result = mcnemar_exact([1, 1, 1, 0, 1, 0], [0, 0, 1, 0, 0, 0])
+        >>> result.b, result.c, round(result.p_value, 3)
+        (3, 0, 0.25)
+    """
+    first, second = _binary("a", a), _binary("b", b)
+    if first.shape != second.shape:
+        raise ValueError(
+            f"mcnemar_exact: a and b must be paired outcomes of the same episodes; got {first.shape[0]} and "
+            f"{second.shape[0]} entries."
+        )
+    if first.shape[0] == 0:
+        raise ValueError("mcnemar_exact: no matched episodes (a and b are empty).")
+    wins, losses = int((first & ~second).sum()), int((~first & second).sum())
+    discordant = wins + losses
+    # Integer arithmetic keeps the tail exact for any number of discordant pairs.
+    tail = sum(math.comb(discordant, k) for k in range(min(wins, losses) + 1))
+    p_value = min(1.0, 2 * tail / 2**discordant) if discordant else 1.0
+    n = int(first.shape[0])
+    return McNemarResult(b=wins, c=losses, n=n, difference=(wins - losses) / n, p_value=float(p_value))
