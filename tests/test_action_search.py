@@ -82,7 +82,23 @@ def test_paired_differences_count_matched_episodes():
     assert mean == pytest.approx(0.125)
     assert se == pytest.approx(np.std([0.5, -0.25], ddof=1) / math.sqrt(2))
     # guided wins (seed 0, a, ep 1), (seed 0, b, ep 0); loses (seed 1, a, ep 1)
-    assert (result["wins"], result["losses"]) == (2, 1)
+    assert (result["wins"], result["losses"], result["episodes"]) == (2, 1, 8)
+    # exact McNemar: 2 of 3 discordant pairs, two-sided p = 2 * P(X <= 1 | n = 3) = 2 * 4 / 8
+    assert result["p_value"] == pytest.approx(1.0)
+    assert action_search.paired_differences(_rows(), "greedy", "RNN-TDQC", [0, 1])["p_value"] == pytest.approx(1.0)
+
+
+def test_comparison_pairs_cover_greedy_guides_and_thresholds():
+    methods = action_search.parse_methods(
+        ["greedy", "temperature", "probs_entropy", "RNN-BCE", "RNN-TDQC", "RNN-TDQC@0.3", "RNN-BCE@0.3"]
+    )
+    pairs = action_search.comparison_pairs(methods)
+    assert pairs[:6] == [(m.name, "greedy") for m in methods[1:]]
+    assert set(pairs[6:]) == {
+        ("RNN-BCE", "probs_entropy"), ("RNN-TDQC", "RNN-BCE"), ("RNN-TDQC", "probs_entropy"),
+        ("RNN-TDQC@0.3", "RNN-TDQC"), ("RNN-BCE@0.3", "RNN-TDQC@0.3"), ("RNN-BCE@0.3", "RNN-BCE"),
+    }
+    assert len(pairs) == len(set(pairs)) == 12
 
 
 def test_mean_se_single_value_has_no_error():

@@ -26,8 +26,10 @@ from __future__ import annotations
 import csv
 import json
 import math
+import multiprocessing
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -36,7 +38,6 @@ import hydra
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -54,6 +55,7 @@ from envs.search import MetaWorldLookahead  # noqa: E402
 from envs.suites import suite_tasks  # noqa: E402
 from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes  # noqa: E402
 from torchrl_tdqc.search import SamplingTokenPolicy, ValueGuidedPolicy  # noqa: E402
+from torchrl_tdqc.stats import mcnemar_exact  # noqa: E402
 
 _PREDICTOR_FORMAT = "action_search.predictor/1"
 
@@ -268,6 +270,31 @@ def evaluate_task(
     return rows
 
 
+def _init_worker() -> None:
+    torch.set_num_threads(1)  # as the parent: the same rounding, whichever process trains or plays
+
+
+def run_jobs(fn, jobs: Sequence[tuple], workers: int) -> list:
+    """``[fn(*job) for job in jobs]``, in ``workers`` spawned processes when ``workers > 1`` (same order,
+    same numbers: every job is seeded on its own)."""
+    if workers <= 1 or len(jobs) <= 1:
+        return [fn(*job) for job in jobs]
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context, initializer=_init_worker) as pool:
+        return list(pool.map(fn, *zip(*jobs)))
+
+
+def seed_predictors(names: Sequence[str], seed: int, cfg: DictConfig, split: Any = None) -> tuple[dict, Any]:
+    """One seed's guides: loaded from ``predictors_from``, or trained (on ``split``, loaded from the cache if None)."""
+    if cfg.predictors_from is not None:
+        return load_predictors(names, seed, str(cfg.predictors_from)), "loaded"
+    if split is None:
+        td, _ = load_dataset(prepare_dataset(cfg.dataset, offline=True, cache_root=cache_home()))
+        split = split_by_task(td, seed=int(cfg.split.seed), unseen_fraction=float(cfg.split.unseen_fraction),
+                              train_fraction=float(cfg.split.train_fraction))
+    return train_predictors(names, split, seed, cfg)
+
+
 # ----------------------------------------------------------------------------- report
 def mean_se(values: Sequence[float]) -> tuple[float, float]:
     """Mean and standard error (ddof 1; NaN with one value)."""
@@ -311,9 +338,32 @@ def paired_differences(rows: list[dict], a: str, b: str, seeds: Sequence[int]) -
     diff = mean_se([avg(a, s) - avg(b, s) for s in seeds])
     key = lambda r: (r["seed"], r["task"], r["episode"])  # noqa: E731
     other = {key(r): r["success"] for r in rows if r["method"] == b}
-    wins = sum(1 for r in rows if r["method"] == a and r["success"] > other[key(r)])
-    losses = sum(1 for r in rows if r["method"] == a and r["success"] < other[key(r)])
-    return dict(a=a, b=b, difference=diff, wins=wins, losses=losses)
+    mine = [r for r in rows if r["method"] == a]
+    test = mcnemar_exact([r["success"] for r in mine], [other[key(r)] for r in mine])
+    return dict(a=a, b=b, difference=diff, wins=test.b, losses=test.c, episodes=test.n, p_value=test.p_value)
+
+
+def comparison_pairs(methods: Sequence[SearchMethod]) -> list[tuple[str, str]]:
+    """The paired tests of the report: every method against greedy, each guided search against the
+    other guides' (same threshold) and against probs-entropy, each threshold variant against its full search.
+
+    Examples:
+        >>> comparison_pairs(parse_methods(["greedy", "RNN-BCE", "RNN-TDQC", "RNN-TDQC@0.3"]))  # doctest: +NORMALIZE_WHITESPACE
+        [('RNN-BCE', 'greedy'), ('RNN-TDQC', 'greedy'), ('RNN-TDQC@0.3', 'greedy'),
+         ('RNN-TDQC', 'RNN-BCE'), ('RNN-TDQC@0.3', 'RNN-TDQC')]
+    """
+    names = {m.name for m in methods}
+    pairs = [(m.name, "greedy") for m in methods if m.name != "greedy" and "greedy" in names]
+    guided = [m for m in methods if m.kind == "value"]
+    for i, a in enumerate(guided):
+        for b in guided[:i]:
+            if a.threshold == b.threshold:
+                pairs.append((a.name, b.name))
+        if a.threshold is None:
+            pairs += [(a.name, m.name) for m in methods if m.kind == "entropy"]
+        elif a.predictor in names:
+            pairs.append((a.name, a.predictor))
+    return pairs
 
 
 def _cell(value: tuple[float, float], digits: int = 2) -> str:
@@ -340,7 +390,7 @@ def write_csv(path: Path, rows: list[dict]) -> None:
         writer.writerows(rows)
 
 
-def plot_success_vs_compute(path: Path, summary, methods, temperature: float, title: str) -> None:
+def plot_success_vs_compute(path: Path, summary, methods, temperature: float, title: str, group: str = "unseen") -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -354,7 +404,7 @@ def plot_success_vs_compute(path: Path, summary, methods, temperature: float, ti
                     fmt=marker, capsize=3, label=method.display(temperature))
     ax.set_ylim(-0.03, 1.03)
     ax.set_xlabel("extra simulator steps per episode (lookahead)")
-    ax.set_ylabel("success rate on unseen tasks")
+    ax.set_ylabel(f"success rate on {group} tasks")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
@@ -371,6 +421,11 @@ def main(cfg: DictConfig) -> None:
     started = time.perf_counter()
     check_action_search_config(cfg)
     methods = parse_methods(cfg.methods)
+    group, workers = cfg.get("task_group", "unseen"), cfg.get("workers", 1)
+    if group not in ("seen", "unseen"):
+        raise ValueError(f"task_group={group!r}: expected 'unseen' (the reported tasks) or 'seen' (tuning)")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers={workers!r}: expected an int >= 1 (parallel processes)")
     seeds = [int(s) for s in cfg.seeds]
     if cfg.predictors_from is not None and not Path(str(cfg.predictors_from)).expanduser().is_dir():
         raise FileNotFoundError(f"predictors_from={cfg.predictors_from}: no such run folder")
@@ -387,62 +442,58 @@ def main(cfg: DictConfig) -> None:
     suite = str(metadata.get("suite") or cfg.dataset.get("suite"))
     # The MetaWorld datasets store the suite index as "task_id" (metadata "tasks" may be a subset).
     names = list(suite_tasks(suite))
-    tasks = [names[k] for k in split.unseen_tasks]
+    tasks = [names[k] for k in (split.unseen_tasks if group == "unseen" else split.seen_tasks)]
     if cfg.tasks is not None:
         tasks = [t for t in tasks if t in set(cfg.tasks)] or list(cfg.tasks)
     predictor_names = sorted({m.predictor for m in methods if m.kind == "value"})
-    print(f"run folder: {run_dir}\nunseen tasks (split seed {cfg.split.seed}): {tasks}\nmethods: {[m.name for m in methods]}")
+    print(f"run folder: {run_dir}\n{group} tasks (split seed {cfg.split.seed}): {tasks}\nmethods: {[m.name for m in methods]}")
 
     rows: list[dict] = []
     training: dict[str, Any] = {}
-    blocks = tqdm(total=len(seeds) * len(tasks), desc="seeds x tasks", disable=not cfg.progress)
-    for s_index, seed in enumerate(seeds):
-        tick = time.perf_counter()
-        if cfg.predictors_from is not None:
-            predictors, training[str(seed)] = load_predictors(predictor_names, seed, str(cfg.predictors_from)), "loaded"
-        else:
-            predictors, training[str(seed)] = train_predictors(predictor_names, split, seed, cfg)
+    tick = time.perf_counter()
+    # Every seed's guides first, then every (seed, task) block: both sets of jobs are independent.
+    trained = run_jobs(seed_predictors, [(predictor_names, seed, cfg, split if workers == 1 else None) for seed in seeds],
+                       workers)
+    predictors = {}
+    for seed, (nets, report) in zip(seeds, trained):
+        predictors[seed], training[str(seed)] = nets, report
+        if cfg.predictors_from is None:
             shapes = {n: split.train.get(METHODS[n].in_key).shape[1:] for n in predictor_names}
-            save_predictors(predictors, shapes, seed, cfg, run_dir)
-        timings["training"] += time.perf_counter() - tick
-        tick = time.perf_counter()
-        for task in tasks:
-            rows += evaluate_task(task, suite, methods, policy, predictors, seed, cfg)
-            blocks.update(1)
-        timings["evaluation"] += time.perf_counter() - tick
-        if logger is not None:
+            save_predictors(nets, shapes, seed, cfg, run_dir)
+    timings["training"] = time.perf_counter() - tick
+    tick = time.perf_counter()
+    blocks = [(task, suite, methods, policy, predictors[seed], seed, cfg) for seed in seeds for task in tasks]
+    for block in run_jobs(evaluate_task, blocks, workers):
+        rows += block
+    timings["evaluation"] = time.perf_counter() - tick
+    if logger is not None:
+        for s_index, seed in enumerate(seeds):
             for method in methods:
                 ep = [r for r in rows if r["seed"] == seed and r["method"] == method.name]
                 logger.log_scalar(f"{method.name}/success", float(np.mean([r["success"] for r in ep])), step=s_index)
                 logger.log_scalar(f"{method.name}/extra_sim_steps", float(np.mean([r["extra_sim_steps"] for r in ep])), step=s_index)
-    blocks.close()
 
     temperature = float(cfg.search.temperature)
     summary = summarise(rows, methods, tasks, seeds)
     table = table_markdown(summary, methods, tasks, temperature)
-    comparisons = []
-    by_name = {m.name: m for m in methods}
-    guided = [m.name for m in methods if m.kind == "value" and m.threshold is None]
-    for a in guided:
-        for b in [m.name for m in methods if m.kind in ("greedy", "entropy")] + [g for g in guided if g != a]:
-            comparisons.append(paired_differences(rows, a, b, seeds))
-    for m in methods:
-        if m.kind == "value" and m.threshold is not None and m.predictor in by_name:
-            comparisons.append(paired_differences(rows, m.name, m.predictor, seeds))
+    comparisons = [paired_differences(rows, a, b, seeds) for a, b in comparison_pairs(methods)]
 
     header = (
-        f"Unseen tasks {tasks} (split seed {cfg.split.seed}), seeds {seeds}, {cfg.episodes_per_task} episodes "
+        f"{group.capitalize()} tasks {tasks} (split seed {cfg.split.seed}), seeds {seeds}, {cfg.episodes_per_task} episodes "
         f"per task and seed, max {cfg.max_steps} steps, M = {cfg.search.num_candidates}, "
         f"temperature {temperature:g}{', greedy action among the candidates' if cfg.search.include_greedy else ''}"
         f"{', duplicate candidates dropped' if cfg.search.get('dedupe') else ''}"
         f"{f', lookahead depth {cfg.search.depth}' if int(cfg.search.get('depth', 1)) > 1 else ''}"
         f"{f', search only at steps <= {cfg.search.search_until_step}' if cfg.search.get('search_until_step') is not None else ''}. "
-        f"Success: mean ± standard error over seeds."
+        f"Success: mean ± standard error over seeds. Paired tests: exact McNemar on the matched episodes "
+        f"(same seed, task and variation), two-sided."
     )
     lines = [f"# Value-guided action search\n\n{header}\n\n{table}\n\n## Paired differences (a - b)\n",
-             "| a | b | average success difference | matched episodes a wins / b wins |", "|---|---|---|---|"]
+             "| a | b | average success difference | matched episodes a only / b only (of n) | McNemar p |",
+             "|---|---|---|---|---|"]
     for c in comparisons:
-        lines.append(f"| {c['a']} | {c['b']} | {_cell(c['difference'], 3)} | {c['wins']} / {c['losses']} |")
+        lines.append(f"| {c['a']} | {c['b']} | {_cell(c['difference'], 3)} | {c['wins']} / {c['losses']} "
+                     f"(of {c['episodes']}) | {c['p_value']:.3g} |")
     markdown = "\n".join(lines) + "\n"
     (run_dir / "results.md").write_text(markdown)
     write_csv(run_dir / "episodes.csv", rows)
@@ -454,11 +505,11 @@ def main(cfg: DictConfig) -> None:
                 row[f"{key}/mean"], row[f"{key}/se"] = value
         flat.append(row)
     write_csv(run_dir / "summary.csv", flat)
-    title = (f"unseen {', '.join(t.removesuffix('-v3') for t in tasks)}; {len(seeds)} seeds x "
+    title = (f"{group} {', '.join(t.removesuffix('-v3') for t in tasks)}; {len(seeds)} seeds x "
              f"{cfg.episodes_per_task} episodes/task; M = {cfg.search.num_candidates}, tau = {temperature:g}")
-    plot_success_vs_compute(run_dir / "success_vs_compute.png", summary, methods, temperature, title)
+    plot_success_vs_compute(run_dir / "success_vs_compute.png", summary, methods, temperature, title, group)
     results = dict(
-        config=OmegaConf.to_container(cfg, resolve=True), dataset=str(dataset_path), unseen_tasks=tasks, summary=summary,
+        config=OmegaConf.to_container(cfg, resolve=True), dataset=str(dataset_path), task_group=group, tasks=tasks, summary=summary,
         comparisons=comparisons, predictor_training=training, seconds=round(time.perf_counter() - started, 1),
         timings={k: round(v, 1) for k, v in timings.items()},
         command=" ".join(sys.argv),

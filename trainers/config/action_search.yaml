@@ -57,7 +57,9 @@ seeds: [0, 1, 2]        # predictor training, task variations and candidate samp
 episodes_per_task: 5    # seeded variations per unseen task and seed (the same for every method)
 max_steps: 200          # episode cap at evaluation (greedy successes take 47-106 steps)
 variation_seed_offset: 5000  # evaluation variations never coincide with the dataset's
-tasks: null             # null: the split's unseen tasks
+tasks: null             # null: all tasks of task_group
+task_group: unseen      # unseen: the reported tasks; seen: the guides' training tasks (for tuning the search)
+workers: 1              # parallel processes for guide training (one per seed) and (seed, task) blocks; same numbers
 
 offline: false          # true: fail instead of building a missing policy or dataset
 progress: true
