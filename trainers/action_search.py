@@ -1,8 +1,9 @@
 """Value-guided test-time action search on unseen MetaWorld tasks: success against compute.
 
-    python trainers/action_search.py                                  # default (< 20 min, 2 cores)
+    python trainers/action_search.py                                  # default (~20 min, 2 cores)
     python trainers/action_search.py --config-name action_search_ci   # CI (< 3 min)
-    python trainers/action_search.py seeds=[0,1,2,3] episodes_per_task=10
+    python trainers/action_search.py task_group=seen seeds=[0]        # tuning, on the seen tasks
+    python trainers/action_search.py predictors_from=<run> workers=2  # reuse a run's guides
 
 The paper's Algorithm 3 and its success-versus-compute figure, on the MetaWorld stand-in:
 
@@ -10,16 +11,20 @@ The paper's Algorithm 3 and its success-versus-compute figure, on the MetaWorld 
    experiment's; ``envs``), split its tasks seen/unseen with ``split_by_task``;
 2. for each seed, train the guiding predictors (RNN-TDQC, RNN-BCE on ``"token_probs"``) on
    the seen tasks' training episodes, early-stopped on val-seen Brier (``fit_predictor``);
-3. on every unseen task, play the same seeded task variations with each method: greedy;
-   temperature sampling without search; "probs entropy" selection; RNN-BCE- and
-   RNN-TDQC-guided search (M candidates at temperature tau, one exact simulator step of
-   lookahead each); RNN-TDQC searching only when its predicted failure exceeds a threshold;
+3. on every unseen task (``task_group=seen``: every seen task, for tuning), play the same
+   seeded task variations with each method: greedy; temperature sampling without search;
+   "probs entropy" selection; RNN-BCE- and RNN-TDQC-guided search (M candidates at
+   temperature tau, one exact simulator step of lookahead each, ``search.*``); RNN-TDQC
+   searching only when its predicted failure exceeds a threshold;
 4. report success per task and on average (mean +- standard error over seeds) against the
-   mean extra simulator steps per episode: ``results.md``, ``summary.csv``,
-   ``episodes.csv``, ``results.json`` and ``success_vs_compute.png`` in the run folder.
+   mean extra simulator steps per episode, and an exact McNemar test of each method
+   against greedy (and guide against guide, threshold against full search) on the matched
+   episodes: ``results.md``, ``summary.csv``, ``episodes.csv``, ``results.json`` and
+   ``success_vs_compute.png`` in the run folder.
 
 Everything is fixed by the seeds: the split (``split.seed``), each seed's predictor
-initialisation and training order, its task variations and its candidate sampling.
+initialisation and training order, its task variations and its candidate sampling;
+``workers`` only spreads the seeds' training and the (seed, task) blocks over processes.
 """
 from __future__ import annotations
 

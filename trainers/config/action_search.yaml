@@ -3,7 +3,9 @@
 # Value-guided test-time action search (paper Algorithm 3) on the unseen tasks of a task
 # split, against compute. The dataset and policy are the calibration experiment's
 # (`dataset` group, same cache as offline_calibrate; built first when missing). Sized to
-# finish in under 20 minutes on 2 CPU cores once that cache exists.
+# about 20 minutes on 2 CPU cores once that cache exists (workers: 2).
+# The search settings were chosen on the split's SEEN tasks only (task_group=seen, seed 0,
+# 4 variations per task) and the action-ranking diagnostic; the reported tasks are unseen.
 defaults:
   - dataset: mt10
   - logger: csv
@@ -20,7 +22,7 @@ split:
 predictors_from: null
 train:
   lr: 0.001             # fixed (offline_calibrate tunes it on its tuning seeds)
-  epochs: 30
+  epochs: 200           # a cap that early stopping reaches first (best epochs 26-76 on seeds 0-2)
   patience: 6
   batch_episodes: 64
   weight_decay: 0.01
@@ -37,29 +39,27 @@ quantiles: [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
 search:
   num_candidates: 10    # M (the paper)
   temperature: 1.5      # tau (the paper)
-  include_greedy: false # true: the greedy action is candidate 0 (M - 1 sampled); the paper samples all M
-  dedupe: false         # true: repeated candidate token vectors are looked ahead once (the authors' code drops them)
-  depth: 1              # lookahead depth H: the candidate, then H - 1 greedy steps; the guide is read at the end
-  search_until_step: null  # an int: search only at steps <= it (the diagnostic's headroom is early); null: every step
+  include_greedy: true  # the greedy action is candidate 0 (M - 1 sampled), so the search leaves it only for a better-rated one; false: the paper's M samples
+  dedupe: true          # repeated candidate token vectors are looked ahead once (as the authors' code)
+  depth: 1              # lookahead depth H: the candidate, then H - 1 greedy steps; the guide is read at the end (deeper ranks worse on seen tasks)
+  search_until_step: 60 # search only at steps <= 60, where the diagnostic finds every rescuable state; null: every step
 
 # greedy | temperature | probs_entropy | <predictor method> | <predictor method>@<failure threshold>
+# (probs_entropy, other thresholds: add them; each searched method adds about a quarter of the run's time)
 methods:
   - greedy
   - temperature
-  - probs_entropy
   - RNN-BCE
   - RNN-TDQC
-  - RNN-TDQC@0.3
-  - RNN-TDQC@0.35
-  - RNN-TDQC@0.5
+  - RNN-TDQC@0.4        # on the seen tasks: about half of the full search's extra steps, its gain kept
 
 seeds: [0, 1, 2]        # predictor training, task variations and candidate sampling
-episodes_per_task: 5    # seeded variations per unseen task and seed (the same for every method)
+episodes_per_task: 20   # seeded variations per task and seed, the same for every method: 3 x 20 x 3 = 180 matched episodes
 max_steps: 200          # episode cap at evaluation (greedy successes take 47-106 steps)
 variation_seed_offset: 5000  # evaluation variations never coincide with the dataset's
 tasks: null             # null: all tasks of task_group
 task_group: unseen      # unseen: the reported tasks; seen: the guides' training tasks (for tuning the search)
-workers: 1              # parallel processes for guide training (one per seed) and (seed, task) blocks; same numbers
+workers: 2              # parallel processes for guide training (one per seed) and (seed, task) blocks; same numbers
 
 offline: false          # true: fail instead of building a missing policy or dataset
 progress: true

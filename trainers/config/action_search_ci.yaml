@@ -1,8 +1,9 @@
 # python trainers/action_search.py --config-name action_search_ci
 #
-# CI: the same code path on offline_calibrate's CI dataset (two tasks, one unseen), tiny
-# predictors, short episodes, M = 4. Under 3 minutes on 2 cores once that dataset is cached
-# (CI runs offline_calibrate's ci first; from an empty cache the policy and dataset are built).
+# CI: the default evaluation in small (the same methods, candidate set, paired McNemar tests)
+# on offline_calibrate's CI dataset (two tasks, one unseen), tiny predictors, short episodes,
+# M = 4, one process. Under 3 minutes on 2 cores once that dataset is cached (CI runs
+# offline_calibrate's ci first; from an empty cache the policy and dataset are built).
 defaults:
   - action_search
   - _self_
@@ -28,10 +29,12 @@ train:
 
 search:
   num_candidates: 4
+  search_until_step: 20   # half of the 40-step episodes, as 60 of the default's 200 is early
 
 seeds: [0, 1, 2]
 episodes_per_task: 2
 max_steps: 40
+workers: 1
 progress: false
 
 hydra:
