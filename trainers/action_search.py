@@ -37,7 +37,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import hydra
 import numpy as np
@@ -279,14 +279,15 @@ def _init_worker() -> None:
     torch.set_num_threads(1)  # as the parent: the same rounding, whichever process trains or plays
 
 
-def run_jobs(fn, jobs: Sequence[tuple], workers: int) -> list:
-    """``[fn(*job) for job in jobs]``, in ``workers`` spawned processes when ``workers > 1`` (same order,
-    same numbers: every job is seeded on its own)."""
+def run_jobs(fn, jobs: Sequence[tuple], workers: int) -> Iterator:
+    """``fn(*job)`` for each job, in order as each finishes, in ``workers`` spawned processes when
+    ``workers > 1`` (same order, same numbers: every job is seeded on its own)."""
     if workers <= 1 or len(jobs) <= 1:
-        return [fn(*job) for job in jobs]
+        yield from (fn(*job) for job in jobs)
+        return
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context, initializer=_init_worker) as pool:
-        return list(pool.map(fn, *zip(*jobs)))
+        yield from pool.map(fn, *zip(*jobs))
 
 
 def seed_predictors(names: Sequence[str], seed: int, cfg: DictConfig, split: Any = None) -> tuple[dict, Any]:
@@ -457,8 +458,8 @@ def main(cfg: DictConfig) -> None:
     training: dict[str, Any] = {}
     tick = time.perf_counter()
     # Every seed's guides first, then every (seed, task) block: both sets of jobs are independent.
-    trained = run_jobs(seed_predictors, [(predictor_names, seed, cfg, split if workers == 1 else None) for seed in seeds],
-                       workers)
+    trained = list(run_jobs(seed_predictors, [(predictor_names, seed, cfg, split if workers == 1 else None) for seed in seeds],
+                       workers))
     predictors = {}
     for seed, (nets, report) in zip(seeds, trained):
         predictors[seed], training[str(seed)] = nets, report
@@ -468,8 +469,10 @@ def main(cfg: DictConfig) -> None:
     timings["training"] = time.perf_counter() - tick
     tick = time.perf_counter()
     blocks = [(task, suite, methods, policy, predictors[seed], seed, cfg) for seed in seeds for task in tasks]
+    partial = run_dir / "episodes.partial.csv"
     for block in run_jobs(evaluate_task, blocks, workers):
         rows += block
+        write_csv(partial, rows)  # the finished (seed, task) blocks survive an interrupted run
     timings["evaluation"] = time.perf_counter() - tick
     if logger is not None:
         for s_index, seed in enumerate(seeds):
@@ -502,6 +505,7 @@ def main(cfg: DictConfig) -> None:
     markdown = "\n".join(lines) + "\n"
     (run_dir / "results.md").write_text(markdown)
     write_csv(run_dir / "episodes.csv", rows)
+    partial.unlink(missing_ok=True)
     flat = []
     for entry in summary:
         row = {"method": entry["method"]}
