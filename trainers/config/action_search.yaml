@@ -22,7 +22,7 @@ split:
 predictors_from: null
 train:
   lr: 0.001             # fixed (offline_calibrate tunes it on its tuning seeds)
-  epochs: 200           # a cap that early stopping reaches first (best epochs 26-76 on seeds 0-2)
+  epochs: 200           # a cap early stopping stops before (best epochs 21-76 on seeds 0-2, patience 6)
   patience: 6
   batch_episodes: 64
   weight_decay: 0.01
