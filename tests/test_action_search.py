@@ -101,6 +101,19 @@ def test_comparison_pairs_cover_greedy_guides_and_thresholds():
     assert len(pairs) == len(set(pairs)) == 12
 
 
+def test_deviated_steps_count_steps_off_the_argmax():
+    from envs.policy import TokenPolicy
+
+    policy = TokenPolicy(num_tasks=2)
+    logits = torch.randn(5, 1, 4, 256)
+    tokens = logits.argmax(-1)
+    tokens[1, 0, 2] = (tokens[1, 0, 2] + 1) % 256  # step 1 leaves the argmax in one dimension
+    tokens[3, 0] = (tokens[3, 0] + 7) % 256  # step 3 in all four
+    keys = policy.tensor_keys
+    rollout = TensorDict({keys.action_tokens: tokens, keys.action_logits: logits}, [5])
+    assert action_search.deviated_steps(rollout, policy) == 2
+
+
 def test_mean_se_single_value_has_no_error():
     mean, se = action_search.mean_se([0.4])
     assert mean == 0.4 and math.isnan(se)

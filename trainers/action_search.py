@@ -243,6 +243,13 @@ def make_actor(method: SearchMethod, policy, predictors, env, generator, cfg: Di
     return ValueGuidedPolicy(predictor=predictors[method.predictor], threshold=method.threshold, **common)
 
 
+def deviated_steps(rollout, policy) -> int:
+    """Steps of ``rollout`` whose executed tokens differ from the greedy (argmax) ones at the same state."""
+    keys = policy.tensor_keys
+    tokens = rollout.get(keys.action_tokens)[:, 0]
+    return int((tokens != rollout.get(keys.action_logits)[:, 0].argmax(-1)).any(-1).sum())
+
+
 def evaluate_task(
     task: str, suite: str, methods: Sequence[SearchMethod], policy, predictors, seed: int, cfg: DictConfig
 ) -> list[dict]:
@@ -268,6 +275,7 @@ def evaluate_task(
                         length=int(rollout.batch_size[0]),
                         extra_sim_steps=int(rollout["extra_sim_steps"].sum()),
                         searched_steps=int(rollout["searched"].sum()),
+                        deviated_steps=deviated_steps(rollout, policy),
                     )
                 )
     finally:
