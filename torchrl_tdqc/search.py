@@ -214,6 +214,11 @@ class ValueGuidedPolicy(TensorDictModuleBase):
 
        the best-scoring candidate is executed (ties: the first).
 
+    The policy's and the predictor's forwards at the executed candidate's next observation
+    are kept and serve as step 1 of the next call when its inputs are exactly those (the
+    same observation, recurrent state and ``"is_init"``), so after the first step a searched
+    step runs the policy once and the predictor once, each batched over the M candidates.
+
     The lookahead may also look ``H`` steps deep (the candidate, then ``H - 1`` greedy
     steps), returning ``[M, H]``: the predictor is then advanced through the ``H`` steps
     and read at the last one (or at the first step whose ``"done"`` is set, when the
