@@ -1,4 +1,4 @@
-"""The action-search experiment's method parsing and report arithmetic (no simulator)."""
+"""The action-search experiment's method parsing and report arithmetic (envs.search_experiment, envs.search_report; no simulator)."""
 from __future__ import annotations
 
 import math
@@ -7,13 +7,12 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
-from trainer_scripts import load_trainer
 
-action_search = load_trainer("action_search")
+from envs import search_experiment, search_report
 
 
 def test_parse_methods_kinds_and_thresholds():
-    methods = action_search.parse_methods(
+    methods = search_experiment.parse_methods(
         ["greedy", "temperature", "probs_entropy", "RNN-BCE", "RNN-TDQC", "RNN-TDQC@0.35", "rnn-tdqc@0.5"]
     )
     assert [m.kind for m in methods] == ["greedy", "sample", "entropy", "value", "value", "value", "value"]
@@ -37,7 +36,7 @@ def test_parse_methods_kinds_and_thresholds():
 )
 def test_parse_methods_rejects_bad_names(names, match):
     with pytest.raises(ValueError, match=match):
-        action_search.parse_methods(names)
+        search_experiment.parse_methods(names)
 
 
 def _rows():
@@ -56,8 +55,8 @@ def _rows():
 
 
 def test_summary_means_and_standard_errors():
-    methods = action_search.parse_methods(["greedy", "RNN-TDQC"])
-    summary = action_search.summarise(_rows(), methods, ["a", "b"], [0, 1])
+    methods = search_experiment.parse_methods(["greedy", "RNN-TDQC"])
+    summary = search_report.summarise(_rows(), methods, ["a", "b"], [0, 1])
     greedy, guided = summary
     # greedy task a: seeds 0.5 and 1.0 -> mean 0.75, se = std([.5, 1], ddof=1) / sqrt(2) = 0.25
     assert greedy["success/a"] == pytest.approx((0.75, 0.25))
@@ -72,7 +71,7 @@ def test_summary_means_and_standard_errors():
 
 
 def test_paired_differences_count_matched_episodes():
-    result = action_search.paired_differences(_rows(), "RNN-TDQC", "greedy", [0, 1])
+    result = search_report.paired_differences(_rows(), "RNN-TDQC", "greedy", [0, 1])
     # per seed: 0.75 - 0.25 = 0.5 and 0.25 - 0.5 = -0.25
     mean, se = result["difference"]
     assert mean == pytest.approx(0.125)
@@ -81,14 +80,14 @@ def test_paired_differences_count_matched_episodes():
     assert (result["wins"], result["losses"], result["episodes"]) == (2, 1, 8)
     # exact McNemar: 2 of 3 discordant pairs, two-sided p = 2 * P(X <= 1 | n = 3) = 2 * 4 / 8
     assert result["p_value"] == pytest.approx(1.0)
-    assert action_search.paired_differences(_rows(), "greedy", "RNN-TDQC", [0, 1])["p_value"] == pytest.approx(1.0)
+    assert search_report.paired_differences(_rows(), "greedy", "RNN-TDQC", [0, 1])["p_value"] == pytest.approx(1.0)
 
 
 def test_comparison_pairs_cover_greedy_guides_and_thresholds():
-    methods = action_search.parse_methods(
+    methods = search_experiment.parse_methods(
         ["greedy", "temperature", "probs_entropy", "RNN-BCE", "RNN-TDQC", "RNN-TDQC@0.3", "RNN-BCE@0.3"]
     )
-    pairs = action_search.comparison_pairs(methods)
+    pairs = search_report.comparison_pairs(methods)
     assert pairs[:6] == [(m.name, "greedy") for m in methods[1:]]
     assert set(pairs[6:]) == {
         ("RNN-BCE", "probs_entropy"), ("RNN-TDQC", "RNN-BCE"), ("RNN-TDQC", "probs_entropy"),
@@ -107,19 +106,19 @@ def test_deviated_steps_count_steps_off_the_argmax():
     tokens[3, 0] = (tokens[3, 0] + 7) % 256  # step 3 in all four
     keys = policy.tensor_keys
     rollout = TensorDict({keys.action_tokens: tokens, keys.action_logits: logits}, [5])
-    assert action_search.deviated_steps(rollout, policy) == 2
+    assert search_experiment.deviated_steps(rollout, policy) == 2
 
 
 def test_mean_se_single_value_has_no_error():
-    mean, se = action_search.mean_se([0.4])
+    mean, se = search_report.mean_se([0.4])
     assert mean == 0.4 and math.isnan(se)
-    assert action_search._cell((0.4, se)) == "0.40"
+    assert search_report._cell((0.4, se)) == "0.40"
 
 
 def test_table_has_a_row_per_method_and_a_column_per_task():
-    methods = action_search.parse_methods(["greedy", "RNN-TDQC"])
-    summary = action_search.summarise(_rows(), methods, ["a", "b"], [0, 1])
-    table = action_search.table_markdown(summary, methods, ["a", "b"], 1.5)
+    methods = search_experiment.parse_methods(["greedy", "RNN-TDQC"])
+    summary = search_report.summarise(_rows(), methods, ["a", "b"], [0, 1])
+    table = search_report.table_markdown(summary, methods, ["a", "b"], 1.5)
     lines = table.splitlines()
     assert len(lines) == 4 and lines[0].startswith("| Method | a | b | Average")
     assert "| RNN-TDQC guided | 0.75 ± 0.25 | 0.25 ± 0.25 | **0.50 ± 0.25** | 42 ± 0 | 52% | 20 ± 0 |" == lines[3]
@@ -138,14 +137,14 @@ def test_primers_are_shared_per_key_and_conflicts_are_named():
     a = RecurrentSuccessPredictor("token_probs", (4, 10), hidden_size=8)
     b = RecurrentSuccessPredictor("token_probs", (4, 10), hidden_size=8)
     env = Env()
-    action_search.add_primers(env, {"A": a, "B": b})
+    search_experiment.add_primers(env, {"A": a, "B": b})
     assert len(env.transforms) == 1
     c = RecurrentSuccessPredictor("token_probs", (4, 10), hidden_size=16)
     with pytest.raises(ValueError, match="recurrent-state key"):
-        action_search.add_primers(Env(), {"A": a, "C": c})
+        search_experiment.add_primers(Env(), {"A": a, "C": c})
     lstm = RecurrentSuccessPredictor("token_probs", (4, 10), hidden_size=8, rnn="lstm")
     env = Env()
-    action_search.add_primers(env, {"A": a, "L": lstm})
+    search_experiment.add_primers(env, {"A": a, "L": lstm})
     assert len(env.transforms) == 2
 
 
@@ -158,9 +157,9 @@ def test_saved_predictors_reload_identically(tmp_path):
     cfg = OmegaConf.create(dict(train=dict(model=model)))
     torch.manual_seed(0)
     net = build_predictor(METHODS["RNN-TDQC"], (4, 10), model)
-    action_search.save_predictors({"RNN-TDQC": net}, {"RNN-TDQC": (4, 10)}, 3, cfg, tmp_path)
-    loaded = action_search.load_predictors(["RNN-TDQC"], 3, str(tmp_path))["RNN-TDQC"]
+    search_experiment.save_predictors({"RNN-TDQC": net}, {"RNN-TDQC": (4, 10)}, 3, cfg, tmp_path)
+    loaded = search_experiment.load_predictors(["RNN-TDQC"], 3, str(tmp_path))["RNN-TDQC"]
     td = TensorDict({"token_probs": torch.rand(5, 4, 10), "is_init": torch.ones(5, 1, dtype=torch.bool)}, [5])
     assert torch.equal(net(td.clone())["state_value"], loaded(td.clone())["state_value"])
     with pytest.raises(FileNotFoundError, match="seed 4"):
-        action_search.load_predictors(["RNN-TDQC"], 4, str(tmp_path))
+        search_experiment.load_predictors(["RNN-TDQC"], 4, str(tmp_path))

@@ -38,8 +38,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
-import action_search  # a sibling script: this diagnostic reuses its inputs and predictors
 from envs.action_ranking import probe_greedy_episode
+from envs.search_experiment import load_inputs, load_predictors, save_predictors, train_predictors
+from envs.search_report import write_csv
 from envs.factory import EpisodeSpec, make_schedule_env, variation_seed
 from envs.suites import suite_tasks
 from torchrl.modules import set_recurrent_mode
@@ -292,7 +293,7 @@ def main(cfg: DictConfig) -> None:
         previous = json.loads((source / "results.json").read_text())
         tasks, dataset_path, training = previous["tasks"], previous["dataset"], previous["predictor_training"]
     else:
-        policy, dataset, metadata, dataset_path = action_search.load_inputs(cfg)
+        policy, dataset, metadata, dataset_path = load_inputs(cfg)
         split = split_by_task(dataset, seed=int(cfg.split.seed), unseen_fraction=float(cfg.split.unseen_fraction),
                               train_fraction=float(cfg.split.train_fraction))
         suite = str(metadata.get("suite") or cfg.dataset.get("suite"))
@@ -308,16 +309,16 @@ def main(cfg: DictConfig) -> None:
         blocks = tqdm(total=len(seeds) * sum(len(tasks[g]) for g in groups), desc="seeds x tasks", disable=not cfg.progress)
         for seed in seeds:
             if cfg.predictors_from is not None:
-                predictors = action_search.load_predictors(learned, seed, str(cfg.predictors_from))
+                predictors = load_predictors(learned, seed, str(cfg.predictors_from))
                 training[str(seed)] = f"loaded from {cfg.predictors_from}"
             else:
-                predictors, training[str(seed)] = action_search.train_predictors(learned, split, seed, cfg)
+                predictors, training[str(seed)] = train_predictors(learned, split, seed, cfg)
                 shapes = {n: split.train.get(METHODS[n].in_key).shape[1:] for n in learned}
-                action_search.save_predictors(predictors, shapes, seed, cfg, run_dir)
+                save_predictors(predictors, shapes, seed, cfg, run_dir)
             seed_guides = list(guides)
             for extra in cfg.get("extra_guides") or []:
                 # The same methods trained another way (e.g. to convergence), scored side by side.
-                loaded = action_search.load_predictors(list(extra.methods), seed, str(extra["from"]))
+                loaded = load_predictors(list(extra.methods), seed, str(extra["from"]))
                 for name, net in loaded.items():
                     predictors[f"{name}[{extra.label}]"] = net
                     seed_guides.append(f"{name}[{extra.label}]")
@@ -363,8 +364,8 @@ def main(cfg: DictConfig) -> None:
             brier_lines.append(f"| {name.split(',')[0]} | " + " | ".join(_f(summary["greedy_episode_brier"][g], 3) for g in learned) + " |")
     markdown += "\n".join(brier_lines) + "\n" if learned else ""
     (run_dir / "results.md").write_text(markdown)
-    action_search.write_csv(run_dir / "states.csv", rows)
-    action_search.write_csv(run_dir / "episodes.csv", episodes)
+    write_csv(run_dir / "states.csv", rows)
+    write_csv(run_dir / "episodes.csv", episodes)
     results = dict(config=OmegaConf.to_container(cfg, resolve=True), dataset=str(dataset_path), tasks=tasks,
                    summary=summaries, predictor_training=training, seconds=round(time.perf_counter() - started, 1),
                    command=" ".join(sys.argv))
