@@ -16,6 +16,7 @@ from typing import Any, Sequence
 import numpy as np
 from omegaconf import DictConfig
 
+from envs.search_experiment import SearchMethod
 from torchrl_tdqc.data import atomic_file
 from torchrl_tdqc.stats import mcnemar_exact
 

@@ -111,9 +111,7 @@ def test_probing_leaves_the_greedy_episode_unchanged_and_greedy_rows_match_it():
 
 
 def test_ranking_script_guides_and_summary():
-    from trainer_scripts import load_trainer
-
-    action_ranking = load_trainer("action_ranking")
+    from envs import ranking_experiment as action_ranking
 
     assert action_ranking.parse_guides(["rnn-tdqc", "random"]) == (["RNN-TDQC", "random"], ["RNN-TDQC"])
     for names, match in [([], "empty"), (["max_prob"], "learned"), (["SAFE-MLP"], "learned"), (["beam"], "neither"),
