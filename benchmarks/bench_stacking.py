@@ -23,8 +23,8 @@ shapes: a batch of 16 whole episodes of T = 500 steps per seed (each seed its ow
 
 The loss is a masked per-step BCE against each episode's label (the same for both sides: it
 stands for the loss's reduction; a TD loss adds a no-grad target pass, the same forward again).
-For each comparison it prints seconds per gradient step (median of ``--reps``, the two sides
-interleaved so shared-machine load hits both), the ratio, and the largest absolute difference
+For each comparison it prints CPU seconds per gradient step (median of ``--reps``, the two
+sides interleaved), the ratio, and the largest absolute difference
 of the per-seed outputs and parameter gradients against the separate modules.
 
 Measured (2026-12-15, 2 cores shared with the lead's runs, one thread, torch 2.13 CPU;
@@ -205,15 +205,15 @@ def grouped_step(model: GroupedGRUPredictor, x, labels, mask) -> torch.Tensor:
 
 
 def interleaved(fns: dict[str, Callable[[], object]], reps: int) -> dict[str, float]:
-    """Median seconds of each function, the calls interleaved (one warm-up each)."""
+    """Median CPU seconds of each function (one thread: the machine's other load is not counted), interleaved."""
     times: dict[str, list[float]] = {name: [] for name in fns}
     for fn in fns.values():
         fn()
     for _ in range(reps):
         for name, fn in fns.items():
-            start = time.perf_counter()
+            start = time.process_time()
             fn()
-            times[name].append(time.perf_counter() - start)
+            times[name].append(time.process_time() - start)
     return {name: statistics.median(t) for name, t in times.items()}
 
 
