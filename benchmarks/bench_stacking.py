@@ -27,31 +27,46 @@ For each comparison it prints CPU seconds per gradient step (median of ``--reps`
 sides interleaved), the ratio, and the largest absolute difference
 of the per-seed outputs and parameter gradients against the separate modules.
 
-Measured (2026-12-15, 2 cores shared with the lead's runs, one thread, torch 2.13 CPU;
-``python benchmarks/bench_stacking.py --epochs-from <the seeds19 run's results.json>``, data seed 0)::
+Measured (2026-12-15 22:41 UTC, 2 cores shared with the lead's run, one thread, CPU seconds,
+torch 2.13 CPU; ``python benchmarks/bench_stacking.py --epochs-from <the seeds19 run's
+results.json>``, data seed 0, predictor seeds 0..S-1)::
 
     vmap over torch.gru: RuntimeError: Batching rule not implemented for aten::gru.input.
         We could not generate a fallback.                                  (S = 5 and 19)
-    | predictor        | S  | stacked as     | S separate (s/step) | stacked (s/step) | speed-up | out diff | grad diff |
-    | SAFE-MLP         | 5  | vmap           | 0.0343              | 0.0450           | 0.76x    | 6.0e-08  | 9.3e-08   |
-    | GRU predictor    | 5  | grouped cell   | 0.3792              | 0.2043           | 1.86x    | 6.0e-08  | 2.0e-07   |
-    | GRU, no-grad fwd | 5  | grouped cell   | 0.0620              | 0.0612           | 1.01x    |          |           |
-    | SAFE-MLP         | 19 | vmap           | 0.1449              | 0.2512           | 0.58x    | 6.0e-08  | 2.3e-07   |
-    | GRU predictor    | 19 | grouped cell   | 1.6278              | 0.5803           | 2.80x    | 6.0e-08  | 1.1e-07   |
-    | GRU, no-grad fwd | 19 | grouped cell   | 0.2407              | 0.2123           | 1.13x    |          |           |
+    | predictor        | S  | stacked as   | S separate (s/step) | stacked (s/step) | speed-up | out diff | grad diff |
+    | SAFE-MLP         | 5  | vmap         | 0.0356              | 0.0550           | 0.65x    | 6.0e-08  | 9.3e-08   |
+    | GRU predictor    | 5  | grouped cell | 0.3756              | 0.1835           | 2.05x    | 6.0e-08  | 2.0e-07   |
+    | GRU, no-grad fwd | 5  | grouped cell | 0.0601              | 0.0511           | 1.18x    |          |           |
+    | SAFE-MLP         | 19 | vmap         | 0.1306              | 0.2710           | 0.48x    | 6.0e-08  | 2.3e-07   |
+    | GRU predictor    | 19 | grouped cell | 1.5439              | 0.5680           | 2.72x    | 6.0e-08  | 1.1e-07   |
+    | GRU, no-grad fwd | 19 | grouped cell | 0.2332              | 0.1784           | 1.31x    |          |           |
     implied training speed-up (the stack runs until its last seed stops; seeds19 run's epochs):
-      RNN-BCE 1.36x (epochs mean 9.7, max 20), RNN-TDQC 2.41x (17.2 / 20), lambda0.5 2.22x,
-      lambda0.8 2.41x, categorical 1.86x
+      RNN-BCE 1.32x (epochs mean 9.7, max 20), RNN-TDQC 2.34x (17.2 / 20), lambda0.5 2.15x,
+      lambda0.8 2.34x, categorical 1.80x
+
+(An earlier run at 22:00 UTC, wall-clock, gave 1.86x / 2.80x for the grouped cell and 0.76x /
+0.58x for the MLP.)
 
 So: vmap cannot stack the GRU at all; stacking the MLP makes it slower (its per-seed work,
 8000 rows x 64 per layer, is not overhead bound; in a side check a hand-written ``baddbmm``
-over the seeds was as slow as vmap, no-grad forward 2.3x slower than S ``nn.Linear`` calls); the grouped GRU cell pays on the backward pass (the fused ``torch.gru``
-backward is per-time-step overhead bound at batch 16), not on no-grad passes (target network,
-validation), where the fused forward is as fast. Not integrated into the library: it would
-need a stacked ``fit_predictor`` (per-seed batches padded to one T, per-seed gradient
-clipping and early stopping with stopped seeds frozen, per-seed best states), a stacked TD
-loss (TorchRL's value estimators over a leading seed dimension), the LSTM's grouped cell,
-and a protocol that schedules one job per (method, seed group).
+over the seeds was as slow as vmap, its no-grad forward 2.3x slower than S ``nn.Linear``
+calls); the grouped GRU cell pays on the backward pass (the fused ``torch.gru`` backward is
+per-time-step overhead bound at batch 16), much less on no-grad passes (target network,
+validation: 1.2-1.3x), where the fused forward is already cheap.
+
+What it implies for ``experiment=seeds19`` (3544 job-seconds, 30 min on 2 cores; its GRU
+methods' evaluation jobs are 2333 of them): if forward+backward is ~60% of a GRU job's time
+and the no-grad passes ~20% (a cProfile of an RNN-TDQC job), a stacked epoch of 19 seeds
+costs about 0.6 / 2.7 + 0.2 / 1.3 + 0.2 = 0.57 of 19 separate ones. Stopped seeds dropped from
+the stack: 1.6-1.7x on those jobs (the ratio falls as the stack shrinks: 2.0x at S = 5),
+~900-1000 job-seconds saved, 30 -> ~22 min. Stopped seeds kept (frozen) until the last one
+stops: 0.57 x max / mean epochs, i.e. 1.5x for RNN-TDQC, 0.84x (slower) for RNN-BCE (mean 9.7
+of 20 epochs), ~500 job-seconds (14%) saved, 30 -> ~26 min. Not integrated into the
+library: it would need a stacked ``fit_predictor`` (per-seed batches padded to one T, per-seed
+gradient clipping, early stopping and best states, stopped seeds dropped from the stack), a
+stacked TD loss (TorchRL's value estimators over a leading seed dimension), the LSTM's grouped
+cell, a test that stacked and single training give the same numbers per seed, and a protocol
+that schedules one job per (method, seed group).
 """
 from __future__ import annotations
 
