@@ -56,6 +56,7 @@ _CONTRACT_KEYS = (
     ("next", "truncated"),
 )
 _DATASETS: dict[str, TensorDictBase] = {}
+_MIN_LENGTHS: dict[str, dict] = {}
 
 
 @dataclass(frozen=True)
@@ -134,6 +135,7 @@ class JobResult:
 def dataset_cache_clear() -> None:
     """Forgets the datasets this process has loaded."""
     _DATASETS.clear()
+    _MIN_LENGTHS.clear()
 
 
 def _dataset(path: str) -> TensorDictBase:
@@ -141,6 +143,14 @@ def _dataset(path: str) -> TensorDictBase:
     if path not in _DATASETS:
         _DATASETS[path] = load_dataset(path, validate=False)[0]
     return _DATASETS[path]
+
+
+def _dataset_min_lengths(path: str) -> dict:
+    """SAFE's T_k: each task's shortest rollout over the whole dataset, before the split (once per dataset)."""
+    if path not in _MIN_LENGTHS:
+        every = split_arrays(to_padded_episodes(_dataset(path).select(*_CONTRACT_KEYS).to_tensordict()))
+        _MIN_LENGTHS[path] = task_min_lengths(every["mask"], every["task_id"])
+    return _MIN_LENGTHS[path]
 
 
 def _keys_for(spec: MethodSpec) -> list:
@@ -242,11 +252,7 @@ def run_job(job: Job) -> JobResult:
     train, val = _padded(train_td, spec, num_tasks), _padded(split.val_seen, spec, num_tasks)
     val_arrays = split_arrays(val)
     conventions = evaluation_conventions(job.evaluation.get("conventions"))
-    min_length = None
-    if conventions["task_min_length"] == "dataset":
-        # SAFE's T_k: the task's shortest rollout over the whole dataset, before the split
-        every = split_arrays(_padded(_dataset(job.dataset), spec, num_tasks))
-        min_length = task_min_lengths(every["mask"], every["task_id"])
+    min_length = _dataset_min_lengths(job.dataset) if conventions["task_min_length"] == "dataset" else None
 
     training: dict[str, Any] = {}
     if spec.trained:

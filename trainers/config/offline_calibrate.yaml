@@ -29,9 +29,9 @@ methods:
   - SAFE-MLP-TDQC
   - RNN-BCE
   - RNN-TDQC
-  - RNN-TDQC-lambda0.5     # ablations of RNN-TDQC (reuse its tuned hyperparameters)
-  - RNN-TDQC-lambda0.8
-  - RNN-TDQC-categorical
+# The TD ablations of RNN-TDQC (RNN-TDQC-lambda0.5, -lambda0.8, -categorical; the paper has none)
+# are experiment=td_ablation: same seeds and frozen hyperparameters, so the same numbers as
+# listing them here, without their 3 minutes (5 seeds) / 12 minutes (19 seeds) in every run.
 
 seeds:
   tuning: [0]           # hyperparameter selection only (the paper: 2)
