@@ -236,6 +236,29 @@ def test_ray_launcher_gives_the_local_numbers(tmp_path):
     assert local["summary"]["brier_table"] == ray_run["summary"]["brier_table"]
 
 
+@pytest.mark.slow
+def test_ray_launcher_runs_the_paper_width_config_with_the_local_numbers(tmp_path):
+    """experiment=paper_widths as a cluster runs it, cut to one epoch, two seeds and three methods."""
+    pytest.importorskip("ray")
+    common = [*SYNTHETIC, "experiment=paper_widths", "logger=none", "progress=false",
+              "methods=[constant,SAFE-MLP-TDQC,RNN-TDQC]", "seeds.tuning=[0]", "seeds.eval=[1]",
+              "tuning.grid.lr=[0.001,0.003]", "train.epochs=1", "train.patience=1"]
+    local = offline_calibrate.run(compose_cfg(tmp_path / "local", *common, "launcher=local", "launcher.num_workers=1"))
+    ray_run = offline_calibrate.run(compose_cfg(tmp_path / "ray", *common, "launcher=ray", "launcher.num_cpus=2"))
+    # the paper's widths, batch and class weights reached the jobs
+    train = ray_run["config"]["train"]
+    assert train["model"] == {"rnn_hidden": 256, "safe_hidden": 256, "mlp_hidden": 256, "head_hidden": 512}
+    assert (train["batch_episodes"], train["class_weights"]) == (64, "balanced")
+    assert len(ray_run["jobs"]["tune"]) == 4 and len(ray_run["jobs"]["eval"]) == 3
+
+    def strip(job):
+        return {k: v for k, v in job.items() if k != "seconds"}
+
+    for phase in ("tune", "eval"):
+        assert [strip(j) for j in local["jobs"][phase]] == [strip(j) for j in ray_run["jobs"][phase]]
+    assert local["summary"]["brier_table"] == ray_run["summary"]["brier_table"]
+
+
 def test_local_worker_processes_give_the_in_process_numbers(tmp_path):
     common = [*SYNTHETIC, *[o for o in SMALL if not o.startswith("launcher.")], "logger=none",
               "methods=[running_avg_prob,SAFE-MLP-TDQC,RNN-BCE]", "seeds.tuning=[]", "seeds.eval=[1,2]"]

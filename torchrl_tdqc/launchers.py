@@ -61,7 +61,9 @@ class LocalLauncher:
     With one worker the jobs run one after the other with a bar over seeds, one over the
     seed's methods (and the jobs' own epoch bars); with more, a spawned ``multiprocessing``
     pool runs them side by side (one thread each) under a bar over jobs. The numbers are
-    the same either way: every job seeds itself.
+    the same either way: every job seeds itself. The pool starts at the first ``map`` and
+    serves every later one (the tuning and the evaluation phase: its workers keep the
+    datasets they loaded) until :meth:`close`.
 
     Keyword Args:
         num_workers (int): worker processes; 1 runs in this process. Defaults to 1.
@@ -79,6 +81,7 @@ class LocalLauncher:
             raise ValueError(f"launcher.num_workers={num_workers}; expected >= 1")
         self.num_workers = int(num_workers)
         self.progress = progress
+        self._pool: Any = None
 
     @property
     def in_process(self) -> bool:
@@ -87,9 +90,10 @@ class LocalLauncher:
     def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str) -> list[Any]:
         jobs = list(jobs)
         if not self.in_process and len(jobs) > 1:
-            with multiprocessing.get_context("spawn").Pool(min(self.num_workers, len(jobs))) as pool:
-                return _pool_map(pool, fn, jobs, progress=self.progress,
-                                 desc=f"{desc}: (seed, method) jobs on {self.num_workers} workers")
+            if self._pool is None:
+                self._pool = multiprocessing.get_context("spawn").Pool(self.num_workers)
+            return _pool_map(self._pool, fn, jobs, progress=self.progress,
+                             desc=f"{desc}: (seed, method) jobs on {self.num_workers} workers")
         seeds: list[Any] = []
         for job in jobs:
             if _seed_of(job) not in seeds:
@@ -105,7 +109,10 @@ class LocalLauncher:
         return [results[i] for i in range(len(jobs))]
 
     def close(self) -> None:
-        pass
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
 
 
 class RayLauncher:

@@ -24,9 +24,13 @@ import numpy as np
 
 from torchrl_tdqc.jobs import Job, JobResult, run_job
 from torchrl_tdqc.launchers import Launcher, LocalLauncher
-from torchrl_tdqc.methods import MethodSpec, selection_key, selection_metric
+from torchrl_tdqc.methods import METHODS, MethodSpec, selection_key, selection_metric
 
-__all__ = ["ProtocolResult", "run_protocol", "grid_points", "tuning_jobs", "select_hparams", "eval_jobs"]
+__all__ = ["ProtocolResult", "run_protocol", "grid_points", "tuning_jobs", "select_hparams", "eval_jobs", "longest_first"]
+
+# A job's cost relative to the others, by predictor (mt10, default widths: a GRU job ~20-30 s,
+# an LSTM ~10 s, an MLP ~8 s, an untrained scorer or a first-step reference ~1 s).
+_RELATIVE_COST = {"gru": 3.0, "lstm": 1.5, "mlp": 1.0}
 
 
 def grid_points(grid: Mapping[str, Sequence[Any]] | None) -> list[dict[str, Any]]:
@@ -133,6 +137,38 @@ def eval_jobs(
     return jobs
 
 
+def longest_first(jobs: Sequence[Job]) -> list[int]:
+    """The order in which a pool should start ``jobs``: the costliest predictors first.
+
+    Started in list order, the last seed's GRU jobs run alone at the end while the other
+    workers idle; started longest first, the cheap jobs fill the tail. Only the start order
+    changes: every job is a pure function of itself, so the numbers are the same.
+
+    Examples:
+        >>> from torchrl_tdqc.jobs import Job
+        >>> jobs = [Job(phase="eval", seed=1, method=m, hparams={}, dataset="d", split={}, train={}, evaluation={})
+        ...         for m in ("constant", "SAFE-MLP-TDQC", "RNN-TDQC", "SAFE-RNN")]
+        >>> longest_first(jobs)
+        [2, 3, 1, 0]
+    """
+    def cost(job: Job) -> float:
+        spec = METHODS[job.method]
+        return _RELATIVE_COST.get(spec.predictor, 0.1) if spec.trained else 0.1
+
+    return sorted(range(len(jobs)), key=lambda i: -cost(jobs[i]))
+
+
+def _map_longest_first(launcher: Launcher, jobs: Sequence[Job], *, desc: str) -> list[JobResult]:
+    """``launcher.map(run_job, jobs)`` started longest first on a pool; results in ``jobs``' order."""
+    if launcher.in_process:
+        return launcher.map(run_job, jobs, desc=desc)
+    order = longest_first(jobs)
+    results: list[Any] = [None] * len(jobs)
+    for index, result in zip(order, launcher.map(run_job, [jobs[i] for i in order], desc=desc)):
+        results[index] = result
+    return results
+
+
 @dataclass
 class ProtocolResult:
     """What :func:`run_protocol` returns.
@@ -213,10 +249,10 @@ def run_protocol(
     )
     tune_results = []
     if grid is not None and len(tuning_seeds):
-        tune_results = launcher.map(run_job, tuning_jobs(specs, tuning_seeds, grid, **common), desc="tuning")
+        tune_results = _map_longest_first(launcher, tuning_jobs(specs, tuning_seeds, grid, **common), desc="tuning")
     hparams, table = select_hparams(specs, tune_results, default={"lr": float(train["lr"])},
                                     select_by=train.get("select_by"))
     jobs = eval_jobs(specs, eval_seeds, hparams, failed_fractions=failed_fractions, failed_methods=failed_methods,
                      **common)
-    results = launcher.map(run_job, jobs, desc="evaluation")
+    results = _map_longest_first(launcher, jobs, desc="evaluation")
     return ProtocolResult(hparams=hparams, tuning_table=table, tune_results=tune_results, eval_results=results)

@@ -1,4 +1,4 @@
-# python trainers/offline_calibrate.py [experiment=default|paper|ci|failed_fraction|cross_suite|ece] [key=value ...]
+# python trainers/offline_calibrate.py [experiment=default|seeds19|paper_widths|ci|failed_fraction|cross_suite|td_ablation] [key=value ...]
 #
 # The paper's calibration experiment (its Tables 1-2, Brier-by-quantile, ROC-AUC-vs-Brier and
 # conformal TPR/FPR figures) on the MetaWorld benchmark. Protocol (torchrl_tdqc.protocol):

@@ -2,9 +2,9 @@
 # The paper's seed protocol at the default (workstation) widths:
 #   python trainers/offline_calibrate.py experiment=seeds19
 # 2 tuning + 19 evaluation seeds, everything else as the default run (mt10, hidden 32/64,
-# at most 20 epochs, patience 5). Measured cost: 1962 s on 2 CPU cores for its 332 jobs
-# (including 2.5 minutes of data), on the code before early stopping computed only its
-# selection metric (which makes each job about 1.1x faster on mt10: benchmarks/bench_protocol.py).
+# at most 20 epochs, patience 5; the 13 methods and 2 references of the default list). Measured
+# cost: 17 min 19 s on 2 CPU cores for its 313 jobs with the dataset cached (2029 job-seconds over
+# 2 workers). The TD ablations add 12.5 minutes: experiment=td_ablation with these seeds.
 # The paper's widths and epochs are experiment=paper_widths (a Ray cluster job).
 seeds:
   tuning: [0, 1]
