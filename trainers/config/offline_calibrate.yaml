@@ -1,4 +1,4 @@
-# python trainers/offline_calibrate.py [experiment=default|paper|ci|failed_fraction|cross_suite|ece] [key=value ...]
+# python trainers/offline_calibrate.py [experiment=default|seeds19|paper_widths|ci|failed_fraction|cross_suite|td_ablation] [key=value ...]
 #
 # The paper's calibration experiment (its Tables 1-2, Brier-by-quantile, ROC-AUC-vs-Brier and
 # conformal TPR/FPR figures) on the MetaWorld benchmark. Protocol (torchrl_tdqc.protocol):
@@ -29,9 +29,9 @@ methods:
   - SAFE-MLP-TDQC
   - RNN-BCE
   - RNN-TDQC
-  - RNN-TDQC-lambda0.5     # ablations of RNN-TDQC (reuse its tuned hyperparameters)
-  - RNN-TDQC-lambda0.8
-  - RNN-TDQC-categorical
+# The TD ablations of RNN-TDQC (RNN-TDQC-lambda0.5, -lambda0.8, -categorical; the paper has none)
+# are experiment=td_ablation: same seeds and frozen hyperparameters, so the same numbers as
+# listing them here, without their 3 minutes (5 seeds) / 12 minutes (19 seeds) in every run.
 
 seeds:
   tuning: [0]           # hyperparameter selection only (the paper: 2)
