@@ -43,47 +43,46 @@ dataset, the report, Ray's start-up and scheduling, two workers sharing a memory
 Data (default): ``HiddenProgressTask(horizons=(500,) * 4, abandon_lost=False)``: successes end
 early, failures run the full 500 steps, as MetaWorld rollouts do.
 
-Measured (2026-12-15, 2 cores shared with the lead's runs, one thread, CPU seconds), with the
-defaults (synthetic data, ``python benchmarks/bench_protocol.py``): 174 s in all (2 min 48 s of
-CPU)::
+Measured (2026-12-15, 2 cores shared with the lead's runs, one thread, CPU seconds; configs of
+main at c521266: the default method list without the TD ablations), with the defaults
+(synthetic data, ``python benchmarks/bench_protocol.py``): 121 s in all (1 min 56 s of CPU)::
 
     6 jobs (seeds 1,2 x RNN-TDQC,RNN-BCE,SAFE-MLP), 5 epochs each, one thread
-          selection only:   14.84 jobs/min (24.3 s)
-      full split metrics:   13.67 jobs/min (26.3 s)
-    speed-up of a job: 1.09x; same stopping epochs and per-epoch validation numbers: True
-    | config       | jobs (tune + eval) | epochs per learned job | job-seconds | 2 cores | 64-core Ray |
-    | default      | 104 (14 + 90)      | the sample's epochs run | 357        | 3.0 min | 0.5 min     |
-    | seeds19      | 370 (28 + 342)     | the sample's epochs run | 1250       | 10.4 min| 0.5 min     |
-    | paper_widths | 398 (56 + 342)     | 31 (patience + 1)       | 26171      | 3.6 h   | 8.2 min     |
-    | paper_widths | 398 (56 + 342)     | 300 (the cap)           | 249475     | 34.6 h  | 1.3 h       |
+          selection only:   16.76 jobs/min (21.5 s)
+      full split metrics:   14.78 jobs/min (24.4 s)
+    speed-up of a job: 1.13x; same stopping epochs and per-epoch validation numbers: True
+    | config       | jobs (tune + eval) | epochs per learned job  | job-seconds | 2 cores | 64-core Ray |
+    | default      | 89 (14 + 75)       | the sample's epochs run | 221         | 1.8 min | 0.5 min     |
+    | seeds19      | 313 (28 + 285)     | the sample's epochs run | 734         | 6.1 min | 0.5 min     |
+    | paper_widths | 341 (56 + 285)     | 31 (patience + 1)       | 17056       | 2.4 h   | 5.8 min     |
+    | paper_widths | 341 (56 + 285)     | 300 (the cap)           | 161895      | 22.5 h  | 55.5 min    |
 
-(the synthetic task's sample jobs stop early: 5-20 epochs). On the cached mt10 dataset,
-``--dataset $TORCHRL_TDQC_HOME/datasets/mt10-all-ep50-seed0-max500-... --skip-selection
---epochs-from <the seeds19 run's results.json>`` (130 s)::
+(the synthetic task's sample jobs stop early: 5-20 epochs, and it has fewer training episodes
+than mt10). On the cached mt10 dataset, ``--dataset
+$TORCHRL_TDQC_HOME/datasets/mt10-all-ep50-seed0-max500-... --skip-selection --epochs-from
+<the seeds19 run's results.json>`` (85 s)::
 
-    | method               | default: s/epoch | overhead s | epochs (projected) | paper: s/epoch | overhead s |
-    | SAFE-RNN             | 0.68             | 0.50       | 17.5               | 6.32           | 3.16       |
-    | SAFE-RNN-TDQC        | 0.41             | 0.46       | 19.5               | 6.82           | 3.14       |
-    | SAFE-MLP             | 0.15             | 0.45       | 10.5               | 0.89           | 0.98       |
-    | SAFE-MLP-BCE         | 0.50             | 0.63       | 16.5               | 1.30           | 0.97       |
-    | SAFE-MLP-TDQC        | 0.24             | 0.44       | 18.4               | 1.24           | 1.29       |
-    | RNN-BCE              | 1.62             | 0.52       | 9.7                | 8.51           | 4.16       |
-    | RNN-TDQC             | 1.36             | 0.51       | 17.2               | 8.16           | 3.90       |
-    | RNN-TDQC-lambda0.5   | 1.63             | 0.50       | 15.8               | 7.80           | 3.67       |
-    | RNN-TDQC-lambda0.8   | 1.61             | 0.53       | 17.2               | 7.97           | 3.43       |
-    | RNN-TDQC-categorical | 1.54             | 0.56       | 13.3               | 7.26           | 3.52       |
-    (untrained methods: 0.3 s a job; first_step_logistic 3.2-3.6 s, first_step_forest 3.5-4.0 s)
+    | method        | default: s/epoch | overhead s | epochs (projected) | paper: s/epoch | overhead s |
+    | SAFE-RNN      | 0.82             | 0.49       | 17.5               | 6.09           | 2.97       |
+    | SAFE-RNN-TDQC | 0.43             | 0.46       | 19.5               | 6.56           | 3.09       |
+    | SAFE-MLP      | 0.14             | 0.40       | 10.5               | 0.90           | 0.99       |
+    | SAFE-MLP-BCE  | 0.50             | 0.43       | 16.5               | 1.34           | 1.03       |
+    | SAFE-MLP-TDQC | 0.25             | 0.41       | 18.4               | 1.21           | 1.22       |
+    | RNN-BCE       | 1.81             | 0.51       | 9.7                | 8.54           | 4.14       |
+    | RNN-TDQC      | 1.53             | 0.56       | 17.2               | 8.63           | 3.77       |
+    (untrained methods: 0.3 s a job; first_step_logistic 3.6 s, first_step_forest 3.5 s)
     | config       | jobs (tune + eval) | epochs per learned job | job-seconds | 2 cores  | 64-core Ray |
-    | default      | 104 (14 + 90)      | mean epochs run        | 987         | 8.2 min  | 1.0 min     |
-    | seeds19      | 370 (28 + 342)     | mean epochs run        | 3426        | 28.5 min | 1.3 min     |
-    | paper_widths | 398 (56 + 342)     | 31 (patience + 1)      | 42228       | 5.9 h    | 13.3 min    |
-    | paper_widths | 398 (56 + 342)     | 300 (the cap)          | 401285      | 55.7 h   | 2.1 h       |
+    | default      | 89 (14 + 75)       | mean epochs run        | 665         | 5.5 min  | 1.0 min     |
+    | seeds19      | 313 (28 + 285)     | mean epochs run        | 2168        | 18.1 min | 1.0 min     |
+    | paper_widths | 341 (56 + 285)     | 31 (patience + 1)      | 28483       | 4.0 h    | 9.8 min     |
+    | paper_widths | 341 (56 + 285)     | 300 (the cap)          | 270104      | 37.5 h   | 1.5 h       |
 
-Against the runs on the same machine: the default run measured 988 job-seconds (510 s wall
-for the protocol), ``experiment=seeds19`` 3544 job-seconds (30 min). A paper-width recurrent
-job costs 3-4.5 minutes at 31 epochs and 32-43 minutes at 300 on one core (LSTM-256 /
-GRU-256); on 64 cores the 300-epoch run is bound by the longest job of each phase (tuning,
-then evaluation).
+Against the run on the same machine: ``experiment=seeds19`` measured 2029 job-seconds, 17 min
+19 s (the projection is 7% high: some samples shared the cores; an earlier run of this
+script, with the TD ablations still in the list, projected 3426 job-seconds for the 3544
+measured). A paper-width recurrent job costs 3-4.5 minutes at 31 epochs and 30-43 minutes at
+300 on one core (LSTM-256 / GRU-256); on 64 cores the 300-epoch run is bound by the longest
+job of each phase (tuning, then evaluation: 2 x ~43 min).
 """
 from __future__ import annotations
 

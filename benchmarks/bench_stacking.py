@@ -40,7 +40,7 @@ results.json>``, data seed 0, predictor seeds 0..S-1)::
     | SAFE-MLP         | 19 | vmap         | 0.1306              | 0.2710           | 0.48x    | 6.0e-08  | 2.3e-07   |
     | GRU predictor    | 19 | grouped cell | 1.5439              | 0.5680           | 2.72x    | 6.0e-08  | 1.1e-07   |
     | GRU, no-grad fwd | 19 | grouped cell | 0.2332              | 0.1784           | 1.31x    |          |           |
-    implied training speed-up (the stack runs until its last seed stops; seeds19 run's epochs):
+    implied forward+backward speed-up (the stack runs until its last seed stops; seeds19 epochs):
       RNN-BCE 1.32x (epochs mean 9.7, max 20), RNN-TDQC 2.34x (17.2 / 20), lambda0.5 2.15x,
       lambda0.8 2.34x, categorical 1.80x
 
@@ -54,15 +54,18 @@ calls); the grouped GRU cell pays on the backward pass (the fused ``torch.gru`` 
 per-time-step overhead bound at batch 16), much less on no-grad passes (target network,
 validation: 1.2-1.3x), where the fused forward is already cheap.
 
-What it implies for ``experiment=seeds19`` (3544 job-seconds, 30 min on 2 cores; its GRU
-methods' evaluation jobs are 2333 of them): if forward+backward is ~60% of a GRU job's time
-and the no-grad passes ~20% (a cProfile of an RNN-TDQC job), a stacked epoch of 19 seeds
-costs about 0.6 / 2.7 + 0.2 / 1.3 + 0.2 = 0.57 of 19 separate ones. Stopped seeds dropped from
-the stack: 1.6-1.7x on those jobs (the ratio falls as the stack shrinks: 2.0x at S = 5),
-~900-1000 job-seconds saved, 30 -> ~22 min. Stopped seeds kept (frozen) until the last one
-stops: 0.57 x max / mean epochs, i.e. 1.5x for RNN-TDQC, 0.84x (slower) for RNN-BCE (mean 9.7
-of 20 epochs), ~500 job-seconds (14%) saved, 30 -> ~26 min. Not integrated into the
-library: it would need a stacked ``fit_predictor`` (per-seed batches padded to one T, per-seed
+What it implies for ``experiment=seeds19`` (main at c521266: 2029 job-seconds, 17 min 19 s on
+2 cores; its two GRU methods' evaluation jobs are 817 of them): if forward+backward is ~60% of
+a GRU job's time and the no-grad passes ~20% (a cProfile of an RNN-TDQC job), a stacked epoch
+of 19 seeds costs about 0.6 / 2.7 + 0.2 / 1.3 + 0.2 = 0.57 of 19 separate ones. Stopped seeds
+dropped from the stack: 1.6-1.7x on those jobs (the ratio falls as the stack shrinks: 2.0x at
+S = 5), ~300-340 job-seconds saved, 17.3 -> ~14.5 min. Stopped seeds kept (frozen) until the
+last one stops: 0.57 x max / mean epochs, i.e. 1.5x for RNN-TDQC, 0.84x (slower) for RNN-BCE
+(mean 9.7 of 20 epochs), ~105 job-seconds (5%) saved. (With the three TD ablations, which use
+the same GRU, the earlier 3544-job-second run had 2333 GRU job-seconds: ~1000 saved, 30 -> ~22
+min.) SAFE-RNN's LSTM (420 job-seconds) would need a grouped LSTM cell, not measured here.
+
+Not integrated into the library: it would need a stacked ``fit_predictor`` (per-seed batches padded to one T, per-seed
 gradient clipping, early stopping and best states, stopped seeds dropped from the stack), a
 stacked TD loss (TorchRL's value estimators over a leading seed dimension), the LSTM's grouped
 cell, a test that stacked and single training give the same numbers per seed, and a protocol
