@@ -369,7 +369,7 @@ def implied_speedup(path: str, ratios: dict[int, float]) -> None:
     import json
 
     jobs = json.loads(open(path).read())["jobs"]["eval"]
-    print(f"\nimplied training speed-up of the grouped GRU cell on {path} (eval seeds, per method):")
+    print(f"\nimplied forward+backward speed-up of the grouped GRU cell on {path} (eval seeds, per method):")
     for method in dict.fromkeys(j["method"] for j in jobs):
         if METHODS[method].predictor != "gru":
             continue
