@@ -3,10 +3,12 @@
 #   python trainers/offline_calibrate.py experiment=paper_widths launcher=ray launcher.address=auto
 # 2 tuning + 19 evaluation seeds, a 4-point learning-rate grid, GRU/LSTM 256, MLP 256, head 512,
 # up to 300 epochs (patience 30), 64 whole episodes per gradient step, balanced class weights.
-# Projected cost (not run here): one GRU-256 gradient step on 64 whole mt10 episodes takes ~1.2 s
-# on 2 CPU cores, so each recurrent (seed, method) job costs minutes to tens of minutes and the
-# ~170 recurrent jobs of the protocol on the order of 10+ hours on a 2-core workstation; with
-# launcher.num_cpus_per_job=1, about that divided by the cluster's free cores.
+# Projected cost (python benchmarks/bench_protocol.py --dataset <the mt10 dataset> --epochs-from
+# <a seeds19 results.json>: one timed epoch per method, one CPU per job): 341 jobs (56 tuning +
+# 285 evaluation); a GRU-256 epoch on mt10 takes ~8.5 s, an LSTM-256 epoch ~6.5 s, an MLP-256
+# epoch ~1 s, so 28k-270k CPU-seconds between every job stopping at patience + 1 = 31 epochs and
+# every job running to the 300-epoch cap: 4-37.5 hours on 2 cores, 10 minutes to 1.5 hours on a
+# 64-core Ray cluster (there bound by the longest job of each phase, ~43 min at 300 epochs).
 # The 19-seed protocol at the default widths, which a workstation runs, is experiment=seeds19.
 seeds:
   tuning: [0, 1]
