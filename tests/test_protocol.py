@@ -139,3 +139,42 @@ def test_evaluation_conventions_reach_every_job(dataset):
         evaluation_conventions({"time_index": "SAFE"})
     with pytest.raises(ValueError, match="unknown keys"):
         evaluation_conventions({"min_length": "dataset"})
+
+
+def _worker_pid(_: int) -> int:
+    import os
+    import time
+
+    time.sleep(0.05)  # long enough that both workers take jobs
+    return os.getpid()
+
+
+def test_local_pool_serves_every_map_until_closed():
+    """The tuning and the evaluation phase run on one pool: no second start, no reloaded datasets."""
+    import os
+
+    from torchrl_tdqc.launchers import LocalLauncher
+
+    launcher = LocalLauncher(num_workers=2, progress=False)
+    try:
+        first = launcher.map(_worker_pid, range(8), desc="first")
+        second = launcher.map(_worker_pid, range(8), desc="second")
+    finally:
+        launcher.close()
+    pids = set(first) | set(second)
+    assert os.getpid() not in pids and len(pids) <= 2  # a second pool would bring new processes
+    for pid in pids:  # close() stopped them
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
+def test_longest_first_starts_gru_jobs_before_cheap_ones_and_keeps_ties_in_order():
+    from torchrl_tdqc.jobs import Job
+    from torchrl_tdqc.protocol import longest_first
+
+    methods = ["constant", "RNN-BCE", "SAFE-MLP", "first_step_forest", "SAFE-RNN", "RNN-TDQC", "max_prob"]
+    jobs = [Job(phase="eval", seed=1, method=m, hparams={}, dataset="d", split={}, train={}, evaluation={})
+            for m in methods]
+    order = [methods[i] for i in longest_first(jobs)]
+    assert order == ["RNN-BCE", "RNN-TDQC", "SAFE-RNN", "SAFE-MLP", "constant", "first_step_forest", "max_prob"]
+    assert sorted(longest_first(jobs)) == list(range(len(jobs)))
