@@ -151,11 +151,8 @@ def longest_first(jobs: Sequence[Job]) -> list[int]:
         >>> longest_first(jobs)
         [2, 3, 1, 0]
     """
-    def cost(job: Job) -> float:
-        spec = METHODS[job.method]
-        return _RELATIVE_COST.get(spec.predictor, 0.1) if spec.trained else 0.1
-
-    return sorted(range(len(jobs)), key=lambda i: -cost(jobs[i]))
+    # untrained methods have no predictor: they get the cheap default
+    return sorted(range(len(jobs)), key=lambda i: -_RELATIVE_COST.get(METHODS[jobs[i].method].predictor, 0.1))
 
 
 def _map_longest_first(launcher: Launcher, jobs: Sequence[Job], *, desc: str) -> list[JobResult]:
