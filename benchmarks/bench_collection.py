@@ -5,7 +5,10 @@
 (a) the raw gymnasium MetaWorld env, actions from the scripted expert (clipped);
 (b) the TorchRL env (envs.factory.make_env) driven by TokenPolicy, one process;
 (c) a MultiSyncCollector over two worker processes running (b)'s env and policy;
-    timed from its first batch (worker start-up is reported separately).
+    timed from its first batch (worker start-up is reported separately), as envs.rollouts
+    builds it (``device="cpu"``: policy and env share the device, so no step casts its data),
+    and (c0) the same without a device (the collector then moves every step's data to the
+    env's device and back: two TensorDict copies per step).
 All three use terminate_on_success=False and 500-step episodes, auto-reset, the same task.
 Numbers from one run on this machine (2 shared cores): compare ratios, not absolutes.
 """
@@ -46,7 +49,7 @@ def torchrl_env_steps_per_s(task: str, steps: int, policy) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def collector_steps_per_s(task: str, steps: int, policy, workers: int = 2) -> tuple[float, float]:
+def collector_steps_per_s(task: str, steps: int, policy, workers: int = 2, device: str | None = "cpu") -> tuple[float, float]:
     from torchrl.collectors import MultiSyncCollector
     from torchrl.envs.utils import ExplorationType
 
@@ -61,6 +64,7 @@ def collector_steps_per_s(task: str, steps: int, policy, workers: int = 2) -> tu
         total_frames=steps + frames_per_batch,
         num_threads=1,
         exploration_type=ExplorationType.DETERMINISTIC,  # greedy, as envs.rollouts collects
+        device=device,
     )
     iterator = iter(collector)
     next(iterator)
@@ -85,15 +89,18 @@ def main() -> None:
     raw = raw_env_steps_per_s(args.task, args.steps)
     single = torchrl_env_steps_per_s(args.task, args.steps, policy)
     multi, startup = collector_steps_per_s(args.task, args.steps, policy)
+    multi_cast, _ = collector_steps_per_s(args.task, args.steps, policy, device=None)
     print(f"task {args.task}, {args.steps} steps each, torch threads 1")
     print(f"{'setting':<44}{'steps/s':>10}{'ratio to (a)':>14}")
     for name, rate in (
         ("(a) raw MetaWorld env + scripted expert", raw),
         ("(b) TorchRL env + TokenPolicy, 1 process", single),
         ("(c) MultiSyncCollector, 2 workers", multi),
+        ("(c0) as (c), no collector device", multi_cast),
     ):
         print(f"{name:<44}{rate:>10.0f}{rate / raw:>14.2f}")
     print(f"(c) worker start-up before the first batch: {startup:.1f} s")
+    print(f"(c) / (c0), the device setting alone: {multi / multi_cast:.2f}x")
 
 
 if __name__ == "__main__":
