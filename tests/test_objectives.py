@@ -418,3 +418,75 @@ def test_fit_predictor_is_deterministic_restores_best_and_stops_early():
         torch.testing.assert_close(value, result.best_state[key])
     with pytest.raises(ValueError, match="train_padded"):
         fit_predictor(net, TDQCLoss(net), train[0], val)
+
+
+def _torchrl_monte_carlo(estimator_cls, batch, next_value, gamma=1.0, **kwargs):
+    """TorchRL's own estimator on the loss's padded inputs, with any next values (they must not matter)."""
+    mask = batch["mask"]
+    pad = ~mask.unsqueeze(-1)
+    lengths = mask.sum(-1)
+    row_end = (torch.arange(mask.shape[1]) == (lengths - 1).unsqueeze(-1)).unsqueeze(-1)
+    reward = torch.where(pad, 0.0, batch["next", "reward"])
+    terminated = batch["next", "terminated"] | pad
+    done = batch["next", "done"] | pad | row_end | terminated
+    estimator = estimator_cls(gamma=gamma, value_network=None, deactivate_vmap=True, **kwargs)
+    td = TensorDict({("next", "reward"): reward, ("next", "done"): done, ("next", "terminated"): terminated},
+                    mask.shape)
+    with torch.no_grad():
+        out = estimator.value_estimate(td, next_value=torch.where(terminated, 0.0, next_value))
+    return torch.where(pad, 0.0, out)
+
+
+@pytest.mark.parametrize("estimator, kwargs", [(ValueEstimators.TD1, {}),
+                                               (ValueEstimators.TDLambda, {"lmbda": 1.0, "vectorized": False})])
+def test_monte_carlo_targets_are_torchrl_estimators_bit_for_bit_without_a_target_pass(estimator, kwargs):
+    """TD(1) and TD(lambda = 1) at gamma = 1 skip the next-value pass and sum the rewards to come:
+    the same bits as TorchRL's TD1 and TD(lambda) estimators given arbitrary next values."""
+    from torchrl.objectives.value import TD1Estimator, TDLambdaEstimator
+
+    generator = torch.Generator().manual_seed(0)
+    lengths = [500, 37, 1, 260, 499, 12]
+    eps = [TensorDict({"logit_x": torch.randn(n, 1, generator=generator), "task_id": torch.zeros(n, dtype=torch.long)},
+                      [n]) for n in lengths]
+    batch = to_padded_episodes(build_dataset(eps, labels=[1, 0, 1, 1, 0, 0]))
+    net = identity_value_net()
+    calls = []
+    net.register_forward_hook(lambda *args: calls.append(1))
+    loss = TDQCLoss(net, loss_function="bce", class_weights=None, delay_value=False)
+    loss.make_value_estimator(estimator, **kwargs)
+    ours = loss.value_targets(batch)
+    assert calls == []  # no bootstrapped value was computed
+    noise = torch.rand(batch["mask"].shape + (1,), generator=generator)
+    for cls, extra in ((TD1Estimator, {}), (TDLambdaEstimator, {"lmbda": 1.0, "vectorized": False})):
+        assert torch.equal(ours, _torchrl_monte_carlo(cls, batch, noise, **extra))
+    # the label on every real step of its episode, 0 on padding
+    expected = batch["success"] * batch["mask"].unsqueeze(-1)
+    assert torch.equal(ours, expected)
+
+    # rewards on many steps (not the contract's, still Monte-Carlo): the sum still to come, as TorchRL's
+    dense = batch.clone()
+    dense["next", "reward"] = torch.rand(dense["next", "reward"].shape, generator=generator) / 500
+    torch.testing.assert_close(loss.value_targets(dense), _torchrl_monte_carlo(TD1Estimator, dense, noise),
+                               rtol=1e-6, atol=1e-6)
+
+
+def test_monte_carlo_with_discount_or_a_mid_row_reset_uses_torchrl_estimator():
+    """Off the plain undiscounted path the loss hands the targets to TorchRL's estimator (still no target pass)."""
+    from torchrl.objectives.value import TD1Estimator
+
+    batch = three_episodes()
+    loss = TDQCLoss(identity_value_net(), class_weights=None, delay_value=False)
+    loss.make_value_estimator(ValueEstimators.TD1, gamma=0.9)
+    noise = torch.rand(batch["mask"].shape + (1,))
+    expected = _torchrl_monte_carlo(TD1Estimator, batch, noise, gamma=0.9)
+    assert torch.equal(loss.value_targets(batch), expected)
+    assert expected[0, 0, 0] == pytest.approx(0.9 ** 3)  # episode 0: 4 steps, label 1 at the end
+
+    # a row that ends an episode at step 1 and goes on: the return restarts there, as TorchRL's does
+    loss.make_value_estimator(ValueEstimators.TD1, gamma=1.0)
+    reset = three_episodes()
+    reset["next", "done"][0, 1] = True
+    reset["next", "terminated"][0, 1] = True
+    expected = _torchrl_monte_carlo(TD1Estimator, reset, noise)
+    assert torch.equal(loss.value_targets(reset), expected)
+    assert expected[0, :, 0].tolist() == [0.0, 0.0, 1.0, 1.0]

@@ -302,8 +302,9 @@ def build_loss(spec: MethodSpec, predictor: torch.nn.Module, *, class_weights: s
 
     The Monte-Carlo target (``estimator="td1"``, the BCE baselines) is TorchRL's TD(lambda)
     estimator at lambda = 1: every episode ends terminated, so it equals the TD(1) return
-    bit for bit, and the recursion is about 8x faster than the vectorised O(T^2) estimators
-    at T = 500. It needs no target network.
+    bit for bit. It needs no target network, and ``TDQCLoss`` computes it without one: at
+    gamma = 1 on whole episodes it is the reverse cumulative sum of the rewards, the same
+    bits as the estimator's recursion (tests/test_objectives.py), with no next-value pass.
     """
     if spec.loss == "safe_cumulative":
         return SafeCumulativeLoss(predictor, class_weights=class_weights)

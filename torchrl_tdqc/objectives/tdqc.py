@@ -71,6 +71,24 @@ def _check_gamma_lmbda(gamma, lmbda) -> None:
             raise ValueError(f"TDQCLoss.make_value_estimator: {name}={value}; expected a float in {interval}")
 
 
+def _scalar(value) -> float | None:
+    if isinstance(value, torch.Tensor):
+        return float(value) if value.numel() == 1 else None
+    return None if value is None else float(value)
+
+
+def _is_monte_carlo(estimator: ValueEstimatorBase) -> bool:
+    """TD(1), or TD(lambda) with one lambda equal to 1 (the BCE baselines' target)."""
+    if isinstance(estimator, TD1Estimator):
+        return True
+    return isinstance(estimator, TDLambdaEstimator) and _scalar(getattr(estimator, "lmbda", None)) == 1.0
+
+
+def _is_plain_return(estimator: ValueEstimatorBase) -> bool:
+    """gamma = 1 and the rewards used as they are (no ``average_rewards`` standardisation)."""
+    return _scalar(getattr(estimator, "gamma", None)) == 1.0 and not getattr(estimator, "average_rewards", False)
+
+
 class TDQCLoss(LossModule):
     """Regresses P(success | history) on temporal-difference targets of a sparse terminal reward.
 
@@ -89,7 +107,11 @@ class TDQCLoss(LossModule):
     ``("next", <obs>)`` where present. They are passed to the estimator as ``next_value``
     and zeroed where terminated or padded; padding gets reward 0 and ``done = True``, so no
     target crosses an episode end or reads padding, and padded steps contribute exactly
-    nothing (``torch.where``, not multiplication).
+    nothing (``torch.where``, not multiplication). A Monte-Carlo target (``TD1``, or
+    ``TDLambda`` at ``lmbda = 1``) on rows that all end terminated reads no bootstrapped
+    value, so the target network is not run; at ``gamma = 1`` with no reset inside a row
+    it is the sum of the rewards still to come (a reverse cumulative sum: the estimator's
+    numbers, without its step-by-step recursion).
 
     Args:
         value_network (TensorDictModule): a success predictor writing ``"state_value"``
@@ -474,22 +496,32 @@ class TDQCLoss(LossModule):
         terminated = nxt(self.tensor_keys.terminated) | pad
         done = nxt(self.tensor_keys.done) | pad | row_end.unsqueeze(-1) | terminated
         estimator = self.value_estimator
-        if isinstance(estimator, TD1Estimator) and bool(terminated[row_end.unsqueeze(-1)].all()):
-            next_value = torch.zeros_like(reward)  # Monte-Carlo: nothing is bootstrapped
-        else:
-            next_value = self._next_values(tensordict, net_in, mask, row_end).reshape(batch, time, 1)
-        next_value = torch.where(terminated, torch.zeros_like(next_value), next_value.to(reward.dtype))
-        estimator_in = TensorDict(
-            {
-                ("next", self.tensor_keys.reward): reward,
-                ("next", self.tensor_keys.done): done,
-                ("next", self.tensor_keys.terminated): terminated,
-            },
-            [batch, time],
-        )
-        with torch.no_grad():
-            target = estimator.value_estimate(estimator_in, next_value=next_value).reshape(batch, time, 1)
         real = mask.unsqueeze(-1)
+        # Monte-Carlo (TD(1), or TD(lambda) at lambda = 1) on rows that all end terminated never
+        # reads a bootstrapped value: the estimator weighs it by 1 - lambda = 0 and zeroes it at
+        # every done step, so the target network's pass is skipped (the targets are the same bits)
+        monte_carlo = _is_monte_carlo(estimator) and bool(terminated[row_end.unsqueeze(-1)].all())
+        if monte_carlo and _is_plain_return(estimator) and not bool((done & ~row_end.unsqueeze(-1) & real).any()):
+            # ... and undiscounted, with no reset inside a row, the return is the sum of the rewards
+            # still to come: a reverse cumulative sum, what the estimator's O(T) Python recursion
+            # computes (r_t + G_{t+1}); exact for the contract's 0/1 terminal reward
+            target = reward.flip(1).cumsum(1).flip(1)
+        else:
+            if monte_carlo:
+                next_value = torch.zeros_like(reward)
+            else:
+                next_value = self._next_values(tensordict, net_in, mask, row_end).reshape(batch, time, 1)
+            next_value = torch.where(terminated, torch.zeros_like(next_value), next_value.to(reward.dtype))
+            estimator_in = TensorDict(
+                {
+                    ("next", self.tensor_keys.reward): reward,
+                    ("next", self.tensor_keys.done): done,
+                    ("next", self.tensor_keys.terminated): terminated,
+                },
+                [batch, time],
+            )
+            with torch.no_grad():
+                target = estimator.value_estimate(estimator_in, next_value=next_value).reshape(batch, time, 1)
         bad = (~torch.isfinite(target) | (target < -1e-4) | (target > 1 + 1e-4)) & real
         if bad.any():
             found = float(target[bad][0])
