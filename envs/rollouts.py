@@ -35,7 +35,7 @@ from envs.factory import MAX_STEPS, EpisodeSpec, make_schedule_env, variation_se
 from envs.policy import TokenPolicy
 from envs.suites import suite_tasks
 
-__all__ = ["episode_plan", "deal_shares", "collect_episodes", "collect_dataset", "success_table", "check_vla_schema"]
+__all__ = ["episode_plan", "collect_episodes", "collect_dataset", "success_table", "check_vla_schema"]
 
 # Entries of a collector's output that the dataset does not keep: the state-level done
 # flags (always False at an observation), the collector's bookkeeping and the VLA's full
@@ -88,27 +88,6 @@ def episode_plan(suite: str, tasks: Sequence[str] | None, num_episodes: int, see
     ]
 
 
-def deal_shares(plan: Sequence[EpisodeSpec], num_workers: int) -> list[list[EpisodeSpec]]:
-    """The workers' shares of ``plan``, dealt in snake order (0, 1, ..., W-1, W-1, ..., 0, 0, 1, ...).
-
-    Dealt in plain rotation, an interleaved plan of an even number of tasks gives each of two
-    workers whole tasks (worker 0 the even ones), so one plays far more steps than the other
-    (on mt10: 61,911 against 48,480) and the collection waits for it. Snake order gives every
-    worker episodes of every task (52,643 against 57,748). An episode does not depend on the
-    worker that plays it, so the dataset is the same.
-
-    Examples:
-        >>> plan = episode_plan("mt10", ["reach-v3", "push-v3"], 3, seed=0)
-        >>> [[spec.episode for spec in share] for share in deal_shares(plan, 2)]
-        [[0, 4, 2], [3, 1, 5]]
-    """
-    shares: list[list[EpisodeSpec]] = [[] for _ in range(num_workers)]
-    for position, spec in enumerate(plan):
-        turn, seat = divmod(position, num_workers)
-        shares[seat if turn % 2 == 0 else num_workers - 1 - seat].append(spec)
-    return shares
-
-
 def _episode_pieces(steps: TensorDictBase) -> list[TensorDictBase]:
     """Cuts one worker's consecutive steps at every ``is_init``."""
     first, length = segment_bounds(steps.get("is_init"))
@@ -148,7 +127,7 @@ def collect_episodes(
     if not plan:
         return
     num_workers = max(1, min(num_workers, len(plan)))
-    shares = deal_shares(plan, num_workers)
+    shares = [plan[w::num_workers] for w in range(num_workers)]
     env_fns = [
         partial(
             make_schedule_env, suite, share, max_steps=max_steps, terminate_on_success=terminate_on_success, repeat=False,

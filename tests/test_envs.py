@@ -16,7 +16,7 @@ from envs.demos import record_demos
 from envs.factory import EpisodeSpec, make_env, make_schedule_env, variation_seed
 from envs.lookahead import Lookahead
 from envs.policy import TokenPolicy, checkpoint_hash, tokenize
-from envs.rollouts import collect_dataset, collect_episodes, deal_shares, episode_plan
+from envs.rollouts import collect_dataset, collect_episodes, episode_plan
 from torchrl_tdqc.data import load_dataset, validate_trajectories
 
 TASKS = ["reach-v3", "drawer-close-v3"]
@@ -381,15 +381,3 @@ def test_per_task_demo_counts_select_each_tasks_first_demos(monkeypatch):
     reach_first = demos[demos["demo"] == 0]
     assert sorted(torch.unique(chosen["demo"]).tolist()) == [0, 3, 4]  # reach's first, push's first two
     assert torch.equal(chosen[chosen["task_id"] == 0]["observation"], reach_first["observation"])
-
-
-@pytest.mark.parametrize("num_workers", [1, 2, 3, 4])
-def test_worker_shares_partition_the_plan_and_give_every_worker_every_task(num_workers):
-    """Dealt in plain rotation, 10 interleaved tasks on 2 workers would give worker 0 the even tasks only."""
-    plan = episode_plan("mt10", None, 50, seed=0)
-    shares = deal_shares(plan, num_workers)
-    assert sorted(spec.episode for share in shares for spec in share) == sorted(spec.episode for spec in plan)
-    assert max(map(len, shares)) - min(map(len, shares)) <= 1
-    for share in shares:
-        per_task = {task: sum(spec.task == task for spec in share) for task in dict.fromkeys(s.task for s in plan)}
-        assert max(per_task.values()) - min(per_task.values()) <= 1, per_task
