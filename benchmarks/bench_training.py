@@ -10,6 +10,9 @@ failures run the full 500 steps, as MetaWorld rollouts do. Measured in one run:
   target-net pass, backward, AdamW, HardUpdate) on shuffled ``[batch, T]`` batches of whole
   episodes trimmed to their longest episode; reported as gradient steps/s and real
   (unpadded) steps/s;
+- training of the BCE baselines' loss (Monte-Carlo target, TD(lambda = 1), no target network):
+  the target as ``TDQCLoss`` computes it (no next-value pass, a reverse cumulative sum) against
+  the same target through a next-value pass and TorchRL's step-by-step recursion, and the ratio;
 - evaluation, packed: one recurrent-mode pass over all ``[B, T]`` episodes per chunk
   (``predict_padded``);
 - evaluation, step by step, the authors' pattern: each episode alone, the GRU advanced one
@@ -48,6 +51,45 @@ def step_by_step(net: RecurrentSuccessPredictor, padded, in_key: str) -> torch.T
             out[:, t] = result["state_value"].squeeze(-1)
             state = {key: result.get(("next", key)) for key in state_keys}
     return out
+
+
+def _bce_steps_per_s(padded, args, *, through_estimator: bool) -> float:
+    """Gradient steps/s of the BCE baselines' loss (Monte-Carlo target: TD(lambda = 1), no target net)."""
+    from torchrl.objectives.utils import ValueEstimators
+
+    from torchrl_tdqc.objectives import tdqc
+
+    torch.manual_seed(args.seed)
+    net = RecurrentSuccessPredictor(args.in_key, tuple(padded.get(args.in_key).shape[2:]), hidden_size=args.hidden)
+    loss = TDQCLoss(net, loss_function="bce", class_weights=None, delay_value=False)
+    loss.make_value_estimator(ValueEstimators.TDLambda, gamma=1.0, lmbda=1.0, vectorized=False)
+    optimizer = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=0.01)
+    generator = torch.Generator().manual_seed(args.seed)
+    lengths = padded["mask"].sum(-1)
+    detect = tdqc._is_monte_carlo
+    if through_estimator:  # the path before: a next-value pass, then TorchRL's step-by-step recursion
+        tdqc._is_monte_carlo = lambda estimator: False
+    try:
+        loss(padded[: args.batch])  # warm-up
+        start = time.perf_counter()
+        for _ in range(args.train_steps):
+            rows = torch.randint(args.episodes, (args.batch,), generator=generator)
+            out = loss(padded[rows][:, : int(lengths[rows].max())])
+            optimizer.zero_grad()
+            out["loss_value"].backward()
+            optimizer.step()
+        return args.train_steps / (time.perf_counter() - start)
+    finally:
+        tdqc._is_monte_carlo = detect
+
+
+def monte_carlo_bench(padded, args) -> None:
+    """The Monte-Carlo target computed directly (no next-value pass, a reverse cumulative sum)
+    against TorchRL's estimator fed by a next-value pass: the same targets, measured in one run."""
+    direct = _bce_steps_per_s(padded, args, through_estimator=False)
+    estimator = _bce_steps_per_s(padded, args, through_estimator=True)
+    print(f"training, BCE baselines' Monte-Carlo loss: {direct:.2f} gradient steps/s direct, {estimator:.2f} through "
+          f"a next-value pass and TorchRL's recursion: {direct / estimator:.2f}x")
 
 
 def main() -> None:
@@ -96,6 +138,7 @@ def main() -> None:
     train_time = time.perf_counter() - start
     print(f"training: {args.train_steps / train_time:.2f} gradient steps/s ({args.batch} episodes each), "
           f"{real_steps / train_time:,.0f} real steps/s")
+    monte_carlo_bench(padded, args)
 
     total = int(lengths.sum())
     start = time.perf_counter()
