@@ -53,6 +53,26 @@ def step_by_step(net: RecurrentSuccessPredictor, padded, in_key: str) -> torch.T
     return out
 
 
+def _train(loss, optimizer, padded, args, *, updater=None) -> tuple[float, int]:
+    """``args.train_steps`` gradient steps on random ``[batch, T]`` batches trimmed to their longest
+    episode, after one warm-up forward; returns (seconds, real steps trained on)."""
+    generator = torch.Generator().manual_seed(args.seed)
+    lengths = padded["mask"].sum(-1)
+    real_steps = 0
+    loss(padded[: args.batch])  # warm-up
+    start = time.perf_counter()
+    for _ in range(args.train_steps):
+        rows = torch.randint(args.episodes, (args.batch,), generator=generator)
+        out = loss(padded[rows][:, : int(lengths[rows].max())])
+        optimizer.zero_grad()
+        out["loss_value"].backward()
+        optimizer.step()
+        if updater is not None:
+            updater.step()
+        real_steps += int(lengths[rows].sum())
+    return time.perf_counter() - start, real_steps
+
+
 def _bce_steps_per_s(padded, args, *, through_estimator: bool) -> float:
     """Gradient steps/s of the BCE baselines' loss (Monte-Carlo target: TD(lambda = 1), no target net)."""
     from torchrl.objectives.utils import ValueEstimators
@@ -64,21 +84,12 @@ def _bce_steps_per_s(padded, args, *, through_estimator: bool) -> float:
     loss = TDQCLoss(net, loss_function="bce", class_weights=None, delay_value=False)
     loss.make_value_estimator(ValueEstimators.TDLambda, gamma=1.0, lmbda=1.0, vectorized=False)
     optimizer = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=0.01)
-    generator = torch.Generator().manual_seed(args.seed)
-    lengths = padded["mask"].sum(-1)
     detect = tdqc._is_monte_carlo
     if through_estimator:  # the path before: a next-value pass, then TorchRL's step-by-step recursion
         tdqc._is_monte_carlo = lambda estimator: False
     try:
-        loss(padded[: args.batch])  # warm-up
-        start = time.perf_counter()
-        for _ in range(args.train_steps):
-            rows = torch.randint(args.episodes, (args.batch,), generator=generator)
-            out = loss(padded[rows][:, : int(lengths[rows].max())])
-            optimizer.zero_grad()
-            out["loss_value"].backward()
-            optimizer.step()
-        return args.train_steps / (time.perf_counter() - start)
+        seconds, _ = _train(loss, optimizer, padded, args)
+        return args.train_steps / seconds
     finally:
         tdqc._is_monte_carlo = detect
 
@@ -121,21 +132,8 @@ def main() -> None:
     loss = TDQCLoss(net)
     updater = HardUpdate(loss, value_network_update_interval=9)
     optimizer = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=0.01)
-    generator = torch.Generator().manual_seed(args.seed)
+    train_time, real_steps = _train(loss, optimizer, padded, args, updater=updater)
     lengths = padded["mask"].sum(-1)
-    real_steps = 0
-    loss(padded[: args.batch])  # warm-up
-    start = time.perf_counter()
-    for _ in range(args.train_steps):
-        rows = torch.randint(args.episodes, (args.batch,), generator=generator)
-        batch = padded[rows][:, : int(lengths[rows].max())]
-        out = loss(batch)
-        optimizer.zero_grad()
-        out["loss_value"].backward()
-        optimizer.step()
-        updater.step()
-        real_steps += int(lengths[rows].sum())
-    train_time = time.perf_counter() - start
     print(f"training: {args.train_steps / train_time:.2f} gradient steps/s ({args.batch} episodes each), "
           f"{real_steps / train_time:,.0f} real steps/s")
     monte_carlo_bench(padded, args)

@@ -147,8 +147,8 @@ def collect_episodes(
         num_threads=1,
         exploration_type=exploration_type,
         # env and policy both run on the CPU: naming the device stops the collector from casting
-        # every step's data to the env's device and back (two TensorDict copies a step, ~19% of
-        # a step's time; benchmarks/bench_collection.py), with the same data
+        # every step's data to the env's device and back (two TensorDict copies a step; 1.66x the
+        # collector's steps/s in benchmarks/bench_collection.py), with the same data
         device="cpu",
     )
     pending: list[list[TensorDictBase]] = [[] for _ in range(num_workers)]

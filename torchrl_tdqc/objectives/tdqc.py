@@ -486,6 +486,7 @@ class TDQCLoss(LossModule):
         batch, time = mask.shape
         lengths = mask.sum(-1)
         row_end = torch.arange(time, device=mask.device) == (lengths - 1).unsqueeze(-1)
+        end = row_end.unsqueeze(-1)
         pad = ~mask.unsqueeze(-1)
 
         def nxt(key):
@@ -494,14 +495,14 @@ class TDQCLoss(LossModule):
         raw_reward = nxt(self.tensor_keys.reward)
         reward = torch.where(pad, torch.zeros_like(raw_reward), raw_reward)
         terminated = nxt(self.tensor_keys.terminated) | pad
-        done = nxt(self.tensor_keys.done) | pad | row_end.unsqueeze(-1) | terminated
+        done = nxt(self.tensor_keys.done) | pad | end | terminated
         estimator = self.value_estimator
         real = mask.unsqueeze(-1)
         # Monte-Carlo (TD(1), or TD(lambda) at lambda = 1) on rows that all end terminated never
         # reads a bootstrapped value: the estimator weighs it by 1 - lambda = 0 and zeroes it at
         # every done step, so the target network's pass is skipped (the targets are the same bits)
-        monte_carlo = _is_monte_carlo(estimator) and bool(terminated[row_end.unsqueeze(-1)].all())
-        if monte_carlo and _is_plain_return(estimator) and not bool((done & ~row_end.unsqueeze(-1) & real).any()):
+        monte_carlo = _is_monte_carlo(estimator) and bool(terminated[end].all())
+        if monte_carlo and _is_plain_return(estimator) and not bool((done & ~end & real).any()):
             # ... and undiscounted, with no reset inside a row, the return is the sum of the rewards
             # still to come: a reverse cumulative sum, what the estimator's O(T) Python recursion
             # computes (r_t + G_{t+1}); exact for the contract's 0/1 terminal reward
