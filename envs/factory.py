@@ -15,8 +15,12 @@ dense shaping reward), ``StepCounter`` and ``InitTracker``.
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
+import os
 import pickle
+import tempfile
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -41,6 +45,7 @@ __all__ = [
     "MAX_STEPS",
     "EpisodeSpec",
     "MetaWorldSchedule",
+    "ScheduleCursor",
     "make_env",
     "make_schedule_env",
     "sample_variation",
@@ -115,6 +120,55 @@ def sample_variation(raw_env: Any, seed: int) -> Any:
     return Task(env_name=raw_env.__class__.__name__, data=pickle.dumps(data))
 
 
+class ScheduleCursor:
+    """Which schedule entry a :class:`MetaWorldSchedule` plays at its next reset.
+
+    Private to one env by default: the env plays its schedule in order. With ``shared=True``
+    the count lives in a small locked file, and the envs of several worker processes, each
+    given the whole schedule and this cursor, split it at run time: every reset takes the
+    next entry nobody has taken, so a worker that drew short episodes takes more of them
+    instead of idling while another plays a longer share. An episode is a function of its
+    entry (task, variation seed) and the actions, not of the worker that plays it.
+
+    A file rather than a ``multiprocessing.Value``: the cursor travels to the workers inside
+    their env constructors, which a collector pickles with a pickler that cannot carry shared
+    memory. Call :meth:`close` when the collection ends (it removes the file).
+
+    Examples:
+        >>> cursor = ScheduleCursor(shared=True)
+        >>> [cursor.take() for _ in range(3)]
+        [0, 1, 2]
+        >>> cursor.close()
+    """
+
+    def __init__(self, *, shared: bool = False) -> None:
+        self._next = 0
+        self.path: str | None = None
+        if shared:
+            fd, self.path = tempfile.mkstemp(prefix="tdqc-schedule-cursor-")
+            os.write(fd, b"0")
+            os.close(fd)
+
+    def take(self) -> int:
+        """The index of the entry to play next; each index is handed out once."""
+        if self.path is None:
+            index, self._next = self._next, self._next + 1
+            return index
+        with open(self.path, "r+b") as file:
+            fcntl.flock(file, fcntl.LOCK_EX)  # released when the file closes
+            index = int(file.read())
+            file.seek(0)
+            file.write(str(index + 1).encode())
+            file.truncate()
+        return index
+
+    def close(self) -> None:
+        """Removes a shared cursor's file (its envs must not reset after this)."""
+        if self.path is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self.path)
+
+
 class MetaWorldSchedule(gym.Env):
     """A gymnasium env that plays a schedule of seeded MetaWorld task variations.
 
@@ -132,6 +186,9 @@ class MetaWorldSchedule(gym.Env):
             observation the env returns (what the policy sees and the dataset stores). 0: none.
         action_noise (float): deployment actuation noise: std of Gaussian noise added to the
             action before MetaWorld executes it (clipped to ``[-1, 1]``). 0: none.
+        cursor (ScheduleCursor, optional): which entry each reset plays; a shared one splits
+            the schedule between the envs of several processes (see :class:`ScheduleCursor`).
+            Defaults to a private cursor: the schedule in order.
 
     The noise of an episode is drawn from a generator seeded by its variation seed, so the same
     schedule and actions give the same episodes, noise included.
@@ -149,6 +206,7 @@ class MetaWorldSchedule(gym.Env):
         repeat: bool = True,
         obs_noise: float = 0.0,
         action_noise: float = 0.0,
+        cursor: ScheduleCursor | None = None,
     ) -> None:
         for name, value in (("obs_noise", obs_noise), ("action_noise", action_noise)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= float(value) < np.inf:
@@ -180,7 +238,8 @@ class MetaWorldSchedule(gym.Env):
             )
             env.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
             self.envs[task] = env
-        self._position = -1
+        self.cursor = ScheduleCursor() if cursor is None else cursor
+        self._spec = self.schedule[0]  # the entry whose variation is set on the current task
         self.current_task = self.schedule[0].task
         self.current_index = self.schedule[0].episode
         for task in self.envs:  # every MetaWorld env needs a task before its first reset
@@ -233,16 +292,15 @@ class MetaWorldSchedule(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         # ``seed`` is ignored on purpose: the variation is the schedule's, not the caller's.
-        if self._position + 1 < len(self.schedule):
-            self._position += 1
-            spec = self.schedule[self._position]
+        index = self.cursor.take()
+        if index < len(self.schedule):
+            self._spec = spec = self.schedule[index]
             self.current_task, self.current_index = spec.task, spec.episode
             self._set_variation(spec)
         else:  # the last variation stays set (MetaWorld freezes it): play it again
-            self.current_index = self.schedule[-1].episode if self.repeat else -1
+            self.current_index = self._spec.episode if self.repeat else -1
         # the noise stream is the episode's own (seeded by its variation): a replay replays its noise
-        spec = self.schedule[min(self._position, len(self.schedule) - 1)]
-        self._noise_rng = np.random.default_rng([int(spec.variation_seed), 0x6E6F697365])
+        self._noise_rng = np.random.default_rng([int(self._spec.variation_seed), 0x6E6F697365])
         obs, _ = self.current.reset()
         return self._observe(obs), {"success": np.zeros(1, dtype=np.float32)}
 
@@ -269,10 +327,12 @@ def make_schedule_env(
     repeat: bool = False,
     obs_noise: float = 0.0,
     action_noise: float = 0.0,
+    cursor: ScheduleCursor | None = None,
 ) -> TransformedEnv:
     """A TorchRL env playing ``schedule`` (see :class:`MetaWorldSchedule`), one episode per reset.
 
-    ``obs_noise`` and ``action_noise`` are the deployment noise of :class:`MetaWorldSchedule`.
+    ``obs_noise`` and ``action_noise`` are the deployment noise of :class:`MetaWorldSchedule`;
+    ``cursor`` (a shared :class:`ScheduleCursor`) splits the schedule between several envs.
 
     Returns:
         a :class:`~torchrl.envs.TransformedEnv` with entries ``"observation"`` ``[39]`` float32,
@@ -293,7 +353,7 @@ def make_schedule_env(
         raise ValueError(f"make_env: max_steps={max_steps!r}; expected an int in [1, {MAX_STEPS}]")
     gym_env = MetaWorldSchedule(
         suite, schedule, terminate_on_success=terminate_on_success, max_steps=max_steps, repeat=repeat,
-        obs_noise=obs_noise, action_noise=action_noise,
+        obs_noise=obs_noise, action_noise=action_noise, cursor=cursor,
     )
     base = GymWrapper(gym_env, device="cpu")
     base.set_info_dict_reader(

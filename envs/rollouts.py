@@ -3,8 +3,9 @@
 Every episode is one seeded task variation: episode ``i`` of task ``k`` plays
 ``variation_seed(seed, task, i)``, a hash that never coincides with the demonstrations'
 variations. Episodes are played by a :class:`~torchrl.collectors.MultiSyncCollector`
-over worker processes, each playing its share of the plan through a
-:class:`~envs.factory.MetaWorldSchedule`; every step carries its ``"episode_index"``,
+over worker processes, each holding the whole plan in a :class:`~envs.factory.MetaWorldSchedule`
+and taking its next unplayed episode at every reset (one shared
+:class:`~envs.factory.ScheduleCursor`); every step carries its ``"episode_index"``,
 so the episodes are put back in plan order whatever the workers' interleaving. With a
 greedy policy the dataset is a function of the seed alone.
 
@@ -31,7 +32,7 @@ from tqdm.auto import tqdm
 
 from torchrl_tdqc.data import atomic_file, build_dataset, load_tensors, save_dataset, save_tensors, segment_bounds
 from torchrl_tdqc.data.storage import read_json
-from envs.factory import MAX_STEPS, EpisodeSpec, make_schedule_env, variation_seed
+from envs.factory import MAX_STEPS, EpisodeSpec, ScheduleCursor, make_schedule_env, variation_seed
 from envs.policy import TokenPolicy
 from envs.suites import suite_tasks
 
@@ -62,8 +63,8 @@ def check_vla_schema(episode: TensorDictBase, where: str) -> None:
 def episode_plan(suite: str, tasks: Sequence[str] | None, num_episodes: int, seed: int) -> list[EpisodeSpec]:
     """The episodes of a collection: ``num_episodes`` per task, ids ``k * num_episodes + i``.
 
-    The plan interleaves tasks (episode 0 of every task, then episode 1, ...), so the
-    workers' shares mix easy and hard tasks.
+    The plan interleaves tasks (episode 0 of every task, then episode 1, ...): the
+    collection's workers take it in that order.
 
     Examples:
         >>> plan = episode_plan("mt10", ["reach-v3", "push-v3"], 2, seed=0)
@@ -127,30 +128,35 @@ def collect_episodes(
     if not plan:
         return
     num_workers = max(1, min(num_workers, len(plan)))
-    shares = [plan[w::num_workers] for w in range(num_workers)]
-    env_fns = [
-        partial(
-            make_schedule_env, suite, share, max_steps=max_steps, terminate_on_success=terminate_on_success, repeat=False,
-            obs_noise=obs_noise, action_noise=action_noise,
-        )
-        for share in shares
-    ]
-    wanted = {spec.episode for spec in plan}
-    remaining = [{spec.episode for spec in share} for share in shares]
-    collector = MultiSyncCollector(
-        env_fns,
-        policy,
-        frames_per_batch=max(frames_per_batch, num_workers),
-        total_frames=-1,
-        split_trajs=False,
-        cat_results="stack",
-        num_threads=1,
-        exploration_type=exploration_type,
-        # env and policy both run on the CPU: naming the device stops the collector from casting
-        # every step's data to the env's device and back (two TensorDict copies a step; 1.66x the
-        # collector's steps/s in benchmarks/bench_collection.py), with the same data
-        device="cpu",
+    # Every worker holds the whole plan and takes its next episode from one shared cursor when
+    # it resets, so the workers finish together; fixed shares (every num_workers-th episode)
+    # gave one worker 28% more steps than the other on mt10, and it then ran alone.
+    cursor = ScheduleCursor(shared=True)
+    env_fn = partial(
+        make_schedule_env, suite, plan, max_steps=max_steps, terminate_on_success=terminate_on_success, repeat=False,
+        obs_noise=obs_noise, action_noise=action_noise, cursor=cursor,
     )
+    env_fns = [env_fn] * num_workers
+    wanted = {spec.episode for spec in plan}
+    past_plan = [False] * num_workers  # the worker has played a surplus episode: the plan is all taken
+    try:
+        collector = MultiSyncCollector(
+            env_fns,
+            policy,
+            frames_per_batch=max(frames_per_batch, num_workers),
+            total_frames=-1,
+            split_trajs=False,
+            cat_results="stack",
+            num_threads=1,
+            exploration_type=exploration_type,
+            # env and policy both run on the CPU: naming the device stops the collector from casting
+            # every step's data to the env's device and back (two TensorDict copies a step; 1.66x the
+            # collector's steps/s in benchmarks/bench_collection.py), with the same data
+            device="cpu",
+        )
+    except BaseException:
+        cursor.close()
+        raise
     pending: list[list[TensorDictBase]] = [[] for _ in range(num_workers)]
     try:
         for batch in collector:
@@ -165,12 +171,16 @@ def collect_episodes(
                     episode = torch.cat(pending[w], 0) if len(pending[w]) > 1 else pending[w][0]
                     pending[w] = []
                     index = int(episode.get("episode_index")[0])
-                    if index < 0 and remaining[w]:
-                        raise RuntimeError(
-                            f"collect_episodes: worker {w} ran past its schedule with episodes "
-                            f"{sorted(remaining[w])} unplayed (an unexpected env reset skipped them)"
-                        )
-                    remaining[w].discard(index)
+                    if index < 0:
+                        # a worker plays surplus episodes only once every entry is taken and its
+                        # own are done: all workers there with episodes missing means a reset
+                        # took an entry that was never played
+                        past_plan[w] = True
+                        if all(past_plan) and wanted:
+                            raise RuntimeError(
+                                f"collect_episodes: every worker ran past the plan with episodes {sorted(wanted)} "
+                                "unplayed (an unexpected env reset skipped them)"
+                            )
                     if index in wanted:
                         wanted.discard(index)
                         episode = episode.exclude(*_DROP).clone()
@@ -180,6 +190,7 @@ def collect_episodes(
                 break
     finally:
         _shutdown(collector)
+        cursor.close()
 
 
 def _shutdown(collector: MultiSyncCollector) -> None:

@@ -13,7 +13,7 @@ from torchrl.envs.utils import check_env_specs
 
 from envs.bc import BCConfig, train_token_policy
 from envs.demos import record_demos
-from envs.factory import EpisodeSpec, make_env, make_schedule_env, variation_seed
+from envs.factory import EpisodeSpec, ScheduleCursor, make_env, make_schedule_env, variation_seed
 from envs.lookahead import Lookahead
 from envs.policy import TokenPolicy, checkpoint_hash, tokenize
 from envs.rollouts import collect_dataset, collect_episodes, episode_plan
@@ -258,6 +258,33 @@ def test_collect_episodes_follow_the_plan(policy):
         env = make_schedule_env("mt10", [spec], max_steps=12, repeat=True)
         alone = env.rollout(12, policy)
         assert torch.equal(alone["observation"], ep["observation"][: len(alone)])
+
+
+def test_shared_schedule_cursor_hands_out_every_entry_once(tmp_path, monkeypatch):
+    from concurrent.futures import ThreadPoolExecutor
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    cursor = ScheduleCursor(shared=True)
+    # each take opens the file anew, so concurrent takers exclude each other as processes do
+    with ThreadPoolExecutor(8) as pool:
+        taken = list(pool.map(lambda _: cursor.take(), range(400)))
+    assert sorted(taken) == list(range(400))
+    cursor.close()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_workers_split_the_plan_and_leave_no_cursor_file(tmp_path, monkeypatch, policy):
+    # one plan, two workers taking episodes as they finish: each episode is played once, is
+    # the one a standalone env of its variation plays, and the shared cursor's file is gone
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    plan = episode_plan("mt10", TASKS, 3, seed=1)
+    episodes = [e for e in collect_episodes(policy, plan, suite="mt10", max_steps=9, frames_per_batch=20)]
+    assert sorted(int(e["episode_index"][0]) for e in episodes) == list(range(6))
+    for ep in episodes:
+        spec = plan[[p.episode for p in plan].index(int(ep["episode_index"][0]))]
+        alone = make_schedule_env("mt10", [spec], max_steps=9, repeat=True).rollout(9, policy)
+        assert torch.equal(alone["token_probs"], ep["token_probs"][: len(alone)])
+    assert list(tmp_path.glob("tdqc-schedule-cursor-*")) == []
 
 
 @pytest.mark.slow
