@@ -241,6 +241,20 @@ class TestPadding:
         # values of real steps are the flat dataset's, episode by episode
         torch.testing.assert_close(padded["features"][padded["mask"]], dataset["features"])
 
+    @pytest.mark.parametrize("lengths", [LENGTHS, (4,), (3, 3, 3), (1, 6, 1)])
+    def test_equals_torchrl_split_trajectories(self, lengths):
+        # the one-scatter padding must give TorchRL's padded layout exactly: same entries,
+        # dtypes, values (bit for bit), zero padding and mask
+        from torchrl.collectors.utils import split_trajectories
+
+        dataset = build_dataset(make_episodes(lengths=lengths))
+        ours, theirs = to_padded_episodes(dataset), split_trajectories(dataset, trajectory_key="episode")
+        assert ours.batch_size == theirs.batch_size
+        assert list(ours.keys(True, True)) == list(theirs.keys(True, True))
+        for key in theirs.keys(True, True):
+            assert ours.get(key).dtype == theirs.get(key).dtype, key
+            assert torch.equal(ours.get(key), theirs.get(key)), key
+
     def test_mask_key(self, dataset):
         assert "valid" in to_padded_episodes(dataset, mask_key="valid").keys()
 

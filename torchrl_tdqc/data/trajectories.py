@@ -33,7 +33,6 @@ from typing import Any, Iterable, Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.collectors.utils import split_trajectories
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
 
@@ -466,9 +465,21 @@ def to_padded_episodes(td: TensorDictBase, *, mask_key: NestedKey = "mask") -> T
         )
     if "episode" not in td.keys():
         raise ValueError("to_padded_episodes: key 'episode' not found (see build_dataset)")
-    padded = split_trajectories(td, trajectory_key="episode")
-    if mask_key != "mask":
-        padded.rename_key_("mask", mask_key)
+    # One scatter per entry into zero-filled [B, T] buffers: the values, order and padding of
+    # split_trajectories (tests/test_data.py checks they are equal), without its per-episode pad
+    # and stack (about a third of a short evaluation job's time).
+    first, length = segment_bounds(id_changes(td.get("episode")))
+    num_episodes, longest = int(first.numel()), int(length.max())
+    rows = torch.repeat_interleave(torch.arange(num_episodes), length)
+    cols = torch.arange(td.batch_size[0]) - torch.repeat_interleave(first, length)
+
+    def pad(value: torch.Tensor) -> torch.Tensor:
+        out = value.new_zeros((num_episodes, longest, *value.shape[1:]))
+        out[rows, cols] = value
+        return out
+
+    padded = td.apply(pad, batch_size=[num_episodes, longest])
+    padded.set(mask_key, torch.arange(longest).expand(num_episodes, longest) < length.unsqueeze(-1))
     return padded
 
 
