@@ -10,6 +10,10 @@ failures run the full 500 steps, as MetaWorld rollouts do. Measured in one run:
   target-net pass, backward, AdamW, HardUpdate) on shuffled ``[batch, T]`` batches of whole
   episodes trimmed to their longest episode; reported as gradient steps/s and real
   (unpadded) steps/s;
+- the same TD(0) training with the predictor's GRU as ``torch.nn.GRU`` (autograd through every
+  time step) against :class:`~torchrl_tdqc.modules.BPTTGRU` (the library's, a hand-written
+  backward through time), from the same initial weights: gradient steps/s, the ratio, and
+  whether the trained weights are equal bit for bit;
 - training of the BCE baselines' loss (Monte-Carlo target, TD(lambda = 1), no target network):
   the target as ``TDQCLoss`` computes it (no next-value pass, a reverse cumulative sum) against
   the same target through a next-value pass and TorchRL's step-by-step recursion, and the ratio;
@@ -94,6 +98,32 @@ def _bce_steps_per_s(padded, args, *, through_estimator: bool) -> float:
         tdqc._is_monte_carlo = detect
 
 
+def _td0_train(padded, args, *, torch_gru: bool) -> tuple[float, dict]:
+    """Gradient steps/s of TD(0) training and the trained weights, with the predictor's GRU as
+    ``torch.nn.GRU`` (``torch_gru``) or as the library's ``BPTTGRU``."""
+    torch.manual_seed(args.seed)
+    net = RecurrentSuccessPredictor(args.in_key, tuple(padded.get(args.in_key).shape[2:]), hidden_size=args.hidden)
+    if torch_gru:
+        gru = net.rnn_module.gru
+        plain = torch.nn.GRU(gru.input_size, gru.hidden_size, num_layers=gru.num_layers, batch_first=True)
+        plain.load_state_dict(gru.state_dict())
+        net.rnn_module.gru = plain
+    loss = TDQCLoss(net)
+    updater = HardUpdate(loss, value_network_update_interval=9)
+    optimizer = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=0.01)
+    seconds, _ = _train(loss, optimizer, padded, args, updater=updater)
+    return args.train_steps / seconds, {k: v.clone() for k, v in net.state_dict().items()}
+
+
+def gru_bench(padded, args) -> None:
+    """TD(0) training with torch.nn.GRU against BPTTGRU, from the same initial weights, in one run."""
+    ours, ours_state = _td0_train(padded, args, torch_gru=False)
+    plain, plain_state = _td0_train(padded, args, torch_gru=True)
+    same = ours_state.keys() == plain_state.keys() and all(torch.equal(ours_state[k], plain_state[k]) for k in ours_state)
+    print(f"training, TD(0), the predictor's GRU: {ours:.2f} gradient steps/s with BPTTGRU, {plain:.2f} with "
+          f"torch.nn.GRU: {ours / plain:.2f}x; trained weights {'equal bit for bit' if same else 'DIFFERENT'}")
+
+
 def monte_carlo_bench(padded, args) -> None:
     """The Monte-Carlo target computed directly (no next-value pass, a reverse cumulative sum)
     against TorchRL's estimator fed by a next-value pass: the same targets, measured in one run."""
@@ -136,6 +166,7 @@ def main() -> None:
     lengths = padded["mask"].sum(-1)
     print(f"training: {args.train_steps / train_time:.2f} gradient steps/s ({args.batch} episodes each), "
           f"{real_steps / train_time:,.0f} real steps/s")
+    gru_bench(padded, args)
     monte_carlo_bench(padded, args)
 
     total = int(lengths.sum())

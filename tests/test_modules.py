@@ -16,6 +16,7 @@ from torchrl.modules import set_recurrent_mode
 from torchrl_tdqc.data import build_dataset, to_padded_episodes
 from torchrl_tdqc.modules import (
     STATIC_SCORES,
+    BPTTGRU,
     MLPSuccessPredictor,
     RecurrentSuccessPredictor,
     StaticSuccessScorer,
@@ -81,6 +82,55 @@ def test_recurrent_mode_equals_step_by_step_rollout_with_primers(rnn, num_bins):
         assert rollout.batch_size == torch.Size([length])
         torch.testing.assert_close(rollout["state_value"].squeeze(-1), packed[i, :length], atol=1e-5, rtol=1e-5)
         assert rollout["state_value"].min() > 0 and rollout["state_value"].max() < 1
+
+
+@pytest.mark.parametrize(
+    "batch, steps, in_size, hidden, dtype, batch_first, use_last, h0_grad",
+    [
+        (16, 200, 32, 32, torch.float32, True, False, False),  # a predictor's training batch
+        (3, 17, 5, 7, torch.float32, True, True, True),  # odd sizes: vector kernels' tails
+        (4, 12, 3, 5, torch.float64, False, True, False),
+        (1, 1, 2, 3, torch.float32, True, False, True),
+    ],
+)
+def test_bptt_gru_equals_torch_gru_bit_for_bit(batch, steps, in_size, hidden, dtype, batch_first, use_last, h0_grad):
+    # the hand-written backward through time calls autograd's kernels in autograd's order, so
+    # outputs and every gradient (input, initial state, each weight) are nn.GRU's exactly
+    torch.manual_seed(0)
+    ref = torch.nn.GRU(in_size, hidden, batch_first=batch_first).to(dtype)
+    torch.manual_seed(0)
+    ours = BPTTGRU(in_size, hidden, batch_first=batch_first).to(dtype)
+    shape = (batch, steps) if batch_first else (steps, batch)
+    x, h0 = torch.randn(*shape, in_size, dtype=dtype), 0.5 * torch.randn(1, batch, hidden, dtype=dtype)
+    w_out, w_last = torch.randn(*shape, hidden, dtype=dtype), torch.randn(1, batch, hidden, dtype=dtype)
+    results = []
+    for gru in (ref, ours):
+        xx, hh = x.clone().requires_grad_(True), h0.clone().requires_grad_(h0_grad)
+        out, last = gru(xx, hh)
+        ((out * w_out).sum() + ((last * w_last).sum() if use_last else 0)).backward()
+        grads = [xx.grad, *(p.grad for p in gru.parameters())] + ([hh.grad] if h0_grad else [])
+        results.append([out.detach(), last.detach(), *grads])
+    for a, b in zip(*results):
+        assert a.dtype == b.dtype and torch.equal(a, b)
+
+
+def _graph_nodes(tensor: torch.Tensor) -> set[str]:
+    seen, todo = set(), [tensor.grad_fn]
+    while todo:
+        node = todo.pop()
+        if node is not None and node.name() not in seen:
+            seen.add(node.name())
+            todo.extend(n for n, _ in node.next_functions)
+    return seen
+
+
+def test_bptt_gru_runs_torch_gru_where_it_does_not_apply():
+    x = torch.randn(2, 5, 3, requires_grad=True)
+    assert "_GRULayerBackward" in _graph_nodes(BPTTGRU(3, 4, batch_first=True)(x)[0])
+    # two layers, or no gradient wanted: nn.GRU's own pass
+    assert "_GRULayerBackward" not in _graph_nodes(BPTTGRU(3, 4, num_layers=2, batch_first=True)(x)[0])
+    with torch.no_grad():
+        assert BPTTGRU(3, 4, batch_first=True)(x)[0].grad_fn is None
 
 
 def test_hidden_state_resets_at_is_init_within_a_row():

@@ -1,4 +1,5 @@
 """Success predictors as TensorDict modules: each writes ``"state_value"`` = P(success) in (0, 1)."""
+from torchrl_tdqc.modules.gru import BPTTGRU
 from torchrl_tdqc.modules.heads import ValueHead, start_head_at, value_support
 from torchrl_tdqc.modules.mlp import MLPSuccessPredictor
 from torchrl_tdqc.modules.recurrent import RecurrentSuccessPredictor
@@ -6,6 +7,7 @@ from torchrl_tdqc.modules.static import STATIC_SCORES, StaticSuccessScorer, stat
 from torchrl_tdqc.modules.vla import TokenSignals, VLATokenSignals, check_token_vla, token_signals
 
 __all__ = [
+    "BPTTGRU",
     "MLPSuccessPredictor",
     "RecurrentSuccessPredictor",
     "STATIC_SCORES",

@@ -9,6 +9,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP, GRUModule, LSTMModule
 
+from torchrl_tdqc.modules.gru import BPTTGRU
 from torchrl_tdqc.modules.heads import FlattenLast, ValueHead, input_size, projection
 
 __all__ = ["RecurrentSuccessPredictor"]
@@ -105,9 +106,8 @@ class RecurrentSuccessPredictor(TensorDictSequential):
         if rnn == "gru":
             state_keys = [recurrent_state_key]
             rnn_module = GRUModule(
-                input_size=rnn_input,
-                hidden_size=hidden_size,
-                num_layers=num_layers,
+                # torch.nn.GRU's numbers, its training pass without autograd's per-step graph
+                gru=BPTTGRU(input_size=rnn_input, hidden_size=hidden_size, num_layers=num_layers, batch_first=True),
                 in_keys=["tdqc_embedding", *state_keys],
                 out_keys=["tdqc_rnn_output", *[("next", k) for k in state_keys]],
             )
