@@ -3,8 +3,9 @@
 #   python trainers/offline_calibrate.py experiment=seeds19
 # 2 tuning + 19 evaluation seeds, everything else as the default run (mt10, hidden 32/64,
 # at most 20 epochs, patience 5; the 13 methods and 2 references of the default list). Measured
-# cost: 17 min 19 s on 2 CPU cores for its 313 jobs with the dataset cached (2029 job-seconds over
-# 2 workers). The TD ablations add 12.5 minutes: experiment=td_ablation with these seeds.
+# cost: 14 min 31 s on 2 CPU cores (an AMD EPYC VM, nothing else running) for its 313 jobs with the
+# dataset cached (1708 job-seconds over 2 workers). The TD ablations added 12.5 minutes before the
+# GRU's hand-written backward pass (not remeasured since): experiment=td_ablation with these seeds.
 # The paper's widths and epochs are experiment=paper_widths (a Ray cluster job).
 seeds:
   tuning: [0, 1]
