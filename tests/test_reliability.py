@@ -447,8 +447,11 @@ def test_ctrl_c_stops_collection_within_seconds_leaving_whole_shards(tmp_path):
             (home / "policies" / f.name).write_bytes(f.read_bytes())
     cmd = [sys.executable, str(TRAINERS / "collect_rollouts.py"), "size=ci", "num_episodes=100", "shard_size=1",
            "progress=false"]
+    # A shell without job control starts background commands with SIGINT ignored, and children
+    # inherit that (a CI run launched with `&` collected all 100 episodes and exited 0); give the
+    # collection the default Ctrl-C behaviour whatever started the tests.
     proc = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     partial = None
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
