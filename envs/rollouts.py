@@ -139,6 +139,8 @@ def collect_episodes(
     env_fns = [env_fn] * num_workers
     wanted = {spec.episode for spec in plan}
     past_plan = [False] * num_workers  # the worker has played a surplus episode: the plan is all taken
+    pending: list[list[TensorDictBase]] = [[] for _ in range(num_workers)]
+    collector = None
     try:
         collector = MultiSyncCollector(
             env_fns,
@@ -154,11 +156,6 @@ def collect_episodes(
             # collector's steps/s in benchmarks/bench_collection.py), with the same data
             device="cpu",
         )
-    except BaseException:
-        cursor.close()
-        raise
-    pending: list[list[TensorDictBase]] = [[] for _ in range(num_workers)]
-    try:
         for batch in collector:
             batch = batch.reshape(num_workers, -1) if batch.batch_dims == 1 else batch
             for w in range(num_workers):
@@ -189,7 +186,8 @@ def collect_episodes(
             if not wanted:
                 break
     finally:
-        _shutdown(collector)
+        if collector is not None:
+            _shutdown(collector)
         cursor.close()
 
 

@@ -247,17 +247,22 @@ def test_demos_and_behaviour_cloning_fit_the_expert():
 
 
 # -- rollouts ----------------------------------------------------------------------------
-def test_collect_episodes_follow_the_plan(policy):
-    plan = episode_plan("mt10", TASKS, 2, seed=3)
-    episodes = {int(e["episode_index"][0]): e for e in collect_episodes(policy, plan, suite="mt10", max_steps=12, frames_per_batch=30)}
-    assert sorted(episodes) == [0, 1, 2, 3]
+def test_collect_episodes_follow_the_plan(tmp_path, monkeypatch, policy):
+    # two workers take episodes from one shared cursor as they finish: each planned episode
+    # comes once, is the one a standalone env of its variation plays, and no cursor file is left
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    plan = episode_plan("mt10", TASKS, 3, seed=3)
+    episodes = [e for e in collect_episodes(policy, plan, suite="mt10", max_steps=12, frames_per_batch=30)]
+    assert sorted(int(e["episode_index"][0]) for e in episodes) == list(range(6))
+    by_index = {int(e["episode_index"][0]): e for e in episodes}
     for spec in plan:
-        ep = episodes[spec.episode]
+        ep = by_index[spec.episode]
         assert ep.batch_size[0] <= 12 and (ep["task_id"] == MT10_IDS[spec.task]).all()
-        # the collector's episode is the episode a standalone env of that variation plays
         env = make_schedule_env("mt10", [spec], max_steps=12, repeat=True)
         alone = env.rollout(12, policy)
         assert torch.equal(alone["observation"], ep["observation"][: len(alone)])
+        assert torch.equal(alone["token_probs"], ep["token_probs"][: len(alone)])
+    assert list(tmp_path.glob("tdqc-schedule-cursor-*")) == []
 
 
 def test_shared_schedule_cursor_hands_out_every_entry_once(tmp_path, monkeypatch):
@@ -271,20 +276,6 @@ def test_shared_schedule_cursor_hands_out_every_entry_once(tmp_path, monkeypatch
     assert sorted(taken) == list(range(400))
     cursor.close()
     assert list(tmp_path.iterdir()) == []
-
-
-def test_workers_split_the_plan_and_leave_no_cursor_file(tmp_path, monkeypatch, policy):
-    # one plan, two workers taking episodes as they finish: each episode is played once, is
-    # the one a standalone env of its variation plays, and the shared cursor's file is gone
-    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
-    plan = episode_plan("mt10", TASKS, 3, seed=1)
-    episodes = [e for e in collect_episodes(policy, plan, suite="mt10", max_steps=9, frames_per_batch=20)]
-    assert sorted(int(e["episode_index"][0]) for e in episodes) == list(range(6))
-    for ep in episodes:
-        spec = plan[[p.episode for p in plan].index(int(ep["episode_index"][0]))]
-        alone = make_schedule_env("mt10", [spec], max_steps=9, repeat=True).rollout(9, policy)
-        assert torch.equal(alone["token_probs"], ep["token_probs"][: len(alone)])
-    assert list(tmp_path.glob("tdqc-schedule-cursor-*")) == []
 
 
 @pytest.mark.slow
