@@ -98,9 +98,10 @@ def _bce_steps_per_s(padded, args, *, through_estimator: bool) -> float:
         tdqc._is_monte_carlo = detect
 
 
-def _td0_train(padded, args, *, torch_gru: bool) -> tuple[float, dict]:
-    """Gradient steps/s of TD(0) training and the trained weights, with the predictor's GRU as
-    ``torch.nn.GRU`` (``torch_gru``) or as the library's ``BPTTGRU``."""
+def _td0_train(padded, args, *, torch_gru: bool = False) -> tuple[RecurrentSuccessPredictor, float, int]:
+    """TD(0) training (online net, target net, HardUpdate, AdamW) of a predictor seeded with
+    ``args.seed``; its GRU is the library's ``BPTTGRU``, or ``torch.nn.GRU`` with the same weights
+    (``torch_gru``). Returns the trained predictor, seconds and real steps trained on."""
     torch.manual_seed(args.seed)
     net = RecurrentSuccessPredictor(args.in_key, tuple(padded.get(args.in_key).shape[2:]), hidden_size=args.hidden)
     if torch_gru:
@@ -111,15 +112,17 @@ def _td0_train(padded, args, *, torch_gru: bool) -> tuple[float, dict]:
     loss = TDQCLoss(net)
     updater = HardUpdate(loss, value_network_update_interval=9)
     optimizer = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=0.01)
-    seconds, _ = _train(loss, optimizer, padded, args, updater=updater)
-    return args.train_steps / seconds, {k: v.clone() for k, v in net.state_dict().items()}
+    seconds, real_steps = _train(loss, optimizer, padded, args, updater=updater)
+    return net, seconds, real_steps
 
 
-def gru_bench(padded, args) -> None:
-    """TD(0) training with torch.nn.GRU against BPTTGRU, from the same initial weights, in one run."""
-    ours, ours_state = _td0_train(padded, args, torch_gru=False)
-    plain, plain_state = _td0_train(padded, args, torch_gru=True)
+def gru_bench(padded, args, net: RecurrentSuccessPredictor, seconds: float) -> None:
+    """The TD(0) training measured in ``main`` (``net``, ``seconds``: BPTTGRU) against the same
+    training with torch.nn.GRU from the same initial weights, in one run."""
+    plain_net, plain_seconds, _ = _td0_train(padded, args, torch_gru=True)
+    ours_state, plain_state = net.state_dict(), plain_net.state_dict()
     same = ours_state.keys() == plain_state.keys() and all(torch.equal(ours_state[k], plain_state[k]) for k in ours_state)
+    ours, plain = args.train_steps / seconds, args.train_steps / plain_seconds
     print(f"training, TD(0), the predictor's GRU: {ours:.2f} gradient steps/s with BPTTGRU, {plain:.2f} with "
           f"torch.nn.GRU: {ours / plain:.2f}x; trained weights {'equal bit for bit' if same else 'DIFFERENT'}")
 
@@ -158,15 +161,11 @@ def main() -> None:
           f"{time.perf_counter() - start:.1f} s; hidden {args.hidden}, in_key {args.in_key!r}, threads {args.threads}, "
           f"seed {args.seed}")
 
-    net = RecurrentSuccessPredictor(args.in_key, tuple(padded.get(args.in_key).shape[2:]), hidden_size=args.hidden)
-    loss = TDQCLoss(net)
-    updater = HardUpdate(loss, value_network_update_interval=9)
-    optimizer = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=0.01)
-    train_time, real_steps = _train(loss, optimizer, padded, args, updater=updater)
+    net, train_time, real_steps = _td0_train(padded, args)
     lengths = padded["mask"].sum(-1)
     print(f"training: {args.train_steps / train_time:.2f} gradient steps/s ({args.batch} episodes each), "
           f"{real_steps / train_time:,.0f} real steps/s")
-    gru_bench(padded, args)
+    gru_bench(padded, args, net, train_time)
     monte_carlo_bench(padded, args)
 
     total = int(lengths.sum())
