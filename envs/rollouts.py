@@ -31,7 +31,7 @@ from torchrl.envs.utils import ExplorationType
 from tqdm.auto import tqdm
 
 from torchrl_tdqc.data import atomic_file, build_dataset, load_tensors, save_dataset, save_tensors, segment_bounds
-from torchrl_tdqc.data.storage import read_json
+from torchrl_tdqc.data.storage import check_name_fits, read_json
 from envs.factory import MAX_STEPS, EpisodeSpec, ScheduleCursor, make_schedule_env, variation_seed
 from envs.policy import TokenPolicy
 from envs.suites import suite_tasks
@@ -302,6 +302,7 @@ def collect_dataset(
     if shard_size < 1:
         raise ValueError(f"collect_dataset: shard_size={shard_size}; expected >= 1")
     path = Path(path)
+    check_name_fits(path, suffixes=(".partial",), what="collect_dataset: dataset")
     partial_dir = path.parent / f"{path.name}.partial"
     deployment = dict(obs_noise=float(obs_noise), action_noise=float(action_noise))
     stamp = _stamp(suite, tasks, num_episodes, seed, max_steps, terminate_on_success, policy_hash, deployment)

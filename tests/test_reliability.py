@@ -240,6 +240,31 @@ def test_a_killed_save_leaves_nothing_behind_on_the_next_save(saved):
     assert sorted(p.name for p in saved.parent.iterdir()) == ["ds"]
 
 
+def test_a_dataset_name_near_the_file_system_limit_saves_and_its_leftovers_are_found(tmp_path):
+    # a graded-suite key names ten per-task settings: 236 bytes, so ".<name>.tmp-<pid>-<hex>"
+    # would pass 255 with a 5-digit pid; the siblings carry a prefix and a hash of the name instead
+    path = tmp_path / ("k" * 240)
+    stem = storage._sibling_stem(path)
+    assert len(stem) < 200 and stem != storage._sibling_stem(tmp_path / ("k" * 239 + "j"))
+    stale = tmp_path / f".{stem}.tmp-999999-deadbeef"  # left by a dead process
+    stale.mkdir()
+    save_dataset(dataset(seed=0), path, TASKS)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+    assert same(load_dataset(path)[0], dataset(seed=0))
+    # a short name keeps the sibling form older writes used
+    assert storage._sibling_stem(tmp_path / "ds") == "ds"
+
+
+def test_a_collection_whose_dataset_name_cannot_exist_fails_before_playing(tmp_path, monkeypatch):
+    import envs.rollouts as rollouts
+
+    monkeypatch.setattr(rollouts, "collect_episodes", lambda *a, **k: pytest.fail("collected"))
+    path = tmp_path / ("k" * 250)  # fits alone, not with ".partial"
+    with pytest.raises(ValueError, match=r"dataset .*k\.partial is 258 bytes; file names may have at most 255"):
+        rollouts.collect_dataset(object(), path, tasks=["reach-v3"], num_episodes=1, progress=False)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_damaged_shard_is_not_merged(tmp_path):
     from envs.rollouts import _read_shards
 

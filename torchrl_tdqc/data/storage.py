@@ -21,6 +21,7 @@ import contextlib
 import ctypes
 import ctypes.util
 import errno
+import glob
 import hashlib
 import json
 import os
@@ -28,13 +29,14 @@ import shutil
 import uuid
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict._utils_key_json import _encode_key_for_filesystem
 
 __all__ = [
+    "check_name_fits",
     "MANIFEST_FILE",
     "StorageError",
     "atomic_dir",
@@ -71,8 +73,43 @@ def _step(name: str) -> None:
     """A point between two steps of a write (tests inject crashes here)."""
 
 
+#: A file name's limit on Linux and macOS file systems, in bytes.
+NAME_MAX = 255
+# names up to this length keep their siblings' old form (so leftovers of old writes are still
+# found); a longer one is shortened, since ".<name>.stream-<pid>-<8 hex>" adds up to 25 bytes
+_SIBLING_STEM_MAX = 200
+
+
+def _sibling_stem(path: Path) -> str:
+    """What stands for ``path.name`` in its siblings' names: the name itself, or for a long
+    one (a dataset key naming many per-task settings) a prefix and a hash of the whole name."""
+    name = path.name
+    if len(os.fsencode(name)) <= _SIBLING_STEM_MAX:
+        return name
+    digest = hashlib.sha1(os.fsencode(name)).hexdigest()[:12]
+    return f"{os.fsencode(name)[:160].decode(errors='ignore')}~{digest}"
+
+
+def check_name_fits(path: str | os.PathLike, *, suffixes: Sequence[str] = (), what: str = "path") -> None:
+    """Raises :class:`ValueError` naming ``path`` if its name, or its name with one of
+    ``suffixes``, is longer than file systems allow: a long write then fails before it starts.
+
+    Examples:
+        >>> check_name_fits("/tmp/" + "a" * 250, suffixes=(".partial",), what="dataset")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: dataset /tmp/aaa...: the name aaa....partial is 258 bytes; file names may have at most 255
+    """
+    name = Path(path).name
+    for suffix in ("", *suffixes):
+        size = len(os.fsencode(name + suffix))
+        if size > NAME_MAX:
+            raise ValueError(f"{what} {path}: the name {name}{suffix} is {size} bytes; file names may have "
+                             f"at most {NAME_MAX}")
+
+
 def _tmp_name(path: Path, kind: str) -> Path:
-    return path.parent / f".{path.name}.{kind}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    return path.parent / f".{_sibling_stem(path)}.{kind}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
 
 
 def _pid_alive(pid: int) -> bool:
@@ -96,7 +133,7 @@ def _remove(path: Path) -> None:
 def _siblings(path: Path, kind: str) -> list[Path]:
     if not path.parent.is_dir():
         return []
-    return sorted(path.parent.glob(f".{path.name}.{kind}-*"))
+    return sorted(path.parent.glob(f".{glob.escape(_sibling_stem(path))}.{kind}-*"))
 
 
 def _owner_pid(sibling: Path) -> int | None:
