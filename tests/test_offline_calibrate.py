@@ -19,7 +19,9 @@ from trainer_scripts import TRAINERS, load_trainer
 
 from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
+from torchrl_tdqc.jobs import JobResult
 from torchrl_tdqc.methods import METHODS, resolve_methods
+from torchrl_tdqc.report import READOUT_WORDS, build_report
 
 offline_calibrate = load_trainer("offline_calibrate")
 
@@ -395,6 +397,28 @@ def test_within_task_metrics_see_signal_and_the_reference_matches_sklearn(tmp_pa
     side = (run / "pooled_vs_within_task.md").read_text()
     assert "Step-0 features, logistic regression" in side and "Brier skill over task rate" in side
     assert "pooled_vs_within_task" in out["summary"] and "brier_skill_task_table" in out["summary"]
+    # the within-task columns read the failure score at T_k (the project's readout); the other
+    # readouts are beside them, and max_so_far gives back the running-max numbers
+    summary = out["summary"]
+    assert summary["within_task_readout"] == "at_time"
+    # back from results.json's plain form (its quantile tables, keyed by strings there, left out)
+    results = [JobResult(**{k: v for k, v in job.items() if k not in ("conformal", "splits")},
+                         splits={name: {k: v for k, v in split.items() if k not in ("brier_q", "ece_q")}
+                                 for name, split in job["splits"].items()})
+               for job in out["jobs"]["eval"]]
+    names = [row["method"] for row in summary["roc_auc_task_mean_table"]]
+    for readout, key in (("at_time", "roc_auc_task_mean_at_time"), ("max_so_far", "roc_auc_task_mean"),
+                         ("smoothed", "roc_auc_task_mean_smoothed")):
+        _, other, files = build_report(results, methods=names, splits=["val_seen", "unseen"], pairs=[],
+                                       within_task_readout=readout)
+        for row, side in zip(other["roc_auc_task_mean_table"], other["pooled_vs_within_task"]):
+            per_seed = [job["splits"]["val_seen"][key] * 100 for job in out["jobs"]["eval"] if job["method"] == row["method"]]
+            assert row["val_seen"][0] == pytest.approx(np.mean(per_seed)), (readout, row["method"])
+            assert side["val_seen:roc_auc_task_mean"] == row["val_seen"]
+        assert other["roc_auc_task_mean_by_readout"][readout] == other["roc_auc_task_mean_table"]
+        assert READOUT_WORDS[readout] in files["roc_auc_task_mean_table.md"]
+    with pytest.raises(ValueError, match=r"within_task_readout='last'; expected one of"):
+        build_report(results, methods=names, splits=["val_seen"], pairs=[], within_task_readout="last")
 
 
 def test_early_stopping_can_select_on_the_within_task_roc_auc(tmp_path):

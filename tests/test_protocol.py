@@ -134,7 +134,7 @@ def test_evaluation_conventions_reach_every_job(dataset):
     assert runs["safe"].splits["val_seen"]["brier_q"] != runs["project"].splits["val_seen"]["brier_q"]
 
     assert evaluation_conventions(None) == {"task_min_length": "split", "time_index": "project",
-                                            "detection_horizon": "episode"}
+                                            "detection_horizon": "episode", "within_task_readout": "at_time"}
     with pytest.raises(ValueError, match="evaluation.conventions.time_index='SAFE'"):
         evaluation_conventions({"time_index": "SAFE"})
     with pytest.raises(ValueError, match="unknown keys"):

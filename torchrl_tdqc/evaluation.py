@@ -34,6 +34,7 @@ __all__ = [
     "cumulative_score",
     "split_metrics",
     "evaluation_conventions",
+    "within_task_metric",
     "CONVENTIONS",
     "SelectionScore",
     "BandExample",
@@ -66,20 +67,39 @@ def _clean(value: float) -> float:
 
 #: The evaluation conventions and their choices, the project's first (the tables' default); the
 #: others are SAFE's: T_k over all of a task's rollouts before the split, the quantile step
-#: round((T_k - 1) q), alarms after T_k not counted ("by earliest stop").
+#: round((T_k - 1) q), alarms after T_k not counted ("by earliest stop"), and the within-task
+#: ROC-AUC read from the running max of the failure score, as SAFE's pooled one is (the project
+#: reads the score at T_k itself: chosen on the tuning seed, see the docs' Results page;
+#: ``"smoothed"`` is its trailing 10-step mean). Every job records all three readouts; this one
+#: picks the within-task columns of the tables.
 CONVENTIONS: dict[str, tuple[str, ...]] = {
     "task_min_length": ("split", "dataset"),
     "time_index": ("project", "safe"),
     "detection_horizon": ("episode", "stop"),
+    "within_task_readout": ("at_time", "max_so_far", "smoothed"),
 }
+
+
+def within_task_metric(readout: str) -> str:
+    """The :func:`split_metrics` key of the within-task ROC-AUC read through ``readout``.
+
+    Examples:
+        >>> within_task_metric("max_so_far"), within_task_metric("at_time")
+        ('roc_auc_task_mean', 'roc_auc_task_mean_at_time')
+    """
+    choices = CONVENTIONS["within_task_readout"]
+    if readout not in choices:
+        raise ValueError(f"evaluation.conventions.within_task_readout={readout!r}; expected one of {choices}")
+    return "roc_auc_task_mean" if readout == "max_so_far" else f"roc_auc_task_mean_{readout}"
 
 
 def evaluation_conventions(conventions: Mapping[str, str] | None = None) -> dict[str, str]:
     """The evaluation conventions with the project's defaults filled in, checked.
 
     Examples:
-        >>> evaluation_conventions({"time_index": "safe"})
-        {'task_min_length': 'split', 'time_index': 'safe', 'detection_horizon': 'episode'}
+        >>> evaluation_conventions({"time_index": "safe"})  # doctest: +NORMALIZE_WHITESPACE
+        {'task_min_length': 'split', 'time_index': 'safe', 'detection_horizon': 'episode',
+         'within_task_readout': 'at_time'}
     """
     given = dict(conventions or {})
     unknown = sorted(set(given) - set(CONVENTIONS))

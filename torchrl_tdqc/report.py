@@ -19,6 +19,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 import torch
 
+from torchrl_tdqc.evaluation import CONVENTIONS, within_task_metric
 from torchrl_tdqc.jobs import JobResult
 from torchrl_tdqc.methods import METHODS, REFERENCE_GROUP, MethodSpec
 from torchrl_tdqc.stats import paired_wilcoxon, spearman
@@ -42,6 +43,14 @@ __all__ = [
 
 # Rows that are never bold: the baseline and the first-step references are yardsticks, not monitors.
 _NOT_RANKED = ("Baseline", REFERENCE_GROUP)
+
+#: What each within-task readout reads, for the tables' titles.
+READOUT_WORDS = {
+    "at_time": "the failure score at that step",
+    "max_so_far": "the running max of the failure score",
+    "smoothed": "the failure score's trailing 10-step mean",
+    "first_step": "the failure score at step 0",
+}
 
 #: Column titles of the evaluated splits.
 SPLIT_TITLES = {"val_seen": "Seen", "unseen": "Unseen"}
@@ -314,18 +323,22 @@ def _fraction_variant(fraction: float) -> str | None:
 
 
 def pooled_within_markdown(
-    results: Sequence[JobResult], methods: Sequence[str], splits: Sequence[str]
+    results: Sequence[JobResult], methods: Sequence[str], splits: Sequence[str], *,
+    within_task_readout: str = "at_time",
 ) -> tuple[str, list[dict[str, Any]]]:
     """Pooled and within-task numbers side by side, per split: ROC-AUC x 100 pooled | within
-    tasks, Brier | Brier skill over the per-task base rate (seed means ± std)."""
-    columns = (("roc_auc", 100.0, 2), ("roc_auc_task_mean", 100.0, 2), ("brier_stop", 1.0, 3),
+    tasks (read through ``within_task_readout``), Brier | Brier skill over the per-task base
+    rate (seed means ± std)."""
+    within = within_task_metric(within_task_readout)
+    columns = (("roc_auc", 100.0, 2), (within, 100.0, 2), ("brier_stop", 1.0, 3),
                ("brier_skill_task", 1.0, 3))
     tables = {metric: metric_table(results, metric, methods, splits, scale=scale) for metric, scale, _ in columns}
     titles = ("ROC-AUC pooled ↑", "ROC-AUC within tasks ↑", "Brier ↓", "Brier skill over task rate ↑")
     header = "| | Method | " + " | ".join(f"{split_title(s)}: {t}" for s in splits for t in titles) + " |"
     lines = [
-        "**Pooled against within-task numbers** (ROC-AUC x 100 at the per-task minimum length, pooled and "
-        "averaged over tasks with both outcomes; Brier at stop time and its skill over each task's base "
+        "**Pooled against within-task numbers** (ROC-AUC x 100 at the per-task minimum length: pooled, "
+        "from the running max of the failure score; within tasks, averaged over tasks with both outcomes, "
+        f"from {READOUT_WORDS[within_task_readout]}; Brier at stop time and its skill over each task's base "
         "rate: the seen-train rate on seen tasks, the oracle rate of the evaluated episodes on unseen ones; "
         "mean ± std over evaluation seeds)",
         "",
@@ -341,7 +354,7 @@ def pooled_within_markdown(
         for split in splits:
             for metric, _, digits in columns:
                 cell = tables[metric][i][split]
-                row[f"{split}:{metric}"] = cell
+                row[f"{split}:{'roc_auc_task_mean' if metric == within else metric}"] = cell
                 cells.append(_cell(cell, digits))
         rows.append(row)
         lines.append(f"| {group} | {spec.display} | " + " | ".join(cells) + " |")
@@ -395,9 +408,15 @@ def build_report(
     pairs: Sequence[tuple[str, str]],
     failed_fractions: Sequence[float] = (1.0,),
     failed_methods: Sequence[str] = (),
+    within_task_readout: str = "at_time",
 ) -> tuple[str, dict[str, Any], dict[str, str]]:
     """``(markdown, summary, files)``: the printed report, the aggregate numbers for
-    ``results.json`` and ``{file name: text}`` of the CSV/markdown tables."""
+    ``results.json`` and ``{file name: text}`` of the CSV/markdown tables.
+
+    The within-task ROC-AUC columns read each episode's failure score at its task's minimum
+    length through ``within_task_readout`` (``evaluation.conventions.within_task_readout``: the
+    score at that step, its running max or its trailing mean); the pooled ROC-AUC keeps the
+    paper's running max. ``roc_auc_task_mean_by_readout.md`` has every readout side by side."""
     files: dict[str, str] = {}
     brier_rows = metric_table(results, "brier_stop", methods, splits)
     roc_rows = metric_table(results, "roc_auc", methods, splits, scale=100.0)
@@ -409,9 +428,10 @@ def build_report(
     files["brier_table.csv"] = table_csv(brier_rows, splits, metric="brier_stop")
     files["roc_auc_table.csv"] = table_csv(roc_rows, splits, metric="roc_auc_x100")
     # per-task ROC-AUC, averaged over tasks with both outcomes: no credit for telling tasks apart
-    task_rows = metric_table(results, "roc_auc_task_mean", methods, splits, scale=100.0)
+    task_rows = metric_table(results, within_task_metric(within_task_readout), methods, splits, scale=100.0)
     task_md = table_markdown(task_rows, splits, title="ROC-AUC x 100 within tasks (per-task ROC-AUC at the minimum "
-                             "length, averaged over tasks with both outcomes)", arrow="↑", digits=2, best="max")
+                             f"length from {READOUT_WORDS[within_task_readout]}, averaged over tasks with both "
+                             "outcomes)", arrow="↑", digits=2, best="max")
     files["roc_auc_task_mean_table.md"] = task_md + "\n"
     files["roc_auc_task_mean_table.csv"] = table_csv(task_rows, splits, metric="roc_auc_task_mean_x100")
     skill_rows = metric_table(results, "brier_skill_task", methods, splits)
@@ -421,15 +441,17 @@ def build_report(
                               "task)", arrow="↑", digits=3, best="max")
     files["brier_skill_task_table.md"] = skill_md + "\n"
     files["brier_skill_task_table.csv"] = table_csv(skill_rows, splits, metric="brier_skill_task")
-    side_md, side_rows = pooled_within_markdown(results, methods, splits)
+    side_md, side_rows = pooled_within_markdown(results, methods, splits, within_task_readout=within_task_readout)
     files["pooled_vs_within_task.md"] = side_md + "\n"
-    # which score the within-task ranking is read from: the running max, or the score at one step
-    timing_rows = {name: metric_table(results, f"roc_auc_task_mean_{name}", methods, splits, scale=100.0)
-                   for name in ("first_step", "at_stop")}
-    files["roc_auc_task_mean_by_time.md"] = "\n\n".join(
-        table_markdown(rows, splits, title=f"ROC-AUC x 100 within tasks, score {what} (not the max so far)",
+    # which score the within-task ranking is read from: each readout at the stop time, and step 0
+    readout_rows = {name: metric_table(results, within_task_metric(name), methods, splits, scale=100.0)
+                    for name in CONVENTIONS["within_task_readout"]}
+    readout_rows["first_step"] = metric_table(results, "roc_auc_task_mean_first_step", methods, splits, scale=100.0)
+    files["roc_auc_task_mean_by_readout.md"] = "\n\n".join(
+        table_markdown(rows, splits, title=f"ROC-AUC x 100 within tasks, from {READOUT_WORDS[name]}"
+                       + (" (the tables' readout)" if name == within_task_readout else ""),
                        arrow="↑", digits=2, best="max")
-        for rows, what in ((timing_rows["first_step"], "at step 0"), (timing_rows["at_stop"], "at the stop time"))
+        for name, rows in readout_rows.items()
     ) + "\n"
     tests = paired_tests(results, pairs, splits)
     tests_md = tests_markdown(tests)
@@ -451,8 +473,8 @@ def build_report(
         "roc_auc_task_mean_table": task_rows,
         "brier_skill_task_table": skill_rows,
         "pooled_vs_within_task": side_rows,
-        "roc_auc_task_mean_first_step_table": timing_rows["first_step"],
-        "roc_auc_task_mean_at_stop_table": timing_rows["at_stop"],
+        "within_task_readout": within_task_readout,
+        "roc_auc_task_mean_by_readout": readout_rows,
         "paired_tests": tests,
         "spearman_roc_auc_vs_brier": roc_brier,
         "spearman_ece_vs_brier": ece_brier,

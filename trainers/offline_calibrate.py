@@ -35,6 +35,7 @@ from torchrl.record.loggers import generate_exp_name
 from envs.cache import cache_home
 from envs.config_checks import check_offline_calibrate_config
 from envs.experiment_data import prepare_dataset
+from torchrl_tdqc.evaluation import evaluation_conventions
 from torchrl_tdqc.figures import draw_figures
 from torchrl_tdqc.inputs import check_dataset, check_protocol, methods_with_inputs
 from torchrl_tdqc.launchers import make_launcher
@@ -103,6 +104,7 @@ def run(cfg: DictConfig) -> dict:
     markdown, summary, files = build_report(
         results, methods=names, splits=splits, pairs=paired_methods(specs),
         failed_fractions=list(cfg.ablation.failed_fractions), failed_methods=failed_methods,
+        within_task_readout=evaluation_conventions(cfg.evaluation.get("conventions"))["within_task_readout"],
     )
     for name, text in files.items():
         (run_dir / name).write_text(text)

@@ -80,6 +80,8 @@ evaluation:
     task_min_length: split      # T_k over the evaluated split's episodes (split) or all of the task's rollouts (dataset: SAFE)
     time_index: project         # quantile step min(floor(q T_k), T_k - 1) (project) or round((T_k - 1) q) (safe)
     detection_horizon: episode  # alarms count until the episode's end (episode) or only up to T_k (stop: SAFE's "by earliest stop")
+    within_task_readout: at_time  # within-task ROC-AUC from the failure score at T_k (at_time), its running max (max_so_far: the
+                                  # readout of SAFE's and the pooled ROC-AUC) or its trailing 10-step mean (smoothed)
 
 ablation:
   failed_fractions: [1.0]       # e.g. [1.0, 0.6, 0.3, 0.1]: share of failed training episodes kept
