@@ -6,7 +6,7 @@
 # training episodes and selected/early-stopped on val-seen only; hyperparameters are chosen
 # on the tuning seeds' val-seen Brier, then frozen for the evaluation seeds.
 defaults:
-  - dataset: mt10
+  - dataset: mt10_graded  # graded tasks (6 of 10 with greedy success in [0.2, 0.85]); dataset=mt10 for the plain suite
   - launcher: local
   - logger: wandb
   - _self_
@@ -54,7 +54,10 @@ train:
                         # categorical head stopped by epoch 23 (seeds 1-3)
   patience: 5           # epochs without val-seen improvement before stopping (3 stopped RNN-BCE at its
                         # untrained start on 2 of 3 seeds: its val Brier rises for a few epochs first)
-  batch_episodes: 16    # whole episodes per gradient step (13 steps per epoch on mt10)
+  batch_episodes: 8     # whole episodes per gradient step (27 steps per epoch on mt10_graded). 8 rather than 16
+                        # (chosen on tuning seed 0's val-seen Brier at each method's tuned lr, mt10_graded: mean
+                        # 0.096 -> 0.089, better for 3 of 5 learned methods) doubles the updates at about the same
+                        # compute: the TD predictors were still improving at the epoch cap
   weight_decay: 0.01    # AdamW, as the paper
   target_update_interval: 2   # hard target copy every 2 gradient steps (the authors: 10, over 1000 epochs)
   class_weights: null   # the paper weights rollouts by inverse class frequency ("balanced"); weights move the

@@ -1,11 +1,12 @@
 # @package _global_
 # The paper's seed protocol at the default (workstation) widths:
 #   python trainers/offline_calibrate.py experiment=seeds19
-# 2 tuning + 19 evaluation seeds, everything else as the default run (mt10, hidden 32/64,
-# at most 20 epochs, patience 5; the 13 methods and 2 references of the default list). Measured
-# cost: 14 min 31 s on 2 CPU cores (an AMD EPYC VM, nothing else running) for its 313 jobs with the
-# dataset cached (1708 job-seconds over 2 workers). The TD ablations added 12.5 minutes before the
-# GRU's hand-written backward pass (not remeasured since): experiment=td_ablation with these seeds.
+# 2 tuning + 19 evaluation seeds, everything else as the default run (mt10_graded, hidden 32/64,
+# at most 20 epochs, patience 5, 8 episodes per step; the 13 methods and 2 references of the default
+# list). Measured cost with the dataset cached, 313 jobs on 2 CPU cores (an AMD EPYC VM, nothing else
+# running): 24 min 22 s on a day it ran 2.15x slower than the day before, when the plain mt10 suite
+# with 16 episodes per step took 14 min 31 s (1708 job-seconds over 2 workers). The TD ablations
+# are experiment=td_ablation with these seeds.
 # The paper's widths and epochs are experiment=paper_widths (a Ray cluster job).
 seeds:
   tuning: [0, 1]
