@@ -253,6 +253,10 @@ def test_a_dataset_name_near_the_file_system_limit_saves_and_its_leftovers_are_f
     assert same(load_dataset(path)[0], dataset(seed=0))
     # a short name keeps the sibling form older writes used
     assert storage._sibling_stem(tmp_path / "ds") == "ds"
+    # a name no file system allows fails before anything is written
+    with pytest.raises(ValueError, match=r"dataset .*: the name k+ is 256 bytes; file names may have at most 255"):
+        save_dataset(dataset(seed=0), tmp_path / ("k" * 256), TASKS)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
 
 
 def test_a_collection_whose_dataset_name_cannot_exist_fails_before_playing(tmp_path, monkeypatch):

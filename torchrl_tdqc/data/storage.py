@@ -262,6 +262,7 @@ def atomic_dir(
         'hi'
     """
     path = Path(path)
+    check_name_fits(path, what=what)
     path.parent.mkdir(parents=True, exist_ok=True)
     recover(path)
     _check_replaceable(path, may_replace, what)
