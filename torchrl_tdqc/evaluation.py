@@ -179,12 +179,14 @@ def split_metrics(
         if q in roc.at_quantile_task_mean:
             out[f"roc_auc_task_mean_{name}"] = _clean(roc.at_quantile_task_mean[q])
     # the other readouts at the stop time (roc_auc_at_min_length's readout): the score itself, its trailing 10-step mean
-    for readout in ("at_time", "smoothed"):
+    for readout in CONVENTIONS["within_task_readout"]:
+        if readout == "max_so_far":  # the main entries above
+            continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             other = roc_auc_at_min_length(failure_score, mask, success, task, quantiles=(), readout=readout, **conv)
         out[f"roc_auc_{readout}"] = _clean(other.pooled)
-        out[f"roc_auc_task_mean_{readout}"] = _clean(other.task_mean)
+        out[within_task_metric(readout)] = _clean(other.task_mean)
     out["task_min_length"] = dict(roc.task_min_length)
     return out
 

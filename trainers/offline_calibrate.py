@@ -1,8 +1,8 @@
 """The paper's calibration experiment on the MetaWorld benchmark, end to end.
 
-    python trainers/offline_calibrate.py                      # default: mt10, 1 tuning + 5 eval seeds
+    python trainers/offline_calibrate.py                      # default: mt10_graded, 1 tuning + 5 eval seeds
     python trainers/offline_calibrate.py experiment=ci        # two tasks, a few minutes
-    python trainers/offline_calibrate.py experiment=seeds19   # the paper's 2 tuning + 19 eval seeds (~15 min)
+    python trainers/offline_calibrate.py experiment=seeds19   # the paper's 2 tuning + 19 eval seeds (15-25 min)
     python trainers/offline_calibrate.py experiment=paper_widths launcher=ray launcher.address=auto
     python trainers/offline_calibrate.py experiment=failed_fraction | cross_suite | td_ablation
     python trainers/offline_calibrate.py dataset=synthetic    # no simulator: exact-value synthetic task

@@ -83,11 +83,10 @@ _SIBLING_STEM_MAX = 200
 def _sibling_stem(path: Path) -> str:
     """What stands for ``path.name`` in its siblings' names: the name itself, or for a long
     one (a dataset key naming many per-task settings) a prefix and a hash of the whole name."""
-    name = path.name
-    if len(os.fsencode(name)) <= _SIBLING_STEM_MAX:
-        return name
-    digest = hashlib.sha1(os.fsencode(name)).hexdigest()[:12]
-    return f"{os.fsencode(name)[:160].decode(errors='ignore')}~{digest}"
+    raw = os.fsencode(path.name)
+    if len(raw) <= _SIBLING_STEM_MAX:
+        return path.name
+    return f"{raw[:160].decode(errors='ignore')}~{hashlib.sha1(raw).hexdigest()[:12]}"
 
 
 def check_name_fits(path: str | os.PathLike, *, suffixes: Sequence[str] = (), what: str = "path") -> None:
