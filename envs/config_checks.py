@@ -273,6 +273,15 @@ def check_action_search_config(cfg: Mapping[str, Any]) -> None:
     _quantiles("quantiles", cfg["quantiles"])
     positive_int("search.num_candidates", cfg["search"]["num_candidates"])
     positive("search.temperature", cfg["search"]["temperature"])
+    positive_int("search.search_every", cfg["search"].get("search_every", 1))
+    positive_int("search.depth", cfg["search"].get("depth", 1))
+    margin = cfg["search"].get("margin", 0.0)
+    non_negative("search.margin", margin)
+    if margin and not cfg["search"].get("include_greedy"):
+        raise ValueError(
+            f"search.margin={margin}: the margin is over the greedy candidate's score; it needs "
+            "search.include_greedy=true"
+        )
     if cfg["dataset"].get("kind") == "metaworld" and cfg.get("tasks") is not None:
         _check_tasks("tasks", str(cfg["dataset"].get("suite")), cfg["tasks"])
     _check_dataset(cfg["dataset"])

@@ -72,7 +72,9 @@ def guide_scores(probe, history, guides: Sequence[str], predictors: dict, rng: n
 
     At depth ``H`` a guide reads the first ``H`` steps of each row's continuation (fewer
     where it ended sooner), as :class:`~torchrl_tdqc.search.ValueGuidedPolicy` with an
-    ``H``-deep lookahead does.
+    ``H``-deep lookahead does; as there, a learned guide's score of a row whose
+    continuation ended within those ``H`` steps is its exact outcome (the lookahead saw
+    the success, or the end without one).
     """
     scores: dict[str, np.ndarray] = {}
     rows = len(probe.lookahead)
@@ -91,6 +93,8 @@ def guide_scores(probe, history, guides: Sequence[str], predictors: dict, rng: n
                     index = [r for r, la in enumerate(looked) if la.batch_size[0] == length]
                     candidates = torch.stack([looked[r] for r in index], 0)
                     values[index] = continuation_values(predictors[name], history, candidates).numpy()
+                ended = probe.end_step.numpy() <= probe.step + depth
+                values = np.where(ended, probe.outcome.numpy(), values)
             scores[score_column(name, depth)] = values
     return scores
 

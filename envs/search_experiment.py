@@ -176,9 +176,14 @@ def load_predictors(names: Sequence[str], seed: int, source: str) -> dict:
 
 
 def add_primers(env, predictors: dict) -> None:
-    """One primer per distinct recurrent-state key (methods use one predictor at a time)."""
+    """One primer per distinct recurrent-state key (methods use one predictor at a time).
+
+    Per-step predictors (SAFE-MLP) carry no state and get none.
+    """
     seen: dict = {}
     for name, net in predictors.items():
+        if not hasattr(net, "make_tensordict_primer"):
+            continue
         primer = net.make_tensordict_primer()
         for key, spec in primer.primers.items(True, True):
             if key in seen and seen[key][1] != spec.shape:
@@ -205,7 +210,8 @@ def make_actor(method: SearchMethod, policy, predictors, env, generator, cfg: Di
         policy=policy, lookahead=MetaWorldLookahead(env, policy=policy, depth=int(search.get("depth", 1))),
         num_candidates=int(search.num_candidates), temperature=float(search.temperature),
         include_greedy=bool(search.include_greedy), dedupe=bool(search.get("dedupe", False)),
-        search_until_step=None if until is None else int(until), generator=generator,
+        margin=float(search.get("margin", 0.0)), search_until_step=None if until is None else int(until),
+        search_every=int(search.get("search_every", 1)), generator=generator,
     )
     if method.kind == "entropy":
         return ValueGuidedPolicy(selection="entropy", **common)

@@ -151,3 +151,26 @@ def test_deep_lookahead_equals_stepping_the_env_and_counts_every_step():
     assert rollout["extra_sim_steps"].squeeze(-1).tolist() == [6, 6, 6, 6]
     with pytest.raises(ValueError, match="needs the policy"):
         MetaWorldLookahead(env, depth=2)
+
+
+def test_learned_guides_score_continuations_that_end_within_the_lookahead_by_their_outcome():
+    import numpy as np
+    from tensordict import TensorDict
+
+    from envs.action_ranking import Probe
+    from envs.ranking_experiment import guide_scores
+    from torchrl_tdqc.modules import RecurrentSuccessPredictor
+
+    torch.manual_seed(0)
+    net = RecurrentSuccessPredictor("features", (3,), hidden_size=4)
+    steps = lambda h: TensorDict({"features": torch.randn(h, 3), "token_entropy": torch.rand(h, 4)}, [h])  # noqa: E731
+    # At step 5: row 0 runs past the lookahead, row 1 succeeds at step 6, row 2 fails at step 7 (the step limit).
+    probe = Probe(step=5, tokens=torch.zeros(3, 4, dtype=torch.int64), outcome=torch.tensor([0.0, 1.0, 0.0]),
+                  end_step=torch.tensor([200, 6, 7]), lookahead=[steps(2), steps(1), steps(2)])
+    history = steps(6).select("features")
+    scores = guide_scores(probe, history, ["RNN-TDQC", "probs_entropy"], {"RNN-TDQC": net}, np.random.default_rng(0), [1, 2])
+    h1, h2 = scores["score/RNN-TDQC"], scores["score/RNN-TDQC@H2"]
+    assert h1[1] == 1.0 and 0 < h1[2] < 1 and 0 < h1[0] < 1  # only row 1 ended within one step
+    assert h2[1] == 1.0 and h2[2] == 0.0 and 0 < h2[0] < 1   # within two, row 2's failure is exact too
+    # The guide's own estimate elsewhere; the entropy score is not a value and keeps its reading.
+    assert h1[0] != h2[0] and scores["score/probs_entropy@H2"][2] == -float(probe.lookahead[2]["token_entropy"][-1].mean())

@@ -423,10 +423,15 @@ def test_other_trainers_check_their_configs():
 
     with initialize_config_dir(config_dir=str(TRAINERS / "config"), version_base=None):
         search = compose("action_search", overrides=["run_dir=/tmp/unused", "search.temperature=0"])
+        margins = [compose("action_search", overrides=["run_dir=/tmp/unused", *o])
+                   for o in (["search.margin=-0.1"], ["search.margin=0.1", "search.include_greedy=false"])]
         collect = compose("collect_rollouts", overrides=["tasks=[reach-v3,nope-v3]"])
         demo = compose("synthetic_demo", overrides=["methods=[RNN-TDQC,td9]", "run_dir=/tmp/unused"])
     with pytest.raises(ValueError, match="search.temperature"):
         check_action_search_config(search)
+    for cfg, match in zip(margins, ("search.margin", "include_greedy=true")):
+        with pytest.raises(ValueError, match=match):
+            check_action_search_config(cfg)
     with pytest.raises(ValueError, match="nope-v3"):
         check_collect_config(collect)
     from envs.config_checks import check_synthetic_demo_config

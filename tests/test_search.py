@@ -501,6 +501,67 @@ def test_include_greedy_keeps_greedy_unless_a_candidate_scores_higher():
         torch.testing.assert_close(rollout[t]["action"], actions[int(torch.argmin((landing - GOAL).norm(dim=-1)))])
 
 
+@pytest.mark.parametrize("margin", [0.0, 0.003])
+def test_margin_leaves_greedy_only_for_a_candidate_scored_more_than_margin_above_it(margin):
+    env = make_env()
+    policy = TinyTokenPolicy(seed=1)
+    spy = SpyLookahead(env.base_env)
+    search = ValueGuidedPolicy(policy=policy, lookahead=spy, predictor=goal_predictor(), num_candidates=6,
+                               include_greedy=True, margin=margin, top_k=TOP_K,
+                               generator=torch.Generator().manual_seed(4))
+    rollout = env.rollout(10, search)
+    value = goal_predictor().module
+    held = left = 0
+    for t, (actions, _) in enumerate(spy.calls):
+        scores = value(rollout[t]["observation"] + SPEED * actions).squeeze(-1)
+        best = int(torch.argmax(scores))
+        expected = actions[best] if scores[best] - scores[0] > margin else actions[0]
+        held += int(0 < scores[best] - scores[0] <= margin)
+        left += int(scores[best] - scores[0] > margin)
+        torch.testing.assert_close(rollout[t]["action"], expected)
+    # The case decides both ways: a better-scored candidate held back by the margin, and one taken.
+    assert left > 0 and (held > 0) == (margin > 0)
+
+
+@pytest.mark.parametrize("success_key", ["success", None])
+def test_a_lookahead_that_ends_scores_the_exact_outcome(success_key):
+    env = make_env()
+    # The guide rates candidate i at sigmoid(i): without exact outcomes the last one wins.
+    rising = TensorDictModule(lambda obs: torch.sigmoid(obs[..., :1]), ["observation"], ["state_value"])
+    seen = []
+
+    def lookahead(td, actions, succeeds=2, fails=4):
+        seen.append(actions.clone())
+        num = actions.shape[0]
+        done = torch.zeros(num, 1, dtype=torch.bool)
+        success = torch.zeros(num, 1)
+        done[fails] = True  # the episode ends there without success
+        if succeeds is not None:
+            done[succeeds], success[succeeds] = True, 1.0
+        observation = torch.arange(num, dtype=torch.float32).unsqueeze(-1).expand(num, 2)
+        return TensorDict({"observation": observation, "done": done, "success": success}, [num])
+
+    chosen = {}
+    for name, kwargs in (("success", {}), ("no success", dict(succeeds=None))):
+        seen.clear()
+        search = _search(lookahead=lambda td, a: lookahead(td, a, **kwargs), predictor=rising, num_candidates=5,
+                         success_key=success_key)
+        action = search(env.reset())["action"]
+        chosen[name] = [i for i, a in enumerate(seen[0]) if torch.equal(a, action)]
+    if success_key is None:
+        assert 4 in chosen["success"] and 4 in chosen["no success"]
+    else:
+        # The success (exactly 1) beats every estimate; the failed end (exactly 0) loses to them all.
+        assert 2 in chosen["success"] and 3 in chosen["no success"]
+
+
+def test_margin_needs_the_greedy_candidate():
+    with pytest.raises(ValueError, match="include_greedy"):
+        _search(margin=0.1)
+    with pytest.raises(ValueError, match="margin"):
+        _search(margin=-0.1, include_greedy=True)
+
+
 # ----------------------------------------------------------------------------- levers
 class DeepLookahead:
     """Each candidate, then ``depth - 1`` greedy steps of ``policy``, on a PointEnv; ``[M, depth]``."""
@@ -599,6 +660,21 @@ def test_depth_scores_equal_a_recurrent_recomputation_of_the_lookahead():
         values = continuation_values(predictor, rollout[: t + 1].select("token_probs"), candidates.select("token_probs"))
         torch.testing.assert_close(rollout[t]["action"], actions[int(values.argmax())])
     assert rollout["extra_sim_steps"].squeeze(-1).tolist() == [12] * 5
+
+
+def test_search_every_searches_every_kth_step_within_the_window():
+    env = make_env()
+    spy = SpyLookahead(env.base_env)
+    search = ValueGuidedPolicy(policy=TinyTokenPolicy(seed=1), lookahead=spy, predictor=goal_predictor(),
+                               num_candidates=3, search_every=3, search_until_step=6, top_k=TOP_K)
+    rollout = env.rollout(10, search)
+    steps = rollout["step_count"].squeeze(-1).tolist()
+    assert len(steps) >= 7 and rollout["searched"].squeeze(-1).tolist() == [s in (0, 3, 6) for s in steps]
+    assert len(spy.calls) == 3 and "step_count" in search.in_keys
+    with pytest.raises(ValueError, match="search_every"):
+        _search(search_every=0)
+    with pytest.raises(ValueError, match="StepCounter"):
+        _search(search_every=2)(TensorDict({"observation": torch.zeros(2)}, []))
 
 
 def test_search_until_step_searches_early_steps_only():

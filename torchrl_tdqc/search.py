@@ -259,12 +259,29 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             candidate scores strictly higher. Default ``False`` (the paper: all M sampled).
         dedupe: drop repeated candidate token vectors before the lookahead (fewer than M
             may be tried; see :func:`candidate_tokens`). Default ``False``.
+        margin: with ``include_greedy``, leave the greedy action only for a candidate
+            whose score exceeds the greedy one's by more than ``margin`` (for value
+            selection, a difference of predicted P(success)). A guide's small score
+            differences are mostly noise, and every departure from the greedy policy is
+            taken at the next step too, so near-ties should stay greedy. Default ``0.0``
+            (strictly higher wins).
         search_until_step: search only while the step count (``step_count_key``, a
             TorchRL ``StepCounter``'s) is ``<= search_until_step``; ``None``: at every step.
+        search_every: search only at steps whose step count is a multiple of
+            ``search_every`` (0, k, 2k, ...); the steps between are greedy. A deep
+            lookahead costs ``M x H`` simulator steps, so searching every step is rarely
+            worth it. Default 1 (every step).
         generator: optional ``torch.Generator`` for candidate sampling (else the global
             RNG, which ``torch.manual_seed`` fixes).
         top_k: probabilities kept in ``"token_probs"`` when the signals are derived here.
             Default 10.
+        success_key: where the lookahead says the task succeeded (``None``: never read).
+            A value-selected candidate whose looked-ahead steps reach success scores 1,
+            and one whose lookahead ends (``done_key``) without success scores 0, instead
+            of the guide's estimate: those outcomes are exact. This is the sparse
+            terminal reward the guide's value estimates; it matters once the lookahead is
+            deep enough to reach the end of the task. Default ``"success"``; a lookahead
+            that does not write it leaves the scores as the guide's.
         value_key, entropy_key, action_key, chosen_token_probs_key, searched_key, extra_sim_steps_key, step_count_key, done_key:
             key names.
 
@@ -318,7 +335,9 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         selection: str = "value",
         include_greedy: bool = False,
         dedupe: bool = False,
+        margin: float = 0.0,
         search_until_step: int | None = None,
+        search_every: int = 1,
         generator: torch.Generator | None = None,
         top_k: int = 10,
         value_key: NestedKey = "state_value",
@@ -329,6 +348,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         extra_sim_steps_key: NestedKey = "extra_sim_steps",
         step_count_key: NestedKey = "step_count",
         done_key: NestedKey = "done",
+        success_key: NestedKey | None = "success",
     ) -> None:
         super().__init__()
         vla = _TokenVLA(
@@ -343,6 +363,8 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             isinstance(search_until_step, bool) or not isinstance(search_until_step, int) or search_until_step < 0
         ):
             raise ValueError(f"search_until_step must be an int >= 0 or None; got {search_until_step!r}.")
+        if isinstance(search_every, bool) or not isinstance(search_every, int) or search_every < 1:
+            raise ValueError(f"search_every must be an int >= 1; got {search_every!r}.")
         if not callable(lookahead):
             raise TypeError(f"lookahead must be callable (td, actions) -> TensorDict; got {lookahead!r}.")
         if isinstance(num_candidates, bool) or not isinstance(num_candidates, int):
@@ -350,6 +372,12 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         if num_candidates < 1:
             raise ValueError(f"num_candidates (M) must be >= 1; got {num_candidates}.")
         self.temperature = _check_temperature(temperature)
+        if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not (math.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin must be a finite float >= 0; got {margin!r}.")
+        if margin > 0 and not include_greedy:
+            raise ValueError(
+                f"margin={margin} is measured against the greedy candidate: it needs include_greedy=True."
+            )
         if selection not in SELECTIONS:
             raise ValueError(f"selection must be one of {SELECTIONS}; got {selection!r}.")
         if threshold is not None:
@@ -391,9 +419,12 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         self.selection = selection
         self.include_greedy = bool(include_greedy)
         self.dedupe = bool(dedupe)
+        self.margin = float(margin)
         self.search_until_step = search_until_step
+        self.search_every = search_every
         self.step_count_key = unravel_key(step_count_key)
         self.done_key = unravel_key(done_key)
+        self.success_key = None if success_key is None else unravel_key(success_key)
         self.generator = generator
         self.entropy_key = unravel_key(entropy_key)
         self.searched_key = unravel_key(searched_key)
@@ -404,7 +435,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         if predictor is not None:
             in_keys += [k for k in self._predictor_in_keys if k not in in_keys and k not in vla.out_keys]
             out_keys += [k for k in self._predictor_out_keys if k not in out_keys]
-        if search_until_step is not None and self.step_count_key not in in_keys:
+        if (search_until_step is not None or search_every > 1) and self.step_count_key not in in_keys:
             in_keys.append(self.step_count_key)
         out_keys += [self.searched_key, self.extra_sim_steps_key]
         self.in_keys = in_keys
@@ -424,14 +455,17 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         return self.predictor(td.select(*self._predictor_in_keys))
 
     def _search_needed(self, td: TensorDictBase, value: torch.Tensor | None) -> bool:
-        if self.search_until_step is not None:
+        if self.search_until_step is not None or self.search_every > 1:
             step = td.get(self.step_count_key, None)
             if step is None:
                 raise ValueError(
-                    f"search_until_step needs the step count {self.step_count_key!r} in the tensordict "
-                    f"(a TorchRL StepCounter on the env)."
+                    f"search_until_step and search_every need the step count {self.step_count_key!r} in the "
+                    f"tensordict (a TorchRL StepCounter on the env)."
                 )
-            if int(step.reshape(-1)[0]) > self.search_until_step:
+            step = int(step.reshape(-1)[0])
+            if self.search_until_step is not None and step > self.search_until_step:
+                return False
+            if step % self.search_every:
                 return False
         if self.threshold is None or value is None:
             return True
@@ -476,7 +510,19 @@ class ValueGuidedPolicy(TensorDictModuleBase):
                 first = (step, out)
             values.append(out.get(self.value_key).reshape(num))
             states = {key: out.get(unravel_key(("next", key))) for key in self._state_keys}
-        return torch.stack(values, -1)[rows, last], *first
+        return self._terminal_outcomes(candidates, last, torch.stack(values, -1)[rows, last]), *first
+
+    def _terminal_outcomes(self, candidates: TensorDictBase, last: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+        """``values`` ``[M]`` with each candidate whose lookahead ended replaced by its exact 0/1 outcome."""
+        keys = candidates.keys(True)
+        if self.success_key is None or self.success_key not in keys or self.done_key not in keys:
+            return values
+        num, depth = candidates.batch_size
+        rows = torch.arange(num)
+        ended = candidates.get(self.done_key).reshape(num, depth)[rows, last].bool()
+        looked = torch.arange(depth) <= last.unsqueeze(-1)
+        success = ((candidates.get(self.success_key).reshape(num, depth) > 0) & looked).any(-1)
+        return torch.where(success, 1.0, torch.where(ended, 0.0, values)).to(values.dtype)
 
     def _remember_next_step(self, policy_out: TensorDictBase, predictor_out: TensorDictBase | None) -> None:
         """Keeps the executed candidate's next-step forwards, with the inputs they were computed from.
@@ -535,6 +581,8 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             last = self._last_steps(candidates)
             scores, policy_out, predictor_out = self._candidate_scores(tensordict, predicted, candidates, last)
             best = int(torch.argmax(scores))
+            if self.include_greedy and float(scores[best] - scores[0]) <= self.margin:
+                best = 0  # the greedy candidate (candidate_tokens keeps it first)
             self._vla.write(tensordict, tokens[best], logits)
             self._remember_next_step(policy_out[best], None if predictor_out is None else predictor_out[best])
             extra_steps = int((last + 1).sum())
