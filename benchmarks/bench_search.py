@@ -9,9 +9,11 @@ best it costs about M + 1 raw simulator steps. This prints, from one run on one 
 - greedy: one TorchRL step with the token policy (``SamplingTokenPolicy``, greedy);
 - searched: one TorchRL step with ``ValueGuidedPolicy`` (M candidates, always searching);
 
-and the ratios searched / ((M + 1) x raw) and searched / greedy.
+and the ratios searched / ((M + 1) x raw) and searched / greedy. With ``--depth H > 1``
+each candidate is followed by ``H - 1`` greedy steps, so the floor is ``M x H + 1`` raw steps
+and the ratio printed is searched / ((M x H + 1) x raw).
 
-Run: ``python benchmarks/bench_search.py [--task push-v3] [--steps 150] [--candidates 10]``
+Run: ``python benchmarks/bench_search.py [--task push-v3] [--steps 150] [--candidates 10] [--depth 1]``
 """
 from __future__ import annotations
 
@@ -60,6 +62,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=150, help="timed steps per measurement (< 500)")
     parser.add_argument("--candidates", type=int, default=10, help="M")
     parser.add_argument("--hidden", type=int, default=64, help="predictor GRU hidden size")
+    parser.add_argument("--depth", type=int, default=1, help="lookahead depth H (the default search uses 40)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -71,20 +74,22 @@ def main() -> None:
     # No termination on success, so every timed step is a real step of one episode.
     env = make_env(args.task, args.seed, terminate_on_success=False)
     env.append_transform(predictor.make_tensordict_primer())
-    search = value_guided_policy(env, policy, predictor, num_candidates=args.candidates, temperature=1.5)
+    search = value_guided_policy(env, policy, predictor, num_candidates=args.candidates, temperature=1.5,
+                                 depth=args.depth)
     greedy = SamplingTokenPolicy(policy=policy)
 
     time_torchrl(env, greedy, 20)  # warm-up
     raw = time_raw(args.task, args.steps * (args.candidates + 1), args.seed)
     greedy_step = time_torchrl(env, greedy, args.steps)
     searched_step = time_torchrl(env, search, args.steps)
-    budget = (args.candidates + 1) * raw
-    print(f"task {args.task}, M = {args.candidates}, {args.steps} steps each, 1 thread, seed {args.seed}")
+    looked = args.candidates * args.depth
+    budget = (looked + 1) * raw
+    print(f"task {args.task}, M = {args.candidates}, H = {args.depth}, {args.steps} steps each, 1 thread, seed {args.seed}")
     print(f"raw MetaWorld step      {raw * 1e3:8.3f} ms")
     print(f"greedy TorchRL step     {greedy_step * 1e3:8.3f} ms  ({greedy_step / raw:5.2f} x raw)")
     print(f"searched TorchRL step   {searched_step * 1e3:8.3f} ms  ({searched_step / greedy_step:5.2f} x greedy)")
-    print(f"(M + 1) raw steps       {budget * 1e3:8.3f} ms")
-    print(f"ratio searched / ((M + 1) x raw) = {searched_step / budget:.2f}")
+    print(f"(M x H + 1) raw steps   {budget * 1e3:8.3f} ms")
+    print(f"ratio searched / ((M x H + 1) x raw) = {searched_step / budget:.2f}")
 
 
 if __name__ == "__main__":
