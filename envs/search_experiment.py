@@ -18,6 +18,7 @@ import time
 from typing import Any, Iterator, Sequence
 
 from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictModule
 import torch
 
 from envs.bc import BCConfig, load_or_train_policy
@@ -43,8 +44,11 @@ class SearchMethod:
 
     Attributes:
         name: as written in the config (``"greedy"``, ``"temperature"``, ``"probs_entropy"``,
-            a predictor method such as ``"RNN-TDQC"``, or ``"RNN-TDQC@0.35"`` for a threshold).
-        kind: ``"greedy"``, ``"sample"``, ``"entropy"`` or ``"value"``.
+            ``"lookahead"``, a predictor method such as ``"RNN-TDQC"``, or ``"RNN-TDQC@0.35"``
+            for a threshold).
+        kind: ``"greedy"``, ``"sample"``, ``"entropy"``, ``"lookahead"`` (the search with a
+            constant guide: only the exact outcomes of lookaheads that end decide, which says
+            what the learned value adds) or ``"value"``.
         predictor: registry name of the guiding predictor (``"value"`` only).
         threshold: search only when predicted failure exceeds it (``None``: always).
     """
@@ -61,6 +65,8 @@ class SearchMethod:
             return f"Temperature {temperature:g} (no search)"
         if self.kind == "entropy":
             return "Probs entropy"
+        if self.kind == "lookahead":
+            return "Lookahead only (no value)"
         base = METHODS[self.predictor].display.replace(" (Ours)", "")
         return f"{base} guided" + ("" if self.threshold is None else f", thresh {self.threshold:g}")
 
@@ -69,8 +75,8 @@ def parse_methods(names: Sequence[str]) -> list[SearchMethod]:
     """The methods of the config, checked before any work.
 
     Examples:
-        >>> [m.kind for m in parse_methods(["greedy", "temperature", "probs_entropy", "RNN-TDQC@0.35"])]
-        ['greedy', 'sample', 'entropy', 'value']
+        >>> [m.kind for m in parse_methods(["greedy", "temperature", "probs_entropy", "lookahead", "RNN-TDQC@0.35"])]
+        ['greedy', 'sample', 'entropy', 'lookahead', 'value']
     """
     if not names:
         raise ValueError("methods: the list is empty")
@@ -83,13 +89,15 @@ def parse_methods(names: Sequence[str]) -> list[SearchMethod]:
             methods.append(SearchMethod(name, "sample"))
         elif name == "probs_entropy":
             methods.append(SearchMethod(name, "entropy"))
+        elif name == "lookahead":
+            methods.append(SearchMethod(name, "lookahead"))
         else:
             predictor, _, threshold = name.partition("@")
             try:
                 spec = resolve_methods([predictor])[0]
             except ValueError as error:
                 raise ValueError(
-                    f"methods: {name!r} is neither 'greedy', 'temperature', 'probs_entropy' nor a "
+                    f"methods: {name!r} is neither 'greedy', 'temperature', 'probs_entropy', 'lookahead' nor a "
                     f"predictor method[@threshold]: {error}"
                 ) from None
             if not spec.trained or not spec.has_brier:
@@ -199,6 +207,17 @@ def add_primers(env, predictors: dict) -> None:
 
 
 # ----------------------------------------------------------------------------- evaluation
+class _Half(torch.nn.Module):
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return torch.full((*observation.shape[:-1], 1), 0.5, dtype=observation.dtype)
+
+
+def constant_guide() -> TensorDictModule:
+    """A guide that rates every state 0.5: the search then moves only on exact outcomes
+    (a lookahead that reaches success, or ends without it), never on a learned value."""
+    return TensorDictModule(_Half(), in_keys=["observation"], out_keys=["state_value"])
+
+
 def make_actor(method: SearchMethod, policy, predictors, env, generator, cfg: DictConfig):
     search = cfg.search
     if method.kind == "greedy":
@@ -215,6 +234,8 @@ def make_actor(method: SearchMethod, policy, predictors, env, generator, cfg: Di
     )
     if method.kind == "entropy":
         return ValueGuidedPolicy(selection="entropy", **common)
+    if method.kind == "lookahead":
+        return ValueGuidedPolicy(predictor=constant_guide(), **common)
     return ValueGuidedPolicy(predictor=predictors[method.predictor], threshold=method.threshold, **common)
 
 

@@ -70,7 +70,8 @@ def paired_differences(rows: list[dict], a: str, b: str, seeds: Sequence[int]) -
 
 def comparison_pairs(methods: Sequence[SearchMethod]) -> list[tuple[str, str]]:
     """The paired tests of the report: every method against greedy, each guided search against the
-    other guides' (same threshold) and against probs-entropy, each threshold variant against its full search.
+    other guides' (same threshold), against probs-entropy and against the lookahead alone, each
+    threshold variant against its full search.
 
     Examples:
         >>> comparison_pairs(parse_methods(["greedy", "RNN-BCE", "RNN-TDQC", "RNN-TDQC@0.3"]))  # doctest: +NORMALIZE_WHITESPACE
@@ -85,7 +86,7 @@ def comparison_pairs(methods: Sequence[SearchMethod]) -> list[tuple[str, str]]:
             if a.threshold == b.threshold:
                 pairs.append((a.name, b.name))
         if a.threshold is None:
-            pairs += [(a.name, m.name) for m in methods if m.kind == "entropy"]
+            pairs += [(a.name, m.name) for m in methods if m.kind in ("entropy", "lookahead")]
         elif a.predictor in names:
             pairs.append((a.name, a.predictor))
     return pairs
@@ -124,7 +125,7 @@ def plot_success_vs_compute(path: Path, summary, methods, temperature: float, ti
     ax = fig.add_subplot()
     for entry, method in zip(summary, methods):
         (x, xe), (y, ye) = entry["extra_sim_steps"], entry["success/average"]
-        marker = {"greedy": "s", "sample": "D", "entropy": "^"}.get(method.kind, "o")
+        marker = {"greedy": "s", "sample": "D", "entropy": "^", "lookahead": "v"}.get(method.kind, "o")
         ax.errorbar(x, y, xerr=None if math.isnan(xe) else xe, yerr=None if math.isnan(ye) else ye,
                     fmt=marker, capsize=3, label=method.display(temperature))
     ax.set_ylim(-0.03, 1.03)
@@ -147,7 +148,9 @@ def results_markdown(cfg: DictConfig, group: str, tasks: Sequence[str], seeds: S
         f"temperature {temperature:g}{', greedy action among the candidates' if cfg.search.include_greedy else ''}"
         f"{', duplicate candidates dropped' if cfg.search.get('dedupe') else ''}"
         f"{f', lookahead depth {cfg.search.depth}' if int(cfg.search.get('depth', 1)) > 1 else ''}"
-        f"{f', search only at steps <= {cfg.search.search_until_step}' if cfg.search.get('search_until_step') is not None else ''}. "
+        f"{f', search only at steps <= {cfg.search.search_until_step}' if cfg.search.get('search_until_step') is not None else ''}"
+        f"{f', every {cfg.search.search_every} steps' if int(cfg.search.get('search_every', 1)) > 1 else ''}"
+        f"{f', greedy kept unless a candidate scores more than {cfg.search.margin:g} above it' if float(cfg.search.get('margin', 0)) > 0 else ''}. "
         f"Success: mean ± standard error over seeds. Paired tests: exact McNemar on the matched episodes "
         f"(same seed, task and variation), two-sided."
     )

@@ -94,6 +94,17 @@ def test_comparison_pairs_cover_greedy_guides_and_thresholds():
         ("RNN-TDQC@0.3", "RNN-TDQC"), ("RNN-BCE@0.3", "RNN-TDQC@0.3"), ("RNN-BCE@0.3", "RNN-BCE"),
     }
     assert len(pairs) == len(set(pairs)) == 12
+    with_lookahead = search_report.comparison_pairs(search_experiment.parse_methods(["greedy", "lookahead", "RNN-TDQC"]))
+    assert with_lookahead == [("lookahead", "greedy"), ("RNN-TDQC", "greedy"), ("RNN-TDQC", "lookahead")]
+
+
+def test_the_lookahead_only_search_moves_on_exact_outcomes_alone():
+    from tensordict import TensorDict
+
+    guide = search_experiment.constant_guide()
+    out = guide(TensorDict({"observation": torch.randn(3, 39)}, [3]))
+    assert out["state_value"].shape == (3, 1) and bool((out["state_value"] == 0.5).all())
+    assert search_experiment.SearchMethod("lookahead", "lookahead").display(1.5) == "Lookahead only (no value)"
 
 
 def test_deviated_steps_count_steps_off_the_argmax():

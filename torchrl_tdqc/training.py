@@ -257,7 +257,7 @@ def fit_learned(
 
     Keyword Args:
         hparams: the tuned hyperparameters (``lr``, or any ``settings`` key to override).
-        settings: ``epochs``, ``patience``, ``batch_episodes``, ``weight_decay``,
+        settings: ``epochs``, ``patience``, ``min_epochs`` (optional, default 0), ``batch_episodes``, ``weight_decay``,
             ``target_update_interval``, ``class_weights``, ``grad_clip``, ``model`` sizes and
             ``select_by`` (``None``: the method's own metric; else one of
             :data:`~torchrl_tdqc.methods.SELECTION_METRICS`).
@@ -294,6 +294,7 @@ def fit_learned(
                 predictor, loss, train, val,
                 epochs=int(cfg["epochs"]), lr=float(cfg["lr"]), weight_decay=float(cfg["weight_decay"]),
                 batch_size=int(cfg["batch_episodes"]), patience=int(cfg["patience"]),
+                min_epochs=int(cfg.get("min_epochs") or 0),
                 target_update_interval=int(cfg["target_update_interval"]), max_grad_norm=cfg.get("grad_clip"),
                 seed=int(seed), val_score=lambda net, padded: score(predict_padded(net, padded), padded),
                 callback=on_epoch,
