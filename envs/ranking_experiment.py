@@ -167,11 +167,14 @@ def probe_task(task: str, group: str, suite: str, policy, predictors: dict, guid
     return rows, episodes
 
 
-def summarise_group(rows: list[dict], columns: Sequence[str], early_step: int, candidate_set: str = "sampled") -> dict[str, Any]:
+def summarise_group(rows: list[dict], columns: Sequence[str], early_step: int, candidate_set: str = "sampled",
+                    margin: float = 0.0) -> dict[str, Any]:
     """Headroom, oracle and greedy success, and each score column's ranking AUC and one-deviation success.
 
     ``candidate_set`` names the ``in/<set>`` column that says which rows are the search's
     candidates (see :func:`candidate_sets`); row 0 of each state is always the greedy action.
+    A guide deviates once, at the first state where its best candidate scores more than
+    ``margin`` above the greedy action (the search's ``search.margin``).
     """
     member = f"in/{candidate_set}"
     rows = [r for r in rows if r["is_greedy"] or r.get(member, not r["is_greedy"])]
@@ -195,7 +198,8 @@ def summarise_group(rows: list[dict], columns: Sequence[str], early_step: int, c
         score = col(column)
         auc = ranking_auc(score[candidates], outcome[candidates], state[candidates])
         auc_early = ranking_auc(score[early], outcome[early], state[early])
-        deviation = deviation_success(outcome[table], state[table], flags, episode[table], step[table], score[table])
+        deviation = deviation_success(outcome[table], state[table], flags, episode[table], step[table], score[table],
+                                      margin=margin)
         top, chance, _ = top_choice_success(score[rescuable], outcome[rescuable], state[rescuable])
         summary["guides"][column.removeprefix("score/")] = dict(
             auc=auc.auc, pairs=auc.pairs, auc_states=auc.states, auc_early=auc_early.auc, pairs_early=auc_early.pairs,

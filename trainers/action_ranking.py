@@ -127,7 +127,8 @@ def main(cfg: DictConfig) -> None:
     learned = [g for g in guides if g not in UNTRAINED_GUIDES]
     columns = [score_column(g, d) for d in sorted({int(d) for d in cfg.depths}) for g in guides]
     summaries = {
-        f"{g}, {candidate_set}": summarise_group([r for r in rows if r["group"] == g], columns, early_step, candidate_set)
+        f"{g}, {candidate_set}": summarise_group([r for r in rows if r["group"] == g], columns, early_step,
+                                                 candidate_set, margin=float(cfg.search.get("margin", 0.0)))
         for candidate_set in ("sampled", "greedy+dedupe") for g in groups if any(r["group"] == g for r in rows)
     }
     for name, summary in summaries.items():
@@ -142,7 +143,9 @@ def main(cfg: DictConfig) -> None:
         f"max {cfg.max_steps} steps; states every {cfg.probe_every} steps; M = {search.num_candidates} candidates at "
         f"temperature {float(search.temperature):g}; candidate sets 'sampled' (the M samples) and 'greedy+dedupe' "
         f"(the greedy action and M - 1 samples, repeats dropped); guides read after a lookahead of depth H "
-        f"(`@H<k>`; none: H = 1)."
+        f"(`@H<k>`; none: H = 1), a continuation that ends within H steps scored by its exact outcome; "
+        f"one-deviation success: a guide deviates at the first state where its best candidate scores more than "
+        f"{float(search.get('margin', 0.0)):g} above greedy."
     )
     markdown = report_markdown(summaries, header, early_step)
     brier_lines = ["\n## Guides' Brier over the probed greedy episodes' steps (calibration for the deployed policy)\n",
