@@ -24,6 +24,8 @@ train:
   lr: 0.001             # fixed (offline_calibrate tunes it on its tuning seeds)
   epochs: 200           # a cap early stopping stops before (best epochs 21-76 on seeds 0-2, patience 6)
   patience: 6
+  min_epochs: 30        # no early stop before this many epochs: with 0, RNN-BCE stopped at its untrained start on
+                        # seeds 1 and 2 (val-seen Brier 0.236 and 0.227 against 0.032 on seed 0; 30: 0.036 on seed 1)
   batch_episodes: 64
   weight_decay: 0.01
   target_update_interval: 10
@@ -41,17 +43,24 @@ search:
   temperature: 1.5      # tau (the paper)
   include_greedy: true  # the greedy action is candidate 0 (M - 1 sampled), so the search leaves it only for a better-rated one; false: the paper's M samples
   dedupe: true          # repeated candidate token vectors are looked ahead once (as the authors' code)
-  depth: 1              # lookahead depth H: the candidate, then H - 1 greedy steps; the guide is read at the end (deeper ranks worse on seen tasks)
+  # Chosen on the seen tasks (action_ranking's depths, then task_group=seen, seed 0): a one-step
+  # lookahead moves the guides' P(success) by <= 0.004 between candidates (99th percentile), below
+  # their error, so they pick noise; after 40 steps the candidates' continuations have separated.
+  depth: 40             # lookahead depth H: the candidate, then H - 1 greedy steps; the guide is read at the end (an ended lookahead scores its exact outcome)
+  margin: 0.01          # leave greedy only for a candidate scored more than this above it (needs include_greedy)
   search_until_step: 60 # search only at steps <= 60, where the diagnostic finds every rescuable state; null: every step
+  search_every: 10      # search only at steps 0, 10, ..., 60 (the others are greedy): M x H extra steps each
 
 # greedy | temperature | probs_entropy | <predictor method> | <predictor method>@<failure threshold>
 # (probs_entropy, other thresholds: add them; each searched method adds about a quarter of the run's time)
 methods:
   - greedy
   - temperature
+  - lookahead           # the same search with a constant guide: what the exact outcomes alone give
   - RNN-BCE
   - RNN-TDQC
-  - RNN-TDQC@0.4        # on the seen tasks: about half of the full search's extra steps, its gain kept
+  - SAFE-MLP-TDQC       # white box: the policy's features, per step
+  - RNN-TDQC@0.4        # search only where RNN-TDQC predicts failure above 0.4
 
 seeds: [0, 1, 2]        # predictor training, task variations and candidate sampling
 episodes_per_task: 20   # seeded variations per task and seed, the same for every method: 3 x 20 x 3 = 180 matched episodes

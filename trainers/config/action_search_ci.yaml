@@ -30,6 +30,8 @@ train:
 search:
   num_candidates: 4
   search_until_step: 20   # half of the 40-step episodes, as 60 of the default's 200 is early
+  search_every: 5         # steps 0, 5, ..., 20
+  depth: 10               # a quarter of the episode, as the default's 40 of its successes' 47-106 steps
 
 seeds: [0, 1, 2]
 episodes_per_task: 2
