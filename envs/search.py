@@ -74,7 +74,7 @@ def value_guided_policy(
 
     Keyword arguments go to :class:`~torchrl_tdqc.search.ValueGuidedPolicy`
     (``num_candidates``, ``temperature``, ``threshold``, ``selection``, ``include_greedy``,
-    ``dedupe``, ``search_until_step``, ``generator``).
+    ``dedupe``, ``margin``, ``search_until_step``, ``search_every``, ``generator``).
     A recurrent predictor needs its primer on ``env``
     (``env.append_transform(predictor.make_tensordict_primer())``).
     """

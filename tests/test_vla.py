@@ -262,16 +262,19 @@ def test_value_guided_policy_steers_tinyvla():
 
     def lookahead(td, actions):
         out = env.base_env.lookahead(td, actions)
-        calls.append((td["observation", "state"].clone(), actions.clone()))
+        calls.append((td["observation", "state"].clone(), actions.clone(), out["success"].clone(), out["done"].clone()))
         return out
 
     search = ValueGuidedPolicy(policy=vla, lookahead=lookahead, predictor=goal_predictor(), num_candidates=8, top_k=K)
     guided = [env.rollout(12, search) for _ in range(6)]
-    # Each executed action is the candidate that lands nearest the goal (recomputed by hand).
+    # Each executed action is the candidate that lands nearest the goal (recomputed by hand),
+    # except that a lookahead that ends scores its exact outcome: 1 on success, else 0.
     executed = torch.cat([r["action"] for r in guided])
-    for (state, actions), action in zip(calls, executed):
+    for (state, actions, success, done), action in zip(calls, executed):
         landing = (state[:2] + 0.2 * actions).clamp(-1, 1)
-        best = int(torch.argmin((landing - state[2:]).norm(dim=-1)))
+        value = torch.sigmoid(-10.0 * (landing - state[2:]).norm(dim=-1) + 2.0)
+        score = torch.where(success.reshape(-1).bool(), 1.0, torch.where(done.reshape(-1).bool(), 0.0, value))
+        best = int(torch.argmax(score))
         torch.testing.assert_close(action, actions[best])
     env.set_seed(5)
     with torch.no_grad():
