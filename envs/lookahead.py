@@ -135,6 +135,7 @@ class Lookahead:
         self.env = env
         self.schedule = schedule_of(env)
         self._buffers: dict[str, SimState] = {}
+        self._lockstep_buffers: dict[str, list[SimState]] = {}
         counters = [t for t in env.transform if isinstance(t, StepCounter)] if isinstance(env, TransformedEnv) else []
         self.max_steps = min([self.schedule.max_steps] + [int(t.max_steps) for t in counters if t.max_steps])
         self.terminate_on_success = bool(self.schedule.current.get_wrapper_attr("terminate_on_success"))
@@ -287,6 +288,95 @@ class Lookahead:
         entries += [entries[-1]] * (depth - len(entries))
         return torch.stack(entries, 0)
 
+    @torch.no_grad()
+    def deep_batch(self, actions: torch.Tensor, policy: Any, depth: int) -> TensorDict:
+        """:meth:`deep` for each of ``M`` candidate actions ``[M, 4]`` at once: ``[M, depth]``.
+
+        The candidates advance in lockstep: at each depth step every unfinished candidate's
+        simulator state is restored, stepped and saved again, and the policy's greedy
+        tokens for all of them come from one batched forward instead of ``M`` single ones
+        (the policy's forward costs about half a MetaWorld step). A batched matrix product
+        rounds differently from a single-row one, so a greedy token whose two best logits
+        tie to the last bit could differ from :meth:`deep`'s; the tests check that the two
+        agree step for step.
+        """
+        actions = np.asarray(actions, dtype=np.float64)
+        num = len(actions)
+        raw, start = self._save()
+        buffers = self._candidate_buffers(raw, num)
+        obs = [[] for _ in range(num)]
+        successes = [[] for _ in range(num)]
+        truncs = [[] for _ in range(num)]
+        steps = [[] for _ in range(num)]
+        active, current = list(range(num)), actions
+        task_onehot = torch.as_tensor(self.schedule.observation_dict(np.zeros(1))["task_onehot"])
+        try:
+            for h in range(depth):
+                going, going_obs = [], []
+                for row, m in enumerate(active):
+                    # The next thing done is a MetaWorld step, which recomputes the derived quantities.
+                    restore_state(raw, start if h == 0 else buffers[m], forward=False)
+                    o, _, _, raw_truncated, info = raw.step(current[row])
+                    step = int(raw.curr_path_length)
+                    success = float(info["success"])
+                    truncated = step >= self.max_steps or bool(raw_truncated)
+                    obs[m].append(o)
+                    successes[m].append(success)
+                    truncs[m].append(truncated)
+                    steps[m].append(step)
+                    if h < depth - 1 and not (truncated or (self.terminate_on_success and success > 0)):
+                        save_state(raw, buffers[m])
+                        going.append(m)
+                        going_obs.append(o)
+                active = going
+                if active:
+                    batch = TensorDict(
+                        {
+                            "observation": torch.as_tensor(np.stack(going_obs)).to(torch.float32),
+                            "task_onehot": task_onehot.expand(len(active), -1),
+                        },
+                        [len(active)],
+                    )
+                    current = np.asarray(policy.decode(policy.action_logits(batch).argmax(-1)), dtype=np.float64)
+        finally:
+            restore_state(raw, start)
+        return self._stack_entries(obs, successes, truncs, steps, depth)
+
+    def _candidate_buffers(self, raw: Any, num: int) -> list[SimState]:
+        buffers = self._lockstep_buffers.setdefault(self.schedule.current_task, [])
+        while len(buffers) < num:
+            buffers.append(save_state(raw))
+        return buffers
+
+    def _stack_entries(self, obs, successes, truncs, steps, depth: int) -> TensorDict:
+        """Per-candidate lists of step results, as the ``[M, depth]`` entries of :meth:`deep`.
+
+        A candidate that ended before ``depth`` steps repeats its last entry, as :meth:`deep` does.
+        """
+        num = len(obs)
+        pad = lambda rows: [row + [row[-1]] * (depth - len(row)) for row in rows]  # noqa: E731
+        first = self.schedule.observation_dict(obs[0][0])
+        success = torch.tensor(pad(successes), dtype=torch.float32).unsqueeze(-1)
+        terminated = (success > 0) & self.terminate_on_success
+        truncated = torch.tensor(pad(truncs)).unsqueeze(-1)
+        observation = np.stack([np.stack(row) for row in pad(obs)])
+        shape = (num, depth)
+        return TensorDict(
+            {
+                "observation": torch.as_tensor(observation).to(torch.float32),
+                "task_onehot": torch.as_tensor(first["task_onehot"]).expand(*shape, -1).clone(),
+                "task_id": torch.as_tensor(first["task_id"]).reshape(1).expand(*shape, 1).clone(),
+                "episode_index": torch.as_tensor(first["episode_index"]).reshape(1).expand(*shape, 1).clone(),
+                "reward": success.clone(),  # SuccessReward: the reward is the success flag
+                "success": success,
+                "terminated": terminated,
+                "truncated": truncated,
+                "done": terminated | truncated,
+                "step_count": torch.tensor(pad(steps), dtype=torch.int64).unsqueeze(-1),
+            },
+            list(shape),
+        )
+
     def __call__(self, action: torch.Tensor) -> TensorDict:
         """The next step's entries for one action ``[4]``, without changing the env."""
         action = torch.as_tensor(action)
@@ -298,7 +388,7 @@ class Lookahead:
         """The next step's entries ``[M]`` for each of ``M`` candidate actions ``[M, 4]``.
 
         With ``depth > 1``, each candidate is followed by ``depth - 1`` greedy steps of
-        ``policy`` (see :meth:`deep`) and the result is ``[M, depth]``.
+        ``policy`` (see :meth:`deep_batch`) and the result is ``[M, depth]``.
         """
         actions = torch.as_tensor(actions)
         if actions.dim() != 2 or actions.shape[-1] != 4:
@@ -307,4 +397,4 @@ class Lookahead:
             return self._preview_batch(actions)
         if policy is None:
             raise ValueError(f"Lookahead.batch: depth={depth} needs the greedy policy that plays the extra steps")
-        return torch.stack([self.deep(a, policy, depth) for a in actions], 0)
+        return self.deep_batch(actions, policy, depth)

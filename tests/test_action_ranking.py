@@ -153,6 +153,35 @@ def test_deep_lookahead_equals_stepping_the_env_and_counts_every_step():
         MetaWorldLookahead(env, depth=2)
 
 
+@pytest.mark.parametrize("policy_kind", ["reacher", "token_mlp"])
+def test_lockstep_deep_lookahead_equals_one_candidate_at_a_time(policy_kind):
+    from envs.policy import TokenPolicy
+
+    torch.manual_seed(0)
+    policy = Reacher() if policy_kind == "reacher" else TokenPolicy(num_tasks=10)
+    # Success ends the episode: the reacher's candidates reach the goal at different depths
+    # (36 or 37 steps after step 2) and are padded to the 45 steps; the token MLP's are truncated.
+    env = make_env(TASK, VARIATION, max_steps=60 if policy_kind == "reacher" else 12)
+    td = env.reset()
+    for _ in range(2):
+        td = env.step(SamplingTokenPolicy(policy=policy)(td))["next"]
+    look = Lookahead(env)
+    actions = torch.rand(6, 4, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    before = env.base_env._env.current.unwrapped.data.qpos.copy()
+    lockstep = look.batch(actions, policy=policy, depth=45)
+    one_by_one = torch.stack([look.deep(a, policy, 45) for a in actions], 0)
+    assert lockstep.batch_size == (6, 45)
+    assert (lockstep.exclude("task_onehot") == one_by_one.exclude("task_onehot")).all()
+    assert torch.equal(lockstep["task_onehot"], one_by_one["task_onehot"])
+    assert (env.base_env._env.current.unwrapped.data.qpos == before).all()
+    ended = lockstep["done"].squeeze(-1).int().argmax(-1).tolist()
+    assert lockstep["done"][:, -1].all()
+    if policy_kind == "reacher":
+        assert len(set(ended)) > 1 and lockstep["success"][:, -1].all(), ended
+    else:
+        assert ended == [9] * 6  # truncated at the 12-step limit, 10 steps after step 2
+
+
 def test_learned_guides_score_continuations_that_end_within_the_lookahead_by_their_outcome():
     import numpy as np
     from tensordict import TensorDict

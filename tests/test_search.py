@@ -662,6 +662,33 @@ def test_depth_scores_equal_a_recurrent_recomputation_of_the_lookahead():
     assert rollout["extra_sim_steps"].squeeze(-1).tolist() == [12] * 5
 
 
+@pytest.mark.parametrize("rnn", ["gru", "lstm"])
+def test_deep_scores_in_recurrent_mode_equal_step_by_step_scores(rnn):
+    from torchrl_tdqc.modules import RecurrentSuccessPredictor
+
+    torch.manual_seed(13)
+    predictor = RecurrentSuccessPredictor("token_probs", (D, TOP_K), hidden_size=6, rnn=rnn)
+    policy = TinyTokenPolicy(seed=8)
+    rollouts, calls = [], []
+    for sequence in (True, False):
+        env = make_env(max_steps=12)
+        env.append_transform(predictor.make_tensordict_primer())
+        counting = CountingModule(predictor)
+        search = ValueGuidedPolicy(policy=policy, lookahead=DeepLookahead(env.base_env, policy, depth=4),
+                                   predictor=counting, num_candidates=5, generator=torch.Generator().manual_seed(0),
+                                   top_k=TOP_K)
+        assert search._sequence_predictor
+        search._sequence_predictor = sequence  # the step-by-step loop, for reference
+        rollouts.append(env.rollout(6, search))
+        calls.append(counting.batch_shapes)
+    torch.testing.assert_close(rollouts[0]["action"], rollouts[1]["action"])
+    torch.testing.assert_close(rollouts[0]["state_value"], rollouts[1]["state_value"])
+    # The current step, then per searched step the first looked-ahead step and the other three
+    # as one [5, 3] sequence (the executed candidate's first step serves the next env step).
+    assert calls[0][:5] == [(), (5,), (5, 3), (5,), (5, 3)]
+    assert calls[1][:9] == [(), (5,), (5,), (5,), (5,), (5,), (5,), (5,), (5,)]
+
+
 def test_search_every_searches_every_kth_step_within_the_window():
     env = make_env()
     spy = SpyLookahead(env.base_env)

@@ -20,6 +20,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import GRUModule, LSTMModule, set_recurrent_mode
 from torchrl.modules.vla import VLAWrapperBase
 
 from torchrl_tdqc.modules.vla import VLATokenSignals, check_token_vla, token_signals
@@ -391,6 +392,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
                 f"(got selection={selection!r}, threshold={threshold!r}, predictor=None)."
             )
         self._state_keys: list[NestedKey] = []
+        self._sequence_predictor = False
         if predictor is not None:
             out_keys = [unravel_key(k) for k in getattr(predictor, "out_keys", ())]
             if self.value_key not in out_keys:
@@ -403,6 +405,13 @@ class ValueGuidedPolicy(TensorDictModuleBase):
                 unravel_key(k[1:]) for k in out_keys if isinstance(k, tuple) and k[0] == "next"
             ]
             self._predictor_in_keys = [unravel_key(k) for k in predictor.in_keys]
+            rnns = [m for m in predictor.modules() if isinstance(m, (GRUModule, LSTMModule))]
+            rnn_states = [unravel_key(k[1:]) for m in rnns for k in m.out_keys if isinstance(k, tuple) and k[0] == "next"]
+            # One TorchRL recurrent module carrying all the state: a deep lookahead's steps can
+            # then be scored as one sequence (recurrent mode) rather than one call per step.
+            self._sequence_predictor = len(rnns) == 1 and sorted(map(str, rnn_states)) == sorted(
+                map(str, self._state_keys)
+            )
             # Only P(success) and the carried state go back into the step: intermediate
             # activations would bloat every collected batch.
             self._predictor_out_keys = [self.value_key] + [
@@ -496,21 +505,39 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             final = self._vla.act(candidates[rows, last])
             first = final if depth == 1 else self._vla.act(candidates[:, 0])
             return -final.get(self.entropy_key).float().mean(-1), first, None
+        # The policy is stateless: one forward over all M x H looked-ahead steps.
+        acted = self._vla.act(candidates.reshape(num * depth)).reshape(num, depth)
+        acted.set("is_init", torch.zeros(num, depth, 1, dtype=torch.bool))  # the candidates continue the episode
+        if not self._state_keys:
+            out = self._predict(acted.reshape(num * depth)).reshape(num, depth)
+            values = out.get(self.value_key).reshape(num, depth)
+            first = (acted[:, 0], out[:, 0])
+            return self._terminal_outcomes(candidates, last, values[rows, last]), *first
         states = {key: predicted.get(unravel_key(("next", key))) for key in self._state_keys}
         states = {key: state.expand(num, *state.shape).clone() for key, state in states.items()}
-        values, first = [], None
-        for h in range(depth):
-            step = self._vla.act(candidates[:, h])
+        step = acted[:, 0].clone()
+        step.update(states)
+        out = self._predict(step)
+        first = (step, out)
+        values = [out.get(self.value_key).reshape(num)]
+        states = {key: out.get(unravel_key(("next", key))) for key in self._state_keys}
+        if depth > 1 and self._sequence_predictor:
+            # TorchRL's recurrent modules take a [M, H - 1] sequence at once in recurrent mode,
+            # starting from the state at its first step: one call instead of H - 1.
+            rest = acted[:, 1:].clone()
             for key, state in states.items():
-                step.set(key, state)
-            # The candidates continue the current episode: no hidden-state reset.
-            step.set("is_init", torch.zeros(num, 1, dtype=torch.bool))
-            out = self._predict(step)
-            if h == 0:
-                first = (step, out)
-            values.append(out.get(self.value_key).reshape(num))
-            states = {key: out.get(unravel_key(("next", key))) for key in self._state_keys}
-        return self._terminal_outcomes(candidates, last, torch.stack(values, -1)[rows, last]), *first
+                rest.set(key, state.unsqueeze(1).expand(num, depth - 1, *state.shape[1:]))
+            with set_recurrent_mode(True):
+                values.append(self._predict(rest).get(self.value_key).reshape(num, depth - 1))
+        else:
+            for h in range(1, depth):
+                step = acted[:, h].clone()
+                step.update(states)
+                out = self._predict(step)
+                values.append(out.get(self.value_key).reshape(num, 1))
+                states = {key: out.get(unravel_key(("next", key))) for key in self._state_keys}
+        values = torch.cat([values[0].unsqueeze(-1), *values[1:]], -1)
+        return self._terminal_outcomes(candidates, last, values[rows, last]), *first
 
     def _terminal_outcomes(self, candidates: TensorDictBase, last: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
         """``values`` ``[M]`` with each candidate whose lookahead ended replaced by its exact 0/1 outcome."""
