@@ -21,6 +21,7 @@ from envs.action_ranking import probe_greedy_episode
 from envs.factory import EpisodeSpec, make_schedule_env, variation_seed
 from envs.suites import suite_tasks
 from torchrl_tdqc.methods import resolve_methods
+from torchrl_tdqc.search import exact_outcome_scores
 from torchrl_tdqc.search_diagnostics import (
     continuation_values,
     deviation_success,
@@ -93,8 +94,10 @@ def guide_scores(probe, history, guides: Sequence[str], predictors: dict, rng: n
                     index = [r for r, la in enumerate(looked) if la.batch_size[0] == length]
                     candidates = torch.stack([looked[r] for r in index], 0)
                     values[index] = continuation_values(predictors[name], history, candidates).numpy()
-                ended = probe.end_step.numpy() <= probe.step + depth
-                values = np.where(ended, probe.outcome.numpy(), values)
+                ended = probe.end_step <= probe.step + depth
+                values = exact_outcome_scores(
+                    torch.as_tensor(values), succeeded=ended & (probe.outcome > 0), ended=ended
+                ).numpy()
             scores[score_column(name, depth)] = values
     return scores
 

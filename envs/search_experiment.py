@@ -258,8 +258,11 @@ def evaluate_task(
     add_primers(env, predictors)
     rows = []
     try:
-        for m, method in enumerate(methods):
-            generator = torch.Generator().manual_seed(seed * 1_000_003 + m * 7919 + suite_tasks(suite).index(task))
+        for method in methods:
+            # The same candidate stream for every method (common random numbers): at a state two
+            # guided methods both reach, they choose among the same candidates, so the paired
+            # comparison sees the guides' difference; adding a method changes no other's numbers.
+            generator = torch.Generator().manual_seed(seed * 1_000_003 + suite_tasks(suite).index(task))
             actor = make_actor(method, policy, predictors, env, generator, cfg)
             for i, v in enumerate(variations):
                 rollout = env.rollout(int(cfg.max_steps), actor, break_when_any_done=True)

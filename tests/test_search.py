@@ -21,7 +21,7 @@ from torchrl.modules import GRUModule, set_recurrent_mode
 from torchrl.modules.vla import TinyVLA, VLAWrapperBase
 
 from torchrl_tdqc.modules import token_signals
-from torchrl_tdqc.search import SamplingTokenPolicy, ValueGuidedPolicy, candidate_tokens
+from torchrl_tdqc.search import SamplingTokenPolicy, ValueGuidedPolicy, candidate_tokens, exact_outcome_scores
 
 TOP_K = 4  # the predictors' top-k token probabilities
 
@@ -553,6 +553,14 @@ def test_a_lookahead_that_ends_scores_the_exact_outcome(success_key):
     else:
         # The success (exactly 1) beats every estimate; the failed end (exactly 0) loses to them all.
         assert 2 in chosen["success"] and 3 in chosen["no success"]
+
+
+def test_exact_outcome_scores_replace_ended_lookaheads_by_their_outcome():
+    values = torch.tensor([0.2, 0.9, 0.4, 0.7], dtype=torch.float64)
+    succeeded = torch.tensor([True, False, False, True])
+    ended = torch.tensor([True, True, False, False])  # success without the episode's end: still a success
+    out = exact_outcome_scores(values, succeeded=succeeded, ended=ended)
+    assert out.dtype == torch.float64 and out.tolist() == [1.0, 0.0, 0.4, 1.0]
 
 
 def test_margin_needs_the_greedy_candidate():

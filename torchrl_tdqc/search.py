@@ -25,7 +25,14 @@ from torchrl.modules.vla import VLAWrapperBase
 
 from torchrl_tdqc.modules.vla import VLATokenSignals, check_token_vla, token_signals
 
-__all__ = ["Lookahead", "ValueGuidedPolicy", "SamplingTokenPolicy", "SELECTIONS", "candidate_tokens"]
+__all__ = [
+    "Lookahead",
+    "ValueGuidedPolicy",
+    "SamplingTokenPolicy",
+    "SELECTIONS",
+    "candidate_tokens",
+    "exact_outcome_scores",
+]
 
 #: Candidate selection rules of :class:`ValueGuidedPolicy`.
 SELECTIONS = ("value", "entropy")
@@ -110,6 +117,31 @@ def candidate_tokens(
             kept.setdefault(tuple(row), i)
         tokens = tokens[sorted(kept.values())]
     return tokens
+
+
+def exact_outcome_scores(values: torch.Tensor, *, succeeded: torch.Tensor, ended: torch.Tensor) -> torch.Tensor:
+    """A guide's scores of looked-ahead candidates, with the outcomes the lookahead saw put in.
+
+    A lookahead that reached success scores 1 and one that ended without success scores
+    0: under the sparse terminal reward those are the exact values the guide estimates.
+    The others keep the guide's score. :class:`ValueGuidedPolicy` scores its candidates
+    this way, and the action-ranking diagnostic scores its probes the same way.
+
+    Args:
+        values: ``[M]`` the guide's P(success) at each candidate's last looked-ahead step.
+        succeeded: ``[M]`` bool, the lookahead reached success.
+        ended: ``[M]`` bool, the lookahead reached the end of the episode.
+
+    Returns:
+        ``[M]``, the dtype of ``values``.
+
+    Examples:
+        >>> import torch
+        >>> exact_outcome_scores(torch.tensor([0.3, 0.6, 0.8]), succeeded=torch.tensor([True, False, False]),
+        ...                      ended=torch.tensor([True, True, False]))
+        tensor([1.0000, 0.0000, 0.8000])
+    """
+    return torch.where(succeeded, 1.0, torch.where(ended, 0.0, values)).to(values.dtype)
 
 
 class _TokenVLA:
@@ -549,7 +581,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         ended = candidates.get(self.done_key).reshape(num, depth)[rows, last].bool()
         looked = torch.arange(depth) <= last.unsqueeze(-1)
         success = ((candidates.get(self.success_key).reshape(num, depth) > 0) & looked).any(-1)
-        return torch.where(success, 1.0, torch.where(ended, 0.0, values)).to(values.dtype)
+        return exact_outcome_scores(values, succeeded=success, ended=ended)
 
     def _remember_next_step(self, policy_out: TensorDictBase, predictor_out: TensorDictBase | None) -> None:
         """Keeps the executed candidate's next-step forwards, with the inputs they were computed from.
