@@ -10,8 +10,9 @@ best it costs about M + 1 raw simulator steps. This prints, from one run on one 
 - searched: one TorchRL step with ``ValueGuidedPolicy`` (M candidates, always searching);
 
 and the ratios searched / ((M + 1) x raw) and searched / greedy. With ``--depth H > 1``
-each candidate is followed by ``H - 1`` greedy steps, so the floor is ``M x H + 1`` raw steps
-and the ratio printed is searched / ((M x H + 1) x raw).
+each candidate is followed by ``H - 1`` greedy steps (the M candidates in lockstep, one batched
+policy forward per depth step, the guide over the H steps as one recurrent-mode sequence), so the
+floor is ``M x H + 1`` raw steps and the ratio printed is searched / ((M x H + 1) x raw).
 
 Run: ``python benchmarks/bench_search.py [--task push-v3] [--steps 150] [--candidates 10] [--depth 1]``
 """

@@ -24,7 +24,9 @@ class MetaWorldLookahead:
 
     Steps the unwrapped MetaWorld env once per candidate from its current state and
     restores it after each (bit for bit, see :mod:`envs.lookahead`), so the TorchRL env
-    and its counters are untouched.
+    and its counters are untouched. A deeper lookahead advances the M candidates in
+    lockstep, with one batched policy forward per depth step
+    (:meth:`envs.lookahead.Lookahead.deep_batch`).
 
     Args:
         env: a TorchRL env from :func:`envs.factory.make_env` or
