@@ -237,35 +237,17 @@ class Lookahead:
         for i, action in enumerate(actions):
             try:
                 o, _, _, raw_truncated, info = raw.step(action)
-                steps.append(int(raw.curr_path_length))
+                step = int(raw.curr_path_length)
             except BaseException:
                 restore_state(raw, state)
                 raise
             # Between candidates the next step recomputes the derived quantities itself.
             restore_state(raw, state, forward=i == len(actions) - 1)
-            obs.append(o)
-            successes.append(float(info["success"]))
-            truncs.append(steps[-1] >= self.max_steps or bool(raw_truncated))
-        num = len(obs)
-        first = self.schedule.observation_dict(obs[0])
-        success = torch.tensor(successes, dtype=torch.float32).unsqueeze(-1)
-        terminated = (success > 0) & self.terminate_on_success
-        truncated = torch.tensor(truncs).unsqueeze(-1)
-        return TensorDict(
-            {
-                "observation": torch.as_tensor(np.stack(obs)).to(torch.float32),
-                "task_onehot": torch.as_tensor(first["task_onehot"]).expand(num, -1).clone(),
-                "task_id": torch.as_tensor(first["task_id"]).reshape(1).expand(num, 1).clone(),
-                "episode_index": torch.as_tensor(first["episode_index"]).reshape(1).expand(num, 1).clone(),
-                "reward": success.clone(),  # SuccessReward: the reward is the success flag
-                "success": success,
-                "terminated": terminated,
-                "truncated": truncated,
-                "done": terminated | truncated,
-                "step_count": torch.tensor(steps, dtype=torch.int64).unsqueeze(-1),
-            },
-            [num],
-        )
+            obs.append([o])
+            successes.append([float(info["success"])])
+            truncs.append([step >= self.max_steps or bool(raw_truncated)])
+            steps.append([step])
+        return self._stack_entries(obs, successes, truncs, steps, 1)[:, 0]
 
     @torch.no_grad()
     def deep(self, action: torch.Tensor, policy: Any, depth: int) -> TensorDict:
