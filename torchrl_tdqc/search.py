@@ -256,7 +256,10 @@ class ValueGuidedPolicy(TensorDictModuleBase):
     steps), returning ``[M, H]``: the predictor is then advanced through the ``H`` steps
     and read at the last one (or at the first step whose ``"done"`` is set, when the
     lookahead reports one), and every looked-ahead step up to there counts in
-    ``"extra_sim_steps"``.
+    ``"extra_sim_steps"``. The policy runs once over all ``M x H`` looked-ahead steps; a
+    predictor whose state is carried by one TorchRL ``GRUModule``/``LSTMModule`` reads steps
+    ``2..H`` as one sequence in ``set_recurrent_mode(True)`` (other recurrent predictors:
+    one call per step).
 
     A recurrent predictor (TorchRL ``GRUModule``/``LSTMModule`` conventions: reads
     ``"is_init"`` and its state keys, writes ``("next", <state>)``) advances its state
