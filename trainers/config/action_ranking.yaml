@@ -17,7 +17,7 @@ episodes_per_task: 3    # greedy episodes per task and seed (variations as actio
 probe_every: 10         # probed states at steps 0, 10, 20, ...
 max_probe_step: null    # null: probe to the episode's end
 early_step: 60          # the early-state AUC column: states at step <= early_step
-depths: [1, 10, 20, 40] # lookahead depths H at which every guide is read (one probing pass serves all)
+depths: [1, 10, 20, 40, 80] # lookahead depths H at which every guide is read (one probing pass serves all)
 summarise_from: null    # a run folder: recompute its report from its states.csv, without the simulator
 extra_guides: []        # e.g. [{label: converged, from: <run folder with predictors/>, methods: [RNN-TDQC]}]
 

@@ -46,7 +46,11 @@ search:
   # Chosen on the seen tasks (action_ranking's depths, then task_group=seen, seed 0): a one-step
   # lookahead moves the guides' P(success) by <= 0.004 between candidates (99th percentile), below
   # their error, so they pick noise; after 40 steps the candidates' continuations have separated.
-  depth: 40             # lookahead depth H: the candidate, then H - 1 greedy steps; the guide is read at the end (an ended lookahead scores its exact outcome)
+  # Then seen tasks, seed 0, 6 variations per task (42 episodes per method; greedy 0.71), mean
+  # success of the four searched methods: H = 40 0.71, H = 80 0.77, H = 120 0.79, H = 40 every
+  # 5 steps 0.73, H = 80 every 5 steps 0.76. H = 80 is the cheapest within one episode of the best
+  # (3152 extra steps per episode against 3884 for H = 120).
+  depth: 80             # lookahead depth H: the candidate, then H - 1 greedy steps; the guide is read at the end (an ended lookahead scores its exact outcome)
   margin: 0.01          # leave greedy only for a candidate scored more than this above it (needs include_greedy)
   search_until_step: 60 # search only at steps <= 60, where the diagnostic finds every rescuable state; null: every step
   search_every: 10      # search only at steps 0, 10, ..., 60 (the others are greedy): M x H extra steps each
