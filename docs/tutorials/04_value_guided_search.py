@@ -94,12 +94,13 @@ assert names.index(TASK) in split.unseen_tasks
 #
 # This tutorial runs the paper's one-step search. On this benchmark it loses to greedy: after
 # one step every guide rates the candidates within about 0.004 of each other, so the argmax is
-# noise. ``trainers/action_search.py`` therefore defaults to ``depth=40`` (each candidate, then
-# 39 greedy steps; a lookahead that reaches success scores 1), ``search_every=10`` and
+# noise. ``trainers/action_search.py`` therefore defaults to ``depth=80`` (each candidate, then
+# 79 greedy steps, run for all candidates in lockstep; a lookahead that reaches success scores
+# 1, one that ends without it 0), ``search_every=10`` and
 # ``search_until_step=60``, ``include_greedy=True`` with ``margin=0.01`` (leave the greedy
 # action only for a candidate rated more than 0.01 above it) and ``dedupe=True``; all are
-# keyword arguments of :func:`envs.search.value_guided_policy` (the *Results* page has the
-# measurements).
+# keyword arguments of :func:`envs.search.value_guided_policy`. With them RNN-TDQC-guided search
+# beats greedy by 15.6 points on the unseen tasks (the *Results* page has the measurements).
 #
 # The baselines, with the same outputs (:class:`~torchrl_tdqc.search.SamplingTokenPolicy`):
 # the greedy policy, and sampling at temperature 1.5 without search, to tell the effect of
