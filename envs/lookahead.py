@@ -193,40 +193,16 @@ class Lookahead:
             restore_state(raw, state)
         return Continuation(success=success, end_step=steps, first_steps=torch.stack(recorded, 0))
 
-    def _entry(self, obs, raw_truncated, info, steps: int) -> TensorDict:
-        success = float(info["success"])
-        terminated = self.terminate_on_success and success > 0
-        truncated = steps >= self.max_steps or bool(raw_truncated)
-        obs_dict = self.schedule.observation_dict(obs)
-        flag = lambda value: torch.tensor([bool(value)])  # noqa: E731
-        return TensorDict(
-            {
-                "observation": torch.as_tensor(obs_dict["observation"]).to(torch.float32),
-                "task_onehot": torch.as_tensor(obs_dict["task_onehot"]),
-                "task_id": torch.as_tensor(obs_dict["task_id"]).reshape(1),
-                "episode_index": torch.as_tensor(obs_dict["episode_index"]).reshape(1),
-                # The env's SuccessReward replaces MetaWorld's shaping reward by the success flag.
-                "reward": torch.tensor([success], dtype=torch.float32),
-                "success": torch.tensor([success], dtype=torch.float32),
-                "terminated": flag(terminated),
-                "truncated": flag(truncated),
-                "done": flag(terminated or truncated),
-                "step_count": torch.tensor([steps], dtype=torch.int64),
-            },
-            [],
-        )
+    def _step_result(self, raw: Any, raw_truncated: bool, info: dict) -> tuple[float, bool, int]:
+        """``(success, truncated, step count)`` of the step just taken, as the TorchRL env would see it."""
+        step = int(raw.curr_path_length)
+        return float(info["success"]), step >= self.max_steps or bool(raw_truncated), step
 
-    def _preview(self, action: torch.Tensor) -> TensorDict:
-        raw, state = self._save()
-        try:
-            obs, _, _, raw_truncated, info = raw.step(np.asarray(action, dtype=np.float64).reshape(4))
-            steps = int(raw.curr_path_length)
-        finally:
-            restore_state(raw, state)
-        return self._entry(obs, raw_truncated, info, steps)
+    def _ends(self, success: float, truncated: bool) -> bool:
+        return truncated or (self.terminate_on_success and success > 0)
 
     def _preview_batch(self, actions: torch.Tensor) -> TensorDict:
-        """:meth:`_preview` of every action, from one saved state and into one TensorDict ``[M]``.
+        """The next step's entries ``[M]`` of every action, each from the same saved state.
 
         The per-candidate TensorDicts and their stacking cost a large share of a raw
         MetaWorld step: here each entry is gathered as numbers and tensorised once.
@@ -237,15 +213,15 @@ class Lookahead:
         for i, action in enumerate(actions):
             try:
                 o, _, _, raw_truncated, info = raw.step(action)
-                step = int(raw.curr_path_length)
             except BaseException:
                 restore_state(raw, state)
                 raise
+            success, truncated, step = self._step_result(raw, raw_truncated, info)
             # Between candidates the next step recomputes the derived quantities itself.
             restore_state(raw, state, forward=i == len(actions) - 1)
             obs.append([o])
-            successes.append([float(info["success"])])
-            truncs.append([step >= self.max_steps or bool(raw_truncated)])
+            successes.append([success])
+            truncs.append([truncated])
             steps.append([step])
         return self._stack_entries(obs, successes, truncs, steps, 1)[:, 0]
 
@@ -253,22 +229,26 @@ class Lookahead:
     def deep(self, action: torch.Tensor, policy: Any, depth: int) -> TensorDict:
         """``action``, then ``depth - 1`` greedy steps of ``policy``: each step's next entries ``[depth]``.
 
-        A continuation that ends sooner (``"done"``) repeats its last entry to fill ``[depth]``;
-        the env is restored after.
+        One candidate at a time, stepping the simulator straight on (the reference that
+        :meth:`deep_batch` is tested against). A continuation that ends sooner (``"done"``)
+        repeats its last entry to fill ``[depth]``; the env is restored after.
         """
         raw, state = self._save()
-        entries: list[TensorDict] = []
+        obs, successes, truncs, steps = [], [], [], []
         try:
-            while len(entries) < depth:
-                obs, _, _, raw_truncated, info = raw.step(np.asarray(action, dtype=np.float64).reshape(4))
-                entries.append(self._entry(obs, raw_truncated, info, int(raw.curr_path_length)))
-                if bool(entries[-1]["done"]):
+            while len(obs) < depth:
+                o, _, _, raw_truncated, info = raw.step(np.asarray(action, dtype=np.float64).reshape(4))
+                success, truncated, step = self._step_result(raw, raw_truncated, info)
+                obs.append(o)
+                successes.append(success)
+                truncs.append(truncated)
+                steps.append(step)
+                if self._ends(success, truncated):
                     break
-                action = policy.decode(policy.action_logits(entries[-1]).argmax(-1))
+                action = policy.decode(policy.action_logits(self._policy_input(o)).argmax(-1))
         finally:
             restore_state(raw, state)
-        entries += [entries[-1]] * (depth - len(entries))
-        return torch.stack(entries, 0)
+        return self._stack_entries([obs], [successes], [truncs], [steps], depth)[0]
 
     @torch.no_grad()
     def deep_batch(self, actions: torch.Tensor, policy: Any, depth: int) -> TensorDict:
@@ -299,14 +279,12 @@ class Lookahead:
                     # The next thing done is a MetaWorld step, which recomputes the derived quantities.
                     restore_state(raw, start if h == 0 else buffers[m], forward=False)
                     o, _, _, raw_truncated, info = raw.step(current[row])
-                    step = int(raw.curr_path_length)
-                    success = float(info["success"])
-                    truncated = step >= self.max_steps or bool(raw_truncated)
+                    success, truncated, step = self._step_result(raw, raw_truncated, info)
                     obs[m].append(o)
                     successes[m].append(success)
                     truncs[m].append(truncated)
                     steps[m].append(step)
-                    if h < depth - 1 and not (truncated or (self.terminate_on_success and success > 0)):
+                    if h < depth - 1 and not self._ends(success, truncated):
                         save_state(raw, buffers[m])
                         going.append(m)
                         going_obs.append(o)
@@ -364,7 +342,7 @@ class Lookahead:
         action = torch.as_tensor(action)
         if action.shape != (4,):
             raise ValueError(f"Lookahead: action shape {tuple(action.shape)}; expected (4,)")
-        return self._preview(action)
+        return self._preview_batch(action.unsqueeze(0))[0]
 
     def batch(self, actions: torch.Tensor, *, policy: Any = None, depth: int = 1) -> TensorDict:
         """The next step's entries ``[M]`` for each of ``M`` candidate actions ``[M, 4]``.
