@@ -554,7 +554,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         step.update(states)
         out = self._predict(step)
         first = (step, out)
-        values = [out.get(self.value_key).reshape(num)]
+        values = [out.get(self.value_key).reshape(num, 1)]
         states = {key: out.get(unravel_key(("next", key))) for key in self._state_keys}
         if depth > 1 and self._sequence_predictor:
             # TorchRL's recurrent modules take a [M, H - 1] sequence at once in recurrent mode,
@@ -571,7 +571,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
                 out = self._predict(step)
                 values.append(out.get(self.value_key).reshape(num, 1))
                 states = {key: out.get(unravel_key(("next", key))) for key in self._state_keys}
-        values = torch.cat([values[0].unsqueeze(-1), *values[1:]], -1)
+        values = torch.cat(values, -1)
         return self._terminal_outcomes(candidates, last, values[rows, last]), *first
 
     def _terminal_outcomes(self, candidates: TensorDictBase, last: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
