@@ -40,7 +40,7 @@ from torchrl_tdqc.evaluation import (
 )
 from torchrl_tdqc.methods import METHODS, MethodSpec
 from torchrl_tdqc.metrics import task_min_lengths
-from torchrl_tdqc.reference import fit_first_step_reference
+from torchrl_tdqc.reference import fit_first_step_reference, fit_task_rate_reference
 from torchrl_tdqc.training import fit_learned, predict_padded
 
 __all__ = ["Job", "JobResult", "run_job", "job_seed", "dataset_cache_clear"]
@@ -213,14 +213,20 @@ def _fit_untrained(spec: MethodSpec, train: TensorDictBase):
 
 
 def _fit_reference(spec: MethodSpec, train: TensorDictBase, seed: int):
-    """The first-step reference, fitted per task on the training episodes (see :mod:`torchrl_tdqc.reference`)."""
-    predict = fit_first_step_reference(spec.reference_model, spec.in_key, train, seed=seed)
+    """A reference fitted on the training episodes (see :mod:`torchrl_tdqc.reference`): the
+    first-step classifiers, one per task, or the task-rate line across tasks."""
+    if spec.reference_model == "task_rate":
+        predict = fit_task_rate_reference(spec.in_key, train)
+        what = f"a line across the training tasks from their mean early {spec.in_key} to their rate"
+    else:
+        predict = fit_first_step_reference(spec.reference_model, spec.in_key, train, seed=seed)
+        what = f"{spec.reference_model} on step-0 {spec.in_key}, one classifier per task"
 
     def score(padded: TensorDictBase) -> _Scored:
         prob = predict(padded)
         return _Scored(prob, 1.0 - prob)
 
-    return score, {"reference": f"{spec.reference_model} on step-0 {spec.in_key}, one classifier per task"}
+    return score, {"reference": what}
 
 
 def _learned_scorer(spec: MethodSpec, predictor: torch.nn.Module):

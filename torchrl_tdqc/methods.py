@@ -11,8 +11,10 @@ Families:
   paper's Brier figure);
 - ``"static"``: one of the five token-probability scores, mapped to P(success) by
   :class:`~torchrl_tdqc.modules.StaticSuccessScorer` (isotonic map fitted on training steps);
-- ``"reference"``: the first-step reference (:mod:`torchrl_tdqc.reference`), a per-task
-  scikit-learn classifier on step 0's inputs, a yardstick for the within-task table;
+- ``"reference"``: yardsticks, not monitors (:mod:`torchrl_tdqc.reference`): the first-step
+  reference, a per-task scikit-learn classifier on step 0's inputs (how much within-task signal
+  there is), and the task-rate reference, a line across the seen tasks from the early token
+  entropy to the task's rate (how well an unseen task's level can be guessed);
 - ``"learned"``: a predictor trained on the training episodes, with a loss described by
   ``estimator`` (``"td0"``: TDQC, ``"td1"``: Monte-Carlo, the BCE baselines,
   ``"td_lambda"``), ``loss_function`` and ``num_bins`` (categorical TD), or
@@ -40,6 +42,7 @@ __all__ = [
     "MethodSpec",
     "METHODS",
     "REFERENCE_GROUP",
+    "TASK_RATE_GROUP",
     "MAIN_METHODS",
     "ABLATION_METHODS",
     "SELECTION_METRICS",
@@ -64,7 +67,8 @@ class MethodSpec:
         in_key: the per-step signal the method reads (``None`` for the constant predictor).
         predictor: ``"gru"``, ``"lstm"`` or ``"mlp"`` for learned methods.
         static_kind: the static score (one of ``torchrl_tdqc.modules.STATIC_SCORES``).
-        reference_model: the first-step reference's classifier (``"logistic"`` or ``"forest"``).
+        reference_model: the first-step reference's classifier (``"logistic"`` or ``"forest"``), or
+            ``"task_rate"`` (the task-rate reference).
         loss: ``"tdqc"`` (:class:`~torchrl_tdqc.objectives.TDQCLoss`) or ``"safe_cumulative"``.
         estimator: ``"td0"``, ``"td1"`` or ``"td_lambda"`` (TDQC loss only).
         loss_function: ``"l2"`` or ``"bce"`` (TDQC loss only).
@@ -123,6 +127,8 @@ class MethodSpec:
 _STATIC = "Static Predictors"
 #: The table group of the first-step references (never bold: they are yardsticks, not monitors).
 REFERENCE_GROUP = "Reference (per task, first step only)"
+#: The table group of the task-rate reference (never bold either).
+TASK_RATE_GROUP = "Reference (task level, across seen tasks)"
 _WHITE = "Learned Predictors (white box)"
 _BLACK = "Learned predictors (black box)"
 _ABLATION = "Ablations of RNN-TDQC (black box)"
@@ -132,8 +138,8 @@ def _static(name: str, display: str) -> MethodSpec:
     return MethodSpec(name=name, display=display, family="static", group=_STATIC, in_key="token_probs", static_kind=name)
 
 
-def _reference(name: str, display: str, in_key: str, model: str) -> MethodSpec:
-    return MethodSpec(name=name, display=display, family="reference", group=REFERENCE_GROUP, in_key=in_key,
+def _reference(name: str, display: str, in_key: str, model: str, group: str = REFERENCE_GROUP) -> MethodSpec:
+    return MethodSpec(name=name, display=display, family="reference", group=group, in_key=in_key,
                       reference_model=model)
 
 
@@ -165,6 +171,11 @@ _ALL: tuple[MethodSpec, ...] = (
     _static("running_avg_entropy", "Running Avg entropy"),
     _reference("first_step_logistic", "Step-0 features, logistic regression", "features", "logistic"),
     _reference("first_step_forest", "Step-0 observation, random forest", "observation", "forest"),
+    # the mean token entropy over the first 10 steps: of {top-1 probability, entropy} x {step 0, first 10
+    # steps}, the smallest level error leaving each of tuning seed 0's seen tasks out in turn (mt10_graded
+    # train episodes, RMS 0.22 against 0.23-0.26)
+    _reference("task_rate_entropy", "Task rate from early token entropy", "token_entropy", "task_rate",
+               TASK_RATE_GROUP),
     _safe_rnn("SAFE-RNN", "SAFE-RNN", estimator="td1", loss_function="bce"),
     _safe_rnn("SAFE-RNN-TDQC", "SAFE-RNN-TDQC (Ours)", estimator="td0", loss_function="l2", twin="SAFE-RNN"),
     _mlp("SAFE-MLP", "SAFE-MLP", loss="safe_cumulative", has_brier=False, select_by="roc_auc"),

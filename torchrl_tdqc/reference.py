@@ -15,6 +15,16 @@ there is to find. One classifier per task:
 A task with one outcome only (in training, or among its evaluated episodes when
 cross-validated) gets that outcome's rate, constant. The prediction is held over the whole
 episode: ``[B, T]`` P(success) equal to the step-0 prediction.
+
+The task-rate reference (:func:`fit_task_rate_reference`) is the other yardstick: how well a
+task's *level* can be guessed when no episode of it was labelled. It outputs a constant per
+task: a seen task's training rate, and for a task without training episodes the rate a straight
+line fitted across the seen tasks (task rate against the task's mean signal) gives at that
+task's mean signal. A constant within a task has no within-task skill, so its Brier skill over
+the unseen tasks' own rates (:func:`~torchrl_tdqc.metrics.brier_skill_over_task_rate`) is
+``-sum_k n_k (guess_k - rate_k)^2 / sum_k n_k rate_k (1 - rate_k)``: the price of the level
+error alone, which a monitor's reading of the episode must pay back before its skill there can
+be positive.
 """
 from __future__ import annotations
 
@@ -28,7 +38,14 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from tensordict import TensorDictBase
 
-__all__ = ["REFERENCE_MODELS", "make_classifier", "first_step_inputs", "fit_first_step_reference"]
+__all__ = [
+    "REFERENCE_MODELS",
+    "make_classifier",
+    "first_step_inputs",
+    "fit_first_step_reference",
+    "early_signal_mean",
+    "fit_task_rate_reference",
+]
 
 #: The classifiers a reference method can name.
 REFERENCE_MODELS = ("logistic", "forest")
@@ -115,6 +132,73 @@ def fit_first_step_reference(
                 prob[rows] = fitted[int(k)](x[rows])
             else:
                 prob[rows] = _cross_validated(model, seed, x[rows], y[rows])
+        return np.repeat(prob[:, None], padded.batch_size[1], axis=1)
+
+    return predict
+
+
+def early_signal_mean(padded: TensorDictBase, in_key: str, steps: int) -> np.ndarray:
+    """``[B]``: the mean of ``padded[in_key]`` over its entries and each episode's first ``steps`` real steps.
+
+    For ``"token_entropy"`` (``[B, T, D]``) it is the episode's mean token entropy early on: how
+    unsure the policy is at the start, a signal any black-box monitor has.
+    """
+    if steps < 1:
+        raise ValueError(f"early_signal_mean: steps={steps}; expected >= 1")
+    values = padded.get(in_key)[:, :steps].double()
+    values = values.reshape(*values.shape[:2], -1).mean(-1)
+    mask = padded.get("mask")[:, :steps].double()
+    return ((values * mask).sum(1) / mask.sum(1)).numpy()
+
+
+def fit_task_rate_reference(
+    in_key: str, train: TensorDictBase, *, steps: int = 10
+) -> Callable[[TensorDictBase], np.ndarray]:
+    """Fits the task-rate line across the training tasks; returns ``padded -> [B, T] P(success)``.
+
+    Each training task ``k`` gives one point ``(m_k, r_k)``: its episodes' mean
+    :func:`early_signal_mean` and its success rate; an ordinary least-squares line is fitted to
+    them. ``predict`` gives a training task its rate ``r_k``, and any other task ``j`` the line
+    at ``m_j``, the mean over *its evaluated episodes* (their inputs, never their labels),
+    clipped to [0, 1]; every step of an episode gets its task's value.
+
+    Args:
+        in_key: the per-step signal averaged (``"token_entropy"`` for the black-box reference).
+        train: ``[B, T]`` padded training episodes of at least two tasks.
+
+    Keyword Args:
+        steps: the early steps averaged (each episode's first ``steps`` real steps).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> task = torch.arange(4).repeat_interleave(10)             # 4 tasks x 10 episodes
+        >>> signal = (task.float() / 4)[:, None, None].expand(40, 3, 2)  # task k: mean signal k / 4
+        >>> label = (torch.arange(40) % 10 < 2 * task + 2).float()   # task k: rate (2k + 2) / 10
+        >>> td = TensorDict({"token_entropy": signal, "success": label[:, None].expand(40, 3),
+        ...                  "task_id": task[:, None].expand(40, 3), "mask": torch.ones(40, 3, dtype=torch.bool)}, [40, 3])
+        >>> predict = fit_task_rate_reference("token_entropy", td[:30])  # tasks 0-2 seen
+        >>> [round(float(v), 2) for v in predict(td)[::10, 0]]         # task 3 from the line: 0.8
+        [0.2, 0.4, 0.6, 0.8]
+    """
+    y_train, t_train = _labels_tasks(train)
+    tasks = [int(k) for k in np.unique(t_train)]
+    if len(tasks) < 2:
+        raise ValueError(f"fit_task_rate_reference: the training episodes cover {len(tasks)} task(s) {tasks}; "
+                         "a line across tasks needs at least 2")
+    signal = early_signal_mean(train, in_key, steps)
+    rates = {k: float(y_train[t_train == k].mean()) for k in tasks}
+    points = np.array([signal[t_train == k].mean() for k in tasks])
+    slope, intercept = np.polyfit(points, np.array([rates[k] for k in tasks]), 1)
+
+    def predict(padded: TensorDictBase) -> np.ndarray:
+        _, task_ids = _labels_tasks(padded)
+        values = early_signal_mean(padded, in_key, steps)
+        prob = np.empty(len(task_ids))
+        for k in np.unique(task_ids):
+            rows = task_ids == k
+            guess = slope * values[rows].mean() + intercept
+            prob[rows] = rates[int(k)] if int(k) in rates else float(np.clip(guess, 0.0, 1.0))
         return np.repeat(prob[:, None], padded.batch_size[1], axis=1)
 
     return predict

@@ -21,7 +21,7 @@ import torch
 
 from torchrl_tdqc.evaluation import CONVENTIONS, within_task_metric
 from torchrl_tdqc.jobs import JobResult
-from torchrl_tdqc.methods import METHODS, REFERENCE_GROUP, MethodSpec
+from torchrl_tdqc.methods import METHODS, REFERENCE_GROUP, TASK_RATE_GROUP, MethodSpec
 from torchrl_tdqc.stats import paired_wilcoxon, spearman
 
 __all__ = [
@@ -41,8 +41,8 @@ __all__ = [
     "write_json",
 ]
 
-# Rows that are never bold: the baseline and the first-step references are yardsticks, not monitors.
-_NOT_RANKED = ("Baseline", REFERENCE_GROUP)
+# Rows that are never bold: the baseline and the references are yardsticks, not monitors.
+_NOT_RANKED = ("Baseline", REFERENCE_GROUP, TASK_RATE_GROUP)
 
 #: What each within-task readout reads, for the tables' titles.
 READOUT_WORDS = {

@@ -22,6 +22,7 @@ methods:
   - running_avg_entropy
   - first_step_logistic    # references for the within-task table: a per-task classifier on step 0 alone
   - first_step_forest
+  - task_rate_entropy      # reference for the unseen level: each unseen task's rate guessed across the seen tasks
   - SAFE-RNN
   - SAFE-RNN-TDQC
   - SAFE-MLP

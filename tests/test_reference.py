@@ -1,0 +1,73 @@
+"""The task-rate reference: a line across the seen tasks from their early signal to their rate."""
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_tdqc.metrics import brier_skill_over_task_rate
+from torchrl_tdqc.reference import early_signal_mean, fit_task_rate_reference
+
+
+def _episodes(rates, signals, per_task=20, steps=12, lengths=None):
+    """``per_task`` episodes per task: task k's labels have rate ``rates[k]``, its signal is ``signals[k]``
+    on the first 10 steps and 100 after them (so only the early mean is read); optional episode lengths."""
+    num = len(rates) * per_task
+    task = torch.arange(len(rates)).repeat_interleave(per_task)
+    label = torch.cat([(torch.arange(per_task) < round(r * per_task)).float() for r in rates])
+    signal = torch.full((num, steps, 3), 100.0)
+    signal[:, :10] = torch.tensor(signals, dtype=torch.float32)[task][:, None, None]
+    mask = torch.ones(num, steps, dtype=torch.bool)
+    if lengths is not None:
+        mask = torch.arange(steps).expand(num, steps) < torch.as_tensor(lengths)[:, None]
+    return TensorDict({"token_entropy": signal, "success": label[:, None].expand(num, steps).clone(),
+                       "task_id": task[:, None].expand(num, steps).clone(), "mask": mask}, [num, steps])
+
+
+def test_early_signal_mean_reads_only_the_early_real_steps():
+    td = _episodes([0.5], [2.0], per_task=4, lengths=[1, 3, 12, 12])
+    td["token_entropy"][0, 1:] = -50.0  # padding of the 1-step episode: never read
+    np.testing.assert_allclose(early_signal_mean(td, "token_entropy", 10), [2.0] * 4)
+    td["token_entropy"][2, 0] = 12.0  # one step of ten, mean over the 3 entries
+    assert early_signal_mean(td, "token_entropy", 10)[2] == pytest.approx(3.0)
+    with pytest.raises(ValueError, match="steps=0"):
+        early_signal_mean(td, "token_entropy", 0)
+
+
+def test_seen_tasks_get_their_rate_and_a_linear_unseen_rate_is_found_exactly():
+    rates, signals = [0.2, 0.35, 0.5, 0.65, 0.8], [1.0, 2.0, 3.0, 4.0, 5.0]  # rate = 0.05 + 0.15 * signal
+    td = _episodes(rates, signals)
+    train = td[td["task_id"][:, 0] < 3]
+    prob = fit_task_rate_reference("token_entropy", train)(td)
+    assert prob.shape == tuple(td.batch_size)
+    assert (prob == prob[:, :1]).all()  # held over the episode
+    np.testing.assert_allclose(prob[::20, 0], rates, atol=1e-9)
+    # a seen task's value is its training rate exactly, so its skill over that rate is 0
+    seen = td["task_id"][:, 0] < 3
+    skill = brier_skill_over_task_rate(prob[seen.numpy()], td["mask"][seen], td["success"][seen, 0],
+                                       td["task_id"][seen, 0], base_rate={0: 0.2, 1: 0.35, 2: 0.5})
+    assert skill.skill == pytest.approx(0.0, abs=1e-12)
+
+
+def test_the_level_only_skill_is_minus_the_squared_level_error_over_the_base():
+    # tasks 0-2 on the line rate = signal / 10; task 3 (signal 2, rate 0.2 on the line) has rate 0.5
+    td = _episodes([0.1, 0.3, 0.5, 0.5], [1.0, 3.0, 5.0, 2.0], per_task=20)
+    train = td[td["task_id"][:, 0] < 3]
+    prob = fit_task_rate_reference("token_entropy", train)(td)
+    unseen = (td["task_id"][:, 0] == 3).numpy()
+    assert prob[unseen][0, 0] == pytest.approx(0.2)
+    skill = brier_skill_over_task_rate(prob[unseen], td["mask"][unseen], td["success"][unseen, 0],
+                                       td["task_id"][unseen, 0])
+    assert skill.oracle_tasks == [3]
+    assert skill.skill == pytest.approx(-(0.2 - 0.5) ** 2 / (0.5 * 0.5))
+
+
+def test_the_guess_is_clipped_to_a_probability():
+    td = _episodes([0.1, 0.5, 0.9, 0.5], [1.0, 2.0, 3.0, 9.0])  # the line at 9 is 3.3
+    prob = fit_task_rate_reference("token_entropy", td[td["task_id"][:, 0] < 3])(td)
+    assert prob[60, 0] == 1.0
+
+
+def test_one_training_task_is_refused_by_name():
+    td = _episodes([0.5, 0.5], [1.0, 2.0])
+    with pytest.raises(ValueError, match=r"cover 1 task\(s\) \[0\]; a line across tasks needs at least 2"):
+        fit_task_rate_reference("token_entropy", td[:20])
