@@ -356,7 +356,7 @@ def _informed_dataset(tmp_path: Path) -> Path:
 
 def test_within_task_metrics_see_signal_and_the_reference_matches_sklearn(tmp_path):
     folder = _informed_dataset(tmp_path)
-    methods = ["constant", "first_step_logistic", "SAFE-MLP-BCE"]
+    methods = ["constant", "first_step_logistic", "task_rate_entropy", "SAFE-MLP-BCE"]
     cfg = compose_cfg(tmp_path, *SMALL, "dataset=path", f"dataset.path={folder}", f"methods=[{','.join(methods)}]",
                       "seeds.tuning=[]", "seeds.eval=[1,2]", "train.epochs=6", "train.model.mlp_hidden=16")
     out = offline_calibrate.run(cfg)
@@ -391,6 +391,13 @@ def test_within_task_metrics_see_signal_and_the_reference_matches_sklearn(tmp_pa
         constant = evals[(seed, "constant")]["splits"]
         assert constant["unseen"]["roc_auc_task_mean"] == pytest.approx(0.5)
         assert constant["unseen"]["brier_skill_task"] <= 0.0
+        # the task-rate reference is a constant per task: chance within tasks, a seen task's training
+        # rate exactly (skill 0), and on unseen tasks no better than their oracle rate
+        level = evals[(seed, "task_rate_entropy")]["splits"]
+        for name in ("val_seen", "unseen"):
+            assert level[name]["roc_auc_task_mean_at_time"] == pytest.approx(0.5)
+        assert level["val_seen"]["brier_skill_task"] == pytest.approx(0.0, abs=1e-6)  # float32 rates in the job
+        assert level["unseen"]["brier_skill_task"] <= 0.0
     run = tmp_path / "run"
     for name in ("brier_skill_task_table.md", "pooled_vs_within_task.md", "roc_auc_task_mean_table.md"):
         assert (run / name).is_file(), name
