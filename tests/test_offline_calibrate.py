@@ -315,6 +315,27 @@ def test_cross_suite_of_a_dataset_folder_stops_before_training(tmp_path, no_trai
         offline_calibrate.run(cfg)
 
 
+def test_a_cross_suite_run_refuses_the_task_level_methods_before_training(tmp_path, no_training):
+    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "experiment=cross_suite", "methods=[constant,RNN-TDQC-anchored]")
+    with pytest.raises(ValueError, match=r"cross_suite='mt5x' cannot evaluate \['RNN-TDQC-anchored'\]"):
+        offline_calibrate.run(cfg)
+
+
+def test_the_level_anchored_predictor_is_rnn_tdqc_with_each_task_at_its_level(tmp_path):
+    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "methods=[RNN-TDQC,task_rate_entropy,RNN-TDQC-anchored]",
+                      "seeds.tuning=[0]", "seeds.eval=[1]")
+    out = offline_calibrate.run(cfg)
+    assert out["hparams"]["RNN-TDQC-anchored"] == out["hparams"]["RNN-TDQC"]
+    jobs = {r["method"]: r for r in out["jobs"]["eval"]}
+    plain, anchored, level = (jobs[m]["splits"] for m in ("RNN-TDQC", "RNN-TDQC-anchored", "task_rate_entropy"))
+    for name in ("val_seen", "unseen"):
+        # the same network (same job seed), moved by one monotone map per task: the same order within a task
+        assert anchored[name]["roc_auc_task_mean_at_time"] == pytest.approx(plain[name]["roc_auc_task_mean_at_time"],
+                                                                            abs=1e-12)
+    # the level moved (each task's mean at stop time is set by tests/test_reference.py's shift)
+    assert anchored["val_seen"]["brier_stop"] != plain["val_seen"]["brier_stop"]
+
+
 def test_conformal_example_is_a_failure_the_band_stops():
     from torchrl_tdqc.evaluation import conformal_metrics
 

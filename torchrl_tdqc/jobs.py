@@ -40,7 +40,8 @@ from torchrl_tdqc.evaluation import (
 )
 from torchrl_tdqc.methods import METHODS, MethodSpec
 from torchrl_tdqc.metrics import task_min_lengths
-from torchrl_tdqc.reference import fit_first_step_reference, fit_task_rate_reference
+from torchrl_tdqc.metrics.indexing import time_indices
+from torchrl_tdqc.reference import fit_first_step_reference, fit_task_rate_reference, shift_to_task_levels
 from torchrl_tdqc.training import fit_learned, predict_padded
 
 __all__ = ["Job", "JobResult", "run_job", "job_seed", "dataset_cache_clear"]
@@ -240,12 +241,31 @@ def _learned_scorer(spec: MethodSpec, predictor: torch.nn.Module):
     return score
 
 
+def _anchored(scored: dict, sets: dict, split, seen_rates: dict, min_length, time_index: str) -> dict:
+    """Each evaluated task's outputs moved to its level (see ``MethodSpec.level_anchor``): a
+    seen task's training rate, for any other task the task-rate reference's guess, fitted on
+    the training episodes and read from the evaluated episodes' inputs (never their labels)."""
+    level_spec = METHODS["task_rate_entropy"]
+    guess = fit_task_rate_reference(level_spec.in_key, _padded(split.train, level_spec))
+    evaluated = {"val_seen": split.val_seen, "unseen": split.unseen}  # a cross-suite run is refused by its config check
+    out = {}
+    for name, (_, arrays) in sets.items():
+        tasks = arrays["task_id"]
+        other = guess(_padded(evaluated[name], level_spec))[:, 0]
+        levels = {int(k): seen_rates.get(int(k), float(other[tasks == k][0])) for k in np.unique(tasks)}
+        read = time_indices(arrays["mask"].sum(1), tasks, "stop", min_length, "level anchor: ", time_index)
+        prob = shift_to_task_levels(scored[name].success_prob, tasks, read, levels)
+        out[name] = _Scored(prob, 1.0 - prob)
+    return out
+
+
 def run_job(job: Job) -> JobResult:
     """Runs one job: split, fit on the training episodes, evaluate; see :class:`JobResult`."""
     start = time.perf_counter()
     torch.set_num_threads(1)
-    torch.manual_seed(job_seed(job.seed, job.method))
     spec = METHODS[job.method]
+    network_seed = job_seed(job.seed, spec.network_from or job.method)
+    torch.manual_seed(network_seed)
     quantiles = [float(q) for q in job.evaluation["quantiles"]]
     ece_bins = int(job.evaluation.get("ece_bins", 12))
 
@@ -263,7 +283,7 @@ def run_job(job: Job) -> JobResult:
     training: dict[str, Any] = {}
     if spec.trained:
         predictor, training = fit_learned(
-            spec, train, val, val_arrays, hparams=job.hparams, settings=job.train, seed=job_seed(job.seed, job.method),
+            spec, train, val, val_arrays, hparams=job.hparams, settings=job.train, seed=network_seed,
             progress=job.progress, desc=f"seed {job.seed} {job.label}",
         )
         score = _learned_scorer(spec, predictor)
@@ -284,6 +304,8 @@ def run_job(job: Job) -> JobResult:
     # the seen-train per-task rates; unseen tasks are not in them (their skill uses the oracle rate)
     train_labels, train_tasks = train.get("success")[:, 0].reshape(-1).float(), train.get("task_id")[:, 0].reshape(-1)
     seen_rates = {int(k): float(train_labels[train_tasks == k].mean()) for k in torch.unique(train_tasks).tolist()}
+    if spec.level_anchor:
+        scored = _anchored(scored, sets, split, seen_rates, min_length, conventions["time_index"])
     splits = {
         name: split_metrics(scored[name].success_prob, scored[name].failure_score, arrays, quantiles=quantiles,
                             ece_bins=ece_bins, base_rate=seen_rates if name == "val_seen" else None,

@@ -83,6 +83,11 @@ class MethodSpec:
             (``"brier"``, lower is better; ``"roc_auc"``, higher is better).
         hparams_from: a method whose tuned hyperparameters this one reuses when both run
             (an ablation changes one thing: the RNN-TDQC ablations reuse RNN-TDQC's).
+        network_from: a method whose job seed this one takes, so that with the same loss,
+            hyperparameters and data it trains the same network to the last bit.
+        level_anchor: after training, shift each evaluated task's logits so that its mean
+            output at stop time is the task's level: a seen task's training rate, another
+            task's guess by the task-rate reference (:func:`torchrl_tdqc.reference.shift_to_task_levels`).
     """
 
     name: str
@@ -105,6 +110,8 @@ class MethodSpec:
     twin: str | None = None
     select_by: Literal["brier", "roc_auc"] = "brier"
     hparams_from: str | None = None
+    network_from: str | None = None
+    level_anchor: bool = False
 
     @property
     def trained(self) -> bool:
@@ -183,6 +190,10 @@ _ALL: tuple[MethodSpec, ...] = (
     _mlp("SAFE-MLP-TDQC", "SAFE-MLP-TDQC (Ours)", loss="tdqc", estimator="td0", loss_function="l2", twin="SAFE-MLP-BCE"),
     _black("RNN-BCE", "RNN-BCE", estimator="td1", loss_function="bce"),
     _black("RNN-TDQC", "RNN-TDQC (Ours)", estimator="td0", loss_function="l2", twin="RNN-BCE"),
+    # RNN-TDQC's own network (its job seed and hyperparameters), each task's level set by what is known
+    # of it: the seen tasks' training rates, the task-rate reference's guess for the others
+    _black("RNN-TDQC-anchored", "RNN-TDQC, level from the task-rate reference", _ABLATION, estimator="td0",
+           loss_function="l2", twin="RNN-BCE", hparams_from="RNN-TDQC", network_from="RNN-TDQC", level_anchor=True),
     _black("RNN-TDQC-lambda0.5", "RNN-TD(lambda=0.5)", _ABLATION, estimator="td_lambda", loss_function="l2",
            lmbda=0.5, twin="RNN-BCE", hparams_from="RNN-TDQC"),
     _black("RNN-TDQC-lambda0.8", "RNN-TD(lambda=0.8)", _ABLATION, estimator="td_lambda", loss_function="l2",

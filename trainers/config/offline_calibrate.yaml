@@ -33,6 +33,8 @@ methods:
 # The TD ablations of RNN-TDQC (RNN-TDQC-lambda0.5, -lambda0.8, -categorical; the paper has none)
 # are experiment=td_ablation: same seeds and frozen hyperparameters, so the same numbers as
 # listing them here, without their 3 minutes (5 seeds) / 12 minutes (19 seeds) in every run.
+# RNN-TDQC-anchored (RNN-TDQC's network with each task's level set: a seen task's training rate, the
+# task-rate reference's guess for an unseen one) is named here to run it: 5 more training jobs.
 
 seeds:
   tuning: [0]           # hyperparameter selection only (the paper: 2)
