@@ -241,12 +241,14 @@ def _learned_scorer(spec: MethodSpec, predictor: torch.nn.Module):
     return score
 
 
-def _anchored(scored: dict, sets: dict, split, seen_rates: dict, min_length, time_index: str) -> dict:
+def _anchored(scored: dict, sets: dict, split, train_td: TensorDictBase, seen_rates: dict, min_length,
+              time_index: str) -> dict:
     """Each evaluated task's outputs moved to its level (see ``MethodSpec.level_anchor``): a
     seen task's training rate, for any other task the task-rate reference's guess, fitted on
-    the training episodes and read from the evaluated episodes' inputs (never their labels)."""
+    the training episodes (``train_td``, after any failed-episode cut) and read from the
+    evaluated episodes' inputs (never their labels)."""
     level_spec = METHODS["task_rate_entropy"]
-    guess = fit_task_rate_reference(level_spec.in_key, _padded(split.train, level_spec))
+    guess = fit_task_rate_reference(level_spec.in_key, _padded(train_td, level_spec))
     evaluated = {"val_seen": split.val_seen, "unseen": split.unseen}  # a cross-suite run is refused by its config check
     out = {}
     for name, (_, arrays) in sets.items():
@@ -305,7 +307,7 @@ def run_job(job: Job) -> JobResult:
     train_labels, train_tasks = train.get("success")[:, 0].reshape(-1).float(), train.get("task_id")[:, 0].reshape(-1)
     seen_rates = {int(k): float(train_labels[train_tasks == k].mean()) for k in torch.unique(train_tasks).tolist()}
     if spec.level_anchor:
-        scored = _anchored(scored, sets, split, seen_rates, min_length, conventions["time_index"])
+        scored = _anchored(scored, sets, split, train_td, seen_rates, min_length, conventions["time_index"])
     splits = {
         name: split_metrics(scored[name].success_prob, scored[name].failure_score, arrays, quantiles=quantiles,
                             ece_bins=ece_bins, base_rate=seen_rates if name == "val_seen" else None,

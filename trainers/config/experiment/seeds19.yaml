@@ -2,7 +2,7 @@
 # The paper's seed protocol at the default (workstation) widths:
 #   python trainers/offline_calibrate.py experiment=seeds19
 # 2 tuning + 19 evaluation seeds, everything else as the default run (mt10_graded, hidden 32/64,
-# at most 20 epochs, patience 5, 8 episodes per step; the 13 methods and 2 references of the default
+# at most 20 epochs, patience 5, 8 episodes per step; the 13 methods and 3 references of the default
 # list). Measured cost with the dataset cached, 313 jobs on 2 CPU cores (an AMD EPYC VM, nothing else
 # running): 24 min 22 s in hours when the same 200-episode collection took 110-130 s instead of 54 s (the default run
 # then took 13 min, later 6 min 17 s); on another day the plain mt10 suite with 16 episodes per step
