@@ -67,10 +67,13 @@ def test_the_guess_is_clipped_to_a_probability():
     assert prob[60, 0] == 1.0
 
 
-def test_one_training_task_is_refused_by_name():
-    td = _episodes([0.5, 0.5], [1.0, 2.0])
-    with pytest.raises(ValueError, match=r"cover 1 task\(s\) \[0\]; a line across tasks needs at least 2"):
-        fit_task_rate_reference("token_entropy", td[:20])
+def test_one_training_task_or_one_signal_gives_a_flat_line_at_the_training_rate():
+    td = _episodes([0.3, 0.8], [1.0, 2.0])
+    prob = fit_task_rate_reference("token_entropy", td[:20])(td)  # one training task: no slope
+    np.testing.assert_allclose(prob[::20, 0], [0.3, 0.3])
+    td = _episodes([0.2, 0.6, 0.9], [1.0, 1.0, 5.0])  # two training tasks at one signal
+    prob = fit_task_rate_reference("token_entropy", td[:40])(td)
+    np.testing.assert_allclose(prob[::20, 0], [0.2, 0.6, 0.4])
 
 
 def test_shift_to_task_levels_sets_each_mean_and_keeps_the_order_within_a_task():

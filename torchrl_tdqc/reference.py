@@ -160,13 +160,14 @@ def fit_task_rate_reference(
 
     Each training task ``k`` gives one point ``(m_k, r_k)``: its episodes' mean
     :func:`early_signal_mean` and its success rate; an ordinary least-squares line is fitted to
-    them. ``predict`` gives a training task its rate ``r_k``, and any other task ``j`` the line
+    them (flat at the training episodes' rate when there is one training task, or all share one
+    mean). ``predict`` gives a training task its rate ``r_k``, and any other task ``j`` the line
     at ``m_j``, the mean over *its evaluated episodes* (their inputs, never their labels),
     clipped to [0, 1]; every step of an episode gets its task's value.
 
     Args:
         in_key: the per-step signal averaged (``"token_entropy"`` for the black-box reference).
-        train: ``[B, T]`` padded training episodes of at least two tasks.
+        train: ``[B, T]`` padded training episodes.
 
     Keyword Args:
         steps: the early steps averaged (each episode's first ``steps`` real steps).
@@ -185,13 +186,14 @@ def fit_task_rate_reference(
     """
     y_train, t_train = _labels_tasks(train)
     tasks = [int(k) for k in np.unique(t_train)]
-    if len(tasks) < 2:
-        raise ValueError(f"fit_task_rate_reference: the training episodes cover {len(tasks)} task(s) {tasks}; "
-                         "a line across tasks needs at least 2")
     signal = early_signal_mean(train, in_key, steps)
     rates = {k: float(y_train[t_train == k].mean()) for k in tasks}
     points = np.array([signal[t_train == k].mean() for k in tasks])
-    slope, intercept = np.polyfit(points, np.array([rates[k] for k in tasks]), 1)
+    if len(tasks) < 2 or np.ptp(points) == 0:
+        # one point (or all at one signal) fixes no slope: the line is flat at the training rate
+        slope, intercept = 0.0, float(y_train.mean())
+    else:
+        slope, intercept = np.polyfit(points, np.array([rates[k] for k in tasks]), 1)
 
     def predict(padded: TensorDictBase) -> np.ndarray:
         _, task_ids = _labels_tasks(padded)
