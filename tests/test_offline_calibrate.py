@@ -322,12 +322,12 @@ def test_a_cross_suite_run_refuses_the_task_level_methods_before_training(tmp_pa
 
 
 def test_the_level_anchored_predictor_is_rnn_tdqc_with_each_task_at_its_level(tmp_path):
-    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "methods=[RNN-TDQC,task_rate_entropy,RNN-TDQC-anchored]",
+    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "methods=[RNN-TDQC,RNN-TDQC-anchored]",
                       "seeds.tuning=[0]", "seeds.eval=[1]")
     out = offline_calibrate.run(cfg)
     assert out["hparams"]["RNN-TDQC-anchored"] == out["hparams"]["RNN-TDQC"]
     jobs = {r["method"]: r for r in out["jobs"]["eval"]}
-    plain, anchored, level = (jobs[m]["splits"] for m in ("RNN-TDQC", "RNN-TDQC-anchored", "task_rate_entropy"))
+    plain, anchored = (jobs[m]["splits"] for m in ("RNN-TDQC", "RNN-TDQC-anchored"))
     for name in ("val_seen", "unseen"):
         # the same network (same job seed), moved by one monotone map per task: the same order within a task
         assert anchored[name]["roc_auc_task_mean_at_time"] == pytest.approx(plain[name]["roc_auc_task_mean_at_time"],

@@ -18,11 +18,8 @@ __all__ = ["check_dataset", "check_protocol", "required_keys", "methods_with_inp
 
 
 def required_keys(specs: Sequence[MethodSpec]) -> list[str]:
-    """The per-step signals the methods read (beyond the contract's keys); a level-anchored
-    method also reads the task-rate reference's ``token_entropy``."""
-    keys = [spec.signal_key for spec in specs if spec.signal_key is not None]
-    keys += ["token_entropy" for spec in specs if spec.level_anchor]
-    return list(dict.fromkeys(keys))
+    """The per-step signals the methods read (beyond the contract's keys; ``MethodSpec.signal_keys``)."""
+    return list(dict.fromkeys(key for spec in specs for key in spec.signal_keys))
 
 
 def methods_with_inputs(

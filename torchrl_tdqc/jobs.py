@@ -155,7 +155,7 @@ def _dataset_min_lengths(path: str) -> dict:
 
 
 def _keys_for(spec: MethodSpec) -> list:
-    return list(_CONTRACT_KEYS) + ([spec.signal_key] if spec.signal_key is not None else [])
+    return list(_CONTRACT_KEYS) + list(spec.signal_keys)
 
 
 def _padded(td: TensorDictBase, spec: MethodSpec, num_tasks: int = 0, other_suite: bool = False) -> TensorDictBase:
@@ -241,19 +241,17 @@ def _learned_scorer(spec: MethodSpec, predictor: torch.nn.Module):
     return score
 
 
-def _anchored(scored: dict, sets: dict, split, train_td: TensorDictBase, seen_rates: dict, min_length,
+def _anchored(scored: dict, sets: dict, train: TensorDictBase, seen_rates: dict, min_length,
               time_index: str) -> dict:
     """Each evaluated task's outputs moved to its level (see ``MethodSpec.level_anchor``): a
     seen task's training rate, for any other task the task-rate reference's guess, fitted on
-    the training episodes (``train_td``, after any failed-episode cut) and read from the
-    evaluated episodes' inputs (never their labels)."""
-    level_spec = METHODS["task_rate_entropy"]
-    guess = fit_task_rate_reference(level_spec.in_key, _padded(train_td, level_spec))
-    evaluated = {"val_seen": split.val_seen, "unseen": split.unseen}  # a cross-suite run is refused by its config check
+    the training episodes (after any failed-episode cut) and read from the evaluated episodes'
+    inputs (never their labels)."""
+    guess = fit_task_rate_reference(METHODS["task_rate_entropy"].in_key, train)
     out = {}
-    for name, (_, arrays) in sets.items():
+    for name, (padded, arrays) in sets.items():  # a cross-suite run is refused by its config check
         tasks = arrays["task_id"]
-        other = guess(_padded(evaluated[name], level_spec))[:, 0]
+        other = guess(padded)[:, 0]
         levels = {int(k): seen_rates.get(int(k), float(other[tasks == k][0])) for k in np.unique(tasks)}
         read = time_indices(arrays["mask"].sum(1), tasks, "stop", min_length, "level anchor: ", time_index)
         prob = shift_to_task_levels(scored[name].success_prob, tasks, read, levels)
@@ -307,7 +305,7 @@ def run_job(job: Job) -> JobResult:
     train_labels, train_tasks = train.get("success")[:, 0].reshape(-1).float(), train.get("task_id")[:, 0].reshape(-1)
     seen_rates = {int(k): float(train_labels[train_tasks == k].mean()) for k in torch.unique(train_tasks).tolist()}
     if spec.level_anchor:
-        scored = _anchored(scored, sets, split, train_td, seen_rates, min_length, conventions["time_index"])
+        scored = _anchored(scored, sets, train, seen_rates, min_length, conventions["time_index"])
     splits = {
         name: split_metrics(scored[name].success_prob, scored[name].failure_score, arrays, quantiles=quantiles,
                             ece_bins=ece_bins, base_rate=seen_rates if name == "val_seen" else None,

@@ -130,6 +130,13 @@ class MethodSpec:
             return static_signal(self.static_kind)
         return self.in_key
 
+    @property
+    def signal_keys(self) -> tuple[str, ...]:
+        """Every dataset key the method reads: :attr:`signal_key`, and for a level-anchored method
+        the task-rate reference's ``"token_entropy"`` too."""
+        keys = () if self.signal_key is None else (self.signal_key,)
+        return keys + (("token_entropy",) if self.level_anchor and "token_entropy" not in keys else ())
+
 
 _STATIC = "Static Predictors"
 #: The table group of the first-step references (never bold: they are yardsticks, not monitors).
