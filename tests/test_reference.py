@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_tdqc.metrics import brier_skill_over_task_rate
-from torchrl_tdqc.reference import early_signal_mean, fit_task_rate_reference, shift_to_task_levels
+from torchrl_tdqc.reference import early_signal_mean, fit_task_rate_reference
 
 
 def _episodes(rates, signals, per_task=20, steps=12, lengths=None):
@@ -74,28 +74,3 @@ def test_one_training_task_or_one_signal_gives_a_flat_line_at_the_training_rate(
     td = _episodes([0.2, 0.6, 0.9], [1.0, 1.0, 5.0])  # two training tasks at one signal
     prob = fit_task_rate_reference("token_entropy", td[:40])(td)
     np.testing.assert_allclose(prob[::20, 0], [0.2, 0.6, 0.4])
-
-
-def test_shift_to_task_levels_sets_each_mean_and_keeps_the_order_within_a_task():
-    rng = np.random.default_rng(0)
-    prob = rng.uniform(0.05, 0.95, size=(30, 6))
-    task = np.repeat([0, 1, 2], 10)
-    read = rng.integers(0, 6, size=30)
-    levels = {0: 0.9, 1: 0.1, 2: 1.0}  # 1.0 is clipped to 0.9999
-    out = shift_to_task_levels(prob, task, read, levels)
-    at_read = out[np.arange(30), read]
-    for k, level in levels.items():
-        assert at_read[task == k].mean() == pytest.approx(min(level, 1 - 1e-4), abs=1e-9)
-        for t in range(6):  # one monotone map per task: the same order at every step
-            rows = task == k
-            assert (np.argsort(out[rows, t], kind="stable") == np.argsort(prob[rows, t], kind="stable")).all()
-    # the shift is one logit offset per task, the same on every step
-    z_in, z_out = np.log(prob / (1 - prob)), np.log(out / (1 - out))
-    for k in levels:
-        offsets = (z_out - z_in)[task == k]
-        np.testing.assert_allclose(offsets, offsets[0, 0], atol=1e-6)
-
-
-def test_shift_to_task_levels_names_a_task_without_a_level():
-    with pytest.raises(ValueError, match=r"tasks \[1\] have no level"):
-        shift_to_task_levels(np.full((2, 1), 0.5), np.array([0, 1]), np.array([0, 0]), {0: 0.5})

@@ -24,8 +24,8 @@ task's mean signal. A constant within a task has no within-task skill, so its Br
 the unseen tasks' own rates (:func:`~torchrl_tdqc.metrics.brier_skill_over_task_rate`) is
 ``-sum_k n_k (guess_k - rate_k)^2 / sum_k n_k rate_k (1 - rate_k)``: the price of the level
 error alone, which a monitor's reading of the episode must pay back before its skill there can
-be positive. :func:`shift_to_task_levels` gives a learned predictor such a level while keeping
-its reading of the episode: one logit shift per task.
+be positive. :func:`torchrl_tdqc.task_level.shift_to_task_levels` gives a learned predictor such
+a level while keeping its reading of the episode: one logit shift per task.
 """
 from __future__ import annotations
 
@@ -46,7 +46,6 @@ __all__ = [
     "fit_first_step_reference",
     "early_signal_mean",
     "fit_task_rate_reference",
-    "shift_to_task_levels",
 ]
 
 #: The classifiers a reference method can name.
@@ -206,44 +205,3 @@ def fit_task_rate_reference(
         return np.repeat(prob[:, None], padded.batch_size[1], axis=1)
 
     return predict
-
-
-def shift_to_task_levels(
-    prob: np.ndarray, task_id: np.ndarray, read_index: np.ndarray, levels: dict[int, float]
-) -> np.ndarray:
-    """``[B, T]`` P(success) with one logit shift per task, so that each task's mean at ``read_index`` is its level.
-
-    For task ``k`` the shift ``d_k`` solves ``mean_i sigmoid(logit(prob[i, read_index[i]]) + d_k)
-    = levels[k]`` over the task's episodes, and moves every step of them: the order of a task's
-    episodes at any step is kept (so is its within-task ROC-AUC), only the task's level moves.
-    Probabilities are clipped to ``[1e-6, 1 - 1e-6]`` before the logit and levels to
-    ``[1e-4, 1 - 1e-4]`` (a task that always succeeded gets 0.9999).
-
-    Args:
-        prob: ``[B, T]`` P(success).
-        task_id: ``[B]`` task ids; every one must have a level.
-        read_index: ``[B]`` the step each episode's level is read at (its task's stop time).
-        levels: ``{task: level in [0, 1]}``.
-
-    Examples:
-        >>> prob = np.array([[0.2, 0.3], [0.6, 0.7], [0.5, 0.5]])
-        >>> out = shift_to_task_levels(prob, np.array([0, 0, 1]), np.array([1, 1, 0]), {0: 0.8, 1: 0.5})
-        >>> round(float(out[:2, 1].mean()), 6), bool(out[0, 1] < out[1, 1]), round(float(out[2, 0]), 6)
-        (0.8, True, 0.5)
-    """
-    from scipy.optimize import brentq
-    from scipy.special import expit, logit
-
-    missing = sorted(set(int(k) for k in np.unique(task_id)) - set(int(k) for k in levels))
-    if missing:
-        raise ValueError(f"shift_to_task_levels: tasks {missing} have no level")
-    z = logit(np.clip(np.asarray(prob, dtype=np.float64), 1e-6, 1 - 1e-6))
-    read = z[np.arange(len(z)), read_index]
-    out = np.empty_like(z)
-    for k in np.unique(task_id):
-        rows = task_id == k
-        target = float(np.clip(levels[int(k)], 1e-4, 1 - 1e-4))
-        # the mean is increasing in d; at +-30 it is past every clipped target
-        shift = brentq(lambda d: expit(read[rows] + d).mean() - target, -30.0, 30.0, xtol=1e-12)
-        out[rows] = expit(z[rows] + shift)
-    return out

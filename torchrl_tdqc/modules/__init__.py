@@ -1,6 +1,7 @@
 """Success predictors as TensorDict modules: each writes ``"state_value"`` = P(success) in (0, 1)."""
 from torchrl_tdqc.modules.gru import BPTTGRU
 from torchrl_tdqc.modules.heads import ValueHead, start_head_at, value_support
+from torchrl_tdqc.modules.level import TaskLevelShift
 from torchrl_tdqc.modules.mlp import MLPSuccessPredictor
 from torchrl_tdqc.modules.recurrent import RecurrentSuccessPredictor
 from torchrl_tdqc.modules.static import STATIC_SCORES, StaticSuccessScorer, static_uncertainty
@@ -12,6 +13,7 @@ __all__ = [
     "RecurrentSuccessPredictor",
     "STATIC_SCORES",
     "StaticSuccessScorer",
+    "TaskLevelShift",
     "TokenSignals",
     "VLATokenSignals",
     "ValueHead",

@@ -1,0 +1,210 @@
+"""A success predictor's level on each task: set to a known rate, or learned online from outcomes.
+
+A predictor trained on some tasks reads an episode of another task with the order right (which
+episodes look better) more often than the level (how often the task succeeds): its within-task
+ROC-AUC can be good while its Brier is poor. Both tools here move a task's outputs by one logit
+offset, the same at every step, so a task's episodes keep their order at every step (and their
+within-task ROC-AUC) while the task's level moves:
+
+- :func:`shift_to_task_levels`: to a given level per task (a seen task's training rate, a guess
+  for an unseen one), when nothing of the task's outcomes is known;
+- :class:`OnlineTaskLevel` (and :func:`online_task_levels` over a batch of episodes in the order
+  they were played): learned from the outcomes of the task's finished episodes, as a monitor
+  deployed on a new task sees them come in. The offset is the maximum a posteriori logistic fit
+  of the finished episodes' outcomes on their read-out logits, under a Gaussian prior centred on
+  a starting offset; each episode is predicted with the offset of the episodes before it only.
+"""
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+__all__ = ["task_level_shifts", "shift_to_task_levels", "OnlineTaskLevel", "online_task_levels"]
+
+_PROB_CLIP = 1e-6
+_LEVEL_CLIP = 1e-4
+
+
+def _logits(prob: np.ndarray) -> np.ndarray:
+    from scipy.special import logit
+
+    return logit(np.clip(np.asarray(prob, dtype=np.float64), _PROB_CLIP, 1 - _PROB_CLIP))
+
+
+def task_level_shifts(
+    prob: np.ndarray, task_id: np.ndarray, read_index: np.ndarray, levels: Mapping[int, float]
+) -> dict[int, float]:
+    """``{task: d_k}``: the logit offset that puts each task's mean output at ``read_index`` on its level.
+
+    ``d_k`` solves ``mean_i sigmoid(logit(prob[i, read_index[i]]) + d_k) = levels[k]`` over task
+    ``k``'s episodes. Probabilities are clipped to ``[1e-6, 1 - 1e-6]`` before the logit and levels
+    to ``[1e-4, 1 - 1e-4]`` (a task that always succeeded gets 0.9999).
+
+    Args:
+        prob: ``[B, T]`` P(success).
+        task_id: ``[B]`` task ids; every one must have a level.
+        read_index: ``[B]`` the step each episode's level is read at (its task's stop time).
+        levels: ``{task: level in [0, 1]}``.
+
+    Examples:
+        >>> shifts = task_level_shifts(np.array([[0.5], [0.5]]), np.array([0, 1]), np.array([0, 0]), {0: 0.5, 1: 0.9})
+        >>> abs(round(shifts[0], 6)), round(shifts[1], 4)   # logit(0.9) = 2.1972
+        (0.0, 2.1972)
+    """
+    from scipy.optimize import brentq
+    from scipy.special import expit
+
+    missing = sorted(set(int(k) for k in np.unique(task_id)) - set(int(k) for k in levels))
+    if missing:
+        raise ValueError(f"task_level_shifts: tasks {missing} have no level")
+    z = _logits(prob)
+    read = z[np.arange(len(z)), read_index]
+    shifts = {}
+    for k in np.unique(task_id):
+        rows = task_id == k
+        target = float(np.clip(levels[int(k)], _LEVEL_CLIP, 1 - _LEVEL_CLIP))
+        # the mean is increasing in d; at +-30 it is past every clipped target
+        shifts[int(k)] = float(brentq(lambda d: expit(read[rows] + d).mean() - target, -30.0, 30.0, xtol=1e-12))
+    return shifts
+
+
+def shift_to_task_levels(
+    prob: np.ndarray, task_id: np.ndarray, read_index: np.ndarray, levels: Mapping[int, float]
+) -> np.ndarray:
+    """``[B, T]`` P(success) with one logit shift per task, so that each task's mean at ``read_index`` is its level.
+
+    The shift of task ``k`` is :func:`task_level_shifts`' ``d_k`` and moves every step of its
+    episodes: the order of a task's episodes at any step is kept (so is its within-task
+    ROC-AUC), only the task's level moves.
+
+    Args:
+        prob: ``[B, T]`` P(success).
+        task_id: ``[B]`` task ids; every one must have a level.
+        read_index: ``[B]`` the step each episode's level is read at (its task's stop time).
+        levels: ``{task: level in [0, 1]}``.
+
+    Examples:
+        >>> prob = np.array([[0.2, 0.3], [0.6, 0.7], [0.5, 0.5]])
+        >>> out = shift_to_task_levels(prob, np.array([0, 0, 1]), np.array([1, 1, 0]), {0: 0.8, 1: 0.5})
+        >>> round(float(out[:2, 1].mean()), 6), bool(out[0, 1] < out[1, 1]), round(float(out[2, 0]), 6)
+        (0.8, True, 0.5)
+    """
+    from scipy.special import expit
+
+    shifts = task_level_shifts(prob, task_id, read_index, levels)
+    offset = np.array([shifts[int(k)] for k in task_id])
+    return expit(_logits(prob) + offset[:, None])
+
+
+class OnlineTaskLevel:
+    """Per-task logit offsets of a success predictor, learned from the outcomes of finished episodes.
+
+    For task ``k`` with finished episodes ``j`` (read-out logit ``z_j``, outcome ``y_j``) the
+    offset is ``argmin_d sum_j -log Bernoulli(y_j; sigmoid(z_j + d)) + (d - d0_k)^2 / (2 s^2)``:
+    a one-parameter logistic recalibration under a Gaussian prior of scale ``s = prior_std`` centred on
+    ``d0_k = prior_shift[k]`` (0, the predictor's own level, for a task not in it). With no
+    finished episode the offset is ``d0_k``; as episodes finish it moves to the level their
+    outcomes say. The objective is strictly convex, and its minimiser lies within
+    ``d0_k +- n s^2`` (``n`` finished episodes), so a bracketed root of its derivative finds it exactly.
+
+    Keyword Args:
+        prior_std (float): ``s > 0``: how far, in logits, the outcomes may move the level per
+            unit of evidence (small: trust the starting level; large: follow the outcomes).
+        prior_shift (dict[int, float], optional): ``{task: d0_k}``, e.g. from
+            :func:`task_level_shifts` at a guessed level.
+
+    Examples:
+        >>> level = OnlineTaskLevel(prior_std=2.0)
+        >>> level.shift(3)                        # nothing finished yet: the prior centre
+        0.0
+        >>> for success in (1, 1, 1, 0, 1, 1, 1, 1):
+        ...     level.update(3, 0.5, success)     # the predictor said 0.5; the task succeeds 7 times in 8
+        >>> round(float(level.apply(np.array([0.5]), 3)[0]), 3)   # moved up, short of 7/8 by the prior
+        0.826
+    """
+
+    def __init__(self, *, prior_std: float, prior_shift: Mapping[int, float] | None = None) -> None:
+        if not (np.isfinite(prior_std) and prior_std > 0):
+            raise ValueError(f"OnlineTaskLevel: prior_std must be a finite number > 0, got {prior_std!r}")
+        self.prior_std = float(prior_std)
+        self.prior_shift = {int(k): float(v) for k, v in (prior_shift or {}).items()}
+        self._read: dict[int, list[float]] = {}
+        self._outcome: dict[int, list[float]] = {}
+        self._shift: dict[int, float] = {}
+
+    def shift(self, task: int) -> float:
+        """The task's current logit offset."""
+        return self._shift.get(int(task), self.prior_shift.get(int(task), 0.0))
+
+    def apply(self, prob: np.ndarray, task: int) -> np.ndarray:
+        """``prob`` (any shape, one task's) moved by the task's current offset."""
+        from scipy.special import expit
+
+        return expit(_logits(prob) + self.shift(task))
+
+    def update(self, task: int, prob_at_read: float, success: float) -> None:
+        """Adds a finished episode of ``task``: its P(success) at the read-out step and its outcome in {0, 1}."""
+        from scipy.optimize import brentq
+        from scipy.special import expit
+
+        if success not in (0, 1, True, False):
+            raise ValueError(f"OnlineTaskLevel.update: success must be 0 or 1, got {success!r}")
+        task = int(task)
+        self._read.setdefault(task, []).append(float(_logits(prob_at_read)))
+        self._outcome.setdefault(task, []).append(float(success))
+        z, y = np.array(self._read[task]), np.array(self._outcome[task])
+        centre, var = self.prior_shift.get(task, 0.0), self.prior_std ** 2
+
+        def slope(d: float) -> float:
+            return float((expit(z + d) - y).sum() + (d - centre) / var)
+
+        # the sum lies in [-n, n], so the slope's root lies within centre +- n * var
+        bound = len(z) * var + 1.0
+        self._shift[task] = float(brentq(slope, centre - bound, centre + bound, xtol=1e-12))
+
+
+def online_task_levels(
+    prob: np.ndarray,
+    task_id: np.ndarray,
+    read_index: np.ndarray,
+    success: np.ndarray,
+    *,
+    prior_std: float,
+    prior_shift: Mapping[int, float] | None = None,
+) -> np.ndarray:
+    """``[B, T]`` P(success), each episode moved by the :class:`OnlineTaskLevel` offset of the episodes before it.
+
+    The rows are taken as played, in order: episode ``i`` of task ``k`` gets the offset fitted to
+    the outcomes of task ``k``'s rows before ``i`` (read at their ``read_index``), never its own,
+    so the result is what a monitor updated after every finished episode would have output. Every
+    step of an episode gets the same offset (its within-episode order is kept).
+
+    Args:
+        prob: ``[B, T]`` P(success), rows in the order the episodes were played.
+        task_id: ``[B]`` task ids.
+        read_index: ``[B]`` the step each finished episode is read at for the update.
+        success: ``[B]`` outcomes in {0, 1}.
+
+    Keyword Args:
+        prior_std, prior_shift: as :class:`OnlineTaskLevel`.
+
+    Examples:
+        >>> prob = np.full((4, 2), 0.5)
+        >>> out = online_task_levels(prob, np.zeros(4, dtype=int), np.zeros(4, dtype=int), np.ones(4), prior_std=1.0)
+        >>> [round(float(v), 3) for v in out[:, 0]]   # the first at the prior, then rising with each success
+        [0.5, 0.599, 0.663, 0.707]
+    """
+    prob = np.asarray(prob, dtype=np.float64)
+    task_id, read_index, success = np.asarray(task_id), np.asarray(read_index), np.asarray(success)
+    if not (prob.ndim == 2 and task_id.shape == read_index.shape == success.shape == (prob.shape[0],)):
+        raise ValueError(
+            f"online_task_levels: expected prob [B, T] and task_id, read_index, success [B], got {prob.shape}, "
+            f"{task_id.shape}, {read_index.shape}, {success.shape}"
+        )
+    level = OnlineTaskLevel(prior_std=prior_std, prior_shift=prior_shift)
+    out = np.empty_like(prob)
+    for i in range(len(prob)):
+        out[i] = level.apply(prob[i], task_id[i])
+        level.update(task_id[i], prob[i, read_index[i]], success[i])
+    return out
