@@ -336,6 +336,44 @@ def test_the_level_anchored_predictor_is_rnn_tdqc_with_each_task_at_its_level(tm
     assert anchored["val_seen"]["brier_stop"] != plain["val_seen"]["brier_stop"]
 
 
+def test_the_online_level_predictor_starts_each_task_at_the_anchored_level_and_moves_with_its_outcomes(
+        tmp_path, monkeypatch):
+    import torchrl_tdqc.jobs as jobs
+
+    calls = {}
+    real = jobs._anchored
+
+    def spy(spec, scored, sets, *args):
+        out = real(spec, scored, sets, *args)
+        calls[spec.name] = ({k: v.success_prob for k, v in scored.items()}, {k: v.success_prob for k, v in out.items()},
+                            {k: arrays for k, (_, arrays) in sets.items()})
+        return out
+
+    monkeypatch.setattr(jobs, "_anchored", spy)
+    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "methods=[RNN-TDQC-anchored,RNN-TDQC-online]",
+                      "seeds.tuning=[0]", "seeds.eval=[1]")
+    out = offline_calibrate.run(cfg)
+    assert out["hparams"]["RNN-TDQC-online"] == out["hparams"]["RNN-TDQC-anchored"]
+    (raw_a, anchored, sets), (raw_o, online, _) = calls["RNN-TDQC-anchored"], calls["RNN-TDQC-online"]
+    for name in ("val_seen", "unseen"):
+        np.testing.assert_array_equal(raw_a[name], raw_o[name])   # one network, RNN-TDQC's
+        z_raw, z_on = (np.log(p / (1 - p)) for p in (np.clip(raw_o[name], 1e-6, 1 - 1e-6), online[name]))
+        offset = (z_on - z_raw)[sets[name]["mask"]]
+        tasks = sets[name]["task_id"]
+        for k in np.unique(tasks):
+            rows = np.flatnonzero(tasks == k)
+            # the first episode played gets the anchored level's offset (the prior centre) ...
+            np.testing.assert_allclose(online[name][rows[0]], anchored[name][rows[0]], atol=1e-9)
+            # ... and one offset a step-constant episode; later episodes move with the outcomes before them
+            per_episode = (z_on - z_raw)[rows]
+            np.testing.assert_allclose(per_episode, per_episode[:, :1].repeat(per_episode.shape[1], 1), atol=1e-6)
+            assert np.ptp(per_episode[:, 0]) > 1e-3
+        assert np.isfinite(offset).all()
+    brier = {m: r["splits"]["unseen"]["brier_stop"] for m, r in
+             ((r["method"], r) for r in out["jobs"]["eval"])}
+    assert brier["RNN-TDQC-online"] != brier["RNN-TDQC-anchored"]
+
+
 def test_conformal_example_is_a_failure_the_band_stops():
     from torchrl_tdqc.evaluation import conformal_metrics
 

@@ -41,7 +41,8 @@ from torchrl_tdqc.evaluation import (
 from torchrl_tdqc.methods import METHODS, MethodSpec
 from torchrl_tdqc.metrics import task_min_lengths
 from torchrl_tdqc.metrics.indexing import time_indices
-from torchrl_tdqc.reference import fit_first_step_reference, fit_task_rate_reference, shift_to_task_levels
+from torchrl_tdqc.reference import fit_first_step_reference, fit_task_rate_reference
+from torchrl_tdqc.task_level import online_task_levels, shift_to_task_levels, task_level_shifts
 from torchrl_tdqc.training import fit_learned, predict_padded
 
 __all__ = ["Job", "JobResult", "run_job", "job_seed", "dataset_cache_clear"]
@@ -241,12 +242,14 @@ def _learned_scorer(spec: MethodSpec, predictor: torch.nn.Module):
     return score
 
 
-def _anchored(scored: dict, sets: dict, train: TensorDictBase, seen_rates: dict, min_length,
+def _anchored(spec: MethodSpec, scored: dict, sets: dict, train: TensorDictBase, seen_rates: dict, min_length,
               time_index: str) -> dict:
     """Each evaluated task's outputs moved to its level (see ``MethodSpec.level_anchor``): a
     seen task's training rate, for any other task the task-rate reference's guess, fitted on
     the training episodes (after any failed-episode cut) and read from the evaluated episodes'
-    inputs (never their labels)."""
+    inputs (never their labels). With ``MethodSpec.online_level_std`` that level is the prior
+    centre of a level learned online: each episode is moved by the offset fitted to the outcomes
+    of its task's episodes before it in the split's order (never its own)."""
     guess = fit_task_rate_reference(METHODS["task_rate_entropy"].in_key, train)
     out = {}
     for name, (padded, arrays) in sets.items():  # a cross-suite run is refused by its config check
@@ -254,7 +257,12 @@ def _anchored(scored: dict, sets: dict, train: TensorDictBase, seen_rates: dict,
         other = guess(padded)[:, 0]
         levels = {int(k): seen_rates.get(int(k), float(other[tasks == k][0])) for k in np.unique(tasks)}
         read = time_indices(arrays["mask"].sum(1), tasks, "stop", min_length, "level anchor: ", time_index)
-        prob = shift_to_task_levels(scored[name].success_prob, tasks, read, levels)
+        prob = scored[name].success_prob
+        if spec.online_level_std is None:
+            prob = shift_to_task_levels(prob, tasks, read, levels)
+        else:
+            prob = online_task_levels(prob, tasks, read, arrays["success"], prior_std=spec.online_level_std,
+                                      prior_shift=task_level_shifts(prob, tasks, read, levels))
         out[name] = _Scored(prob, 1.0 - prob)
     return out
 
@@ -305,7 +313,7 @@ def run_job(job: Job) -> JobResult:
     train_labels, train_tasks = train.get("success")[:, 0].reshape(-1).float(), train.get("task_id")[:, 0].reshape(-1)
     seen_rates = {int(k): float(train_labels[train_tasks == k].mean()) for k in torch.unique(train_tasks).tolist()}
     if spec.level_anchor:
-        scored = _anchored(scored, sets, train, seen_rates, min_length, conventions["time_index"])
+        scored = _anchored(spec, scored, sets, train, seen_rates, min_length, conventions["time_index"])
     splits = {
         name: split_metrics(scored[name].success_prob, scored[name].failure_score, arrays, quantiles=quantiles,
                             ece_bins=ece_bins, base_rate=seen_rates if name == "val_seen" else None,

@@ -87,7 +87,11 @@ class MethodSpec:
             hyperparameters and data it trains the same network to the last bit.
         level_anchor: after training, shift each evaluated task's logits so that its mean
             output at stop time is the task's level: a seen task's training rate, another
-            task's guess by the task-rate reference (:func:`torchrl_tdqc.reference.shift_to_task_levels`).
+            task's guess by the task-rate reference (:func:`torchrl_tdqc.task_level.shift_to_task_levels`).
+        online_level_std: with ``level_anchor``, learn each task's level online from there: every
+            evaluated episode gets the :class:`~torchrl_tdqc.task_level.OnlineTaskLevel` offset
+            fitted to the outcomes of the task's episodes played before it (the anchored level is
+            the prior centre, this the prior's scale in logits); ``None``: the anchored level only.
     """
 
     name: str
@@ -112,6 +116,11 @@ class MethodSpec:
     hparams_from: str | None = None
     network_from: str | None = None
     level_anchor: bool = False
+    online_level_std: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.online_level_std is not None and not self.level_anchor:
+            raise ValueError(f"MethodSpec {self.name!r}: online_level_std needs level_anchor=True (its prior centre)")
 
     @property
     def trained(self) -> bool:
@@ -201,6 +210,12 @@ _ALL: tuple[MethodSpec, ...] = (
     # of it: the seen tasks' training rates, the task-rate reference's guess for the others
     _black("RNN-TDQC-anchored", "RNN-TDQC, level from the task-rate reference", _ABLATION, estimator="td0",
            loss_function="l2", twin="RNN-BCE", hparams_from="RNN-TDQC", network_from="RNN-TDQC", level_anchor=True),
+    # the same, with each task's level then learned from the outcomes of its episodes played before,
+    # as a monitor deployed on the task sees them; the prior's scale (1 logit, of 0.5-8) chosen on tuning
+    # seed 0's mean val-seen and unseen skill over the task rate (mt10_graded)
+    _black("RNN-TDQC-online", "RNN-TDQC, level learned online from outcomes", _ABLATION, estimator="td0",
+           loss_function="l2", twin="RNN-BCE", hparams_from="RNN-TDQC", network_from="RNN-TDQC", level_anchor=True,
+           online_level_std=1.0),
     _black("RNN-TDQC-lambda0.5", "RNN-TD(lambda=0.5)", _ABLATION, estimator="td_lambda", loss_function="l2",
            lmbda=0.5, twin="RNN-BCE", hparams_from="RNN-TDQC"),
     _black("RNN-TDQC-lambda0.8", "RNN-TD(lambda=0.8)", _ABLATION, estimator="td_lambda", loss_function="l2",

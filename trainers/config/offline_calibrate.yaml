@@ -35,6 +35,8 @@ methods:
 # listing them here, without their 3 minutes (5 seeds) / 12 minutes (19 seeds) in every run.
 # RNN-TDQC-anchored (RNN-TDQC's network with each task's level set: a seen task's training rate, the
 # task-rate reference's guess for an unseen one) is named here to run it: 5 more training jobs.
+# RNN-TDQC-online starts each task at that level and learns it from the outcomes of the task's
+# episodes played before (as a monitor deployed on the task sees them come in): named here too.
 
 seeds:
   tuning: [0]           # hyperparameter selection only (the paper: 2)
