@@ -76,13 +76,7 @@ def shift_to_task_levels(
 
     The shift of task ``k`` is :func:`task_level_shifts`' ``d_k`` and moves every step of its
     episodes: the order of a task's episodes at any step is kept (so is its within-task
-    ROC-AUC), only the task's level moves.
-
-    Args:
-        prob: ``[B, T]`` P(success).
-        task_id: ``[B]`` task ids; every one must have a level.
-        read_index: ``[B]`` the step each episode's level is read at (its task's stop time).
-        levels: ``{task: level in [0, 1]}``.
+    ROC-AUC), only the task's level moves. The arguments are :func:`task_level_shifts`'.
 
     Examples:
         >>> prob = np.array([[0.2, 0.3], [0.6, 0.7], [0.5, 0.5]])
