@@ -269,4 +269,37 @@ print(table_markdown(metric_table(results, "roc_auc", METHODS, splits, scale=100
 # * The static max-prob. score shows the paper's other point: the policy's own token
 #   confidence is a poor predictor of success until it is calibrated on labelled rollouts.
 
+# %%
+# A new task's level, learned as its outcomes come in
+# ---------------------------------------------------
+#
+# On an unseen task a calibrator reads the episode but must guess how often the task succeeds,
+# and that guess is most of its Brier there. A monitor deployed on the task sees each
+# episode's outcome when it ends. :func:`~torchrl_tdqc.task_level.online_task_levels` replays
+# that: the episodes of a task in the order they were played, each moved by one logit offset
+# fitted to the outcomes of the task's episodes *before* it (read at its stop time, under a
+# prior of 1 logit around the predictor's own level), never its own. In a rollout,
+# :class:`~torchrl_tdqc.task_level.OnlineTaskLevel` holds the offsets,
+# :class:`~torchrl_tdqc.modules.TaskLevelShift` after the predictor applies them, and
+# ``level.update(task, p, success)`` after each episode moves them. Back to the split above
+# (seed 1), RNN-TDQC's unseen episodes:
+
+from torchrl_tdqc.task_level import online_task_levels  # noqa: E402
+
+task = unseen["task_id"][:, 0].numpy()
+outcome = unseen["success"][:, 0, 0].numpy()
+lengths = unseen["mask"].numpy().sum(1)
+stop = np.array([lengths[task == k].min() - 1 for k in task])  # each task's stop time
+own = predict_padded(predictors["RNN-TDQC"], unseen).numpy()
+online = online_task_levels(own, task, stop, outcome, prior_std=1.0)
+print(f"unseen Brier at stop time: RNN-TDQC {split_numbers(own, unseen)[0]:.3f}, "
+      f"with each task's level learned online {split_numbers(online, unseen)[0]:.3f}")
+
+# %%
+# The offset moves most over a task's first few episodes, so a task's episodes are no longer on
+# one scale: rank them (and stop early) with the predictor's own score, and read the
+# probability with the learned level. On the default suite this takes RNN-TDQC's unseen Brier
+# from 0.223 to 0.153 over seeds 1-5 (``RNN-TDQC-online`` in ``trainers/offline_calibrate.py``;
+# the Results page).
+
 print(f"tutorial ran in {time.perf_counter() - started:.0f} s")
