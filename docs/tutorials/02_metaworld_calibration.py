@@ -284,12 +284,12 @@ print(table_markdown(metric_table(results, "roc_auc", METHODS, splits, scale=100
 # ``level.update(task, p, success)`` after each episode moves them. Back to the split above
 # (seed 1), RNN-TDQC's unseen episodes:
 
+from torchrl_tdqc.metrics import stop_indices  # noqa: E402
 from torchrl_tdqc.task_level import online_task_levels  # noqa: E402
 
 task = unseen["task_id"][:, 0].numpy()
 outcome = unseen["success"][:, 0, 0].numpy()
-lengths = unseen["mask"].numpy().sum(1)
-stop = np.array([lengths[task == k].min() - 1 for k in task])  # each task's stop time
+stop = stop_indices(unseen["mask"].numpy().sum(1), task)  # each task's stop time
 own = predict_padded(predictors["RNN-TDQC"], unseen).numpy()
 online = online_task_levels(own, task, stop, outcome, prior_std=1.0)
 print(f"unseen Brier at stop time: RNN-TDQC {split_numbers(own, unseen)[0]:.3f}, "
