@@ -321,10 +321,35 @@ def test_a_cross_suite_run_refuses_the_task_level_methods_before_training(tmp_pa
         offline_calibrate.run(cfg)
 
 
-def test_the_level_anchored_predictor_is_rnn_tdqc_with_each_task_at_its_level(tmp_path):
-    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "methods=[RNN-TDQC,RNN-TDQC-anchored]",
-                      "seeds.tuning=[0]", "seeds.eval=[1]")
-    out = offline_calibrate.run(cfg)
+@pytest.fixture(scope="module")
+def level_run(tmp_path_factory):
+    """One small protocol run of RNN-TDQC and its two level variants, with what ``_anchored`` saw
+    and returned per method: ``(out, {method: (raw, moved, sets)})``. Shared because each run
+    trains the network again (tuning grid and eval seed)."""
+    import torchrl_tdqc.jobs as jobs
+
+    tmp = tmp_path_factory.mktemp("level_run")
+    calls = {}
+    real = jobs._anchored
+
+    def spy(spec, scored, sets, *args):
+        out = real(spec, scored, sets, *args)
+        calls[spec.name] = ({k: v.success_prob for k, v in scored.items()}, {k: v.success_prob for k, v in out.items()},
+                            {k: arrays for k, (_, arrays) in sets.items()})
+        return out
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("TORCHRL_TDQC_HOME", str(tmp / "home"))
+        mp.setenv("WANDB_MODE", "offline")
+        mp.setattr(jobs, "_anchored", spy)
+        cfg = compose_cfg(tmp, *SYNTHETIC, *SMALL, "methods=[RNN-TDQC,RNN-TDQC-anchored,RNN-TDQC-online]",
+                          "seeds.tuning=[0]", "seeds.eval=[1]")
+        out = offline_calibrate.run(cfg)
+    return out, calls
+
+
+def test_the_level_anchored_predictor_is_rnn_tdqc_with_each_task_at_its_level(level_run):
+    out, _ = level_run
     assert out["hparams"]["RNN-TDQC-anchored"] == out["hparams"]["RNN-TDQC"]
     jobs = {r["method"]: r for r in out["jobs"]["eval"]}
     plain, anchored = (jobs[m]["splits"] for m in ("RNN-TDQC", "RNN-TDQC-anchored"))
@@ -336,23 +361,8 @@ def test_the_level_anchored_predictor_is_rnn_tdqc_with_each_task_at_its_level(tm
     assert anchored["val_seen"]["brier_stop"] != plain["val_seen"]["brier_stop"]
 
 
-def test_the_online_level_predictor_starts_each_task_at_the_anchored_level_and_moves_with_its_outcomes(
-        tmp_path, monkeypatch):
-    import torchrl_tdqc.jobs as jobs
-
-    calls = {}
-    real = jobs._anchored
-
-    def spy(spec, scored, sets, *args):
-        out = real(spec, scored, sets, *args)
-        calls[spec.name] = ({k: v.success_prob for k, v in scored.items()}, {k: v.success_prob for k, v in out.items()},
-                            {k: arrays for k, (_, arrays) in sets.items()})
-        return out
-
-    monkeypatch.setattr(jobs, "_anchored", spy)
-    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "methods=[RNN-TDQC-anchored,RNN-TDQC-online]",
-                      "seeds.tuning=[0]", "seeds.eval=[1]")
-    out = offline_calibrate.run(cfg)
+def test_the_online_level_predictor_starts_each_task_at_the_anchored_level_and_moves_with_its_outcomes(level_run):
+    out, calls = level_run
     assert out["hparams"]["RNN-TDQC-online"] == out["hparams"]["RNN-TDQC-anchored"]
     (raw_a, anchored, sets), (raw_o, online, _) = calls["RNN-TDQC-anchored"], calls["RNN-TDQC-online"]
     for name in ("val_seen", "unseen"):
