@@ -252,12 +252,6 @@ def check_offline_calibrate_config(cfg: Mapping[str, Any]) -> None:
         if cfg["dataset"].get("kind") == "path":
             raise ValueError(f"cross_suite={cfg['cross_suite']!r} needs dataset=mt10 (MetaWorld) or dataset=synthetic: "
                              "a dataset folder (dataset=path) has no second suite")
-        # a task level is a seen task's rate or a guess for a task not seen; another suite's ids name
-        # other tasks, which neither reads apart from this suite's
-        levelled = [s.name for s in resolve_methods(cfg["methods"]) if s.reference_model == "task_rate" or s.level_anchor]
-        if levelled:
-            raise ValueError(f"cross_suite={cfg['cross_suite']!r} cannot evaluate {levelled}: their task levels are keyed "
-                             "by this suite's task ids; leave them out of methods for a cross-suite run")
     launcher = cfg.get("launcher") or {}
     if launcher.get("num_workers") is not None:
         positive_int("launcher.num_workers", launcher["num_workers"])

@@ -315,10 +315,46 @@ def test_cross_suite_of_a_dataset_folder_stops_before_training(tmp_path, no_trai
         offline_calibrate.run(cfg)
 
 
-def test_a_cross_suite_run_refuses_the_task_level_methods_before_training(tmp_path, no_training):
-    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "experiment=cross_suite", "methods=[constant,RNN-TDQC-anchored]")
-    with pytest.raises(ValueError, match=r"cross_suite='mt5x' cannot evaluate \['RNN-TDQC-anchored'\]"):
-        offline_calibrate.run(cfg)
+def test_a_cross_suite_run_reads_the_second_suites_tasks_as_tasks_not_trained_on(tmp_path, monkeypatch):
+    import torchrl_tdqc.jobs as jobs
+    from torchrl_tdqc.reference import fit_first_step_reference, fit_task_rate_reference
+
+    moved = {}
+    real = jobs._anchored
+
+    def spy(spec, scored, sets, *args):
+        out = real(spec, scored, sets, *args)
+        moved.update({name: (out[name].success_prob, arrays) for name, (_, arrays) in sets.items()})
+        return out
+
+    monkeypatch.setattr(jobs, "_anchored", spy)
+    methods = "[first_step_logistic,task_rate_entropy,RNN-TDQC-anchored]"
+    cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "experiment=cross_suite", f"methods={methods}",
+                      "seeds.tuning=[]", "seeds.eval=[1]")
+    out = offline_calibrate.run(cfg)
+    cross_td, _ = load_dataset(out["dataset"]["cross"]["mt5x"])
+    main_td, _ = load_dataset(out["dataset"]["path"])
+    split = split_by_task(main_td, 1, **cfg.split)
+    train, cross = to_padded_episodes(split.train), to_padded_episodes(cross_td)
+    y, tasks = cross["success"][:, 0, 0].numpy(), cross["task_id"][:, 0].numpy()
+    assert set(tasks.tolist()) & set(split.seen_tasks)   # the ids collide: the case this is about
+    evals = {r["method"]: r["splits"]["cross:mt5x"] for r in out["jobs"]["eval"]}
+    # the references: every task of the other suite is one they were not fitted on
+    for method, predict in (("first_step_logistic", fit_first_step_reference("logistic", "features", train, seed=1)),
+                            ("task_rate_entropy", fit_task_rate_reference("token_entropy", train))):
+        as_unseen, as_seen = (predict(cross, other_suite=flag)[:, 0] for flag in (True, False))
+        assert np.abs(as_seen - as_unseen).max() > 0.1, method   # read as this suite's tasks, they differ
+        assert evals[method]["brier_stop"] == pytest.approx(brier_score_loss(y, as_unseen), abs=1e-7), method
+        assert evals[method]["brier_stop"] != pytest.approx(brier_score_loss(y, as_seen), abs=1e-5), method
+    # the anchored predictor: each cross task's mean at its own stop time is the line's guess
+    guess = fit_task_rate_reference("token_entropy", train)(cross, other_suite=True)[:, 0]
+    prob, arrays = moved["cross:mt5x"]
+    assert (arrays["task_id"] == tasks).all()
+    lengths = arrays["mask"].sum(1)
+    for k in np.unique(tasks):
+        rows = np.flatnonzero(tasks == k)
+        at_stop = prob[rows, lengths[rows].min() - 1]
+        assert float(at_stop.mean()) == pytest.approx(float(guess[rows[0]]), abs=1e-4), k
 
 
 @pytest.fixture(scope="module")

@@ -1,11 +1,12 @@
-"""The task-rate reference: a line across the seen tasks from their early signal to their rate."""
+"""The references: the task-rate line across the seen tasks, and the per-task first-step classifier."""
 import numpy as np
 import pytest
 import torch
+from sklearn.model_selection import StratifiedKFold, cross_val_predict
 from tensordict import TensorDict
 
 from torchrl_tdqc.metrics import brier_skill_over_task_rate
-from torchrl_tdqc.reference import early_signal_mean, fit_task_rate_reference
+from torchrl_tdqc.reference import early_signal_mean, fit_first_step_reference, fit_task_rate_reference, make_classifier
 
 
 def _episodes(rates, signals, per_task=20, steps=12, lengths=None):
@@ -74,3 +75,29 @@ def test_one_training_task_or_one_signal_gives_a_flat_line_at_the_training_rate(
     td = _episodes([0.2, 0.6, 0.9], [1.0, 1.0, 5.0])  # two training tasks at one signal
     prob = fit_task_rate_reference("token_entropy", td[:40])(td)
     np.testing.assert_allclose(prob[::20, 0], [0.2, 0.6, 0.4])
+
+
+def test_another_suites_task_gets_the_line_even_where_its_id_is_a_training_tasks():
+    rates, signals = [0.2, 0.35, 0.5], [1.0, 2.0, 3.0]  # rate = 0.05 + 0.15 * signal
+    predict = fit_task_rate_reference("token_entropy", _episodes(rates, signals))
+    other = _episodes([0.5], [5.0])  # task id 0 again, but another suite's task: the line gives 0.8
+    assert predict(other)[0, 0] == pytest.approx(0.2)   # read as this suite's task 0
+    np.testing.assert_allclose(predict(other, other_suite=True), 0.8, atol=1e-9)
+
+
+def test_the_first_step_reference_cross_validates_another_suites_tasks():
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(60, 4, 2, generator=gen)
+    def suite(sign):  # one task (id 0) whose outcome is the sign of step 0's first entry, times sign
+        y = ((sign * x[:, 0, 0]) > 0).float()
+        return TensorDict({"features": x, "success": y[:, None].expand(60, 4),
+                           "task_id": torch.zeros(60, 4, dtype=torch.int64)}, [60, 4]), y.numpy()
+    (train, _), (other, y_other) = suite(1.0), suite(-1.0)
+    predict = fit_first_step_reference("logistic", "features", train, seed=3)
+    assert ((predict(other)[:, 0] > 0.5) == y_other).mean() < 0.1   # this suite's classifier, read backwards
+    prob = predict(other, other_suite=True)
+    assert (prob == prob[:, :1]).all()
+    expected = cross_val_predict(make_classifier("logistic", 3), x[:, 0].double().numpy(), y_other.astype(int),
+                                 cv=StratifiedKFold(n_splits=5, shuffle=True, random_state=3), method="predict_proba")
+    np.testing.assert_allclose(prob[:, 0], expected[:, 1], atol=1e-12)
+    assert ((prob[:, 0] > 0.5) == y_other).mean() > 0.9

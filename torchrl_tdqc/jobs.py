@@ -193,7 +193,7 @@ def _fit_untrained(spec: MethodSpec, train: TensorDictBase):
         labels = train.get("success")[:, 0].reshape(-1)
         rate = float(labels.float().mean())
 
-        def score(padded: TensorDictBase) -> _Scored:
+        def score(padded: TensorDictBase, *, other_suite: bool = False) -> _Scored:
             shape = padded.batch_size
             return _Scored(np.full(tuple(shape), rate), np.full(tuple(shape), 1.0 - rate))
 
@@ -203,7 +203,7 @@ def _fit_untrained(spec: MethodSpec, train: TensorDictBase):
     scorer = StaticSuccessScorer(kind=spec.static_kind).fit(train)
 
     @torch.no_grad()
-    def score(padded: TensorDictBase) -> _Scored:
+    def score(padded: TensorDictBase, *, other_suite: bool = False) -> _Scored:
         out = scorer(padded.clone(False))
         # ROC-AUC and bands use the raw uncertainty (higher = more likely to fail, as in the
         # paper); the Brier uses the fitted monotone map to P(success).
@@ -224,15 +224,16 @@ def _fit_reference(spec: MethodSpec, train: TensorDictBase, seed: int):
         predict = fit_first_step_reference(spec.reference_model, spec.in_key, train, seed=seed)
         what = f"{spec.reference_model} on step-0 {spec.in_key}, one classifier per task"
 
-    def score(padded: TensorDictBase) -> _Scored:
-        prob = predict(padded)
+    def score(padded: TensorDictBase, *, other_suite: bool = False) -> _Scored:
+        prob = predict(padded, other_suite=other_suite)
         return _Scored(prob, 1.0 - prob)
 
     return score, {"reference": what}
 
 
 def _learned_scorer(spec: MethodSpec, predictor: torch.nn.Module):
-    def score(padded: TensorDictBase) -> _Scored:
+    def score(padded: TensorDictBase, *, other_suite: bool = False) -> _Scored:
+        # another suite's episodes already read an all-zero task one-hot (see _padded)
         value = predict_padded(predictor, padded)
         if spec.has_brier:
             prob = value.double().numpy()
@@ -249,14 +250,18 @@ def _anchored(spec: MethodSpec, scored: dict, sets: dict, train: TensorDictBase,
     the training episodes (after any failed-episode cut) and read from the evaluated episodes'
     inputs (never their labels). With ``MethodSpec.online_level_std`` that level is the prior
     centre of a level learned online: each episode is moved by the offset fitted to the outcomes
-    of its task's episodes before it in the split's order (never its own)."""
+    of its task's episodes before it in the split's order (never its own). Another suite's task
+    ids name other tasks: every task of a ``cross:`` set gets the guess, and its own minimum lengths."""
     guess = fit_task_rate_reference(METHODS["task_rate_entropy"].in_key, train)
     out = {}
-    for name, (padded, arrays) in sets.items():  # a cross-suite run is refused by its config check
+    for name, (padded, arrays) in sets.items():
+        other_suite = name.startswith("cross:")
         tasks = arrays["task_id"]
-        other = guess(padded)[:, 0]
-        levels = {int(k): seen_rates.get(int(k), float(other[tasks == k][0])) for k in np.unique(tasks)}
-        read = time_indices(arrays["mask"].sum(1), tasks, "stop", min_length, "level anchor: ", time_index)
+        other = guess(padded, other_suite=other_suite)[:, 0]
+        known = {} if other_suite else seen_rates
+        levels = {int(k): known.get(int(k), float(other[tasks == k][0])) for k in np.unique(tasks)}
+        read = time_indices(arrays["mask"].sum(1), tasks, "stop", None if other_suite else min_length,
+                            "level anchor: ", time_index)
         prob = scored[name].success_prob
         if spec.online_level_std is None:
             prob = shift_to_task_levels(prob, tasks, read, levels)
@@ -308,7 +313,7 @@ def run_job(job: Job) -> JobResult:
             cross = _padded(_dataset(path), spec, num_tasks, other_suite=True)
             sets[f"cross:{suite}"] = (cross, split_arrays(cross))
 
-    scored = {name: score(padded) for name, (padded, _) in sets.items()}
+    scored = {name: score(padded, other_suite=name.startswith("cross:")) for name, (padded, _) in sets.items()}
     # the seen-train per-task rates; unseen tasks are not in them (their skill uses the oracle rate)
     train_labels, train_tasks = train.get("success")[:, 0].reshape(-1).float(), train.get("task_id")[:, 0].reshape(-1)
     seen_rates = {int(k): float(train_labels[train_tasks == k].mean()) for k in torch.unique(train_tasks).tolist()}

@@ -7,7 +7,8 @@ there is to find. One classifier per task:
 
 - a task with training episodes (a seen task) is fitted on them and predicts the evaluated
   episodes (val-seen): the same split as every other method;
-- a task without training episodes (unseen, cross-suite) is cross-validated within its
+- a task without training episodes (unseen, or any task of another suite, whose ids name
+  other tasks: ``predict(padded, other_suite=True)``) is cross-validated within its
   evaluated episodes (stratified ``k``-fold, ``k = min(5, smaller class size)``, shuffled with
   the job's seed): it uses those tasks' labels, which no monitor has, so on unseen tasks the
   row is an upper reference, not a competitor.
@@ -106,6 +107,10 @@ def fit_first_step_reference(
     Keyword Args:
         seed: seeds the forest and the cross-validation folds.
 
+    ``predict(padded, *, other_suite=False)``: with ``other_suite=True`` the episodes come from
+    another suite, whose task ids name other tasks even where they equal a training task's, so
+    every task is cross-validated within its evaluated episodes.
+
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -123,13 +128,13 @@ def fit_first_step_reference(
     y_train, t_train = _labels_tasks(train)
     fitted = {int(k): _fit(model, seed, x_train[t_train == k], y_train[t_train == k]) for k in np.unique(t_train)}
 
-    def predict(padded: TensorDictBase) -> np.ndarray:
+    def predict(padded: TensorDictBase, *, other_suite: bool = False) -> np.ndarray:
         x = first_step_inputs(padded, in_key)
         y, tasks = _labels_tasks(padded)
         prob = np.empty(len(y))
         for k in np.unique(tasks):
             rows = tasks == k
-            if int(k) in fitted:
+            if int(k) in fitted and not other_suite:
                 prob[rows] = fitted[int(k)](x[rows])
             else:
                 prob[rows] = _cross_validated(model, seed, x[rows], y[rows])
@@ -171,6 +176,9 @@ def fit_task_rate_reference(
     Keyword Args:
         steps: the early steps averaged (each episode's first ``steps`` real steps).
 
+    ``predict(padded, *, other_suite=False)``: with ``other_suite=True`` every task gets the
+    line (another suite's task ids name other tasks even where they equal a training task's).
+
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -194,14 +202,14 @@ def fit_task_rate_reference(
     else:
         slope, intercept = np.polyfit(points, np.array([rates[k] for k in tasks]), 1)
 
-    def predict(padded: TensorDictBase) -> np.ndarray:
+    def predict(padded: TensorDictBase, *, other_suite: bool = False) -> np.ndarray:
         _, task_ids = _labels_tasks(padded)
         values = early_signal_mean(padded, in_key, steps)
         prob = np.empty(len(task_ids))
         for k in np.unique(task_ids):
             rows = task_ids == k
-            guess = slope * values[rows].mean() + intercept
-            prob[rows] = rates[int(k)] if int(k) in rates else float(np.clip(guess, 0.0, 1.0))
+            guess = float(np.clip(slope * values[rows].mean() + intercept, 0.0, 1.0))
+            prob[rows] = rates[int(k)] if int(k) in rates and not other_suite else guess
         return np.repeat(prob[:, None], padded.batch_size[1], axis=1)
 
     return predict
