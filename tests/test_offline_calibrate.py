@@ -371,7 +371,7 @@ def level_run(tmp_path_factory):
     def spy(spec, scored, sets, *args):
         out = real(spec, scored, sets, *args)
         calls[spec.name] = ({k: v.success_prob for k, v in scored.items()}, {k: v.success_prob for k, v in out.items()},
-                            {k: arrays for k, (_, arrays) in sets.items()})
+                            {k: arrays for k, (_, arrays) in sets.items()}, {k: v.failure_score for k, v in out.items()})
         return out
 
     with pytest.MonkeyPatch.context() as mp:
@@ -397,12 +397,18 @@ def test_the_level_anchored_predictor_is_rnn_tdqc_with_each_task_at_its_level(le
     assert anchored["val_seen"]["brier_stop"] != plain["val_seen"]["brier_stop"]
 
 
-def test_the_online_level_predictor_starts_each_task_at_the_anchored_level_and_moves_with_its_outcomes(level_run):
+def test_the_online_level_predictor_moves_its_probability_with_the_outcomes_and_ranks_at_the_anchored_level(level_run):
     out, calls = level_run
     assert out["hparams"]["RNN-TDQC-online"] == out["hparams"]["RNN-TDQC-anchored"]
-    (raw_a, anchored, sets), (raw_o, online, _) = calls["RNN-TDQC-anchored"], calls["RNN-TDQC-online"]
+    (raw_a, anchored, sets, fail_a), (raw_o, online, _, fail_o) = calls["RNN-TDQC-anchored"], calls["RNN-TDQC-online"]
+    evals = {r["method"]: r["splits"] for r in out["jobs"]["eval"]}
     for name in ("val_seen", "unseen"):
         np.testing.assert_array_equal(raw_a[name], raw_o[name])   # one network, RNN-TDQC's
+        # the failure score stays at the anchored level: the same ranking and bands as the anchored job
+        np.testing.assert_allclose(fail_a[name], 1.0 - anchored[name], atol=0)
+        np.testing.assert_array_equal(fail_o[name], fail_a[name])
+        for key in ("roc_auc_task_mean_at_time", "roc_auc"):
+            assert evals["RNN-TDQC-online"][name][key] == evals["RNN-TDQC-anchored"][name][key], (name, key)
         z_raw, z_on = (np.log(p / (1 - p)) for p in (np.clip(raw_o[name], 1e-6, 1 - 1e-6), online[name]))
         offset = (z_on - z_raw)[sets[name]["mask"]]
         tasks = sets[name]["task_id"]
@@ -418,6 +424,8 @@ def test_the_online_level_predictor_starts_each_task_at_the_anchored_level_and_m
     brier = {m: r["splits"]["unseen"]["brier_stop"] for m, r in
              ((r["method"], r) for r in out["jobs"]["eval"])}
     assert brier["RNN-TDQC-online"] != brier["RNN-TDQC-anchored"]
+    bands = {r["method"]: r["conformal"] for r in out["jobs"]["eval"]}
+    assert bands["RNN-TDQC-online"] == bands["RNN-TDQC-anchored"]
 
 
 def test_conformal_example_is_a_failure_the_band_stops():

@@ -249,8 +249,9 @@ def _anchored(spec: MethodSpec, scored: dict, sets: dict, train: TensorDictBase,
     seen task's training rate, for any other task the task-rate reference's guess, fitted on
     the training episodes (after any failed-episode cut) and read from the evaluated episodes'
     inputs (never their labels). With ``MethodSpec.online_level_std`` that level is the prior
-    centre of a level learned online: each episode is moved by the offset fitted to the outcomes
-    of its task's episodes before it in the split's order (never its own). Another suite's task
+    centre of a level learned online: each episode's probability is moved by the offset fitted
+    to the outcomes of its task's episodes before it in the split's order (never its own), while
+    its failure score (ranking, bands) stays at the anchored level. Another suite's task
     ids name other tasks: every task of a ``cross:`` set gets the guess, and its own minimum lengths."""
     guess = fit_task_rate_reference(METHODS["task_rate_entropy"].in_key, train)
     out = {}
@@ -262,13 +263,15 @@ def _anchored(spec: MethodSpec, scored: dict, sets: dict, train: TensorDictBase,
         levels = {int(k): known.get(int(k), float(other[tasks == k][0])) for k in np.unique(tasks)}
         read = time_indices(arrays["mask"].sum(1), tasks, "stop", None if other_suite else min_length,
                             "level anchor: ", time_index)
-        prob = scored[name].success_prob
-        if spec.online_level_std is None:
-            prob = shift_to_task_levels(prob, tasks, read, levels)
-        else:
-            prob = online_task_levels(prob, tasks, read, arrays["success"], prior_std=spec.online_level_std,
-                                      prior_shift=task_level_shifts(prob, tasks, read, levels))
-        out[name] = _Scored(prob, 1.0 - prob)
+        raw = scored[name].success_prob
+        anchored = shift_to_task_levels(raw, tasks, read, levels)
+        prob = anchored
+        if spec.online_level_std is not None:
+            prob = online_task_levels(raw, tasks, read, arrays["success"], prior_std=spec.online_level_std,
+                                      prior_shift=task_level_shifts(raw, tasks, read, levels))
+        # the failure score stays at the anchored level: an offset that moves from episode to
+        # episode would rank a task's episodes by when they were played, not by how they go
+        out[name] = _Scored(prob, 1.0 - anchored)
     return out
 
 

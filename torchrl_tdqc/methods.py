@@ -92,6 +92,8 @@ class MethodSpec:
             evaluated episode gets the :class:`~torchrl_tdqc.task_level.OnlineTaskLevel` offset
             fitted to the outcomes of the task's episodes played before it (the anchored level is
             the prior centre, this the prior's scale in logits); ``None``: the anchored level only.
+            The failure score (the ROC-AUC, the conformal band) stays at the anchored level: a
+            level that moves between episodes would rank a task's episodes by their order.
     """
 
     name: str
