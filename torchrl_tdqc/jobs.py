@@ -243,6 +243,17 @@ def _learned_scorer(spec: MethodSpec, predictor: torch.nn.Module):
     return score
 
 
+def _other_suite(name: str) -> bool:
+    """Whether an evaluated set is another suite's (``"cross:<suite>"``): its task ids name other
+    tasks, so no seen task's fit, rate or minimum length applies to them."""
+    return name.startswith("cross:")
+
+
+def _task_min_length(name: str, min_length: dict[int, int] | None) -> dict[int, int] | None:
+    """The per-task minimum lengths a set is read at: this suite's, or (another suite) its own."""
+    return None if _other_suite(name) else min_length
+
+
 def _anchored(spec: MethodSpec, scored: dict, sets: dict, train: TensorDictBase, seen_rates: dict, min_length,
               time_index: str) -> dict:
     """Each evaluated task's outputs moved to its level (see ``MethodSpec.level_anchor``): a
@@ -256,12 +267,12 @@ def _anchored(spec: MethodSpec, scored: dict, sets: dict, train: TensorDictBase,
     guess = fit_task_rate_reference(METHODS["task_rate_entropy"].in_key, train)
     out = {}
     for name, (padded, arrays) in sets.items():
-        other_suite = name.startswith("cross:")
+        other_suite = _other_suite(name)
         tasks = arrays["task_id"]
         other = guess(padded, other_suite=other_suite)[:, 0]
         known = {} if other_suite else seen_rates
         levels = {int(k): known.get(int(k), float(other[tasks == k][0])) for k in np.unique(tasks)}
-        read = time_indices(arrays["mask"].sum(1), tasks, "stop", None if other_suite else min_length,
+        read = time_indices(arrays["mask"].sum(1), tasks, "stop", _task_min_length(name, min_length),
                             "level anchor: ", time_index)
         raw = scored[name].success_prob
         anchored = shift_to_task_levels(raw, tasks, read, levels)
@@ -316,7 +327,7 @@ def run_job(job: Job) -> JobResult:
             cross = _padded(_dataset(path), spec, num_tasks, other_suite=True)
             sets[f"cross:{suite}"] = (cross, split_arrays(cross))
 
-    scored = {name: score(padded, other_suite=name.startswith("cross:")) for name, (padded, _) in sets.items()}
+    scored = {name: score(padded, other_suite=_other_suite(name)) for name, (padded, _) in sets.items()}
     # the seen-train per-task rates; unseen tasks are not in them (their skill uses the oracle rate)
     train_labels, train_tasks = train.get("success")[:, 0].reshape(-1).float(), train.get("task_id")[:, 0].reshape(-1)
     seen_rates = {int(k): float(train_labels[train_tasks == k].mean()) for k in torch.unique(train_tasks).tolist()}
@@ -325,7 +336,7 @@ def run_job(job: Job) -> JobResult:
     splits = {
         name: split_metrics(scored[name].success_prob, scored[name].failure_score, arrays, quantiles=quantiles,
                             ece_bins=ece_bins, base_rate=seen_rates if name == "val_seen" else None,
-                            task_min_length=None if name.startswith("cross:") else min_length,
+                            task_min_length=_task_min_length(name, min_length),
                             time_index=conventions["time_index"])
         for name, (_, arrays) in sets.items()
     }
@@ -343,7 +354,7 @@ def run_job(job: Job) -> JobResult:
                 fit_fraction=float(job.evaluation.get("fit_fraction", 0.5)), seed=job.seed,
                 example_alpha=float(job.evaluation.get("example_alpha", 0.1)),
                 horizon=conventions["detection_horizon"],
-                test_task_min_length=None if name.startswith("cross:") else min_length,
+                test_task_min_length=_task_min_length(name, min_length),
             )
     result.seconds = time.perf_counter() - start
     return result
