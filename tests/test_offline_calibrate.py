@@ -315,19 +315,31 @@ def test_cross_suite_of_a_dataset_folder_stops_before_training(tmp_path, no_trai
         offline_calibrate.run(cfg)
 
 
-def test_a_cross_suite_run_reads_the_second_suites_tasks_as_tasks_not_trained_on(tmp_path, monkeypatch):
+def _record_anchored(monkeypatch) -> dict:
+    """Wraps ``jobs._anchored``; returns ``{method: {"raw", "prob", "fail", "arrays"}}``, each
+    ``{set name: array}``: what it was given (the network's own P(success)), what it returned,
+    and the sets' episode arrays, from the last call per method."""
     import torchrl_tdqc.jobs as jobs
-    from torchrl_tdqc.reference import fit_first_step_reference, fit_task_rate_reference
 
-    moved = {}
+    calls = {}
     real = jobs._anchored
 
     def spy(spec, scored, sets, *args):
         out = real(spec, scored, sets, *args)
-        moved.update({name: (out[name].success_prob, arrays) for name, (_, arrays) in sets.items()})
+        calls[spec.name] = {"raw": {k: v.success_prob for k, v in scored.items()},
+                            "prob": {k: v.success_prob for k, v in out.items()},
+                            "fail": {k: v.failure_score for k, v in out.items()},
+                            "arrays": {k: arrays for k, (_, arrays) in sets.items()}}
         return out
 
     monkeypatch.setattr(jobs, "_anchored", spy)
+    return calls
+
+
+def test_a_cross_suite_run_reads_the_second_suites_tasks_as_tasks_not_trained_on(tmp_path, monkeypatch):
+    from torchrl_tdqc.reference import fit_first_step_reference, fit_task_rate_reference
+
+    calls = _record_anchored(monkeypatch)
     methods = "[first_step_logistic,task_rate_entropy,RNN-TDQC-anchored]"
     cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "experiment=cross_suite", f"methods={methods}",
                       "seeds.tuning=[]", "seeds.eval=[1]")
@@ -348,7 +360,7 @@ def test_a_cross_suite_run_reads_the_second_suites_tasks_as_tasks_not_trained_on
         assert evals[method]["brier_stop"] != pytest.approx(brier_score_loss(y, as_seen), abs=1e-5), method
     # the anchored predictor: each cross task's mean at its own stop time is the line's guess
     guess = fit_task_rate_reference("token_entropy", train)(cross, other_suite=True)[:, 0]
-    prob, arrays = moved["cross:mt5x"]
+    prob, arrays = (calls["RNN-TDQC-anchored"][key]["cross:mt5x"] for key in ("prob", "arrays"))
     assert (arrays["task_id"] == tasks).all()
     lengths = arrays["mask"].sum(1)
     for k in np.unique(tasks):
@@ -360,24 +372,13 @@ def test_a_cross_suite_run_reads_the_second_suites_tasks_as_tasks_not_trained_on
 @pytest.fixture(scope="module")
 def level_run(tmp_path_factory):
     """One small protocol run of RNN-TDQC and its two level variants, with what ``_anchored`` saw
-    and returned per method: ``(out, {method: (raw, moved, sets)})``. Shared because each run
-    trains the network again (tuning grid and eval seed)."""
-    import torchrl_tdqc.jobs as jobs
-
+    and returned per method: ``(out, calls)`` (see :func:`_record_anchored`). Shared because each
+    run trains the network again (tuning grid and eval seed)."""
     tmp = tmp_path_factory.mktemp("level_run")
-    calls = {}
-    real = jobs._anchored
-
-    def spy(spec, scored, sets, *args):
-        out = real(spec, scored, sets, *args)
-        calls[spec.name] = ({k: v.success_prob for k, v in scored.items()}, {k: v.success_prob for k, v in out.items()},
-                            {k: arrays for k, (_, arrays) in sets.items()}, {k: v.failure_score for k, v in out.items()})
-        return out
-
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("TORCHRL_TDQC_HOME", str(tmp / "home"))
         mp.setenv("WANDB_MODE", "offline")
-        mp.setattr(jobs, "_anchored", spy)
+        calls = _record_anchored(mp)
         cfg = compose_cfg(tmp, *SYNTHETIC, *SMALL, "methods=[RNN-TDQC,RNN-TDQC-anchored,RNN-TDQC-online]",
                           "seeds.tuning=[0]", "seeds.eval=[1]")
         out = offline_calibrate.run(cfg)
@@ -400,7 +401,9 @@ def test_the_level_anchored_predictor_is_rnn_tdqc_with_each_task_at_its_level(le
 def test_the_online_level_predictor_moves_its_probability_with_the_outcomes_and_ranks_at_the_anchored_level(level_run):
     out, calls = level_run
     assert out["hparams"]["RNN-TDQC-online"] == out["hparams"]["RNN-TDQC-anchored"]
-    (raw_a, anchored, sets, fail_a), (raw_o, online, _, fail_o) = calls["RNN-TDQC-anchored"], calls["RNN-TDQC-online"]
+    (raw_a, anchored, sets, fail_a), (raw_o, online, fail_o) = (
+        [calls["RNN-TDQC-anchored"][key] for key in ("raw", "prob", "arrays", "fail")],
+        [calls["RNN-TDQC-online"][key] for key in ("raw", "prob", "fail")])
     evals = {r["method"]: r["splits"] for r in out["jobs"]["eval"]}
     for name in ("val_seen", "unseen"):
         np.testing.assert_array_equal(raw_a[name], raw_o[name])   # one network, RNN-TDQC's
