@@ -5,7 +5,13 @@ from scipy.optimize import minimize_scalar
 from scipy.special import expit, logit
 
 from torchrl_tdqc.metrics import brier_skill_over_task_rate
-from torchrl_tdqc.task_level import OnlineTaskLevel, online_task_levels, shift_to_task_levels, task_level_shifts
+from torchrl_tdqc.task_level import (
+    OnlineTaskLevel,
+    cross_fitted_task_levels,
+    online_task_levels,
+    shift_to_task_levels,
+    task_level_shifts,
+)
 
 
 def test_shift_to_task_levels_sets_each_mean_and_keeps_the_order_within_a_task():
@@ -130,6 +136,65 @@ def test_online_task_levels_names_the_bad_input():
     with pytest.raises(ValueError, match=r"expected prob \[B, T\] .* got \(4, 2\), \(3,\)"):
         online_task_levels(np.full((4, 2), 0.5), np.zeros(3, dtype=int), np.zeros(4, dtype=int), np.ones(4),
                            prior_std=1.0)
+
+
+def test_cross_fitted_levels_leave_one_out_give_the_rates_without_each_episode():
+    # a constant predictor, a near-flat prior and one episode per fold: episode i gets the rate of
+    # the other n - 1 outcomes, so the Brier is (n / (n - 1))^2 times the task rate's, exactly (the
+    # unstratified folds do not tie the task's rate, as stratified ones would)
+    y = np.array([1] * 13 + [0] * 7)
+    n = len(y)
+    out = cross_fitted_task_levels(np.full((n, 3), 0.5), np.zeros(n, dtype=int), np.zeros(n, dtype=int), y,
+                                   prior_std=1e6, folds=n)
+    np.testing.assert_allclose(out[:, 0], (y.sum() - y) / (n - 1), atol=1e-9)
+    np.testing.assert_allclose(out, out[:, :1].repeat(3, 1), atol=1e-12)   # one offset per episode
+    rate = y.mean()
+    assert ((out[:, 0] - y) ** 2).mean() == pytest.approx((n / (n - 1)) ** 2 * rate * (1 - rate), rel=1e-9)
+
+
+def test_cross_fitted_levels_read_the_other_folds_outcomes_and_never_an_episodes_own():
+    from sklearn.model_selection import KFold
+
+    rng = np.random.default_rng(4)
+    prob = rng.uniform(0.1, 0.9, size=(40, 4))
+    task = np.repeat([3, 7], 20)
+    read = rng.integers(0, 4, size=40)
+    success = (rng.uniform(size=40) < 0.6).astype(int)
+    kwargs = dict(prior_std=1.5, prior_shift={7: -0.4}, folds=4, seed=11)
+    out = cross_fitted_task_levels(prob, task, read, success, **kwargs)
+    z = logit(prob)
+    for k, centre in ((3, 0.0), (7, -0.4)):
+        rows = np.flatnonzero(task == k)
+        for fit, held in KFold(4, shuffle=True, random_state=11).split(rows):
+            zf, yf = z[rows[fit], read[rows[fit]]], success[rows[fit]]
+
+            def loss(d):   # the penalised log loss, minimised here by another solver
+                p = expit(zf + d)
+                return -(yf * np.log(p) + (1 - yf) * np.log(1 - p)).sum() + (d - centre) ** 2 / (2 * 1.5 ** 2)
+
+            d = minimize_scalar(loss, bounds=(-20, 20), method="bounded", options={"xatol": 1e-10}).x
+            np.testing.assert_allclose(logit(out[rows[held]]) - z[rows[held]], d, atol=1e-5)
+            # the held-out fold's own labels do not move it; another fold's label does
+            flipped = success.copy()
+            flipped[rows[held]] = 1 - flipped[rows[held]]
+            np.testing.assert_array_equal(cross_fitted_task_levels(prob, task, read, flipped, **kwargs)[rows[held]],
+                                          out[rows[held]])
+            flipped = success.copy()
+            flipped[rows[fit[0]]] = 1 - flipped[rows[fit[0]]]
+            assert not np.allclose(cross_fitted_task_levels(prob, task, read, flipped, **kwargs)[rows[held]],
+                                   out[rows[held]])
+
+
+def test_cross_fitted_levels_name_the_bad_input():
+    prob, zeros = np.full((4, 2), 0.5), np.zeros(4, dtype=int)
+    with pytest.raises(ValueError, match=r"folds must be an integer >= 2, got 1"):
+        cross_fitted_task_levels(prob, zeros, zeros, np.ones(4), prior_std=1.0, folds=1)
+    with pytest.raises(ValueError, match=r"success must be 0 or 1, got values \[0.0, 0.5\]"):
+        cross_fitted_task_levels(prob, zeros, zeros, np.array([0, 0.5, 0, 0]), prior_std=1.0)
+    with pytest.raises(ValueError, match=r"expected prob \[B, T\] .* got \(4, 2\), \(3,\)"):
+        cross_fitted_task_levels(prob, np.zeros(3, dtype=int), zeros, np.ones(4), prior_std=1.0)
+    with pytest.raises(ValueError, match="prior_std must be a finite number > 0"):
+        cross_fitted_task_levels(prob, zeros, zeros, np.ones(4), prior_std=0.0)
 
 
 def test_task_level_shift_module_moves_each_row_by_its_task_offset_after_a_predictor():

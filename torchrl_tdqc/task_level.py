@@ -12,7 +12,10 @@ within-task ROC-AUC) while the task's level moves:
   they were played): learned from the outcomes of the task's finished episodes, as a monitor
   deployed on a new task sees them come in. The offset is the maximum a posteriori logistic fit
   of the finished episodes' outcomes on their read-out logits, under a Gaussian prior centred on
-  a starting offset; each episode is predicted with the offset of the episodes before it only.
+  a starting offset; each episode is predicted with the offset of the episodes before it only;
+- :func:`cross_fitted_task_levels`: learned from a labelled calibration set of the task, measured
+  on every episode by cross-fitting (each episode's offset fitted on its task's other folds): what
+  the reading of an episode is worth once the level is set from about ``0.8 n`` labelled episodes.
 """
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ from typing import Mapping
 
 import numpy as np
 
-__all__ = ["task_level_shifts", "shift_to_task_levels", "OnlineTaskLevel", "online_task_levels"]
+__all__ = ["task_level_shifts", "shift_to_task_levels", "OnlineTaskLevel", "online_task_levels", "cross_fitted_task_levels"]
 
 _PROB_CLIP = 1e-6
 _LEVEL_CLIP = 1e-4
@@ -139,23 +142,30 @@ class OnlineTaskLevel:
 
     def update(self, task: int, prob_at_read: float, success: float) -> None:
         """Adds a finished episode of ``task``: its P(success) at the read-out step and its outcome in {0, 1}."""
-        from scipy.optimize import brentq
-        from scipy.special import expit
-
         if success not in (0, 1, True, False):
             raise ValueError(f"OnlineTaskLevel.update: success must be 0 or 1, got {success!r}")
         task = int(task)
         self._read.setdefault(task, []).append(float(_logits(prob_at_read)))
         self._outcome.setdefault(task, []).append(float(success))
-        z, y = np.array(self._read[task]), np.array(self._outcome[task])
-        centre, var = self.prior_shift.get(task, 0.0), self.prior_std ** 2
+        self._shift[task] = _map_offset(np.array(self._read[task]), np.array(self._outcome[task]),
+                                        self.prior_shift.get(task, 0.0), self.prior_std)
 
-        def slope(d: float) -> float:
-            return float((expit(z + d) - y).sum() + (d - centre) / var)
 
-        # the sum lies in [-n, n], so the slope's root lies within centre +- n * var
-        bound = len(z) * var + 1.0
-        self._shift[task] = float(brentq(slope, centre - bound, centre + bound, xtol=1e-12))
+def _map_offset(z: np.ndarray, y: np.ndarray, centre: float, prior_std: float) -> float:
+    """``argmin_d sum_j -log Bernoulli(y_j; sigmoid(z_j + d)) + (d - centre)^2 / (2 prior_std^2)``."""
+    from scipy.optimize import brentq
+    from scipy.special import expit
+
+    if len(z) == 0:
+        return float(centre)
+    var = prior_std ** 2
+
+    def slope(d: float) -> float:
+        return float((expit(z + d) - y).sum() + (d - centre) / var)
+
+    # the sum lies in [-n, n], so the slope's root lies within centre +- n * var
+    bound = len(z) * var + 1.0
+    return float(brentq(slope, centre - bound, centre + bound, xtol=1e-12))
 
 
 def online_task_levels(
@@ -202,3 +212,74 @@ def online_task_levels(
         out[i] = level.apply(prob[i], task_id[i])
         level.update(task_id[i], prob[i, read_index[i]], success[i])
     return out
+
+
+def cross_fitted_task_levels(
+    prob: np.ndarray,
+    task_id: np.ndarray,
+    read_index: np.ndarray,
+    success: np.ndarray,
+    *,
+    prior_std: float,
+    prior_shift: Mapping[int, float] | None = None,
+    folds: int = 5,
+    seed: int = 0,
+) -> np.ndarray:
+    """``[B, T]`` P(success), each episode moved by the offset fitted on its task's other folds.
+
+    The level a small labelled calibration set of a task gives, measured on every episode: each
+    task's episodes are cut into ``min(folds, n_k)`` folds (shuffled with ``seed``); an episode's
+    offset is the :class:`OnlineTaskLevel` fit (same prior) of the outcomes of its task's other
+    folds, never of its own fold. The folds are not stratified by outcome on purpose: stratified
+    folds give every fold's fit part the task's own rate, a choice made from the held-out labels,
+    so a constant predictor scored that way ties the task's rate where it should lose to it by
+    about ``1 / n_fit + 1 / n_k`` of Brier skill. A task with one episode gets the prior centre.
+
+    Args:
+        prob: ``[B, T]`` P(success).
+        task_id: ``[B]`` task ids.
+        read_index: ``[B]`` the step each episode is read at for the fit.
+        success: ``[B]`` outcomes in {0, 1}.
+
+    Keyword Args:
+        prior_std, prior_shift: as :class:`OnlineTaskLevel`.
+        folds (int): folds per task, at least 2.
+        seed (int): seeds each task's shuffle.
+
+    Examples:
+        >>> prob = np.full((10, 2), 0.5)
+        >>> success = np.array([1, 1, 1, 1, 1, 1, 1, 1, 0, 0])
+        >>> out = cross_fitted_task_levels(prob, np.zeros(10, dtype=int), np.zeros(10, dtype=int), success,
+        ...                                prior_std=100.0, folds=10)
+        >>> round(float(out[0, 0]), 3), round(float(out[-1, 0]), 3)   # 7/9 without a success, 8/9 without a failure
+        (0.778, 0.889)
+    """
+    from scipy.special import expit
+    from sklearn.model_selection import KFold
+
+    prob = np.asarray(prob, dtype=np.float64)
+    task_id, read_index, success = np.asarray(task_id), np.asarray(read_index), np.asarray(success)
+    if not (prob.ndim == 2 and task_id.shape == read_index.shape == success.shape == (prob.shape[0],)):
+        raise ValueError(
+            f"cross_fitted_task_levels: expected prob [B, T] and task_id, read_index, success [B], got {prob.shape}, "
+            f"{task_id.shape}, {read_index.shape}, {success.shape}"
+        )
+    if not set(np.unique(success).tolist()) <= {0, 1}:
+        raise ValueError(f"cross_fitted_task_levels: success must be 0 or 1, got values {sorted(set(success.tolist()))}")
+    if int(folds) != folds or folds < 2:
+        raise ValueError(f"cross_fitted_task_levels: folds must be an integer >= 2, got {folds!r}")
+    if not (np.isfinite(prior_std) and prior_std > 0):
+        raise ValueError(f"cross_fitted_task_levels: prior_std must be a finite number > 0, got {prior_std!r}")
+    centres = {int(k): float(v) for k, v in (prior_shift or {}).items()}
+    z = _logits(prob)
+    read = z[np.arange(len(z)), read_index]
+    offset = np.empty(len(z))
+    for k in np.unique(task_id):
+        rows = np.flatnonzero(task_id == k)
+        centre = centres.get(int(k), 0.0)
+        if len(rows) < 2:
+            offset[rows] = centre
+            continue
+        for fit, held in KFold(min(int(folds), len(rows)), shuffle=True, random_state=seed).split(rows):
+            offset[rows[held]] = _map_offset(read[rows[fit]], success[rows[fit]].astype(np.float64), centre, prior_std)
+    return expit(z + offset[:, None])
