@@ -371,7 +371,7 @@ def test_a_cross_suite_run_reads_the_second_suites_tasks_as_tasks_not_trained_on
 
 @pytest.fixture(scope="module")
 def level_run(tmp_path_factory):
-    """One small protocol run of RNN-TDQC and its two level variants, with what ``_anchored`` saw
+    """One small protocol run of RNN-TDQC and its three level variants, with what ``_anchored`` saw
     and returned per method: ``(out, calls)`` (see :func:`_record_anchored`). Shared because each
     run trains the network again (tuning grid and eval seed)."""
     tmp = tmp_path_factory.mktemp("level_run")
@@ -379,7 +379,7 @@ def level_run(tmp_path_factory):
         mp.setenv("TORCHRL_TDQC_HOME", str(tmp / "home"))
         mp.setenv("WANDB_MODE", "offline")
         calls = _record_anchored(mp)
-        cfg = compose_cfg(tmp, *SYNTHETIC, *SMALL, "methods=[RNN-TDQC,RNN-TDQC-anchored,RNN-TDQC-online]",
+        cfg = compose_cfg(tmp, *SYNTHETIC, *SMALL, "methods=[RNN-TDQC,RNN-TDQC-anchored,RNN-TDQC-online,RNN-TDQC-crossfit]",
                           "seeds.tuning=[0]", "seeds.eval=[1]")
         out = offline_calibrate.run(cfg)
     return out, calls
@@ -429,6 +429,32 @@ def test_the_online_level_predictor_moves_its_probability_with_the_outcomes_and_
     assert brier["RNN-TDQC-online"] != brier["RNN-TDQC-anchored"]
     bands = {r["method"]: r["conformal"] for r in out["jobs"]["eval"]}
     assert bands["RNN-TDQC-online"] == bands["RNN-TDQC-anchored"]
+
+
+def test_the_cross_fitted_level_predictor_gives_each_fold_of_a_task_its_own_level_and_ranks_at_the_anchored_one(
+        level_run):
+    out, calls = level_run
+    assert out["hparams"]["RNN-TDQC-crossfit"] == out["hparams"]["RNN-TDQC-anchored"]
+    anchored, crossfit = calls["RNN-TDQC-anchored"], calls["RNN-TDQC-crossfit"]
+    evals = {r["method"]: r["splits"] for r in out["jobs"]["eval"]}
+    for name in ("val_seen", "unseen"):
+        np.testing.assert_array_equal(crossfit["raw"][name], anchored["raw"][name])   # RNN-TDQC's network
+        np.testing.assert_array_equal(crossfit["fail"][name], anchored["fail"][name])
+        for key in ("roc_auc_task_mean_at_time", "roc_auc"):
+            assert evals["RNN-TDQC-crossfit"][name][key] == evals["RNN-TDQC-anchored"][name][key], (name, key)
+        raw = np.clip(crossfit["raw"][name], 1e-6, 1 - 1e-6)
+        offset = np.log(crossfit["prob"][name] / (1 - crossfit["prob"][name])) - np.log(raw / (1 - raw))
+        tasks = anchored["arrays"][name]["task_id"]
+        for k in np.unique(tasks):
+            rows = np.flatnonzero(tasks == k)
+            np.testing.assert_allclose(offset[rows], offset[rows, :1].repeat(offset.shape[1], 1), atol=1e-6)
+            # one fitted level per fold (5 folds), and not the anchored level for all of them
+            levels = np.unique(offset[rows, 0].round(9))
+            assert 1 < len(levels) <= 5, (name, k, levels)
+    assert evals["RNN-TDQC-crossfit"]["unseen"]["brier_stop"] not in (
+        evals["RNN-TDQC-anchored"]["unseen"]["brier_stop"], evals["RNN-TDQC-online"]["unseen"]["brier_stop"])
+    bands = {r["method"]: r["conformal"] for r in out["jobs"]["eval"]}
+    assert bands["RNN-TDQC-crossfit"] == bands["RNN-TDQC-anchored"]
 
 
 def test_conformal_example_is_a_failure_the_band_stops():

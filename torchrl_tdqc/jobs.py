@@ -42,7 +42,12 @@ from torchrl_tdqc.methods import METHODS, MethodSpec
 from torchrl_tdqc.metrics import task_min_lengths
 from torchrl_tdqc.metrics.indexing import time_indices
 from torchrl_tdqc.reference import fit_first_step_reference, fit_task_rate_reference
-from torchrl_tdqc.task_level import online_task_levels, shift_to_task_levels, task_level_shifts
+from torchrl_tdqc.task_level import (
+    cross_fitted_task_levels,
+    online_task_levels,
+    shift_to_task_levels,
+    task_level_shifts,
+)
 from torchrl_tdqc.training import fit_learned, predict_padded
 
 __all__ = ["Job", "JobResult", "run_job", "job_seed", "dataset_cache_clear"]
@@ -255,15 +260,17 @@ def _task_min_length(name: str, min_length: dict[int, int] | None) -> dict[int, 
 
 
 def _anchored(spec: MethodSpec, scored: dict, sets: dict, train: TensorDictBase, seen_rates: dict, min_length,
-              time_index: str) -> dict:
+              time_index: str, seed: int) -> dict:
     """Each evaluated task's outputs moved to its level (see ``MethodSpec.level_anchor``): a
     seen task's training rate, for any other task the task-rate reference's guess, fitted on
     the training episodes (after any failed-episode cut) and read from the evaluated episodes'
     inputs (never their labels). With ``MethodSpec.online_level_std`` that level is the prior
     centre of a level learned online: each episode's probability is moved by the offset fitted
     to the outcomes of its task's episodes before it in the split's order (never its own), while
-    its failure score (ranking, bands) stays at the anchored level. Another suite's task
-    ids name other tasks: every task of a ``cross:`` set gets the guess, and its own minimum lengths."""
+    its failure score (ranking, bands) stays at the anchored level. With ``MethodSpec.level_folds``
+    the offset is fitted on the task's other folds instead (:func:`cross_fitted_task_levels`, folds
+    shuffled with ``seed``). Another suite's task ids name other tasks: every task of a ``cross:``
+    set gets the guess, and its own minimum lengths."""
     guess = fit_task_rate_reference(METHODS["task_rate_entropy"].in_key, train)
     out = {}
     for name, (padded, arrays) in sets.items():
@@ -278,8 +285,13 @@ def _anchored(spec: MethodSpec, scored: dict, sets: dict, train: TensorDictBase,
         anchored = shift_to_task_levels(raw, tasks, read, levels)
         prob = anchored
         if spec.online_level_std is not None:
-            prob = online_task_levels(raw, tasks, read, arrays["success"], prior_std=spec.online_level_std,
-                                      prior_shift=task_level_shifts(raw, tasks, read, levels))
+            centres = task_level_shifts(raw, tasks, read, levels)
+            if spec.level_folds is not None:
+                prob = cross_fitted_task_levels(raw, tasks, read, arrays["success"], prior_std=spec.online_level_std,
+                                                prior_shift=centres, folds=spec.level_folds, seed=seed)
+            else:
+                prob = online_task_levels(raw, tasks, read, arrays["success"], prior_std=spec.online_level_std,
+                                          prior_shift=centres)
         # the failure score stays at the anchored level: an offset that moves from episode to
         # episode would rank a task's episodes by when they were played, not by how they go
         out[name] = _Scored(prob, 1.0 - anchored)
@@ -332,7 +344,7 @@ def run_job(job: Job) -> JobResult:
     train_labels, train_tasks = train.get("success")[:, 0].reshape(-1).float(), train.get("task_id")[:, 0].reshape(-1)
     seen_rates = {int(k): float(train_labels[train_tasks == k].mean()) for k in torch.unique(train_tasks).tolist()}
     if spec.level_anchor:
-        scored = _anchored(spec, scored, sets, train, seen_rates, min_length, conventions["time_index"])
+        scored = _anchored(spec, scored, sets, train, seen_rates, min_length, conventions["time_index"], job.seed)
     splits = {
         name: split_metrics(scored[name].success_prob, scored[name].failure_score, arrays, quantiles=quantiles,
                             ece_bins=ece_bins, base_rate=seen_rates if name == "val_seen" else None,

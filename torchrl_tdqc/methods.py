@@ -94,6 +94,12 @@ class MethodSpec:
             the prior centre, this the prior's scale in logits); ``None``: the anchored level only.
             The failure score (the ROC-AUC, the conformal band) stays at the anchored level: a
             level that moves between episodes would rank a task's episodes by their order.
+        level_folds: with ``online_level_std``, fit each task's level on its other folds' outcomes
+            instead of the episodes played before (:func:`~torchrl_tdqc.task_level.cross_fitted_task_levels`,
+            this many unstratified folds per task, shuffled with the split seed): the level a
+            labelled calibration set of about ``0.8 n`` of the task's episodes gives. It reads the
+            evaluated tasks' labels (never an episode's own), as the first-step reference does on
+            unseen tasks: a measure of what the reading is worth, not a monitor.
     """
 
     name: str
@@ -119,10 +125,14 @@ class MethodSpec:
     network_from: str | None = None
     level_anchor: bool = False
     online_level_std: float | None = None
+    level_folds: int | None = None
 
     def __post_init__(self) -> None:
         if self.online_level_std is not None and not self.level_anchor:
             raise ValueError(f"MethodSpec {self.name!r}: online_level_std needs level_anchor=True (its prior centre)")
+        if self.level_folds is not None and (self.online_level_std is None or self.level_folds < 2):
+            raise ValueError(f"MethodSpec {self.name!r}: level_folds={self.level_folds!r} needs online_level_std "
+                             "(the fit's prior) and at least 2 folds")
 
     @property
     def trained(self) -> bool:
@@ -218,6 +228,11 @@ _ALL: tuple[MethodSpec, ...] = (
     _black("RNN-TDQC-online", "RNN-TDQC, level learned online from outcomes", _ABLATION, estimator="td0",
            loss_function="l2", twin="RNN-BCE", hparams_from="RNN-TDQC", network_from="RNN-TDQC", level_anchor=True,
            online_level_std=1.0),
+    # the same prior, each task's level fitted on its other 4 folds' outcomes: what the reading is worth
+    # with the level of ~40 labelled episodes of the task (a diagnostic: it reads the unseen tasks' labels)
+    _black("RNN-TDQC-crossfit", "RNN-TDQC, level fitted on the task's other labelled episodes", _ABLATION,
+           estimator="td0", loss_function="l2", twin="RNN-BCE", hparams_from="RNN-TDQC", network_from="RNN-TDQC",
+           level_anchor=True, online_level_std=1.0, level_folds=5),
     _black("RNN-TDQC-lambda0.5", "RNN-TD(lambda=0.5)", _ABLATION, estimator="td_lambda", loss_function="l2",
            lmbda=0.5, twin="RNN-BCE", hparams_from="RNN-TDQC"),
     _black("RNN-TDQC-lambda0.8", "RNN-TD(lambda=0.8)", _ABLATION, estimator="td_lambda", loss_function="l2",

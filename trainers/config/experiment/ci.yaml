@@ -29,6 +29,7 @@ evaluation:
 methods: [constant, max_prob, avg_prob, running_avg_prob, avg_entropy, running_avg_entropy, first_step_logistic,
           first_step_forest, task_rate_entropy, SAFE-RNN, SAFE-RNN-TDQC,
           SAFE-MLP, SAFE-MLP-BCE, SAFE-MLP-TDQC, RNN-BCE, RNN-TDQC, RNN-TDQC-anchored, RNN-TDQC-online,
+          RNN-TDQC-crossfit,
           RNN-TDQC-lambda0.5, RNN-TDQC-lambda0.8,
           RNN-TDQC-categorical]
 logger:
