@@ -12,9 +12,16 @@ there is to find. One classifier per task:
   evaluated episodes (stratified ``k``-fold, ``k = min(5, smaller class size)``, shuffled with
   the job's seed): it uses those tasks' labels, which no monitor has, so on unseen tasks the
   row is an upper reference, not a competitor.
+  Stratification fixes each fold's fit part at the task's own rate, a choice made from the
+  held-out labels: right for the within-task ROC-AUC (unstratified folds add fold-to-fold level
+  differences that run against the held-out labels, a pessimistic AUC), but it flatters the
+  Brier, since a constant per fold then ties the task's own rate instead of losing to it by about
+  ``1 / n_fit + 1 / n``. So on unseen tasks read this row's ROC-AUC, not its Brier skill
+  (:func:`torchrl_tdqc.task_level.cross_fitted_task_levels` uses unstratified folds for a Brier).
 
-A task with one outcome only (in training, or among its evaluated episodes when
-cross-validated) gets that outcome's rate, constant. The prediction is held over the whole
+A task with one outcome only in training gets that outcome's rate, constant; so does, when
+cross-validated, a task with fewer than two evaluated episodes of one outcome (no stratified
+2-fold split exists): its own evaluated rate, which ties the oracle rate there. The prediction is held over the whole
 episode: ``[B, T]`` P(success) equal to the step-0 prediction.
 
 The task-rate reference (:func:`fit_task_rate_reference`) is the other yardstick: how well a
