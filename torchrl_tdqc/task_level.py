@@ -168,6 +168,18 @@ def _map_offset(z: np.ndarray, y: np.ndarray, centre: float, prior_std: float) -
     return float(brentq(slope, centre - bound, centre + bound, xtol=1e-12))
 
 
+def _episode_arrays(fn: str, prob, task_id, read_index, success) -> tuple[np.ndarray, ...]:
+    """The arrays as numpy, after checking ``prob`` is ``[B, T]`` and the others ``[B]``."""
+    prob = np.asarray(prob, dtype=np.float64)
+    task_id, read_index, success = np.asarray(task_id), np.asarray(read_index), np.asarray(success)
+    if not (prob.ndim == 2 and task_id.shape == read_index.shape == success.shape == (prob.shape[0],)):
+        raise ValueError(
+            f"{fn}: expected prob [B, T] and task_id, read_index, success [B], got {prob.shape}, "
+            f"{task_id.shape}, {read_index.shape}, {success.shape}"
+        )
+    return prob, task_id, read_index, success
+
+
 def online_task_levels(
     prob: np.ndarray,
     task_id: np.ndarray,
@@ -199,13 +211,7 @@ def online_task_levels(
         >>> [round(float(v), 3) for v in out[:, 0]]   # the first at the prior, then rising with each success
         [0.5, 0.599, 0.663, 0.707]
     """
-    prob = np.asarray(prob, dtype=np.float64)
-    task_id, read_index, success = np.asarray(task_id), np.asarray(read_index), np.asarray(success)
-    if not (prob.ndim == 2 and task_id.shape == read_index.shape == success.shape == (prob.shape[0],)):
-        raise ValueError(
-            f"online_task_levels: expected prob [B, T] and task_id, read_index, success [B], got {prob.shape}, "
-            f"{task_id.shape}, {read_index.shape}, {success.shape}"
-        )
+    prob, task_id, read_index, success = _episode_arrays("online_task_levels", prob, task_id, read_index, success)
     level = OnlineTaskLevel(prior_std=prior_std, prior_shift=prior_shift)
     out = np.empty_like(prob)
     for i in range(len(prob)):
@@ -257,13 +263,8 @@ def cross_fitted_task_levels(
     from scipy.special import expit
     from sklearn.model_selection import KFold
 
-    prob = np.asarray(prob, dtype=np.float64)
-    task_id, read_index, success = np.asarray(task_id), np.asarray(read_index), np.asarray(success)
-    if not (prob.ndim == 2 and task_id.shape == read_index.shape == success.shape == (prob.shape[0],)):
-        raise ValueError(
-            f"cross_fitted_task_levels: expected prob [B, T] and task_id, read_index, success [B], got {prob.shape}, "
-            f"{task_id.shape}, {read_index.shape}, {success.shape}"
-        )
+    prob, task_id, read_index, success = _episode_arrays("cross_fitted_task_levels", prob, task_id, read_index,
+                                                         success)
     if not set(np.unique(success).tolist()) <= {0, 1}:
         raise ValueError(f"cross_fitted_task_levels: success must be 0 or 1, got values {sorted(set(success.tolist()))}")
     if int(folds) != folds or folds < 2:
