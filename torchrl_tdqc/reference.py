@@ -21,8 +21,8 @@ there is to find. One classifier per task:
 
 A task with one outcome only in training gets that outcome's rate, constant; so does, when
 cross-validated, a task with fewer than two evaluated episodes of one outcome (no stratified
-2-fold split exists): its own evaluated rate, which ties the oracle rate there. The prediction is held over the whole
-episode: ``[B, T]`` P(success) equal to the step-0 prediction.
+2-fold split exists): its own evaluated rate, which ties the oracle rate there. The prediction
+is held over the whole episode: ``[B, T]`` P(success) equal to the step-0 prediction.
 
 The task-rate reference (:func:`fit_task_rate_reference`) is the other yardstick: how well a
 task's *level* can be guessed when no episode of it was labelled. It outputs a constant per

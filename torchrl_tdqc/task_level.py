@@ -122,8 +122,7 @@ class OnlineTaskLevel:
     """
 
     def __init__(self, *, prior_std: float, prior_shift: Mapping[int, float] | None = None) -> None:
-        if not (np.isfinite(prior_std) and prior_std > 0):
-            raise ValueError(f"OnlineTaskLevel: prior_std must be a finite number > 0, got {prior_std!r}")
+        _check_prior_std("OnlineTaskLevel", prior_std)
         self.prior_std = float(prior_std)
         self.prior_shift = {int(k): float(v) for k, v in (prior_shift or {}).items()}
         self._read: dict[int, list[float]] = {}
@@ -151,13 +150,16 @@ class OnlineTaskLevel:
                                         self.prior_shift.get(task, 0.0), self.prior_std)
 
 
+def _check_prior_std(fn: str, prior_std: float) -> None:
+    if not (np.isfinite(prior_std) and prior_std > 0):
+        raise ValueError(f"{fn}: prior_std must be a finite number > 0, got {prior_std!r}")
+
+
 def _map_offset(z: np.ndarray, y: np.ndarray, centre: float, prior_std: float) -> float:
     """``argmin_d sum_j -log Bernoulli(y_j; sigmoid(z_j + d)) + (d - centre)^2 / (2 prior_std^2)``."""
     from scipy.optimize import brentq
     from scipy.special import expit
 
-    if len(z) == 0:
-        return float(centre)
     var = prior_std ** 2
 
     def slope(d: float) -> float:
@@ -269,8 +271,7 @@ def cross_fitted_task_levels(
         raise ValueError(f"cross_fitted_task_levels: success must be 0 or 1, got values {sorted(set(success.tolist()))}")
     if int(folds) != folds or folds < 2:
         raise ValueError(f"cross_fitted_task_levels: folds must be an integer >= 2, got {folds!r}")
-    if not (np.isfinite(prior_std) and prior_std > 0):
-        raise ValueError(f"cross_fitted_task_levels: prior_std must be a finite number > 0, got {prior_std!r}")
+    _check_prior_std("cross_fitted_task_levels", prior_std)
     centres = {int(k): float(v) for k, v in (prior_shift or {}).items()}
     z = _logits(prob)
     read = z[np.arange(len(z)), read_index]
