@@ -398,20 +398,30 @@ def test_the_level_anchored_predictor_is_rnn_tdqc_with_each_task_at_its_level(le
     assert anchored["val_seen"]["brier_stop"] != plain["val_seen"]["brier_stop"]
 
 
-def test_the_online_level_predictor_moves_its_probability_with_the_outcomes_and_ranks_at_the_anchored_level(level_run):
-    out, calls = level_run
-    assert out["hparams"]["RNN-TDQC-online"] == out["hparams"]["RNN-TDQC-anchored"]
-    (raw_a, anchored, sets, fail_a), (raw_o, online, fail_o) = (
-        [calls["RNN-TDQC-anchored"][key] for key in ("raw", "prob", "arrays", "fail")],
-        [calls["RNN-TDQC-online"][key] for key in ("raw", "prob", "fail")])
+def _assert_ranks_at_the_anchored_level(out: dict, calls: dict, method: str) -> None:
+    """A level variant of RNN-TDQC-anchored: its hyperparameters, its network's raw output, its failure
+    score, and so its ROC-AUC (within tasks and pooled) and conformal bands, on every split."""
+    assert out["hparams"][method] == out["hparams"]["RNN-TDQC-anchored"]
+    mine, anchored = calls[method], calls["RNN-TDQC-anchored"]
     evals = {r["method"]: r["splits"] for r in out["jobs"]["eval"]}
     for name in ("val_seen", "unseen"):
-        np.testing.assert_array_equal(raw_a[name], raw_o[name])   # one network, RNN-TDQC's
-        # the failure score stays at the anchored level: the same ranking and bands as the anchored job
-        np.testing.assert_allclose(fail_a[name], 1.0 - anchored[name], atol=0)
-        np.testing.assert_array_equal(fail_o[name], fail_a[name])
+        np.testing.assert_array_equal(mine["raw"][name], anchored["raw"][name])   # one network, RNN-TDQC's
+        np.testing.assert_array_equal(mine["fail"][name], anchored["fail"][name])
         for key in ("roc_auc_task_mean_at_time", "roc_auc"):
-            assert evals["RNN-TDQC-online"][name][key] == evals["RNN-TDQC-anchored"][name][key], (name, key)
+            assert evals[method][name][key] == evals["RNN-TDQC-anchored"][name][key], (method, name, key)
+    bands = {r["method"]: r["conformal"] for r in out["jobs"]["eval"]}
+    assert bands[method] == bands["RNN-TDQC-anchored"]
+
+
+def test_the_online_level_predictor_moves_its_probability_with_the_outcomes_and_ranks_at_the_anchored_level(level_run):
+    out, calls = level_run
+    _assert_ranks_at_the_anchored_level(out, calls, "RNN-TDQC-online")
+    (anchored, sets, fail_a), (raw_o, online) = (
+        [calls["RNN-TDQC-anchored"][key] for key in ("prob", "arrays", "fail")],
+        [calls["RNN-TDQC-online"][key] for key in ("raw", "prob")])
+    for name in ("val_seen", "unseen"):
+        # the failure score both share is the anchored level's (one minus the anchored probability)
+        np.testing.assert_allclose(fail_a[name], 1.0 - anchored[name], atol=0)
         z_raw, z_on = (np.log(p / (1 - p)) for p in (np.clip(raw_o[name], 1e-6, 1 - 1e-6), online[name]))
         offset = (z_on - z_raw)[sets[name]["mask"]]
         tasks = sets[name]["task_id"]
@@ -427,21 +437,15 @@ def test_the_online_level_predictor_moves_its_probability_with_the_outcomes_and_
     brier = {m: r["splits"]["unseen"]["brier_stop"] for m, r in
              ((r["method"], r) for r in out["jobs"]["eval"])}
     assert brier["RNN-TDQC-online"] != brier["RNN-TDQC-anchored"]
-    bands = {r["method"]: r["conformal"] for r in out["jobs"]["eval"]}
-    assert bands["RNN-TDQC-online"] == bands["RNN-TDQC-anchored"]
 
 
 def test_the_cross_fitted_level_predictor_gives_each_fold_of_a_task_its_own_level_and_ranks_at_the_anchored_one(
         level_run):
     out, calls = level_run
-    assert out["hparams"]["RNN-TDQC-crossfit"] == out["hparams"]["RNN-TDQC-anchored"]
+    _assert_ranks_at_the_anchored_level(out, calls, "RNN-TDQC-crossfit")
     anchored, crossfit = calls["RNN-TDQC-anchored"], calls["RNN-TDQC-crossfit"]
     evals = {r["method"]: r["splits"] for r in out["jobs"]["eval"]}
     for name in ("val_seen", "unseen"):
-        np.testing.assert_array_equal(crossfit["raw"][name], anchored["raw"][name])   # RNN-TDQC's network
-        np.testing.assert_array_equal(crossfit["fail"][name], anchored["fail"][name])
-        for key in ("roc_auc_task_mean_at_time", "roc_auc"):
-            assert evals["RNN-TDQC-crossfit"][name][key] == evals["RNN-TDQC-anchored"][name][key], (name, key)
         raw = np.clip(crossfit["raw"][name], 1e-6, 1 - 1e-6)
         offset = np.log(crossfit["prob"][name] / (1 - crossfit["prob"][name])) - np.log(raw / (1 - raw))
         tasks = anchored["arrays"][name]["task_id"]
@@ -453,8 +457,6 @@ def test_the_cross_fitted_level_predictor_gives_each_fold_of_a_task_its_own_leve
             assert 1 < len(levels) <= 5, (name, k, levels)
     assert evals["RNN-TDQC-crossfit"]["unseen"]["brier_stop"] not in (
         evals["RNN-TDQC-anchored"]["unseen"]["brier_stop"], evals["RNN-TDQC-online"]["unseen"]["brier_stop"])
-    bands = {r["method"]: r["conformal"] for r in out["jobs"]["eval"]}
-    assert bands["RNN-TDQC-crossfit"] == bands["RNN-TDQC-anchored"]
 
 
 def test_conformal_example_is_a_failure_the_band_stops():
