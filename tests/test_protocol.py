@@ -190,3 +190,35 @@ def test_longest_first_starts_gru_jobs_before_cheap_ones_and_keeps_ties_in_order
     order = [methods[i] for i in longest_first(jobs)]
     assert order == ["RNN-BCE", "RNN-TDQC", "SAFE-RNN", "SAFE-MLP", "constant", "first_step_forest", "max_prob"]
     assert sorted(longest_first(jobs)) == list(range(len(jobs)))
+
+
+def test_the_reference_folds_reach_every_job_and_cut_only_the_tasks_without_training_episodes(dataset):
+    """``evaluation.reference_folds``: the unseen tasks' folds, checked against scikit-learn's own KFold."""
+    from sklearn.model_selection import KFold
+
+    from torchrl_tdqc.data import to_padded_episodes
+    from torchrl_tdqc.reference import first_step_inputs, make_classifier
+
+    specs = resolve_methods(["first_step_forest_tokens"])
+    runs = {folds: run_protocol(specs, dataset, tuning_seeds=[0], eval_seeds=[1], split=SPLIT, train=TRAIN,
+                                evaluation=dict(EVALUATION, reference_folds=folds), grid=None).eval_results[0]
+            for folds in ("stratified", "unstratified")}
+    # a seen task's forest is fitted on its training episodes whatever the folds
+    assert runs["stratified"].splits["val_seen"] == runs["unstratified"].splits["val_seen"]
+    assert runs["stratified"].splits["unseen"]["brier_stop"] != runs["unstratified"].splits["unseen"]["brier_stop"]
+
+    td, _ = load_dataset(dataset)
+    unseen = to_padded_episodes(split_by_task(td, 1, **SPLIT).unseen)
+    x, y = first_step_inputs(unseen, "token_probs"), unseen.get("success")[:, 0].reshape(-1).numpy().astype(int)
+    tasks = unseen.get("task_id")[:, 0].reshape(-1).numpy()
+    prob = np.empty(len(y))
+    for k in np.unique(tasks):
+        rows = np.flatnonzero(tasks == k)
+        for fit, held in KFold(n_splits=5, shuffle=True, random_state=1).split(rows):
+            fit, held = rows[fit], rows[held]
+            if y[fit].min() == y[fit].max():  # one outcome in the fit part: its rate
+                prob[held] = y[fit][0]
+            else:
+                prob[held] = make_classifier("forest", 1).fit(x[fit], y[fit]).predict_proba(x[held])[:, 1]
+    # the reference holds its step-0 prediction over the episode: the stop-time Brier is the episodes' Brier
+    assert runs["unstratified"].splits["unseen"]["brier_stop"] == pytest.approx(brier_score_loss(y, prob), abs=1e-12)

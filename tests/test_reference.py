@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 import torch
-from sklearn.model_selection import StratifiedKFold, cross_val_predict
+from sklearn.model_selection import KFold, StratifiedKFold, cross_val_predict
 from tensordict import TensorDict
 
 from torchrl_tdqc.metrics import brier_skill_over_task_rate
@@ -101,3 +101,61 @@ def test_the_first_step_reference_cross_validates_another_suites_tasks():
                                  cv=StratifiedKFold(n_splits=5, shuffle=True, random_state=3), method="predict_proba")
     np.testing.assert_allclose(prob[:, 0], expected[:, 1], atol=1e-12)
     assert ((prob[:, 0] > 0.5) == y_other).mean() > 0.9
+
+
+def _one_task(x, y, task=0):
+    n, steps = x.shape[:2]
+    return TensorDict({"features": x, "success": torch.as_tensor(y, dtype=torch.float32)[:, None].expand(n, steps),
+                       "task_id": torch.full((n, steps), task, dtype=torch.int64)}, [n, steps])
+
+
+# a training set of another task (id 1): task 0 has no training episodes, so it is cross-validated
+_OTHER = _one_task(torch.randn(6, 2, 2, generator=torch.Generator().manual_seed(9)), np.array([0, 1] * 3), task=1)
+
+
+def test_unstratified_folds_are_sklearns_kfold_on_the_task_episodes():
+    gen = torch.Generator().manual_seed(1)
+    x = torch.randn(40, 3, 2, generator=gen)
+    y = (x[:, 0, 0] + 0.5 * torch.randn(40, generator=gen) > 0).numpy().astype(int)
+    data = _one_task(x, y)
+    other = _one_task(torch.randn(6, 3, 2, generator=gen), np.array([0, 1] * 3), task=1)
+    predict = fit_first_step_reference("logistic", "features", other, seed=4, folds="unstratified")
+    prob = predict(data)
+    expected = cross_val_predict(make_classifier("logistic", 4), x[:, 0].double().numpy(), y,
+                                 cv=KFold(n_splits=5, shuffle=True, random_state=4), method="predict_proba")
+    np.testing.assert_allclose(prob[:, 0], expected[:, 1], atol=1e-12)
+
+
+def test_unstratified_folds_never_read_the_held_out_labels_and_do_not_flatter_the_brier():
+    # 5 episodes, one constant input: k = 5 unstratified folds leave one episode out, and the logistic
+    # reference then predicts the rate of the other 4 outcomes, so its Brier is exactly
+    # (n / (n - 1))^2 p (1 - p) > p (1 - p), the task's own rate's; stratified folds pick each fit
+    # part's rate from the held-out labels and come in under the leave-one-out value
+    y = np.array([1, 0, 1, 1, 0])
+    data = _one_task(torch.zeros(5, 2, 2), y)
+    prob = {folds: fit_first_step_reference("logistic", "features", _OTHER, seed=0, folds=folds)(data)[:, 0]
+            for folds in ("stratified", "unstratified")}
+    leave_one_out = (y.sum() - y) / (len(y) - 1)
+    np.testing.assert_allclose(prob["unstratified"], leave_one_out, atol=1e-4)
+    brier = {folds: float(np.mean((p - y) ** 2)) for folds, p in prob.items()}
+    rate = y.mean()
+    assert brier["unstratified"] == pytest.approx((5 / 4) ** 2 * rate * (1 - rate), abs=1e-4)
+    assert brier["stratified"] < brier["unstratified"] - 0.05
+
+    # a forest on informative inputs: flipping one episode's own label never moves its prediction
+    gen = torch.Generator().manual_seed(2)
+    x = torch.randn(30, 2, 3, generator=gen)
+    y = (x[:, 0, 0] > 0).numpy().astype(int)
+    for i in (0, 7, 29):
+        flipped = y.copy()
+        flipped[i] = 1 - flipped[i]
+        before, after = (fit_first_step_reference("forest", "features", _one_task(x[:6], y[:6], task=1), seed=5,
+                                                  folds="unstratified")(_one_task(x, labels))[:, 0]
+                         for labels in (y, flipped))
+        assert before[i] == after[i]
+        assert not np.array_equal(before, after)  # the flip reaches the other folds' fits
+
+
+def test_the_first_step_reference_refuses_unknown_folds():
+    with pytest.raises(ValueError, match="evaluation.reference_folds='leave_one_out'"):
+        fit_first_step_reference("logistic", "features", _OTHER, seed=0, folds="leave_one_out")

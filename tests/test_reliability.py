@@ -409,6 +409,7 @@ def _no_work(monkeypatch):
     (["evaluation.quantiles=[0.0,1.5]"], "evaluation.quantiles"),
     (["ablation.failed_fractions=[1.0,1.7]"], "ablation.failed_fractions"),
     (["evaluation.example_method=RNN-TQDC"], "example_method"),
+    (["evaluation.reference_folds=stratify"], "evaluation.reference_folds='stratify'"),
     (["dataset.tasks=[push-v3,no-such-task]"], "no-such-task"),
     (["split.unseen_fraction=1.5"], "split.unseen_fraction"),
 ])

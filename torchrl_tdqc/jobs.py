@@ -79,7 +79,8 @@ class Job:
         cross_datasets: ``{suite: path}`` of datasets evaluated whole as extra unseen sets.
         split: ``split_by_task`` keyword arguments (``unseen_fraction``, ``train_fraction``).
         train: training settings (epochs, patience, batch size, model sizes, optimiser).
-        evaluation: quantiles, ECE bins, conformal alphas.
+        evaluation: quantiles, ECE bins, conformal alphas, conventions, the first-step references' folds
+            (``reference_folds``: ``"stratified"``, the default, or ``"unstratified"``).
         failed_fraction: share of the failed training episodes kept (1.0: all).
         variant: name of the ablation variant (``None``: the main experiment).
         progress: show an epoch bar.
@@ -219,15 +220,16 @@ def _fit_untrained(spec: MethodSpec, train: TensorDictBase):
     return score, {}
 
 
-def _fit_reference(spec: MethodSpec, train: TensorDictBase, seed: int):
+def _fit_reference(spec: MethodSpec, train: TensorDictBase, seed: int, folds: str):
     """A reference fitted on the training episodes (see :mod:`torchrl_tdqc.reference`): the
-    first-step classifiers, one per task, or the task-rate line across tasks."""
+    first-step classifiers, one per task (a task without training episodes cross-validated on
+    ``folds``), or the task-rate line across tasks."""
     if spec.reference_model == "task_rate":
         predict = fit_task_rate_reference(spec.in_key, train)
         what = f"a line across the training tasks from their mean early {spec.in_key} to their rate"
     else:
-        predict = fit_first_step_reference(spec.reference_model, spec.in_key, train, seed=seed)
-        what = f"{spec.reference_model} on step-0 {spec.in_key}, one classifier per task"
+        predict = fit_first_step_reference(spec.reference_model, spec.in_key, train, seed=seed, folds=folds)
+        what = f"{spec.reference_model} on step-0 {spec.in_key}, one classifier per task ({folds} folds)"
 
     def score(padded: TensorDictBase, *, other_suite: bool = False) -> _Scored:
         prob = predict(padded, other_suite=other_suite)
@@ -327,7 +329,8 @@ def run_job(job: Job) -> JobResult:
         )
         score = _learned_scorer(spec, predictor)
     elif spec.family == "reference":
-        score, training = _fit_reference(spec, train, seed=job.seed)
+        score, training = _fit_reference(spec, train, seed=job.seed,
+                                         folds=str(job.evaluation.get("reference_folds", "stratified")))
     else:
         score, training = _fit_untrained(spec, train)
 

@@ -206,6 +206,10 @@ _ALL: tuple[MethodSpec, ...] = (
     _static("running_avg_entropy", "Running Avg entropy"),
     _reference("first_step_logistic", "Step-0 features, logistic regression", "features", "logistic"),
     _reference("first_step_forest", "Step-0 observation, random forest", "observation", "forest"),
+    # opt-in by name: the same per-task forest on the black-box monitor's inputs and on the white-box
+    # ones, the yardsticks of what each kind of input holds of a task's outcomes at step 0
+    _reference("first_step_forest_tokens", "Step-0 token probabilities, random forest", "token_probs", "forest"),
+    _reference("first_step_forest_features", "Step-0 features, random forest", "features", "forest"),
     # the mean token entropy over the first 10 steps: of {top-1 probability, entropy} x {step 0, first 10
     # steps}, the smallest level error leaving each of tuning seed 0's seen tasks out in turn (mt10_graded
     # train episodes, RMS 0.22 against 0.23-0.26)

@@ -213,7 +213,8 @@ def run_protocol(
         train: training settings (``epochs``, ``patience``, ``batch_episodes``, ``lr``,
             ``weight_decay``, ``target_update_interval``, ``grad_clip``, ``class_weights``,
             ``select_by``, ``task_input``, ``model`` sizes).
-        evaluation: ``quantiles``, ``ece_bins``, ``alphas``, ``fit_fraction``, ``example_alpha``.
+        evaluation: ``quantiles``, ``ece_bins``, ``alphas``, ``fit_fraction``, ``example_alpha``,
+            ``conventions``, ``reference_folds`` (the first-step references' folds, default ``"stratified"``).
         grid: the tuning grid ``{setting: [values]}`` (``None``: no tuning).
         cross_datasets: ``{suite: folder}`` evaluated whole as extra unseen sets.
         failed_fractions, failed_methods: the failed-episode ablation's variants.

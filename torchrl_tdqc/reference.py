@@ -9,20 +9,23 @@ there is to find. One classifier per task:
   episodes (val-seen): the same split as every other method;
 - a task without training episodes (unseen, or any task of another suite, whose ids name
   other tasks: ``predict(padded, other_suite=True)``) is cross-validated within its
-  evaluated episodes (stratified ``k``-fold, ``k = min(5, smaller class size)``, shuffled with
-  the job's seed): it uses those tasks' labels, which no monitor has, so on unseen tasks the
-  row is an upper reference, not a competitor.
+  evaluated episodes (``folds="stratified"``, the default: stratified ``k``-fold,
+  ``k = min(5, smaller class size)``; ``folds="unstratified"``: plain ``k``-fold, ``k = min(5, n)``;
+  both shuffled with the job's seed): it uses those tasks' labels, which no monitor has, so on
+  unseen tasks the row is an upper reference, not a competitor.
   Stratification fixes each fold's fit part at the task's own rate, a choice made from the
   held-out labels: right for the within-task ROC-AUC (unstratified folds add fold-to-fold level
   differences that run against the held-out labels, a pessimistic AUC), but it flatters the
   Brier, since a constant per fold then ties the task's own rate instead of losing to it by about
-  ``1 / n_fit + 1 / n``. So on unseen tasks read this row's ROC-AUC, not its Brier skill
-  (:func:`torchrl_tdqc.task_level.cross_fitted_task_levels` uses unstratified folds for a Brier).
+  ``1 / n_fit + 1 / n``. So on unseen tasks read the stratified row's ROC-AUC and the unstratified
+  row's Brier skill (the folds :func:`torchrl_tdqc.task_level.cross_fitted_task_levels` uses;
+  ``evaluation.reference_folds`` in ``trainers/offline_calibrate.py``).
 
 A task with one outcome only in training gets that outcome's rate, constant; so does, when
-cross-validated, a task with fewer than two evaluated episodes of one outcome (no stratified
-2-fold split exists): its own evaluated rate, which ties the oracle rate there. The prediction
-is held over the whole episode: ``[B, T]`` P(success) equal to the step-0 prediction.
+cross-validated on stratified folds, a task with fewer than two evaluated episodes of one outcome
+(no stratified 2-fold split exists): its own evaluated rate, which ties the oracle rate there.
+Unstratified folds need no such case: a fold whose fit part holds one outcome predicts it. The
+prediction is held over the whole episode: ``[B, T]`` P(success) equal to the step-0 prediction.
 
 The task-rate reference (:func:`fit_task_rate_reference`) is the other yardstick: how well a
 task's *level* can be guessed when no episode of it was labelled. It outputs a constant per
@@ -42,13 +45,14 @@ from typing import Callable
 import numpy as np
 from sklearn.ensemble import RandomForestClassifier
 from sklearn.linear_model import LogisticRegression
-from sklearn.model_selection import StratifiedKFold
+from sklearn.model_selection import KFold, StratifiedKFold
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from tensordict import TensorDictBase
 
 __all__ = [
     "REFERENCE_MODELS",
+    "REFERENCE_FOLDS",
     "make_classifier",
     "first_step_inputs",
     "fit_first_step_reference",
@@ -58,6 +62,8 @@ __all__ = [
 
 #: The classifiers a reference method can name.
 REFERENCE_MODELS = ("logistic", "forest")
+#: How a task without training episodes is cut into folds (see the module docstring), the default first.
+REFERENCE_FOLDS = ("stratified", "unstratified")
 
 
 def make_classifier(model: str, seed: int):
@@ -90,19 +96,25 @@ def _fit(model: str, seed: int, x_fit: np.ndarray, y_fit: np.ndarray) -> Callabl
     return lambda x: clf.predict_proba(x)[:, column]
 
 
-def _cross_validated(model: str, seed: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    smaller = int(min(y.sum(), len(y) - y.sum()))
-    if smaller < 2:
-        return np.full(len(y), float(y.mean()))
+def _cross_validated(model: str, seed: int, x: np.ndarray, y: np.ndarray, folds: str) -> np.ndarray:
+    if folds == "unstratified":
+        if len(y) < 2:
+            return np.full(len(y), float(y.mean()))
+        # the folds are a function of the episode count and the seed alone, never of the labels
+        splitter = KFold(n_splits=min(5, len(y)), shuffle=True, random_state=seed)
+    else:
+        smaller = int(min(y.sum(), len(y) - y.sum()))
+        if smaller < 2:
+            return np.full(len(y), float(y.mean()))
+        splitter = StratifiedKFold(n_splits=min(5, smaller), shuffle=True, random_state=seed)
     out = np.empty(len(y))
-    folds = StratifiedKFold(n_splits=min(5, smaller), shuffle=True, random_state=seed)
-    for fit, held in folds.split(x, y):
+    for fit, held in splitter.split(x, y):
         out[held] = _fit(model, seed, x[fit], y[fit])(x[held])
     return out
 
 
 def fit_first_step_reference(
-    model: str, in_key: str, train: TensorDictBase, *, seed: int
+    model: str, in_key: str, train: TensorDictBase, *, seed: int, folds: str = "stratified"
 ) -> Callable[[TensorDictBase], np.ndarray]:
     """Fits one classifier per training task; returns ``padded -> [B, T] P(success)``.
 
@@ -113,6 +125,8 @@ def fit_first_step_reference(
 
     Keyword Args:
         seed: seeds the forest and the cross-validation folds.
+        folds: ``"stratified"`` (the default) or ``"unstratified"``: how a task without training
+            episodes is cut into folds (see the module docstring).
 
     ``predict(padded, *, other_suite=False)``: with ``other_suite=True`` the episodes come from
     another suite, whose task ids name other tasks even where they equal a training task's, so
@@ -131,6 +145,8 @@ def fit_first_step_reference(
     """
     if model not in REFERENCE_MODELS:
         raise ValueError(f"reference model {model!r}; expected one of {REFERENCE_MODELS}")
+    if folds not in REFERENCE_FOLDS:
+        raise ValueError(f"evaluation.reference_folds={folds!r}; expected one of {REFERENCE_FOLDS}")
     x_train = first_step_inputs(train, in_key)
     y_train, t_train = _labels_tasks(train)
     fitted = {int(k): _fit(model, seed, x_train[t_train == k], y_train[t_train == k]) for k in np.unique(t_train)}
@@ -144,7 +160,7 @@ def fit_first_step_reference(
             if int(k) in fitted and not other_suite:
                 prob[rows] = fitted[int(k)](x[rows])
             else:
-                prob[rows] = _cross_validated(model, seed, x[rows], y[rows])
+                prob[rows] = _cross_validated(model, seed, x[rows], y[rows], folds)
         return np.repeat(prob[:, None], padded.batch_size[1], axis=1)
 
     return predict

@@ -1,4 +1,4 @@
-# python trainers/offline_calibrate.py [experiment=default|seeds19|paper_widths|ci|failed_fraction|cross_suite|td_ablation] [key=value ...]
+# python trainers/offline_calibrate.py [experiment=default|seeds19|paper_widths|ci|failed_fraction|cross_suite|td_ablation|first_step_references] [key=value ...]
 #
 # The paper's calibration experiment (its Tables 1-2, Brier-by-quantile, ROC-AUC-vs-Brier and
 # conformal TPR/FPR figures) on the MetaWorld benchmark. Protocol (torchrl_tdqc.protocol):
@@ -86,6 +86,9 @@ evaluation:
   fit_fraction: 0.5
   example_alpha: 0.1
   example_method: RNN-TDQC      # whose unseen episode + band is drawn
+  reference_folds: stratified   # how the first-step references cross-validate a task without training episodes:
+                                # stratified (for their within-task ROC-AUC) or unstratified (for their Brier skill:
+                                # stratified folds choose each fit part's rate from the held-out labels)
   conventions:                  # docs/evaluation.rst, Evaluation conventions: the project's (default) or SAFE's
     task_min_length: split      # T_k over the evaluated split's episodes (split) or all of the task's rollouts (dataset: SAFE)
     time_index: project         # quantile step min(floor(q T_k), T_k - 1) (project) or round((T_k - 1) q) (safe)
