@@ -24,7 +24,8 @@ there is to find. One classifier per task:
 A task with one outcome only in training gets that outcome's rate, constant; so does, when
 cross-validated on stratified folds, a task with fewer than two evaluated episodes of one outcome
 (no stratified 2-fold split exists): its own evaluated rate, which ties the oracle rate there.
-Unstratified folds need no such case: a fold whose fit part holds one outcome predicts it. The
+Unstratified folds need no such case: a fold whose fit part holds one outcome predicts it (only a
+task with a single evaluated episode, with nothing else to fit on, gets its own outcome). The
 prediction is held over the whole episode: ``[B, T]`` P(success) equal to the step-0 prediction.
 
 The task-rate reference (:func:`fit_task_rate_reference`) is the other yardstick: how well a
