@@ -16,7 +16,7 @@ from typing import Any
 from torchrl_tdqc.evaluation import evaluation_conventions
 from torchrl_tdqc.loggers import LOGGER_BACKENDS
 from torchrl_tdqc.methods import SELECTION_METRICS, resolve_methods
-from torchrl_tdqc.reference import REFERENCE_FOLDS
+from torchrl_tdqc.reference import reference_folds
 
 __all__ = [
     "check_offline_calibrate_config",
@@ -229,9 +229,7 @@ def check_offline_calibrate_config(cfg: Mapping[str, Any]) -> None:
     if conventions is not None and not isinstance(conventions, Mapping):
         raise ValueError(f"evaluation.conventions={conventions!r}; expected a mapping of convention: choice")
     evaluation_conventions(None if conventions is None else dict(conventions))
-    folds = ev.get("reference_folds", REFERENCE_FOLDS[0])
-    if folds not in REFERENCE_FOLDS:
-        raise ValueError(f"evaluation.reference_folds={folds!r}; expected one of {REFERENCE_FOLDS}")
+    reference_folds(ev.get("reference_folds"))
     example = ev.get("example_method")
     if example is not None:
         # a known method that is not run falls back to the first method drawn; a typo is an error

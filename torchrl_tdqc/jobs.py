@@ -41,7 +41,7 @@ from torchrl_tdqc.evaluation import (
 from torchrl_tdqc.methods import METHODS, MethodSpec
 from torchrl_tdqc.metrics import task_min_lengths
 from torchrl_tdqc.metrics.indexing import time_indices
-from torchrl_tdqc.reference import fit_first_step_reference, fit_task_rate_reference
+from torchrl_tdqc.reference import fit_first_step_reference, fit_task_rate_reference, reference_folds
 from torchrl_tdqc.task_level import (
     cross_fitted_task_levels,
     online_task_levels,
@@ -330,7 +330,7 @@ def run_job(job: Job) -> JobResult:
         score = _learned_scorer(spec, predictor)
     elif spec.family == "reference":
         score, training = _fit_reference(spec, train, seed=job.seed,
-                                         folds=str(job.evaluation.get("reference_folds", "stratified")))
+                                         folds=reference_folds(job.evaluation.get("reference_folds")))
     else:
         score, training = _fit_untrained(spec, train)
 

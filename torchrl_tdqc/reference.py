@@ -54,6 +54,7 @@ from tensordict import TensorDictBase
 __all__ = [
     "REFERENCE_MODELS",
     "REFERENCE_FOLDS",
+    "reference_folds",
     "make_classifier",
     "first_step_inputs",
     "fit_first_step_reference",
@@ -65,6 +66,19 @@ __all__ = [
 REFERENCE_MODELS = ("logistic", "forest")
 #: How a task without training episodes is cut into folds (see the module docstring), the default first.
 REFERENCE_FOLDS = ("stratified", "unstratified")
+
+
+def reference_folds(folds: str | None = None) -> str:
+    """``folds`` checked (``evaluation.reference_folds``), ``None`` for the default.
+
+    Examples:
+        >>> reference_folds(), reference_folds("unstratified")
+        ('stratified', 'unstratified')
+    """
+    folds = REFERENCE_FOLDS[0] if folds is None else folds
+    if folds not in REFERENCE_FOLDS:
+        raise ValueError(f"evaluation.reference_folds={folds!r}; expected one of {REFERENCE_FOLDS}")
+    return folds
 
 
 def make_classifier(model: str, seed: int):
@@ -146,8 +160,7 @@ def fit_first_step_reference(
     """
     if model not in REFERENCE_MODELS:
         raise ValueError(f"reference model {model!r}; expected one of {REFERENCE_MODELS}")
-    if folds not in REFERENCE_FOLDS:
-        raise ValueError(f"evaluation.reference_folds={folds!r}; expected one of {REFERENCE_FOLDS}")
+    folds = reference_folds(folds)
     x_train = first_step_inputs(train, in_key)
     y_train, t_train = _labels_tasks(train)
     fitted = {int(k): _fit(model, seed, x_train[t_train == k], y_train[t_train == k]) for k in np.unique(t_train)}
