@@ -90,6 +90,15 @@ def test_a_level_method_spec_names_the_setting_it_lacks(extra, match):
         replace(METHODS["RNN-TDQC"], name="mine", **extra)
 
 
+@pytest.mark.parametrize("base", ["RNN-TDQC", "task_rate_entropy"])
+def test_only_a_first_step_classifier_can_be_pooled(base):
+    from dataclasses import replace
+
+    with pytest.raises(ValueError, match="'mine': reference_pooled needs a first-step reference"):
+        replace(METHODS[base], name="mine", reference_pooled=True)
+    assert replace(METHODS["first_step_forest"], name="mine", reference_pooled=True).reference_pooled
+
+
 def test_selection_metric_rule():
     assert selection_metric(METHODS["SAFE-MLP"]) == "roc_auc"
     assert selection_metric(METHODS["SAFE-MLP"], "brier") == "roc_auc"  # no probability: keeps its ROC-AUC
@@ -222,3 +231,21 @@ def test_the_reference_folds_reach_every_job_and_cut_only_the_tasks_without_trai
                 prob[held] = make_classifier("forest", 1).fit(x[fit], y[fit]).predict_proba(x[held])[:, 1]
     # the reference holds its step-0 prediction over the episode: the stop-time Brier is the episodes' Brier
     assert runs["unstratified"].splits["unseen"]["brier_stop"] == pytest.approx(brier_score_loss(y, prob), abs=1e-12)
+
+
+def test_the_pooled_reference_job_is_one_forest_fitted_on_the_seeds_training_episodes(dataset):
+    """The pooled first-step reference through ``run_protocol``, against a forest fitted here."""
+    from torchrl_tdqc.data import to_padded_episodes
+    from torchrl_tdqc.reference import first_step_inputs, make_classifier
+
+    result = run_protocol(resolve_methods(["first_step_pooled_forest_features"]), dataset, tuning_seeds=[0],
+                          eval_seeds=[2], split=SPLIT, train=TRAIN, evaluation=EVALUATION, grid=None).eval_results[0]
+    assert result.training["reference"] == "forest on step-0 features, one classifier across the training tasks"
+    split = split_by_task(load_dataset(dataset)[0], 2, **SPLIT)
+    train, val, unseen = (to_padded_episodes(part) for part in (split.train, split.val_seen, split.unseen))
+    forest = make_classifier("forest", 2).fit(first_step_inputs(train, "features"),
+                                              train.get("success")[:, 0].reshape(-1).numpy().astype(int))
+    for name, padded in (("val_seen", val), ("unseen", unseen)):
+        prob = forest.predict_proba(first_step_inputs(padded, "features"))[:, 1]
+        labels = padded.get("success")[:, 0].reshape(-1).numpy()
+        assert result.splits[name]["brier_stop"] == pytest.approx(brier_score_loss(labels, prob), abs=1e-12)

@@ -2,11 +2,18 @@
 import numpy as np
 import pytest
 import torch
+from sklearn.metrics import roc_auc_score
 from sklearn.model_selection import KFold, StratifiedKFold, cross_val_predict
 from tensordict import TensorDict
 
 from torchrl_tdqc.metrics import brier_skill_over_task_rate
-from torchrl_tdqc.reference import early_signal_mean, fit_first_step_reference, fit_task_rate_reference, make_classifier
+from torchrl_tdqc.reference import (
+    early_signal_mean,
+    fit_first_step_reference,
+    fit_pooled_first_step_reference,
+    fit_task_rate_reference,
+    make_classifier,
+)
 
 
 def _episodes(rates, signals, per_task=20, steps=12, lengths=None):
@@ -159,3 +166,48 @@ def test_unstratified_folds_never_read_the_held_out_labels_and_do_not_flatter_th
 def test_the_first_step_reference_refuses_unknown_folds():
     with pytest.raises(ValueError, match="evaluation.reference_folds='leave_one_out'"):
         fit_first_step_reference("logistic", "features", _OTHER, seed=0, folds="leave_one_out")
+
+
+def _tasks(x, rule_sign, tasks):
+    """Episodes of ``tasks`` (ids), task ``k``'s outcome the sign of ``rule_sign[k] * x[:, 0, 0]``."""
+    task = torch.as_tensor(tasks)
+    y = ((torch.as_tensor(rule_sign, dtype=torch.float32)[task] * x[:, 0, 0]) > 0).numpy().astype(int)
+    n, steps = x.shape[:2]
+    return TensorDict({"features": x, "success": torch.as_tensor(y, dtype=torch.float32)[:, None].expand(n, steps),
+                       "task_id": task[:, None].expand(n, steps).clone()}, [n, steps]), y
+
+
+def test_the_pooled_reference_is_one_sklearn_classifier_across_the_training_tasks():
+    gen = torch.Generator().manual_seed(6)
+    train, y = _tasks(torch.randn(90, 3, 2, generator=gen), [1, 1, 1, 1], torch.arange(90) % 3)
+    evaluated, _ = _tasks(torch.randn(30, 3, 2, generator=gen), [1, 1, 1, 1], torch.full((30,), 3))
+    prob = fit_pooled_first_step_reference("forest", "features", train, seed=7)(evaluated)
+    assert prob.shape == (30, 3) and (prob == prob[:, :1]).all()
+    expected = make_classifier("forest", 7).fit(train["features"][:, 0].double().numpy(), y)
+    np.testing.assert_array_equal(prob[:, 0], expected.predict_proba(evaluated["features"][:, 0].double().numpy())[:, 1])
+    # one outcome in training: its rate, as the per-task reference
+    only_successes = train[torch.as_tensor(y == 1)]
+    np.testing.assert_array_equal(fit_pooled_first_step_reference("logistic", "features", only_successes, seed=0)(evaluated), 1.0)
+
+
+def test_the_pooled_reference_carries_over_a_shared_rule_but_not_each_tasks_own():
+    gen = torch.Generator().manual_seed(8)
+    x_train, x_new = torch.randn(120, 2, 2, generator=gen), torch.randn(50, 2, 2, generator=gen)
+    new_task = torch.full((50,), 4)
+    # every task fails on the same side: the pooled classifier ranks a new task's episodes as the truth does
+    shared, _ = _tasks(x_train, [1, 1, 1, 1, 1], torch.arange(120) % 4)
+    new, y_new = _tasks(x_new, [1, 1, 1, 1, 1], new_task)
+    pooled = fit_pooled_first_step_reference("logistic", "features", shared, seed=0)
+    assert roc_auc_score(y_new, pooled(new)[:, 0]) > 0.95
+    # half the tasks fail on one side, half on the other: nothing carries over, while the new task's
+    # own labels (the per-task reference cross-validates on them) still hold the rule
+    own, _ = _tasks(x_train, [1, -1, 1, -1, 1], torch.arange(120) % 4)
+    pooled = fit_pooled_first_step_reference("forest", "features", own, seed=0)
+    assert 0.3 < roc_auc_score(y_new, pooled(new)[:, 0]) < 0.7
+    per_task = fit_first_step_reference("logistic", "features", own, seed=0)
+    assert roc_auc_score(y_new, per_task(new)[:, 0]) > 0.95
+    # and it never reads an evaluated label: the new task's outcomes flipped, the same predictions
+    flipped = new.clone()
+    flipped["success"] = 1.0 - flipped["success"]
+    np.testing.assert_array_equal(pooled(flipped), pooled(new))
+    np.testing.assert_array_equal(pooled(new, other_suite=True), pooled(new))

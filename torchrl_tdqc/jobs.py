@@ -41,7 +41,12 @@ from torchrl_tdqc.evaluation import (
 from torchrl_tdqc.methods import METHODS, MethodSpec
 from torchrl_tdqc.metrics import task_min_lengths
 from torchrl_tdqc.metrics.indexing import time_indices
-from torchrl_tdqc.reference import fit_first_step_reference, fit_task_rate_reference, reference_folds
+from torchrl_tdqc.reference import (
+    fit_first_step_reference,
+    fit_pooled_first_step_reference,
+    fit_task_rate_reference,
+    reference_folds,
+)
 from torchrl_tdqc.task_level import (
     cross_fitted_task_levels,
     online_task_levels,
@@ -223,10 +228,13 @@ def _fit_untrained(spec: MethodSpec, train: TensorDictBase):
 def _fit_reference(spec: MethodSpec, train: TensorDictBase, seed: int, folds: str):
     """A reference fitted on the training episodes (see :mod:`torchrl_tdqc.reference`): the
     first-step classifiers, one per task (a task without training episodes cross-validated on
-    ``folds``), or the task-rate line across tasks."""
+    ``folds``) or one across the training tasks, or the task-rate line across tasks."""
     if spec.reference_model == "task_rate":
         predict = fit_task_rate_reference(spec.in_key, train)
         what = f"a line across the training tasks from their mean early {spec.in_key} to their rate"
+    elif spec.reference_pooled:
+        predict = fit_pooled_first_step_reference(spec.reference_model, spec.in_key, train, seed=seed)
+        what = f"{spec.reference_model} on step-0 {spec.in_key}, one classifier across the training tasks"
     else:
         predict = fit_first_step_reference(spec.reference_model, spec.in_key, train, seed=seed, folds=folds)
         what = f"{spec.reference_model} on step-0 {spec.in_key}, one classifier per task ({folds} folds)"

@@ -13,7 +13,8 @@ Families:
   :class:`~torchrl_tdqc.modules.StaticSuccessScorer` (isotonic map fitted on training steps);
 - ``"reference"``: yardsticks, not monitors (:mod:`torchrl_tdqc.reference`): the first-step
   reference, a per-task scikit-learn classifier on step 0's inputs (how much within-task signal
-  there is), and the task-rate reference, a line across the seen tasks from the early token
+  there is), its pooled form, one classifier across the seen tasks (how much of it carries over
+  to a task without labels), and the task-rate reference, a line across the seen tasks from the early token
   entropy to the task's rate (how well an unseen task's level can be guessed);
 - ``"learned"``: a predictor trained on the training episodes, with a loss described by
   ``estimator`` (``"td0"``: TDQC, ``"td1"``: Monte-Carlo, the BCE baselines,
@@ -43,6 +44,7 @@ __all__ = [
     "METHODS",
     "REFERENCE_GROUP",
     "TASK_RATE_GROUP",
+    "POOLED_REFERENCE_GROUP",
     "MAIN_METHODS",
     "ABLATION_METHODS",
     "SELECTION_METRICS",
@@ -69,6 +71,9 @@ class MethodSpec:
         static_kind: the static score (one of ``torchrl_tdqc.modules.STATIC_SCORES``).
         reference_model: the first-step reference's classifier (``"logistic"`` or ``"forest"``), or
             ``"task_rate"`` (the task-rate reference).
+        reference_pooled: a first-step reference fitted once across the training tasks and applied
+            to every task, instead of one classifier per task
+            (:func:`~torchrl_tdqc.reference.fit_pooled_first_step_reference`).
         loss: ``"tdqc"`` (:class:`~torchrl_tdqc.objectives.TDQCLoss`) or ``"safe_cumulative"``.
         estimator: ``"td0"``, ``"td1"`` or ``"td_lambda"`` (TDQC loss only).
         loss_function: ``"l2"`` or ``"bce"`` (TDQC loss only).
@@ -110,6 +115,7 @@ class MethodSpec:
     predictor: Literal["gru", "lstm", "mlp"] | None = None
     static_kind: str | None = None
     reference_model: str | None = None
+    reference_pooled: bool = False
     loss: Literal["tdqc", "safe_cumulative"] | None = None
     estimator: Literal["td0", "td1", "td_lambda"] | None = None
     loss_function: Literal["l2", "bce"] | None = None
@@ -128,6 +134,9 @@ class MethodSpec:
     level_folds: int | None = None
 
     def __post_init__(self) -> None:
+        if self.reference_pooled and (self.family != "reference" or self.reference_model == "task_rate"):
+            raise ValueError(f"MethodSpec {self.name!r}: reference_pooled needs a first-step reference "
+                             "(family 'reference' with a classifier as reference_model)")
         if self.online_level_std is not None and not self.level_anchor:
             raise ValueError(f"MethodSpec {self.name!r}: online_level_std needs level_anchor=True (its prior centre)")
         if self.level_folds is not None and (self.online_level_std is None or self.level_folds < 2):
@@ -164,6 +173,8 @@ _STATIC = "Static Predictors"
 REFERENCE_GROUP = "Reference (per task, first step only)"
 #: The table group of the task-rate reference (never bold either).
 TASK_RATE_GROUP = "Reference (task level, across seen tasks)"
+#: The table group of the pooled first-step references (never bold either).
+POOLED_REFERENCE_GROUP = "Reference (across seen tasks, first step only)"
 _WHITE = "Learned Predictors (white box)"
 _BLACK = "Learned predictors (black box)"
 _ABLATION = "Ablations of RNN-TDQC (black box)"
@@ -176,6 +187,11 @@ def _static(name: str, display: str) -> MethodSpec:
 def _reference(name: str, display: str, in_key: str, model: str, group: str = REFERENCE_GROUP) -> MethodSpec:
     return MethodSpec(name=name, display=display, family="reference", group=group, in_key=in_key,
                       reference_model=model)
+
+
+def _pooled_reference(name: str, display: str, in_key: str, model: str) -> MethodSpec:
+    return MethodSpec(name=name, display=display, family="reference", group=POOLED_REFERENCE_GROUP, in_key=in_key,
+                      reference_model=model, reference_pooled=True)
 
 
 def _safe_rnn(name: str, display: str, **kwargs) -> MethodSpec:
@@ -210,6 +226,12 @@ _ALL: tuple[MethodSpec, ...] = (
     # ones, the yardsticks of what each kind of input holds of a task's outcomes at step 0
     _reference("first_step_forest_tokens", "Step-0 token probabilities, random forest", "token_probs", "forest"),
     _reference("first_step_forest_features", "Step-0 features, random forest", "features", "forest"),
+    # opt-in too: the same forests fitted once across the seen tasks, which read no label of an unseen
+    # task, so their unseen rows are what step 0 carries over to a task nobody labelled
+    _pooled_reference("first_step_pooled_forest_tokens", "Step-0 token probabilities, one forest across seen tasks",
+                      "token_probs", "forest"),
+    _pooled_reference("first_step_pooled_forest_features", "Step-0 features, one forest across seen tasks",
+                      "features", "forest"),
     # the mean token entropy over the first 10 steps: of {top-1 probability, entropy} x {step 0, first 10
     # steps}, the smallest level error leaving each of tuning seed 0's seen tasks out in turn (mt10_graded
     # train episodes, RMS 0.22 against 0.23-0.26)

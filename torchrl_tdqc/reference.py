@@ -28,6 +28,13 @@ Unstratified folds need no such case: a fold whose fit part holds one outcome pr
 task with a single evaluated episode, with nothing else to fit on, gets its own outcome). The
 prediction is held over the whole episode: ``[B, T]`` P(success) equal to the step-0 prediction.
 
+The pooled first-step reference (:func:`fit_pooled_first_step_reference`) is the same classifier
+fitted once across every training task's episodes and applied unchanged to every task: it reads no
+label but the training episodes', so on an unseen task it is what a step-0 classifier carries over
+from the seen tasks, the yardstick a monitor can actually be held to there. Where the per-task
+reference is high on unseen tasks and the pooled one near chance, the step-0 signal is there but
+is each task's own (which initial states fail differs from task to task).
+
 The task-rate reference (:func:`fit_task_rate_reference`) is the other yardstick: how well a
 task's *level* can be guessed when no episode of it was labelled. It outputs a constant per
 task: a seen task's training rate, and for a task without training episodes the rate a straight
@@ -58,6 +65,7 @@ __all__ = [
     "make_classifier",
     "first_step_inputs",
     "fit_first_step_reference",
+    "fit_pooled_first_step_reference",
     "early_signal_mean",
     "fit_task_rate_reference",
 ]
@@ -175,6 +183,48 @@ def fit_first_step_reference(
                 prob[rows] = fitted[int(k)](x[rows])
             else:
                 prob[rows] = _cross_validated(model, seed, x[rows], y[rows], folds)
+        return np.repeat(prob[:, None], padded.batch_size[1], axis=1)
+
+    return predict
+
+
+def fit_pooled_first_step_reference(
+    model: str, in_key: str, train: TensorDictBase, *, seed: int
+) -> Callable[[TensorDictBase], np.ndarray]:
+    """Fits one classifier across all training tasks; returns ``padded -> [B, T] P(success)``.
+
+    The classifier reads step 0's ``in_key`` (no task id) of every training episode and predicts
+    every evaluated episode from its own step 0 alone, whatever its task or suite: the evaluated
+    episodes' labels are never read (training on one outcome only gives that outcome's rate).
+
+    Args:
+        model: ``"logistic"`` or ``"forest"`` (:func:`make_classifier`).
+        in_key: the per-step input read at step 0 (``"features"``, ``"token_probs"``, ``"observation"``).
+        train: ``[B, T]`` padded training episodes.
+
+    Keyword Args:
+        seed: seeds the forest.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> x = torch.randn(40, 3, 2); y = (x[:, 0, 0] > 0).float()
+        >>> task = torch.arange(40)[:, None].expand(40, 3) % 4     # one rule shared by 4 tasks
+        >>> td = TensorDict({"features": x, "success": y[:, None].expand(40, 3), "task_id": task}, [40, 3])
+        >>> seen = task[:, 0] < 3
+        >>> predict = fit_pooled_first_step_reference("logistic", "features", td[seen], seed=0)
+        >>> prob = predict(td[~seen])                                 # task 3: no training episode
+        >>> prob.shape, bool(((prob[:, 0] > 0.5) == (y[~seen].numpy() > 0)).mean() >= 0.8)
+        ((10, 3), True)
+    """
+    if model not in REFERENCE_MODELS:
+        raise ValueError(f"reference model {model!r}; expected one of {REFERENCE_MODELS}")
+    y_train, _ = _labels_tasks(train)
+    fitted = _fit(model, seed, first_step_inputs(train, in_key), y_train)
+
+    def predict(padded: TensorDictBase, *, other_suite: bool = False) -> np.ndarray:
+        # other_suite changes nothing: no task's own fit or labels are used
+        prob = fitted(first_step_inputs(padded, in_key))
         return np.repeat(prob[:, None], padded.batch_size[1], axis=1)
 
     return predict
