@@ -233,6 +233,21 @@ def test_the_reference_folds_reach_every_job_and_cut_only_the_tasks_without_trai
     assert runs["unstratified"].splits["unseen"]["brier_stop"] == pytest.approx(brier_score_loss(y, prob), abs=1e-12)
 
 
+@pytest.mark.parametrize("base", ["SAFE-MLP-TDQC", "SAFE-RNN-TDQC"])
+def test_a_white_box_online_level_method_keeps_its_networks_ranking_and_moves_its_probabilities(dataset, base):
+    """``SAFE-*-TDQC-online``: the white-box TD network, trained once, read at a level learned online."""
+    online = f"{base}-online"
+    out = run_protocol(resolve_methods([base, online]), dataset, tuning_seeds=[0], eval_seeds=[1], split=SPLIT,
+                       train=TRAIN, evaluation=EVALUATION, grid={"lr": [1e-3, 3e-3]})
+    assert out.hparams[online] == out.hparams[base]
+    assert [r.method for r in out.tune_results].count(online) == 0  # not tuned: it reuses the base's choice
+    runs = {r.method: r.splits for r in out.eval_results}
+    for name in ("val_seen", "unseen"):
+        # a per-task logit shift of the same network keeps every task's ranking
+        assert runs[online][name]["roc_auc_task_mean_at_time"] == runs[base][name]["roc_auc_task_mean_at_time"]
+        assert runs[online][name]["brier_stop"] != runs[base][name]["brier_stop"]
+
+
 def test_the_pooled_reference_job_is_one_forest_fitted_on_the_seeds_training_episodes(dataset):
     """The pooled first-step reference through ``run_protocol``, against a forest fitted here."""
     from torchrl_tdqc.data import to_padded_episodes

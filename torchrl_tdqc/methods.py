@@ -178,6 +178,7 @@ POOLED_REFERENCE_GROUP = "Reference (across seen tasks, first step only)"
 _WHITE = "Learned Predictors (white box)"
 _BLACK = "Learned predictors (black box)"
 _ABLATION = "Ablations of RNN-TDQC (black box)"
+_WHITE_LEVEL = "White-box TD predictors, level learned online"
 
 
 def _static(name: str, display: str) -> MethodSpec:
@@ -194,16 +195,17 @@ def _pooled_reference(name: str, display: str, in_key: str, model: str) -> Metho
                       reference_model=model, reference_pooled=True)
 
 
-def _safe_rnn(name: str, display: str, **kwargs) -> MethodSpec:
+def _safe_rnn(name: str, display: str, group: str = _WHITE, **kwargs) -> MethodSpec:
     # SAFE-LSTM: a linear projection, a 1-layer LSTM, a linear head (SAFE's own architecture).
     return MethodSpec(
-        name=name, display=display, family="learned", group=_WHITE, in_key="features", predictor="lstm",
+        name=name, display=display, family="learned", group=group, in_key="features", predictor="lstm",
         loss="tdqc", projection_layers=1, linear_head=True, **kwargs,
     )
 
 
-def _mlp(name: str, display: str, **kwargs) -> MethodSpec:
-    return MethodSpec(name=name, display=display, family="learned", group=_WHITE, in_key="features", predictor="mlp", **kwargs)
+def _mlp(name: str, display: str, group: str = _WHITE, **kwargs) -> MethodSpec:
+    return MethodSpec(name=name, display=display, family="learned", group=group, in_key="features", predictor="mlp",
+                      **kwargs)
 
 
 def _black(name: str, display: str, group: str = _BLACK, **kwargs) -> MethodSpec:
@@ -242,6 +244,14 @@ _ALL: tuple[MethodSpec, ...] = (
     _mlp("SAFE-MLP", "SAFE-MLP", loss="safe_cumulative", has_brier=False, select_by="roc_auc"),
     _mlp("SAFE-MLP-BCE", "SAFE-MLP-BCE", loss="tdqc", estimator="td1", loss_function="bce"),
     _mlp("SAFE-MLP-TDQC", "SAFE-MLP-TDQC (Ours)", loss="tdqc", estimator="td0", loss_function="l2", twin="SAFE-MLP-BCE"),
+    # opt-in by name: the white-box TD predictors' own networks with RNN-TDQC-online's level learner and prior
+    # (1 logit: for both again the best of 0.5-8 by tuning seed 0's mean val-seen and unseen skill, mt10_graded)
+    _safe_rnn("SAFE-RNN-TDQC-online", "SAFE-RNN-TDQC, level learned online from outcomes", _WHITE_LEVEL,
+              estimator="td0", loss_function="l2", twin="SAFE-RNN", hparams_from="SAFE-RNN-TDQC",
+              network_from="SAFE-RNN-TDQC", level_anchor=True, online_level_std=1.0),
+    _mlp("SAFE-MLP-TDQC-online", "SAFE-MLP-TDQC, level learned online from outcomes", _WHITE_LEVEL, loss="tdqc",
+         estimator="td0", loss_function="l2", twin="SAFE-MLP-BCE", hparams_from="SAFE-MLP-TDQC",
+         network_from="SAFE-MLP-TDQC", level_anchor=True, online_level_std=1.0),
     _black("RNN-BCE", "RNN-BCE", estimator="td1", loss_function="bce"),
     _black("RNN-TDQC", "RNN-TDQC (Ours)", estimator="td0", loss_function="l2", twin="RNN-BCE"),
     # RNN-TDQC's own network (its job seed and hyperparameters), each task's level set by what is known

@@ -39,6 +39,9 @@ methods:
 # episodes played before (as a monitor deployed on the task sees them come in): named here too.
 # RNN-TDQC-crossfit fits each task's level on its other folds' outcomes instead (a diagnostic: it reads
 # the unseen tasks' labels, as the first-step reference does): what the reading is worth at a level from ~40 labels.
+# SAFE-RNN-TDQC-online and SAFE-MLP-TDQC-online read the white-box TD networks with RNN-TDQC-online's level.
+# More references by name: first_step_forest_tokens / _features (per task), first_step_pooled_forest_tokens /
+# _features (one forest across the seen tasks); experiment=first_step_references runs them all.
 
 seeds:
   tuning: [0]           # hyperparameter selection only (the paper: 2)
