@@ -111,9 +111,11 @@ def test_the_first_step_reference_cross_validates_another_suites_tasks():
 
 
 def _one_task(x, y, task=0):
+    """Episodes ``x`` with outcomes ``y``, of task ``task`` (one id, or one per episode)."""
     n, steps = x.shape[:2]
+    task_id = torch.as_tensor(task, dtype=torch.int64).expand(n)
     return TensorDict({"features": x, "success": torch.as_tensor(y, dtype=torch.float32)[:, None].expand(n, steps),
-                       "task_id": torch.full((n, steps), task, dtype=torch.int64)}, [n, steps])
+                       "task_id": task_id[:, None].expand(n, steps).clone()}, [n, steps])
 
 
 # a training set of another task (id 1): task 0 has no training episodes, so it is cross-validated
@@ -172,9 +174,7 @@ def _tasks(x, rule_sign, tasks):
     """Episodes of ``tasks`` (ids), task ``k``'s outcome the sign of ``rule_sign[k] * x[:, 0, 0]``."""
     task = torch.as_tensor(tasks)
     y = ((torch.as_tensor(rule_sign, dtype=torch.float32)[task] * x[:, 0, 0]) > 0).numpy().astype(int)
-    n, steps = x.shape[:2]
-    return TensorDict({"features": x, "success": torch.as_tensor(y, dtype=torch.float32)[:, None].expand(n, steps),
-                       "task_id": task[:, None].expand(n, steps).clone()}, [n, steps]), y
+    return _one_task(x, y, task), y
 
 
 def test_the_pooled_reference_is_one_sklearn_classifier_across_the_training_tasks():

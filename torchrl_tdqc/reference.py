@@ -89,13 +89,22 @@ def reference_folds(folds: str | None = None) -> str:
     return folds
 
 
+def _check_model(model: str) -> None:
+    if model not in REFERENCE_MODELS:
+        raise ValueError(f"reference model {model!r}; expected one of {REFERENCE_MODELS}")
+
+
+def _held_over_episode(prob: np.ndarray, padded: TensorDictBase) -> np.ndarray:
+    """``[B]`` predictions as ``[B, T]``: every step of an episode gets the episode's value."""
+    return np.repeat(prob[:, None], padded.batch_size[1], axis=1)
+
+
 def make_classifier(model: str, seed: int):
     """A fresh scikit-learn classifier: standardised L2 logistic regression, or a random forest."""
+    _check_model(model)
     if model == "logistic":
         return make_pipeline(StandardScaler(), LogisticRegression(C=1.0, max_iter=2000))
-    if model == "forest":
-        return RandomForestClassifier(n_estimators=200, min_samples_leaf=2, random_state=seed, n_jobs=1)
-    raise ValueError(f"reference model {model!r}; expected one of {REFERENCE_MODELS}")
+    return RandomForestClassifier(n_estimators=200, min_samples_leaf=2, random_state=seed, n_jobs=1)
 
 
 def first_step_inputs(padded: TensorDictBase, in_key: str) -> np.ndarray:
@@ -166,8 +175,7 @@ def fit_first_step_reference(
         >>> prob.shape, bool(((prob[:, 0] > 0.5) == (y[30:].numpy() > 0)).mean() >= 0.8)
         ((10, 3), True)
     """
-    if model not in REFERENCE_MODELS:
-        raise ValueError(f"reference model {model!r}; expected one of {REFERENCE_MODELS}")
+    _check_model(model)
     folds = reference_folds(folds)
     x_train = first_step_inputs(train, in_key)
     y_train, t_train = _labels_tasks(train)
@@ -183,7 +191,7 @@ def fit_first_step_reference(
                 prob[rows] = fitted[int(k)](x[rows])
             else:
                 prob[rows] = _cross_validated(model, seed, x[rows], y[rows], folds)
-        return np.repeat(prob[:, None], padded.batch_size[1], axis=1)
+        return _held_over_episode(prob, padded)
 
     return predict
 
@@ -217,15 +225,14 @@ def fit_pooled_first_step_reference(
         >>> prob.shape, bool(((prob[:, 0] > 0.5) == (y[~seen].numpy() > 0)).mean() >= 0.8)
         ((10, 3), True)
     """
-    if model not in REFERENCE_MODELS:
-        raise ValueError(f"reference model {model!r}; expected one of {REFERENCE_MODELS}")
+    _check_model(model)
     y_train, _ = _labels_tasks(train)
     fitted = _fit(model, seed, first_step_inputs(train, in_key), y_train)
 
     def predict(padded: TensorDictBase, *, other_suite: bool = False) -> np.ndarray:
         # other_suite changes nothing: no task's own fit or labels are used
         prob = fitted(first_step_inputs(padded, in_key))
-        return np.repeat(prob[:, None], padded.batch_size[1], axis=1)
+        return _held_over_episode(prob, padded)
 
     return predict
 
@@ -297,6 +304,6 @@ def fit_task_rate_reference(
             rows = task_ids == k
             guess = float(np.clip(slope * values[rows].mean() + intercept, 0.0, 1.0))
             prob[rows] = rates[int(k)] if int(k) in rates and not other_suite else guess
-        return np.repeat(prob[:, None], padded.batch_size[1], axis=1)
+        return _held_over_episode(prob, padded)
 
     return predict

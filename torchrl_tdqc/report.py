@@ -21,7 +21,7 @@ import torch
 
 from torchrl_tdqc.evaluation import CONVENTIONS, within_task_metric
 from torchrl_tdqc.jobs import JobResult
-from torchrl_tdqc.methods import METHODS, POOLED_REFERENCE_GROUP, REFERENCE_GROUP, TASK_RATE_GROUP, MethodSpec
+from torchrl_tdqc.methods import METHODS, MethodSpec
 from torchrl_tdqc.stats import paired_wilcoxon, spearman
 
 __all__ = [
@@ -42,7 +42,7 @@ __all__ = [
 ]
 
 # Rows that are never bold: the baseline and the references are yardsticks, not monitors.
-_NOT_RANKED = ("Baseline", REFERENCE_GROUP, TASK_RATE_GROUP, POOLED_REFERENCE_GROUP)
+_NOT_RANKED = tuple(dict.fromkeys(s.group for s in METHODS.values() if s.family in ("constant", "reference")))
 
 #: What each within-task readout reads, for the tables' titles.
 READOUT_WORDS = {
