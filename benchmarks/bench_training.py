@@ -28,6 +28,7 @@ failures run the full 500 steps, as MetaWorld rollouts do. Measured in one run:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 
 import torch
@@ -35,7 +36,8 @@ from torchrl.objectives import HardUpdate
 
 from torchrl_tdqc.data import episode_index, to_padded_episodes
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
-from torchrl_tdqc.modules import RecurrentSuccessPredictor
+from torchrl_tdqc.modules import BPTTGRU, RecurrentSuccessPredictor
+from torchrl_tdqc.modules import gru as gru_module
 from torchrl_tdqc.objectives import TDQCLoss
 from torchrl_tdqc.training import predict_padded
 
@@ -98,10 +100,28 @@ def _bce_steps_per_s(padded, args, *, through_estimator: bool) -> float:
         tdqc._is_monte_carlo = detect
 
 
-def _td0_train(padded, args, *, torch_gru: bool = False) -> tuple[RecurrentSuccessPredictor, float, int]:
+@contextlib.contextmanager
+def _python_loops():
+    """``BPTTGRU`` with its time loops run by the Python interpreter instead of TorchScript's."""
+    compiled = dict(gru_module._LOOPS)
+    gru_module._LOOPS.update(forward=gru_module._forward_steps, backward=gru_module._backward_steps)
+    try:
+        yield
+    finally:
+        gru_module._LOOPS.clear()
+        gru_module._LOOPS.update(compiled)
+
+
+def _td0_train(
+    padded, args, *, torch_gru: bool = False, python_loops: bool = False
+) -> tuple[RecurrentSuccessPredictor, float, int]:
     """TD(0) training (online net, target net, HardUpdate, AdamW) of a predictor seeded with
-    ``args.seed``; its GRU is the library's ``BPTTGRU``, or ``torch.nn.GRU`` with the same weights
-    (``torch_gru``). Returns the trained predictor, seconds and real steps trained on."""
+    ``args.seed``; its GRU is the library's ``BPTTGRU`` (its loops under TorchScript, or in
+    Python: ``python_loops``), or ``torch.nn.GRU`` with the same weights (``torch_gru``).
+    Returns the trained predictor, seconds and real steps trained on."""
+    if python_loops:
+        with _python_loops():
+            return _td0_train(padded, args, torch_gru=torch_gru)
     torch.manual_seed(args.seed)
     net = RecurrentSuccessPredictor(args.in_key, tuple(padded.get(args.in_key).shape[2:]), hidden_size=args.hidden)
     if torch_gru:
@@ -118,13 +138,21 @@ def _td0_train(padded, args, *, torch_gru: bool = False) -> tuple[RecurrentSucce
 
 def gru_bench(padded, args, net: RecurrentSuccessPredictor, seconds: float) -> None:
     """The TD(0) training measured in ``main`` (``net``, ``seconds``: BPTTGRU) against the same
-    training with torch.nn.GRU from the same initial weights, in one run."""
+    training with torch.nn.GRU, and with BPTTGRU's loops in Python, from the same initial weights, in one run."""
+    ours_state = net.state_dict()
+
+    def same_as_ours(other: RecurrentSuccessPredictor) -> str:
+        state = other.state_dict()
+        same = ours_state.keys() == state.keys() and all(torch.equal(ours_state[k], state[k]) for k in ours_state)
+        return "equal bit for bit" if same else "DIFFERENT"
+
     plain_net, plain_seconds, _ = _td0_train(padded, args, torch_gru=True)
-    ours_state, plain_state = net.state_dict(), plain_net.state_dict()
-    same = ours_state.keys() == plain_state.keys() and all(torch.equal(ours_state[k], plain_state[k]) for k in ours_state)
-    ours, plain = args.train_steps / seconds, args.train_steps / plain_seconds
+    python_net, python_seconds, _ = _td0_train(padded, args, python_loops=True)
+    ours, plain, python = (args.train_steps / s for s in (seconds, plain_seconds, python_seconds))
     print(f"training, TD(0), the predictor's GRU: {ours:.2f} gradient steps/s with BPTTGRU, {plain:.2f} with "
-          f"torch.nn.GRU: {ours / plain:.2f}x; trained weights {'equal bit for bit' if same else 'DIFFERENT'}")
+          f"torch.nn.GRU: {ours / plain:.2f}x; trained weights {same_as_ours(plain_net)}")
+    print(f"training, TD(0), BPTTGRU's time loops under TorchScript / in Python: {ours:.2f} / {python:.2f} "
+          f"gradient steps/s, {ours / python:.2f}x; trained weights {same_as_ours(python_net)}")
 
 
 def monte_carlo_bench(padded, args) -> None:
@@ -161,6 +189,10 @@ def main() -> None:
           f"{time.perf_counter() - start:.1f} s; hidden {args.hidden}, in_key {args.in_key!r}, threads {args.threads}, "
           f"seed {args.seed}")
 
+    # TorchScript compiles and profiles BPTTGRU's loops on their first calls: not timed
+    warm = BPTTGRU(4, args.hidden, batch_first=True)
+    for _ in range(3):
+        warm(torch.randn(2, 3, 4, requires_grad=True))[0].sum().backward()
     net, train_time, real_steps = _td0_train(padded, args)
     lengths = padded["mask"].sum(-1)
     print(f"training: {args.train_steps / train_time:.2f} gradient steps/s ({args.batch} episodes each), "

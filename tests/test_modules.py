@@ -104,14 +104,37 @@ def test_bptt_gru_equals_torch_gru_bit_for_bit(batch, steps, in_size, hidden, dt
     x, h0 = torch.randn(*shape, in_size, dtype=dtype), 0.5 * torch.randn(1, batch, hidden, dtype=dtype)
     w_out, w_last = torch.randn(*shape, hidden, dtype=dtype), torch.randn(1, batch, hidden, dtype=dtype)
     results = []
-    for gru in (ref, ours):
+    # ours three times: TorchScript runs its loops' first calls unoptimised and then optimised
+    for gru in (ref, ours, ours, ours):
+        gru.zero_grad(set_to_none=True)
         xx, hh = x.clone().requires_grad_(True), h0.clone().requires_grad_(h0_grad)
         out, last = gru(xx, hh)
         ((out * w_out).sum() + ((last * w_last).sum() if use_last else 0)).backward()
         grads = [xx.grad, *(p.grad for p in gru.parameters())] + ([hh.grad] if h0_grad else [])
         results.append([out.detach(), last.detach(), *grads])
-    for a, b in zip(*results):
-        assert a.dtype == b.dtype and torch.equal(a, b)
+    for run in results[1:]:
+        for a, b in zip(results[0], run):
+            assert a.dtype == b.dtype and torch.equal(a, b)
+
+
+def test_bptt_gru_loops_are_compiled_and_their_python_fallback_gives_the_same_numbers():
+    from torchrl_tdqc.modules import gru as gru_module
+
+    forward, backward = gru_module._loop("forward"), gru_module._loop("backward")
+    assert isinstance(forward, torch.jit.ScriptFunction) and isinstance(backward, torch.jit.ScriptFunction)
+    torch.manual_seed(0)
+    steps, batch, hidden = 9, 3, 5
+    gates, h0 = torch.randn(steps, batch, 3 * hidden), torch.randn(batch, hidden)
+    weight, bias = torch.randn(3 * hidden, hidden), torch.randn(3 * hidden)
+    grad_out, grad_last = torch.randn(steps, batch, hidden), torch.randn(1, batch, hidden)
+    with torch.no_grad():
+        for _ in range(3):  # unoptimised, then optimised TorchScript runs
+            out, saved = forward(gates, h0, weight, bias)
+            ref_out, ref_saved = gru_module._forward_steps(gates, h0, weight, bias)
+            assert torch.equal(out, ref_out) and all(torch.equal(a, b) for a, b in zip(saved, ref_saved))
+            for grads in ((grad_out, grad_last), (grad_out, None), (None, grad_last)):
+                ours, ref = backward(saved, weight, *grads), gru_module._backward_steps(saved, weight, *grads)
+                assert all(torch.equal(a, b) for a, b in zip(ours, ref))
 
 
 def _graph_nodes(tensor: torch.Tensor) -> set[str]:
