@@ -121,14 +121,24 @@ def test_bptt_gru_loops_are_compiled_and_their_python_fallback_gives_the_same_nu
     from torchrl_tdqc.modules import gru as gru_module
 
     forward, backward = gru_module._loop("forward"), gru_module._loop("backward")
-    assert isinstance(forward, torch.jit.ScriptFunction) and isinstance(backward, torch.jit.ScriptFunction)
+    for loop in (forward, backward):
+        assert isinstance(loop.scripted, torch.jit.ScriptFunction)
     torch.manual_seed(0)
     steps, batch, hidden = 9, 3, 5
     gates, h0 = torch.randn(steps, batch, 3 * hidden), torch.randn(batch, hidden)
     weight, bias = torch.randn(3 * hidden, hidden), torch.randn(3 * hidden)
     grad_out, grad_last = torch.randn(steps, batch, hidden), torch.randn(1, batch, hidden)
+    fuse_on_cpu = torch._C._jit_can_fuse_on_cpu()
+    torch._C._jit_override_can_fuse_on_cpu(True)  # a user's fuser setting must not change the numbers
+    try:
+        _compare_loops(gru_module, forward, backward, gates, h0, weight, bias, grad_out, grad_last)
+    finally:
+        torch._C._jit_override_can_fuse_on_cpu(fuse_on_cpu)
+
+
+def _compare_loops(gru_module, forward, backward, gates, h0, weight, bias, grad_out, grad_last):
     with torch.no_grad():
-        for _ in range(3):  # unoptimised, then optimised TorchScript runs
+        for _ in range(3):  # a profiling executor would optimise from the second call on
             out, saved = forward(gates, h0, weight, bias)
             ref_out, ref_saved = gru_module._forward_steps(gates, h0, weight, bias)
             assert torch.equal(out, ref_out) and all(torch.equal(a, b) for a, b in zip(saved, ref_saved))

@@ -18,15 +18,17 @@ def _forward_steps(
     hidden = h0
     outputs: List[torch.Tensor] = []
     saved: List[torch.Tensor] = []
-    for step_gates in input_gates.unbind(0):
+    # every step's three input-gate chunks as views, cut once rather than once a step
+    ig = input_gates.unsafe_chunk(3, 2)
+    ig_r, ig_z, ig_n = ig[0].unbind(0), ig[1].unbind(0), ig[2].unbind(0)
+    for t in range(len(ig_r)):
         # at::native GRUCell, pre-computed input gates: the same ops in the same order
-        ig = step_gates.unsafe_chunk(3, 1)
         hidden_gates = F.linear(hidden, weight_hh, bias_hh)
         hg = hidden_gates.unsafe_chunk(3, 1)
-        reset = hg[0].add_(ig[0]).sigmoid_()
-        update = hg[1].add_(ig[1]).sigmoid_()
+        reset = hg[0].add_(ig_r[t]).sigmoid_()
+        update = hg[1].add_(ig_z[t]).sigmoid_()
         hg_n = hg[2]
-        new = ig[2].add(hg_n * reset).tanh_()
+        new = ig_n[t].add(hg_n * reset).tanh_()
         delta = hidden - new
         next_hidden = delta.mul(update).add_(new)
         saved += [hidden, reset, update, hg_n, new, delta]
@@ -51,6 +53,7 @@ def _backward_steps(
     grad_bias = torch.empty(0)
     from_sub = torch.empty(0)  # the next step's two gradients into this step's hidden state
     from_mm = torch.empty(0)
+    grad_outputs = grad_output.unbind(0) if grad_output is not None else []
     for k in range(steps):
         t = steps - 1 - k
         hidden = saved[6 * t]
@@ -63,8 +66,8 @@ def _backward_steps(
         # h_{t+1}'s hidden-gate matmul; for the last step the final-hidden stack
         grad = torch.empty(0)
         have = False
-        if grad_output is not None:
-            grad = grad_output[t]
+        if len(grad_outputs) > 0:
+            grad = grad_outputs[t]
             have = True
         if k == 0 and grad_last is not None:
             grad = grad + grad_last[0] if have else grad_last[0]
@@ -105,9 +108,18 @@ def _compiled(fn: Callable) -> Callable:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit is deprecated, not gone
-            return torch.jit.script(fn)
+            scripted = torch.jit.script(fn)
     except Exception:  # noqa: BLE001 - a torch without TorchScript: the Python loop, same numbers
         return fn
+
+    def run(*args):
+        # the plain interpreter (as fast here): no optimisation pass, so no fuser (one a user
+        # switched on included) can merge the kernels and round differently
+        with torch.jit.optimized_execution(False):
+            return scripted(*args)
+
+    run.scripted = scripted
+    return run
 
 
 _LOOPS: dict[str, Callable] = {}
