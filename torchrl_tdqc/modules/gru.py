@@ -97,7 +97,9 @@ def _backward_steps(
     grad_resets.reverse()
     grad_updates.reverse()
     grad_news.reverse()
-    grad_input_gates = torch.cat([torch.stack(grad_resets, 0), torch.stack(grad_updates, 0), torch.stack(grad_news, 0)], 2)
+    grad_input_gates = torch.cat(
+        [torch.stack(grad_resets, 0), torch.stack(grad_updates, 0), torch.stack(grad_news, 0)], 2
+    )
     return grad_input_gates, from_sub + from_mm, grad_weight, grad_bias
 
 
