@@ -14,6 +14,9 @@ failures run the full 500 steps, as MetaWorld rollouts do. Measured in one run:
   time step) against :class:`~torchrl_tdqc.modules.BPTTGRU` (the library's, a hand-written
   backward through time), from the same initial weights: gradient steps/s, the ratio, and
   whether the trained weights are equal bit for bit;
+- the same again with BPTTGRU's two time loops run by Python instead of TorchScript (the
+  library's fallback where TorchScript is missing): the ratio, and the same bit-for-bit check
+  (TorchScript compiles the loops on their first calls, before anything is timed);
 - training of the BCE baselines' loss (Monte-Carlo target, TD(lambda = 1), no target network):
   the target as ``TDQCLoss`` computes it (no next-value pass, a reverse cumulative sum) against
   the same target through a next-value pass and TorchRL's step-by-step recursion, and the ratio;
