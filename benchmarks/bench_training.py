@@ -107,7 +107,7 @@ def _bce_steps_per_s(padded, args, *, through_estimator: bool) -> float:
 def _python_loops():
     """``BPTTGRU`` with its time loops run by the Python interpreter instead of TorchScript's."""
     compiled = dict(gru_module._LOOPS)
-    gru_module._LOOPS.update(forward=gru_module._forward_steps, backward=gru_module._backward_steps)
+    gru_module._LOOPS.update(gru_module._PYTHON_LOOPS)
     try:
         yield
     finally:

@@ -124,13 +124,14 @@ def _compiled(fn: Callable) -> Callable:
     return run
 
 
-_LOOPS: dict[str, Callable] = {}
+_PYTHON_LOOPS: dict[str, Callable] = {"forward": _forward_steps, "backward": _backward_steps}
+_LOOPS: dict[str, Callable] = {}  # the loops as they run: compiled versions of _PYTHON_LOOPS
 
 
 def _loop(name: str) -> Callable:
     # compiled at first use, not at import: importing the library stays fast
     if name not in _LOOPS:
-        _LOOPS[name] = _compiled(_forward_steps if name == "forward" else _backward_steps)
+        _LOOPS[name] = _compiled(_PYTHON_LOOPS[name])
     return _LOOPS[name]
 
 
