@@ -107,8 +107,18 @@ def train_token_policy(demos: TensorDictBase, config: BCConfig, *, progress: boo
 def _select_demos(config: BCConfig) -> TensorDictBase:
     """The demonstrations of ``config``: the first ``n_k`` demos of each task ``k``."""
     counts = config.task_demo_counts()
+    if config.action_noise == 0:
+        # noise-free demos of a task do not depend on the other tasks' (envs.demos.record_demos):
+        # record each task's first n_k only, the same steps as cutting them from n_max per task
+        return load_demos(config.suite, num_demos=config.num_demos, task_num_demos=counts, action_noise=0.0)
     most = max(counts.values())
     demos = load_demos(config.suite, num_demos=most, action_noise=config.action_noise)
+    return _first_demos(demos, counts, config.suite)
+
+
+def _first_demos(demos: TensorDictBase, counts: dict[str, int], suite: str) -> TensorDictBase:
+    """The first ``counts[task]`` demonstrations of each task of ``demos`` (recorded in task order)."""
+    most = max(counts.values())
     if all(n == most for n in counts.values()):
         return demos
     # demo ids run task by task, in recording order: the rank of a demo within its task
@@ -117,7 +127,7 @@ def _select_demos(config: BCConfig) -> TensorDictBase:
     for k in torch.unique(task_id).tolist():
         first_demo[k] = demo[task_id == k].min()
     rank = demo - first_demo[task_id]
-    limit = torch.tensor([counts[t] for t in suite_tasks(config.suite)], dtype=torch.int64)
+    limit = torch.tensor([counts[t] for t in suite_tasks(suite)], dtype=torch.int64)
     return demos[rank < limit[task_id]]
 
 

@@ -13,7 +13,7 @@ action is both executed and stored.
 from __future__ import annotations
 
 import json
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import gymnasium as gym
 import metaworld  # noqa: F401  (registers the "Meta-World/..." gymnasium ids)
@@ -86,6 +86,7 @@ def record_demos(
     suite: str = "mt10",
     *,
     num_demos: int = 5,
+    task_num_demos: Mapping[str, int] | None = None,
     action_noise: float = 0.0,
     extra_steps: int = 5,
     seed: int = 0,
@@ -93,8 +94,14 @@ def record_demos(
 ) -> TensorDict:
     """Records ``num_demos`` successful expert demonstrations per task of ``suite``.
 
+    A task's demonstrations are its first successful training variations, so without action
+    noise they do not depend on the other tasks or on how many are recorded: the first ``n``
+    of a longer recording are the ``n`` of a shorter one. With action noise one generator
+    runs through the tasks in order, so a task's noise depends on the tasks before it.
+
     Keyword Args:
         num_demos (int): successful demos per task.
+        task_num_demos (mapping, optional): ``{task: n}``: ``n`` demos for these tasks instead.
         action_noise (float): std of Gaussian noise added to the executed action (the
             stored label stays the clean expert action); 0 for none.
         extra_steps (int): steps kept after the first success.
@@ -111,15 +118,21 @@ def record_demos(
     for task in tasks:
         if task not in all_tasks:
             raise ValueError(f"record_demos: unknown task {task!r} for suite {suite!r}; expected one of {list(all_tasks)}")
-    if not isinstance(num_demos, int) or not 1 <= num_demos <= _DEMO_VARIATIONS:
-        raise ValueError(f"record_demos: num_demos={num_demos!r}; expected an int in [1, {_DEMO_VARIATIONS}]")
+    counts = {task: (task_num_demos or {}).get(task, num_demos) for task in tasks}
+    unknown = sorted(set(task_num_demos or {}) - set(all_tasks))
+    if unknown:
+        raise ValueError(f"record_demos: task_num_demos names unknown tasks {unknown} for suite {suite!r}")
+    for task, count in {"num_demos": num_demos, **counts}.items():
+        if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= _DEMO_VARIATIONS:
+            where = "num_demos" if task == "num_demos" else f"task_num_demos[{task!r}]"
+            raise ValueError(f"record_demos: {where}={count!r}; expected an int in [1, {_DEMO_VARIATIONS}]")
     if action_noise < 0:
         raise ValueError(f"record_demos: action_noise={action_noise}; expected >= 0")
     rng = np.random.default_rng(seed)
     demos = []
     for task in tqdm(tasks, desc="expert demos", leave=False):
         demos += _record_task(
-            task, all_tasks.index(task), num_demos, action_noise=action_noise, extra_steps=extra_steps, rng=rng
+            task, all_tasks.index(task), counts[task], action_noise=action_noise, extra_steps=extra_steps, rng=rng
         )
     for i, demo in enumerate(demos):
         demo.set("demo", torch.full(demo.batch_size, i, dtype=torch.int64))
@@ -127,20 +140,32 @@ def record_demos(
 
 
 def load_demos(
-    suite: str = "mt10", *, num_demos: int = 5, action_noise: float = 0.0, extra_steps: int = 5, seed: int = 0
+    suite: str = "mt10",
+    *,
+    num_demos: int = 5,
+    task_num_demos: Mapping[str, int] | None = None,
+    action_noise: float = 0.0,
+    extra_steps: int = 5,
+    seed: int = 0,
 ) -> TensorDict:
     """The cached demonstrations of ``suite`` (recorded with :func:`record_demos` on first use).
+
+    ``task_num_demos`` counts that differ from ``num_demos`` extend the cache name
+    (``-reach20``), as they do :class:`envs.bc.BCConfig`'s.
 
     Examples:
         >>> demos = load_demos("mt10", num_demos=1)  # doctest: +SKIP
         >>> demos["action"].abs().max() <= 1
         tensor(True)
     """
-    name = f"{suite}-n{num_demos}-noise{action_noise:g}-extra{extra_steps}-seed{seed}"
+    per_task = "".join(f"-{t.removesuffix('-v3')}{n}" for t, n in sorted((task_num_demos or {}).items())
+                       if n != num_demos)
+    name = f"{suite}-n{num_demos}{per_task}-noise{action_noise:g}-extra{extra_steps}-seed{seed}"
     path = cache_path("demos", name)
     if not (path / "done.json").is_file():
         announce(f"building expert demonstrations {name} at {path}")
-        demos = record_demos(suite, num_demos=num_demos, action_noise=action_noise, extra_steps=extra_steps, seed=seed)
+        demos = record_demos(suite, num_demos=num_demos, task_num_demos=task_num_demos, action_noise=action_noise,
+                             extra_steps=extra_steps, seed=seed)
         save_tensors(demos, path / "data")
         with atomic_file(path / "done.json") as tmp:
             tmp.write_text(json.dumps({"suite": suite, "num_demos": num_demos, "steps": len(demos)}))

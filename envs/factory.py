@@ -1,8 +1,9 @@
 """TorchRL environments over MetaWorld v3 tasks, one seeded task variation per episode.
 
-The gymnasium side is :class:`MetaWorldSchedule`: it holds one
-``gymnasium.make("Meta-World/MT1", env_name=task)`` per task it needs and, at every
-reset, moves to the next ``(task, variation_seed, episode)`` of its schedule. Its
+The gymnasium side is :class:`MetaWorldSchedule`: it holds one MetaWorld env per task it
+needs (:func:`task_env`: ``gymnasium.make("Meta-World/MT1", env_name=task)`` without the
+benchmark's unused training goals) and, at every reset, moves to the next
+``(task, variation_seed, episode)`` of its schedule. Its
 observation is a dict: ``"observation"`` (39-d), ``"task_onehot"`` (one-hot over the
 suite's tasks), ``"task_id"`` and ``"episode_index"`` (the schedule entry being played),
 so every step written by a collector says which task and episode it belongs to.
@@ -25,7 +26,7 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 import gymnasium as gym
-import metaworld  # noqa: F401  (registers the "Meta-World/..." gymnasium ids)
+import metaworld  # also registers the "Meta-World/..." gymnasium ids
 import numpy as np
 import torch
 from torchrl.data import Unbounded
@@ -51,6 +52,7 @@ __all__ = [
     "sample_variation",
     "variation_seed",
     "suite_of",
+    "task_env",
 ]
 
 #: MetaWorld's own episode cap (``max_path_length``); a longer episode raises inside MetaWorld.
@@ -118,6 +120,32 @@ def sample_variation(raw_env: Any, seed: int) -> Any:
         raw_env._set_task_called = saved_called
     data = dict(rand_vec=rand_vec, env_cls=type(raw_env), partially_observable=False)
     return Task(env_name=raw_env.__class__.__name__, data=pickle.dumps(data))
+
+
+def task_env(task: str, *, terminate_on_success: bool = True, max_steps: int = MAX_STEPS) -> gym.Env:
+    """``gymnasium.make("Meta-World/MT1", env_name=task, seed=0, ...)`` without MT1's 50 training goals.
+
+    MetaWorld's ``MT1`` benchmark, which ``gymnasium.make`` builds first, draws its 50 training
+    variations by resetting a second copy of the env 52 times: about 0.7 s per task, 7 s for a
+    collection worker that holds the ten mt10 tasks. A :class:`MetaWorldSchedule` never plays
+    them (it sets its own variation before every episode), so this builds the env with the
+    same MetaWorld builder, seed and wrappers as ``gymnasium.make`` (an outer ``TimeLimit`` of
+    ``max_steps`` over ``OrderEnforcing`` over MetaWorld's stack), with an empty task list:
+    the same episodes for the same variations and actions (``tests/test_envs.py`` checks both).
+    Where this MetaWorld has no such builder, it is ``gymnasium.make`` itself.
+
+    Examples:
+        >>> env = task_env("reach-v3", max_steps=20)
+        >>> type(env).__name__, env.get_wrapper_attr("tasks")
+        ('TimeLimit', [])
+    """
+    build = getattr(metaworld, "_init_each_env", None)
+    env_cls = getattr(metaworld, "ALL_V3_ENVIRONMENTS", {}).get(task)
+    if build is None or env_cls is None:
+        return gym.make("Meta-World/MT1", env_name=task, seed=0, terminate_on_success=terminate_on_success,
+                        max_episode_steps=max_steps, disable_env_checker=True)
+    env = build(env_cls=env_cls, tasks=[], seed=0, terminate_on_success=terminate_on_success, num_tasks=1)
+    return gym.wrappers.TimeLimit(gym.wrappers.OrderEnforcing(env), max_steps)
 
 
 class ScheduleCursor:
@@ -228,14 +256,7 @@ class MetaWorldSchedule(gym.Env):
         self.max_steps = int(max_steps)
         self.envs: dict[str, gym.Env] = {}
         for task in dict.fromkeys(spec.task for spec in self.schedule):
-            env = gym.make(
-                "Meta-World/MT1",
-                env_name=task,
-                seed=0,
-                terminate_on_success=terminate_on_success,
-                max_episode_steps=self.max_steps,
-                disable_env_checker=True,
-            )
+            env = task_env(task, terminate_on_success=terminate_on_success, max_steps=self.max_steps)
             env.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
             self.envs[task] = env
         self.cursor = ScheduleCursor() if cursor is None else cursor

@@ -13,7 +13,7 @@ from torchrl.envs.utils import check_env_specs
 
 from envs.bc import BCConfig, train_token_policy
 from envs.demos import record_demos
-from envs.factory import EpisodeSpec, ScheduleCursor, make_env, make_schedule_env, variation_seed
+from envs.factory import EpisodeSpec, ScheduleCursor, make_env, make_schedule_env, sample_variation, task_env, variation_seed
 from envs.lookahead import Lookahead
 from envs.policy import TokenPolicy, checkpoint_hash, tokenize
 from envs.rollouts import collect_dataset, collect_episodes, episode_plan
@@ -45,6 +45,45 @@ def test_specs(task, suite):
     assert td["task_onehot"].shape == (n,) and td["task_onehot"].sum() == 1
     assert int(td["task_id"]) == int(td["task_onehot"].argmax())
     assert "success" in env.full_observation_spec.keys() or "success" in env.observation_spec.keys()
+
+
+def _wrapper_chain(env) -> list[tuple[str, object]]:
+    chain = []
+    while True:
+        chain.append((type(env).__name__, getattr(env, "_max_episode_steps", None),
+                      vars(env).get("terminate_on_success")))
+        if not hasattr(env, "env"):
+            return chain
+        env = env.env
+
+
+@pytest.mark.parametrize("task,terminate_on_success", [("push-v3", True), ("drawer-close-v3", False)])
+def test_task_env_plays_what_gymnasium_make_plays(task, terminate_on_success):
+    # task_env skips MT1's training goals; the env, its wrappers and its episodes must stay gym.make's
+    import gymnasium as gym
+
+    made = gym.make("Meta-World/MT1", env_name=task, seed=0, terminate_on_success=terminate_on_success,
+                    max_episode_steps=40, disable_env_checker=True)
+    fast = task_env(task, terminate_on_success=terminate_on_success, max_steps=40)
+    assert _wrapper_chain(fast) == _wrapper_chain(made)
+    assert fast.get_wrapper_attr("tasks") == [] and len(made.get_wrapper_attr("tasks")) == 50
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(45, 4))
+    for env in (made, fast):
+        env.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
+    for seed in (3, 11):
+        played = []
+        for env in (made, fast):
+            env.unwrapped.set_task(sample_variation(env.unwrapped, seed))
+            obs, _ = env.reset()
+            steps = [np.concatenate([obs, np.zeros(4)])]
+            for action in actions:
+                obs, reward, terminated, truncated, info = env.step(action)
+                steps.append(np.concatenate([obs, [reward, terminated, truncated, info["success"]]]))
+                if terminated or truncated:
+                    break
+            played.append(np.stack(steps))
+        assert played[0].shape == played[1].shape and played[0].shape[0] <= 41
+        np.testing.assert_array_equal(played[0], played[1])
 
 
 def test_same_seed_same_rollout_and_other_seed_other_variation(policy):
@@ -393,9 +432,22 @@ def test_knobs_are_in_the_cache_keys_and_the_metadata(tmp_path, policy):
 def test_per_task_demo_counts_select_each_tasks_first_demos(monkeypatch):
     import envs.bc as bc
 
-    demos = record_demos("mt10", num_demos=3, tasks=["reach-v3", "push-v3"], extra_steps=1)
-    monkeypatch.setattr(bc, "load_demos", lambda suite, num_demos, action_noise: demos)
-    chosen = bc._select_demos(BCConfig(num_demos=3, task_num_demos={"reach-v3": 1, "push-v3": 2}))
-    reach_first = demos[demos["demo"] == 0]
+    full = record_demos("mt10", num_demos=3, tasks=["reach-v3", "push-v3"], extra_steps=1)
+    counts = {"reach-v3": 1, "push-v3": 2}
+    chosen = bc._first_demos(full, {t: counts.get(t, 3) for t in bc.suite_tasks("mt10")}, "mt10")
     assert sorted(torch.unique(chosen["demo"]).tolist()) == [0, 3, 4]  # reach's first, push's first two
-    assert torch.equal(chosen[chosen["task_id"] == 0]["observation"], reach_first["observation"])
+    assert torch.equal(chosen[chosen["task_id"] == 0]["observation"], full[full["demo"] == 0]["observation"])
+    # noise-free: recording only the demos used gives the very steps cut from the longer recording
+    short = record_demos("mt10", num_demos=3, task_num_demos=counts, tasks=["reach-v3", "push-v3"], extra_steps=1)
+    for key in ("observation", "action", "task_id"):
+        assert torch.equal(short[key], chosen[key])
+    # with action noise the generator runs through the tasks: the longer recording is cut instead
+    asked = []
+    monkeypatch.setattr(bc, "load_demos", lambda suite, **kw: asked.append(kw) or full)
+    noisy = bc._select_demos(BCConfig(num_demos=3, task_num_demos=counts, action_noise=0.1))
+    assert asked == [dict(num_demos=3, action_noise=0.1)] and torch.equal(noisy["observation"], chosen["observation"])
+    bc._select_demos(BCConfig(num_demos=3, task_num_demos=counts))
+    assert asked[-1] == dict(num_demos=3, task_num_demos={**{t: 3 for t in bc.suite_tasks("mt10")}, **counts},
+                             action_noise=0.0)
+    with pytest.raises(ValueError, match=r"task_num_demos\['push-v3'\]=0"):
+        record_demos("mt10", task_num_demos={"push-v3": 0}, tasks=["push-v3"])
