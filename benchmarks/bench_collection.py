@@ -10,11 +10,16 @@
     and (c0) the same without a device (the collector then moves every step's data to the
     env's device and back: two TensorDict copies per step).
 All three use terminate_on_success=False and 500-step episodes, auto-reset, the same task.
+(d) the start-up a collection worker pays for its env: building the mt10 schedule env (ten
+MetaWorld tasks) with ``envs.factory.task_env``, against the same env built through
+``gymnasium.make("Meta-World/MT1")``, whose MT1 benchmark first draws 50 unused training goals
+per task.
 Numbers from one run on this machine (2 shared cores): compare ratios, not absolutes.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 from functools import partial
 
@@ -76,6 +81,26 @@ def collector_steps_per_s(task: str, steps: int, policy, workers: int = 2, devic
     return rate, startup
 
 
+def schedule_env_build_seconds(via_gym_make: bool) -> float:
+    """Seconds to build the mt10 schedule env of a collection (``envs.rollouts.episode_plan``, 50 per task)."""
+    from unittest import mock
+
+    import envs.factory as factory
+    from envs.rollouts import episode_plan
+
+    def gym_make(task, *, terminate_on_success=True, max_steps=factory.MAX_STEPS):
+        return gym.make("Meta-World/MT1", env_name=task, seed=0, terminate_on_success=terminate_on_success,
+                        max_episode_steps=max_steps, disable_env_checker=True)
+
+    plan = episode_plan("mt10", None, 50, seed=0)
+    with mock.patch.object(factory, "task_env", gym_make) if via_gym_make else contextlib.nullcontext():
+        start = time.perf_counter()
+        env = factory.make_schedule_env("mt10", plan)
+        seconds = time.perf_counter() - start
+    env.close()
+    return seconds
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=4000)
@@ -101,6 +126,9 @@ def main() -> None:
         print(f"{name:<44}{rate:>10.0f}{rate / raw:>14.2f}")
     print(f"(c) worker start-up before the first batch: {startup:.1f} s")
     print(f"(c) / (c0), the device setting alone: {multi / multi_cast:.2f}x")
+    fast, made = schedule_env_build_seconds(False), schedule_env_build_seconds(True)
+    print(f"(d) mt10 schedule env build: task_env {fast:.1f} s, through gymnasium.make {made:.1f} s "
+          f"({made / fast:.1f}x)")
 
 
 if __name__ == "__main__":
