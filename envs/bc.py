@@ -10,7 +10,7 @@ from tensordict import TensorDictBase
 from tqdm.auto import trange
 
 from envs.cache import announce, cache_path
-from envs.demos import load_demos
+from envs.demos import demo_counts_suffix, load_demos
 from envs.policy import TokenPolicy, tokenize
 from envs.suites import suite_tasks
 
@@ -50,8 +50,7 @@ class BCConfig:
     def name(self) -> str:
         hidden = "x".join(map(str, self.hidden_sizes))
         # only a non-default per-task count extends the name, so existing caches keep their keys
-        per_task = "".join(f"-{t.removesuffix('-v3')}{n}" for t, n in sorted(self.task_demo_counts().items())
-                           if n != self.num_demos)
+        per_task = demo_counts_suffix(self.task_demo_counts(), self.num_demos)
         return (
             f"{self.suite}-n{self.num_demos}{per_task}-noise{self.action_noise:g}-mlp{hidden}-steps{self.steps}"
             f"-bs{self.batch_size}-lr{self.lr:g}-wd{self.weight_decay:g}-seed{self.seed}"

@@ -27,7 +27,7 @@ from envs.cache import announce, cache_path
 from envs.factory import MAX_STEPS
 from envs.suites import suite_tasks
 
-__all__ = ["record_demos", "load_demos"]
+__all__ = ["record_demos", "load_demos", "demo_counts_suffix"]
 
 _DEMO_VARIATIONS = 50  # MetaWorld's MT1 holds 50 training variations per task
 
@@ -80,6 +80,16 @@ def _record_task(
             f"variations; {num_demos} demos were asked for"
         )
     return demos
+
+
+def demo_counts_suffix(task_num_demos: Mapping[str, int] | None, num_demos: int) -> str:
+    """The cache-name suffix of per-task demonstration counts: the tasks whose count is not ``num_demos``.
+
+    Examples:
+        >>> demo_counts_suffix({"reach-v3": 20, "push-v3": 5}, 5)
+        '-reach20'
+    """
+    return "".join(f"-{t.removesuffix('-v3')}{n}" for t, n in sorted((task_num_demos or {}).items()) if n != num_demos)
 
 
 def record_demos(
@@ -158,9 +168,8 @@ def load_demos(
         >>> demos["action"].abs().max() <= 1
         tensor(True)
     """
-    per_task = "".join(f"-{t.removesuffix('-v3')}{n}" for t, n in sorted((task_num_demos or {}).items())
-                       if n != num_demos)
-    name = f"{suite}-n{num_demos}{per_task}-noise{action_noise:g}-extra{extra_steps}-seed{seed}"
+    name = f"{suite}-n{num_demos}{demo_counts_suffix(task_num_demos, num_demos)}-noise{action_noise:g}" \
+           f"-extra{extra_steps}-seed{seed}"
     path = cache_path("demos", name)
     if not (path / "done.json").is_file():
         announce(f"building expert demonstrations {name} at {path}")
