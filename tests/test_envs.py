@@ -86,6 +86,19 @@ def test_task_env_plays_what_gymnasium_make_plays(task, terminate_on_success):
         np.testing.assert_array_equal(played[0], played[1])
 
 
+def test_task_env_falls_back_to_gymnasium_make_without_metaworlds_builder(monkeypatch):
+    import types
+
+    import metaworld
+
+    import envs.factory as factory
+
+    # a MetaWorld without the builder: task_env is gymnasium.make's env, goals and all
+    monkeypatch.setattr(factory, "metaworld", types.SimpleNamespace(ALL_V3_ENVIRONMENTS=metaworld.ALL_V3_ENVIRONMENTS))
+    env = task_env("reach-v3", max_steps=30)
+    assert len(env.get_wrapper_attr("tasks")) == 50 and env.spec.max_episode_steps == 30
+
+
 def test_same_seed_same_rollout_and_other_seed_other_variation(policy):
     a = _greedy_rollout(make_env("reach-v3", 11, max_steps=25), policy, 25)
     b = _greedy_rollout(make_env("reach-v3", 11, max_steps=25), policy, 25)
