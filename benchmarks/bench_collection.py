@@ -88,12 +88,8 @@ def schedule_env_build_seconds(via_gym_make: bool) -> float:
     import envs.factory as factory
     from envs.rollouts import episode_plan
 
-    def gym_make(task, *, terminate_on_success=True, max_steps=factory.MAX_STEPS):
-        return gym.make("Meta-World/MT1", env_name=task, seed=0, terminate_on_success=terminate_on_success,
-                        max_episode_steps=max_steps, disable_env_checker=True)
-
     plan = episode_plan("mt10", None, 50, seed=0)
-    with mock.patch.object(factory, "task_env", gym_make) if via_gym_make else contextlib.nullcontext():
+    with mock.patch.object(factory, "task_env", factory.mt1_env) if via_gym_make else contextlib.nullcontext():
         start = time.perf_counter()
         env = factory.make_schedule_env("mt10", plan)
         seconds = time.perf_counter() - start

@@ -122,6 +122,12 @@ def sample_variation(raw_env: Any, seed: int) -> Any:
     return Task(env_name=raw_env.__class__.__name__, data=pickle.dumps(data))
 
 
+def mt1_env(task: str, *, terminate_on_success: bool = True, max_steps: int = MAX_STEPS) -> gym.Env:
+    """The env ``gymnasium.make("Meta-World/MT1")`` builds, MT1's 50 training goals included (see :func:`task_env`)."""
+    return gym.make("Meta-World/MT1", env_name=task, seed=0, terminate_on_success=terminate_on_success,
+                    max_episode_steps=max_steps, disable_env_checker=True)
+
+
 def task_env(task: str, *, terminate_on_success: bool = True, max_steps: int = MAX_STEPS) -> gym.Env:
     """``gymnasium.make("Meta-World/MT1", env_name=task, seed=0, ...)`` without MT1's 50 training goals.
 
@@ -142,8 +148,7 @@ def task_env(task: str, *, terminate_on_success: bool = True, max_steps: int = M
     build = getattr(metaworld, "_init_each_env", None)
     env_cls = getattr(metaworld, "ALL_V3_ENVIRONMENTS", {}).get(task)
     if build is None or env_cls is None:
-        return gym.make("Meta-World/MT1", env_name=task, seed=0, terminate_on_success=terminate_on_success,
-                        max_episode_steps=max_steps, disable_env_checker=True)
+        return mt1_env(task, terminate_on_success=terminate_on_success, max_steps=max_steps)
     env = build(env_cls=env_cls, tasks=[], seed=0, terminate_on_success=terminate_on_success, num_tasks=1)
     return gym.wrappers.TimeLimit(gym.wrappers.OrderEnforcing(env), max_steps)
 
