@@ -90,6 +90,13 @@ class TokenPolicy(VLAWrapperBase):
             :class:`~torchrl.modules.vla.VLAWrapperBase`'s (``set_keys``).
         return_logits (bool): write ``("vla_action", "logits")``. Defaults to ``True``
             (the search reads them).
+        batch_invariant (bool): run the network one row at a time, so that every row's outputs
+            are bit for bit the ones it gets alone, whatever shares its batch. A batched
+            matmul rounds differently from a single row's, and a last-bit change can flip a
+            near-tied greedy token and then a whole episode; collections over batched envs
+            set it (:func:`envs.rollouts.collect_episodes`), so that a dataset does not depend
+            on how many envs a worker steps at once. The attribute can be set after
+            construction. Defaults to ``False`` (one batched matmul).
 
     Reads ``"observation"`` ``[..., obs_dim]`` and ``"task_onehot"`` ``[..., num_tasks]``;
     writes ``"action"`` ``[..., action_dim]`` (bin centres), ``("vla_action", "tokens")``
@@ -112,6 +119,10 @@ class TokenPolicy(VLAWrapperBase):
         >>> out["vla_action", "tokens"].shape, out["vla_action", "logits"].shape
         (torch.Size([3, 1, 4]), torch.Size([3, 1, 4, 256]))
         >>> bool((out["token_probs"][..., :-1] >= out["token_probs"][..., 1:]).all())
+        True
+        >>> policy.batch_invariant = True
+        >>> alone = policy(td[1].clone())
+        >>> torch.equal(policy(td.clone())["features"][1], alone["features"])
         True
     """
 
@@ -140,6 +151,7 @@ class TokenPolicy(VLAWrapperBase):
         state_key: NestedKey = "observation",
         task_key: NestedKey = "task_onehot",
         return_logits: bool = True,
+        batch_invariant: bool = False,
     ) -> None:
         if num_tasks < 1 or obs_dim < 1 or action_dim < 1 or num_bins < 2 or not hidden_sizes:
             raise ValueError(
@@ -179,6 +191,7 @@ class TokenPolicy(VLAWrapperBase):
             task_names=list(task_names) if task_names is not None else None,
         )
         self.temperature = float(temperature)
+        self.batch_invariant = bool(batch_invariant)
         self.register_buffer("obs_mean", torch.zeros(obs_dim))
         self.register_buffer("obs_std", torch.ones(obs_dim))
         layers: list[nn.Module] = []
@@ -212,12 +225,20 @@ class TokenPolicy(VLAWrapperBase):
         self.obs_mean.copy_(mean)
         self.obs_std.copy_(std.clamp_min(min_std))
 
+    def _layer(self, layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        if not self.batch_invariant or x.dim() < 2:
+            return layer(x)
+        # each row as a vector: the matrix-vector kernel of an unbatched call (see batch_invariant)
+        rows = [layer(row) for row in x.reshape(-1, x.shape[-1]).unbind(0)]
+        return torch.stack(rows, 0).reshape(*x.shape[:-1], -1)
+
     def _features(self, observation: torch.Tensor, task_onehot: torch.Tensor) -> torch.Tensor:
         obs = (observation.to(self.obs_mean.dtype) - self.obs_mean) / self.obs_std
-        return self.trunk(torch.cat([obs, task_onehot.to(obs.dtype)], -1))
+        return self._layer(self.trunk, torch.cat([obs, task_onehot.to(obs.dtype)], -1))
 
     def _logits(self, features: torch.Tensor) -> torch.Tensor:
-        return self.head(features).unflatten(-1, (self.config["action_dim"], self.config["num_bins"]))
+        logits = self._layer(self.head, features)
+        return logits.unflatten(-1, (self.config["action_dim"], self.config["num_bins"]))
 
     def _td_features(self, td: TensorDictBase) -> torch.Tensor:
         return self._features(td.get(self._tensor_keys.state), td.get(self._tensor_keys.task))
