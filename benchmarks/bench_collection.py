@@ -14,6 +14,10 @@ All three use terminate_on_success=False and 500-step episodes, auto-reset, the 
 MetaWorld tasks) with ``envs.factory.task_env``, against the same env built through
 ``gymnasium.make("Meta-World/MT1")``, whose MT1 benchmark first draws 50 unused training goals
 per task.
+(e) a whole collection as envs.rollouts.collect_episodes runs it (2 workers, a shared
+schedule, mt10, sensor noise 0.01), its worker start-up included, with each worker stepping one
+env against ``envs_per_worker`` envs as one batch (the default, 8): the same episodes bit for bit,
+TorchRL's per-step work shared by the batch.
 Numbers from one run on this machine (2 shared cores): compare ratios, not absolutes.
 """
 from __future__ import annotations
@@ -97,10 +101,24 @@ def schedule_env_build_seconds(via_gym_make: bool) -> float:
     return seconds
 
 
+def collection_seconds(policy, episodes_per_task: int, envs_per_worker: int) -> tuple[float, int]:
+    """Wall seconds and steps of collect_episodes over the mt10 plan's first episodes."""
+    from envs.rollouts import collect_episodes, episode_plan
+
+    plan = episode_plan("mt10", None, episodes_per_task, seed=0)
+    start = time.perf_counter()
+    steps = sum(e.shape[0] for e in collect_episodes(policy, plan, suite="mt10", obs_noise=0.01,
+                                                      envs_per_worker=envs_per_worker, frames_per_batch=1000))
+    return time.perf_counter() - start, steps
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=4000)
     parser.add_argument("--task", default="reach-v3")
+    parser.add_argument("--episodes-per-task", type=int, default=4, help="(e)'s plan: this many episodes of each mt10 task")
+    parser.add_argument("--policy", default=None, help="(e)'s policy checkpoint (default: an untrained TokenPolicy, "
+                        "whose episodes all run 500 steps)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -125,6 +143,14 @@ def main() -> None:
     fast, made = schedule_env_build_seconds(False), schedule_env_build_seconds(True)
     print(f"(d) mt10 schedule env build: task_env {fast:.1f} s, through gymnasium.make {made:.1f} s "
           f"({made / fast:.1f}x)")
+    from envs.rollouts import ENVS_PER_WORKER
+
+    actor = TokenPolicy.from_checkpoint(args.policy) if args.policy else policy
+    one, steps = collection_seconds(actor, args.episodes_per_task, 1)
+    batched, steps_batched = collection_seconds(actor, args.episodes_per_task, ENVS_PER_WORKER)
+    assert steps_batched == steps
+    print(f"(e) collection of {10 * args.episodes_per_task} mt10 episodes ({steps} steps): 1 env per worker {one:.1f} s, "
+          f"{ENVS_PER_WORKER} envs per worker {batched:.1f} s ({one / batched:.2f}x)")
 
 
 if __name__ == "__main__":

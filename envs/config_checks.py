@@ -295,6 +295,13 @@ def check_collect_config(cfg: Mapping[str, Any]) -> None:
     _check_tasks("tasks", str(cfg["suite"]), cfg.get("tasks"))
     for name in ("num_episodes", "max_steps", "num_workers", "frames_per_batch", "shard_size"):
         positive_int(name, cfg[name])
+    if cfg.get("envs_per_worker") is not None:
+        positive_int("envs_per_worker", cfg["envs_per_worker"])
+        if cfg["envs_per_worker"] > 1 and (cfg.get("diversity") or {}).get("share", 0):
+            raise ValueError(
+                f"envs_per_worker={cfg['envs_per_worker']} with diversity.share={cfg['diversity']['share']}: the diverse "
+                "policy acts one env at a time; set envs_per_worker=1 or null"
+            )
     policy = cfg.get("policy") or {}
     if policy.get("suite") is not None and str(policy["suite"]) != str(cfg["suite"]):
         raise ValueError(

@@ -59,6 +59,7 @@ def rollout_dataset(
     seed: int = 0,
     max_steps: int = MAX_STEPS,
     num_workers: int = 2,
+    envs_per_worker: int | None = None,
     frames_per_batch: int = 1000,
     shard_size: int = 10,
     offline: bool = False,
@@ -76,7 +77,8 @@ def rollout_dataset(
     Keyword Args:
         policy_config (BCConfig, optional): the acting policy; defaults to ``BCConfig(suite=suite)``.
         tasks, num_episodes, seed, max_steps: the plan and env (see :func:`envs.rollouts.collect_dataset`).
-        num_workers, frames_per_batch, shard_size: the collector and the resumable shards.
+        num_workers, envs_per_worker, frames_per_batch, shard_size: the collector and the resumable
+            shards (:func:`envs.rollouts.collect_dataset`; not in the cache key: the data do not depend on them).
         offline (bool): never build anything; a missing dataset raises ``FileNotFoundError``.
         diversity (ActionDiversity, optional): play a seeded share of the episodes off the
             greedy policy (:class:`envs.diversity.DiverseTokenPolicy`); the settings and the
@@ -124,6 +126,7 @@ def rollout_dataset(
         seed=seed,
         max_steps=max_steps,
         num_workers=num_workers,
+        envs_per_worker=envs_per_worker,
         frames_per_batch=frames_per_batch,
         shard_size=shard_size,
         policy_hash=checkpoint_hash(checkpoint),

@@ -1,9 +1,9 @@
 """TorchRL environments over MetaWorld v3 tasks, one seeded task variation per episode.
 
-The gymnasium side is :class:`MetaWorldSchedule`: it holds one MetaWorld env per task it
-needs (:func:`task_env`: ``gymnasium.make("Meta-World/MT1", env_name=task)`` without the
-benchmark's unused training goals) and, at every reset, moves to the next
-``(task, variation_seed, episode)`` of its schedule. Its
+The gymnasium side is :class:`MetaWorldSchedule`: at every reset it moves to the next
+``(task, variation_seed, episode)`` of its schedule and plays it on a MetaWorld env of the
+task (:func:`task_env`: ``gymnasium.make("Meta-World/MT1", env_name=task)`` without the
+benchmark's unused training goals) borrowed from a :class:`TaskEnvPool`. Its
 observation is a dict: ``"observation"`` (39-d), ``"task_onehot"`` (one-hot over the
 suite's tasks), ``"task_id"`` and ``"episode_index"`` (the schedule entry being played),
 so every step written by a collector says which task and episode it belongs to.
@@ -23,6 +23,7 @@ import os
 import pickle
 import tempfile
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, Sequence
 
 import gymnasium as gym
@@ -36,6 +37,7 @@ from torchrl.envs import (
     InitTracker,
     StepCounter,
     TransformedEnv,
+    UnsqueezeTransform,
     default_info_dict_reader,
 )
 from torchrl.envs.transforms import SuccessReward
@@ -47,6 +49,7 @@ __all__ = [
     "EpisodeSpec",
     "MetaWorldSchedule",
     "ScheduleCursor",
+    "TaskEnvPool",
     "make_env",
     "make_schedule_env",
     "sample_variation",
@@ -202,6 +205,82 @@ class ScheduleCursor:
                 os.unlink(self.path)
 
 
+class TaskEnvPool:
+    """MetaWorld envs by task (:func:`task_env`), lent to the :class:`MetaWorldSchedule` envs of a process.
+
+    A schedule env borrows an env of its episode's task at every reset and gives it back at
+    its next one. The pool starts with one env per task and builds another only when more
+    episodes of a task are played at once than it holds, so ``n`` schedule envs in one
+    vectorized env (:func:`make_schedule_env` with ``num_envs=n``) need about one env per task,
+    not ``n`` (building one takes about 0.2 s). Which env plays an episode does not matter:
+    every episode starts with ``set_task`` and a reset, which set MetaWorld's whole state.
+
+    Args:
+        tasks (sequence of str): the tasks to hold an env of from the start.
+
+    Keyword Args:
+        terminate_on_success (bool), max_steps (int): :func:`task_env`'s.
+
+    Examples:
+        >>> pool = TaskEnvPool(["reach-v3"], max_steps=20)
+        >>> first = pool.borrow("reach-v3")
+        >>> second = pool.borrow("reach-v3")   # the first is out: a second is built
+        >>> pool.give_back("reach-v3", first)
+        >>> pool.borrow("reach-v3") is first, pool.size("reach-v3")
+        (True, 2)
+        >>> pool.close()
+    """
+
+    def __init__(self, tasks: Sequence[str], *, terminate_on_success: bool = True, max_steps: int = MAX_STEPS) -> None:
+        self.terminate_on_success = bool(terminate_on_success)
+        self.max_steps = int(max_steps)
+        self._free: dict[str, list[gym.Env]] = {}
+        self._built: dict[str, list[gym.Env]] = {}
+        self._bounds: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+        for task in dict.fromkeys(tasks):
+            self.give_back(task, self._build(task))
+
+    def _build(self, task: str) -> gym.Env:
+        env = task_env(task, terminate_on_success=self.terminate_on_success, max_steps=self.max_steps)
+        env.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
+        self._built.setdefault(task, []).append(env)
+        return env
+
+    def borrow(self, task: str) -> gym.Env:
+        """A free env of ``task`` (built if none is free); the caller sets its variation and resets it."""
+        free = self._free.get(task)
+        return free.pop() if free else self._build(task)
+
+    def give_back(self, task: str, env: gym.Env) -> None:
+        """Returns a borrowed env of ``task``."""
+        self._free.setdefault(task, []).append(env)
+
+    def observation_bounds(self, spec: EpisodeSpec) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)`` of the observation space of ``spec.task``'s env once ``spec``'s variation
+        is set and the env reset (MetaWorld's space before that has stale goal bounds); computed
+        once per entry, so the schedule envs sharing the pool reset for it once, not each."""
+        key = (spec.task, spec.variation_seed)
+        if key not in self._bounds:
+            env = self.borrow(spec.task)
+            env.unwrapped.set_task(sample_variation(env.unwrapped, spec.variation_seed))
+            env.reset()
+            space = env.unwrapped.sawyer_observation_space
+            self._bounds[key] = (space.low.copy(), space.high.copy())
+            self.give_back(spec.task, env)
+        return self._bounds[key]
+
+    def size(self, task: str) -> int:
+        """How many envs of ``task`` the pool has built."""
+        return len(self._built.get(task, []))
+
+    def close(self) -> None:
+        """Closes every env the pool built (a second call does nothing)."""
+        for envs in self._built.values():
+            for env in envs:
+                env.close()
+        self._built, self._free = {}, {}
+
+
 class MetaWorldSchedule(gym.Env):
     """A gymnasium env that plays a schedule of seeded MetaWorld task variations.
 
@@ -222,6 +301,8 @@ class MetaWorldSchedule(gym.Env):
         cursor (ScheduleCursor, optional): which entry each reset plays; a shared one splits
             the schedule between the envs of several processes (see :class:`ScheduleCursor`).
             Defaults to a private cursor: the schedule in order.
+        pool (TaskEnvPool, optional): where the MetaWorld envs come from; one pool serves the
+            schedule envs of a vectorized env, and is closed with them. Defaults to a pool of its own.
 
     The noise of an episode is drawn from a generator seeded by its variation seed, so the same
     schedule and actions give the same episodes, noise included.
@@ -240,6 +321,7 @@ class MetaWorldSchedule(gym.Env):
         obs_noise: float = 0.0,
         action_noise: float = 0.0,
         cursor: ScheduleCursor | None = None,
+        pool: TaskEnvPool | None = None,
     ) -> None:
         for name, value in (("obs_noise", obs_noise), ("action_noise", action_noise)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= float(value) < np.inf:
@@ -259,25 +341,19 @@ class MetaWorldSchedule(gym.Env):
                 )
         self.repeat = repeat
         self.max_steps = int(max_steps)
-        self.envs: dict[str, gym.Env] = {}
-        for task in dict.fromkeys(spec.task for spec in self.schedule):
-            env = task_env(task, terminate_on_success=terminate_on_success, max_steps=self.max_steps)
-            env.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
-            self.envs[task] = env
+        tasks = list(dict.fromkeys(spec.task for spec in self.schedule))
+        self._own_pool = pool is None
+        self.pool = TaskEnvPool(tasks, terminate_on_success=terminate_on_success, max_steps=self.max_steps) if pool is None else pool
         self.cursor = ScheduleCursor() if cursor is None else cursor
-        self._spec = self.schedule[0]  # the entry whose variation is set on the current task
+        self._spec = self.schedule[0]  # the entry whose variation is set on the current env
         self.current_task = self.schedule[0].task
         self.current_index = self.schedule[0].episode
-        for task in self.envs:  # every MetaWorld env needs a task before its first reset
-            self._set_variation(next(spec for spec in self.schedule if spec.task == task))
         # Fix 1: the observation space the env reports at construction has stale goal
         # bounds; the one after set_task/reset is right. Union over this schedule's tasks.
-        lows, highs = [], []
-        for env in self.envs.values():
-            env.reset()
-            space = env.unwrapped.sawyer_observation_space
-            lows.append(space.low)
-            highs.append(space.high)
+        bounds = [self.pool.observation_bounds(next(spec for spec in self.schedule if spec.task == task)) for task in tasks]
+        lows, highs = [low for low, _ in bounds], [high for _, high in bounds]
+        # Held from the first reset on; with a pool of its own, from now (as make_env's users expect)
+        self._current: gym.Env | None = self.pool.borrow(self.current_task) if self._own_pool else None
         n = len(self.suite_tasks)
         self.observation_space = gym.spaces.Dict(
             {
@@ -292,10 +368,12 @@ class MetaWorldSchedule(gym.Env):
     @property
     def current(self) -> gym.Env:
         """The gymnasium MetaWorld env of the episode being played."""
-        return self.envs[self.current_task]
+        if self._current is None:
+            raise RuntimeError("MetaWorldSchedule.current: no episode yet (call reset first)")
+        return self._current
 
-    def _set_variation(self, spec: EpisodeSpec) -> None:
-        env = self.envs[spec.task]
+    @staticmethod
+    def _set_variation(env: gym.Env, spec: EpisodeSpec) -> None:
         env.unwrapped.set_task(sample_variation(env.unwrapped, spec.variation_seed))
 
     def _observe(self, obs: np.ndarray) -> dict[str, np.ndarray]:
@@ -321,9 +399,15 @@ class MetaWorldSchedule(gym.Env):
         index = self.cursor.take()
         if index < len(self.schedule):
             self._spec = spec = self.schedule[index]
+            if self._current is not None:
+                self.pool.give_back(self.current_task, self._current)
             self.current_task, self.current_index = spec.task, spec.episode
-            self._set_variation(spec)
+            self._current = self.pool.borrow(spec.task)
+            self._set_variation(self._current, spec)
         else:  # the last variation stays set (MetaWorld freezes it): play it again
+            if self._current is None:  # an env that never played an entry: its schedule's first variation
+                self._current = self.pool.borrow(self.current_task)
+                self._set_variation(self._current, self._spec)
             self.current_index = self._spec.episode if self.repeat else -1
         # the noise stream is the episode's own (seeded by its variation): a replay replays its noise
         self._noise_rng = np.random.default_rng([int(self._spec.variation_seed), 0x6E6F697365])
@@ -340,8 +424,7 @@ class MetaWorldSchedule(gym.Env):
         return self._observe(obs), float(reward), bool(terminated), bool(truncated), info
 
     def close(self) -> None:
-        for env in self.envs.values():
-            env.close()
+        self.pool.close()  # a shared pool's envs too: the envs sharing it close together
 
 
 def make_schedule_env(
@@ -354,42 +437,71 @@ def make_schedule_env(
     obs_noise: float = 0.0,
     action_noise: float = 0.0,
     cursor: ScheduleCursor | None = None,
+    num_envs: int = 1,
 ) -> TransformedEnv:
     """A TorchRL env playing ``schedule`` (see :class:`MetaWorldSchedule`), one episode per reset.
 
     ``obs_noise`` and ``action_noise`` are the deployment noise of :class:`MetaWorldSchedule`;
     ``cursor`` (a shared :class:`ScheduleCursor`) splits the schedule between several envs.
 
+    With ``num_envs > 1`` the env is batched, ``[num_envs]``: a gymnasium ``SyncVectorEnv`` of
+    ``num_envs`` schedule envs in this process, which share the cursor (each reset takes the
+    next entry, so together they play the schedule once) and one :class:`TaskEnvPool`, under
+    one ``GymWrapper`` and one set of transforms. MetaWorld still steps each env in turn; what
+    is shared is TorchRL's per-step work (the wrapper, the transforms, the collector, the
+    policy call), which costs as much as MetaWorld's own step for a single env. The vector
+    env's auto-reset is off, so TorchRL resets each finished env itself (``"_reset"``), as a
+    collector does.
+
     Returns:
         a :class:`~torchrl.envs.TransformedEnv` with entries ``"observation"`` ``[39]`` float32,
-        ``"task_onehot"`` ``[n_tasks]``, ``"task_id"`` ``[]``, ``"episode_index"`` ``[]``,
+        ``"task_onehot"`` ``[n_tasks]``, ``"task_id"`` ``[1]``, ``"episode_index"`` ``[1]``,
         ``"step_count"`` ``[1]``, ``"is_init"`` ``[1]``, ``("next", "success")`` ``[1]`` and
-        ``("next", "reward")`` ``[1]`` = the success flag (``SuccessReward``). With
-        ``terminate_on_success`` the episode ends at its first success, so the reward is 0
-        on every step but the last, where it is the episode's label: the dataset
-        contract's terminal reward.
+        ``("next", "reward")`` ``[1]`` = the success flag (``SuccessReward``), each with a
+        leading ``[num_envs]`` when ``num_envs > 1``. With ``terminate_on_success`` the
+        episode ends at its first success, so the reward is 0 on every step but the last,
+        where it is the episode's label: the dataset contract's terminal reward.
 
     Examples:
         >>> env = make_schedule_env("mt10", [EpisodeSpec("reach-v3", 1, 0), EpisodeSpec("push-v3", 2, 1)],
         ...                         max_steps=5)
         >>> [int(env.rollout(5)["episode_index"][0]) for _ in range(3)]
         [0, 1, -1]
+        >>> batched = make_schedule_env("mt10", [EpisodeSpec("reach-v3", 1, 0), EpisodeSpec("push-v3", 2, 1)],
+        ...                             max_steps=5, num_envs=2)
+        >>> batched.batch_size, batched.reset()["episode_index"].tolist()
+        (torch.Size([2]), [[0], [1]])
     """
     if not isinstance(max_steps, int) or not 1 <= max_steps <= MAX_STEPS:
         raise ValueError(f"make_env: max_steps={max_steps!r}; expected an int in [1, {MAX_STEPS}]")
-    gym_env = MetaWorldSchedule(
-        suite, schedule, terminate_on_success=terminate_on_success, max_steps=max_steps, repeat=repeat,
-        obs_noise=obs_noise, action_noise=action_noise, cursor=cursor,
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"make_schedule_env: num_envs={num_envs!r}; expected a positive int")
+    settings = dict(
+        terminate_on_success=terminate_on_success, max_steps=max_steps, repeat=repeat, obs_noise=obs_noise,
+        action_noise=action_noise,
     )
+    if num_envs == 1:
+        gym_env = MetaWorldSchedule(suite, schedule, cursor=cursor, **settings)
+        success_shape: tuple[int, ...] = (1,)
+    else:
+        cursor = ScheduleCursor() if cursor is None else cursor
+        tasks = [spec.task for spec in schedule]
+        pool = TaskEnvPool(tasks, terminate_on_success=terminate_on_success, max_steps=max_steps)
+        make_one = partial(MetaWorldSchedule, suite, schedule, cursor=cursor, pool=pool, **settings)
+        gym_env = gym.vector.SyncVectorEnv(
+            [make_one] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED
+        )
+        success_shape = (num_envs, 1)
     base = GymWrapper(gym_env, device="cpu")
     base.set_info_dict_reader(
-        default_info_dict_reader(["success"], spec={"success": Unbounded(shape=(1,), dtype=torch.float32)})
+        default_info_dict_reader(["success"], spec={"success": Unbounded(shape=success_shape, dtype=torch.float32)})
     )
-    return TransformedEnv(
-        base,
-        # StepCounter before InitTracker: both write on reset, neither reads the other.
-        DoubleToFloat(in_keys=["observation"]),
-    ).append_transform(SuccessReward(success_key="success", reward_key="reward")).append_transform(
+    env = TransformedEnv(base, DoubleToFloat(in_keys=["observation"]))
+    if num_envs > 1:
+        # GymWrapper gives a single env's scalar entries a [1] dim; the vector env's come as [num_envs]
+        env.append_transform(UnsqueezeTransform(-1, in_keys=["task_id", "episode_index"]))
+    # StepCounter before InitTracker: both write on reset, neither reads the other.
+    return env.append_transform(SuccessReward(success_key="success", reward_key="reward")).append_transform(
         StepCounter(max_steps=max_steps)
     ).append_transform(InitTracker())
 

@@ -3,11 +3,13 @@
 Every episode is one seeded task variation: episode ``i`` of task ``k`` plays
 ``variation_seed(seed, task, i)``, a hash that never coincides with the demonstrations'
 variations. Episodes are played by a :class:`~torchrl.collectors.MultiSyncCollector`
-over worker processes, each holding the whole plan in a :class:`~envs.factory.MetaWorldSchedule`
-and taking its next unplayed episode at every reset (one shared
-:class:`~envs.factory.ScheduleCursor`); every step carries its ``"episode_index"``,
-so the episodes are put back in plan order whatever the workers' interleaving. With a
-greedy policy the dataset is a function of the seed alone.
+over worker processes, each stepping a batch of :class:`~envs.factory.MetaWorldSchedule`
+envs (``make_schedule_env(num_envs=...)``) that hold the whole plan and take the next
+unplayed episode at every reset (one shared :class:`~envs.factory.ScheduleCursor`);
+every step carries its ``"episode_index"``, so the episodes are put back in plan order
+whatever the interleaving. The policy acts on each env of a batch as if alone
+(``TokenPolicy.batch_invariant``), so with a greedy policy the dataset is a function of
+the seed alone, whatever the numbers of workers and envs.
 
 :func:`collect_dataset` writes finished episodes in atomic shards beside the output;
 an interrupted collection resumes by skipping the shards' episodes, and the final
@@ -16,6 +18,7 @@ dataset (``torchrl_tdqc.data.save_dataset``) is the same as an uninterrupted run
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import shutil
 import sys
@@ -36,13 +39,17 @@ from envs.factory import MAX_STEPS, EpisodeSpec, ScheduleCursor, make_schedule_e
 from envs.policy import TokenPolicy
 from envs.suites import suite_tasks
 
-__all__ = ["episode_plan", "collect_episodes", "collect_dataset", "success_table", "check_vla_schema"]
+__all__ = ["ENVS_PER_WORKER", "episode_plan", "collect_episodes", "collect_dataset", "success_table", "check_vla_schema"]
 
 # Entries of a collector's output that the dataset does not keep: the state-level done
 # flags (always False at an observation), the collector's bookkeeping and the VLA's full
 # logits (num_bins floats per action dimension and step; the top-k probabilities,
 # entropies and chosen-token probabilities summarise them for the predictors).
 _DROP = ("done", "terminated", "truncated", "collector", ("vla_action", "logits"))
+
+#: Envs a collection worker steps as one batch (:func:`collect_episodes`). Measured by
+#: ``benchmarks/bench_collection.py`` on mt10: 16 gained nothing over 8 (more start-up, a longer tail).
+ENVS_PER_WORKER = 8
 
 
 def check_vla_schema(episode: TensorDictBase, where: str) -> None:
@@ -103,6 +110,7 @@ def collect_episodes(
     max_steps: int = MAX_STEPS,
     terminate_on_success: bool = True,
     num_workers: int = 2,
+    envs_per_worker: int | None = None,
     frames_per_batch: int = 500,
     exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
     obs_noise: float = 0.0,
@@ -118,34 +126,59 @@ def collect_episodes(
         max_steps (int): episode cap.
         terminate_on_success (bool): end episodes at their first success.
         num_workers (int): collector worker processes.
-        frames_per_batch (int): frames per collector batch, all workers together.
+        envs_per_worker (int, optional): envs each worker steps as one batch
+            (``make_schedule_env``'s ``num_envs``): TorchRL's per-step work is shared by the
+            batch (``benchmarks/bench_collection.py`` measures it). The episodes do not
+            depend on it: the policy acts ``batch_invariant`` (each row as if alone) and every
+            episode is a function of its plan entry. It needs a policy with a
+            ``batch_invariant`` attribute (:class:`~envs.policy.TokenPolicy`); others act
+            one env at a time. Defaults to ``ENVS_PER_WORKER`` (8) for such a policy, else 1.
+        frames_per_batch (int): frames per collector batch, all workers together (rounded
+            up to a multiple of ``num_workers * envs_per_worker``).
         exploration_type (ExplorationType): the policy's readout in the collector.
             Defaults to ``DETERMINISTIC`` (greedy token VLAs; a collector's own default is
             ``RANDOM``, which samples).
         obs_noise, action_noise (float): deployment noise (see :class:`envs.factory.MetaWorldSchedule`).
     """
     plan = list(plan)
+    batchable = hasattr(policy, "batch_invariant")
+    if envs_per_worker is None:
+        envs_per_worker = ENVS_PER_WORKER if batchable else 1
+    if isinstance(envs_per_worker, bool) or not isinstance(envs_per_worker, int) or envs_per_worker < 1:
+        raise ValueError(f"collect_episodes: envs_per_worker={envs_per_worker!r}; expected a positive int")
+    if envs_per_worker > 1 and not batchable:
+        raise ValueError(
+            f"collect_episodes: envs_per_worker={envs_per_worker} needs a policy that acts on each row of a batch "
+            f"as if alone (a batch_invariant attribute, as envs.policy.TokenPolicy has); {type(policy).__name__} "
+            "has none: use envs_per_worker=1"
+        )
     if not plan:
         return
     num_workers = max(1, min(num_workers, len(plan)))
+    envs_per_worker = max(1, min(envs_per_worker, -(-len(plan) // num_workers)))
+    streams = num_workers * envs_per_worker  # the (worker, env) rows, each a run of whole episodes
+    if envs_per_worker > 1 and not policy.batch_invariant:
+        # the caller's policy is left as it is: a shallow copy (same parameters) acts row by row
+        policy = copy.copy(policy)
+        policy.batch_invariant = True
     # Every worker holds the whole plan and takes its next episode from one shared cursor when
     # it resets, so the workers finish together; fixed shares (every num_workers-th episode)
     # gave one worker 28% more steps than the other on mt10, and it then ran alone.
     cursor = ScheduleCursor(shared=True)
     env_fn = partial(
         make_schedule_env, suite, plan, max_steps=max_steps, terminate_on_success=terminate_on_success, repeat=False,
-        obs_noise=obs_noise, action_noise=action_noise, cursor=cursor,
+        obs_noise=obs_noise, action_noise=action_noise, cursor=cursor, num_envs=envs_per_worker,
     )
     env_fns = [env_fn] * num_workers
     wanted = {spec.episode for spec in plan}
-    past_plan = [False] * num_workers  # the worker has played a surplus episode: the plan is all taken
-    pending: list[list[TensorDictBase]] = [[] for _ in range(num_workers)]
+    past_plan = [False] * streams  # the row has played a surplus episode: the plan is all taken
+    pending: list[list[TensorDictBase]] = [[] for _ in range(streams)]
     collector = None
     try:
         collector = MultiSyncCollector(
             env_fns,
             policy,
-            frames_per_batch=max(frames_per_batch, num_workers),
+            frames_per_batch=-(-max(frames_per_batch, streams) // streams) * streams,
             total_frames=-1,
             split_trajs=False,
             cat_results="stack",
@@ -157,8 +190,8 @@ def collect_episodes(
             device="cpu",
         )
         for batch in collector:
-            batch = batch.reshape(num_workers, -1) if batch.batch_dims == 1 else batch
-            for w in range(num_workers):
+            batch = batch.reshape(streams, -1)
+            for w in range(streams):
                 for piece in _episode_pieces(batch[w]):
                     if bool(piece.get("is_init")[0]) and pending[w]:
                         pending[w] = []  # an unfinished episode (impossible with reset_when_done): dropped
@@ -169,13 +202,13 @@ def collect_episodes(
                     pending[w] = []
                     index = int(episode.get("episode_index")[0])
                     if index < 0:
-                        # a worker plays surplus episodes only once every entry is taken and its
-                        # own are done: all workers there with episodes missing means a reset
+                        # a row plays surplus episodes only once every entry is taken and its
+                        # own are done: all rows there with episodes missing means a reset
                         # took an entry that was never played
                         past_plan[w] = True
                         if all(past_plan) and wanted:
                             raise RuntimeError(
-                                f"collect_episodes: every worker ran past the plan with episodes {sorted(wanted)} "
+                                f"collect_episodes: every env ran past the plan with episodes {sorted(wanted)} "
                                 "unplayed (an unexpected env reset skipped them)"
                             )
                     if index in wanted:
@@ -251,6 +284,7 @@ def collect_dataset(
     max_steps: int = MAX_STEPS,
     terminate_on_success: bool = True,
     num_workers: int = 2,
+    envs_per_worker: int | None = None,
     frames_per_batch: int = 500,
     shard_size: int = 10,
     policy_hash: str = "",
@@ -274,7 +308,8 @@ def collect_dataset(
     Keyword Args:
         suite, tasks, num_episodes, seed: the plan (see :func:`episode_plan`).
         max_steps, terminate_on_success: the env (see :func:`envs.factory.make_env`).
-        num_workers, frames_per_batch: the collector.
+        num_workers, envs_per_worker, frames_per_batch: the collector (see :func:`collect_episodes`;
+            the dataset does not depend on them).
         shard_size (int): episodes per shard (the most an interruption can lose).
         policy_hash (str): the policy checkpoint's hash, checked on resume and stored.
         metadata (dict, optional): extra metadata stored with the dataset.
@@ -348,6 +383,7 @@ def collect_dataset(
             max_steps=max_steps,
             terminate_on_success=terminate_on_success,
             num_workers=num_workers,
+            envs_per_worker=envs_per_worker,
             frames_per_batch=frames_per_batch,
             **deployment,
         )

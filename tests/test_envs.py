@@ -13,7 +13,16 @@ from torchrl.envs.utils import check_env_specs
 
 from envs.bc import BCConfig, train_token_policy
 from envs.demos import record_demos
-from envs.factory import EpisodeSpec, ScheduleCursor, make_env, make_schedule_env, sample_variation, task_env, variation_seed
+from envs.factory import (
+    EpisodeSpec,
+    ScheduleCursor,
+    TaskEnvPool,
+    make_env,
+    make_schedule_env,
+    sample_variation,
+    task_env,
+    variation_seed,
+)
 from envs.lookahead import Lookahead
 from envs.policy import TokenPolicy, checkpoint_hash, tokenize
 from envs.rollouts import collect_dataset, collect_episodes, episode_plan
@@ -158,6 +167,8 @@ def test_bad_arguments():
         episode_plan("mt10", ["reach-v3", "bogus"], 2, seed=0)
     with pytest.raises(ValueError, match="unknown suite"):
         episode_plan("mt99", None, 2, seed=0)
+    with pytest.raises(ValueError, match="num_envs=0"):
+        make_schedule_env("mt10", [EpisodeSpec("reach-v3", 0, 0)], num_envs=0)
 
 
 def test_variation_seeds_differ_and_are_stable():
@@ -218,6 +229,26 @@ def test_token_policy_outputs_are_its_own_probabilities(policy):
     # The schema's log-prob is the sum of the chosen tokens' log-probabilities.
     assert torch.allclose(out["vla_action", "log_probs"], probs.max(-1).values.log().sum(-1), atol=1e-5)
     assert out["features"].shape == (6, 32)
+
+
+def test_batch_invariant_policy_gives_each_row_what_it_gets_alone():
+    # a batched matmul rounds differently from one row's; batch_invariant makes every output of a
+    # row (features, logits, the greedy tokens, the signals) the bits it gets in a batch of its own
+    torch.manual_seed(1)
+    policy = TokenPolicy(num_tasks=10, hidden_sizes=[64, 64], batch_invariant=True)
+    obs, tasks = torch.randn(12, 39) * 3, torch.eye(10)[torch.randint(0, 10, (12,))]
+    batched = policy(TensorDict({"observation": obs, "task_onehot": tasks}, [12]))
+    keys = [k for k in batched.keys(True, True) if k not in ("observation", "task_onehot")]
+    assert ("vla_action", "logits") in keys and "features" in keys
+    for i in range(12):
+        alone = policy(TensorDict({"observation": obs[i].clone(), "task_onehot": tasks[i].clone()}, []))
+        for key in keys:
+            assert torch.equal(batched[key][i], alone[key]), (i, key)
+    # the same function: without the flag the batch agrees to rounding
+    policy.batch_invariant = False
+    plain = policy(TensorDict({"observation": obs, "task_onehot": tasks}, [12]))
+    assert torch.allclose(plain["features"], batched["features"], atol=1e-5)
+    assert torch.allclose(plain["vla_action", "logits"], batched["vla_action", "logits"], atol=1e-4)
 
 
 def test_token_policy_samples_only_under_random_exploration(policy):
@@ -315,6 +346,80 @@ def test_collect_episodes_follow_the_plan(tmp_path, monkeypatch, policy):
         assert torch.equal(alone["observation"], ep["observation"][: len(alone)])
         assert torch.equal(alone["token_probs"], ep["token_probs"][: len(alone)])
     assert list(tmp_path.glob("tdqc-schedule-cursor-*")) == []
+
+
+def test_collected_episodes_do_not_depend_on_envs_per_worker(policy):
+    # one env per worker, and three stepped as a batch: the same episodes, every entry bit for bit
+    # (sensor noise on, episodes cut by the step limit and by success), and the caller's policy untouched
+    plan = episode_plan("mt10", TASKS, 3, seed=5)
+    kwargs = dict(suite="mt10", max_steps=14, frames_per_batch=24, obs_noise=0.02)
+    runs = {n: {int(e["episode_index"][0]): e for e in collect_episodes(policy, plan, envs_per_worker=n, **kwargs)}
+            for n in (1, 3)}
+    assert sorted(runs[1]) == sorted(runs[3]) == list(range(6))
+    for index, episode in runs[1].items():
+        other = runs[3][index]
+        assert sorted(map(str, episode.keys(True, True))) == sorted(map(str, other.keys(True, True)))
+        for key in episode.keys(True, True):
+            assert torch.equal(episode[key], other[key]), (index, key)
+    assert policy.batch_invariant is False
+
+
+def test_collect_episodes_batches_envs_only_for_a_batch_invariant_policy(policy):
+    from envs.diversity import ActionDiversity, DiverseTokenPolicy
+
+    diverse = DiverseTokenPolicy(policy=policy, diversity=ActionDiversity(share=0.5))
+    plan = episode_plan("mt10", TASKS, 1, seed=0)
+    with pytest.raises(ValueError, match="envs_per_worker=4 needs a policy .* DiverseTokenPolicy has none"):
+        next(collect_episodes(diverse, plan, suite="mt10", envs_per_worker=4))
+    with pytest.raises(ValueError, match="envs_per_worker=0"):
+        next(collect_episodes(policy, plan, suite="mt10", envs_per_worker=0))
+
+
+def test_batched_schedule_env_shares_its_cursor_and_task_envs():
+    plan = [EpisodeSpec(task, variation_seed(0, task, i), 2 * i + k) for i in range(3) for k, task in enumerate(TASKS)]
+    env = make_schedule_env("mt10", plan, max_steps=6, num_envs=3)
+    check_env_specs(env)
+    env = make_schedule_env("mt10", plan, max_steps=6, num_envs=3)
+    td = env.reset()
+    assert env.batch_size == (3,) and td["observation"].shape == (3, 39) and td["task_id"].shape == (3, 1)
+    # the three envs took the schedule's first three entries, one each
+    assert td["episode_index"].view(-1).tolist() == [0, 1, 2]
+    assert td["task_id"].view(-1).tolist() == [MT10_IDS[t] for t in ("reach-v3", "drawer-close-v3", "reach-v3")]
+    schedules = env.base_env._env.envs
+    pool = schedules[0].pool
+    assert all(s.pool is pool for s in schedules)
+    # two reach episodes at once: the pool built a second reach env, and still one drawer-close env
+    assert (pool.size("reach-v3"), pool.size("drawer-close-v3")) == (2, 1)
+    # each env plays its episode as a standalone env of the same entry does
+    actions = torch.rand(6, 3, 4) * 2 - 1
+    steps = []
+    for t in range(6):
+        td["action"] = actions[t]
+        td = env.step(td)
+        steps.append(td["next", "observation"].clone())
+        td = td["next"].clone()
+    for row, spec in enumerate(plan[:3]):
+        alone = make_schedule_env("mt10", [spec], max_steps=6, repeat=True)
+        ta = alone.reset()
+        for t in range(6):
+            ta["action"] = actions[t, row]
+            ta = alone.step(ta)
+            assert torch.equal(ta["next", "observation"], steps[t][row]), (row, t)
+            ta = ta["next"].clone()
+    env.close()
+
+
+def test_task_env_pool_lends_and_builds_on_demand():
+    pool = TaskEnvPool(["reach-v3"], max_steps=10)
+    first = pool.borrow("reach-v3")
+    second = pool.borrow("reach-v3")
+    assert first is not second and pool.size("reach-v3") == 2
+    pool.give_back("reach-v3", first)
+    assert pool.borrow("reach-v3") is first and pool.size("reach-v3") == 2
+    assert pool.size("push-v3") == 0
+    other = pool.borrow("push-v3")  # a task it did not start with: built
+    assert pool.size("push-v3") == 1 and other.unwrapped.__class__.__name__.startswith("SawyerPush")
+    pool.close()
 
 
 def test_shared_schedule_cursor_hands_out_every_entry_once(tmp_path, monkeypatch):

@@ -427,6 +427,8 @@ def test_other_trainers_check_their_configs():
         margins = [compose("action_search", overrides=["run_dir=/tmp/unused", *o])
                    for o in (["search.margin=-0.1"], ["search.margin=0.1", "search.include_greedy=false"])]
         collect = compose("collect_rollouts", overrides=["tasks=[reach-v3,nope-v3]"])
+        batched = [compose("collect_rollouts", overrides=o)
+                   for o in (["envs_per_worker=0"], ["envs_per_worker=4", "diversity.share=0.5"])]
         demo = compose("synthetic_demo", overrides=["methods=[RNN-TDQC,td9]", "run_dir=/tmp/unused"])
     with pytest.raises(ValueError, match="search.temperature"):
         check_action_search_config(search)
@@ -435,6 +437,9 @@ def test_other_trainers_check_their_configs():
             check_action_search_config(cfg)
     with pytest.raises(ValueError, match="nope-v3"):
         check_collect_config(collect)
+    for cfg, match in zip(batched, ("envs_per_worker", "envs_per_worker=4 with diversity.share=0.5")):
+        with pytest.raises(ValueError, match=match):
+            check_collect_config(cfg)
     from envs.config_checks import check_synthetic_demo_config
 
     with pytest.raises(ValueError, match="td9"):

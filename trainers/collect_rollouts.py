@@ -53,6 +53,7 @@ def _collect(cfg: DictConfig):
         seed=cfg.seed,
         max_steps=cfg.max_steps,
         num_workers=cfg.num_workers,
+        envs_per_worker=cfg.get("envs_per_worker"),
         frames_per_batch=cfg.frames_per_batch,
         shard_size=cfg.shard_size,
         progress=cfg.progress,

@@ -13,6 +13,7 @@ num_episodes: 50        # per task, each a distinct seeded variation
 seed: 0
 max_steps: 500
 num_workers: 2          # collector worker processes
+envs_per_worker: null   # envs each worker steps as one batch (null: 8; 1 with action diversity); the data do not depend on it
 frames_per_batch: 1000
 shard_size: 10          # episodes per atomic shard (at most this many are redone after a crash)
 progress: true
