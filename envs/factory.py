@@ -342,8 +342,8 @@ class MetaWorldSchedule(gym.Env):
         self.repeat = repeat
         self.max_steps = int(max_steps)
         tasks = list(dict.fromkeys(spec.task for spec in self.schedule))
-        self._own_pool = pool is None
-        self.pool = TaskEnvPool(tasks, terminate_on_success=terminate_on_success, max_steps=self.max_steps) if pool is None else pool
+        own_pool = pool is None
+        self.pool = TaskEnvPool(tasks, terminate_on_success=terminate_on_success, max_steps=self.max_steps) if own_pool else pool
         self.cursor = ScheduleCursor() if cursor is None else cursor
         self._spec = self.schedule[0]  # the entry whose variation is set on the current env
         self.current_task = self.schedule[0].task
@@ -353,7 +353,7 @@ class MetaWorldSchedule(gym.Env):
         bounds = [self.pool.observation_bounds(next(spec for spec in self.schedule if spec.task == task)) for task in tasks]
         lows, highs = [low for low, _ in bounds], [high for _, high in bounds]
         # Held from the first reset on; with a pool of its own, from now (as make_env's users expect)
-        self._current: gym.Env | None = self.pool.borrow(self.current_task) if self._own_pool else None
+        self._current: gym.Env | None = self.pool.borrow(self.current_task) if own_pool else None
         n = len(self.suite_tasks)
         self.observation_space = gym.spaces.Dict(
             {

@@ -377,8 +377,10 @@ def test_collect_episodes_batches_envs_only_for_a_batch_invariant_policy(policy)
 
 def test_batched_schedule_env_shares_its_cursor_and_task_envs():
     plan = [EpisodeSpec(task, variation_seed(0, task, i), 2 * i + k) for i in range(3) for k, task in enumerate(TASKS)]
-    env = make_schedule_env("mt10", plan, max_steps=6, num_envs=3)
-    check_env_specs(env)
+    checked = make_schedule_env("mt10", plan, max_steps=6, num_envs=3)
+    check_env_specs(checked)
+    checked.close()
+    # check_env_specs resets and steps, which takes schedule entries: a fresh env for the rest
     env = make_schedule_env("mt10", plan, max_steps=6, num_envs=3)
     td = env.reset()
     assert env.batch_size == (3,) and td["observation"].shape == (3, 39) and td["task_id"].shape == (3, 1)
