@@ -189,6 +189,29 @@ def test_local_pool_serves_every_map_until_closed():
             os.kill(pid, 0)
 
 
+def test_local_pool_starts_before_the_first_map_and_serves_it():
+    """``start()`` brings the workers up at once (the trainer starts them before building data); the jobs run on them."""
+    import multiprocessing
+    import os
+
+    from torchrl_tdqc.launchers import LocalLauncher
+
+    before = {p.pid for p in multiprocessing.active_children()}
+    in_process = LocalLauncher(num_workers=1, progress=False)
+    in_process.start()
+    assert {p.pid for p in multiprocessing.active_children()} == before
+    assert in_process.map(_worker_pid, range(2), desc="one") == [os.getpid()] * 2
+    launcher = LocalLauncher(num_workers=2, progress=False)
+    try:
+        launcher.start()
+        started = {p.pid for p in multiprocessing.active_children()} - before
+        launcher.start()  # a second call starts nothing more
+        assert len(started) == 2 and {p.pid for p in multiprocessing.active_children()} - before == started
+        assert set(launcher.map(_worker_pid, range(8), desc="jobs")) <= started
+    finally:
+        launcher.close()
+
+
 def test_longest_first_starts_gru_jobs_before_cheap_ones_and_keeps_ties_in_order():
     from torchrl_tdqc.jobs import Job
     from torchrl_tdqc.protocol import longest_first

@@ -25,6 +25,8 @@ class Launcher(Protocol):
 
     def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str) -> list[Any]: ...
 
+    def start(self) -> None: ...
+
     def close(self) -> None: ...
 
     @property
@@ -61,9 +63,9 @@ class LocalLauncher:
     With one worker the jobs run one after the other with a bar over seeds, one over the
     seed's methods (and the jobs' own epoch bars); with more, a spawned ``multiprocessing``
     pool runs them side by side (one thread each) under a bar over jobs. The numbers are
-    the same either way: every job seeds itself. The pool starts at the first ``map`` and
-    serves every later one (the tuning and the evaluation phase: its workers keep the
-    datasets they loaded) until :meth:`close`.
+    the same either way: every job seeds itself. The pool starts at :meth:`start` or the
+    first ``map`` and serves every later one (the tuning and the evaluation phase: its
+    workers keep the datasets they loaded) until :meth:`close`.
 
     Keyword Args:
         num_workers (int): worker processes; 1 runs in this process. Defaults to 1.
@@ -87,11 +89,20 @@ class LocalLauncher:
     def in_process(self) -> bool:
         return self.num_workers == 1
 
+    def start(self) -> None:
+        """Starts the worker pool now (nothing to start in process); ``map`` would start it otherwise.
+
+        A spawned worker is a fresh interpreter that imports the job code, about 5 s of one
+        core each. Started while this process works on one core (recording demonstrations,
+        behaviour cloning), that start-up runs on the idle one instead of delaying the first jobs.
+        """
+        if not self.in_process and self._pool is None:
+            self._pool = multiprocessing.get_context("spawn").Pool(self.num_workers)
+
     def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str) -> list[Any]:
         jobs = list(jobs)
         if not self.in_process and len(jobs) > 1:
-            if self._pool is None:
-                self._pool = multiprocessing.get_context("spawn").Pool(self.num_workers)
+            self.start()
             return _pool_map(self._pool, fn, jobs, progress=self.progress,
                              desc=f"{desc}: (seed, method) jobs on {self.num_workers} workers")
         seeds: list[Any] = []
@@ -165,6 +176,9 @@ class RayLauncher:
     @property
     def in_process(self) -> bool:
         return False
+
+    def start(self) -> None:
+        """Nothing to do: the Ray pool starts with the launcher."""
 
     def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str) -> list[Any]:
         return _pool_map(self._pool, fn, list(jobs), desc=f"{desc}: (seed, method) jobs on Ray",

@@ -56,35 +56,38 @@ def run(cfg: DictConfig) -> dict:
     # 0. the whole config first, then the inputs, all checked before any training
     check_offline_calibrate_config(cfg)
     specs = resolve_methods(cfg.methods)
-    dataset = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home())
-    specs, skipped = methods_with_inputs(specs, dataset, missing=str(cfg.dataset.get("missing_inputs", "error")))
-    for name, why in skipped.items():
-        print(f"[offline_calibrate] skipping {name}: {why}", flush=True)
-    names = [s.name for s in specs]
-    failed_methods = [s.name for s in resolve_methods(cfg.ablation.failed_methods)] if any(
-        float(f) < 1.0 for f in cfg.ablation.failed_fractions) else []
-    failed_methods = [m for m in failed_methods if m not in skipped]
-    index, metadata, shapes = check_dataset(dataset, specs)
-    check_protocol(index, tuning_seeds=cfg.seeds.tuning, eval_seeds=cfg.seeds.eval, split=cfg.split, path=dataset,
-                   alphas=list(cfg.evaluation.alphas), fit_fraction=float(cfg.evaluation.get("fit_fraction", 0.5)))
-    cross = {}
-    if cfg.cross_suite:
-        cross_path = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home(),
-                                     suite=str(cfg.cross_suite))
-        _, _, cross_shapes = check_dataset(cross_path, specs)
-        if cross_shapes != shapes:
-            raise ValueError(f"cross_suite={cfg.cross_suite}: per-step shapes {cross_shapes} differ from the main "
-                             f"dataset's {shapes}; both suites need the same policy architecture")
-        cross[str(cfg.cross_suite)] = str(cross_path)
-    print(f"[offline_calibrate] dataset: {dataset} ({len(index)} episodes, "
-          f"{len(set(index.task_id.tolist()))} tasks, success rate {float(index.success.mean()):.3f})", flush=True)
-
-    # 1-2. tuning on the tuning seeds, frozen, then evaluation on the evaluation seeds
+    # the job pool's workers start now, on the core that recording demonstrations and behaviour
+    # cloning (one thread) leave idle, rather than when the first job waits for them
     launcher = make_launcher(OmegaConf.to_container(cfg.launcher, resolve=True), progress=bool(cfg.progress))
-    logger = make_logger(cfg.logger, run_dir, exp_name=generate_exp_name("offline_calibrate", run_dir.name))
-    if logger is not None:
-        logger.log_hparams(OmegaConf.to_container(cfg, resolve=True))
+    launcher.start()
     try:
+        dataset = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home())
+        specs, skipped = methods_with_inputs(specs, dataset, missing=str(cfg.dataset.get("missing_inputs", "error")))
+        for name, why in skipped.items():
+            print(f"[offline_calibrate] skipping {name}: {why}", flush=True)
+        names = [s.name for s in specs]
+        failed_methods = [s.name for s in resolve_methods(cfg.ablation.failed_methods)] if any(
+            float(f) < 1.0 for f in cfg.ablation.failed_fractions) else []
+        failed_methods = [m for m in failed_methods if m not in skipped]
+        index, metadata, shapes = check_dataset(dataset, specs)
+        check_protocol(index, tuning_seeds=cfg.seeds.tuning, eval_seeds=cfg.seeds.eval, split=cfg.split, path=dataset,
+                       alphas=list(cfg.evaluation.alphas), fit_fraction=float(cfg.evaluation.get("fit_fraction", 0.5)))
+        cross = {}
+        if cfg.cross_suite:
+            cross_path = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home(),
+                                         suite=str(cfg.cross_suite))
+            _, _, cross_shapes = check_dataset(cross_path, specs)
+            if cross_shapes != shapes:
+                raise ValueError(f"cross_suite={cfg.cross_suite}: per-step shapes {cross_shapes} differ from the main "
+                                 f"dataset's {shapes}; both suites need the same policy architecture")
+            cross[str(cfg.cross_suite)] = str(cross_path)
+        print(f"[offline_calibrate] dataset: {dataset} ({len(index)} episodes, "
+              f"{len(set(index.task_id.tolist()))} tasks, success rate {float(index.success.mean()):.3f})", flush=True)
+
+        # 1-2. tuning on the tuning seeds, frozen, then evaluation on the evaluation seeds
+        logger = make_logger(cfg.logger, run_dir, exp_name=generate_exp_name("offline_calibrate", run_dir.name))
+        if logger is not None:
+            logger.log_hparams(OmegaConf.to_container(cfg, resolve=True))
         outcome = run_protocol(
             specs, str(dataset), tuning_seeds=cfg.seeds.tuning, eval_seeds=cfg.seeds.eval,
             grid=OmegaConf.to_container(cfg.tuning.grid) if cfg.tuning.enabled else None,
