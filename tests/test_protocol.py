@@ -199,7 +199,7 @@ def test_local_pool_starts_before_the_first_map_and_serves_it():
     before = {p.pid for p in multiprocessing.active_children()}
     in_process = LocalLauncher(num_workers=1, progress=False)
     in_process.start()
-    assert {p.pid for p in multiprocessing.active_children()} == before
+    assert {p.pid for p in multiprocessing.active_children()} <= before  # nothing new (a leftover may have ended)
     assert in_process.map(_worker_pid, range(2), desc="one") == [os.getpid()] * 2
     launcher = LocalLauncher(num_workers=2, progress=False)
     try:
