@@ -205,6 +205,11 @@ class ScheduleCursor:
                 os.unlink(self.path)
 
 
+def _set_variation(env: gym.Env, spec: EpisodeSpec) -> None:
+    """Sets ``spec``'s seeded variation on a MetaWorld env of ``spec.task``; the caller resets it."""
+    env.unwrapped.set_task(sample_variation(env.unwrapped, spec.variation_seed))
+
+
 class TaskEnvPool:
     """MetaWorld envs by task (:func:`task_env`), lent to the :class:`MetaWorldSchedule` envs of a process.
 
@@ -262,7 +267,7 @@ class TaskEnvPool:
         key = (spec.task, spec.variation_seed)
         if key not in self._bounds:
             env = self.borrow(spec.task)
-            env.unwrapped.set_task(sample_variation(env.unwrapped, spec.variation_seed))
+            _set_variation(env, spec)
             env.reset()
             space = env.unwrapped.sawyer_observation_space
             self._bounds[key] = (space.low.copy(), space.high.copy())
@@ -372,10 +377,6 @@ class MetaWorldSchedule(gym.Env):
             raise RuntimeError("MetaWorldSchedule.current: no episode yet (call reset first)")
         return self._current
 
-    @staticmethod
-    def _set_variation(env: gym.Env, spec: EpisodeSpec) -> None:
-        env.unwrapped.set_task(sample_variation(env.unwrapped, spec.variation_seed))
-
     def _observe(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         obs = np.asarray(obs, dtype=np.float64)
         if self.obs_noise > 0:
@@ -403,11 +404,11 @@ class MetaWorldSchedule(gym.Env):
                 self.pool.give_back(self.current_task, self._current)
             self.current_task, self.current_index = spec.task, spec.episode
             self._current = self.pool.borrow(spec.task)
-            self._set_variation(self._current, spec)
+            _set_variation(self._current, spec)
         else:  # the last variation stays set (MetaWorld freezes it): play it again
             if self._current is None:  # an env that never played an entry: its schedule's first variation
                 self._current = self.pool.borrow(self.current_task)
-                self._set_variation(self._current, self._spec)
+                _set_variation(self._current, self._spec)
             self.current_index = self._spec.episode if self.repeat else -1
         # the noise stream is the episode's own (seeded by its variation): a replay replays its noise
         self._noise_rng = np.random.default_rng([int(self._spec.variation_seed), 0x6E6F697365])
