@@ -371,7 +371,7 @@ def test_a_cross_suite_run_reads_the_second_suites_tasks_as_tasks_not_trained_on
 
 @pytest.fixture(scope="module")
 def level_run(tmp_path_factory):
-    """One small protocol run of RNN-TDQC and its three level variants, with what ``_anchored`` saw
+    """One small protocol run of RNN-TDQC and its four level variants, with what ``_anchored`` saw
     and returned per method: ``(out, calls)`` (see :func:`_record_anchored`). Shared because each
     run trains the network again (tuning grid and eval seed)."""
     tmp = tmp_path_factory.mktemp("level_run")
@@ -379,7 +379,7 @@ def level_run(tmp_path_factory):
         mp.setenv("TORCHRL_TDQC_HOME", str(tmp / "home"))
         mp.setenv("WANDB_MODE", "offline")
         calls = _record_anchored(mp)
-        cfg = compose_cfg(tmp, *SYNTHETIC, *SMALL, "methods=[RNN-TDQC,RNN-TDQC-anchored,RNN-TDQC-online,RNN-TDQC-crossfit]",
+        cfg = compose_cfg(tmp, *SYNTHETIC, *SMALL, "methods=[RNN-TDQC,RNN-TDQC-anchored,RNN-TDQC-online,RNN-TDQC-online-slope,RNN-TDQC-crossfit]",
                           "seeds.tuning=[0]", "seeds.eval=[1]")
         out = offline_calibrate.run(cfg)
     return out, calls
@@ -437,6 +437,34 @@ def test_the_online_level_predictor_moves_its_probability_with_the_outcomes_and_
     brier = {m: r["splits"]["unseen"]["brier_stop"] for m, r in
              ((r["method"], r) for r in out["jobs"]["eval"])}
     assert brier["RNN-TDQC-online"] != brier["RNN-TDQC-anchored"]
+
+
+def test_the_online_slope_predictor_is_the_online_level_learner_with_a_slope_and_ranks_at_the_anchored_level(
+        level_run):
+    from torchrl_tdqc.metrics.indexing import time_indices
+    from torchrl_tdqc.task_level import online_task_levels
+
+    out, calls = level_run
+    _assert_ranks_at_the_anchored_level(out, calls, "RNN-TDQC-online-slope")
+    mine, offset_only, anchored = calls["RNN-TDQC-online-slope"], calls["RNN-TDQC-online"], calls["RNN-TDQC-anchored"]
+    for name in ("val_seen", "unseen"):
+        arrays, raw = mine["arrays"][name], mine["raw"][name]
+        tasks = arrays["task_id"]
+        # the prior centre both learners start from is the anchored offset, which the first episode
+        # of each task gets; recovered from the anchored output at each task's first step
+        rows0 = [np.flatnonzero(tasks == k)[0] for k in np.unique(tasks)]
+        np.testing.assert_allclose(mine["prob"][name][rows0], anchored["prob"][name][rows0], atol=1e-9)
+        z = np.log(np.clip(raw, 1e-6, 1 - 1e-6) / (1 - np.clip(raw, 1e-6, 1 - 1e-6)))
+        za = np.log(anchored["prob"][name] / (1 - anchored["prob"][name]))
+        centres = {int(k): float((za - z)[np.flatnonzero(tasks == k)[0], 0]) for k in np.unique(tasks)}
+        # replaying the learners on the job's arrays gives the job's outputs, at the spec's priors
+        read = time_indices(arrays["mask"].sum(1), tasks, "stop", None, "test: ", "project")
+        np.testing.assert_allclose(online_task_levels(raw, tasks, read, arrays["success"], prior_std=1.0,
+                                                      prior_shift=centres), offset_only["prob"][name], atol=1e-7)
+        np.testing.assert_allclose(online_task_levels(raw, tasks, read, arrays["success"], prior_std=1.0,
+                                                      prior_shift=centres, slope_std=1.0), mine["prob"][name], atol=1e-7)
+        # and the slope moved: the probabilities are not the offset-only learner's
+        assert not np.allclose(mine["prob"][name], offset_only["prob"][name], atol=1e-4)
 
 
 def test_the_cross_fitted_level_predictor_gives_each_fold_of_a_task_its_own_level_and_ranks_at_the_anchored_one(

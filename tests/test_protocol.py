@@ -81,6 +81,7 @@ def test_protocol_tunes_on_tuning_seeds_and_evaluates_on_eval_seeds(dataset):
 @pytest.mark.parametrize("extra, match", [
     (dict(online_level_std=1.0), "online_level_std needs level_anchor=True"),
     (dict(level_anchor=True, level_folds=5), "level_folds=5 needs online_level_std"),
+    (dict(level_anchor=True, online_slope_std=1.0), "online_slope_std needs online_level_std"),
     (dict(level_anchor=True, online_level_std=1.0, level_folds=1), "level_folds=1 needs .* at least 2 folds"),
 ])
 def test_a_level_method_spec_names_the_setting_it_lacks(extra, match):

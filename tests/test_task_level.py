@@ -237,3 +237,135 @@ def test_task_level_shift_module_names_bad_task_ids():
         shift(TensorDict({"state_value": prob, "task_id": torch.zeros(2)}, [2]))
     with pytest.raises(ValueError, match=r"'task_id' of shape \(3,\) does not match 'state_value' of shape \(2, 1\)"):
         shift(TensorDict({"state_value": prob, "task_id": torch.zeros(3, dtype=torch.long)}, []))
+
+
+def _map_affine(z, y, centre, std, slope_std):
+    """The MAP (slope, offset) by a generic quasi-Newton minimiser of the objective, not the class's Newton steps."""
+    from scipy.optimize import minimize
+
+    zc = z - z.mean()
+
+    def objective(theta):
+        p = np.clip(expit(theta[0] * zc + z.mean() + theta[1]), 1e-300, 1 - 1e-16)
+        return (-(y * np.log(p) + (1 - y) * np.log1p(-p)).sum() + (theta[1] - centre) ** 2 / (2 * std ** 2)
+                + (theta[0] - 1) ** 2 / (2 * slope_std ** 2))
+
+    return minimize(objective, np.array([1.0, centre]), method="BFGS", options={"gtol": 1e-10}).x
+
+
+def test_online_task_level_with_a_slope_is_the_map_logistic_fit_under_both_priors():
+    rng = np.random.default_rng(5)
+    prob = rng.uniform(0.05, 0.95, size=30)
+    outcome = (rng.uniform(size=30) < prob).astype(float)
+    level = OnlineTaskLevel(prior_std=1.5, prior_shift={4: -0.8}, slope_std=0.7)
+    assert (level.slope(4), level.shift(4)) == (1.0, -0.8)   # nothing finished: the prior centres
+    for n in range(30):
+        level.update(4, prob[n], outcome[n])
+        z = logit(prob[: n + 1])
+        slope, offset = _map_affine(z, outcome[: n + 1], -0.8, 1.5, 0.7)
+        assert level.pivot(4) == pytest.approx(z.mean(), abs=1e-9)
+        assert (level.slope(4), level.shift(4)) == (pytest.approx(slope, abs=1e-5), pytest.approx(offset, abs=1e-5))
+        # the map: slope about the pivot, then the offset; a positive slope keeps the order
+        grid = np.linspace(0.02, 0.98, 7)
+        expected = expit(slope * (logit(grid) - z.mean()) + z.mean() + offset)
+        np.testing.assert_allclose(level.apply(grid, 4), expected, atol=1e-5)
+    assert level.slope(9) == 1.0 and level.shift(9) == 0.0   # another task's map is its own
+
+
+def test_online_slope_rescales_a_reading_that_is_too_sharp_and_the_offset_alone_cannot():
+    # exchangeable episodes of one task, ranked right by the predictor but read 4 times too sharply
+    # (logit 4 z for a true logit z): the offset alone leaves it overconfident, the slope comes to
+    # about 1/4 and the skill over the task's own rate to about the true probabilities'
+    rng = np.random.default_rng(6)
+    n = 2000
+    true_logit = rng.normal(0.3, 0.8, size=n)
+    success = (rng.uniform(size=n) < expit(true_logit)).astype(float)
+    sharp = expit(4 * true_logit)[:, None]
+    mask, task, read = np.ones((n, 1), dtype=bool), np.zeros(n, dtype=int), np.zeros(n, dtype=int)
+    offset_only = online_task_levels(sharp, task, read, success, prior_std=1.0)
+    sloped = online_task_levels(sharp, task, read, success, prior_std=1.0, slope_std=1.0)
+
+    def skill(p):
+        return brier_skill_over_task_rate(p, mask, success, task).skill
+
+    assert skill(offset_only) < 0 < skill(sloped)
+    assert skill(sloped) == pytest.approx(skill(expit(true_logit)[:, None]), abs=0.02)
+    level = OnlineTaskLevel(prior_std=1.0, slope_std=1.0)
+    for i in range(n):
+        level.update(0, sharp[i, 0], success[i])
+    assert level.slope(0) == pytest.approx(1 / 4, abs=0.05)
+    # a reading at the right scale keeps a slope near 1
+    right = OnlineTaskLevel(prior_std=1.0, slope_std=1.0)
+    for i in range(n):
+        right.update(0, expit(true_logit[i]), success[i])
+    assert right.slope(0) == pytest.approx(1.0, abs=0.15)
+
+
+def test_online_slope_predicts_each_episode_from_the_earlier_ones_only():
+    rng = np.random.default_rng(7)
+    prob = rng.uniform(0.1, 0.9, size=(30, 5))
+    task, read = rng.integers(0, 3, size=30), rng.integers(0, 5, size=30)
+    success = (rng.uniform(size=30) < 0.5).astype(float)
+    kwargs = dict(prior_std=2.0, prior_shift={0: 0.3}, slope_std=0.5)
+    out = online_task_levels(prob, task, read, success, **kwargs)
+    for i in (0, 11, 29):
+        flipped = success.copy()
+        flipped[i:] = 1 - flipped[i:]
+        np.testing.assert_array_equal(online_task_levels(prob, task, read, flipped, **kwargs)[: i + 1], out[: i + 1])
+    level = OnlineTaskLevel(**kwargs)
+    for i in range(30):
+        np.testing.assert_allclose(out[i], level.apply(prob[i], task[i]), atol=1e-12)
+        level.update(task[i], prob[i, read[i]], success[i])
+    # without slope_std the result is the offset-only learner's, unchanged
+    np.testing.assert_array_equal(online_task_levels(prob, task, read, success, prior_std=2.0, prior_shift={0: 0.3}),
+                                  online_task_levels(prob, task, read, success, prior_std=2.0, prior_shift={0: 0.3},
+                                                     slope_std=None))
+
+
+def test_cross_fitted_slopes_read_the_other_folds_outcomes_and_never_an_episodes_own():
+    from sklearn.model_selection import KFold
+
+    rng = np.random.default_rng(8)
+    prob = rng.uniform(0.1, 0.9, size=(40, 4))
+    task, read = np.repeat([3, 7], 20), rng.integers(0, 4, size=40)
+    success = (rng.uniform(size=40) < prob[:, 0]).astype(int)
+    kwargs = dict(prior_std=1.5, prior_shift={7: -0.4}, folds=4, seed=11, slope_std=0.8)
+    out = cross_fitted_task_levels(prob, task, read, success, **kwargs)
+    z = logit(prob)
+    for k, centre in ((3, 0.0), (7, -0.4)):
+        rows = np.flatnonzero(task == k)
+        for fit, held in KFold(4, shuffle=True, random_state=11).split(rows):
+            zf = z[rows[fit], read[rows[fit]]]
+            slope, offset = _map_affine(zf, success[rows[fit]].astype(float), centre, 1.5, 0.8)
+            expected = expit(slope * (z[rows[held]] - zf.mean()) + zf.mean() + offset)
+            np.testing.assert_allclose(out[rows[held]], expected, atol=1e-5)
+            flipped = success.copy()
+            flipped[rows[held]] = 1 - flipped[rows[held]]
+            np.testing.assert_array_equal(cross_fitted_task_levels(prob, task, read, flipped, **kwargs)[rows[held]],
+                                          out[rows[held]])
+
+
+@pytest.mark.parametrize("std", [0.0, -1.0, float("inf")])
+def test_slope_std_that_is_not_positive_and_finite_is_named(std):
+    with pytest.raises(ValueError, match="OnlineTaskLevel: slope_std must be a finite number > 0"):
+        OnlineTaskLevel(prior_std=1.0, slope_std=std)
+    with pytest.raises(ValueError, match="cross_fitted_task_levels: slope_std must be a finite number > 0"):
+        cross_fitted_task_levels(np.full((4, 2), 0.5), np.zeros(4, dtype=int), np.zeros(4, dtype=int), np.ones(4),
+                                 prior_std=1.0, slope_std=std)
+
+
+def test_task_level_shift_module_applies_a_learned_slope():
+    import torch
+    from tensordict import TensorDict
+
+    from torchrl_tdqc.modules import TaskLevelShift
+
+    level = OnlineTaskLevel(prior_std=1.0, prior_shift={2: -1.5}, slope_std=1.0)
+    for p, y in ((0.9, 1), (0.1, 1), (0.8, 0), (0.2, 0), (0.7, 1), (0.3, 0)):
+        level.update(5, p, y)
+    assert level.slope(5) != 1.0
+    prob = torch.rand(3, 4, 1) * 0.9 + 0.05
+    task = torch.tensor([[2] * 4, [5] * 4, [7] * 4])
+    out = TaskLevelShift(level=level)(TensorDict({"state_value": prob, "task_id": task}, [3, 4]))["state_value"]
+    for row, k in enumerate((2, 5, 7)):
+        np.testing.assert_allclose(out[row].numpy(), level.apply(prob[row].double().numpy(), k), atol=1e-6)

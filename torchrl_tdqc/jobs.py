@@ -277,7 +277,8 @@ def _anchored(spec: MethodSpec, scored: dict, sets: dict, train: TensorDictBase,
     inputs (never their labels). With ``MethodSpec.online_level_std`` that level is the prior
     centre of a level learned online: each episode's probability is moved by the offset fitted
     to the outcomes of its task's episodes before it in the split's order (never its own), while
-    its failure score (ranking, bands) stays at the anchored level. With ``MethodSpec.level_folds``
+    its failure score (ranking, bands) stays at the anchored level; ``MethodSpec.online_slope_std``
+    learns a slope per task as well. With ``MethodSpec.level_folds``
     the offset is fitted on the task's other folds instead (:func:`cross_fitted_task_levels`, folds
     shuffled with ``seed``). Another suite's task ids name other tasks: every task of a ``cross:``
     set gets the guess, and its own minimum lengths."""
@@ -298,10 +299,11 @@ def _anchored(spec: MethodSpec, scored: dict, sets: dict, train: TensorDictBase,
             centres = task_level_shifts(raw, tasks, read, levels)
             if spec.level_folds is not None:
                 prob = cross_fitted_task_levels(raw, tasks, read, arrays["success"], prior_std=spec.online_level_std,
-                                                prior_shift=centres, folds=spec.level_folds, seed=seed)
+                                                prior_shift=centres, folds=spec.level_folds, seed=seed,
+                                                slope_std=spec.online_slope_std)
             else:
                 prob = online_task_levels(raw, tasks, read, arrays["success"], prior_std=spec.online_level_std,
-                                          prior_shift=centres)
+                                          prior_shift=centres, slope_std=spec.online_slope_std)
         # the failure score stays at the anchored level: an offset that moves from episode to
         # episode would rank a task's episodes by when they were played, not by how they go
         out[name] = _Scored(prob, 1.0 - anchored)

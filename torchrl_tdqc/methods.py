@@ -99,6 +99,9 @@ class MethodSpec:
             the prior centre, this the prior's scale in logits); ``None``: the anchored level only.
             The failure score (the ROC-AUC, the conformal band) stays at the anchored level: a
             level that moves between episodes would rank a task's episodes by their order.
+        online_slope_std: with ``online_level_std``, learn a slope per task too (the scale of the
+            slope's prior, centred on 1; :class:`~torchrl_tdqc.task_level.OnlineTaskLevel`'s
+            ``slope_std``): a reading too sharp or too timid for a new task is rescaled by its outcomes.
         level_folds: with ``online_level_std``, fit each task's level on its other folds' outcomes
             instead of the episodes played before (:func:`~torchrl_tdqc.task_level.cross_fitted_task_levels`,
             this many unstratified folds per task, shuffled with the split seed): the level a
@@ -131,6 +134,7 @@ class MethodSpec:
     network_from: str | None = None
     level_anchor: bool = False
     online_level_std: float | None = None
+    online_slope_std: float | None = None
     level_folds: int | None = None
 
     def __post_init__(self) -> None:
@@ -139,6 +143,8 @@ class MethodSpec:
                              "(family 'reference' with a classifier as reference_model)")
         if self.online_level_std is not None and not self.level_anchor:
             raise ValueError(f"MethodSpec {self.name!r}: online_level_std needs level_anchor=True (its prior centre)")
+        if self.online_slope_std is not None and self.online_level_std is None:
+            raise ValueError(f"MethodSpec {self.name!r}: online_slope_std needs online_level_std (the offset's prior)")
         if self.level_folds is not None and (self.online_level_std is None or self.level_folds < 2):
             raise ValueError(f"MethodSpec {self.name!r}: level_folds={self.level_folds!r} needs online_level_std "
                              "(the fit's prior) and at least 2 folds")
@@ -264,6 +270,11 @@ _ALL: tuple[MethodSpec, ...] = (
     _black("RNN-TDQC-online", "RNN-TDQC, level learned online from outcomes", _ABLATION, estimator="td0",
            loss_function="l2", twin="RNN-BCE", hparams_from="RNN-TDQC", network_from="RNN-TDQC", level_anchor=True,
            online_level_std=1.0),
+    # the same, with a slope per task learned too (its prior's scale, 1, of 0.3-3 chosen on tuning seed 0's
+    # mean val-seen and unseen skill over the task rate, mt10_graded at 50 episodes per task)
+    _black("RNN-TDQC-online-slope", "RNN-TDQC, level and slope learned online from outcomes", _ABLATION,
+           estimator="td0", loss_function="l2", twin="RNN-BCE", hparams_from="RNN-TDQC", network_from="RNN-TDQC",
+           level_anchor=True, online_level_std=1.0, online_slope_std=1.0),
     # the same prior, each task's level fitted on its other 4 folds' outcomes: what the reading is worth
     # with the level of ~40 labelled episodes of the task (a diagnostic: it reads the unseen tasks' labels)
     _black("RNN-TDQC-crossfit", "RNN-TDQC, level fitted on the task's other labelled episodes", _ABLATION,

@@ -12,7 +12,10 @@ within-task ROC-AUC) while the task's level moves:
   they were played): learned from the outcomes of the task's finished episodes, as a monitor
   deployed on a new task sees them come in. The offset is the maximum a posteriori logistic fit
   of the finished episodes' outcomes on their read-out logits, under a Gaussian prior centred on
-  a starting offset; each episode is predicted with the offset of the episodes before it only;
+  a starting offset; each episode is predicted with the offset of the episodes before it only.
+  With ``slope_std`` the fit also learns a slope per task (how far the predictor's reading of
+  the task's episodes should spread them), under a prior centred on 1; a positive slope keeps
+  the order of a task's episodes at every step;
 - :func:`cross_fitted_task_levels`: learned from a labelled calibration set of the task, measured
   on every episode by cross-fitting (each episode's offset fitted on its task's other folds): what
   the reading of an episode is worth once the level is set from about ``0.8 n`` labelled episodes.
@@ -105,11 +108,22 @@ class OnlineTaskLevel:
     outcomes say. The objective is strictly convex, and its minimiser lies within
     ``d0_k +- n s^2`` (``n`` finished episodes), so a bracketed root of its derivative finds it exactly.
 
+    With ``slope_std = s_a`` the map is two-parameter, ``logit' = a_k (z - m_k) + m_k + d_k`` with
+    ``m_k`` the mean read-out logit of the task's finished episodes (so that the slope spreads
+    the task's episodes about their own centre and leaves the level to ``d_k``), fitted by the
+    same maximum a posteriori logistic fit plus a prior ``(a_k - 1)^2 / (2 s_a^2)``: a predictor
+    that reads a new task's episodes in the right order but too sharply (or too timidly) gets a
+    slope below (above) 1. Learning two numbers costs more outcomes than one; it pays on tasks
+    with some hundreds of episodes (the docs' Results page). The objective is strictly convex;
+    a damped Newton method finds its minimiser to ``1e-10``.
+
     Keyword Args:
         prior_std (float): ``s > 0``: how far, in logits, the outcomes may move the level per
             unit of evidence (small: trust the starting level; large: follow the outcomes).
         prior_shift (dict[int, float], optional): ``{task: d0_k}``, e.g. from
             :func:`task_level_shifts` at a guessed level.
+        slope_std (float, optional): ``s_a > 0``, the slope prior's scale; ``None`` (default):
+            the slope is 1 and only the offset is learned.
 
     Examples:
         >>> level = OnlineTaskLevel(prior_std=2.0)
@@ -119,25 +133,45 @@ class OnlineTaskLevel:
         ...     level.update(3, 0.5, success)     # the predictor said 0.5; the task succeeds 7 times in 8
         >>> round(float(level.apply(np.array([0.5]), 3)[0]), 3)   # moved up, short of 7/8 by the prior
         0.826
+        >>> sloped = OnlineTaskLevel(prior_std=1.0, slope_std=1.0)
+        >>> for p, success in ((0.9, 1), (0.1, 1), (0.8, 0), (0.2, 0)) * 5:
+        ...     sloped.update(0, p, success)     # its reading says nothing of these outcomes
+        >>> round(sloped.slope(0), 3), round(float(sloped.apply(np.array([0.9]), 0)[0]), 3)   # flattened
+        (0.056, 0.531)
     """
 
-    def __init__(self, *, prior_std: float, prior_shift: Mapping[int, float] | None = None) -> None:
+    def __init__(self, *, prior_std: float, prior_shift: Mapping[int, float] | None = None,
+                 slope_std: float | None = None) -> None:
         _check_prior_std("OnlineTaskLevel", prior_std)
+        if slope_std is not None:
+            _check_prior_std("OnlineTaskLevel", slope_std, "slope_std")
         self.prior_std = float(prior_std)
         self.prior_shift = {int(k): float(v) for k, v in (prior_shift or {}).items()}
+        self.slope_std = None if slope_std is None else float(slope_std)
         self._read: dict[int, list[float]] = {}
         self._outcome: dict[int, list[float]] = {}
         self._shift: dict[int, float] = {}
+        self._slope: dict[int, tuple[float, float]] = {}
 
     def shift(self, task: int) -> float:
         """The task's current logit offset."""
         return self._shift.get(int(task), self.prior_shift.get(int(task), 0.0))
 
+    def slope(self, task: int) -> float:
+        """The task's current slope (1 without ``slope_std`` or before any finished episode)."""
+        return self._slope.get(int(task), (1.0, 0.0))[0]
+
+    def pivot(self, task: int) -> float:
+        """The logit the slope turns about: the mean read-out logit of the task's finished episodes."""
+        return self._slope.get(int(task), (1.0, 0.0))[1]
+
     def apply(self, prob: np.ndarray, task: int) -> np.ndarray:
-        """``prob`` (any shape, one task's) moved by the task's current offset."""
+        """``prob`` (any shape, one task's) moved by the task's current offset (and slope)."""
         from scipy.special import expit
 
-        return expit(_logits(prob) + self.shift(task))
+        if self.slope_std is None:
+            return expit(_logits(prob) + self.shift(task))
+        return expit(_affine(_logits(prob), self.slope(task), self.pivot(task), self.shift(task)))
 
     def update(self, task: int, prob_at_read: float, success: float) -> None:
         """Adds a finished episode of ``task``: its P(success) at the read-out step and its outcome in {0, 1}."""
@@ -146,13 +180,61 @@ class OnlineTaskLevel:
         task = int(task)
         self._read.setdefault(task, []).append(float(_logits(prob_at_read)))
         self._outcome.setdefault(task, []).append(float(success))
-        self._shift[task] = _map_offset(np.array(self._read[task]), np.array(self._outcome[task]),
-                                        self.prior_shift.get(task, 0.0), self.prior_std)
+        read, outcome = np.array(self._read[task]), np.array(self._outcome[task])
+        if self.slope_std is None:
+            self._shift[task] = _map_offset(read, outcome, self.prior_shift.get(task, 0.0), self.prior_std)
+        else:
+            slope, pivot, self._shift[task] = _map_affine(read, outcome, self.prior_shift.get(task, 0.0),
+                                                          self.prior_std, self.slope_std)
+            self._slope[task] = (slope, pivot)
 
 
-def _check_prior_std(fn: str, prior_std: float) -> None:
+def _check_prior_std(fn: str, prior_std: float, name: str = "prior_std") -> None:
     if not (np.isfinite(prior_std) and prior_std > 0):
-        raise ValueError(f"{fn}: prior_std must be a finite number > 0, got {prior_std!r}")
+        raise ValueError(f"{fn}: {name} must be a finite number > 0, got {prior_std!r}")
+
+
+def _affine(z: np.ndarray, slope: float, pivot: float, offset: float) -> np.ndarray:
+    return slope * (z - pivot) + pivot + offset
+
+
+def _map_affine(z: np.ndarray, y: np.ndarray, centre: float, prior_std: float,
+                slope_std: float) -> tuple[float, float, float]:
+    """``(a, m, d)``: ``m = mean(z)`` and ``argmin_{a, d} sum_j -log Bernoulli(y_j; sigmoid(a (z_j - m) + m + d))
+    + (d - centre)^2 / (2 prior_std^2) + (a - 1)^2 / (2 slope_std^2)``."""
+    from scipy.special import expit
+
+    pivot = float(z.mean())
+    zc = z - pivot
+    inv_var = np.array([1.0 / slope_std ** 2, 1.0 / prior_std ** 2])
+    prior_centre = np.array([1.0, centre])
+
+    def objective(theta: np.ndarray) -> float:
+        logit = theta[0] * zc + pivot + theta[1]
+        return float((np.logaddexp(0.0, logit) - y * logit).sum() + 0.5 * (inv_var * (theta - prior_centre) ** 2).sum())
+
+    # strictly convex and smooth: Newton steps, halved until the objective falls, reach its minimiser
+    theta = prior_centre.copy()
+    value = objective(theta)
+    for _ in range(100):
+        p = expit(theta[0] * zc + pivot + theta[1])
+        r, w = p - y, p * (1 - p)
+        grad = np.array([(r * zc).sum(), r.sum()]) + inv_var * (theta - prior_centre)
+        hess = np.array([[(w * zc * zc).sum(), (w * zc).sum()], [(w * zc).sum(), w.sum()]]) + np.diag(inv_var)
+        step = np.linalg.solve(hess, grad)
+        t = 1.0
+        while t > 1e-12:
+            trial = theta - t * step
+            trial_value = objective(trial)
+            if trial_value <= value:
+                break
+            t /= 2
+        else:
+            break
+        theta, value = trial, trial_value
+        if np.abs(t * step).max() < 1e-10:
+            break
+    return float(theta[0]), pivot, float(theta[1])
 
 
 def _map_offset(z: np.ndarray, y: np.ndarray, centre: float, prior_std: float) -> float:
@@ -190,6 +272,7 @@ def online_task_levels(
     *,
     prior_std: float,
     prior_shift: Mapping[int, float] | None = None,
+    slope_std: float | None = None,
 ) -> np.ndarray:
     """``[B, T]`` P(success), each episode moved by the :class:`OnlineTaskLevel` offset of the episodes before it.
 
@@ -205,7 +288,7 @@ def online_task_levels(
         success: ``[B]`` outcomes in {0, 1}.
 
     Keyword Args:
-        prior_std, prior_shift: as :class:`OnlineTaskLevel`.
+        prior_std, prior_shift, slope_std: as :class:`OnlineTaskLevel`.
 
     Examples:
         >>> prob = np.full((4, 2), 0.5)
@@ -214,7 +297,7 @@ def online_task_levels(
         [0.5, 0.599, 0.663, 0.707]
     """
     prob, task_id, read_index, success = _episode_arrays("online_task_levels", prob, task_id, read_index, success)
-    level = OnlineTaskLevel(prior_std=prior_std, prior_shift=prior_shift)
+    level = OnlineTaskLevel(prior_std=prior_std, prior_shift=prior_shift, slope_std=slope_std)
     out = np.empty_like(prob)
     for i in range(len(prob)):
         out[i] = level.apply(prob[i], task_id[i])
@@ -232,6 +315,7 @@ def cross_fitted_task_levels(
     prior_shift: Mapping[int, float] | None = None,
     folds: int = 5,
     seed: int = 0,
+    slope_std: float | None = None,
 ) -> np.ndarray:
     """``[B, T]`` P(success), each episode moved by the offset fitted on its task's other folds.
 
@@ -250,7 +334,8 @@ def cross_fitted_task_levels(
         success: ``[B]`` outcomes in {0, 1}.
 
     Keyword Args:
-        prior_std, prior_shift: as :class:`OnlineTaskLevel`.
+        prior_std, prior_shift, slope_std: as :class:`OnlineTaskLevel` (with ``slope_std`` each
+            fold's slope is fitted too).
         folds (int): folds per task, at least 2.
         seed (int): seeds each task's shuffle.
 
@@ -272,10 +357,13 @@ def cross_fitted_task_levels(
     if int(folds) != folds or folds < 2:
         raise ValueError(f"cross_fitted_task_levels: folds must be an integer >= 2, got {folds!r}")
     _check_prior_std("cross_fitted_task_levels", prior_std)
+    if slope_std is not None:
+        _check_prior_std("cross_fitted_task_levels", slope_std, "slope_std")
     centres = {int(k): float(v) for k, v in (prior_shift or {}).items()}
     z = _logits(prob)
     read = z[np.arange(len(z)), read_index]
     offset = np.empty(len(z))
+    slope, pivot = np.ones(len(z)), np.zeros(len(z))
     for k in np.unique(task_id):
         rows = np.flatnonzero(task_id == k)
         centre = centres.get(int(k), 0.0)
@@ -283,5 +371,12 @@ def cross_fitted_task_levels(
             offset[rows] = centre
             continue
         for fit, held in KFold(min(int(folds), len(rows)), shuffle=True, random_state=seed).split(rows):
-            offset[rows[held]] = _map_offset(read[rows[fit]], success[rows[fit]].astype(np.float64), centre, prior_std)
-    return expit(z + offset[:, None])
+            outcome = success[rows[fit]].astype(np.float64)
+            if slope_std is None:
+                offset[rows[held]] = _map_offset(read[rows[fit]], outcome, centre, prior_std)
+            else:
+                slope[rows[held]], pivot[rows[held]], offset[rows[held]] = _map_affine(
+                    read[rows[fit]], outcome, centre, prior_std, slope_std)
+    if slope_std is None:
+        return expit(z + offset[:, None])
+    return expit(_affine(z, slope[:, None], pivot[:, None], offset[:, None]))

@@ -19,7 +19,8 @@ class TaskLevelShift(TensorDictModuleBase):
     Put it after a success predictor (in a ``TensorDictSequential``, or as the ``predictor`` of an
     :class:`~torchrl_tdqc.conformal.EarlyStoppingMonitor`) to give the predictor's reading of the
     episode the level of the task being played: ``P' = sigmoid(logit(P) + d_task)``, with
-    ``d_task`` read from ``level`` at every call. With an
+    ``d_task`` read from ``level`` at every call (with a ``slope_std`` level, ``P' = sigmoid(a_task
+    (logit(P) - m_task) + m_task + d_task)``, its slope and pivot too). With an
     :class:`~torchrl_tdqc.task_level.OnlineTaskLevel`, call ``level.update(task, p, success)`` when
     an episode ends (``p`` the *unshifted* P(success) at its read-out step): the next episodes of
     that task get the level the outcomes so far say. The map is monotone within a task, so the
@@ -74,8 +75,14 @@ class TaskLevelShift(TensorDictModuleBase):
                 f"{self.in_key!r} of shape {tuple(prob.shape)} (expected [...] against [..., 1])"
             )
         offset = torch.zeros(task.shape, dtype=torch.float64, device=prob.device)
+        slope, pivot = torch.ones_like(offset), torch.zeros_like(offset)
         for k in torch.unique(task).tolist():
             offset[task == k] = self.level.shift(int(k))
-        logits = torch.logit(prob.double().clamp(_EPS, 1 - _EPS)) + offset.unsqueeze(-1)
+            slope[task == k], pivot[task == k] = self.level.slope(int(k)), self.level.pivot(int(k))
+        logits = torch.logit(prob.double().clamp(_EPS, 1 - _EPS))
+        if self.level.slope_std is None:
+            logits = logits + offset.unsqueeze(-1)
+        else:
+            logits = slope.unsqueeze(-1) * (logits - pivot.unsqueeze(-1)) + pivot.unsqueeze(-1) + offset.unsqueeze(-1)
         tensordict.set(self.out_keys[0], torch.sigmoid(logits).to(prob.dtype))
         return tensordict

@@ -37,6 +37,7 @@ methods:
 # task-rate reference's guess for an unseen one) is named here to run it: 5 more training jobs.
 # RNN-TDQC-online starts each task at that level and learns it from the outcomes of the task's
 # episodes played before (as a monitor deployed on the task sees them come in): named here too.
+# RNN-TDQC-online-slope learns a slope per task as well (how far to trust the reading on that task).
 # RNN-TDQC-crossfit fits each task's level on its other folds' outcomes instead (a diagnostic: it reads
 # the unseen tasks' labels, as the first-step reference does): what the reading is worth at a level from ~40 labels.
 # SAFE-RNN-TDQC-online and SAFE-MLP-TDQC-online read the white-box TD networks with RNN-TDQC-online's level.

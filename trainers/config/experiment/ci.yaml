@@ -30,7 +30,7 @@ methods: [constant, max_prob, avg_prob, running_avg_prob, avg_entropy, running_a
           first_step_forest, first_step_forest_tokens, first_step_forest_features, first_step_pooled_forest_tokens,
           first_step_pooled_forest_features, task_rate_entropy, SAFE-RNN, SAFE-RNN-TDQC,
           SAFE-MLP, SAFE-MLP-BCE, SAFE-MLP-TDQC, SAFE-RNN-TDQC-online, SAFE-MLP-TDQC-online, RNN-BCE, RNN-TDQC, RNN-TDQC-anchored, RNN-TDQC-online,
-          RNN-TDQC-crossfit,
+          RNN-TDQC-online-slope, RNN-TDQC-crossfit,
           RNN-TDQC-lambda0.5, RNN-TDQC-lambda0.8,
           RNN-TDQC-categorical]
 logger:
