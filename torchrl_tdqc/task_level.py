@@ -162,15 +162,14 @@ class OnlineTaskLevel:
         return self._slope.get(int(task), (1.0, 0.0))[0]
 
     def pivot(self, task: int) -> float:
-        """The logit the slope turns about: the mean read-out logit of the task's finished episodes."""
+        """The logit the slope turns about: the mean read-out logit of the task's finished episodes
+        (0 without ``slope_std`` or before any finished episode, where the slope is 1)."""
         return self._slope.get(int(task), (1.0, 0.0))[1]
 
     def apply(self, prob: np.ndarray, task: int) -> np.ndarray:
         """``prob`` (any shape, one task's) moved by the task's current offset (and slope)."""
         from scipy.special import expit
 
-        if self.slope_std is None:
-            return expit(_logits(prob) + self.shift(task))
         return expit(_affine(_logits(prob), self.slope(task), self.pivot(task), self.shift(task)))
 
     def update(self, task: int, prob_at_read: float, success: float) -> None:
@@ -180,13 +179,9 @@ class OnlineTaskLevel:
         task = int(task)
         self._read.setdefault(task, []).append(float(_logits(prob_at_read)))
         self._outcome.setdefault(task, []).append(float(success))
-        read, outcome = np.array(self._read[task]), np.array(self._outcome[task])
-        if self.slope_std is None:
-            self._shift[task] = _map_offset(read, outcome, self.prior_shift.get(task, 0.0), self.prior_std)
-        else:
-            slope, pivot, self._shift[task] = _map_affine(read, outcome, self.prior_shift.get(task, 0.0),
-                                                          self.prior_std, self.slope_std)
-            self._slope[task] = (slope, pivot)
+        slope, pivot, self._shift[task] = _map_fit(np.array(self._read[task]), np.array(self._outcome[task]),
+                                                   self.prior_shift.get(task, 0.0), self.prior_std, self.slope_std)
+        self._slope[task] = (slope, pivot)
 
 
 def _check_prior_std(fn: str, prior_std: float, name: str = "prior_std") -> None:
@@ -195,7 +190,18 @@ def _check_prior_std(fn: str, prior_std: float, name: str = "prior_std") -> None
 
 
 def _affine(z: np.ndarray, slope: float, pivot: float, offset: float) -> np.ndarray:
+    # slope 1 about 0 is exactly z + offset in floating point (1 * (z - 0) + 0 == z), so the
+    # offset-only learner's outputs are bit for bit those of a plain shift
     return slope * (z - pivot) + pivot + offset
+
+
+def _map_fit(z: np.ndarray, y: np.ndarray, centre: float, prior_std: float,
+             slope_std: float | None) -> tuple[float, float, float]:
+    """``(slope, pivot, offset)`` of the MAP map: :func:`_map_affine` with ``slope_std``, else
+    :func:`_map_offset` with slope 1 about 0."""
+    if slope_std is None:
+        return 1.0, 0.0, _map_offset(z, y, centre, prior_std)
+    return _map_affine(z, y, centre, prior_std, slope_std)
 
 
 def _map_affine(z: np.ndarray, y: np.ndarray, centre: float, prior_std: float,
@@ -371,12 +377,6 @@ def cross_fitted_task_levels(
             offset[rows] = centre
             continue
         for fit, held in KFold(min(int(folds), len(rows)), shuffle=True, random_state=seed).split(rows):
-            outcome = success[rows[fit]].astype(np.float64)
-            if slope_std is None:
-                offset[rows[held]] = _map_offset(read[rows[fit]], outcome, centre, prior_std)
-            else:
-                slope[rows[held]], pivot[rows[held]], offset[rows[held]] = _map_affine(
-                    read[rows[fit]], outcome, centre, prior_std, slope_std)
-    if slope_std is None:
-        return expit(z + offset[:, None])
+            slope[rows[held]], pivot[rows[held]], offset[rows[held]] = _map_fit(
+                read[rows[fit]], success[rows[fit]].astype(np.float64), centre, prior_std, slope_std)
     return expit(_affine(z, slope[:, None], pivot[:, None], offset[:, None]))

@@ -79,10 +79,8 @@ class TaskLevelShift(TensorDictModuleBase):
         for k in torch.unique(task).tolist():
             offset[task == k] = self.level.shift(int(k))
             slope[task == k], pivot[task == k] = self.level.slope(int(k)), self.level.pivot(int(k))
+        # the level's own map (task_level._affine): with slope 1 about 0, exactly logit(P) + d_task
         logits = torch.logit(prob.double().clamp(_EPS, 1 - _EPS))
-        if self.level.slope_std is None:
-            logits = logits + offset.unsqueeze(-1)
-        else:
-            logits = slope.unsqueeze(-1) * (logits - pivot.unsqueeze(-1)) + pivot.unsqueeze(-1) + offset.unsqueeze(-1)
+        logits = slope.unsqueeze(-1) * (logits - pivot.unsqueeze(-1)) + pivot.unsqueeze(-1) + offset.unsqueeze(-1)
         tensordict.set(self.out_keys[0], torch.sigmoid(logits).to(prob.dtype))
         return tensordict
