@@ -32,7 +32,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import hydra
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -52,10 +51,11 @@ from envs.search_experiment import load_inputs, load_predictors, save_predictors
 from envs.search_report import write_csv
 from envs.suites import suite_tasks
 from torchrl_tdqc.data import split_by_task
+from torchrl_tdqc.experiment.cli import hydra_cli
 from torchrl_tdqc.methods import METHODS
 
 
-@hydra.main(version_base=None, config_path="config", config_name="action_ranking")
+@hydra_cli(config_name="action_ranking")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(1)
     started = time.perf_counter()

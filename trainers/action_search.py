@@ -34,7 +34,6 @@ import sys
 import time
 from typing import Any
 
-import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 import torch
@@ -53,11 +52,12 @@ from envs.search_report import (
 )
 from envs.suites import suite_tasks
 from torchrl_tdqc.data import split_by_task
+from torchrl_tdqc.experiment.cli import hydra_cli
 from torchrl_tdqc.loggers import make_logger
 from torchrl_tdqc.methods import METHODS
 
 
-@hydra.main(version_base=None, config_path="config", config_name="action_search")
+@hydra_cli(config_name="action_search")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(1)
     started = time.perf_counter()

@@ -14,7 +14,6 @@ from __future__ import annotations
 import sys
 import time
 
-import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
@@ -23,9 +22,10 @@ from envs.config_checks import check_collect_config
 from envs.datasets import rollout_dataset
 from envs.diversity import ActionDiversity
 from torchrl_tdqc.data import load_dataset
+from torchrl_tdqc.experiment.cli import hydra_cli
 
 
-@hydra.main(version_base=None, config_path="config", config_name="collect_rollouts")
+@hydra_cli(config_name="collect_rollouts")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(1)
     start = time.perf_counter()

@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import time
 
-import hydra
 import torch
 from omegaconf import DictConfig
 
 from torchrl_tdqc.data.importers import import_rollouts
+from torchrl_tdqc.experiment.cli import hydra_cli
 
 
 def run(cfg: DictConfig):
@@ -39,7 +39,7 @@ def run(cfg: DictConfig):
     return summary
 
 
-@hydra.main(version_base=None, config_path="config", config_name="import_rollouts")
+@hydra_cli(config_name="import_rollouts")
 def main(cfg: DictConfig) -> None:
     run(cfg)
 

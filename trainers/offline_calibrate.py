@@ -27,7 +27,6 @@ import sys
 import time
 from pathlib import Path
 
-import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import generate_exp_name
@@ -36,6 +35,7 @@ from envs.cache import cache_home
 from envs.config_checks import check_offline_calibrate_config
 from envs.experiment_data import prepare_dataset
 from torchrl_tdqc.evaluation import evaluation_conventions
+from torchrl_tdqc.experiment.cli import hydra_cli
 from torchrl_tdqc.figures import draw_figures
 from torchrl_tdqc.inputs import check_dataset, check_protocol, methods_with_inputs
 from torchrl_tdqc.launchers import make_launcher
@@ -139,7 +139,7 @@ def run(cfg: DictConfig) -> dict:
     return output
 
 
-@hydra.main(version_base=None, config_path="config", config_name="offline_calibrate")
+@hydra_cli(config_name="offline_calibrate")
 def main(cfg: DictConfig) -> None:
     run(cfg)
 

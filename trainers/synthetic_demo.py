@@ -18,13 +18,13 @@ import dataclasses
 import time
 from pathlib import Path
 
-import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
 from envs.config_checks import check_synthetic_demo_config
 from torchrl_tdqc.data import to_padded_episodes
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
+from torchrl_tdqc.experiment.cli import hydra_cli
 from torchrl_tdqc.methods import build_loss, build_predictor, resolve_methods
 from torchrl_tdqc.report import write_json
 from torchrl_tdqc.training import fit_predictor, predict_padded, quantile_brier, stepwise_brier
@@ -44,7 +44,7 @@ def train_method(spec, cfg: DictConfig, splits: dict, seed: int):
     return net, result
 
 
-@hydra.main(version_base=None, config_path="config", config_name="synthetic_demo")
+@hydra_cli(config_name="synthetic_demo")
 def main(cfg: DictConfig) -> None:
     check_synthetic_demo_config(cfg)
     specs = resolve_methods(cfg.methods)

@@ -19,6 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from envs.bc import BCConfig, load_or_train_policy
 from envs.rollouts import success_table
+from torchrl_tdqc.experiment.cli import hydra_cli
 
 
 def format_table(table: dict[str, float], num_episodes: int) -> str:
@@ -28,7 +29,7 @@ def format_table(table: dict[str, float], num_episodes: int) -> str:
     return "\n".join(lines)
 
 
-@hydra.main(version_base=None, config_path="config", config_name="train_policy")
+@hydra_cli(config_name="train_policy")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(1)
     config = BCConfig(**OmegaConf.to_container(cfg.policy, resolve=True))
