@@ -118,10 +118,22 @@ def _check_grid(grid: Mapping[str, Any] | None) -> None:
             check_train_settings({name: value}, prefix=f"tuning.grid.{name}[]")
 
 
-def _check_split(split: Mapping[str, Any]) -> None:
+def _check_split(split: Mapping[str, Any], dataset: Mapping[str, Any] | None = None) -> None:
     for name in ("unseen_fraction", "train_fraction"):
         if name in split:
             open_unit(f"split.{name}", split[name])
+    if split.get("num_seen_tasks") is not None:
+        positive_int("split.num_seen_tasks", split["num_seen_tasks"])
+    if split.get("unseen_tasks") is not None:
+        names = _list("split.unseen_tasks", split["unseen_tasks"])
+        if not names or not all(isinstance(n, str) for n in names) or len(set(names)) != len(names):
+            _fail("split.unseen_tasks", names, "null or a non-empty list of distinct task names")
+        if dataset is not None and dataset.get("kind") == "metaworld":
+            _check_tasks("split.unseen_tasks", str(dataset["suite"]), names)
+            if dataset.get("tasks"):
+                missing = sorted(set(names) - set(dataset["tasks"]))
+                if missing:
+                    raise ValueError(f"split.unseen_tasks: {missing} are not among dataset.tasks {list(dataset['tasks'])}")
 
 
 def _check_tasks(key: str, suite: str, tasks: Any) -> None:
@@ -211,7 +223,7 @@ def check_offline_calibrate_config(cfg: Mapping[str, Any]) -> None:
             f"seeds {overlap} are both tuning and evaluation seeds; the protocol keeps them apart "
             "(hyperparameters chosen on tuning seeds are frozen for the evaluation seeds)"
         )
-    _check_split(cfg["split"])
+    _check_split(cfg["split"], cfg["dataset"])
     check_train_settings(cfg["train"])
     if cfg["tuning"].get("enabled"):
         _check_grid(cfg["tuning"].get("grid"))

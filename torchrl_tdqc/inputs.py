@@ -14,7 +14,7 @@ from torchrl_tdqc.conformal import FunctionalConformalBand, min_calibration_size
 from torchrl_tdqc.data import EpisodeIndex, load_dataset, split_by_task
 from torchrl_tdqc.methods import MethodSpec
 
-__all__ = ["check_dataset", "check_protocol", "required_keys", "methods_with_inputs"]
+__all__ = ["check_dataset", "check_protocol", "required_keys", "methods_with_inputs", "resolve_split"]
 
 
 def required_keys(specs: Sequence[MethodSpec]) -> list[str]:
@@ -76,6 +76,28 @@ def check_dataset(path: str | Path, specs: Sequence[MethodSpec]) -> tuple[Episod
         ) from None
     shapes = {key: tuple(td.get(key).shape[1:]) for key in needed}
     return index, metadata, shapes
+
+
+def resolve_split(split: Mapping[str, Any], metadata: Mapping[str, Any], *, path: str | Path) -> dict[str, Any]:
+    """``split_by_task`` keyword arguments from a ``split`` config: task names to the dataset's task ids.
+
+    ``split["unseen_tasks"]`` names tasks of ``metadata["tasks"]`` (whose position is a task id);
+    keys left ``None`` are dropped, so a config without them gives ``split_by_task``'s defaults.
+
+    Examples:
+        >>> resolve_split({"unseen_fraction": 0.3, "unseen_tasks": ["b"], "num_seen_tasks": None},
+        ...               {"tasks": ["a", "b", "c"]}, path="ds")
+        {'unseen_fraction': 0.3, 'unseen_tasks': [1]}
+    """
+    resolved = {key: value for key, value in dict(split).items() if value is not None}
+    if "unseen_tasks" in resolved:
+        tasks = list(metadata.get("tasks") or [])
+        unknown = [t for t in resolved["unseen_tasks"] if t not in tasks]
+        if unknown:
+            raise ValueError(f"split.unseen_tasks: {unknown} are not tasks of the dataset at {path} "
+                             f"(its metadata lists {tasks})")
+        resolved["unseen_tasks"] = [tasks.index(t) for t in resolved["unseen_tasks"]]
+    return resolved
 
 
 def check_protocol(

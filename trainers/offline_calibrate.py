@@ -37,7 +37,7 @@ from envs.experiment_data import prepare_dataset
 from torchrl_tdqc.evaluation import evaluation_conventions
 from torchrl_tdqc.experiment.cli import hydra_cli
 from torchrl_tdqc.figures import draw_figures
-from torchrl_tdqc.inputs import check_dataset, check_protocol, methods_with_inputs
+from torchrl_tdqc.inputs import check_dataset, check_protocol, methods_with_inputs, resolve_split
 from torchrl_tdqc.launchers import make_launcher
 from torchrl_tdqc.loggers import log_results, log_text, make_logger
 from torchrl_tdqc.methods import paired_methods, resolve_methods
@@ -70,7 +70,8 @@ def run(cfg: DictConfig) -> dict:
             float(f) < 1.0 for f in cfg.ablation.failed_fractions) else []
         failed_methods = [m for m in failed_methods if m not in skipped]
         index, metadata, shapes = check_dataset(dataset, specs)
-        check_protocol(index, tuning_seeds=cfg.seeds.tuning, eval_seeds=cfg.seeds.eval, split=cfg.split, path=dataset,
+        split = resolve_split(OmegaConf.to_container(cfg.split), metadata, path=dataset)
+        check_protocol(index, tuning_seeds=cfg.seeds.tuning, eval_seeds=cfg.seeds.eval, split=split, path=dataset,
                        alphas=list(cfg.evaluation.alphas), fit_fraction=float(cfg.evaluation.get("fit_fraction", 0.5)))
         cross = {}
         if cfg.cross_suite:
@@ -91,7 +92,7 @@ def run(cfg: DictConfig) -> dict:
         outcome = run_protocol(
             specs, str(dataset), tuning_seeds=cfg.seeds.tuning, eval_seeds=cfg.seeds.eval,
             grid=OmegaConf.to_container(cfg.tuning.grid) if cfg.tuning.enabled else None,
-            split=OmegaConf.to_container(cfg.split), train=OmegaConf.to_container(cfg.train),
+            split=split, train=OmegaConf.to_container(cfg.train),
             evaluation=OmegaConf.to_container(cfg.evaluation), cross_datasets=cross,
             failed_fractions=list(cfg.ablation.failed_fractions), failed_methods=failed_methods,
             launcher=launcher, progress=bool(cfg.progress),

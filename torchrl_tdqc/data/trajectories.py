@@ -370,6 +370,9 @@ def split_by_task(
     seed: int,
     unseen_fraction: float = 0.3,
     train_fraction: float = 0.6,
+    *,
+    unseen_tasks: Sequence[int] | None = None,
+    num_seen_tasks: int | None = None,
 ) -> TaskSplit:
     """Splits tasks into seen and unseen, and each seen task's episodes into train and val-seen.
 
@@ -377,6 +380,13 @@ def split_by_task(
     task's episodes are shuffled and ``round(train_fraction * n)`` of them go to train (at
     least one, leaving at least one for val-seen). The same ``seed`` always gives the
     same split (a private :class:`torch.Generator`; global RNG state is untouched).
+
+    ``unseen_tasks`` holds out those task ids instead of drawing them (e.g. MetaWorld's ML45
+    test tasks; ``unseen_fraction`` is then unused). ``num_seen_tasks`` keeps only the first
+    ``n`` seen tasks of the seed's task order; the others are left out of every part. For a
+    seed the held-out tasks and each kept task's train/val-seen episodes do not depend on
+    ``n``, so the seen sets of growing ``n`` are nested and the unseen set stays the same: a
+    transfer curve over ``n`` measures what more training tasks buy.
 
     Examples:
         >>> import torch
@@ -398,11 +408,25 @@ def split_by_task(
             f"split_by_task: the dataset has {len(tasks)} task(s); a seen/unseen split needs at least 2"
         )
     generator = torch.Generator().manual_seed(int(seed))
-    num_unseen = min(max(1, round(unseen_fraction * len(tasks))), len(tasks) - 1)
     order = tasks[torch.randperm(len(tasks), generator=generator)]
-    unseen_tasks = sorted(order[:num_unseen].tolist())
-    seen_tasks = sorted(order[num_unseen:].tolist())
+    if unseen_tasks is None:
+        num_unseen = min(max(1, round(unseen_fraction * len(tasks))), len(tasks) - 1)
+        seen_order = order[num_unseen:].tolist()
+        unseen_tasks = sorted(order[:num_unseen].tolist())
+    else:
+        unseen_tasks = _checked_unseen_tasks(unseen_tasks, tasks.tolist())
+        seen_order = [t for t in order.tolist() if t not in unseen_tasks]
+    seen_tasks = sorted(seen_order)
+    if num_seen_tasks is not None:
+        if isinstance(num_seen_tasks, bool) or not isinstance(num_seen_tasks, int) or \
+                not 1 <= num_seen_tasks <= len(seen_order):
+            raise ValueError(f"split_by_task: num_seen_tasks={num_seen_tasks!r}; expected an int in "
+                             f"[1, {len(seen_order)}] (the seed's seen tasks)")
+        kept = set(seen_order[:num_seen_tasks])
+    else:
+        kept = set(seen_tasks)
     train_ids, val_ids = [], []
+    # every seen task's episodes are shuffled, kept or not, so a kept task's episodes are the same for every n
     for task in seen_tasks:
         episodes = index.episode[index.task_id == task]
         if len(episodes) < 2:
@@ -412,17 +436,30 @@ def split_by_task(
             )
         episodes = episodes[torch.randperm(len(episodes), generator=generator)]
         num_train = min(max(1, round(train_fraction * len(episodes))), len(episodes) - 1)
-        train_ids.append(episodes[:num_train])
-        val_ids.append(episodes[num_train:])
+        if task in kept:
+            train_ids.append(episodes[:num_train])
+            val_ids.append(episodes[num_train:])
     unseen_ids = index.episode[torch.isin(index.task_id, torch.tensor(unseen_tasks))]
     return TaskSplit(
         train=select_episodes(td, torch.cat(train_ids)),
         val_seen=select_episodes(td, torch.cat(val_ids)),
         unseen=select_episodes(td, unseen_ids),
-        seen_tasks=seen_tasks,
+        seen_tasks=sorted(kept),
         unseen_tasks=unseen_tasks,
         seed=int(seed),
     )
+
+
+def _checked_unseen_tasks(unseen_tasks: Sequence[int], tasks: list[int]) -> list[int]:
+    if any(isinstance(t, bool) or not isinstance(t, int) for t in unseen_tasks) or \
+            len(set(unseen_tasks)) != len(unseen_tasks):
+        raise ValueError(f"split_by_task: unseen_tasks={list(unseen_tasks)}; expected distinct int task ids")
+    chosen = list(unseen_tasks)
+    missing = sorted(set(chosen) - set(tasks))
+    if missing or not 1 <= len(chosen) < len(tasks):
+        raise ValueError(f"split_by_task: unseen_tasks={sorted(chosen)} must be at least one and fewer than all of "
+                         f"the dataset's task ids {tasks}" + (f"; {missing} are not among them" if missing else ""))
+    return sorted(chosen)
 
 
 def keep_failed_fraction(td: TensorDictBase, fraction: float, seed: int) -> TensorDictBase:

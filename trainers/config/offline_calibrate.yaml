@@ -52,6 +52,8 @@ seeds:
 split:
   unseen_fraction: 0.3  # 3 of 10 tasks held out
   train_fraction: 0.6   # of each seen task's episodes; the rest is val-seen
+  unseen_tasks: null    # task names held out on every seed instead of drawn (split=ml45: MetaWorld's ML45 test tasks)
+  num_seen_tasks: null  # train on the first n of the seed's seen tasks only (the transfer curve; nested over n)
 
 tuning:
   enabled: true
