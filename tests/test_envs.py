@@ -571,3 +571,34 @@ def test_per_task_demo_counts_select_each_tasks_first_demos(monkeypatch):
                              action_noise=0.0)
     with pytest.raises(ValueError, match=r"task_num_demos\['push-v3'\]=0"):
         record_demos("mt10", task_num_demos={"push-v3": 0}, tasks=["push-v3"])
+
+
+def test_mt50_is_metaworlds_fifty_tasks_each_solved_by_its_scripted_expert():
+    from metaworld.env_dict import ML45_V3, MT50_V3
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from envs.suites import ML45_TEST_TASKS, SUITES
+
+    assert SUITES["mt50"] == tuple(MT50_V3) and len(set(SUITES["mt50"])) == 50
+    assert set(ML45_TEST_TASKS) == set(ML45_V3["test"]) and set(ML45_TEST_TASKS) < set(SUITES["mt50"])
+    assert set(SUITES["mt10"]) | set(SUITES["mt5x"]) < set(SUITES["mt50"])
+    def solves(env, expert, variation_seed):
+        env.unwrapped.set_task(sample_variation(env.unwrapped, seed=variation_seed))
+        obs, _ = env.reset()
+        for _ in range(500):
+            obs, _, _, truncated, info = env.step(np.clip(expert.get_action(obs), -1.0, 1.0))
+            if info["success"] > 0:
+                return True
+            if truncated:
+                return False
+        return False
+
+    unsolved = []
+    for task in SUITES["mt50"]:
+        env = task_env(task)  # MetaWorld's builder without MT1's 50 training goals: seconds faster per task
+        env.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
+        # a scripted expert misses the odd variation; the suite needs one that it solves
+        if not any(solves(env, ENV_POLICY_MAP[task](), seed) for seed in range(3)):
+            unsolved.append(task)
+        env.close()
+    assert unsolved == []
