@@ -32,7 +32,7 @@ methods:
   - RNN-TDQC
 # The TD ablations of RNN-TDQC (RNN-TDQC-lambda0.5, -lambda0.8, -categorical; the paper has none)
 # are experiment=td_ablation: same seeds and frozen hyperparameters, so the same numbers as
-# listing them here, without their 3 minutes (5 seeds) / 12 minutes (19 seeds) in every run.
+# listing them here, without their cost in every run.
 # RNN-TDQC-anchored (RNN-TDQC's network with each task's level set: a seen task's training rate, the
 # task-rate reference's guess for an unseen one) is named here to run it: 5 more training jobs.
 # RNN-TDQC-online starts each task at that level and learns it from the outcomes of the task's
@@ -47,7 +47,7 @@ methods:
 seeds:
   tuning: [0]           # hyperparameter selection only (the paper: 2)
   eval: [1, 2, 3, 4, 5] # the reported numbers; must not overlap the tuning seeds (the paper: 19). Five, so
-                        # that the paired Wilcoxon test can reach p = 1/32 (three seeds: 1/8 at best)
+                        # that the paired Wilcoxon test can reach p = 1/32
 
 split:
   unseen_fraction: 0.3  # 3 of 10 tasks held out
@@ -62,15 +62,10 @@ tuning:
 
 train:
   lr: 0.003             # used when tuning is disabled
-  epochs: 20            # at most; early stopping on val-seen (the paper: 1000 epochs). With 12 the TD
-                        # methods were still improving when cut off; with a cap of 40 all but the
-                        # categorical head stopped by epoch 23 (seeds 1-3)
-  patience: 5           # epochs without val-seen improvement before stopping (3 stopped RNN-BCE at its
-                        # untrained start on 2 of 3 seeds: its val Brier rises for a few epochs first)
-  batch_episodes: 8     # whole episodes per gradient step (27 steps per epoch on mt10_graded). 8 rather than 16
-                        # (chosen on tuning seed 0's val-seen Brier at each method's tuned lr, mt10_graded: mean
-                        # 0.096 -> 0.089, better for 3 of 5 learned methods) doubles the updates at about the same
-                        # compute: the TD predictors were still improving at the epoch cap
+  epochs: 20            # at most; early stopping on val-seen (the paper: 1000 epochs)
+  patience: 5           # epochs without val-seen improvement before stopping
+  batch_episodes: 8     # whole episodes per gradient step (chosen on tuning seed 0's val-seen Brier)
+                        # how each of these was chosen: the docs' Results page, "How the training settings were chosen"
   weight_decay: 0.01    # AdamW, as the paper
   target_update_interval: 2   # hard target copy every 2 gradient steps (the authors: 10, over 1000 epochs)
   class_weights: null   # the paper weights rollouts by inverse class frequency ("balanced"); weights move the
@@ -79,7 +74,7 @@ train:
   select_by: null       # early stopping on: null (each method's own: val-seen Brier, SAFE-MLP its ROC-AUC),
                         # brier, roc_auc (pooled) or roc_auc_task_mean (within tasks)
   task_input: false     # true: learned predictors also read the task one-hot (their input, flattened, + one-hot)
-  model:                # sized for 2 CPU cores (python benchmarks/bench_training.py --hidden 256: a paper-sized GRU)
+  model:                # sized for 2 CPU cores (benchmarks/bench_training.py --hidden 256 times a paper-sized GRU)
     rnn_hidden: 32      # black-box GRU (paper: 256 hidden GRU + 512 MLP head)
     safe_hidden: 32     # SAFE-LSTM (paper: 256)
     mlp_hidden: 64      # SAFE-MLP (paper: 256)
