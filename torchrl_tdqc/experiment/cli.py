@@ -82,7 +82,7 @@ def hydra_cli(*, config_name: str, config_path: str = "config") -> Callable[[Cal
         def job(cfg: DictConfig) -> Any:
             try:
                 return task(cfg)
-            except Exception as error:  # noqa: BLE001 - sorted into expected (exit 2) and bugs (re-raised)
+            except Exception as error:  # sorted into expected (exit 2) and bugs (re-raised)
                 if not show_traceback:
                     _exit_if_expected(error)
                 raise
@@ -100,7 +100,7 @@ def hydra_cli(*, config_name: str, config_path: str = "config") -> Callable[[Cal
             os.environ["HYDRA_FULL_ERROR"] = "1"
             try:
                 hydra_main()
-            except Exception as error:  # noqa: BLE001
+            except Exception as error:
                 if not show_traceback:
                     _exit_if_expected(error)
                 raise
