@@ -1,6 +1,7 @@
 """Splits with fixed unseen tasks or fewer training tasks, and the transfer curve built on them."""
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -121,3 +122,49 @@ def test_the_curve_refuses_points_that_hold_out_other_tasks():
     rows = transfer_table({5: _fake_run([4, 3], 0.1), 2: _fake_run([3, 4], 0.2)}, ["m", "not-run"])
     assert [(r["num_seen_tasks"], r["brier"][0]) for r in rows] == [(2, 0.2), (5, 0.1)]
     assert not any(math.isnan(v) for r in rows for m in TRANSFER_METRICS for v in r[m][:2])
+
+
+def _compose_transfer(tmp_path, *overrides):
+    from hydra import compose, initialize_config_dir
+
+    from trainer_scripts import TRAINERS
+
+    with initialize_config_dir(config_dir=str(TRAINERS / "config"), version_base=None):
+        return compose("transfer_curve", overrides=[
+            f"run_dir={tmp_path / 'run'}", "dataset=synthetic", "dataset.num_episodes=160", "logger=csv",
+            "launcher.num_workers=1", "progress=false", "seeds.tuning=[]", "seeds.eval=[1,2]", "tuning.enabled=false",
+            "evaluation.alphas=[0.3]", *overrides])
+
+
+def test_the_transfer_trainer_runs_each_point_on_the_same_unseen_tasks(tmp_path, monkeypatch):
+    from trainer_scripts import load_trainer
+
+    monkeypatch.setenv("TORCHRL_TDQC_HOME", str(tmp_path / "cache"))
+    load_trainer("offline_calibrate")  # the sibling script transfer_curve imports
+    trainer = load_trainer("transfer_curve")
+    cfg = _compose_transfer(tmp_path, "transfer.num_seen_tasks=[7,2]", "methods=[constant,task_rate_entropy]")
+    out = trainer.run(cfg)
+    assert out["points"] == [2, 7] and sorted(out["unseen_tasks"]) == ["1", "2"]
+    for n in (2, 7):
+        point = json.loads((tmp_path / "run" / f"n{n}" / "results.json").read_text())
+        assert {len(job["seen_tasks"]) for job in point["jobs"]["eval"]} == {n}
+        assert point["config"]["split"]["num_seen_tasks"] == n
+        rows = {r["method"]: r for r in out["transfer"] if r["num_seen_tasks"] == n}
+        for table_row in point["summary"]["brier_table"]:
+            assert rows[table_row["method"]]["brier"][0] == pytest.approx(table_row["unseen"][0])
+    assert (tmp_path / "run" / "transfer_curve.png").stat().st_size > 0
+    assert (tmp_path / "run" / "transfer.md").read_text().count("\n") == 2 + 2 * 2
+
+
+def test_the_transfer_trainer_refuses_a_point_that_cannot_run_before_any_training(tmp_path, monkeypatch):
+    from trainer_scripts import load_trainer
+
+    monkeypatch.setenv("TORCHRL_TDQC_HOME", str(tmp_path / "cache"))
+    load_trainer("offline_calibrate")  # the sibling script transfer_curve imports
+    trainer = load_trainer("transfer_curve")
+    # 10 synthetic tasks, 3 unseen per seed: 7 can train
+    with pytest.raises(ValueError, match=r"the point n=8 cannot run: .*num_seen_tasks=8"):
+        trainer.run(_compose_transfer(tmp_path, "transfer.num_seen_tasks=[2,8]", "methods=[constant]"))
+    assert not (tmp_path / "run" / "n2").exists()
+    with pytest.raises(ValueError, match="distinct ints >= 1"):
+        trainer.run(_compose_transfer(tmp_path, "transfer.num_seen_tasks=[2,2]", "methods=[constant]"))
