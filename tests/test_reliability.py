@@ -514,3 +514,52 @@ def test_ctrl_c_stops_collection_within_seconds_leaving_whole_shards(tmp_path):
     assert shards and all(load_tensors(s) is not None for s in shards)  # every shard on disk is whole
     assert len(shards) < 100 and partial.is_dir()  # stopped part-way: the dataset was not finalised
     assert not [d for d in (home / "datasets").iterdir() if not d.name.endswith(".partial")]
+
+
+# ============================================================================ silent and unclear cases
+# Issue 41: each case that was accepted silently, or failed deep inside torch / omegaconf, is a
+# clear error naming the key, the value and what is expected, or a documented coercion.
+
+# ------------------------------------------------------------------------------ the loss's inputs
+@pytest.mark.parametrize("dtype", [torch.bool, torch.long])
+def test_a_bool_or_integer_reward_gives_the_float_rewards_targets(batch, dtype):
+    # TD(0) bootstraps from the network: a bool reward once turned the bootstrapped values into
+    # bools (0.97 for 0.47), an integer one truncated them to 0
+    loss = make_loss(class_weights=None)
+    expected = loss.value_targets(batch)
+    assert 0.0 < float(expected[batch["mask"]].mean()) < 1.0
+    coded = batch.clone()
+    coded["next", "reward"] = coded["next", "reward"].to(dtype)
+    torch.testing.assert_close(loss.value_targets(coded), expected)
+    assert torch.equal(loss(coded)["loss_value"], loss(batch)["loss_value"])
+
+
+def test_integer_features_name_the_key_and_the_float_dtype(batch):
+    ints = batch.clone()
+    ints["features"] = ints["features"].long()
+    with pytest.raises(TypeError, match=r"'features' has dtype torch.int64.*floating-point.*torch.float32"):
+        make_loss(class_weights=None)(ints)
+
+
+@pytest.mark.parametrize("key", [("next", "terminated"), ("next", "done")])
+def test_float_episode_flags_name_the_key_and_torch_bool(batch, key):
+    flags = batch.clone()
+    flags[key] = flags[key].float()
+    with pytest.raises(TypeError, match=rf"{key[1]}'\) has dtype torch.float32; expected torch.bool"):
+        make_loss(class_weights=None)(flags)
+
+
+@pytest.mark.parametrize("weights", ["balanced", torch.tensor([1.0, 2.0])])
+def test_class_weights_without_success_name_the_missing_key(batch, weights):
+    with pytest.raises(ValueError, match=r"key 'success' .*not found.*class_weights=None"):
+        make_loss(class_weights=weights)(batch.exclude("success"))
+
+
+@pytest.mark.parametrize("layers", [-1, 1.5, True])
+def test_projection_layers_are_checked_at_construction(layers):
+    with pytest.raises(ValueError, match=rf"projection_layers={layers!r}; expected an int >= 0"):
+        RecurrentSuccessPredictor("features", 3, hidden_size=8, projection_layers=layers)
+    from torchrl_tdqc.methods import MethodSpec
+
+    with pytest.raises(ValueError, match="projection_layers"):
+        MethodSpec(name="x", display="x", family="learned", group="g", projection_layers=layers)

@@ -138,6 +138,11 @@ class MethodSpec:
     level_folds: int | None = None
 
     def __post_init__(self) -> None:
+        if isinstance(self.projection_layers, bool) or not isinstance(self.projection_layers, int) or (
+            self.projection_layers < 0
+        ):
+            raise ValueError(f"MethodSpec {self.name!r}: projection_layers={self.projection_layers!r}; "
+                             "expected an int >= 0")
         if self.reference_pooled and (self.family != "reference" or self.reference_model == "task_rate"):
             raise ValueError(f"MethodSpec {self.name!r}: reference_pooled needs a first-step reference "
                              "(family 'reference' with a classifier as reference_model)")

@@ -156,7 +156,15 @@ def input_size(input_shape) -> tuple[int, int]:
 
 
 def projection(in_features: int, width: int, layers: int) -> list[nn.Module]:
-    """``(Linear, LayerNorm, ReLU) x layers``, a ``torchrl.modules.MLP``: the recurrent predictor's input projection."""
+    """``(Linear, LayerNorm, ReLU) x layers``, a ``torchrl.modules.MLP``: the recurrent predictor's input projection.
+
+    Raises:
+        ValueError: ``layers`` (the ``projection_layers`` knob) is not an int >= 0.
+    """
+    if isinstance(layers, bool) or not isinstance(layers, int) or layers < 0:
+        # a negative count built a projection whose width the recurrent cell did not expect,
+        # failing only at the first forward pass
+        raise ValueError(f"projection_layers={layers!r}; expected an int >= 0 (0 feeds the input to the cell)")
     if layers == 0:
         return []
     return [MLP(in_features=in_features, out_features=width, num_cells=[width] * (layers - 1), activation_class=nn.ReLU,

@@ -138,7 +138,9 @@ class TDQCLoss(LossModule):
         ``("next", "reward"|"done"|"terminated")`` ``[B, T, 1]``, ``"mask"`` ``[B, T]``,
         ``"success"`` ``[B, T, 1]`` (class weights), ``("next", <obs key>)`` (bootstrapping
         rows that end without terminating) and, if present, ``"episode"`` ``[B, T]`` (named
-        in errors). Like TorchRL's losses, it can be called with keyword tensors instead of
+        in errors). ``done``, ``terminated``, ``mask`` (and ``is_init`` where read) are
+        ``torch.bool``; a bool or integer reward (0/1) is converted to the value network's
+        float dtype, so its targets are the float reward's. Like TorchRL's losses, it can be called with keyword tensors instead of
         a tensordict (``loss(features=..., next_reward=..., mask=...)``, nested keys joined
         by ``"_"``); it then returns the tuple of :attr:`out_keys`.
 
@@ -146,8 +148,10 @@ class TDQCLoss(LossModule):
         ValueError: in the constructor, for a hyperparameter out of range; in
             :meth:`forward`, naming the key and the episode, for a batch with no real step,
             a NaN or inf on a real step, a reward or target outside [0, 1], or a feature of
-            the wrong per-step shape (naming the expected and the found shape).
-        TypeError: a feature of the wrong dtype.
+            the wrong per-step shape (naming the expected and the found shape), or a key
+            the loss reads missing (``"success"`` with class weights).
+        TypeError: a feature of the wrong dtype (an integer feature included), or a
+            ``done``/``terminated``/``is_init`` flag that is not ``torch.bool``.
 
     Returns:
         a TensorDict with ``"loss_value"`` (differentiable) and the detached diagnostics
@@ -361,6 +365,20 @@ class TDQCLoss(LossModule):
         for key in needed:
             if key not in keys:
                 raise ValueError(f"TDQCLoss: key {key!r} not found in the batch (see set_keys)")
+        if self.class_weights is not None and self.tensor_keys.success not in keys:
+            raise ValueError(
+                f"TDQCLoss: key {self.tensor_keys.success!r} (the episode label) not found in the batch; "
+                f"class_weights={self._class_weights_name()} weighs each step by it (class_weights=None "
+                "trains without it)"
+            )
+        flags = [("next", self.tensor_keys.done), ("next", self.tensor_keys.terminated)]
+        if isinstance(self.class_weights, str) and self.tensor_keys.is_init in keys:
+            flags.append(self.tensor_keys.is_init)
+        for key in flags:
+            dtype = tensordict.get(key).dtype
+            if dtype != torch.bool:
+                # `|` with a float flag fails deep in torch, and a float 0.5 has no meaning as a flag
+                raise TypeError(f"TDQCLoss: key {key!r} has dtype {dtype}; expected torch.bool (True/False flags)")
         mask = tensordict.get(self.tensor_keys.mask).reshape(tensordict.batch_size)
         if mask.dtype != torch.bool:
             raise TypeError(f"TDQCLoss: key {self.tensor_keys.mask!r} has dtype {mask.dtype}; expected torch.bool")
@@ -375,6 +393,16 @@ class TDQCLoss(LossModule):
             )
         self._check_inputs(tensordict, mask, keys)
         return mask
+
+    def _float_dtype(self) -> torch.dtype:
+        """The value network's float dtype (the default dtype for a network without parameters)."""
+        return next(
+            (p.dtype for p in self.value_network_params.values(True, True) if p.is_floating_point()),
+            torch.get_default_dtype(),
+        )
+
+    def _class_weights_name(self) -> str:
+        return repr(self.class_weights) if isinstance(self.class_weights, str) else "[w_fail, w_succ]"
 
     def _episode_name(self, tensordict: TensorDictBase, bad: torch.Tensor) -> str:
         """``"episode <id>"`` (or ``"row <b>"``) of the first True of a ``[B, T]`` boolean."""
@@ -401,6 +429,11 @@ class TDQCLoss(LossModule):
                     f"TDQCLoss: key {key!r} has per-step shape {tuple(value.shape[2:])} (batch shape "
                     f"{tuple(value.shape)}); the value network expects {tuple(self.input_shape)}, i.e. "
                     f"{(*batch, *self.input_shape)}"
+                )
+            if not value.is_floating_point() and self.input_shape is not None and len(obs_keys) == 1:
+                raise TypeError(
+                    f"TDQCLoss: key {key!r} has dtype {value.dtype}; the value network expects floating-point "
+                    f"features ({expected_dtype or torch.get_default_dtype()}), e.g. value.float()"
                 )
             if value.is_floating_point() and expected_dtype is not None and value.dtype != expected_dtype:
                 raise TypeError(
@@ -493,6 +526,10 @@ class TDQCLoss(LossModule):
             return tensordict.get(("next", key)).reshape(batch, time, 1)
 
         raw_reward = nxt(self.tensor_keys.reward)
+        if not raw_reward.is_floating_point():
+            # a bool reward would turn the bootstrapped values into bools below (any value > 0
+            # becoming 1) and an integer one truncate them to 0: the 0/1 reward as float instead
+            raw_reward = raw_reward.to(self._float_dtype())
         reward = torch.where(pad, torch.zeros_like(raw_reward), raw_reward)
         terminated = nxt(self.tensor_keys.terminated) | pad
         done = nxt(self.tensor_keys.done) | pad | end | terminated
