@@ -563,3 +563,61 @@ def test_projection_layers_are_checked_at_construction(layers):
 
     with pytest.raises(ValueError, match="projection_layers"):
         MethodSpec(name="x", display="x", family="learned", group="g", projection_layers=layers)
+
+
+# ------------------------------------------------------------------------------ datasets and splits
+def _two_step_episodes(n=4):
+    return [TensorDict({"x": torch.ones(2, 1)}, [2]) for _ in range(n)]
+
+
+def test_negative_task_ids_are_refused_without_a_task_list(tmp_path):
+    from torchrl_tdqc.data.writer import StreamingDatasetWriter
+
+    with pytest.raises(ValueError, match=r"episode 1 has task id -1; expected an id >= 0"):
+        build_dataset(_two_step_episodes(), labels=[1, 0, 1, 0], task_ids=[0, -1, 0, 1])
+    with pytest.raises(TypeError, match=r"task_ids\[1\]=1.7; expected an int"):
+        build_dataset(_two_step_episodes(), labels=[1, 0, 1, 0], task_ids=[0, 1.7, 0, 1])
+    # a dataset whose ids were changed after building: saving it without "tasks" is refused
+    td = dataset()
+    td["task_id"] = torch.where(td["episode"] == 3, -2, td["task_id"])
+    with pytest.raises(ValueError, match=r"'task_id' is -2 in episode 3; expected an id >= 0"):
+        save_dataset(td, tmp_path / "ds")
+    assert not (tmp_path / "ds").exists()
+    writer = StreamingDatasetWriter(tmp_path / "w")
+    writer.append(_two_step_episodes(1)[0], label=1, task_id=0)
+    with pytest.raises(ValueError, match=r"episode 1 has task id -2; expected an id >= 0"):
+        writer.append(_two_step_episodes(1)[0], label=1, task_id=-2)
+    writer.abort()
+
+
+@pytest.mark.parametrize("seed", [1.7, "1", True, None])
+def test_split_seeds_must_be_ints(seed):
+    from torchrl_tdqc.data import keep_failed_fraction, split_by_task
+
+    with pytest.raises(TypeError, match=rf"split_by_task: seed={seed!r}; expected an int"):
+        split_by_task(dataset(), seed=seed)
+    with pytest.raises(TypeError, match=rf"keep_failed_fraction: seed={seed!r}; expected an int"):
+        keep_failed_fraction(dataset(), 0.5, seed=seed)
+
+
+def test_select_episodes_names_a_missing_id():
+    from torchrl_tdqc.data import select_episodes
+
+    td = dataset()
+    assert select_episodes(td, [3, 1]).get("episode").unique().tolist() == [1, 3]
+    with pytest.raises(ValueError, match=r"episode id\(s\) \[999\] not in the dataset \(12 episodes, ids 0..11\)"):
+        select_episodes(td, [3, 999])
+
+
+@pytest.mark.parametrize("size", [0, -1, 2.5, True])
+def test_a_replay_buffer_samples_at_least_one_episode(size):
+    from torchrl_tdqc.data import episode_replay_buffer
+
+    from torchrl_tdqc.training import predict_padded
+
+    padded = to_padded_episodes(dataset())
+    with pytest.raises(ValueError, match=rf"episode_replay_buffer: batch_size={size!r}; expected an int >= 1"):
+        episode_replay_buffer(padded, batch_size=size)
+    net = RecurrentSuccessPredictor("features", padded["features"].shape[-1], hidden_size=8)
+    with pytest.raises(ValueError, match=rf"predict_padded: batch_size={size!r}; expected an int >= 1"):
+        predict_padded(net, padded, batch_size=size)

@@ -47,6 +47,8 @@ def predict_padded(
     """
     if padded.batch_dims != 2:
         raise ValueError(f"predict_padded: expected [B, T] episodes, got batch_size {tuple(padded.batch_size)}")
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"predict_padded: batch_size={batch_size!r}; expected an int >= 1 (episodes per chunk)")
     was_training = predictor.training
     predictor.eval()
     chunks = []

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
@@ -163,11 +164,19 @@ def build_dataset(
         if label not in (0.0, 1.0):
             raise ValueError(f"build_dataset: episode {i} has label {label}; expected 0 or 1")
         if task_ids is not None:
-            task = torch.full((length,), int(task_ids[i]), dtype=torch.int64)
+            value = task_ids[i]
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) and not (
+                isinstance(value, torch.Tensor) and value.numel() == 1 and not value.is_floating_point()
+            ):
+                raise TypeError(f"build_dataset: task_ids[{i}]={value!r}; expected an int (an index into the tasks)")
+            task = torch.full((length,), int(value), dtype=torch.int64)
         elif "task_id" in episode.keys():
             task = episode.get("task_id").reshape(length, -1)[:, 0].to(torch.int64)
         else:
             raise ValueError(f"build_dataset: episode {i} has no 'task_id'; pass task_ids=[...]")
+        if bool((task < 0).any()):
+            raise ValueError(f"build_dataset: episode {first_episode_id + i} has task id {int(task.min())}; "
+                             "expected an id >= 0 (an index into metadata['tasks'])")
         step = episode.exclude("next", "collector").clone()
         last = torch.zeros(length, 1, dtype=torch.bool)
         last[-1] = True
@@ -267,7 +276,7 @@ def validate_trajectories(
     a missing key, a wrong dtype or per-step shape, NaN or inf in any floating entry, a
     label not in {0, 1} or changing within an episode, a task id changing within an
     episode, episodes that are not contiguous, ``step_count``/``is_init`` not counting from
-    0, ``done``/``terminated`` not exactly on the last step, a reward other than the label
+    0, a negative task id, ``done``/``terminated`` not exactly on the last step, a reward other than the label
     on the last step and 0 elsewhere, a truncated step, an empty dataset.
 
     Args:
@@ -307,6 +316,7 @@ def validate_trajectories(
                 _fail("NaN or inf", key, _first_episode(bad, ids))
 
     index = episode_index(td)
+    check_task_ids(index, "validate_trajectories")
     if len(torch.unique(index.episode)) != len(index):
         counts = torch.bincount(index.episode - index.episode.min())
         repeated = int((counts > 1).nonzero()[0, 0] + index.episode.min())
@@ -347,10 +357,52 @@ def validate_trajectories(
 # ----------------------------------------------------------------------------------------
 # Selecting, splitting
 # ----------------------------------------------------------------------------------------
+def check_seed(seed: Any, where: str) -> int:
+    """``seed`` as an int; a bool, a float (1.7 would become 1) or anything else is refused.
+
+    Raises:
+        TypeError: ``seed`` is not an integer (``numpy`` integers pass).
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"{where}: seed={seed!r}; expected an int")
+    return int(seed)
+
+
+def check_task_ids(index: EpisodeIndex, where: str, num_tasks: int | None = None) -> None:
+    """Task ids index a task list: each is ``>= 0`` (and ``< num_tasks`` when the list is known).
+
+    The one check of task ids, for datasets held (``validate_trajectories``), saved, loaded and
+    streamed (:class:`~torchrl_tdqc.data.StreamingDatasetWriter`).
+
+    Raises:
+        ValueError: naming the first bad id and its episode.
+    """
+    bad = index.task_id < 0
+    if num_tasks is not None:
+        bad |= index.task_id >= num_tasks
+    if bool(bad.any()):
+        first = int(bad.nonzero()[0, 0])
+        found = f"{where}: key 'task_id' is {int(index.task_id[first])} in episode {int(index.episode[first])}"
+        if num_tasks is None:
+            raise ValueError(f"{found}; expected an id >= 0 (an index into metadata['tasks'])")
+        raise ValueError(f"{found}, outside metadata['tasks'] ({num_tasks} tasks: ids 0..{num_tasks - 1})")
+
+
 def select_episodes(td: TensorDictBase, episode_ids: torch.Tensor | Sequence[int]) -> TensorDictBase:
-    """The steps of the given episodes, in the dataset's order (a copy)."""
-    episode_ids = torch.as_tensor(episode_ids, dtype=torch.int64)
-    return td[torch.isin(td.get("episode").reshape(-1), episode_ids)]
+    """The steps of the given episodes, in the dataset's order (a copy).
+
+    Raises:
+        ValueError: an id is not in the dataset (an empty selection would hide the mistake).
+    """
+    episode_ids = torch.as_tensor(episode_ids, dtype=torch.int64).reshape(-1)
+    present = td.get("episode").reshape(-1)
+    missing = episode_ids[~torch.isin(episode_ids, present)]
+    if len(missing):
+        raise ValueError(
+            f"select_episodes: episode id(s) {missing[:5].tolist()} not in the dataset "
+            f"({len(torch.unique(present))} episodes, ids {int(present.min())}..{int(present.max())})"
+        )
+    return td[torch.isin(present, episode_ids)]
 
 
 @dataclass
@@ -387,6 +439,7 @@ def split_by_task(
         >>> len(split.seen_tasks), len(split.unseen_tasks)
         (3, 1)
     """
+    seed = check_seed(seed, "split_by_task")
     if not 0 < unseen_fraction < 1:
         raise ValueError(f"split_by_task: unseen_fraction={unseen_fraction}; expected in (0, 1)")
     if not 0 < train_fraction < 1:
@@ -431,6 +484,7 @@ def keep_failed_fraction(td: TensorDictBase, fraction: float, seed: int) -> Tens
     The failed episodes kept are drawn uniformly with ``seed``; for the paper's ablation
     over 100/60/30/10% of failed training rollouts.
     """
+    seed = check_seed(seed, "keep_failed_fraction")
     if not 0 <= fraction <= 1:
         raise ValueError(f"keep_failed_fraction: fraction={fraction}; expected in [0, 1]")
     index = episode_index(td)
@@ -495,6 +549,9 @@ def episode_replay_buffer(
         raise ValueError(
             f"episode_replay_buffer: expected [B, T] episodes, got batch_size {tuple(padded.batch_size)}"
         )
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+        # batch_size=0 built a buffer whose every sample was an empty [0, T] batch
+        raise ValueError(f"episode_replay_buffer: batch_size={batch_size!r}; expected an int >= 1 (episodes per sample)")
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(padded.batch_size[0]),
         sampler=RandomSampler(),
@@ -525,16 +582,11 @@ def _is_dataset(path: Path) -> bool:
 def _check_metadata_tasks(metadata: dict[str, Any], index: EpisodeIndex, where: str) -> None:
     tasks = metadata.get("tasks")
     if tasks is None:
+        check_task_ids(index, where)
         return
     if not isinstance(tasks, list):
         raise ValueError(f"{where}: metadata['tasks'] is a {type(tasks).__name__}; expected a list of task names")
-    bad = index.task_id[(index.task_id < 0) | (index.task_id >= len(tasks))]
-    if len(bad):
-        episode = int(index.episode[index.task_id == bad[0]][0])
-        raise ValueError(
-            f"{where}: key 'task_id' is {int(bad[0])} in episode {episode}, outside metadata['tasks'] "
-            f"({len(tasks)} tasks: ids 0..{len(tasks) - 1})"
-        )
+    check_task_ids(index, where, len(tasks))
 
 
 def save_dataset(td: TensorDictBase, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> Path:
