@@ -621,3 +621,48 @@ def test_a_replay_buffer_samples_at_least_one_episode(size):
     net = RecurrentSuccessPredictor("features", padded["features"].shape[-1], hidden_size=8)
     with pytest.raises(ValueError, match=rf"predict_padded: batch_size={size!r}; expected an int >= 1"):
         predict_padded(net, padded, batch_size=size)
+
+
+# ------------------------------------------------------------------------------ conformal bands
+def _fitted_band():
+    import numpy as np
+    from torchrl_tdqc.conformal import FunctionalConformalBand
+
+    curves = np.random.default_rng(0).uniform(0, 0.3, size=(60, 20))
+    return FunctionalConformalBand(0.1, seed=0).fit(curves, np.ones((60, 20), dtype=bool)), curves
+
+
+@pytest.mark.parametrize("length", [2.7, True, "3"])
+def test_band_length_is_a_step_count(length):
+    band, _ = _fitted_band()
+    assert band.band(3).shape == (3,)
+    with pytest.raises(TypeError, match=rf"band: length={length!r}; expected an int >= 1"):
+        band.band(length)
+
+
+@pytest.mark.parametrize("kwargs,error,match", [
+    ({"alpha": 2.7}, ValueError, "alpha: must lie in the open interval"),
+    ({"alpha": 0.1, "seed": 1.7}, TypeError, "seed=1.7; expected an int"),
+    ({"alpha": 0.1, "fit_fraction": "0.5"}, TypeError, "fit_fraction='0.5'; expected a float"),
+    ({"alpha": 0.1, "min_modulation": None}, TypeError, "min_modulation=None; expected a float"),
+])
+def test_band_constructor_arguments_are_checked(kwargs, error, match):
+    from torchrl_tdqc.conformal import FunctionalConformalBand
+
+    with pytest.raises(error, match=match):
+        FunctionalConformalBand(**kwargs)
+
+
+def test_a_nan_threshold_is_refused_not_read_as_no_alarm():
+    import numpy as np
+    from torchrl_tdqc.conformal import evaluate_band
+    from torchrl_tdqc.metrics import first_alarm
+
+    _, curves = _fitted_band()
+    mask, success = np.ones(curves.shape, dtype=bool), np.zeros(len(curves))
+    assert (first_alarm(curves, mask, 0.1) >= 0).all()  # a real threshold alarms on every curve
+    for threshold in (float("nan"), np.float32("nan"), torch.tensor(float("nan"))):
+        with pytest.raises(ValueError, match="threshold is NaN"):
+            first_alarm(curves, mask, threshold)
+        with pytest.raises(ValueError, match="threshold is NaN"):
+            evaluate_band(threshold, curves, mask, success)

@@ -30,7 +30,7 @@ from tensordict.utils import NestedKey
 from torchrl_tdqc._keys import KeyedModuleMixin
 from torchrl_tdqc.metrics.detection import DetectionMetrics, detection_metrics, first_alarm
 from torchrl_tdqc.metrics.indexing import pad_with_last
-from torchrl_tdqc.metrics.validation import ArrayLike, to_numpy, validate_episodes
+from torchrl_tdqc.metrics.validation import ArrayLike, check_seed, to_numpy, validate_episodes
 
 __all__ = [
     "conformal_rank",
@@ -244,12 +244,15 @@ class FunctionalConformalBand:
     ) -> None:
         where = "FunctionalConformalBand: "
         self.alpha = _check_alpha(alpha, where)
+        for name, value in (("fit_fraction", fit_fraction), ("min_modulation", min_modulation)):
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)):
+                raise TypeError(f"{where}{name}={value!r}; expected a float")
         if not 0.0 < float(fit_fraction) < 1.0:
             raise ValueError(f"{where}fit_fraction must lie in (0, 1), got {fit_fraction}")
         if not float(min_modulation) > 0.0:
             raise ValueError(f"{where}min_modulation must be > 0, got {min_modulation}")
         self.fit_fraction = float(fit_fraction)
-        self.seed = int(seed)
+        self.seed = check_seed(seed, "FunctionalConformalBand")
         self.min_modulation = float(min_modulation)
         self.mean_: np.ndarray | None = None
         self.modulation_: np.ndarray | None = None
@@ -328,7 +331,10 @@ class FunctionalConformalBand:
         values = self.mean_ + self.width_ * self.modulation_
         if length is None:
             return values
-        if int(length) < 1:
+        if isinstance(length, bool) or not isinstance(length, (int, np.integer)):
+            # band(2.7) once gave 2 steps: a length is a count of steps, not a level (see alpha)
+            raise TypeError(f"FunctionalConformalBand.band: length={length!r}; expected an int >= 1 (steps) or None")
+        if length < 1:
             raise ValueError(f"FunctionalConformalBand.band: length must be >= 1, got {length}")
         return _band_tail(values, int(length))
 

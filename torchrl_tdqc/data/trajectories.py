@@ -39,6 +39,7 @@ from torchrl.data.replay_buffers.samplers import RandomSampler
 
 from torchrl_tdqc._segments import id_changes, segment_bounds
 from torchrl_tdqc.data import storage
+from torchrl_tdqc.metrics.validation import check_seed
 from torchrl_tdqc.data.storage import (
     StorageError,
     atomic_dir,
@@ -357,17 +358,6 @@ def validate_trajectories(
 # ----------------------------------------------------------------------------------------
 # Selecting, splitting
 # ----------------------------------------------------------------------------------------
-def check_seed(seed: Any, where: str) -> int:
-    """``seed`` as an int; a bool, a float (1.7 would become 1) or anything else is refused.
-
-    Raises:
-        TypeError: ``seed`` is not an integer (``numpy`` integers pass).
-    """
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-        raise TypeError(f"{where}: seed={seed!r}; expected an int")
-    return int(seed)
-
-
 def check_task_ids(index: EpisodeIndex, where: str, num_tasks: int | None = None) -> None:
     """Task ids index a task list: each is ``>= 0`` (and ``< num_tasks`` when the list is known).
 

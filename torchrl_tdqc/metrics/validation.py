@@ -106,6 +106,17 @@ def check_labels(success: ArrayLike, batch: int, where: str = "") -> np.ndarray:
     return success.astype(np.int64)
 
 
+def check_seed(seed, where: str) -> int:
+    """``seed`` as an int; a bool, a float (``int(1.7)`` would silently be 1) or anything else is refused.
+
+    Raises:
+        TypeError: ``seed`` is not an integer (``numpy`` integers pass), naming ``where``.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"{where}: seed={seed!r}; expected an int")
+    return int(seed)
+
+
 def check_task_ids(task_id: ArrayLike | None, batch: int, where: str = "") -> np.ndarray:
     """Validates ``[B]`` integer task ids (``None``: one task, id 0) and returns int64 ``[B]``."""
     if task_id is None:
