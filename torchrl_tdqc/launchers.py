@@ -13,9 +13,11 @@ from __future__ import annotations
 import functools
 import multiprocessing
 import sys
+import threading
 from typing import Any, Callable, Protocol, Sequence
 
 from tqdm.auto import tqdm
+from tqdm.std import tqdm as std_tqdm
 
 __all__ = ["Launcher", "LocalLauncher", "RayLauncher", "make_launcher"]
 
@@ -39,6 +41,18 @@ def _seed_of(job: Any) -> Any:
 
 def _label(job: Any) -> str:
     return str(getattr(job, "label", job))
+
+
+def _init_worker() -> None:
+    """Gives a pool worker's progress bars a thread lock instead of tqdm's multiprocessing one.
+
+    tqdm's first bar in a process creates a named semaphore (a multiprocessing ``RLock``,
+    which the scikit-learn import names ``/loky-...`` through joblib); a worker's own lock
+    guards nothing shared, and a worker the pool terminates never unregisters it, so a
+    successful run ended with "leaked semaphore objects" warnings (and, in Ray workers, a
+    ``KeyError: '/loky-...'`` traceback from the resource tracker). A thread lock creates none.
+    """
+    std_tqdm.set_lock(threading.RLock())
 
 
 def _indexed(fn: Callable[[Any], Any], item: tuple[int, Any]) -> tuple[int, Any]:
@@ -97,7 +111,7 @@ class LocalLauncher:
         behaviour cloning), that start-up runs on the idle one instead of delaying the first jobs.
         """
         if not self.in_process and self._pool is None:
-            self._pool = multiprocessing.get_context("spawn").Pool(self.num_workers)
+            self._pool = multiprocessing.get_context("spawn").Pool(self.num_workers, initializer=_init_worker)
 
     def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str) -> list[Any]:
         jobs = list(jobs)
@@ -170,7 +184,8 @@ class RayLauncher:
             ray.init(**kwargs)
         self.num_cpus_per_job = float(num_cpus_per_job)
         workers = max(1, int(ray.cluster_resources().get("CPU", 1) // self.num_cpus_per_job))
-        self._pool = Pool(processes=workers, ray_remote_args={"num_cpus": self.num_cpus_per_job})
+        self._pool = Pool(processes=workers, initializer=_init_worker,
+                          ray_remote_args={"num_cpus": self.num_cpus_per_job})
         self.progress = progress
 
     @property
