@@ -666,3 +666,28 @@ def test_a_nan_threshold_is_refused_not_read_as_no_alarm():
             first_alarm(curves, mask, threshold)
         with pytest.raises(ValueError, match="threshold is NaN"):
             evaluate_band(threshold, curves, mask, success)
+
+
+# ------------------------------------------------------------------------------ a clean run is quiet
+def test_pool_workers_make_no_multiprocessing_lock_for_their_bars(tmp_path, monkeypatch):
+    # tqdm's first bar in a process made a named multiprocessing semaphore; a worker the pool
+    # terminates never unregisters it, so successful runs ended with "leaked semaphore objects"
+    # (whether a worker is killed before it exits on its own is a race: the lock itself is checked)
+    from torchrl_tdqc.launchers import LocalLauncher
+
+    (tmp_path / "bar_job.py").write_text(
+        "from tqdm.auto import tqdm\n"
+        "from tqdm.std import TqdmDefaultWriteLock\n"
+        "def job(x):\n"
+        "    total = sum(tqdm(range(x), disable=True))\n"
+        "    return total, getattr(TqdmDefaultWriteLock, 'mp_lock', None) is not None\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import bar_job
+
+    launcher = LocalLauncher(num_workers=2, progress=False)
+    try:
+        out = launcher.map(bar_job.job, [3, 4, 5], desc="t")
+    finally:
+        launcher.close()
+    assert out == [(3, False), (6, False), (10, False)]
