@@ -140,9 +140,10 @@ class TDQCLoss(LossModule):
         rows that end without terminating) and, if present, ``"episode"`` ``[B, T]`` (named
         in errors). ``done``, ``terminated``, ``mask`` (and ``is_init`` where read) are
         ``torch.bool``; a bool or integer reward (0/1) is converted to the value network's
-        float dtype, so its targets are the float reward's. Like TorchRL's losses, it can be called with keyword tensors instead of
-        a tensordict (``loss(features=..., next_reward=..., mask=...)``, nested keys joined
-        by ``"_"``); it then returns the tuple of :attr:`out_keys`.
+        float dtype, so its targets are the float reward's. Like TorchRL's losses, it can be
+        called with keyword tensors instead of a tensordict (``loss(features=...,
+        next_reward=..., mask=...)``, nested keys joined by ``"_"``); it then returns the
+        tuple of :attr:`out_keys`.
 
     Raises:
         ValueError: in the constructor, for a hyperparameter out of range; in
