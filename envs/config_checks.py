@@ -9,8 +9,11 @@ key, the value found and what is expected, so a typo costs seconds, not a built 
 """
 from __future__ import annotations
 
+import difflib
 import math
 from collections.abc import Mapping, Sequence
+from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 from torchrl_tdqc.evaluation import evaluation_conventions
@@ -24,7 +27,10 @@ __all__ = [
     "check_collect_config",
     "check_synthetic_demo_config",
     "check_train_settings",
+    "recorded_config",
 ]
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "trainers" / "config"
 
 
 def _fail(key: str, value: Any, expected: str) -> None:
@@ -118,6 +124,80 @@ def _check_grid(grid: Mapping[str, Any] | None) -> None:
             check_train_settings({name: value}, prefix=f"tuning.grid.{name}[]")
 
 
+@lru_cache(maxsize=None)
+def _known_keys(config_name: str) -> dict[str, frozenset[str]]:
+    """The keys a trainer's config files define: ``{"": top-level keys, group: its keys}``.
+
+    Read from the primary YAML and every option of the groups in its defaults list (an
+    option's keys land under its group, a ``# @package _global_`` file's at the top), so a
+    key is known when any shipped option sets it.
+    """
+    from omegaconf import OmegaConf
+
+    known: dict[str, set[str]] = {"": set()}
+
+    def add(keys_of: Mapping[str, Any], under: str | None) -> None:
+        for key, value in keys_of.items():
+            if key == "defaults":
+                continue
+            if under is None:
+                known[""].add(key)
+                if isinstance(value, Mapping):
+                    known.setdefault(key, set()).update(value)
+            else:
+                known.setdefault(under, set()).add(key)
+
+    primary = OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / f"{config_name}.yaml"), resolve=False)
+    add(primary, None)
+    groups = [next(iter(d)) for d in primary.get("defaults", []) if isinstance(d, Mapping)]
+    for group in groups:
+        known[""].add(group)
+        for option in sorted((CONFIG_DIR / group).glob("*.yaml")):
+            text = option.read_text()
+            body = OmegaConf.to_container(OmegaConf.create(text), resolve=False) or {}
+            add(body, None if "@package _global_" in text.split("\n", 1)[0] else group)
+    return {group: frozenset(keys) for group, keys in known.items()}
+
+
+def _check_known_keys(cfg: Mapping[str, Any], config_name: str) -> None:
+    """Refuses a key no config file defines (``+train.epochz=3`` was silently ignored).
+
+    Top-level keys and the keys of each top-level group are checked; deeper mappings
+    (``train.model``, ``tuning.grid``, ``evaluation.conventions``) are open or checked by their owner.
+    """
+    known = _known_keys(config_name)
+
+    def refuse(key: str, name: str, choices: frozenset[str]) -> None:
+        close = difflib.get_close_matches(name, sorted(choices), n=1)
+        hint = f"did you mean {key.rsplit('.', 1)[0] + '.' if '.' in key else ''}{close[0]}? " if close else ""
+        raise ValueError(f"{key}: unknown config key ({hint}known keys here: {sorted(choices)})")
+
+    for name in cfg:
+        if name == "hydra":
+            continue
+        if name not in known[""]:
+            refuse(name, name, known[""])
+        value = cfg[name]
+        if name in known and isinstance(value, Mapping):
+            for sub in value:
+                if sub not in known[name]:
+                    refuse(f"{name}.{sub}", sub, known[name])
+
+
+def recorded_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """The run's config as ``results.json`` records it: a ``dataset=path`` run keeps only the
+    dataset keys that apply to a folder (what ``dataset/path.yaml`` defines), not the
+    MetaWorld ``tasks``/``num_episodes`` an experiment file set for the suite it builds."""
+    from omegaconf import OmegaConf
+
+    config = OmegaConf.to_container(cfg, resolve=True) if not isinstance(cfg, dict) else dict(cfg)
+    dataset = config.get("dataset")
+    if isinstance(dataset, dict) and dataset.get("kind") == "path":
+        applies = set(OmegaConf.load(CONFIG_DIR / "dataset" / "path.yaml"))
+        config["dataset"] = {k: v for k, v in dataset.items() if k in applies}
+    return config
+
+
 def _check_split(split: Mapping[str, Any]) -> None:
     for name in ("unseen_fraction", "train_fraction"):
         if name in split:
@@ -157,6 +237,17 @@ def _check_dataset(dcfg: Mapping[str, Any]) -> None:
             _fail("dataset.path", dcfg.get("path"), "a dataset folder")
     else:
         _fail("dataset.kind", kind, "'metaworld', 'synthetic' or 'path'")
+
+
+def _check_task_count(dcfg: Mapping[str, Any]) -> None:
+    """The protocol holds tasks out (``split_by_task``): a built dataset needs two or more tasks."""
+    why = "a seen/unseen split needs at least 2 (each seed holds tasks out as unseen, trains on the rest)"
+    if dcfg.get("kind") == "metaworld" and dcfg.get("tasks") is not None and len(dcfg["tasks"]) < 2:
+        raise ValueError(f"dataset.tasks={list(dcfg['tasks'])}: the dataset has {len(dcfg['tasks'])} "
+                         f"task(s) and {why}; null takes the whole suite")
+    if dcfg.get("kind") == "synthetic" and int(dcfg.get("num_tasks", 2)) < 2:
+        raise ValueError(f"dataset.num_tasks={dcfg['num_tasks']}: the dataset has {dcfg['num_tasks']} "
+                         f"task(s) and {why}")
 
 
 def _planned_episodes(dcfg: Mapping[str, Any]) -> int | None:
@@ -201,6 +292,7 @@ def check_offline_calibrate_config(cfg: Mapping[str, Any]) -> None:
     positive, the dataset's tasks known. Alphas too small for the data are checked once the
     dataset's episode index is known (:func:`torchrl_tdqc.inputs.check_protocol`).
     """
+    _check_known_keys(cfg, "offline_calibrate")
     specs = resolve_methods(cfg["methods"])
     names = [s.name for s in specs]
     tuning = _seeds("seeds.tuning", cfg["seeds"]["tuning"], empty_ok=True)
@@ -224,6 +316,9 @@ def check_offline_calibrate_config(cfg: Mapping[str, Any]) -> None:
     for name in ("fit_fraction", "example_alpha"):
         if ev.get(name) is not None:
             open_unit(f"evaluation.{name}", ev[name])
+    # the dataset's own counts first: a negative num_episodes is its error, not the alphas'
+    _check_dataset(cfg["dataset"])
+    _check_task_count(cfg["dataset"])
     _check_alphas_against_plan(ev["alphas"], ev.get("fit_fraction", 0.5), cfg["dataset"])
     conventions = ev.get("conventions")
     if conventions is not None and not isinstance(conventions, Mapping):
@@ -245,7 +340,6 @@ def check_offline_calibrate_config(cfg: Mapping[str, Any]) -> None:
         missing = sorted({s.name for s in resolve_methods(cfg["ablation"]["failed_methods"])} - set(names))
         if missing:
             raise ValueError(f"ablation.failed_methods {missing} are not in methods {names}: add them to methods")
-    _check_dataset(cfg["dataset"])
     if cfg.get("cross_suite") is not None:
         from envs.suites import SUITES
 

@@ -691,3 +691,47 @@ def test_pool_workers_make_no_multiprocessing_lock_for_their_bars(tmp_path, monk
     finally:
         launcher.close()
     assert out == [(3, False), (6, False), (10, False)]
+
+
+# ------------------------------------------------------------------------------ trainer configs
+@pytest.mark.parametrize("override,match", [
+    (["+train.epochz=3"], r"train.epochz: unknown config key \(did you mean train.epochs\?"),
+    (["+evaluation.alpha=[0.1]"], r"evaluation.alpha: unknown config key \(did you mean evaluation.alphas\?"),
+    (["+trian.epochs=3"], r"trian: unknown config key \(did you mean train\?"),
+    (["dataset.num_episodes=-3"], r"dataset.num_episodes=-3: expected an int >= 1"),
+    (["dataset.tasks=[push-v3]"], r"dataset.tasks=\['push-v3'\]: the dataset has 1 task\(s\) and a seen/unseen split "
+                                  r"needs at least 2"),
+])
+def test_config_mistakes_are_named_before_any_work(tmp_path, monkeypatch, override, match):
+    _no_work(monkeypatch)
+    with pytest.raises(ValueError, match=match):
+        offline_calibrate.run(compose_cfg(tmp_path, *override))
+
+
+def test_every_shipped_experiment_passes_the_known_key_check(tmp_path):
+    from envs.config_checks import check_offline_calibrate_config
+
+    for experiment in sorted(p.stem for p in (TRAINERS / "config" / "experiment").glob("*.yaml")):
+        for dataset_option in ("mt10", "mt10_graded", "synthetic"):
+            check_offline_calibrate_config(compose_cfg(tmp_path, f"experiment={experiment}", f"dataset={dataset_option}"))
+
+
+def test_a_string_format_version_says_it_has_the_wrong_type(saved):
+    meta = json.loads((saved / "metadata.json").read_text())
+    meta["format_version"] = "1"
+    (saved / "metadata.json").write_text(json.dumps(meta))
+    (saved / "manifest.json").unlink()  # else the edit itself is reported as damage
+    with pytest.raises(ValueError, match=r"format_version '1' \(a str\); expected the int 1"):
+        load_dataset(saved)
+
+
+def test_a_path_dataset_run_records_only_the_path_datasets_keys(tmp_path):
+    from omegaconf import OmegaConf
+
+    from envs.config_checks import recorded_config
+
+    path_run = compose_cfg(tmp_path, "experiment=ci", "dataset=path", "dataset.path=/some/folder")
+    assert "tasks" in path_run.dataset  # what experiment=ci sets for the suite it builds
+    assert recorded_config(path_run)["dataset"] == {"kind": "path", "path": "/some/folder", "missing_inputs": "skip"}
+    suite_run = compose_cfg(tmp_path, "experiment=ci")
+    assert recorded_config(suite_run) == OmegaConf.to_container(suite_run, resolve=True)

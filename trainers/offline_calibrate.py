@@ -33,7 +33,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import generate_exp_name
 
 from envs.cache import cache_home
-from envs.config_checks import check_offline_calibrate_config
+from envs.config_checks import check_offline_calibrate_config, recorded_config
 from envs.experiment_data import prepare_dataset
 from torchrl_tdqc.evaluation import evaluation_conventions
 from torchrl_tdqc.figures import draw_figures
@@ -117,7 +117,7 @@ def run(cfg: DictConfig) -> dict:
                            example_method=cfg.evaluation.get("example_method"))
     output = plain({
         "command": " ".join(sys.argv),
-        "config": OmegaConf.to_container(cfg, resolve=True),
+        "config": recorded_config(cfg),
         "dataset": {"path": str(dataset), "num_episodes": len(index), "metadata": metadata, "cross": cross},
         "seeds": {"tuning": list(cfg.seeds.tuning), "eval": list(cfg.seeds.eval)},
         "hparams": outcome.hparams,

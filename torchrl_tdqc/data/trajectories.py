@@ -541,7 +541,9 @@ def episode_replay_buffer(
         )
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
         # batch_size=0 built a buffer whose every sample was an empty [0, T] batch
-        raise ValueError(f"episode_replay_buffer: batch_size={batch_size!r}; expected an int >= 1 (episodes per sample)")
+        raise ValueError(
+            f"episode_replay_buffer: batch_size={batch_size!r}; expected an int >= 1 (episodes per sample)"
+        )
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(padded.batch_size[0]),
         sampler=RandomSampler(),
@@ -666,9 +668,16 @@ def load_dataset(
         raise FileNotFoundError(f"load_dataset: no dataset at {path} (expected {_DATA_DIR}/ and {_METADATA_FILE})")
     checked = verify_manifest(path, "dataset")
     metadata = read_json(path / _METADATA_FILE)
-    if metadata.get("format_version") != FORMAT_VERSION:
+    version = metadata.get("format_version")
+    if isinstance(version, bool) or not isinstance(version, int):
+        # a string "1" once read as "format_version 1; this library reads version 1"
         raise ValueError(
-            f"load_dataset: {path / _METADATA_FILE} has format_version {metadata.get('format_version')}; "
+            f"load_dataset: {path / _METADATA_FILE} has format_version {version!r} (a {type(version).__name__}); "
+            f"expected the int {FORMAT_VERSION}"
+        )
+    if version != FORMAT_VERSION:
+        raise ValueError(
+            f"load_dataset: {path / _METADATA_FILE} has format_version {version}; "
             f"this library reads version {FORMAT_VERSION}"
         )
     if not checked:
