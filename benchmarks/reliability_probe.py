@@ -651,6 +651,164 @@ def _(name):
         record(name, "right" if not outside else "silent", f"outside the run folder: {outside[:4]}")
 
 
+# ------------------------------------------------------------------------- silent and unclear (issue 41)
+@case("silent: bool reward gives the float reward's TD(0) targets")
+def _(name):
+    loss, batch, _ = _loss_setup(class_weights=None)
+    coded = batch.clone()
+    coded["next", "reward"] = coded["next", "reward"].bool()
+    cat, note = classify_error(lambda: _STATE.update(t=loss.value_targets(coded)))
+    if cat is None:
+        want = loss.value_targets(batch)
+        cat = "right" if torch.allclose(_STATE["t"], want) else "silent"
+        got, want = (float(t[batch["mask"]].mean()) for t in (_STATE["t"], want))
+        note = f"mean target {got:.3f} (float reward: {want:.3f})"
+    record(name, cat, note)
+
+
+def _to_long(b):
+    b["features"] = b["features"].long()
+
+
+def _float_terminated(b):
+    b["next", "terminated"] = b["next", "terminated"].float()
+
+
+for _label, _edit, _hints, _kw in (
+    ("int64 features", _to_long, ("features", "int64"), {"class_weights": None}),
+    ("float terminated", _float_terminated, ("terminated", "bool"), {"class_weights": None}),
+    ("balanced class weights without success", lambda b: b.del_("success"), ("success",), {}),
+):
+
+    @case(f"unclear: loss {_label}")
+    def _(name, edit=_edit, hints=_hints, kw=_kw):
+        loss, batch, _ = _loss_setup(**kw)
+        batch = batch.clone()
+        edit(batch)
+        record(name, *_or_silent(classify_error(lambda: loss(batch), *hints)))
+
+
+@case("unclear: projection_layers=-1 (at construction)")
+def _(name):
+    from torchrl_tdqc.modules import RecurrentSuccessPredictor
+
+    build = lambda: RecurrentSuccessPredictor("features", 3, hidden_size=8, projection_layers=-1)  # noqa: E731
+    record(name, *_or_silent(classify_error(build, "projection_layers")))
+
+
+def _fitted_band():
+    from torchrl_tdqc.conformal import FunctionalConformalBand
+
+    curves = np.random.default_rng(0).uniform(0, 0.3, size=(60, 20))
+    return FunctionalConformalBand(0.1, seed=0).fit(curves, np.ones((60, 20), dtype=bool)), curves
+
+
+@case("silent: band(2.7)")
+def _(name):
+    band, _ = _fitted_band()
+    record(name, *_or_silent(classify_error(lambda: band.band(2.7), "length", "2.7")))
+
+
+@case("silent: a scalar NaN threshold means no alarm (evaluate_band)")
+def _(name):
+    from torchrl_tdqc.conformal import evaluate_band
+
+    _, curves = _fitted_band()
+    mask = np.ones(curves.shape, dtype=bool)
+    record(name, *_or_silent(classify_error(lambda: evaluate_band(float("nan"), curves, mask, np.zeros(60)),
+                                            "threshold", "nan")))
+
+
+@case("silent: negative task id without a task list (build_dataset, save_dataset)")
+def _(name):
+    eps = [TensorDict({"x": torch.ones(2, 1)}, [2]) for _ in range(4)]
+    cat, note = classify_error(lambda: build_dataset(eps, labels=[1, 0, 1, 0], task_ids=[0, -1, 0, 1]), "task", "-1")
+    td = small_dataset()
+    td["task_id"] = torch.where(td["episode"] == 3, -2, td["task_id"])
+    cat2, note2 = classify_error(lambda: save_dataset(td, TMP / "negative-task"), "task_id", "-2")
+    record(name, (cat or "silent") if cat == cat2 else "silent", note + " | " + note2)
+
+
+@case("silent: negative task id in StreamingDatasetWriter")
+def _(name):
+    from torchrl_tdqc.data.writer import StreamingDatasetWriter
+
+    writer = StreamingDatasetWriter(TMP / "negative-task-stream")
+    episode = TensorDict({"x": torch.ones(2, 1)}, [2])
+    cat, note = classify_error(lambda: writer.append(episode, label=1, task_id=-2), "task id|task_id", "-2")
+    writer.abort()
+    record(name, cat or "silent", note)
+
+
+@case("silent: split seed 1.7")
+def _(name):
+    from torchrl_tdqc.data import split_by_task
+
+    record(name, *_or_silent(classify_error(lambda: split_by_task(small_dataset(), seed=1.7), "seed", "1.7")))
+
+
+@case("silent: select_episodes of a missing id")
+def _(name):
+    from torchrl_tdqc.data import select_episodes
+
+    record(name, *_or_silent(classify_error(lambda: select_episodes(small_dataset(), [0, 999]), "999")))
+
+
+@case("silent: replay buffer with batch size 0")
+def _(name):
+    from torchrl_tdqc.data import episode_replay_buffer
+
+    padded = to_padded_episodes(small_dataset())
+    record(name, *_or_silent(classify_error(lambda: episode_replay_buffer(padded, batch_size=0), "batch_size")))
+
+
+@case("unclear: format_version '1' (a string)")
+def _(name):
+    path = saved("format-version-text")
+    meta = json.loads((path / "metadata.json").read_text())
+    meta["format_version"] = "1"
+    (path / "metadata.json").write_text(json.dumps(meta))
+    (path / "manifest.json").unlink()  # else the edit is reported as damage
+    record(name, *_or_silent(classify_error(lambda: load_dataset(path), "format_version", "(a str)")))
+
+
+trainer_case("silent: trainer +train.epochz=3", ["+train.epochz=3"], ["epochz", "epochs"])
+trainer_case("unclear: trainer dataset.num_episodes=-3", ["dataset.num_episodes=-3"], ["dataset.num_episodes"])
+trainer_case("unclear: trainer with one task", ["dataset.num_tasks=1"], ["dataset.num_tasks", "2"])
+
+
+@case("silent: dataset=path run records MetaWorld keys in results.json")
+def _(name):
+    path = saved("path-run", small_dataset(120))
+    cat, note = classify_error(lambda: _STATE.update(
+        out=run_trainer(["experiment=ci", "dataset=path", f"dataset.path={path}"])))
+    if cat is None:
+        recorded = sorted(_STATE["out"]["config"]["dataset"])
+        cat, note = ("right" if recorded == ["kind", "missing_inputs", "path"] else "silent"), f"recorded {recorded}"
+    record(name, cat, note)
+
+
+@case("noise: a pool worker's progress bar makes a multiprocessing lock (leaked semaphore warnings)")
+def _(name):
+    # in a subprocess: the spawned workers import the main module, which must not be this probe
+    (TMP / "probe_bar_job.py").write_text(
+        "from tqdm.auto import tqdm\nfrom tqdm.std import TqdmDefaultWriteLock\n"
+        "def job(x):\n    sum(tqdm(range(x), disable=True))\n"
+        "    return getattr(TqdmDefaultWriteLock, 'mp_lock', None) is not None\n")
+    (TMP / "probe_bar_main.py").write_text(
+        "from torchrl_tdqc.launchers import LocalLauncher\nfrom probe_bar_job import job\n"
+        "if __name__ == '__main__':\n    launcher = LocalLauncher(num_workers=2, progress=False)\n"
+        "    print(sum(launcher.map(job, [2, 3], desc='probe')))\n    launcher.close()\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TMP), str(ROOT)]))
+    proc = subprocess.run([sys.executable, str(TMP / "probe_bar_main.py")], env=env, capture_output=True, text=True,
+                          timeout=300, cwd=TMP)
+    if proc.returncode != 0:
+        record(name, "deep", proc.stderr[-300:])
+    else:
+        made = int(proc.stdout.split()[-1])
+        record(name, "silent" if made else "right", f"workers that made a semaphore: {made} of 2")
+
+
 # ----------------------------------------------------------------------------------------- collection
 if args.collect:
 
