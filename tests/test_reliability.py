@@ -514,3 +514,224 @@ def test_ctrl_c_stops_collection_within_seconds_leaving_whole_shards(tmp_path):
     assert shards and all(load_tensors(s) is not None for s in shards)  # every shard on disk is whole
     assert len(shards) < 100 and partial.is_dir()  # stopped part-way: the dataset was not finalised
     assert not [d for d in (home / "datasets").iterdir() if not d.name.endswith(".partial")]
+
+
+# ============================================================================ silent and unclear cases
+# Issue 41: each case that was accepted silently, or failed deep inside torch / omegaconf, is a
+# clear error naming the key, the value and what is expected, or a documented coercion.
+
+# ------------------------------------------------------------------------------ the loss's inputs
+@pytest.mark.parametrize("dtype", [torch.bool, torch.long])
+def test_a_bool_or_integer_reward_gives_the_float_rewards_targets(batch, dtype):
+    # TD(0) bootstraps from the network: a bool reward once turned the bootstrapped values into
+    # bools (0.97 for 0.47), an integer one truncated them to 0
+    loss = make_loss(class_weights=None)
+    expected = loss.value_targets(batch)
+    assert 0.0 < float(expected[batch["mask"]].mean()) < 1.0
+    coded = batch.clone()
+    coded["next", "reward"] = coded["next", "reward"].to(dtype)
+    torch.testing.assert_close(loss.value_targets(coded), expected)
+    assert torch.equal(loss(coded)["loss_value"], loss(batch)["loss_value"])
+
+
+def test_integer_features_name_the_key_and_the_float_dtype(batch):
+    ints = batch.clone()
+    ints["features"] = ints["features"].long()
+    with pytest.raises(TypeError, match=r"'features' has dtype torch.int64.*floating-point.*torch.float32"):
+        make_loss(class_weights=None)(ints)
+
+
+@pytest.mark.parametrize("key", [("next", "terminated"), ("next", "done")])
+def test_float_episode_flags_name_the_key_and_torch_bool(batch, key):
+    flags = batch.clone()
+    flags[key] = flags[key].float()
+    with pytest.raises(TypeError, match=rf"{key[1]}'\) has dtype torch.float32; expected torch.bool"):
+        make_loss(class_weights=None)(flags)
+
+
+@pytest.mark.parametrize("weights", ["balanced", torch.tensor([1.0, 2.0])])
+def test_class_weights_without_success_name_the_missing_key(batch, weights):
+    with pytest.raises(ValueError, match=r"key 'success' .*not found.*class_weights=None"):
+        make_loss(class_weights=weights)(batch.exclude("success"))
+
+
+@pytest.mark.parametrize("layers", [-1, 1.5, True])
+def test_projection_layers_are_checked_at_construction(layers):
+    with pytest.raises(ValueError, match=rf"projection_layers={layers!r}; expected an int >= 0"):
+        RecurrentSuccessPredictor("features", 3, hidden_size=8, projection_layers=layers)
+    from torchrl_tdqc.methods import MethodSpec
+
+    with pytest.raises(ValueError, match="projection_layers"):
+        MethodSpec(name="x", display="x", family="learned", group="g", projection_layers=layers)
+
+
+# ------------------------------------------------------------------------------ datasets and splits
+def _two_step_episodes(n=4):
+    return [TensorDict({"x": torch.ones(2, 1)}, [2]) for _ in range(n)]
+
+
+def test_negative_task_ids_are_refused_without_a_task_list(tmp_path):
+    from torchrl_tdqc.data.writer import StreamingDatasetWriter
+
+    with pytest.raises(ValueError, match=r"episode 1 has task id -1; expected an id >= 0"):
+        build_dataset(_two_step_episodes(), labels=[1, 0, 1, 0], task_ids=[0, -1, 0, 1])
+    with pytest.raises(TypeError, match=r"task_ids\[1\]=1.7; expected an int"):
+        build_dataset(_two_step_episodes(), labels=[1, 0, 1, 0], task_ids=[0, 1.7, 0, 1])
+    # a dataset whose ids were changed after building: saving it without "tasks" is refused
+    td = dataset()
+    td["task_id"] = torch.where(td["episode"] == 3, -2, td["task_id"])
+    with pytest.raises(ValueError, match=r"'task_id' is -2 in episode 3; expected an id >= 0"):
+        save_dataset(td, tmp_path / "ds")
+    assert not (tmp_path / "ds").exists()
+    writer = StreamingDatasetWriter(tmp_path / "w")
+    writer.append(_two_step_episodes(1)[0], label=1, task_id=0)
+    with pytest.raises(ValueError, match=r"episode 1 has task id -2; expected an id >= 0"):
+        writer.append(_two_step_episodes(1)[0], label=1, task_id=-2)
+    writer.abort()
+
+
+@pytest.mark.parametrize("seed", [1.7, "1", True, None])
+def test_split_seeds_must_be_ints(seed):
+    from torchrl_tdqc.data import keep_failed_fraction, split_by_task
+
+    with pytest.raises(TypeError, match=rf"split_by_task: seed={seed!r}; expected an int"):
+        split_by_task(dataset(), seed=seed)
+    with pytest.raises(TypeError, match=rf"keep_failed_fraction: seed={seed!r}; expected an int"):
+        keep_failed_fraction(dataset(), 0.5, seed=seed)
+
+
+def test_select_episodes_names_a_missing_id():
+    from torchrl_tdqc.data import select_episodes
+
+    td = dataset()
+    assert select_episodes(td, [3, 1]).get("episode").unique().tolist() == [1, 3]
+    with pytest.raises(ValueError, match=r"episode id\(s\) \[999\] not in the dataset \(12 episodes, ids 0..11\)"):
+        select_episodes(td, [3, 999])
+
+
+@pytest.mark.parametrize("size", [0, -1, 2.5, True])
+def test_a_replay_buffer_samples_at_least_one_episode(size):
+    from torchrl_tdqc.data import episode_replay_buffer
+
+    from torchrl_tdqc.training import predict_padded
+
+    padded = to_padded_episodes(dataset())
+    with pytest.raises(ValueError, match=rf"episode_replay_buffer: batch_size={size!r}; expected an int >= 1"):
+        episode_replay_buffer(padded, batch_size=size)
+    net = RecurrentSuccessPredictor("features", padded["features"].shape[-1], hidden_size=8)
+    with pytest.raises(ValueError, match=rf"predict_padded: batch_size={size!r}; expected an int >= 1"):
+        predict_padded(net, padded, batch_size=size)
+
+
+# ------------------------------------------------------------------------------ conformal bands
+def _fitted_band():
+    import numpy as np
+    from torchrl_tdqc.conformal import FunctionalConformalBand
+
+    curves = np.random.default_rng(0).uniform(0, 0.3, size=(60, 20))
+    return FunctionalConformalBand(0.1, seed=0).fit(curves, np.ones((60, 20), dtype=bool)), curves
+
+
+@pytest.mark.parametrize("length", [2.7, True, "3"])
+def test_band_length_is_a_step_count(length):
+    band, _ = _fitted_band()
+    assert band.band(3).shape == (3,)
+    with pytest.raises(TypeError, match=rf"band: length={length!r}; expected an int >= 1"):
+        band.band(length)
+
+
+@pytest.mark.parametrize("kwargs,error,match", [
+    ({"alpha": 2.7}, ValueError, "alpha: must lie in the open interval"),
+    ({"alpha": 0.1, "seed": 1.7}, TypeError, "seed=1.7; expected an int"),
+    ({"alpha": 0.1, "fit_fraction": "0.5"}, TypeError, "fit_fraction='0.5'; expected a float"),
+    ({"alpha": 0.1, "min_modulation": None}, TypeError, "min_modulation=None; expected a float"),
+])
+def test_band_constructor_arguments_are_checked(kwargs, error, match):
+    from torchrl_tdqc.conformal import FunctionalConformalBand
+
+    with pytest.raises(error, match=match):
+        FunctionalConformalBand(**kwargs)
+
+
+def test_a_nan_threshold_is_refused_not_read_as_no_alarm():
+    import numpy as np
+    from torchrl_tdqc.conformal import evaluate_band
+    from torchrl_tdqc.metrics import first_alarm
+
+    _, curves = _fitted_band()
+    mask, success = np.ones(curves.shape, dtype=bool), np.zeros(len(curves))
+    assert (first_alarm(curves, mask, 0.1) >= 0).all()  # a real threshold alarms on every curve
+    for threshold in (float("nan"), np.float32("nan"), torch.tensor(float("nan"))):
+        with pytest.raises(ValueError, match="threshold is NaN"):
+            first_alarm(curves, mask, threshold)
+        with pytest.raises(ValueError, match="threshold is NaN"):
+            evaluate_band(threshold, curves, mask, success)
+
+
+# ------------------------------------------------------------------------------ a clean run is quiet
+def test_pool_workers_make_no_multiprocessing_lock_for_their_bars(tmp_path, monkeypatch):
+    # tqdm's first bar in a process made a named multiprocessing semaphore; a worker the pool
+    # terminates never unregisters it, so successful runs ended with "leaked semaphore objects"
+    # (whether a worker is killed before it exits on its own is a race: the lock itself is checked)
+    from torchrl_tdqc.launchers import LocalLauncher
+
+    (tmp_path / "bar_job.py").write_text(
+        "from tqdm.auto import tqdm\n"
+        "from tqdm.std import TqdmDefaultWriteLock\n"
+        "def job(x):\n"
+        "    total = sum(tqdm(range(x), disable=True))\n"
+        "    return total, getattr(TqdmDefaultWriteLock, 'mp_lock', None) is not None\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import bar_job
+
+    launcher = LocalLauncher(num_workers=2, progress=False)
+    try:
+        out = launcher.map(bar_job.job, [3, 4, 5], desc="t")
+    finally:
+        launcher.close()
+    assert out == [(3, False), (6, False), (10, False)]
+
+
+# ------------------------------------------------------------------------------ trainer configs
+@pytest.mark.parametrize("override,match", [
+    (["+train.epochz=3"], r"train.epochz: unknown config key \(did you mean train.epochs\?"),
+    (["+evaluation.alpha=[0.1]"], r"evaluation.alpha: unknown config key \(did you mean evaluation.alphas\?"),
+    (["+trian.epochs=3"], r"trian: unknown config key \(did you mean train\?"),
+    (["dataset.num_episodes=-3"], r"dataset.num_episodes=-3: expected an int >= 1"),
+    (["dataset.tasks=[push-v3]"], r"dataset.tasks=\['push-v3'\]: the dataset has 1 task\(s\) and a seen/unseen split "
+                                  r"needs at least 2"),
+])
+def test_config_mistakes_are_named_before_any_work(tmp_path, monkeypatch, override, match):
+    _no_work(monkeypatch)
+    with pytest.raises(ValueError, match=match):
+        offline_calibrate.run(compose_cfg(tmp_path, *override))
+
+
+def test_every_shipped_experiment_passes_the_known_key_check(tmp_path):
+    from envs.config_checks import check_offline_calibrate_config
+
+    for experiment in sorted(p.stem for p in (TRAINERS / "config" / "experiment").glob("*.yaml")):
+        for dataset_option in ("mt10", "mt10_graded", "synthetic"):
+            check_offline_calibrate_config(compose_cfg(tmp_path, f"experiment={experiment}", f"dataset={dataset_option}"))
+
+
+def test_a_string_format_version_says_it_has_the_wrong_type(saved):
+    meta = json.loads((saved / "metadata.json").read_text())
+    meta["format_version"] = "1"
+    (saved / "metadata.json").write_text(json.dumps(meta))
+    (saved / "manifest.json").unlink()  # else the edit itself is reported as damage
+    with pytest.raises(ValueError, match=r"format_version '1' \(a str\); expected the int 1"):
+        load_dataset(saved)
+
+
+def test_a_path_dataset_run_records_only_the_path_datasets_keys(tmp_path):
+    from omegaconf import OmegaConf
+
+    from envs.config_checks import recorded_config
+
+    path_run = compose_cfg(tmp_path, "experiment=ci", "dataset=path", "dataset.path=/some/folder")
+    assert "tasks" in path_run.dataset  # what experiment=ci sets for the suite it builds
+    assert recorded_config(path_run)["dataset"] == {"kind": "path", "path": "/some/folder", "missing_inputs": "skip"}
+    suite_run = compose_cfg(tmp_path, "experiment=ci")
+    assert recorded_config(suite_run) == OmegaConf.to_container(suite_run, resolve=True)
