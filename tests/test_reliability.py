@@ -514,3 +514,232 @@ def test_ctrl_c_stops_collection_within_seconds_leaving_whole_shards(tmp_path):
     assert shards and all(load_tensors(s) is not None for s in shards)  # every shard on disk is whole
     assert len(shards) < 100 and partial.is_dir()  # stopped part-way: the dataset was not finalised
     assert not [d for d in (home / "datasets").iterdir() if not d.name.endswith(".partial")]
+
+
+# ------------------------------------------------------------------------------------- concurrency
+# Saves and loads of one path from several threads or processes (issue 41). Each test is one
+# short run; CI repeats them: TORCHRL_TDQC_CONCURRENCY_RUNS=10 pytest -m concurrency.
+RUNS = range(int(os.environ.get("TORCHRL_TDQC_CONCURRENCY_RUNS", "1")))
+
+
+_VERSIONS = {}
+
+
+def version(k):
+    """Version k of one dataset: the same steps (so sizes match), features shifted by k."""
+    if k not in _VERSIONS:
+        td = dataset(seed=0)
+        td.set("features", td.get("features") + k)
+        _VERSIONS[k] = td
+    return _VERSIONS[k]
+
+
+def check_whole(td, meta):
+    """A load returned one version: its metadata's and its tensors' agree."""
+    assert same(td, version(meta["version"])), f"metadata of version {meta['version']} with other tensors"
+
+
+def test_a_load_during_a_save_leaves_the_save_whole(tmp_path, monkeypatch):
+    """A load (same thread, then another thread) while a save writes its temporary folder:
+    before, the load's recovery took the save for a dead process's and deleted its folder."""
+    import threading
+
+    path = save_dataset(version(0), tmp_path / "ds", {**TASKS, "version": 0})
+    loads = []
+
+    def load_in_thread(name):
+        if name == "data written":
+            loads.append(load_dataset(path))  # this thread
+            worker = threading.Thread(target=lambda: loads.append(load_dataset(path)))
+            worker.start()
+            worker.join()
+
+    monkeypatch.setattr(storage, "_step", load_in_thread)
+    save_dataset(version(1), path, {**TASKS, "version": 1})
+    monkeypatch.setattr(storage, "_step", lambda name: None)
+    assert [meta["version"] for _, meta in loads] == [0, 0]  # the previous version, whole
+    check_whole(*load_dataset(path))
+    assert load_dataset(path)[1]["version"] == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"]  # no temporary folder or lock file left
+
+
+def test_a_save_between_two_reads_of_a_load_is_not_mixed_in(tmp_path, monkeypatch):
+    """A save swapped in after the load read metadata.json and before it read data/:
+    before, the load returned version 0's metadata with version 1's tensors."""
+    import torchrl_tdqc.data.trajectories as trajectories
+
+    path = save_dataset(version(0), tmp_path / "ds", {**TASKS, "version": 0})
+    real = trajectories.read_memmap
+    saves = []
+
+    def read_memmap(folder):
+        if not saves:
+            saves.append(save_dataset(version(1), path, {**TASKS, "version": 1}))
+        return real(folder)
+
+    monkeypatch.setattr(trajectories, "read_memmap", read_memmap)
+    td, meta = load_dataset(path)
+    assert saves and meta["version"] == 1
+    check_whole(td, meta)
+
+
+def test_a_second_writer_of_a_path_in_the_same_thread_is_refused(tmp_path):
+    from torchrl_tdqc.data.writer import StreamingDatasetWriter
+
+    path = save_dataset(version(0), tmp_path / "ds", {**TASKS, "version": 0})
+    with StreamingDatasetWriter(path) as writer:
+        writer.append(TensorDict({"features": torch.ones(3, 4)}, [3]), label=1.0, task_id=0)
+        # it would wait for itself forever
+        with pytest.raises(RuntimeError, match="ds is already being written by this thread"):
+            save_dataset(version(1), path, {**TASKS, "version": 1})
+        check_whole(*load_dataset(path))  # readers do not wait for a writer
+    assert load_dataset(path)[1]["version"] == 0  # the aborted writer changed nothing
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"]
+
+
+@pytest.mark.concurrency
+@pytest.mark.parametrize("run", RUNS)
+def test_saves_and_loads_on_two_threads_keep_the_dataset(tmp_path, run):
+    import threading
+
+    path = save_dataset(version(0), tmp_path / "ds", {**TASKS, "version": 0})
+    errors, loads = [], []
+
+    def saver():
+        try:
+            for k in range(1, 9):
+                save_dataset(version(k % 3), path, {**TASKS, "version": k % 3})
+        except Exception as err:  # noqa: BLE001 - reported below
+            errors.append(err)
+
+    def loader():
+        try:
+            for _ in range(15):
+                td, meta = load_dataset(path)
+                check_whole(td, meta)
+                loads.append(meta["version"])
+        except Exception as err:  # noqa: BLE001 - reported below
+            errors.append(err)
+
+    threads = [threading.Thread(target=saver), threading.Thread(target=saver), threading.Thread(target=loader)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert len(loads) == 15
+    td, meta = load_dataset(path)
+    check_whole(td, meta)
+    assert meta["version"] == 8 % 3
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"]
+
+
+def _save_and_load(path, k, rounds, queue):
+    """A process re-saving ``path`` and loading it, reporting what went wrong (nothing, we hope)."""
+    # a forked child must not enter the thread pool its parent started (it would wait forever)
+    torch.set_num_threads(1)
+    try:
+        for i in range(rounds):
+            save_dataset(version(k), path, {**TASKS, "version": k})
+            for _ in range(2):
+                check_whole(*load_dataset(path))
+        queue.put(None)
+    except BaseException as err:  # noqa: BLE001 - sent to the test
+        queue.put(f"{type(err).__name__}: {err}")
+
+
+@pytest.mark.concurrency
+@pytest.mark.parametrize("run", RUNS)
+def test_two_processes_resaving_and_loading_keep_the_dataset(tmp_path, run):
+    import multiprocessing
+
+    path = save_dataset(version(0), tmp_path / "ds", {**TASKS, "version": 0})
+    for k in (1, 2):
+        version(k)  # built here: a forked child computes as little as it can
+    # fork: a spawned interpreter would spend seconds importing torch before the first save
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    procs = [ctx.Process(target=_save_and_load, args=(path, k, 12, queue)) for k in (1, 2)]
+    for p in procs:
+        p.start()
+    reports = [queue.get(timeout=120) for _ in procs]
+    for p in procs:
+        p.join(timeout=30)
+    assert reports == [None, None], reports
+    assert [p.exitcode for p in procs] == [0, 0]
+    td, meta = load_dataset(path)
+    check_whole(td, meta)
+    assert meta["version"] in (1, 2)
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"]
+
+
+# ------------------------------------------------------------------------------------- full disk
+_FULL_DISK_SCRIPT = r"""
+import json, sys
+from pathlib import Path
+import torch
+from tensordict import TensorDict
+from torchrl_tdqc.data import build_dataset, load_dataset, save_dataset, save_tensors
+from torchrl_tdqc.data.writer import StreamingDatasetWriter
+
+root = Path(sys.argv[1])
+small = build_dataset([TensorDict({"features": torch.ones(4, 2)}, [4])], labels=[1.0], task_ids=[0])
+save_dataset(small, root / "ds")  # a few KB: fits
+big = build_dataset([TensorDict({"features": torch.ones(200, 4096)}, [200])], labels=[1.0], task_ids=[0])
+report = {}
+def attempt(name, write):
+    try:
+        write()
+        report[name] = "written"
+    except OSError as err:
+        report[name] = str(err)
+attempt("save_dataset", lambda: save_dataset(big, root / "ds"))
+attempt("save_tensors", lambda: save_tensors(TensorDict({"x": torch.ones(200, 4096)}, [200]), root / "t"))
+def stream():
+    with StreamingDatasetWriter(root / "streamed") as writer:
+        for _ in range(4):
+            writer.append(TensorDict({"features": torch.ones(200, 4096)}, [200]), label=1.0, task_id=0)
+        writer.finalize()
+attempt("StreamingDatasetWriter", stream)
+report["kept"] = load_dataset(root / "ds")[1]["num_steps"]
+report["left"] = sorted(p.name for p in root.iterdir())
+print(json.dumps(report))
+"""
+
+
+def _small_tmpfs(mount_point):
+    mount_point.mkdir()
+    try:
+        done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mount_point)],
+                              capture_output=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return done.returncode == 0
+
+
+@pytest.mark.parametrize("how", ["tmpfs", "file-size limit"])
+def test_a_full_disk_gives_an_error_naming_the_path_and_leaves_no_temporary_folder(tmp_path, how):
+    """Before, the memmap writes of a sparse file on a full tmpfs killed the process by SIGBUS
+    (exit 135) and left the temporary folder; under RLIMIT_FSIZE the same writes fail with EFBIG."""
+    root, preexec = tmp_path / "disk", None
+    if how == "tmpfs":
+        if not _small_tmpfs(root):
+            pytest.skip("cannot mount a tmpfs here (needs root)")
+    else:
+        import resource
+
+        root.mkdir()
+        preexec = lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (2 << 20, 2 << 20))  # noqa: E731
+    try:
+        done = subprocess.run([sys.executable, "-c", _FULL_DISK_SCRIPT, str(root)], cwd=ROOT, capture_output=True,
+                              text=True, timeout=300, preexec_fn=preexec,
+                              env=dict(os.environ, PYTHONPATH=str(ROOT)))
+        assert done.returncode == 0, (done.returncode, done.stderr[-3000:])
+        report = json.loads(done.stdout.strip().splitlines()[-1])
+    finally:
+        if how == "tmpfs":
+            subprocess.run(["umount", str(root)], timeout=30)
+    for name, target in (("save_dataset", "ds"), ("save_tensors", "t"), ("StreamingDatasetWriter", "streamed")):
+        assert f"no space left on device writing {root / target}" in report[name], report[name]
+    assert report["kept"] == 4  # the previous dataset is whole
+    assert report["left"] == ["ds"]  # no temporary folder, staging folder or lock file

@@ -14,6 +14,19 @@ it without tensordict's loader: ``meta.json`` is parsed as JSON only, a non-tens
 pickle) is refused instead of being unpickled, every file is checked against the manifest
 and against the byte count its shape and dtype imply, and leaves are mapped copy-on-write
 (``torch.from_file(shared=False)``), so writing into a loaded tensor never reaches the file.
+
+Concurrent use: one writer at a time per path. A writer holds an exclusive ``flock`` on the
+lock file ``.<name>.lock`` beside the destination for the whole write (a second writer of
+the same path, in this process or another, waits for it; the same thread writing a path it
+is already writing gets a :class:`RuntimeError` instead of waiting for itself), and removes
+that file when done. Readers take no lock: they clean up after dead writers only when they
+can take the lock at once (so a live writer's temporary folder is never touched), and a read
+that a swap interrupted (the folder at the path is no longer the one the read opened) is
+retried, so a reader sees one whole version, never a mix of two.
+
+Full disks: the files of a memory-mapped write are allocated (``posix_fallocate``) before
+their bytes are copied in, so a full file system gives an :class:`OSError` ("no space left
+on device writing <path>") instead of a SIGBUS, and the temporary folder is removed.
 """
 from __future__ import annotations
 
@@ -21,11 +34,14 @@ import contextlib
 import ctypes
 import ctypes.util
 import errno
+import fcntl
 import glob
 import hashlib
 import json
 import os
+import math
 import shutil
+import threading
 import uuid
 import warnings
 from pathlib import Path
@@ -36,13 +52,18 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict._utils_key_json import _encode_key_for_filesystem
 
 __all__ = [
+    "check_json",
     "check_name_fits",
+    "disk_full_error",
+    "memmap_allocated",
     "MANIFEST_FILE",
     "StorageError",
     "atomic_dir",
     "atomic_file",
     "is_written_by_us",
     "read_json",
+    "read_whole_version",
+    "refuse_links",
     "recover",
     "staging_dir",
     "save_tensors",
@@ -51,6 +72,7 @@ __all__ = [
     "verify_manifest",
     "read_memmap",
     "warn_unverified",
+    "writer_lock",
 ]
 
 MANIFEST_FILE = "manifest.json"
@@ -148,8 +170,27 @@ def recover(path: str | os.PathLike) -> None:
     A swap interrupted between its two renames leaves the previous version as
     ``.<name>.old-<pid>-*``: it is moved back when ``path`` is missing, else removed.
     Temporary ``.<name>.tmp-<pid>-*`` folders of dead processes are removed.
+
+    Nothing is done while a writer holds ``path``'s lock (:func:`writer_lock`), in this
+    process or another: its temporary folder is live. The one wait is for a writer caught
+    between the two renames of a swap (``path`` missing, its previous version aside).
     """
     path = Path(path)
+    old = _siblings(path, "old")
+    if not old and not _siblings(path, "tmp"):
+        return
+    lock = _lock_file(path)
+    fd = _take_lock(lock, blocking=bool(old) and not path.exists() and not _held_here(lock), quiet=True)
+    if fd is None:
+        return
+    try:
+        _recover_held(path)
+    finally:
+        _unlock(lock, fd)
+
+
+def _recover_held(path: Path) -> None:
+    """:func:`recover`'s work, by a caller holding ``path``'s lock."""
     for sibling in _left_by_dead(path, "old"):
         if not path.exists():
             os.replace(sibling, path)
@@ -161,7 +202,12 @@ def recover(path: str | os.PathLike) -> None:
 
 
 def _left_by_dead(path: Path, kind: str) -> list[Path]:
-    """``.<name>.<kind>-<pid>-*`` siblings of ``path`` whose process is gone (or unknown)."""
+    """``.<name>.<kind>-<pid>-*`` siblings of ``path`` whose process is gone (or unknown).
+
+    Called with ``path``'s lock held, so a sibling of this process is a leftover: a live
+    write of ``path`` would hold the lock. Another live process's sibling is kept (a writer
+    of a version of this library that took no lock, or a reused pid: never delete in doubt).
+    """
     alive = lambda pid: pid is not None and pid != os.getpid() and _pid_alive(pid)  # noqa: E731
     return [sibling for sibling in _siblings(path, kind) if not alive(_owner_pid(sibling))]
 
@@ -169,13 +215,16 @@ def _left_by_dead(path: Path, kind: str) -> list[Path]:
 def staging_dir(path: str | os.PathLike, kind: str = "stream") -> Path:
     """A new empty folder ``.<name>.<kind>-<pid>-*`` beside ``path``, for data that waits
     there before an :func:`atomic_dir` write; folders of that kind that dead processes left
-    are removed first. The caller removes the folder when done.
+    are removed first. The caller holds :func:`writer_lock` of ``path`` and removes the
+    folder when done.
 
     Examples:
         >>> import tempfile
         >>> from pathlib import Path
-        >>> staging = staging_dir(Path(tempfile.mkdtemp()) / "dataset")
-        >>> staging.name.startswith(".dataset.stream-"), staging.is_dir()
+        >>> target = Path(tempfile.mkdtemp()) / "dataset"
+        >>> with writer_lock(target):
+        ...     staging = staging_dir(target)
+        ...     staging.name.startswith(".dataset.stream-"), staging.is_dir()
         (True, True)
     """
     path = Path(path)
@@ -184,6 +233,149 @@ def staging_dir(path: str | os.PathLike, kind: str = "stream") -> Path:
     folder = _tmp_name(path, kind)
     folder.mkdir()
     return folder
+
+
+# ----------------------------------------------------------------------------------------
+# One writer at a time per path
+# ----------------------------------------------------------------------------------------
+# lock file -> the thread of this process that holds it (a thread waiting for a lock it holds
+# itself would wait forever; it gets an error instead)
+_HELD: dict[str, int] = {}
+_HELD_GUARD = threading.Lock()
+
+
+def _lock_file(path: Path) -> Path:
+    return path.parent / f".{_sibling_stem(path)}.lock"
+
+
+def _held_here(lock: Path) -> bool:
+    with _HELD_GUARD:
+        return _HELD.get(os.path.abspath(lock)) == threading.get_ident()
+
+
+def _take_lock(lock: Path, *, blocking: bool, quiet: bool) -> int | None:
+    """An fd holding an exclusive ``flock`` on the file at ``lock``, created if absent.
+
+    ``None`` when ``blocking`` is False and another holder has it, or (``quiet``) when the
+    folder cannot hold a lock file (read-only: nobody can write there either).
+    """
+    while True:
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except OSError:
+            if quiet:
+                return None
+            raise
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+        except BlockingIOError:
+            os.close(fd)
+            return None
+        except BaseException:
+            os.close(fd)
+            raise
+        # the previous holder removes the file before releasing it: a lock on a removed file
+        # guards nothing, so take the one on the file now at that name
+        try:
+            current = os.stat(lock).st_ino
+        except FileNotFoundError:
+            current = None
+        if current == os.fstat(fd).st_ino:
+            return fd
+        os.close(fd)
+
+
+def _unlock(lock: Path, fd: int) -> None:
+    # removed while still held, so a waiter on this file sees it is stale and retries, and no
+    # lock file stays behind
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(lock)
+    os.close(fd)
+
+
+def _acquire_writer(path: Path) -> Callable[[], None]:
+    """Takes ``path``'s writer lock (waiting for another writer); returns its release."""
+    lock = _lock_file(path)
+    key = os.path.abspath(lock)
+    if _held_here(lock):
+        raise RuntimeError(
+            f"{path} is already being written by this thread (a save or StreamingDatasetWriter of it is still "
+            "open); finish or abort that write first"
+        )
+    fd = _take_lock(lock, blocking=True, quiet=False)
+    with _HELD_GUARD:
+        _HELD[key] = threading.get_ident()
+
+    def release() -> None:
+        with _HELD_GUARD:
+            _HELD.pop(key, None)
+        _unlock(lock, fd)
+
+    return release
+
+
+@contextlib.contextmanager
+def writer_lock(path: str | os.PathLike) -> Iterator[None]:
+    """Holds the one-writer lock of ``path`` (an exclusive ``flock`` on ``.<name>.lock`` beside it).
+
+    A second writer of ``path`` waits until the first is done, whether it is another process
+    or another thread of this one; the thread holding the lock gets a :class:`RuntimeError`
+    if it asks again (it would wait for itself). :func:`atomic_dir` takes it; take it
+    yourself to make several steps one write. The lock file is removed on release.
+    """
+    release = _acquire_writer(Path(path))
+    try:
+        yield
+    finally:
+        release()
+
+
+# ----------------------------------------------------------------------------------------
+# Full disks
+# ----------------------------------------------------------------------------------------
+_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+
+
+def disk_full_error(path: str | os.PathLike, err: OSError) -> OSError:
+    """The :class:`OSError` a write of ``path`` raises when ``err`` says the disk is full."""
+    detail = err.strerror or str(err)
+    return OSError(err.errno, f"no space left on device writing {path} ({detail}); nothing was written there and "
+                              "its temporary files were removed: free some space and run again")
+
+
+def _allocate(file: Path) -> None:
+    """Reserves ``file``'s blocks, so that writing its memory map cannot meet a full disk (SIGBUS)."""
+    fd = os.open(file, os.O_RDWR | os.O_CLOEXEC)
+    try:
+        size = os.fstat(fd).st_size
+        if not size:
+            return
+        try:
+            os.posix_fallocate(fd, 0, size)
+        except OSError as err:
+            if err.errno in _FULL:
+                raise
+            # no fallocate on this file system: the free space is the best check there is
+            if shutil.disk_usage(file.parent).free < size:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(file)) from None
+    finally:
+        os.close(fd)
+
+
+def memmap_allocated(td: TensorDictBase, folder: str | os.PathLike) -> None:
+    """``td.memmap(folder)`` (the same files, byte for byte), each file's blocks allocated
+    before its bytes are copied in: a full disk raises :class:`OSError` here, not SIGBUS."""
+    try:
+        layout = td.memmap_like(folder, existsok=True)
+    except RuntimeError as err:
+        # torch sizes the files and reports a failure as a RuntimeError ending "<strerror> (<errno>)"
+        full = [code for code in _FULL if f"{os.strerror(code)} ({code})" in str(err)]
+        if full:
+            raise OSError(full[0], os.strerror(full[0]), str(folder)) from err
+        raise
+    for file in sorted(Path(folder).rglob("*.memmap")):
+        _allocate(file)
+    layout.update_(td)
 
 
 def _libc():
@@ -243,14 +435,19 @@ def _check_replaceable(path: Path, may_replace: Callable[[Path], bool] | None, w
 
 @contextlib.contextmanager
 def atomic_dir(
-    path: str | os.PathLike, *, may_replace: Callable[[Path], bool] | None = None, what: str = "folder"
+    path: str | os.PathLike,
+    *,
+    may_replace: Callable[[Path], bool] | None = None,
+    what: str = "folder",
+    locked: bool = False,
 ) -> Iterator[Path]:
     """Yields an empty temporary folder that replaces ``path`` when the block ends without error.
 
     If the block raises (or the process is interrupted), the temporary folder is removed and
     ``path`` is untouched. An existing ``path`` is replaced only if it is an empty folder or
     ``may_replace(path)`` is True; otherwise :class:`FileExistsError` is raised before
-    anything is written.
+    anything is written. The write holds ``path``'s :func:`writer_lock` (``locked=True``:
+    the caller holds it already); a full disk raises :class:`OSError` naming ``path``.
 
     Examples:
         >>> import tempfile, pathlib
@@ -263,17 +460,25 @@ def atomic_dir(
     path = Path(path)
     check_name_fits(path, what=what)
     path.parent.mkdir(parents=True, exist_ok=True)
-    recover(path)
-    _check_replaceable(path, may_replace, what)
-    tmp = _tmp_name(path, "tmp")
-    tmp.mkdir()
+    release = (lambda: None) if locked else _acquire_writer(path)
     try:
-        yield tmp
-        _step("written")
+        _recover_held(path)
         _check_replaceable(path, may_replace, what)
-        _put_in_place(tmp, path)
+        tmp = _tmp_name(path, "tmp")
+        tmp.mkdir()
+        try:
+            yield tmp
+            _step("written")
+            _check_replaceable(path, may_replace, what)
+            _put_in_place(tmp, path)
+        except OSError as err:
+            if err.errno in _FULL:
+                raise disk_full_error(path, err) from err
+            raise
+        finally:
+            _remove(tmp)
     finally:
-        _remove(tmp)
+        release()
 
 
 @contextlib.contextmanager
@@ -297,6 +502,10 @@ def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
         yield tmp
         _step("written")
         os.replace(tmp, path)
+    except OSError as err:
+        if err.errno in _FULL:
+            raise disk_full_error(path, err) from err
+        raise
     finally:
         _remove(tmp)
 
@@ -315,6 +524,110 @@ def read_json(path: Path, *, expect: type = dict) -> Any:
     if not isinstance(value, expect):
         raise StorageError(f"{path} holds a JSON {type(value).__name__}; expected a JSON {expect.__name__}")
     return value
+
+
+def check_json(value: Any, where: str) -> str:
+    """``value`` as the JSON text this library writes (``indent=2, sort_keys=True``).
+
+    Raises:
+        ValueError: naming the key of a NaN or infinite float (JSON has none; Python's
+            ``json`` would write the invalid tokens ``NaN``/``Infinity``).
+    """
+    def walk(item: Any, at: str) -> None:
+        if isinstance(item, float) and not math.isfinite(item):
+            raise ValueError(f"{where}: metadata{at} is {item}; JSON has no NaN or infinity (store None or a string)")
+        if isinstance(item, dict):
+            for key, sub in item.items():
+                walk(sub, f"{at}[{key!r}]")
+        elif isinstance(item, (list, tuple)):
+            for i, sub in enumerate(item):
+                walk(sub, f"{at}[{i}]")
+
+    walk(value, "")
+    return json.dumps(value, indent=2, sort_keys=True, allow_nan=False)
+
+
+#: Reads of a folder retried when a new save swapped it in mid-read, before giving up; after
+#: the first few, the read waits for the writer and holds the writers' lock.
+_READ_ATTEMPTS = 20
+_READS_WITHOUT_LOCK = 3
+
+
+def read_whole_version(path: str | os.PathLike, read: Callable[[], Any]) -> Any:
+    """``read()`` of the folder ``path``, retried until no save replaced ``path`` during it.
+
+    A read takes no lock (a writer's temporary folder can be large and slow to write; readers
+    do not wait for it). Instead the folder ``path`` names is opened first, which keeps its
+    identity (inode) from being reused, and compared with what ``path`` names once ``read``
+    returns: the same folder means every file came from one version (a saved version is never
+    changed in place); another means a save swapped in mid-read, and the read (its result or
+    its error: a file the swap removed, a checksum of the other version's file) is discarded
+    and repeated. After a few such repeats (saves following each other faster than the read)
+    the read waits for the writer of the moment and runs holding :func:`writer_lock`.
+    Loaded tensors map the files of the version they were read from, which stay readable
+    after a later save removes them.
+
+    Raises:
+        StorageError: ``path`` was replaced during every one of the attempts.
+    """
+    path = Path(path)
+    for attempt in range(_READ_ATTEMPTS):
+        if attempt == _READS_WITHOUT_LOCK:
+            # saves keep coming faster than this read: wait for the current one and read under
+            # the writers' lock (where the folder cannot hold one: keep trying without it)
+            lock = _lock_file(path)
+            held = None if _held_here(lock) else _take_lock(lock, blocking=True, quiet=True)
+            if held is not None:
+                try:
+                    _recover_held(path)
+                    return read()
+                finally:
+                    _unlock(lock, held)
+        try:
+            fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+        except OSError:
+            if _siblings(path, "old"):
+                # between the two renames of a swap: wait for its writer, or undo a dead one's
+                recover(path)
+                continue
+            return read()  # no folder: read() says so in its own words
+        try:
+            opened = os.fstat(fd)
+            try:
+                result = read()
+            except Exception:
+                if _names(path, opened):
+                    raise
+                continue
+            if _names(path, opened):
+                return result
+        finally:
+            os.close(fd)
+    raise StorageError(f"{path} was replaced by a new save during each of {_READ_ATTEMPTS} reads; "
+                       "read it again once its writer is done")
+
+
+def _names(path: Path, opened: os.stat_result) -> bool:
+    try:
+        now = os.stat(path)
+    except OSError:
+        return False
+    return (now.st_dev, now.st_ino) == (opened.st_dev, opened.st_ino)
+
+
+def refuse_links(root: str | os.PathLike, what: str) -> None:
+    """Raises :class:`StorageError` naming the first symbolic link inside ``root``.
+
+    A saved folder holds only regular files and folders; a link (a leaf ``.memmap`` or a
+    ``data/`` folder pointing elsewhere) would load bytes from outside it. ``root`` itself
+    may be a link (a user's choice of where the folder lives).
+    """
+    for folder, dirs, files in os.walk(root, followlinks=False):
+        for name in sorted(dirs + files):
+            entry = Path(folder) / name
+            if entry.is_symlink():
+                raise StorageError(f"{entry} is a symbolic link (to {os.readlink(entry)}); a {what} holds only its "
+                                   "own files (not loaded)")
 
 
 def _digest(path: Path) -> str:
@@ -470,6 +783,10 @@ def read_memmap(folder: str | os.PathLike) -> TensorDict:
             expected_files.add(child.name)
             continue
         file = _safe_child(folder, key, meta_file, ".memmap")
+        shape = entry.get("shape")
+        if isinstance(shape, list) and shape[: len(batch_size)] != batch_size:
+            raise StorageError(f"{meta_file}: entry for {file.name} has shape {entry.get('shape')!r}, which does not "
+                               f"start with the tensordict's shape {batch_size} (a forged or damaged meta.json)")
         out.set(key, _leaf(file, entry, meta_file))
         expected_files.add(file.name)
     for p in folder.iterdir():
@@ -492,7 +809,7 @@ def save_tensors(td: TensorDictBase, path: str | os.PathLike) -> Path:
     """
     path = Path(path)
     with atomic_dir(path, may_replace=lambda p: is_written_by_us(p, "tensors"), what="tensor folder") as tmp:
-        td.memmap(tmp, existsok=True)
+        memmap_allocated(td, tmp)
         _step("tensors written")
         write_manifest(tmp, "tensors")
     return path
@@ -501,14 +818,23 @@ def save_tensors(td: TensorDictBase, path: str | os.PathLike) -> Path:
 def load_tensors(path: str | os.PathLike, *, writable: bool = False) -> TensorDict:
     """Reads a folder written by :func:`save_tensors` (or a plain tensordict memmap folder), verified.
 
+    One whole version is read even while another process saves ``path`` again
+    (:func:`read_whole_version`); symbolic links inside the folder are refused.
+
     Keyword Args:
         writable (bool): return an in-memory copy that can be changed; by default the tensors
             map the files copy-on-write (writes stay in memory, the files never change).
     """
     path = Path(path)
-    if not path.is_dir():
-        raise FileNotFoundError(f"load_tensors: no folder at {path}")
-    if not verify_manifest(path, "tensors"):
-        warn_unverified(path, "tensor folder", "Delete it to have it rebuilt with checksums.")
-    td = read_memmap(path)
+
+    def read() -> TensorDict:
+        recover(path)
+        if not path.is_dir():
+            raise FileNotFoundError(f"load_tensors: no folder at {path}")
+        refuse_links(path, "tensor folder")
+        if not verify_manifest(path, "tensors"):
+            warn_unverified(path, "tensor folder", "Delete it to have it rebuilt with checksums.")
+        return read_memmap(path)
+
+    td = read_whole_version(path, read)
     return td.clone() if writable else td

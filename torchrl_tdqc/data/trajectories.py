@@ -584,10 +584,11 @@ def save_dataset(td: TensorDictBase, path: str | os.PathLike, metadata: dict[str
         num_episodes=len(index),
         success_rate=float(index.success.mean()),
     )
+    text = storage.check_json(metadata, "save_dataset")
     with atomic_dir(path, may_replace=_is_dataset, what="dataset") as tmp:
-        td.memmap(tmp / _DATA_DIR)
+        storage.memmap_allocated(td, tmp / _DATA_DIR)
         storage._step("data written")
-        (tmp / _METADATA_FILE).write_text(json.dumps(metadata, indent=2, sort_keys=True))
+        (tmp / _METADATA_FILE).write_text(text)
         storage._step("metadata written")
         write_manifest(tmp, "dataset")
     return path
@@ -604,6 +605,8 @@ def load_dataset(
     its declared shape and dtype imply, and the tensors map the files copy-on-write.
     A dataset written before checksums were recorded loads with the size checks and a
     one-time warning. A save that a killed process interrupted is rolled back first.
+    A load while another thread or process saves ``path`` again returns one whole version
+    (the old or the new); a symbolic link inside the dataset folder is refused.
 
     Keyword Args:
         validate (bool): also check the trajectory contract (:func:`validate_trajectories`).
@@ -619,9 +622,15 @@ def load_dataset(
             missing or foreign file, or metadata that disagrees with the data.
     """
     path = Path(path)
+    return storage.read_whole_version(path, lambda: _load_dataset(path, validate=validate, writable=writable))
+
+
+def _load_dataset(path: Path, *, validate: bool, writable: bool) -> tuple[TensorDict, dict[str, Any]]:
+    """One read of :func:`load_dataset` (repeated if a save replaces ``path`` during it)."""
     recover(path)
     if not (path / _METADATA_FILE).is_file() or not (path / _DATA_DIR).is_dir():
         raise FileNotFoundError(f"load_dataset: no dataset at {path} (expected {_DATA_DIR}/ and {_METADATA_FILE})")
+    storage.refuse_links(path, "dataset")
     checked = verify_manifest(path, "dataset")
     metadata = read_json(path / _METADATA_FILE)
     if metadata.get("format_version") != FORMAT_VERSION:

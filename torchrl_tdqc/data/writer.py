@@ -18,6 +18,7 @@ dataset at the target untouched (a killed run's staging folder is removed by the
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -60,7 +61,10 @@ class StreamingDatasetWriter:
     Args:
         path (str or PathLike): the dataset folder to write. It must be absent, empty or a
             dataset this library wrote (else :class:`FileExistsError`, before any work); it is
-            replaced only by :meth:`finalize`.
+            replaced only by :meth:`finalize`. The writer holds ``path``'s writer lock
+            (:func:`~torchrl_tdqc.data.storage.writer_lock`) until :meth:`finalize` or
+            :meth:`abort`: another writer of ``path`` waits; readers do not. A full disk
+            raises :class:`OSError` naming ``path`` and drops the staged rows.
 
     Examples:
         >>> import tempfile, torch
@@ -82,9 +86,16 @@ class StreamingDatasetWriter:
         # wrote (or an empty folder) may be replaced
         storage._check_replaceable(self.path, _is_dataset, "dataset")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        # the raw rows wait here (not in atomic_dir's own temporary folder, which exists only
-        # while finalize lays the dataset out); what a killed import left behind is removed
-        self._tmp = staging_dir(self.path, _STAGING)
+        # one writer of a path at a time, from the first row to the swap: a second writer (this
+        # process or another) waits here, and no reader takes the staging folder for a dead one's
+        self._release = storage._acquire_writer(self.path)
+        try:
+            # the raw rows wait here (not in atomic_dir's own temporary folder, which exists only
+            # while finalize lays the dataset out); what a killed import left behind is removed
+            self._tmp = staging_dir(self.path, _STAGING)
+        except BaseException:
+            self._release()
+            raise
         self._files: dict[NestedKey, Any] = {}
         self._spec: dict[NestedKey, tuple[torch.Size, torch.dtype]] = {}
         self._template: TensorDictBase | None = None
@@ -146,9 +157,16 @@ class StreamingDatasetWriter:
                 f"StreamingDatasetWriter: episode {self.num_episodes} differs from the first episode in "
                 f"(key, its (shape, dtype), the first's): {diff}"
             )
-        for key, handle in self._files.items():
-            value = steps.get(key).contiguous()
-            handle.write(memoryview(value.reshape(-1).view(torch.uint8).numpy()))
+        try:
+            for key, handle in self._files.items():
+                value = steps.get(key).contiguous()
+                handle.write(memoryview(value.reshape(-1).view(torch.uint8).numpy()))
+        except OSError as err:
+            # rows of this episode are half written: the staging folder cannot be finished
+            self.abort()
+            if err.errno in storage._FULL:
+                raise storage.disk_full_error(self.path, err) from err
+            raise
         self.num_steps += steps.batch_size[0]
         self.num_episodes += 1
         self._labels.append(float(label))
@@ -179,6 +197,11 @@ class StreamingDatasetWriter:
         except (TypeError, ValueError) as err:
             self.abort()
             raise TypeError(f"StreamingDatasetWriter: metadata is not JSON-serialisable: {err}") from None
+        try:
+            storage.check_json(metadata, "StreamingDatasetWriter")
+        except ValueError:
+            self.abort()
+            raise
         lengths = torch.tensor(self._lengths)
         index = EpisodeIndex(
             episode=torch.arange(self.num_episodes), start=torch.cumsum(lengths, 0) - lengths, length=lengths,
@@ -196,11 +219,18 @@ class StreamingDatasetWriter:
             # as save_dataset computes it: the float32 mean of the episodes' labels
             success_rate=float(index.success.mean()),
         )
+        text = storage.check_json(metadata, "StreamingDatasetWriter")
         try:
             for handle in self._files.values():
-                handle.close()
-            # save_dataset's own atomic swap and manifest; the rows are moved in, not copied
-            with atomic_dir(self.path, may_replace=_is_dataset, what="dataset") as tmp:
+                try:
+                    handle.close()  # buffered rows reach the disk here: it may be full
+                except OSError as err:
+                    if err.errno in storage._FULL:
+                        raise storage.disk_full_error(self.path, err) from err
+                    raise
+            # save_dataset's own atomic swap and manifest, under the lock held since the first
+            # row; the rows are moved in, not copied
+            with atomic_dir(self.path, may_replace=_is_dataset, what="dataset", locked=True) as tmp:
                 layout = self._template.expand(self.num_steps).memmap_like(tmp / _DATA_DIR)
                 targets = {key: Path(layout.get(key).filename) for key in self._spec}
                 del layout
@@ -210,16 +240,21 @@ class StreamingDatasetWriter:
                         raise RuntimeError(f"StreamingDatasetWriter: {key}: {raw.stat().st_size} bytes written, "
                                            f"{target.stat().st_size} expected")
                     os.replace(raw, target)
-                (tmp / _METADATA_FILE).write_text(json.dumps(metadata, indent=2, sort_keys=True))
+                (tmp / _METADATA_FILE).write_text(text)
                 write_manifest(tmp, "dataset")
         finally:
-            self._closed = True
-            shutil.rmtree(self._tmp, ignore_errors=True)
+            self._close()
         return self.path
 
     def abort(self) -> None:
         """Drops everything written so far; the target folder is left as it was."""
         for handle in self._files.values():
-            handle.close()
+            with contextlib.suppress(OSError):  # a full disk: the rows are dropped anyway
+                handle.close()
+        self._close()
+
+    def _close(self) -> None:
         shutil.rmtree(self._tmp, ignore_errors=True)
-        self._closed = True
+        if not self._closed:
+            self._closed = True
+            self._release()
