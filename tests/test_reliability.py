@@ -743,3 +743,76 @@ def test_a_full_disk_gives_an_error_naming_the_path_and_leaves_no_temporary_fold
         assert f"no space left on device writing {root / target}" in report[name], report[name]
     assert report["kept"] == 4  # the previous dataset is whole
     assert report["left"] == ["ds"]  # no temporary folder, staging folder or lock file
+
+
+# ------------------------------------------------------------------------------- symlinks, forged metadata
+@pytest.mark.parametrize("link", ["data/features.memmap", "data", "data/next"])
+def test_a_symlink_out_of_the_dataset_is_refused_naming_it(saved, tmp_path, link):
+    """The link points at a byte-identical copy outside, so the manifest's checksums match:
+    before, it loaded without a word."""
+    outside = tmp_path / "outside"
+    target = saved / link
+    if target.is_dir():
+        import shutil
+
+        shutil.copytree(target, outside)
+        shutil.rmtree(target)
+    else:
+        outside.write_bytes(target.read_bytes())
+        target.unlink()
+    target.symlink_to(outside)
+    with pytest.raises(StorageError, match=rf"{target} is a symbolic link \(to {outside}\)"):
+        load_dataset(saved)
+
+
+def test_a_symlink_inside_a_tensor_folder_is_refused(tmp_path):
+    path = save_tensors(TensorDict({"x": torch.arange(4)}, [4]), tmp_path / "t")
+    (tmp_path / "x.memmap").write_bytes((path / "x.memmap").read_bytes())
+    (path / "x.memmap").unlink()
+    (path / "x.memmap").symlink_to(tmp_path / "x.memmap")
+    with pytest.raises(StorageError, match="x.memmap is a symbolic link"):
+        load_tensors(path)
+
+
+def _forge(saved, **entry):
+    meta_file = saved / "data" / "meta.json"
+    meta = json.loads(meta_file.read_text())
+    meta["features"].update(entry)
+    meta_file.write_text(json.dumps(meta))
+    return meta_file
+
+
+def test_a_forged_meta_json_dtype_is_caught_by_the_manifest(saved):
+    # [142, 7] float32 declared as [71, 7] float64: the same bytes, read as garbage
+    meta_file = _forge(saved, shape=[71, 7], dtype="torch.float64")
+    with pytest.raises(StorageError, match=rf"{meta_file}(: its SHA-256 differs| has \d+ bytes; it was saved with)"):
+        load_dataset(saved)
+
+
+@pytest.mark.parametrize("entry,match", [
+    ({"shape": [71, 7], "dtype": "torch.float64"}, r"has shape \[71, 7\], which does not start with the tensordict's"),
+    ({"dtype": "torch.float8"}, r"entry for features.memmap has dtype 'torch.float8'"),
+    ({"dtype": "torch.float64"}, r"features.memmap has 3976 bytes; its declared shape \[142, 7\] and dtype torch.float64"),
+])
+def test_a_forged_meta_json_without_a_manifest_is_refused(saved, entry, match):
+    (saved / "manifest.json").unlink()
+    _forge(saved, **entry)
+    with pytest.raises(StorageError, match=match):
+        load_dataset(saved)
+
+
+@pytest.mark.parametrize("metadata,key", [
+    ({"score": float("nan")}, r"metadata\['score'\] is nan"),
+    ({"run": {"bounds": [0.0, float("inf")]}}, r"metadata\['run'\]\['bounds'\]\[1\] is inf"),
+])
+def test_nan_in_metadata_is_refused_on_save_naming_the_key(tmp_path, metadata, key):
+    """JSON has no NaN: before, the file was written with the invalid token NaN."""
+    from torchrl_tdqc.data.writer import StreamingDatasetWriter
+
+    with pytest.raises(ValueError, match=rf"save_dataset: {key}; JSON has no NaN or infinity"):
+        save_dataset(dataset(), tmp_path / "ds", {**TASKS, **metadata})
+    with StreamingDatasetWriter(tmp_path / "streamed") as writer:
+        writer.append(TensorDict({"features": torch.ones(3, 4)}, [3]), label=1.0, task_id=0)
+        with pytest.raises(ValueError, match=rf"StreamingDatasetWriter: {key}"):
+            writer.finalize(metadata)
+    assert list(tmp_path.iterdir()) == []  # nothing written
