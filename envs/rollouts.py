@@ -387,19 +387,21 @@ def collect_dataset(
             frames_per_batch=frames_per_batch,
             **deployment,
         )
-        for episode in episodes:
-            buffer.append(episode)
-            new += 1
-            successes += float(episode.get(("next", "success"))[-1])
-            bar.update(1)
-            bar.set_postfix(success=f"{successes / (len(done) + len(buffer)):.2f}")
-            if len(buffer) >= shard_size:
-                flush()
-                if max_new_episodes is not None and new >= max_new_episodes:
-                    stopped = True
-                    break
-        if stopped:
-            episodes.close()
+        # closed on every way out, an error included: the generator's finally stops the workers
+        # now. Left to the traceback that holds it, the collector lived until interpreter exit,
+        # where its shutdown hung (a full disk in flush() printed its error and never exited).
+        with contextlib.closing(episodes):
+            for episode in episodes:
+                buffer.append(episode)
+                new += 1
+                successes += float(episode.get(("next", "success"))[-1])
+                bar.update(1)
+                bar.set_postfix(success=f"{successes / (len(done) + len(buffer)):.2f}")
+                if len(buffer) >= shard_size:
+                    flush()
+                    if max_new_episodes is not None and new >= max_new_episodes:
+                        stopped = True
+                        break
         flush()
     bar.close()
     if stopped:

@@ -816,3 +816,67 @@ def test_nan_in_metadata_is_refused_on_save_naming_the_key(tmp_path, metadata, k
         with pytest.raises(ValueError, match=rf"StreamingDatasetWriter: {key}"):
             writer.finalize(metadata)
     assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+# ------------------------------------------------------------------------------------- dying collection
+_FAILING_POLICY = '''
+import os
+from envs.policy import TokenPolicy
+
+
+class FailingPolicy(TokenPolicy):
+    """Raises on its 40th call in a collection worker when FAIL_IN=worker."""
+
+    def forward(self, tensordict):
+        self.calls = getattr(self, "calls", 0) + 1
+        if self.calls == 40 and os.environ.get("FAIL_IN") == "worker":
+            raise RuntimeError("injected worker failure")
+        return super().forward(tensordict)
+'''
+
+_COLLECT = '''
+import errno, os, sys
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import envs.rollouts as rollouts
+from failing_policy import FailingPolicy
+
+if os.environ.get("FAIL_IN") == "main":  # the disk fills under the second shard
+    real, calls = rollouts.save_tensors, []
+
+    def save_tensors(td, path):
+        calls.append(path)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, f"no space left on device writing {path}")
+        return real(td, path)
+
+    rollouts.save_tensors = save_tensors
+
+if __name__ == "__main__":
+    # uncaught, as in a hydra script: the traceback keeps the failed loop's frames alive
+    rollouts.collect_dataset(FailingPolicy(num_tasks=10), sys.argv[1], tasks=["reach-v3"], num_episodes=4,
+                             max_steps=20, num_workers=2, envs_per_worker=1, frames_per_batch=20, shard_size=1,
+                             progress=False)
+'''
+
+
+@pytest.mark.parametrize("fail_in,message", [
+    ("main", "OSError: [Errno 28] no space left on device writing"),
+    ("worker", "RuntimeError: At least one process failed"),
+])
+def test_a_failure_mid_collection_ends_the_collection_with_its_error(tmp_path, fail_in, message):
+    """Before, an error in the collecting process (a full disk under a shard) printed its
+    message and never exited: the collector's workers kept polling and the process waited."""
+    pytest.importorskip("metaworld")
+    (tmp_path / "failing_policy.py").write_text(_FAILING_POLICY)
+    (tmp_path / "collect.py").write_text(_COLLECT)
+    env = dict(os.environ, FAIL_IN=fail_in, PYTHONPATH=str(ROOT), TORCHRL_TDQC_HOME=str(tmp_path / "home"))
+    proc = subprocess.Popen([sys.executable, str(tmp_path / "collect.py"), str(tmp_path / "ds")], env=env, cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        out, _ = proc.communicate(timeout=300)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail(f"the collection still runs 300 s after a failure in the {fail_in} process")
+    assert proc.returncode == 1 and message in out, out[-3000:]
+    assert "injected worker failure" in out or fail_in == "main"
