@@ -651,6 +651,182 @@ def _(name):
         record(name, "right" if not outside else "silent", f"outside the run folder: {outside[:4]}")
 
 
+# ----------------------------------------------------------------------------------------- concurrency (issue 41)
+def _versioned(k):
+    td = small_dataset()
+    td.set("features", td.get("features") + k)  # the same sizes: a mix is not caught by a size check
+    return td
+
+
+def _consistent(td, meta):
+    return bool((td.get("features") == _versioned(meta["version"]).get("features")).all())
+
+
+@case("concurrency: save and load of one path on two threads")
+def _(name):
+    import threading
+
+    path = saved("threads", _versioned(0), {"tasks": ["a", "b", "c"], "version": 0})
+    errors, mixed = [], []
+
+    def saver():
+        try:
+            for k in range(1, 11):
+                save_dataset(_versioned(k % 2), path, {"tasks": ["a", "b", "c"], "version": k % 2})
+        except Exception as err:  # noqa: BLE001
+            errors.append(f"save: {type(err).__name__}: {err}")
+
+    def loader():
+        for _ in range(20):
+            try:
+                td, meta = load_dataset(path)
+                if not _consistent(td, meta):
+                    mixed.append(meta["version"])
+            except Exception as err:  # noqa: BLE001
+                errors.append(f"load: {type(err).__name__}: {err}")
+
+    threads = [threading.Thread(target=saver), threading.Thread(target=loader)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    try:
+        load_dataset(path)
+        lost = False
+    except Exception:  # noqa: BLE001
+        lost = True
+    if lost or any(e.startswith("save") for e in errors):
+        record(name, "data loss", "; ".join(errors)[:300])
+    elif mixed or errors:
+        record(name, "silent", f"{len(mixed)} mixed loads; {'; '.join(errors)[:200]}")
+    else:
+        record(name, "right", "30 loads during 10 saves: each one whole version")
+
+
+def _resave_loop(path, k, rounds, queue):
+    torch.set_num_threads(1)
+    mixed = damaged = 0
+    for _ in range(rounds):
+        save_dataset(_versioned(k), path, {"tasks": ["a", "b", "c"], "version": k})
+        try:
+            td, meta = load_dataset(path)
+            mixed += not _consistent(td, meta)
+        except Exception:  # noqa: BLE001
+            damaged += 1
+    queue.put((mixed, damaged))
+
+
+@case("concurrency: two processes re-saving and loading one path")
+def _(name):
+    import multiprocessing
+
+    path = saved("processes", _versioned(0), {"tasks": ["a", "b", "c"], "version": 0})
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    procs = [ctx.Process(target=_resave_loop, args=(path, k, 25, queue)) for k in (1, 2)]
+    for p in procs:
+        p.start()
+    reports = [queue.get(timeout=300) for _ in procs]
+    for p in procs:
+        p.join()
+    mixed, damaged = (sum(r[i] for r in reports) for i in (0, 1))
+    try:
+        load_dataset(path)
+    except Exception as err:  # noqa: BLE001
+        record(name, "data loss", f"{type(err).__name__}: {err}")
+        return
+    record(name, "silent" if mixed or damaged else "right",
+           f"50 loads: {mixed} mixed versions, {damaged} errors about a healthy dataset")
+
+
+# ----------------------------------------------------------------------------------------- full disk (issue 41)
+@case("full disk: save_dataset onto a 2 MB tmpfs")
+def _(name):
+    disk = TMP / "small-disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(disk)], capture_output=True).returncode:
+        record(name, "right", "skipped: cannot mount a tmpfs here")
+        return
+    code = ("import torch; from tensordict import TensorDict; from torchrl_tdqc.data import build_dataset, save_dataset;"
+            "td = build_dataset([TensorDict({'features': torch.ones(200, 4096)}, [200])], labels=[1.0], task_ids=[0]);"
+            f"save_dataset(td, {str(disk / 'ds')!r})")
+    try:
+        proc = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, PYTHONPATH=str(ROOT)), cwd=TMP,
+                              capture_output=True, text=True, timeout=300)  # cwd: not another checkout's
+        left = sorted(p.name for p in disk.iterdir())
+    finally:
+        subprocess.run(["umount", str(disk)])
+    if proc.returncode < 0 or left:
+        record(name, "data loss", f"exit {proc.returncode}, left {left}")
+    elif f"no space left on device writing {disk / 'ds'}" in proc.stderr:
+        record(name, "clear", proc.stderr.strip().splitlines()[-1][:300])
+    else:
+        record(name, "deep", proc.stderr[-300:])
+
+
+# ----------------------------------------------------------------------------------------- symlinks (issue 41)
+def _linked_out(name, member):
+    path = saved(name)
+    target, outside = path / member, TMP / f"{name}-outside"
+    if target.is_dir():
+        shutil.copytree(target, outside)
+        shutil.rmtree(target)
+    else:
+        outside.write_bytes(target.read_bytes())  # byte-identical: the manifest's checksums match
+        target.unlink()
+    target.symlink_to(outside)
+    cat, note = classify_error(lambda: load_dataset(path), f"{member}", "symbolic link")
+    record(name, cat or "silent", note)
+
+
+@case("symlinks: a leaf .memmap linked outside the dataset")
+def _(name):
+    _linked_out(name, "data/features.memmap")
+
+
+@case("symlinks: data/ linked outside the dataset")
+def _(name):
+    _linked_out(name, "data")
+
+
+# ----------------------------------------------------------------------------------------- forged metadata (issue 41)
+def _forged(name, manifest, **entry):
+    path = saved(name)
+    if not manifest:
+        (path / "manifest.json").unlink()
+    meta_file = path / "data" / "meta.json"
+    meta = json.loads(meta_file.read_text())
+    meta["features"].update(entry)
+    meta_file.write_text(json.dumps(meta))
+    cat, note = classify_error(lambda: load_dataset(path), "meta.json|features.memmap")
+    record(name, cat or "silent", note)
+
+
+@case("forged metadata: meta.json dtype float64 for float32 bytes, with a manifest")
+def _(name):
+    n = small_dataset().batch_size[0]
+    _forged(name, True, shape=[n // 2, 7], dtype="torch.float64")
+
+
+@case("forged metadata: meta.json dtype float64 for float32 bytes, no manifest")
+def _(name):
+    n = small_dataset().batch_size[0]
+    _forged(name, False, shape=[n // 2, 7], dtype="torch.float64")
+
+
+@case("forged metadata: meta.json unknown dtype, no manifest")
+def _(name):
+    _forged(name, False, dtype="torch.float8")
+
+
+@case("forged metadata: NaN in metadata on save")
+def _(name):
+    path = TMP / name
+    cat, note = classify_error(lambda: save_dataset(small_dataset(), path, {"tasks": ["a", "b", "c"], "score": math.nan}),
+                               "score", "nan")
+    record(name, cat or "silent", note if cat else f"wrote {(path / 'metadata.json').read_text()[:80]!r}")
+
+
 # ----------------------------------------------------------------------------------------- collection
 if args.collect:
 
