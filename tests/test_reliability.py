@@ -707,10 +707,10 @@ print(json.dumps(report))
 """
 
 
-def _small_tmpfs(mount_point):
+def _small_tmpfs(mount_point, size="2m"):
     mount_point.mkdir()
     try:
-        done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mount_point)],
+        done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mount_point)],
                               capture_output=True, timeout=30)
     except (OSError, subprocess.TimeoutExpired):
         return False
@@ -880,3 +880,21 @@ def test_a_failure_mid_collection_ends_the_collection_with_its_error(tmp_path, f
         pytest.fail(f"the collection still runs 300 s after a failure in the {fail_in} process")
     assert proc.returncode == 1 and message in out, out[-3000:]
     assert "injected worker failure" in out or fail_in == "main"
+
+
+def test_a_trainer_on_a_full_disk_exits_non_zero_naming_the_path(tmp_path):
+    home = tmp_path / "home"
+    if not _small_tmpfs(home, "256k"):
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    try:
+        done = subprocess.run(
+            [sys.executable, str(TRAINERS / "offline_calibrate.py"), "experiment=ci", "dataset=synthetic",
+             "dataset.num_episodes=600", "logger=none", "progress=false", f"run_dir={tmp_path / 'run'}"],
+            cwd=ROOT, capture_output=True, text=True, timeout=300,
+            env=dict(os.environ, TORCHRL_TDQC_HOME=str(home), PYTHONPATH=str(ROOT), WANDB_MODE="offline"))
+        left = [p.name for p in (home / "datasets").iterdir()]
+    finally:
+        subprocess.run(["umount", str(home)], timeout=30)
+    assert done.returncode == 1, done.stderr[-3000:]
+    assert f"no space left on device writing {home / 'datasets'}/synthetic-" in done.stderr
+    assert left == []  # no temporary folder
