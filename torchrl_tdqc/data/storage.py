@@ -697,15 +697,16 @@ def verify_manifest(root: str | os.PathLike, kind: str) -> bool:
     return True
 
 
-def warn_unverified(root: Path, kind: str, how: str) -> None:
-    """Warns once per folder that it has no manifest (written before checksums were recorded)."""
+def warn_unverified(root: Path, kind: str, how: str, *, stacklevel: int = 3) -> None:
+    """Warns once per folder that it has no manifest (written before checksums were recorded);
+    ``stacklevel`` counts from this function, so that the warning names the caller's line."""
     if str(root) not in _WARNED:
         _WARNED.add(str(root))
         warnings.warn(
             f"{root}: this {kind} was written without checksums (before torchrl_tdqc recorded them); file sizes "
             f"are checked but bit damage cannot be detected. {how}",
             UserWarning,
-            stacklevel=3,
+            stacklevel=stacklevel,
         )
 
 
@@ -833,7 +834,8 @@ def load_tensors(path: str | os.PathLike, *, writable: bool = False) -> TensorDi
             raise FileNotFoundError(f"load_tensors: no folder at {path}")
         refuse_links(path, "tensor folder")
         if not verify_manifest(path, "tensors"):
-            warn_unverified(path, "tensor folder", "Delete it to have it rebuilt with checksums.")
+            # the caller of load_tensors, above read() and read_whole_version
+            warn_unverified(path, "tensor folder", "Delete it to have it rebuilt with checksums.", stacklevel=5)
         return read_memmap(path)
 
     td = read_whole_version(path, read)
