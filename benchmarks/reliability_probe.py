@@ -744,18 +744,21 @@ def _(name):
 def _(name):
     disk = TMP / "small-disk"
     disk.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(disk)], capture_output=True).returncode:
+    mount = ["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(disk)]
+    if subprocess.run(mount, capture_output=True, check=False).returncode:
         record(name, "right", "skipped: cannot mount a tmpfs here")
         return
-    code = ("import torch; from tensordict import TensorDict; from torchrl_tdqc.data import build_dataset, save_dataset;"
+    code = ("import torch; from tensordict import TensorDict;"
+            "from torchrl_tdqc.data import build_dataset, save_dataset;"
             "td = build_dataset([TensorDict({'features': torch.ones(200, 4096)}, [200])], labels=[1.0], task_ids=[0]);"
             f"save_dataset(td, {str(disk / 'ds')!r})")
     try:
+        # cwd: the worktree on sys.path ahead of PYTHONPATH would test another checkout
         proc = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, PYTHONPATH=str(ROOT)), cwd=TMP,
-                              capture_output=True, text=True, timeout=300)  # cwd: not another checkout's
+                              capture_output=True, text=True, timeout=300, check=False)
         left = sorted(p.name for p in disk.iterdir())
     finally:
-        subprocess.run(["umount", str(disk)])
+        subprocess.run(["umount", str(disk)], check=False)
     if proc.returncode < 0 or left:
         record(name, "data loss", f"exit {proc.returncode}, left {left}")
     elif f"no space left on device writing {disk / 'ds'}" in proc.stderr:
@@ -822,8 +825,8 @@ def _(name):
 @case("forged metadata: NaN in metadata on save")
 def _(name):
     path = TMP / name
-    cat, note = classify_error(lambda: save_dataset(small_dataset(), path, {"tasks": ["a", "b", "c"], "score": math.nan}),
-                               "score", "nan")
+    meta = {"tasks": ["a", "b", "c"], "score": math.nan}
+    cat, note = classify_error(lambda: save_dataset(small_dataset(), path, meta), "score", "nan")
     record(name, cat or "silent", note if cat else f"wrote {(path / 'metadata.json').read_text()[:80]!r}")
 
 

@@ -566,7 +566,7 @@ def test_a_load_during_a_save_leaves_the_save_whole(tmp_path, monkeypatch):
 def test_a_save_between_two_reads_of_a_load_is_not_mixed_in(tmp_path, monkeypatch):
     """A save swapped in after the load read metadata.json and before it read data/:
     before, the load returned version 0's metadata with version 1's tensors."""
-    import torchrl_tdqc.data.trajectories as trajectories
+    from torchrl_tdqc.data import trajectories
 
     path = save_dataset(version(0), tmp_path / "ds", {**TASKS, "version": 0})
     real = trajectories.read_memmap
@@ -711,7 +711,7 @@ def _small_tmpfs(mount_point, size="2m"):
     mount_point.mkdir()
     try:
         done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mount_point)],
-                              capture_output=True, timeout=30)
+                              capture_output=True, timeout=30, check=False)
     except (OSError, subprocess.TimeoutExpired):
         return False
     return done.returncode == 0
@@ -729,16 +729,16 @@ def test_a_full_disk_gives_an_error_naming_the_path_and_leaves_no_temporary_fold
         import resource
 
         root.mkdir()
-        preexec = lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (2 << 20, 2 << 20))  # noqa: E731
+        preexec = lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (2 << 20, 2 << 20))
     try:
         done = subprocess.run([sys.executable, "-c", _FULL_DISK_SCRIPT, str(root)], cwd=ROOT, capture_output=True,
                               text=True, timeout=300, preexec_fn=preexec,
-                              env=dict(os.environ, PYTHONPATH=str(ROOT)))
+                              env=dict(os.environ, PYTHONPATH=str(ROOT)), check=False)
         assert done.returncode == 0, (done.returncode, done.stderr[-3000:])
         report = json.loads(done.stdout.strip().splitlines()[-1])
     finally:
         if how == "tmpfs":
-            subprocess.run(["umount", str(root)], timeout=30)
+            subprocess.run(["umount", str(root)], timeout=30, check=False)
     for name, target in (("save_dataset", "ds"), ("save_tensors", "t"), ("StreamingDatasetWriter", "streamed")):
         assert f"no space left on device writing {root / target}" in report[name], report[name]
     assert report["kept"] == 4  # the previous dataset is whole
@@ -792,7 +792,8 @@ def test_a_forged_meta_json_dtype_is_caught_by_the_manifest(saved):
 @pytest.mark.parametrize("entry,match", [
     ({"shape": [71, 7], "dtype": "torch.float64"}, r"has shape \[71, 7\], which does not start with the tensordict's"),
     ({"dtype": "torch.float8"}, r"entry for features.memmap has dtype 'torch.float8'"),
-    ({"dtype": "torch.float64"}, r"features.memmap has 3976 bytes; its declared shape \[142, 7\] and dtype torch.float64"),
+    ({"dtype": "torch.float64"},
+     r"features.memmap has 3976 bytes; its declared shape \[142, 7\] and dtype torch.float64"),
 ])
 def test_a_forged_meta_json_without_a_manifest_is_refused(saved, entry, match):
     (saved / "manifest.json").unlink()
@@ -891,10 +892,11 @@ def test_a_trainer_on_a_full_disk_exits_non_zero_naming_the_path(tmp_path):
             [sys.executable, str(TRAINERS / "offline_calibrate.py"), "experiment=ci", "dataset=synthetic",
              "dataset.num_episodes=600", "logger=none", "progress=false", f"run_dir={tmp_path / 'run'}"],
             cwd=ROOT, capture_output=True, text=True, timeout=300,
-            env=dict(os.environ, TORCHRL_TDQC_HOME=str(home), PYTHONPATH=str(ROOT), WANDB_MODE="offline"))
+            env=dict(os.environ, TORCHRL_TDQC_HOME=str(home), PYTHONPATH=str(ROOT), WANDB_MODE="offline"),
+            check=False)
         left = [p.name for p in (home / "datasets").iterdir()]
     finally:
-        subprocess.run(["umount", str(home)], timeout=30)
+        subprocess.run(["umount", str(home)], timeout=30, check=False)
     assert done.returncode == 1, done.stderr[-3000:]
     assert f"no space left on device writing {home / 'datasets'}/synthetic-" in done.stderr
     assert left == []  # no temporary folder

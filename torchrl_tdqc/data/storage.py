@@ -38,8 +38,8 @@ import fcntl
 import glob
 import hashlib
 import json
-import os
 import math
+import os
 import shutil
 import threading
 import uuid

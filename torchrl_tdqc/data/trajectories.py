@@ -643,7 +643,8 @@ def _load_dataset(path: Path, *, validate: bool, writable: bool) -> tuple[Tensor
         if extra:
             raise StorageError(f"load_dataset: {path / extra[0]} is not part of a dataset (not loaded)")
         warn_unverified(
-            path, "dataset", "To record them: td, meta = load_dataset(path, writable=True); save_dataset(td, path, meta).",
+            path, "dataset",
+            "To record them: td, meta = load_dataset(path, writable=True); save_dataset(td, path, meta).",
             stacklevel=6,  # the caller of load_dataset, above this, its lambda and read_whole_version
         )
     td = read_memmap(path / _DATA_DIR)
