@@ -597,6 +597,19 @@ def test_a_second_writer_of_a_path_in_the_same_thread_is_refused(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["ds"]
 
 
+def test_a_dropped_unfinished_writer_releases_its_path(tmp_path):
+    import gc
+
+    from torchrl_tdqc.data.writer import StreamingDatasetWriter
+
+    writer = StreamingDatasetWriter(tmp_path / "ds")
+    writer.append(TensorDict({"features": torch.ones(3, 4)}, [3]), label=1.0, task_id=0)
+    del writer
+    gc.collect()
+    save_dataset(version(0), tmp_path / "ds", {**TASKS, "version": 0})  # neither refused nor waiting
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"]  # its staging folder is gone
+
+
 @pytest.mark.concurrency
 @pytest.mark.parametrize("run", RUNS)
 def test_saves_and_loads_on_two_threads_keep_the_dataset(tmp_path, run):

@@ -113,6 +113,11 @@ class StreamingDatasetWriter:
         if not self._closed:
             self.abort()
 
+    def __del__(self) -> None:
+        # a writer dropped unfinished would hold the path's lock (and its rows) until exit
+        if not getattr(self, "_closed", True):
+            self.abort()
+
     def append(self, episode: TensorDictBase, *, label: float, task_id: int) -> int:
         """Adds one whole episode ``[T]``; returns its id in the dataset (0, 1, ... in order).
 
