@@ -735,3 +735,402 @@ def test_a_path_dataset_run_records_only_the_path_datasets_keys(tmp_path):
     assert recorded_config(path_run)["dataset"] == {"kind": "path", "path": "/some/folder", "missing_inputs": "skip"}
     suite_run = compose_cfg(tmp_path, "experiment=ci")
     assert recorded_config(suite_run) == OmegaConf.to_container(suite_run, resolve=True)
+
+
+# ------------------------------------------------------------------------------------- concurrency
+# Saves and loads of one path from several threads or processes (issue 41). Each test is one
+# short run; CI repeats them: TORCHRL_TDQC_CONCURRENCY_RUNS=10 pytest -m concurrency.
+RUNS = range(int(os.environ.get("TORCHRL_TDQC_CONCURRENCY_RUNS", "1")))
+
+
+_VERSIONS = {}
+
+
+def version(k):
+    """Version k of one dataset: the same steps (so sizes match), features shifted by k."""
+    if k not in _VERSIONS:
+        td = dataset(seed=0)
+        td.set("features", td.get("features") + k)
+        _VERSIONS[k] = td
+    return _VERSIONS[k]
+
+
+def check_whole(td, meta):
+    """A load returned one version: its metadata's and its tensors' agree."""
+    assert same(td, version(meta["version"])), f"metadata of version {meta['version']} with other tensors"
+
+
+def test_a_load_during_a_save_leaves_the_save_whole(tmp_path, monkeypatch):
+    """A load (same thread, then another thread) while a save writes its temporary folder:
+    before, the load's recovery took the save for a dead process's and deleted its folder."""
+    import threading
+
+    path = save_dataset(version(0), tmp_path / "ds", {**TASKS, "version": 0})
+    loads = []
+
+    def load_in_thread(name):
+        if name == "data written":
+            loads.append(load_dataset(path))  # this thread
+            worker = threading.Thread(target=lambda: loads.append(load_dataset(path)))
+            worker.start()
+            worker.join()
+
+    monkeypatch.setattr(storage, "_step", load_in_thread)
+    save_dataset(version(1), path, {**TASKS, "version": 1})
+    monkeypatch.setattr(storage, "_step", lambda name: None)
+    assert [meta["version"] for _, meta in loads] == [0, 0]  # the previous version, whole
+    check_whole(*load_dataset(path))
+    assert load_dataset(path)[1]["version"] == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"]  # no temporary folder or lock file left
+
+
+def test_a_save_between_two_reads_of_a_load_is_not_mixed_in(tmp_path, monkeypatch):
+    """A save swapped in after the load read metadata.json and before it read data/:
+    before, the load returned version 0's metadata with version 1's tensors."""
+    from torchrl_tdqc.data import trajectories
+
+    path = save_dataset(version(0), tmp_path / "ds", {**TASKS, "version": 0})
+    real = trajectories.read_memmap
+    saves = []
+
+    def read_memmap(folder):
+        if not saves:
+            saves.append(save_dataset(version(1), path, {**TASKS, "version": 1}))
+        return real(folder)
+
+    monkeypatch.setattr(trajectories, "read_memmap", read_memmap)
+    td, meta = load_dataset(path)
+    assert saves and meta["version"] == 1
+    check_whole(td, meta)
+
+
+def test_a_second_writer_of_a_path_in_the_same_thread_is_refused(tmp_path):
+    from torchrl_tdqc.data.writer import StreamingDatasetWriter
+
+    path = save_dataset(version(0), tmp_path / "ds", {**TASKS, "version": 0})
+    with StreamingDatasetWriter(path) as writer:
+        writer.append(TensorDict({"features": torch.ones(3, 4)}, [3]), label=1.0, task_id=0)
+        # it would wait for itself forever
+        with pytest.raises(RuntimeError, match="ds is already being written by this thread"):
+            save_dataset(version(1), path, {**TASKS, "version": 1})
+        check_whole(*load_dataset(path))  # readers do not wait for a writer
+    assert load_dataset(path)[1]["version"] == 0  # the aborted writer changed nothing
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"]
+
+
+def test_a_dropped_unfinished_writer_releases_its_path(tmp_path):
+    import gc
+
+    from torchrl_tdqc.data.writer import StreamingDatasetWriter
+
+    writer = StreamingDatasetWriter(tmp_path / "ds")
+    writer.append(TensorDict({"features": torch.ones(3, 4)}, [3]), label=1.0, task_id=0)
+    del writer
+    gc.collect()
+    save_dataset(version(0), tmp_path / "ds", {**TASKS, "version": 0})  # neither refused nor waiting
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"]  # its staging folder is gone
+
+
+@pytest.mark.concurrency
+@pytest.mark.parametrize("run", RUNS)
+def test_saves_and_loads_on_two_threads_keep_the_dataset(tmp_path, run):
+    import threading
+
+    path = save_dataset(version(0), tmp_path / "ds", {**TASKS, "version": 0})
+    errors, loads = [], []
+
+    def saver():
+        try:
+            for k in range(1, 9):
+                save_dataset(version(k % 3), path, {**TASKS, "version": k % 3})
+        except Exception as err:  # noqa: BLE001 - reported below
+            errors.append(err)
+
+    def loader():
+        try:
+            for _ in range(15):
+                td, meta = load_dataset(path)
+                check_whole(td, meta)
+                loads.append(meta["version"])
+        except Exception as err:  # noqa: BLE001 - reported below
+            errors.append(err)
+
+    threads = [threading.Thread(target=saver), threading.Thread(target=saver), threading.Thread(target=loader)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert len(loads) == 15
+    td, meta = load_dataset(path)
+    check_whole(td, meta)
+    assert meta["version"] == 8 % 3
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"]
+
+
+def _save_and_load(path, k, rounds, queue):
+    """A process re-saving ``path`` and loading it, reporting what went wrong (nothing, we hope)."""
+    # a forked child must not enter the thread pool its parent started (it would wait forever)
+    torch.set_num_threads(1)
+    try:
+        for i in range(rounds):
+            save_dataset(version(k), path, {**TASKS, "version": k})
+            for _ in range(2):
+                check_whole(*load_dataset(path))
+        queue.put(None)
+    except BaseException as err:  # noqa: BLE001 - sent to the test
+        queue.put(f"{type(err).__name__}: {err}")
+
+
+@pytest.mark.concurrency
+@pytest.mark.parametrize("run", RUNS)
+def test_two_processes_resaving_and_loading_keep_the_dataset(tmp_path, run):
+    import multiprocessing
+
+    path = save_dataset(version(0), tmp_path / "ds", {**TASKS, "version": 0})
+    for k in (1, 2):
+        version(k)  # built here: a forked child computes as little as it can
+    # fork: a spawned interpreter would spend seconds importing torch before the first save
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    procs = [ctx.Process(target=_save_and_load, args=(path, k, 12, queue)) for k in (1, 2)]
+    for p in procs:
+        p.start()
+    reports = [queue.get(timeout=120) for _ in procs]
+    for p in procs:
+        p.join(timeout=30)
+    assert reports == [None, None], reports
+    assert [p.exitcode for p in procs] == [0, 0]
+    td, meta = load_dataset(path)
+    check_whole(td, meta)
+    assert meta["version"] in (1, 2)
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"]
+
+
+# ------------------------------------------------------------------------------------- full disk
+_FULL_DISK_SCRIPT = r"""
+import json, sys
+from pathlib import Path
+import torch
+from tensordict import TensorDict
+from torchrl_tdqc.data import build_dataset, load_dataset, save_dataset, save_tensors
+from torchrl_tdqc.data.writer import StreamingDatasetWriter
+
+root = Path(sys.argv[1])
+small = build_dataset([TensorDict({"features": torch.ones(4, 2)}, [4])], labels=[1.0], task_ids=[0])
+save_dataset(small, root / "ds")  # a few KB: fits
+big = build_dataset([TensorDict({"features": torch.ones(200, 4096)}, [200])], labels=[1.0], task_ids=[0])
+report = {}
+def attempt(name, write):
+    try:
+        write()
+        report[name] = "written"
+    except OSError as err:
+        report[name] = str(err)
+attempt("save_dataset", lambda: save_dataset(big, root / "ds"))
+attempt("save_tensors", lambda: save_tensors(TensorDict({"x": torch.ones(200, 4096)}, [200]), root / "t"))
+def stream():
+    with StreamingDatasetWriter(root / "streamed") as writer:
+        for _ in range(4):
+            writer.append(TensorDict({"features": torch.ones(200, 4096)}, [200]), label=1.0, task_id=0)
+        writer.finalize()
+attempt("StreamingDatasetWriter", stream)
+report["kept"] = load_dataset(root / "ds")[1]["num_steps"]
+report["left"] = sorted(p.name for p in root.iterdir())
+print(json.dumps(report))
+"""
+
+
+def _small_tmpfs(mount_point, size="2m"):
+    mount_point.mkdir()
+    try:
+        done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mount_point)],
+                              capture_output=True, timeout=30, check=False)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return done.returncode == 0
+
+
+@pytest.mark.parametrize("how", ["tmpfs", "file-size limit"])
+def test_a_full_disk_gives_an_error_naming_the_path_and_leaves_no_temporary_folder(tmp_path, how):
+    """Before, the memmap writes of a sparse file on a full tmpfs killed the process by SIGBUS
+    (exit 135) and left the temporary folder; under RLIMIT_FSIZE the same writes fail with EFBIG."""
+    root, preexec = tmp_path / "disk", None
+    if how == "tmpfs":
+        if not _small_tmpfs(root):
+            pytest.skip("cannot mount a tmpfs here (needs root)")
+    else:
+        import resource
+
+        root.mkdir()
+        preexec = lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (2 << 20, 2 << 20))
+    try:
+        done = subprocess.run([sys.executable, "-c", _FULL_DISK_SCRIPT, str(root)], cwd=ROOT, capture_output=True,
+                              text=True, timeout=300, preexec_fn=preexec,
+                              env=dict(os.environ, PYTHONPATH=str(ROOT)), check=False)
+        assert done.returncode == 0, (done.returncode, done.stderr[-3000:])
+        report = json.loads(done.stdout.strip().splitlines()[-1])
+    finally:
+        if how == "tmpfs":
+            subprocess.run(["umount", str(root)], timeout=30, check=False)
+    for name, target in (("save_dataset", "ds"), ("save_tensors", "t"), ("StreamingDatasetWriter", "streamed")):
+        assert f"no space left on device writing {root / target}" in report[name], report[name]
+    assert report["kept"] == 4  # the previous dataset is whole
+    assert report["left"] == ["ds"]  # no temporary folder, staging folder or lock file
+
+
+# ------------------------------------------------------------------------------- symlinks, forged metadata
+@pytest.mark.parametrize("link", ["data/features.memmap", "data", "data/next"])
+def test_a_symlink_out_of_the_dataset_is_refused_naming_it(saved, tmp_path, link):
+    """The link points at a byte-identical copy outside, so the manifest's checksums match:
+    before, it loaded without a word."""
+    outside = tmp_path / "outside"
+    target = saved / link
+    if target.is_dir():
+        import shutil
+
+        shutil.copytree(target, outside)
+        shutil.rmtree(target)
+    else:
+        outside.write_bytes(target.read_bytes())
+        target.unlink()
+    target.symlink_to(outside)
+    with pytest.raises(StorageError, match=rf"{target} is a symbolic link \(to {outside}\)"):
+        load_dataset(saved)
+
+
+def test_a_symlink_inside_a_tensor_folder_is_refused(tmp_path):
+    path = save_tensors(TensorDict({"x": torch.arange(4)}, [4]), tmp_path / "t")
+    (tmp_path / "x.memmap").write_bytes((path / "x.memmap").read_bytes())
+    (path / "x.memmap").unlink()
+    (path / "x.memmap").symlink_to(tmp_path / "x.memmap")
+    with pytest.raises(StorageError, match="x.memmap is a symbolic link"):
+        load_tensors(path)
+
+
+def _forge(saved, **entry):
+    meta_file = saved / "data" / "meta.json"
+    meta = json.loads(meta_file.read_text())
+    meta["features"].update(entry)
+    meta_file.write_text(json.dumps(meta))
+    return meta_file
+
+
+def test_a_forged_meta_json_dtype_is_caught_by_the_manifest(saved):
+    # [142, 7] float32 declared as [71, 7] float64: the same bytes, read as garbage
+    meta_file = _forge(saved, shape=[71, 7], dtype="torch.float64")
+    with pytest.raises(StorageError, match=rf"{meta_file}(: its SHA-256 differs| has \d+ bytes; it was saved with)"):
+        load_dataset(saved)
+
+
+@pytest.mark.parametrize("entry,match", [
+    ({"shape": [71, 7], "dtype": "torch.float64"}, r"has shape \[71, 7\], which does not start with the tensordict's"),
+    ({"dtype": "torch.float8"}, r"entry for features.memmap has dtype 'torch.float8'"),
+    ({"dtype": "torch.float64"},
+     r"features.memmap has 3976 bytes; its declared shape \[142, 7\] and dtype torch.float64"),
+])
+def test_a_forged_meta_json_without_a_manifest_is_refused(saved, entry, match):
+    (saved / "manifest.json").unlink()
+    _forge(saved, **entry)
+    with pytest.raises(StorageError, match=match):
+        load_dataset(saved)
+
+
+@pytest.mark.parametrize("metadata,key", [
+    ({"score": float("nan")}, r"metadata\['score'\] is nan"),
+    ({"run": {"bounds": [0.0, float("inf")]}}, r"metadata\['run'\]\['bounds'\]\[1\] is inf"),
+])
+def test_nan_in_metadata_is_refused_on_save_naming_the_key(tmp_path, metadata, key):
+    """JSON has no NaN: before, the file was written with the invalid token NaN."""
+    from torchrl_tdqc.data.writer import StreamingDatasetWriter
+
+    with pytest.raises(ValueError, match=rf"save_dataset: {key}; JSON has no NaN or infinity"):
+        save_dataset(dataset(), tmp_path / "ds", {**TASKS, **metadata})
+    with StreamingDatasetWriter(tmp_path / "streamed") as writer:
+        writer.append(TensorDict({"features": torch.ones(3, 4)}, [3]), label=1.0, task_id=0)
+        with pytest.raises(ValueError, match=rf"StreamingDatasetWriter: {key}"):
+            writer.finalize(metadata)
+    assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+# ------------------------------------------------------------------------------------- dying collection
+_FAILING_POLICY = '''
+import os
+from envs.policy import TokenPolicy
+
+
+class FailingPolicy(TokenPolicy):
+    """Raises on its 40th call in a collection worker when FAIL_IN=worker."""
+
+    def forward(self, tensordict):
+        self.calls = getattr(self, "calls", 0) + 1
+        if self.calls == 40 and os.environ.get("FAIL_IN") == "worker":
+            raise RuntimeError("injected worker failure")
+        return super().forward(tensordict)
+'''
+
+_COLLECT = '''
+import errno, os, sys
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import envs.rollouts as rollouts
+from failing_policy import FailingPolicy
+
+if os.environ.get("FAIL_IN") == "main":  # the disk fills under the second shard
+    real, calls = rollouts.save_tensors, []
+
+    def save_tensors(td, path):
+        calls.append(path)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, f"no space left on device writing {path}")
+        return real(td, path)
+
+    rollouts.save_tensors = save_tensors
+
+if __name__ == "__main__":
+    # uncaught, as in a hydra script: the traceback keeps the failed loop's frames alive
+    rollouts.collect_dataset(FailingPolicy(num_tasks=10), sys.argv[1], tasks=["reach-v3"], num_episodes=4,
+                             max_steps=20, num_workers=2, envs_per_worker=1, frames_per_batch=20, shard_size=1,
+                             progress=False)
+'''
+
+
+@pytest.mark.parametrize("fail_in,message", [
+    ("main", "OSError: [Errno 28] no space left on device writing"),
+    ("worker", "RuntimeError: At least one process failed"),
+])
+def test_a_failure_mid_collection_ends_the_collection_with_its_error(tmp_path, fail_in, message):
+    """Before, an error in the collecting process (a full disk under a shard) printed its
+    message and never exited: the collector's workers kept polling and the process waited."""
+    pytest.importorskip("metaworld")
+    (tmp_path / "failing_policy.py").write_text(_FAILING_POLICY)
+    (tmp_path / "collect.py").write_text(_COLLECT)
+    env = dict(os.environ, FAIL_IN=fail_in, PYTHONPATH=str(ROOT), TORCHRL_TDQC_HOME=str(tmp_path / "home"))
+    proc = subprocess.Popen([sys.executable, str(tmp_path / "collect.py"), str(tmp_path / "ds")], env=env, cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        out, _ = proc.communicate(timeout=300)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail(f"the collection still runs 300 s after a failure in the {fail_in} process")
+    assert proc.returncode == 1 and message in out, out[-3000:]
+    assert "injected worker failure" in out or fail_in == "main"
+
+
+def test_a_trainer_on_a_full_disk_exits_non_zero_naming_the_path(tmp_path):
+    home = tmp_path / "home"
+    if not _small_tmpfs(home, "256k"):
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    try:
+        done = subprocess.run(
+            [sys.executable, str(TRAINERS / "offline_calibrate.py"), "experiment=ci", "dataset=synthetic",
+             "dataset.num_episodes=600", "logger=none", "progress=false", f"run_dir={tmp_path / 'run'}"],
+            cwd=ROOT, capture_output=True, text=True, timeout=300,
+            env=dict(os.environ, TORCHRL_TDQC_HOME=str(home), PYTHONPATH=str(ROOT), WANDB_MODE="offline"),
+            check=False)
+        left = [p.name for p in (home / "datasets").iterdir()]
+    finally:
+        subprocess.run(["umount", str(home)], timeout=30, check=False)
+    assert done.returncode == 1, done.stderr[-3000:]
+    assert f"no space left on device writing {home / 'datasets'}/synthetic-" in done.stderr
+    assert left == []  # no temporary folder
