@@ -514,3 +514,137 @@ def test_ctrl_c_stops_collection_within_seconds_leaving_whole_shards(tmp_path):
     assert shards and all(load_tensors(s) is not None for s in shards)  # every shard on disk is whole
     assert len(shards) < 100 and partial.is_dir()  # stopped part-way: the dataset was not finalised
     assert not [d for d in (home / "datasets").iterdir() if not d.name.endswith(".partial")]
+
+
+# =====================================================================================================
+# Issue 41: bounded loading (pickle bombs, checkpoints), out-of-range token signals, importer layouts
+# =====================================================================================================
+import io  # noqa: E402
+import pickle  # noqa: E402
+import zipfile  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from torchrl_tdqc.data.importers import RolloutImportError, UnsafePickleError, import_openvla, safe_load  # noqa: E402
+from torchrl_tdqc.data.importers.fixtures import write_openvla_fixture  # noqa: E402
+
+
+class _Reduces:
+    """Pickles as ``fn(*args)``: how a bomb names a builtin call without building its result here."""
+
+    def __init__(self, fn, *args):
+        self.fn, self.args = fn, args
+
+    def __reduce__(self):
+        return self.fn, self.args
+
+
+class _StorageFromBytes:
+    """A torch storage pickled as ``torch.storage._load_from_bytes(data)`` with chosen bytes."""
+
+    def __init__(self, data):
+        self.data = data
+
+    def __reduce__(self):
+        return torch.storage._load_from_bytes, (self.data,)
+
+
+def _deflated_zip_bomb(nbytes: int) -> bytes:
+    """A small zip archive in torch's checkpoint layout whose one member inflates to ``nbytes`` zeros."""
+    buf = io.BytesIO()
+    torch.save(torch.zeros(2), buf)
+    with zipfile.ZipFile(io.BytesIO(buf.getvalue())) as src:
+        members = {info.filename: src.read(info.filename) for info in src.infolist()}
+    data_member = next(name for name in members if "/data/" in name)
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED) as dst:
+        for name, content in members.items():
+            dst.writestr(name, bytes(nbytes) if name == data_member else content)
+    return out.getvalue()
+
+
+# a few bytes of pickle that declare gigabytes: each is refused before anything is allocated
+PICKLE_BOMBS = {
+    "stride0-tensor": lambda T: torch.zeros(1).as_strided((T, 7, 2_000_000_000), (0, 0, 0)),
+    "bytes-3e9": lambda T: _Reduces(bytes, 3_000_000_000),
+    "set-of-range": lambda T: _Reduces(set, range(10 ** 10)),
+    "numpy-shape": lambda T: _Reduces(np.ndarray, (T, 7, 2_000_000_000)),
+}
+
+
+def _bounded_python(code: str, *, headroom_gib: float = 1.0, cwd=ROOT) -> subprocess.CompletedProcess:
+    """Runs ``code`` in a child whose address space is capped at what it uses after its imports plus
+    ``headroom_gib``: a regression that allocates what a bomb declares fails instead of eating the RAM."""
+    prelude = (
+        "import resource, torch, numpy, torchrl_tdqc.data.importers, envs.policy\n"
+        "vm = int(next(l for l in open('/proc/self/status') if l.startswith('VmSize')).split()[1]) * 1024\n"
+        f"resource.setrlimit(resource.RLIMIT_AS, (vm + int({headroom_gib} * 2 ** 30), resource.RLIM_INFINITY))\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-c", prelude + code], capture_output=True, text=True, cwd=cwd, env=env,
+                          timeout=300)
+
+
+def _refusals_in_bounded_memory(paths, call="safe_load(p)"):
+    """``{path: first line of the error}`` from loading each path in one memory-capped child."""
+    code = (
+        "import json\n"
+        "from torchrl_tdqc.data.importers import safe_load, import_openvla\n"
+        "out = {}\n"
+        f"for p in {[str(p) for p in paths]!r}:\n"
+        "    try:\n"
+        f"        {call}\n"
+        "        out[p] = 'loaded'\n"
+        "    except Exception as err:\n"
+        "        out[p] = f'{type(err).__name__}: {err}'\n"
+        "print('RESULT', json.dumps(out))\n"
+    )
+    child = _bounded_python(code)
+    lines = [line for line in child.stdout.splitlines() if line.startswith("RESULT ")]
+    assert child.returncode == 0 and lines, child.stderr[-2000:]
+    return json.loads(lines[0].removeprefix("RESULT "))
+
+
+def test_a_pickle_bomb_is_refused_naming_the_file_before_allocating(tmp_path):
+    paths = {}
+    for name, bomb in PICKLE_BOMBS.items():
+        paths[name] = tmp_path / f"{name}.pkl"
+        paths[name].write_bytes(pickle.dumps({"hidden_states": bomb(5), "task_id": 0}))
+        assert paths[name].stat().st_size < 5000
+    paths["zip-in-storage"] = tmp_path / "zip-in-storage.pkl"
+    paths["zip-in-storage"].write_bytes(pickle.dumps({"x": _StorageFromBytes(_deflated_zip_bomb(1 << 24))}))
+    assert paths["zip-in-storage"].stat().st_size < 100_000
+    found = _refusals_in_bounded_memory(paths.values())
+    for name, path in paths.items():
+        assert found[str(path)].startswith("UnsafePickleError: "), (name, found[str(path)])
+        assert str(path) in found[str(path)] and "declare" in found[str(path)], (name, found[str(path)])
+        assert "refused before" in found[str(path)]
+
+
+def test_a_pickle_cap_below_the_file_size_is_honoured(tmp_path):
+    path = tmp_path / "r.pkl"
+    path.write_bytes(pickle.dumps({"x": torch.zeros(1000)}))
+    assert safe_load(path)["x"].shape == (1000,)
+    with pytest.raises(UnsafePickleError, match=r"declares 4000 bytes, more than the cap max_bytes=1000"):
+        safe_load(path, max_bytes=1000)
+    with pytest.raises(ValueError, match=r"max_bytes=-1"):
+        safe_load(path, max_bytes=-1)
+
+
+def test_a_pickle_bomb_in_a_rollout_folder_fails_fast_in_bounded_memory_naming_the_file(tmp_path):
+    sources = []
+    for bomb in ("stride0-tensor", "bytes-3e9"):
+        written = write_openvla_fixture(tmp_path / bomb, tasks=1, episodes_per_task=3, top_k=None)
+        bad = tmp_path / bomb / f"{written[1].name}.pkl"  # the next episode's files are good
+        record = pickle.loads(bad.read_bytes())
+        if bomb == "stride0-tensor":
+            record["hidden_states"] = PICKLE_BOMBS[bomb](written[1].length)
+        else:
+            record["mp4_path"] = PICKLE_BOMBS[bomb](0)
+        bad.write_bytes(pickle.dumps(record))
+        sources.append((tmp_path / bomb, bad))
+    found = _refusals_in_bounded_memory([src for src, _ in sources], call="import_openvla(p, p + '-out')")
+    for src, bad in sources:
+        assert found[str(src)].startswith(f"RolloutImportError: {bad}: "), found[str(src)]
+        assert "refused before allocating it" in found[str(src)]
+        assert not Path(f"{src}-out").exists()
