@@ -18,6 +18,8 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import pickle
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -33,6 +35,7 @@ from torchrl.data.vla import UniformActionTokenizer
 from torchrl.modules.vla import VLAWrapperBase
 
 from envs.cache import atomic_torch_save
+from torchrl_tdqc.data.importers.safe_pickle import UnsafePickleError, check_zip_sizes
 from torchrl_tdqc.modules.vla import token_signals
 
 __all__ = ["TokenPolicy", "tokenize", "checkpoint_hash"]
@@ -336,7 +339,7 @@ class TokenPolicy(VLAWrapperBase):
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"TokenPolicy: no checkpoint at {path}")
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        payload = _bounded_torch_load(path)
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         if found == _FORMAT_V1:
             payload = dict(payload, state_dict=_state_dict_from_v1(payload["state_dict"], payload["config"], path))
@@ -383,6 +386,40 @@ class TokenPolicy(VLAWrapperBase):
         """
         config = dict(cls._read(path)["config"])
         return cls(**config, **kwargs).load_checkpoint(path)
+
+
+def _rebuild_hint(path: Path) -> str:
+    return (f"delete {path} (or its cache folder {path.parent}) and it is rebuilt on the next run, or now with "
+            "`python trainers/train_policy.py`")
+
+
+def _bounded_torch_load(path: Path) -> Any:
+    """``torch.load(path, weights_only=True)`` with sizes bounded by the file's and errors naming it.
+
+    A damaged or truncated checkpoint otherwise gives torch's message without the path (and
+    its advice to retry with ``weights_only=False``, which would run whatever the file names);
+    a small file can declare more than it holds (deflated zip members, zero-stride tensors).
+    """
+    size = path.stat().st_size
+    try:
+        check_zip_sizes(path, limit_bytes=size, what=str(path))
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except UnsafePickleError as err:
+        raise ValueError(f"TokenPolicy: checkpoint {err}; {_rebuild_hint(path)}") from None
+    except (RuntimeError, ValueError, EOFError, OSError, pickle.UnpicklingError, zipfile.BadZipFile) as err:
+        # torch's weights-only message is advice to disable the check; keep only what it found
+        reason = (str(err).rpartition("WeightsUnpickler error:")[2].strip().splitlines() or [""])[0]
+        raise ValueError(f"TokenPolicy: {path} is not a readable checkpoint (truncated or damaged: "
+                         f"{type(err).__name__}: {reason.removeprefix(f'{path}: ')}); {_rebuild_hint(path)}") from None
+    tensors = payload.get("state_dict", {}).values() if isinstance(payload, dict) and isinstance(
+        payload.get("state_dict"), dict) else []
+    for value in tensors:
+        nbytes = value.numel() * value.element_size() if isinstance(value, torch.Tensor) else 0
+        if nbytes > size:
+            raise ValueError(
+                f"TokenPolicy: checkpoint {path} holds a weight of shape {tuple(value.shape)} ({nbytes} bytes), "
+                f"more than the file's {size} bytes (a damaged file); {_rebuild_hint(path)}")
+    return payload
 
 
 def _state_dict_from_v1(state: dict[str, torch.Tensor], config: dict[str, Any], path: Path) -> dict[str, torch.Tensor]:

@@ -590,6 +590,7 @@ def _refusals_in_bounded_memory(paths, call="safe_load(p)"):
     code = (
         "import json\n"
         "from torchrl_tdqc.data.importers import safe_load, import_openvla\n"
+        "from envs.policy import TokenPolicy\n"
         "out = {}\n"
         f"for p in {[str(p) for p in paths]!r}:\n"
         "    try:\n"
@@ -648,3 +649,75 @@ def test_a_pickle_bomb_in_a_rollout_folder_fails_fast_in_bounded_memory_naming_t
         assert found[str(src)].startswith(f"RolloutImportError: {bad}: "), found[str(src)]
         assert "refused before allocating it" in found[str(src)]
         assert not Path(f"{src}-out").exists()
+
+
+def _recompressed(raw: bytes, extra: dict[str, bytes]) -> bytes:
+    """``raw`` (a zip archive) with its members deflated and ``extra`` members added."""
+    with zipfile.ZipFile(io.BytesIO(raw)) as src:
+        members = {info.filename: src.read(info.filename) for info in src.infolist()}
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED) as dst:
+        for name, content in {**members, **extra}.items():
+            dst.writestr(name, content)
+    return out.getvalue()
+
+
+def _checkpoint_damages():
+    def truncated(raw):
+        return raw[: len(raw) // 2]
+
+    def overwritten(raw):  # inside data.pkl, the header intact
+        start = raw.index(b"data.pkl") + 60
+        return raw[:start] + b"x" * 200 + raw[start + 200:]
+
+    def empty(raw):
+        return b""
+
+    def zip_bomb(raw):
+        return _recompressed(raw, {"archive/data/99": bytes(1 << 24)})
+
+    def stride0_weight(raw):
+        payload = torch.load(io.BytesIO(raw), weights_only=True)
+        name = next(iter(payload["state_dict"]))
+        payload["state_dict"][name] = torch.zeros(1).as_strided((10 ** 9,), (0,))
+        buf = io.BytesIO()
+        torch.save(payload, buf)
+        return buf.getvalue()
+
+    return {f.__name__: f for f in (truncated, overwritten, empty, zip_bomb, stride0_weight)}
+
+
+CHECKPOINT_DAMAGES = _checkpoint_damages()
+
+
+@pytest.mark.parametrize("damage", sorted(CHECKPOINT_DAMAGES))
+def test_a_damaged_cached_policy_names_the_file_and_how_to_rebuild_it(tmp_path, monkeypatch, damage):
+    from envs.bc import BCConfig, load_or_train_policy, policy_path
+    from envs.policy import TokenPolicy
+
+    monkeypatch.setenv("TORCHRL_TDQC_HOME", str(tmp_path / "home"))
+    path = policy_path(BCConfig())
+    TokenPolicy(num_tasks=10).save(path)
+    path.write_bytes(CHECKPOINT_DAMAGES[damage](path.read_bytes()))
+    before = path.read_bytes()
+    with pytest.raises(ValueError, match=rf"TokenPolicy: (checkpoint )?{path}[: ].*; delete {path} \(or its cache "
+                                         rf"folder {path.parent}\)") as info:
+        load_or_train_policy(BCConfig())
+    assert "weights_only=False" not in str(info.value) and "weights_only" not in str(info.value)
+    assert path.read_bytes() == before  # nothing rewritten behind the user's back
+
+
+def test_a_checkpoint_bomb_is_refused_in_bounded_memory(tmp_path):
+    from envs.policy import TokenPolicy
+
+    path = TokenPolicy(num_tasks=3).save(tmp_path / "p.pt")
+    path.write_bytes(_recompressed(path.read_bytes(), {"archive/data/99": bytes(1 << 24)}))
+    small = path.read_bytes()
+    # the member declares 3 GB: written by hand, as zipfile would have to compress 3 GB of zeros
+    with zipfile.ZipFile(io.BytesIO(small)) as archive:
+        info = archive.getinfo("archive/data/99")
+    assert info.file_size == 1 << 24
+    bomb = small.replace((1 << 24).to_bytes(4, "little"), (3_000_000_000).to_bytes(4, "little"))
+    path.write_bytes(bomb)
+    found = _refusals_in_bounded_memory([path], call="TokenPolicy.from_checkpoint(p)")
+    assert found[str(path)].startswith(f"ValueError: TokenPolicy: checkpoint {path}: its members declare"), found
