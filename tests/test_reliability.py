@@ -721,3 +721,53 @@ def test_a_checkpoint_bomb_is_refused_in_bounded_memory(tmp_path):
     path.write_bytes(bomb)
     found = _refusals_in_bounded_memory([path], call="TokenPolicy.from_checkpoint(p)")
     assert found[str(path)].startswith(f"ValueError: TokenPolicy: checkpoint {path}: its members declare"), found
+
+
+# ------------------------------------------------------------------------ token signals out of range
+def _with_signals(**values):
+    """A 2-episode dataset whose second episode's step 1, dimension 2 holds ``values[key]``."""
+    g = torch.Generator().manual_seed(0)
+    eps = []
+    for t in (3, 4):
+        probs = torch.rand(t, 7, 5, generator=g).sort(-1, descending=True).values / 5
+        eps.append(TensorDict({"token_probs": probs, "chosen_token_probs": probs[..., 0].clone(),
+                               "token_entropy": torch.rand(t, 7, generator=g)}, [t]))
+    for key, value in values.items():
+        eps[1][key][1, 2] = value
+    return build_dataset(eps, labels=[1, 0], task_ids=[0, 0])
+
+
+@pytest.mark.parametrize("key, value", [("chosen_token_probs", 5.0), ("chosen_token_probs", -7.0),
+                                        ("token_probs", 1.5), ("token_entropy", -9.0)])
+def test_a_probability_out_of_range_or_a_negative_entropy_is_refused_on_save(tmp_path, key, value):
+    td = _with_signals(**{key: value})
+    with pytest.raises(ValueError, match=rf"key '{key}': value {value:g} out of range in episode 1; expected an? "
+                                         rf"(probability in \[0, 1\]|entropy \(nats\) >= 0)"):
+        save_dataset(td, tmp_path / "ds", {"tasks": ["a"]})
+    assert not (tmp_path / "ds").exists()
+    # the bounds themselves are valid values
+    save_dataset(_with_signals(chosen_token_probs=1.0, token_entropy=0.0), tmp_path / "ok", {"tasks": ["a"]})
+
+
+def _set_csv_cell(path: Path, column: str, row: int, value: str) -> None:
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[row + 1].split(",")
+    cells[header.index(column)] = value
+    lines[row + 1] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize("column, value, key", [("action/token_3_prob", "7.5", "chosen_token_probs"),
+                                                ("action/token_0_entropy", "-9", "token_entropy")])
+def test_a_probability_out_of_range_or_a_negative_entropy_is_refused_on_import(tmp_path, column, value, key):
+    written = write_openvla_fixture(tmp_path / "src", tasks=1, episodes_per_task=3, top_k=None)
+    bad = tmp_path / "src" / f"{written[1].name}.csv"
+    _set_csv_cell(bad, column, 1, value)
+    with pytest.raises(RolloutImportError, match=rf"key '{key}': value {float(value):g} out of range in episode 1"):
+        import_openvla(tmp_path / "src", tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    summary = import_openvla(tmp_path / "src", tmp_path / "out", on_error="skip")
+    assert [Path(s["file"]).name for s in summary.skipped] == [bad.name]
+    td, _ = load_dataset(tmp_path / "out")
+    assert float(td["chosen_token_probs"].max()) <= 1 and float(td["token_entropy"].min()) >= 0

@@ -58,6 +58,8 @@ __all__ = [
     "build_dataset",
     "episodes_from_rollout",
     "validate_trajectories",
+    "check_signal_ranges",
+    "SIGNAL_RANGES",
     "episode_index",
     "select_episodes",
     "save_dataset",
@@ -85,6 +87,15 @@ REQUIRED_KEYS: dict[NestedKey, tuple[tuple[int, ...], torch.dtype]] = {
     ("next", "truncated"): ((1,), torch.bool),
 }
 _NEXT_KEYS = ("reward", "done", "terminated", "truncated")
+
+#: The token signals with a range, ``key -> (low, high, what it is)``: probabilities lie in
+#: [0, 1], entropies (nats) are at least 0. A value outside is damaged or mislabelled data
+#: (logits stored as probabilities, a sign flipped), which every static score would read as is.
+SIGNAL_RANGES: dict[str, tuple[float, float, str]] = {
+    "token_probs": (0.0, 1.0, "a probability in [0, 1]"),
+    "chosen_token_probs": (0.0, 1.0, "a probability in [0, 1]"),
+    "token_entropy": (0.0, float("inf"), "an entropy (nats) >= 0"),
+}
 
 
 def _key_name(key: NestedKey) -> str:
@@ -258,13 +269,39 @@ def _first_episode(bad_rows: torch.Tensor, ids: torch.Tensor) -> int:
     return int(ids[bad_rows.nonzero()[0, 0]])
 
 
+def check_signal_ranges(td: TensorDictBase, episode: torch.Tensor | int) -> None:
+    """Refuses a token probability outside [0, 1] or an entropy below 0 (:data:`SIGNAL_RANGES`).
+
+    NaN is left to the NaN check, which says so.
+
+    Args:
+        td: ``[N_steps]`` entries; the keys of :data:`SIGNAL_RANGES` it has are checked.
+        episode: ``[N_steps]`` episode ids, or one id for every step, named in the error.
+
+    Raises:
+        ValueError: naming the key, the episode and the first value out of range.
+    """
+    n = td.batch_size[0]
+    for key, (low, high, what) in SIGNAL_RANGES.items():
+        if key not in td.keys():
+            continue
+        value = td.get(key).reshape(n, -1)
+        out = ((value < low) | (value > high)).any(-1)  # NaN compares False: not flagged here
+        if out.any():
+            row = int(out.nonzero()[0, 0])
+            found = value[row][(value[row] < low) | (value[row] > high)][0]
+            episode_id = int(episode) if isinstance(episode, int) else int(episode[row])
+            _fail(f"value {float(found):g} out of range", key, episode_id, f"; expected {what}")
+
+
 def validate_trajectories(
     td: TensorDictBase, *, required_keys: Iterable[NestedKey] | None = None
 ) -> EpisodeIndex:
     """Checks a flat dataset against the trajectory contract.
 
     Raises a :class:`ValueError` naming the key and the episode at the first violation of:
-    a missing key, a wrong dtype or per-step shape, NaN or inf in any floating entry, a
+    a missing key, a wrong dtype or per-step shape, NaN or inf in any floating entry, a token
+    probability outside [0, 1] or an entropy below 0 (:func:`check_signal_ranges`), a
     label not in {0, 1} or changing within an episode, a task id changing within an
     episode, episodes that are not contiguous, ``step_count``/``is_init`` not counting from
     0, ``done``/``terminated`` not exactly on the last step, a reward other than the label
@@ -305,6 +342,7 @@ def validate_trajectories(
             bad = ~torch.isfinite(value.reshape(n, -1)).all(-1)
             if bad.any():
                 _fail("NaN or inf", key, _first_episode(bad, ids))
+    check_signal_ranges(td, ids)
 
     index = episode_index(td)
     if len(torch.unique(index.episode)) != len(index):

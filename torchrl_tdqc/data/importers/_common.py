@@ -14,6 +14,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_tdqc.data.importers.safe_pickle import UnsafePickleError, safe_load
+from torchrl_tdqc.data.trajectories import check_signal_ranges
 from torchrl_tdqc.data.writer import StreamingDatasetWriter
 
 __all__ = [
@@ -253,7 +254,8 @@ def write_dataset(
 ) -> ImportSummary:
     """Reads ``sources`` one at a time with ``read`` and streams them into a dataset at ``out``.
 
-    Memory holds one episode at a time. Task ids are given in order of first appearance.
+    Memory holds one episode at a time. Task ids are given in order of first appearance. A
+    token probability outside [0, 1] or an entropy below 0 is a bad episode, as NaN is.
     With ``on_error="raise"`` the first unreadable episode stops the import (``out`` is left
     as it was); with ``"skip"`` it is skipped and listed in the metadata and the summary.
     """
@@ -274,6 +276,8 @@ def write_dataset(
                 length = next(iter(episode.steps.values())).shape[0]
                 try:
                     td = TensorDict(episode.steps, [length])
+                    # before append: an appended episode is in the file, even if it is then skipped
+                    check_signal_ranges(td, writer.num_episodes)
                     writer.append(td, label=float(episode.success), task_id=task_id)
                 except (ValueError, RuntimeError) as err:
                     raise RolloutImportError(describe(source), str(err)) from None
