@@ -249,6 +249,31 @@ def test_openvla_import_reproduces_every_field(tmp_path, features):
     assert summary.metadata["num_steps"] == sum(w.length for w in written)
 
 
+def test_a_csv_only_openvla_folder_imports_token_signals_without_features(tmp_path):
+    """SAFE's published layout: CSVs and no pickles; task, episode and outcome from the file name."""
+    written = write_openvla_fixture(tmp_path / "src", tasks=3, episodes_per_task=4, pickles=False)
+    assert not list((tmp_path / "src").glob("*.pkl"))
+    summary = import_openvla(tmp_path / "src", tmp_path / "out")
+    td, meta = load_dataset(tmp_path / "out")
+    assert "features" not in td.keys() and "token_probs" not in td.keys()
+    assert meta["layout"] == "csv-only" and meta["features"] == {"pooling": "none", "from": None}
+    assert meta["tasks"] == ["task 0", "task 1", "task 2"]
+    episodes = _episodes(td)
+    assert len(episodes) == len(written) == summary.metadata["num_episodes"]
+    for ep, src in zip(episodes, written):
+        assert ep.batch_size[0] == src.length
+        assert int(ep["task_id"][0]) == src.task and bool(ep["success"][0, 0]) == src.success
+        np.testing.assert_allclose(ep["action"].numpy(), src.arrays["action"], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(ep["chosen_token_probs"].numpy(), src.arrays["chosen_token_probs"], atol=1e-6)
+        np.testing.assert_allclose(ep["token_entropy"].numpy(), src.arrays["token_entropy"], atol=1e-5)
+    assert [(e["file"], e["source_episode"]) for e in meta["episodes"]] == [
+        (f"{w.name}.csv", w.source_episode) for w in written]
+    # one pickle present makes it the paired layout again: the others are missing their pickle
+    (tmp_path / "src" / f"{written[-1].name}.pkl").write_bytes(pickle.dumps({"task_id": 2}))
+    with pytest.raises(RolloutImportError, match=rf"mismatched pair: no {written[0].name}\.pkl"):
+        import_openvla(tmp_path / "src", tmp_path / "out2")
+
+
 def test_task_min_steps_follow_safes_rule(tmp_path):
     written = write_openvla_fixture(tmp_path / "src", tasks=4, episodes_per_task=5, lengths=(3, 15), seed=3)
     meta = import_openvla(tmp_path / "src", tmp_path / "out").metadata

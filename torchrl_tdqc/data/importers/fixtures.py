@@ -72,6 +72,7 @@ def write_openvla_fixture(
     top_k: Literal["probs", "logits"] | None = "logits",
     hidden_dtype: torch.dtype = torch.float32,
     keep_arrays: bool = True,
+    pickles: bool = True,
     seed: int = 0,
 ) -> list[WrittenEpisode]:
     """Writes ``task{t}--ep{e}--succ{0|1}.csv`` / ``.pkl`` pairs (7 action tokens) into ``folder``.
@@ -81,6 +82,8 @@ def write_openvla_fixture(
             update script writes them), ``"probs"`` (top-10 probabilities) or ``None`` (SAFE's
             files: no ``probs`` / ``top10_probs``).
         keep_arrays: return the written arrays (off for large fixtures).
+        pickles: write the pickles; without them the folder is SAFE's CSV-only layout (the
+            returned arrays are the same numbers, the CSV's among them).
 
     Returns:
         the episodes, in the order written.
@@ -121,8 +124,9 @@ def write_openvla_fixture(
             top10 = np.ascontiguousarray(order if top_k == "logits" else np.sort(probs, -1)[..., ::-1][..., :10])
             record["probs"] = chosen
             record["top10_probs"] = top10
-        with open(folder / f"{stem}.pkl", "wb") as f:
-            pickle.dump(record, f)
+        if pickles:
+            with open(folder / f"{stem}.pkl", "wb") as f:
+                pickle.dump(record, f)
         arrays = {}
         if keep_arrays:
             arrays = {"action": action, "chosen_token_probs": chosen, "token_entropy": ent,

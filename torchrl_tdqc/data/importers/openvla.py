@@ -13,6 +13,10 @@ One episode is a pair of files in one folder (an ``.mp4`` beside them is ignored
 
 The pickles are read with :func:`~torchrl_tdqc.data.importers.safe_load`. The file name, the
 CSV and the pickle must agree (task, episode, outcome, number of steps).
+
+A folder of CSVs without any pickle (the layout SAFE publishes) imports too: task, episode and
+outcome come from the file name, the action and token signals from the CSV, and there are no
+features (only black-box methods apply); the task names are ``"task {t}"``.
 """
 from __future__ import annotations
 
@@ -93,15 +97,19 @@ def read_openvla_episode(
     features: Literal["mean", "flat", "none"] = "mean",
     top_k_kind: Literal["auto", "probs", "logits"] = "auto",
     top_k_logits: Literal["refuse", "renormalise"] = "refuse",
+    csv_only: bool = False,
 ) -> ImportedEpisode:
     """One episode from its CSV and pickle; every disagreement is a :class:`RolloutImportError`.
+
+    With ``csv_only`` (a folder without pickles) ``pkl_path`` is ``None`` and the episode is
+    its CSV and its file name alone (no ``"features"``, no top-k entries).
 
     Returns an :class:`ImportedEpisode` whose steps hold ``"action"`` ``[T, 7]``,
     ``"chosen_token_probs"`` / ``"token_entropy"`` ``[T, 7]`` (from the CSV),
     ``"token_probs"`` ``[T, 7, 10]`` (with top-10 entries) and ``"features"`` (hidden states
     pooled as ``features`` says: ``[T, 4096]`` for ``"mean"``, ``[T, 28672]`` for ``"flat"``).
     """
-    if csv_path is None or pkl_path is None:
+    if csv_path is None or (pkl_path is None and not csv_only):
         have, lacking = (pkl_path, ".csv") if csv_path is None else (csv_path, ".pkl")
         raise RolloutImportError(have, f"mismatched pair: no {have.stem}{lacking} beside it")
     match = EPISODE_NAME.match(csv_path.stem)
@@ -112,6 +120,10 @@ def read_openvla_episode(
         raise RolloutImportError(csv_path, f"succ{name_success} in the name; expected succ0 or succ1")
     steps = _read_csv(csv_path)
     length = steps["action"].shape[0]
+    if pkl_path is None:
+        return ImportedEpisode(steps=steps, success=bool(name_success), task=("openvla", name_task),
+                               task_name=f"task {name_task}",
+                               source={"file": csv_path.name, "source_episode": name_episode})
 
     record = load_record(pkl_path)
     if "eposide_idx" in record and "episode_idx" not in record:
@@ -174,7 +186,8 @@ def import_openvla(
     """Imports a folder of OpenVLA episodes into a dataset at ``out``, one episode at a time.
 
     Args:
-        src: the folder of ``task{t}--ep{e}--succ{0|1}.csv`` / ``.pkl`` pairs.
+        src: the folder of ``task{t}--ep{e}--succ{0|1}.csv`` / ``.pkl`` pairs, or of such CSVs
+            alone (no features then: ``features`` does not apply).
         out: the dataset folder to write (replaced atomically if it is a dataset already).
 
     Keyword Args:
@@ -200,14 +213,19 @@ def import_openvla(
                          ".pkl pairs")
     stems = natural_sorted(Path(s) for s in set(csvs) | set(pkls))
     pairs = [(csvs.get(s.name), pkls.get(s.name)) for s in stems]
+    # no pickle at all is SAFE's published layout; some pickles missing is a broken folder
+    csv_only = not pkls
     return write_dataset(
         pairs,
-        lambda pair: read_openvla_episode(*pair, features=features, top_k_kind=top_k_kind, top_k_logits=top_k_logits),
+        lambda pair: read_openvla_episode(*pair, features=features, top_k_kind=top_k_kind, top_k_logits=top_k_logits,
+                                          csv_only=csv_only),
         out,
         describe=lambda pair: pair[0] or pair[1],
         on_error=on_error,
         progress=progress,
         desc="import openvla",
         metadata={"kind": "imported", "format": "openvla", "source": str(src.resolve()),
-                  "features": {"pooling": features, "from": "hidden_states"}},
+                  "layout": "csv-only" if csv_only else "csv+pkl",
+                  "features": ({"pooling": "none", "from": None} if csv_only else
+                               {"pooling": features, "from": "hidden_states"})},
     )
