@@ -414,6 +414,37 @@ def test_pi0_import_has_features_only(tmp_path):
         np.testing.assert_allclose(ep["features"].numpy(), src.arrays["features_raw"].reshape(src.length, -1))
 
 
+def _rename_entry(folder, old, new):
+    for path in folder.glob("*.pkl"):
+        record = pickle.loads(path.read_bytes())
+        record[new] = record.pop(old)
+        path.write_bytes(pickle.dumps(record))
+
+
+def test_a_missing_feature_entry_names_the_option_that_fixes_it(tmp_path):
+    written = write_records_fixture(tmp_path / "pi0", layout="pi0", tasks=1, episodes_per_task=2)
+    _rename_entry(tmp_path / "pi0" / "policy_records", "pre_velocity", "velocity_features")
+    with pytest.raises(RolloutImportError, match=r"missing key\(s\) \['pre_velocity'\]; found \['actions', 'state', "
+                                                 r"'velocity_features'\]; pass feature_key=<the entry that holds the "
+                                                 r"hidden states>, or features=none"):
+        import_pi0(tmp_path / "pi0", tmp_path / "out")
+    import_pi0(tmp_path / "pi0", tmp_path / "out", feature_key="velocity_features", features="flat")
+    for ep, src in zip(_episodes(load_dataset(tmp_path / "out")[0]), written):
+        np.testing.assert_allclose(ep["features"].numpy(), src.arrays["features_raw"].reshape(src.length, -1))
+
+    write_openvla_fixture(tmp_path / "ov", tasks=1, episodes_per_task=2)
+    _rename_entry(tmp_path / "ov", "hidden_states", "hidden")
+    with pytest.raises(RolloutImportError, match=r"missing key\(s\) \['hidden_states'\]; found .*; pass "
+                                                 r"features=none to import without features"):
+        import_openvla(tmp_path / "ov", tmp_path / "out2")
+    td, _ = load_dataset(import_openvla(tmp_path / "ov", tmp_path / "out2", features="none").path)
+    assert "features" not in td.keys() and "chosen_token_probs" in td.keys()
+    for importer, src in ((import_openvla, "ov"), (import_pi0, "pi0")):
+        with pytest.raises(ValueError, match=r"features='avg'; expected one of \('mean', 'flat', 'none'\)"):
+            importer(tmp_path / src, tmp_path / "out3", features="avg")
+    assert not (tmp_path / "out3").exists()
+
+
 def test_univla_import_skips_zero_padded_tokens_in_the_mean(tmp_path):
     written = write_records_fixture(tmp_path / "src", layout="univla", tasks=2, episodes_per_task=3)
     import_univla(tmp_path / "src", tmp_path / "out")

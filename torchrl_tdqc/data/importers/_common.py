@@ -26,6 +26,8 @@ __all__ = [
     "as_tensor",
     "natural_sorted",
     "load_record",
+    "require",
+    "feature_key_hint",
     "write_dataset",
     "FEATURE_POOLING",
 ]
@@ -110,10 +112,19 @@ def load_record(path: Path) -> dict[str, Any]:
     return record
 
 
-def require(record: dict[str, Any], keys: Sequence[str], path: Path) -> None:
+def require(record: dict[str, Any], keys: Sequence[str], path: Path, *, hints: dict[str, str] | None = None) -> None:
+    """Refuses a record without every key of ``keys``; ``hints[key]`` says which option fixes a missing one."""
     missing = [k for k in keys if k not in record]
     if missing:
-        raise RolloutImportError(path, f"missing key(s) {missing}; found {sorted(record)}")
+        fixes = [hints[k] for k in missing if hints and k in hints]
+        raise RolloutImportError(path, f"missing key(s) {missing}; found {sorted(record)}"
+                                       + "".join(f"; {fix}" for fix in fixes))
+
+
+def feature_key_hint(key: str, *, option: bool = True) -> dict[str, str]:
+    """The hint for a missing hidden-state entry: the options that name another one or none."""
+    name = "pass feature_key=<the entry that holds the hidden states>, or " if option else "pass "
+    return {key: f"{name}features=none to import without features"}
 
 
 def as_tensor(value: Any, what: str, path: Path, *, dtype: torch.dtype = torch.float32) -> torch.Tensor:

@@ -29,6 +29,7 @@ from typing import Literal
 import torch
 
 from torchrl_tdqc.data.importers._common import (
+    FEATURE_POOLING,
     ImportedEpisode,
     ImportSummary,
     RolloutImportError,
@@ -36,6 +37,7 @@ from torchrl_tdqc.data.importers._common import (
     as_int,
     as_tensor,
     check_length,
+    feature_key_hint,
     load_record,
     natural_sorted,
     pool_features,
@@ -128,7 +130,10 @@ def read_openvla_episode(
     record = load_record(pkl_path)
     if "eposide_idx" in record and "episode_idx" not in record:
         record["episode_idx"] = record.pop("eposide_idx")  # the published files' spelling
-    require(record, ["hidden_states", "task_id", "task_description", "episode_idx", "episode_success"], pkl_path)
+    needed = ["task_id", "task_description", "episode_idx", "episode_success"]
+    if features != "none":  # without features the hidden states are not needed
+        needed.insert(0, "hidden_states")
+    require(record, needed, pkl_path, hints=feature_key_hint("hidden_states", option=False))
     success = as_flag(record["episode_success"], "episode_success", pkl_path)
     for what, stored, named in (("episode_success", int(success), name_success),
                                 ("task_id", as_int(record["task_id"], "task_id", pkl_path), name_task),
@@ -136,13 +141,14 @@ def read_openvla_episode(
         if stored != named:
             raise RolloutImportError(pkl_path, f"{what}={stored} contradicts the file name {csv_path.name}")
 
-    hidden = as_tensor(record["hidden_states"], "hidden_states", pkl_path)
-    if hidden.dim() < 2:
-        raise RolloutImportError(pkl_path, f"hidden_states has shape {tuple(hidden.shape)}; expected [T, tokens, F]")
-    check_length("hidden_states", hidden, length, pkl_path)
-    pooled = pool_features(hidden, features)
-    if pooled is not None:
-        steps["features"] = pooled
+    if "hidden_states" in record:
+        hidden = as_tensor(record["hidden_states"], "hidden_states", pkl_path)
+        if hidden.dim() < 2:
+            raise RolloutImportError(pkl_path, f"hidden_states has shape {tuple(hidden.shape)}; expected [T, tokens, F]")
+        check_length("hidden_states", hidden, length, pkl_path)
+        pooled = pool_features(hidden, features)
+        if pooled is not None:
+            steps["features"] = pooled
 
     probs = None
     if "probs" in record:
@@ -204,6 +210,8 @@ def import_openvla(
         an :class:`~torchrl_tdqc.data.importers.ImportSummary`.
     """
     src = Path(src)
+    if features not in FEATURE_POOLING:
+        raise ValueError(f"import_openvla: features={features!r}; expected one of {FEATURE_POOLING}")
     if not src.is_dir():
         raise FileNotFoundError(f"import_openvla: src={str(src)!r} is not a folder")
     csvs = {p.stem: p for p in src.glob("*.csv")}

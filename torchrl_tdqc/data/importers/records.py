@@ -28,6 +28,7 @@ from typing import Any, Literal
 import torch
 
 from torchrl_tdqc.data.importers._common import (
+    FEATURE_POOLING,
     ImportedEpisode,
     ImportSummary,
     RolloutImportError,
@@ -35,6 +36,7 @@ from torchrl_tdqc.data.importers._common import (
     as_int,
     as_tensor,
     entropy,
+    feature_key_hint,
     load_record,
     natural_sorted,
     pool_features,
@@ -85,7 +87,7 @@ def _policy_signals(record: dict[str, Any], layout: RecordLayout, path: Path, fe
                     top_k_kind: str, top_k_logits: str) -> tuple[dict[str, torch.Tensor], str | None]:
     keys = ["actions"] + ([layout.feature_key] if features != "none" else [])
     keys += [k for k in (layout.logits_key, layout.probs_key, layout.top_k_key) if k is not None]
-    require(record, keys, path)
+    require(record, keys, path, hints=feature_key_hint(layout.feature_key))
     out = {"action": as_tensor(record["actions"], "actions", path).reshape(-1)}
     if features != "none":
         hidden = as_tensor(record[layout.feature_key], layout.feature_key, path)
@@ -225,6 +227,8 @@ def import_records(
     (entropies over the top k).
     """
     src = Path(src)
+    if features not in FEATURE_POOLING:
+        raise ValueError(f"import_records({layout.name}): features={features!r}; expected one of {FEATURE_POOLING}")
     if feature_key is not None:
         layout = RecordLayout(**{**layout.__dict__, "feature_key": str(feature_key)})
     env_dir, policy_dir = src / "env_records", src / "policy_records"
