@@ -603,6 +603,249 @@ def _(name):
     record(name, *_or_silent(classify_error(lambda: conformal.FunctionalConformalBand(1.5), "alpha")))
 
 
+# ----------------------------------------------------------------- bounded loading, signals, importer layouts
+def bounded_child(code: str, headroom_gib: float = 1.0, env: dict | None = None) -> tuple[str, str]:
+    """Runs ``code`` in a child capped at its post-import address space plus ``headroom_gib`` (a
+    checkout that allocates what a bomb declares fails there, not on this machine); the child
+    prints ``RESULT <json>``. Returns ``(error type or 'loaded' or 'killed', message)``."""
+    prelude = (
+        "import json, resource, time, torch, numpy, torchrl_tdqc.data.importers\n"
+        "vm = int(next(l for l in open('/proc/self/status') if l.startswith('VmSize')).split()[1]) * 1024\n"
+        f"resource.setrlimit(resource.RLIMIT_AS, (vm + int({headroom_gib} * 2 ** 30), resource.RLIM_INFINITY))\n"
+        "t0 = time.process_time()\n"
+        "try:\n"
+        + "".join(f"    {line}\n" for line in code.splitlines()) +
+        "    out = ('loaded', '')\n"
+        "except BaseException as err:\n"
+        "    out = (type(err).__name__, str(err))\n"
+        "print('RESULT', json.dumps([*out, time.process_time() - t0]))\n"
+    )
+    child_env = dict(os.environ, PYTHONPATH=str(ROOT), **(env or {}))
+    try:
+        proc = subprocess.run([sys.executable, "-c", prelude], capture_output=True, text=True, timeout=300,
+                              env=child_env, cwd=ROOT)
+    except subprocess.TimeoutExpired:
+        return "killed", "still running after 300 s"
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
+    if not lines:
+        return "killed", f"exit {proc.returncode}: {proc.stderr[-200:]}"
+    kind, message, cpu = json.loads(lines[0].removeprefix("RESULT "))
+    return kind, f"{message} [{cpu:.1f} s CPU]"
+
+
+def classify_child(result, types, *hints):
+    """'clear' for an error of ``types`` naming every hint (``a|b``: either), 'silent' if it loaded."""
+    kind, message = result
+    if kind == "loaded":
+        return "silent", "loaded without an error " + message
+    msg = message.lower()
+    if kind in types and all(any(alt.lower() in msg for alt in h.split("|")) for h in hints):
+        return "clear", f"{kind}: {message}"
+    return "deep", f"{kind}: {message}"
+
+
+class _Reduces:
+    def __init__(self, fn, *fn_args):
+        self.fn, self.fn_args = fn, fn_args
+
+    def __reduce__(self):
+        return self.fn, self.fn_args
+
+
+def _zip_bomb_storage(nbytes: int) -> _Reduces:
+    import zipfile
+
+    buf = io.BytesIO()
+    torch.save(torch.zeros(2), buf)
+    out = io.BytesIO()
+    with zipfile.ZipFile(io.BytesIO(buf.getvalue())) as src, \
+            zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED) as dst:
+        for info in src.infolist():
+            dst.writestr(info.filename, bytes(nbytes) if "/data/" in info.filename else src.read(info.filename))
+    return _Reduces(torch.storage._load_from_bytes, out.getvalue())
+
+
+_BOMBS = {
+    "stride-0 tensor [5, 7, 2e9]": lambda: torch.zeros(1).as_strided((5, 7, 2_000_000_000), (0, 0, 0)),
+    "bytes(3e9)": lambda: _Reduces(bytes, 3_000_000_000),
+    "set(range(1e10))": lambda: _Reduces(set, range(10 ** 10)),
+    "numpy.ndarray((5, 7, 2e9))": lambda: _Reduces(np.ndarray, (5, 7, 2_000_000_000)),
+    "deflated zip of 16 MB in a torch storage": lambda: _zip_bomb_storage(1 << 24),
+}
+
+for _bomb, _make in _BOMBS.items():
+
+    @case(f"pickle bomb: {_bomb} (safe_load)")
+    def _(name, make=_make):
+        import pickle
+
+        path = TMP / f"bomb-{len(RESULTS)}.pkl"
+        path.write_bytes(pickle.dumps({"hidden_states": make(), "task_id": 0}))
+        result = bounded_child(f"torchrl_tdqc.data.importers.safe_load({str(path)!r})")
+        cat, note = classify_child(result, ("UnsafePickleError", "ValueError"), str(path), "declare")
+        record(name, cat, f"{path.stat().st_size} B file: {note}")
+
+
+for _bomb in ("stride-0 tensor [5, 7, 2e9]", "bytes(3e9)"):
+
+    @case(f"pickle bomb: {_bomb} in a rollout folder (import_openvla names the file)")
+    def _(name, bomb=_bomb):
+        import pickle
+
+        from torchrl_tdqc.data.importers.fixtures import write_openvla_fixture
+
+        src = TMP / f"bomb-folder-{len(RESULTS)}"
+        written = write_openvla_fixture(src, tasks=1, episodes_per_task=3, top_k=None)
+        bad = src / f"{written[1].name}.pkl"
+        rec = pickle.loads(bad.read_bytes())
+        if bomb.startswith("stride-0"):
+            rec["hidden_states"] = torch.zeros(1).as_strided((written[1].length, 7, 2_000_000_000), (0, 0, 0))
+        else:
+            rec["mp4_path"] = _BOMBS[bomb]()
+        bad.write_bytes(pickle.dumps(rec))
+        result = bounded_child(f"torchrl_tdqc.data.importers.import_openvla({str(src)!r}, {str(src) + '-out'!r})")
+        cat, note = classify_child(result, ("RolloutImportError",), str(bad))
+        if Path(str(src) + "-out").exists():
+            cat, note = "silent", "a dataset was written: " + note
+        record(name, cat, note)
+
+
+def _checkpoint_damage(kind: str, raw: bytes) -> bytes:
+    import zipfile
+
+    if kind == "truncated":
+        return raw[: len(raw) // 2]
+    if kind == "empty":
+        return b""
+    if kind == "overwritten data.pkl":
+        start = raw.index(b"data.pkl") + 60
+        return raw[:start] + b"x" * 200 + raw[start + 200:]
+    if kind == "zip member declaring 3 GB":
+        with zipfile.ZipFile(io.BytesIO(raw)) as src:
+            members = {i.filename: src.read(i.filename) for i in src.infolist()}
+        out = io.BytesIO()
+        with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED) as dst:
+            for member, content in {**members, "archive/data/99": bytes(1 << 24)}.items():
+                dst.writestr(member, content)
+        return out.getvalue().replace((1 << 24).to_bytes(4, "little"), (3_000_000_000).to_bytes(4, "little"))
+    payload = torch.load(io.BytesIO(raw), weights_only=True)  # a stride-0 weight of 4 GB over one element
+    payload["state_dict"][next(iter(payload["state_dict"]))] = torch.zeros(1).as_strided((10 ** 9,), (0,))
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    return buf.getvalue()
+
+
+for _damage in ("truncated", "empty", "overwritten data.pkl", "zip member declaring 3 GB", "stride-0 weight"):
+
+    @case(f"checkpoint: cached policy, {_damage} (load_or_train_policy)")
+    def _(name, damage=_damage):
+        from envs.bc import BCConfig, policy_path
+        from envs.policy import TokenPolicy
+
+        home = TMP / f"ckpt-home-{len(RESULTS)}"
+        os.environ["TORCHRL_TDQC_HOME"], before = str(home), os.environ.get("TORCHRL_TDQC_HOME")
+        try:
+            path = policy_path(BCConfig())
+        finally:
+            os.environ["TORCHRL_TDQC_HOME"] = before or ""
+        TokenPolicy(num_tasks=10).save(path)
+        path.write_bytes(_checkpoint_damage(damage, path.read_bytes()))
+        result = bounded_child("from envs.bc import load_or_train_policy, BCConfig\nload_or_train_policy(BCConfig())",
+                               env={"TORCHRL_TDQC_HOME": str(home)})
+        cat, note = classify_child(result, ("ValueError",), str(path), "delete")
+        if cat == "clear" and "weights_only" in note:
+            cat, note = "deep", "advises weights_only: " + note
+        record(name, cat, note)
+
+
+for _key, _value in (("chosen_token_probs", 5.0), ("chosen_token_probs", -7.0), ("token_probs", 7.5),
+                     ("token_entropy", -9.0)):
+
+    @case(f"signals: {_key} = {_value:g} (save_dataset)")
+    def _(name, key=_key, value=_value):
+        g = torch.Generator().manual_seed(0)
+        eps = []
+        for t in (3, 4):
+            probs = torch.rand(t, 7, 5, generator=g).sort(-1, descending=True).values / 5
+            eps.append(TensorDict({"token_probs": probs, "chosen_token_probs": probs[..., 0].clone(),
+                                   "token_entropy": torch.rand(t, 7, generator=g)}, [t]))
+        eps[1][key][1, 2] = value
+        td = build_dataset(eps, labels=[1, 0], task_ids=[0, 0])
+        path = TMP / f"signals-{len(RESULTS)}"
+        record(name, *_or_silent(classify_error(lambda: save_dataset(td, path, {"tasks": ["a"]}), key,
+                                                f"{value:g}", "episode 1")))
+
+
+for _column, _value, _key in (("action/token_3_prob", "7.5", "chosen_token_probs"),
+                              ("action/token_0_entropy", "-9", "token_entropy")):
+
+    @case(f"signals: CSV {_column} = {_value} (import_openvla)")
+    def _(name, column=_column, value=_value, key=_key):
+        from torchrl_tdqc.data.importers import import_openvla
+        from torchrl_tdqc.data.importers.fixtures import write_openvla_fixture
+
+        src = TMP / f"signals-src-{len(RESULTS)}"
+        written = write_openvla_fixture(src, tasks=1, episodes_per_task=3, top_k=None)
+        bad = src / f"{written[1].name}.csv"
+        lines = bad.read_text().splitlines()
+        cells = lines[2].split(",")
+        cells[lines[0].split(",").index(column)] = value
+        lines[2] = ",".join(cells)
+        bad.write_text("\n".join(lines) + "\n")
+        record(name, *_or_silent(classify_error(lambda: import_openvla(src, str(src) + "-out"), bad.name, key,
+                                                f"{float(value):g}")))
+
+
+@case("importer: a CSV-only OpenVLA folder (SAFE's layout) imports its token signals")
+def _(name):
+    import csv as csv_module
+
+    from torchrl_tdqc.data.importers import import_openvla
+    from torchrl_tdqc.data.importers.fixtures import write_openvla_fixture
+
+    src = TMP / "csv-only"
+    written = write_openvla_fixture(src, tasks=2, episodes_per_task=3)
+    for pkl in src.glob("*.pkl"):  # written by hand here: a checkout's fixture may not have the option
+        pkl.unlink()
+    cat, note = classify_error(lambda: _STATE.update(out=import_openvla(src, TMP / "csv-only-out")))
+    if cat is not None:
+        record(name, "deep", "refused: " + note)
+        return
+    td, meta = load_dataset(TMP / "csv-only-out")
+    with open(src / f"{written[0].name}.csv", newline="") as f:
+        rows = list(csv_module.DictReader(f))
+    first = td[td["episode"] == 0]
+    same = (len(rows) == first.batch_size[0] and "features" not in td.keys()
+            and abs(float(first["chosen_token_probs"][0, 0]) - float(rows[0]["action/token_0_prob"])) < 1e-6
+            and meta["num_episodes"] == len(written))
+    record(name, "right" if same else "silent", f"{meta['num_episodes']} episodes, keys {sorted(td.keys())}")
+
+
+for _layout, _entry, _hint in (("pi0", "pre_velocity", "feature_key="), ("pi0fast", "pre_logits", "feature_key="),
+                               ("openvla", "hidden_states", "features=none")):
+
+    @case(f"importer: {_layout} records without {_entry} suggest {_hint}")
+    def _(name, layout=_layout, entry=_entry, hint=_hint):
+        import pickle
+
+        from torchrl_tdqc.data.importers import import_rollouts
+        from torchrl_tdqc.data.importers.fixtures import write_openvla_fixture, write_records_fixture
+
+        src = TMP / f"missing-{layout}"
+        if layout == "openvla":
+            write_openvla_fixture(src, tasks=1, episodes_per_task=2)
+            files = list(src.glob("*.pkl"))
+        else:
+            write_records_fixture(src, layout=layout, tasks=1, episodes_per_task=2)
+            files = list((src / "policy_records").glob("*.pkl"))
+        for path in files:
+            rec = pickle.loads(path.read_bytes())
+            rec["renamed"] = rec.pop(entry)
+            path.write_bytes(pickle.dumps(rec))
+        record(name, *_or_silent(classify_error(lambda: import_rollouts(layout, src, TMP / f"{src.name}-out"), entry,
+                                                hint)))
+
+
 def trainer_case(name, overrides, hints, check=None):
     @case(name)
     def _(n):

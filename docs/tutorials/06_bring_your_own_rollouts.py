@@ -56,6 +56,11 @@ few seconds.
 # authors add ``probs`` ``[T, 7]`` and ``top10_probs`` ``[T, 7, 10]``).
 # :func:`~torchrl_tdqc.data.importers.fixtures.write_openvla_fixture` writes such a folder
 # with synthetic signals (small hidden states here, to stay fast).
+#
+# A folder of CSVs without any pickle (as SAFE publishes some of its rollouts) imports too:
+# task, episode and outcome come from the file name, the action and the token signals from
+# the CSV, and there are no features, so only the black-box methods apply
+# (``write_openvla_fixture(..., pickles=False)`` writes one).
 
 import pickle
 import tempfile

@@ -13,6 +13,9 @@ format          layout                                                      func
 ``pi0``         ``env_records/`` + ``policy_records/`` (``pre_velocity``)   :func:`import_pi0`
 ``univla``      ``env_records/`` + ``policy_records/`` (top-k probs)        :func:`import_univla`
 ==============  ==========================================================  =============================
+
+An ``openvla`` folder of CSVs without pickles (SAFE's published layout) imports its token
+signals without features.
 """
 from __future__ import annotations
 
