@@ -544,3 +544,25 @@ def test_offline_calibrate_skips_methods_without_their_inputs(tmp_path, trainers
     assert {job["method"] for job in out["jobs"]["eval"]} == {"constant", "SAFE-MLP-TDQC"}
     results = json.loads((tmp_path / "run" / "results.json").read_text())
     assert results["skipped_methods"] == out["skipped_methods"]
+
+
+def test_a_pickle_size_cap_reaches_every_importer_and_the_script(tmp_path, trainers_path):
+    import import_rollouts
+
+    written = write_openvla_fixture(tmp_path / "ov", tasks=1, episodes_per_task=2, hidden_dim=16)
+    write_records_fixture(tmp_path / "pi0", layout="pi0", tasks=1, episodes_per_task=2, feature_dim=16)
+    hidden_bytes = written[0].length * 7 * 16 * 4  # float32 [T, 7, 16]
+    with pytest.raises(RolloutImportError, match=rf"{written[0].name}\.pkl: .*declares {hidden_bytes} bytes, more "
+                                                 r"than the cap max_bytes=1000"):
+        import_openvla(tmp_path / "ov", tmp_path / "out", max_bytes=1000)
+    with pytest.raises(RolloutImportError, match=r"step_0_meta\.pkl: .*more than the cap max_bytes=100"):
+        import_pi0(tmp_path / "pi0", tmp_path / "out", max_bytes=100)
+    assert import_openvla(tmp_path / "ov", tmp_path / "out", max_bytes=hidden_bytes * 10).metadata["num_episodes"] == 2
+    for bad in (-1, 1.5, True, "1000"):
+        with pytest.raises(ValueError, match=rf"max_bytes={bad!r}; expected a non-negative number of bytes"):
+            import_pi0(tmp_path / "pi0", tmp_path / "out2", max_bytes=bad)
+    cfg = _compose("import_rollouts", ["format=openvla", f"src={tmp_path / 'ov'}", f"out={tmp_path / 'out3'}",
+                                       "progress=false", "max_bytes=1000"])
+    with pytest.raises(RolloutImportError, match=r"more than the cap max_bytes=1000"):
+        import_rollouts.run(cfg)
+    assert not (tmp_path / "out2").exists() and not (tmp_path / "out3").exists()

@@ -6,7 +6,8 @@
     python trainers/offline_calibrate.py dataset=path dataset.path=datasets/openvla-libero10
 
 Every pickle is read with a restricted unpickler (tensors, arrays and builtin containers only:
-a file that asks for anything else is refused, and nothing in it runs). Episodes stream one at a
+a file that asks for anything else is refused, and nothing in it runs; nothing in it may declare
+more bytes than the file holds, or ``max_bytes``). Episodes stream one at a
 time into the dataset, which appears at ``out`` only once complete and valid. At the end a
 per-task summary: episodes, success rate, length range (and the skipped episodes).
 """
@@ -26,7 +27,7 @@ def run(cfg: DictConfig):
     torch.set_num_threads(1)
     start = time.perf_counter()
     options = dict(features=str(cfg.features), top_k_kind=str(cfg.top_k_kind), top_k_logits=str(cfg.top_k_logits),
-                   on_error=str(cfg.on_error), progress=bool(cfg.progress))
+                   on_error=str(cfg.on_error), max_bytes=cfg.get("max_bytes"), progress=bool(cfg.progress))
     if cfg.format != "openvla":
         options.update(match=str(cfg.match), feature_key=cfg.feature_key, full_length_only=bool(cfg.full_length_only))
     elif cfg.feature_key is not None or cfg.match != "order" or cfg.full_length_only:

@@ -13,6 +13,7 @@ full_length_only: false # pi0 / pi0fast / univla: per task, only the longest epi
 top_k_kind: auto        # what top-k entries hold: auto (detected and recorded), probs or logits
 top_k_logits: refuse    # logits with no top-1 probability: refuse, or renormalise over the top k (recorded)
 on_error: raise         # raise: the first bad episode stops (out untouched); skip: skipped and listed
+max_bytes: null         # the most bytes one tensor/array of a pickle may declare (null: each file's size bounds it)
 progress: true
 
 hydra:

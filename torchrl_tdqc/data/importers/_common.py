@@ -27,6 +27,7 @@ __all__ = [
     "natural_sorted",
     "load_record",
     "require",
+    "check_max_bytes",
     "feature_key_hint",
     "write_dataset",
     "FEATURE_POOLING",
@@ -99,10 +100,11 @@ def natural_sorted(paths: Iterable[Path]) -> list[Path]:
     return sorted(paths, key=key)
 
 
-def load_record(path: Path) -> dict[str, Any]:
-    """A pickled dict read with :func:`~torchrl_tdqc.data.importers.safe_load`; errors name the file."""
+def load_record(path: Path, *, max_bytes: int | None = None) -> dict[str, Any]:
+    """A pickled dict read with :func:`~torchrl_tdqc.data.importers.safe_load` (``max_bytes``: its
+    cap on one object's declared size); errors name the file."""
     try:
-        record = safe_load(path)
+        record = safe_load(path, max_bytes=max_bytes)
     except UnsafePickleError as err:
         raise RolloutImportError(path, str(err)) from None
     except ValueError as err:
@@ -110,6 +112,13 @@ def load_record(path: Path) -> dict[str, Any]:
     if not isinstance(record, dict):
         raise RolloutImportError(path, f"holds a {type(record).__name__}; expected a dict of rollout fields")
     return record
+
+
+def check_max_bytes(max_bytes: Any, owner: str) -> int | None:
+    """``max_bytes`` if it is ``None`` or a non-negative int, else a ``ValueError`` naming ``owner``."""
+    if max_bytes is not None and (isinstance(max_bytes, bool) or not isinstance(max_bytes, int) or max_bytes < 0):
+        raise ValueError(f"{owner}: max_bytes={max_bytes!r}; expected a non-negative number of bytes or None")
+    return max_bytes
 
 
 def require(record: dict[str, Any], keys: Sequence[str], path: Path, *, hints: dict[str, str] | None = None) -> None:

@@ -37,6 +37,7 @@ from torchrl_tdqc.data.importers._common import (
     as_int,
     as_tensor,
     check_length,
+    check_max_bytes,
     feature_key_hint,
     load_record,
     natural_sorted,
@@ -100,6 +101,7 @@ def read_openvla_episode(
     top_k_kind: Literal["auto", "probs", "logits"] = "auto",
     top_k_logits: Literal["refuse", "renormalise"] = "refuse",
     csv_only: bool = False,
+    max_bytes: int | None = None,
 ) -> ImportedEpisode:
     """One episode from its CSV and pickle; every disagreement is a :class:`RolloutImportError`.
 
@@ -127,7 +129,7 @@ def read_openvla_episode(
                                task_name=f"task {name_task}",
                                source={"file": csv_path.name, "source_episode": name_episode})
 
-    record = load_record(pkl_path)
+    record = load_record(pkl_path, max_bytes=max_bytes)
     if "eposide_idx" in record and "episode_idx" not in record:
         record["episode_idx"] = record.pop("eposide_idx")  # the published files' spelling
     needed = ["task_id", "task_description", "episode_idx", "episode_success"]
@@ -187,6 +189,7 @@ def import_openvla(
     top_k_kind: Literal["auto", "probs", "logits"] = "auto",
     top_k_logits: Literal["refuse", "renormalise"] = "refuse",
     on_error: Literal["raise", "skip"] = "raise",
+    max_bytes: int | None = None,
     progress: bool = False,
 ) -> ImportSummary:
     """Imports a folder of OpenVLA episodes into a dataset at ``out``, one episode at a time.
@@ -204,6 +207,8 @@ def import_openvla(
         top_k_logits: logits without a top-1 probability: ``"refuse"`` or ``"renormalise"``.
         on_error: ``"raise"`` (the first bad episode stops the import, ``out`` untouched) or
             ``"skip"`` (bad episodes are left out and listed in the metadata).
+        max_bytes: the most bytes one object of a pickle may declare (each file's own size
+            bounds it in any case; see :func:`~torchrl_tdqc.data.importers.safe_load`).
         progress: a tqdm bar.
 
     Returns:
@@ -212,6 +217,7 @@ def import_openvla(
     src = Path(src)
     if features not in FEATURE_POOLING:
         raise ValueError(f"import_openvla: features={features!r}; expected one of {FEATURE_POOLING}")
+    check_max_bytes(max_bytes, "import_openvla")
     if not src.is_dir():
         raise FileNotFoundError(f"import_openvla: src={str(src)!r} is not a folder")
     csvs = {p.stem: p for p in src.glob("*.csv")}
@@ -226,7 +232,7 @@ def import_openvla(
     return write_dataset(
         pairs,
         lambda pair: read_openvla_episode(*pair, features=features, top_k_kind=top_k_kind, top_k_logits=top_k_logits,
-                                          csv_only=csv_only),
+                                          csv_only=csv_only, max_bytes=max_bytes),
         out,
         describe=lambda pair: pair[0] or pair[1],
         on_error=on_error,

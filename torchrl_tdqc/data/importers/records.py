@@ -35,6 +35,7 @@ from torchrl_tdqc.data.importers._common import (
     as_flag,
     as_int,
     as_tensor,
+    check_max_bytes,
     entropy,
     feature_key_hint,
     load_record,
@@ -114,7 +115,7 @@ def _policy_signals(record: dict[str, Any], layout: RecordLayout, path: Path, fe
 
 
 def _episode(env_path: Path, policy_paths: list[Path], layout: RecordLayout, *, features: str,
-             top_k_kind: str, top_k_logits: str) -> ImportedEpisode:
+             top_k_kind: str, top_k_logits: str, max_bytes: int | None = None) -> ImportedEpisode:
     env = load_record(env_path)
     if "eposide_idx" in env and "episode_idx" not in env:
         env["episode_idx"] = env.pop("eposide_idx")
@@ -131,7 +132,7 @@ def _episode(env_path: Path, policy_paths: list[Path], layout: RecordLayout, *, 
         raise RolloutImportError(env_path, "model_infer_times=0: an episode without steps")
     per_step, how, first = [], None, None
     for path in policy_paths:
-        signals, how = _policy_signals(load_record(path), layout, path, features, top_k_kind, top_k_logits)
+        signals, how = _policy_signals(load_record(path, max_bytes=max_bytes), layout, path, features, top_k_kind, top_k_logits)
         shapes = {k: tuple(v.shape) for k, v in signals.items()}
         if first is None:
             first = shapes
@@ -196,6 +197,7 @@ def import_records(
     top_k_kind: Literal["auto", "probs", "logits"] = "auto",
     top_k_logits: Literal["refuse", "renormalise"] = "refuse",
     on_error: Literal["raise", "skip"] = "raise",
+    max_bytes: int | None = None,
     progress: bool = False,
 ) -> ImportSummary:
     """Imports an ``env_records/`` + ``policy_records/`` folder into a dataset at ``out``.
@@ -218,6 +220,8 @@ def import_records(
         top_k_kind, top_k_logits: how top-k entries are read (see
             :func:`~torchrl_tdqc.data.importers.top_k_probabilities`).
         on_error: ``"raise"`` or ``"skip"`` (bad episodes listed in the metadata).
+        max_bytes: the most bytes one object of a policy record may declare (each file's own
+            size bounds it in any case; see :func:`~torchrl_tdqc.data.importers.safe_load`).
         progress: a tqdm bar.
 
     Each step's ``"action"`` is the flattened action chunk ``[horizon * A]``; with logits
@@ -229,6 +233,7 @@ def import_records(
     src = Path(src)
     if features not in FEATURE_POOLING:
         raise ValueError(f"import_records({layout.name}): features={features!r}; expected one of {FEATURE_POOLING}")
+    check_max_bytes(max_bytes, f"import_records({layout.name})")
     if feature_key is not None:
         layout = RecordLayout(**{**layout.__dict__, "feature_key": str(feature_key)})
     env_dir, policy_dir = src / "env_records", src / "policy_records"
@@ -250,7 +255,8 @@ def import_records(
         pairs, dropped = _full_length(pairs)
     return write_dataset(
         pairs,
-        lambda pair: _episode(*pair, layout, features=features, top_k_kind=top_k_kind, top_k_logits=top_k_logits),
+        lambda pair: _episode(*pair, layout, features=features, top_k_kind=top_k_kind, top_k_logits=top_k_logits,
+                              max_bytes=max_bytes),
         out,
         describe=lambda pair: pair[0],
         on_error=on_error,
