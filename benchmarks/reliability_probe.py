@@ -686,6 +686,19 @@ for _bomb, _make in _BOMBS.items():
         record(name, cat, f"{path.stat().st_size} B file: {note}")
 
 
+@case("pickle bomb: a list nested in itself 2 ** 40 times by memo references (safe_load)")
+def _(name):
+    import pickle
+
+    nested = [1]
+    for _ in range(40):
+        nested = [nested, nested]
+    path = TMP / "bomb-nested.pkl"
+    path.write_bytes(pickle.dumps({"x": nested}))
+    kind, note = bounded_child(f"torchrl_tdqc.data.importers.safe_load({str(path)!r})")
+    record(name, "right" if kind == "loaded" else "deep", f"{path.stat().st_size} B file: {kind} {note}")
+
+
 for _bomb in ("stride-0 tensor [5, 7, 2e9]", "bytes(3e9)"):
 
     @case(f"pickle bomb: {_bomb} in a rollout folder (import_openvla names the file)")

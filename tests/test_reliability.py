@@ -572,7 +572,7 @@ PICKLE_BOMBS = {
 }
 
 
-def _bounded_python(code: str, *, headroom_gib: float = 1.0, cwd=ROOT) -> subprocess.CompletedProcess:
+def _bounded_python(code: str, *, headroom_gib: float = 1.0, cwd=ROOT, timeout=300) -> subprocess.CompletedProcess:
     """Runs ``code`` in a child whose address space is capped at what it uses after its imports plus
     ``headroom_gib``: a regression that allocates what a bomb declares fails instead of eating the RAM."""
     prelude = (
@@ -582,7 +582,7 @@ def _bounded_python(code: str, *, headroom_gib: float = 1.0, cwd=ROOT) -> subpro
     )
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.run([sys.executable, "-c", prelude + code], capture_output=True, text=True, cwd=cwd, env=env,
-                          timeout=300)
+                          timeout=timeout)
 
 
 def _refusals_in_bounded_memory(paths, call="safe_load(p)"):
@@ -620,6 +620,19 @@ def test_a_pickle_bomb_is_refused_naming_the_file_before_allocating(tmp_path):
         assert found[str(path)].startswith("UnsafePickleError: "), (name, found[str(path)])
         assert str(path) in found[str(path)] and "declare" in found[str(path)], (name, found[str(path)])
         assert "refused before" in found[str(path)]
+
+
+def test_a_pickle_of_shared_references_is_walked_once(tmp_path):
+    """264 bytes of memo references nest one list 2 ** 40 times over: it loads, in one pass."""
+    nested = [torch.zeros(2)]
+    for _ in range(40):
+        nested = [nested, nested]
+    path = tmp_path / "nested.pkl"
+    path.write_bytes(pickle.dumps({"x": nested}))
+    assert path.stat().st_size < 1000
+    # in a child: a walk of every path (2 ** 40) would never end, so its watchdog ends it
+    found = _refusals_in_bounded_memory([path], call="r = safe_load(p)['x']\n        for _ in range(40): r = r[1]")
+    assert found[str(path)] == "loaded", found
 
 
 def test_a_pickle_cap_below_the_file_size_is_honoured(tmp_path):

@@ -393,21 +393,29 @@ def _file_bytes(file: Any) -> int | None:
     return None
 
 
-def _resolve(obj: Any) -> Any:
+def _resolve(obj: Any, seen: dict[int, tuple[Any, Any]] | None = None) -> Any:
+    # each container is walked once: a few hundred bytes of memo references can nest one list
+    # in itself 2 ** 40 times over ([a, a], [[a, a], [a, a]], ...), which a plain walk never ends.
+    # ``seen`` keeps each original alive beside its result, so no id is reused during the walk
+    seen = {} if seen is None else seen
+    if id(obj) in seen:
+        return seen[id(obj)][1]
     if isinstance(obj, _ArrayProxy):
         if obj.value is None:
             raise UnsafePickleError("a numpy array without its data")
-        return obj.value
-    if isinstance(obj, dict):
+        seen[id(obj)] = (obj, obj.value)
+    elif isinstance(obj, dict):
+        seen[id(obj)] = (obj, obj)
         for key, value in obj.items():
-            obj[key] = _resolve(value)
+            obj[key] = _resolve(value, seen)
+    elif isinstance(obj, list):
+        seen[id(obj)] = (obj, obj)
+        obj[:] = [_resolve(v, seen) for v in obj]
+    elif isinstance(obj, tuple):
+        seen[id(obj)] = (obj, tuple(_resolve(v, seen) for v in obj))
+    else:
         return obj
-    if isinstance(obj, list):
-        obj[:] = [_resolve(v) for v in obj]
-        return obj
-    if isinstance(obj, tuple):
-        return tuple(_resolve(v) for v in obj)
-    return obj
+    return seen[id(obj)][1]
 
 
 def safe_load(path: str | os.PathLike, *, max_bytes: int | None = None) -> Any:
