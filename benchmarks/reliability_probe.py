@@ -671,6 +671,7 @@ _BOMBS = {
     "set(range(1e10))": lambda: _Reduces(set, range(10 ** 10)),
     "numpy.ndarray((5, 7, 2e9))": lambda: _Reduces(np.ndarray, (5, 7, 2_000_000_000)),
     "deflated zip of 16 MB in a torch storage": lambda: _zip_bomb_storage(1 << 24),
+    "100 000 references to one 4 KB tensor": lambda: [torch.zeros(1000)] * 100_000,
 }
 
 for _bomb, _make in _BOMBS.items():

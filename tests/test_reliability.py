@@ -624,7 +624,7 @@ def test_a_pickle_bomb_is_refused_naming_the_file_before_allocating(tmp_path):
 
 def test_a_pickle_of_shared_references_is_walked_once(tmp_path):
     """264 bytes of memo references nest one list 2 ** 40 times over: it loads, in one pass."""
-    nested = [torch.zeros(2)]
+    nested = [1]
     for _ in range(40):
         nested = [nested, nested]
     path = tmp_path / "nested.pkl"
@@ -633,6 +633,19 @@ def test_a_pickle_of_shared_references_is_walked_once(tmp_path):
     # in a child: a walk of every path (2 ** 40) would never end, so its watchdog ends it
     found = _refusals_in_bounded_memory([path], call="r = safe_load(p)['x']\n        for _ in range(40): r = r[1]")
     assert found[str(path)] == "loaded", found
+
+
+def test_repeated_references_to_one_tensor_count_as_what_stacking_them_allocates(tmp_path):
+    """A list of 100 000 references to one 4 KB tensor is 200 KB of pickle and 400 MB once stacked."""
+    path = tmp_path / "task0--ep0--succ1.pkl"
+    path.write_bytes(pickle.dumps({"hidden_states": [torch.zeros(1000)] * 100_000}))
+    with pytest.raises(UnsafePickleError, match=rf"its tensors and arrays \(each reference counted.*\) in {path} "
+                                                r"declares 400000000 bytes, more than the file holds"):
+        safe_load(path)
+    shared = torch.arange(6.0)
+    path.write_bytes(pickle.dumps({"a": shared, "b": [shared, (shared,)]}))  # a few repeats fit in the file
+    out = safe_load(path)
+    assert torch.equal(out["b"][1][0], shared) and out["a"] is out["b"][0]
 
 
 def test_a_pickle_cap_below_the_file_size_is_honoured(tmp_path):

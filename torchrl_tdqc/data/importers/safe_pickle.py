@@ -12,7 +12,9 @@ declared size exceeds what the file can hold (its byte count) or the ``max_bytes
 :class:`UnsafePickleError` naming the file and the sizes. A few bytes of pickle can otherwise
 declare gigabytes: ``bytes(3_000_000_000)``, ``set(range(10**10))``, a stride-0 tensor of shape
 ``[T, 7, 2e9]`` over one element (which every later step would materialise), a deflated zip
-archive inside a storage.
+archive inside a storage. The tensors and arrays of the whole file are bounded the same way,
+counting each reference (a list of 100 000 references to one tensor is what stacking it
+allocates).
 
 Two rebuild paths are redirected:
 
@@ -352,7 +354,7 @@ class RestrictedUnpickler(pickle.Unpickler):
         if max_bytes is not None and (isinstance(max_bytes, bool) or not isinstance(max_bytes, int) or max_bytes < 0):
             raise ValueError(f"RestrictedUnpickler: max_bytes={max_bytes!r}; expected a non-negative int or None")
         self.path = path
-        limit = _Limit(path=path, file_bytes=_file_bytes(file), max_bytes=max_bytes)
+        self.limit = limit = _Limit(path=path, file_bytes=_file_bytes(file), max_bytes=max_bytes)
         self._bounded: dict[int, Any] = {id(fn): _bounded_builtin(fn, limit) for fn in _SIZED_BUILTINS}
         self._bounded.update({
             id(fn): _bounded_rebuild(fn, limit) for fn in (torch._utils._rebuild_tensor_v2, torch._utils._rebuild_tensor)
@@ -393,29 +395,49 @@ def _file_bytes(file: Any) -> int | None:
     return None
 
 
-def _resolve(obj: Any, seen: dict[int, tuple[Any, Any]] | None = None) -> Any:
-    # each container is walked once: a few hundred bytes of memo references can nest one list
-    # in itself 2 ** 40 times over ([a, a], [[a, a], [a, a]], ...), which a plain walk never ends.
-    # ``seen`` keeps each original alive beside its result, so no id is reused during the walk
+def _resolve(obj: Any, seen: dict[int, tuple[Any, Any, int]] | None = None) -> tuple[Any, int]:
+    """``(obj with arrays in place of their proxies, bytes of its tensors and arrays)``.
+
+    The bytes count every reference (what stacking a list of them allocates). Each container
+    is walked once: a few hundred bytes of memo references can nest one list in itself
+    2 ** 40 times over, which a walk of every path never ends. ``seen`` keeps each original
+    alive beside its result, so no id is reused during the walk.
+    """
     seen = {} if seen is None else seen
     if id(obj) in seen:
-        return seen[id(obj)][1]
+        return seen[id(obj)][1:]
     if isinstance(obj, _ArrayProxy):
         if obj.value is None:
             raise UnsafePickleError("a numpy array without its data")
-        seen[id(obj)] = (obj, obj.value)
+        seen[id(obj)] = (obj, obj.value, obj.value.nbytes if isinstance(obj.value, np.ndarray) else
+                         obj.value.numel() * obj.value.element_size())
+    elif isinstance(obj, (torch.Tensor, np.ndarray)):
+        return obj, obj.numel() * obj.element_size() if isinstance(obj, torch.Tensor) else obj.nbytes
     elif isinstance(obj, dict):
-        seen[id(obj)] = (obj, obj)
+        seen[id(obj)] = (obj, obj, 0)  # a cycle counts once
+        total = 0
         for key, value in obj.items():
-            obj[key] = _resolve(value, seen)
-    elif isinstance(obj, list):
-        seen[id(obj)] = (obj, obj)
-        obj[:] = [_resolve(v, seen) for v in obj]
-    elif isinstance(obj, tuple):
-        seen[id(obj)] = (obj, tuple(_resolve(v, seen) for v in obj))
+            obj[key], nbytes = _resolve(value, seen)
+            total += nbytes
+        seen[id(obj)] = (obj, obj, total)
+    elif isinstance(obj, (list, tuple)):
+        seen[id(obj)] = (obj, obj, 0)
+        parts = [_resolve(v, seen) for v in obj]
+        total = sum(nbytes for _, nbytes in parts)
+        if isinstance(obj, list):
+            obj[:] = [value for value, _ in parts]
+            seen[id(obj)] = (obj, obj, total)
+        else:
+            seen[id(obj)] = (obj, tuple(value for value, _ in parts), total)
     else:
-        return obj
-    return seen[id(obj)][1]
+        return obj, 0
+    return seen[id(obj)][1:]
+
+
+def _resolve_bounded(obj: Any, limit: _Limit) -> Any:
+    value, nbytes = _resolve(obj)
+    limit.check(nbytes, "its tensors and arrays (each reference counted, as stacking them would)")
+    return value
 
 
 def safe_load(path: str | os.PathLike, *, max_bytes: int | None = None) -> Any:
@@ -441,7 +463,8 @@ def safe_load(path: str | os.PathLike, *, max_bytes: int | None = None) -> Any:
     path = Path(path)
     with open(path, "rb") as f:
         try:
-            return _resolve(RestrictedUnpickler(f, path=path, max_bytes=max_bytes).load())
+            unpickler = RestrictedUnpickler(f, path=path, max_bytes=max_bytes)
+            return _resolve_bounded(unpickler.load(), unpickler.limit)
         except UnsafePickleError:
             raise
         except (EOFError, pickle.UnpicklingError, ValueError, TypeError, IndexError, KeyError, AttributeError,
