@@ -249,6 +249,31 @@ def test_openvla_import_reproduces_every_field(tmp_path, features):
     assert summary.metadata["num_steps"] == sum(w.length for w in written)
 
 
+def test_a_csv_only_openvla_folder_imports_token_signals_without_features(tmp_path):
+    """SAFE's published layout: CSVs and no pickles; task, episode and outcome from the file name."""
+    written = write_openvla_fixture(tmp_path / "src", tasks=3, episodes_per_task=4, pickles=False)
+    assert not list((tmp_path / "src").glob("*.pkl"))
+    summary = import_openvla(tmp_path / "src", tmp_path / "out")
+    td, meta = load_dataset(tmp_path / "out")
+    assert "features" not in td.keys() and "token_probs" not in td.keys()
+    assert meta["layout"] == "csv-only" and meta["features"] == {"pooling": "none", "from": None}
+    assert meta["tasks"] == ["task 0", "task 1", "task 2"]
+    episodes = _episodes(td)
+    assert len(episodes) == len(written) == summary.metadata["num_episodes"]
+    for ep, src in zip(episodes, written):
+        assert ep.batch_size[0] == src.length
+        assert int(ep["task_id"][0]) == src.task and bool(ep["success"][0, 0]) == src.success
+        np.testing.assert_allclose(ep["action"].numpy(), src.arrays["action"], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(ep["chosen_token_probs"].numpy(), src.arrays["chosen_token_probs"], atol=1e-6)
+        np.testing.assert_allclose(ep["token_entropy"].numpy(), src.arrays["token_entropy"], atol=1e-5)
+    assert [(e["file"], e["source_episode"]) for e in meta["episodes"]] == [
+        (f"{w.name}.csv", w.source_episode) for w in written]
+    # one pickle present makes it the paired layout again: the others are missing their pickle
+    (tmp_path / "src" / f"{written[-1].name}.pkl").write_bytes(pickle.dumps({"task_id": 2}))
+    with pytest.raises(RolloutImportError, match=rf"mismatched pair: no {written[0].name}\.pkl"):
+        import_openvla(tmp_path / "src", tmp_path / "out2")
+
+
 def test_task_min_steps_follow_safes_rule(tmp_path):
     written = write_openvla_fixture(tmp_path / "src", tasks=4, episodes_per_task=5, lengths=(3, 15), seed=3)
     meta = import_openvla(tmp_path / "src", tmp_path / "out").metadata
@@ -389,6 +414,37 @@ def test_pi0_import_has_features_only(tmp_path):
         np.testing.assert_allclose(ep["features"].numpy(), src.arrays["features_raw"].reshape(src.length, -1))
 
 
+def _rename_entry(folder, old, new):
+    for path in folder.glob("*.pkl"):
+        record = pickle.loads(path.read_bytes())
+        record[new] = record.pop(old)
+        path.write_bytes(pickle.dumps(record))
+
+
+def test_a_missing_feature_entry_names_the_option_that_fixes_it(tmp_path):
+    written = write_records_fixture(tmp_path / "pi0", layout="pi0", tasks=1, episodes_per_task=2)
+    _rename_entry(tmp_path / "pi0" / "policy_records", "pre_velocity", "velocity_features")
+    with pytest.raises(RolloutImportError, match=r"missing key\(s\) \['pre_velocity'\]; found \['actions', 'state', "
+                                                 r"'velocity_features'\]; pass feature_key=<the entry that holds the "
+                                                 r"hidden states>, or features=none"):
+        import_pi0(tmp_path / "pi0", tmp_path / "out")
+    import_pi0(tmp_path / "pi0", tmp_path / "out", feature_key="velocity_features", features="flat")
+    for ep, src in zip(_episodes(load_dataset(tmp_path / "out")[0]), written):
+        np.testing.assert_allclose(ep["features"].numpy(), src.arrays["features_raw"].reshape(src.length, -1))
+
+    write_openvla_fixture(tmp_path / "ov", tasks=1, episodes_per_task=2)
+    _rename_entry(tmp_path / "ov", "hidden_states", "hidden")
+    with pytest.raises(RolloutImportError, match=r"missing key\(s\) \['hidden_states'\]; found .*; pass "
+                                                 r"features=none to import without features"):
+        import_openvla(tmp_path / "ov", tmp_path / "out2")
+    td, _ = load_dataset(import_openvla(tmp_path / "ov", tmp_path / "out2", features="none").path)
+    assert "features" not in td.keys() and "chosen_token_probs" in td.keys()
+    for importer, src in ((import_openvla, "ov"), (import_pi0, "pi0")):
+        with pytest.raises(ValueError, match=r"features='avg'; expected one of \('mean', 'flat', 'none'\)"):
+            importer(tmp_path / src, tmp_path / "out3", features="avg")
+    assert not (tmp_path / "out3").exists()
+
+
 def test_univla_import_skips_zero_padded_tokens_in_the_mean(tmp_path):
     written = write_records_fixture(tmp_path / "src", layout="univla", tasks=2, episodes_per_task=3)
     import_univla(tmp_path / "src", tmp_path / "out")
@@ -488,3 +544,25 @@ def test_offline_calibrate_skips_methods_without_their_inputs(tmp_path, trainers
     assert {job["method"] for job in out["jobs"]["eval"]} == {"constant", "SAFE-MLP-TDQC"}
     results = json.loads((tmp_path / "run" / "results.json").read_text())
     assert results["skipped_methods"] == out["skipped_methods"]
+
+
+def test_a_pickle_size_cap_reaches_every_importer_and_the_script(tmp_path, trainers_path):
+    import import_rollouts
+
+    written = write_openvla_fixture(tmp_path / "ov", tasks=1, episodes_per_task=2, hidden_dim=16)
+    write_records_fixture(tmp_path / "pi0", layout="pi0", tasks=1, episodes_per_task=2, feature_dim=16)
+    hidden_bytes = written[0].length * 7 * 16 * 4  # float32 [T, 7, 16]
+    with pytest.raises(RolloutImportError, match=rf"{written[0].name}\.pkl: .*declares {hidden_bytes} bytes, more "
+                                                 r"than the cap max_bytes=1000"):
+        import_openvla(tmp_path / "ov", tmp_path / "out", max_bytes=1000)
+    with pytest.raises(RolloutImportError, match=r"step_0_meta\.pkl: .*more than the cap max_bytes=100"):
+        import_pi0(tmp_path / "pi0", tmp_path / "out", max_bytes=100)
+    assert import_openvla(tmp_path / "ov", tmp_path / "out", max_bytes=hidden_bytes * 10).metadata["num_episodes"] == 2
+    for bad in (-1, 1.5, True, "1000"):
+        with pytest.raises(ValueError, match=rf"max_bytes={bad!r}; expected a non-negative number of bytes"):
+            import_pi0(tmp_path / "pi0", tmp_path / "out2", max_bytes=bad)
+    cfg = _compose("import_rollouts", ["format=openvla", f"src={tmp_path / 'ov'}", f"out={tmp_path / 'out3'}",
+                                       "progress=false", "max_bytes=1000"])
+    with pytest.raises(RolloutImportError, match=r"more than the cap max_bytes=1000"):
+        import_rollouts.run(cfg)
+    assert not (tmp_path / "out2").exists() and not (tmp_path / "out3").exists()

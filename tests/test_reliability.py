@@ -1134,3 +1134,286 @@ def test_a_trainer_on_a_full_disk_exits_non_zero_naming_the_path(tmp_path):
     assert done.returncode == 1, done.stderr[-3000:]
     assert f"no space left on device writing {home / 'datasets'}/synthetic-" in done.stderr
     assert left == []  # no temporary folder
+
+
+# =====================================================================================================
+# Issue 41: bounded loading (pickle bombs, checkpoints), out-of-range token signals, importer layouts
+# =====================================================================================================
+import io  # noqa: E402
+import pickle  # noqa: E402
+import zipfile  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from torchrl_tdqc.data.importers import RolloutImportError, UnsafePickleError, import_openvla, safe_load  # noqa: E402
+from torchrl_tdqc.data.importers.fixtures import write_openvla_fixture  # noqa: E402
+
+
+class _Reduces:
+    """Pickles as ``fn(*args)``: how a bomb names a builtin call without building its result here."""
+
+    def __init__(self, fn, *args):
+        self.fn, self.args = fn, args
+
+    def __reduce__(self):
+        return self.fn, self.args
+
+
+class _StorageFromBytes:
+    """A torch storage pickled as ``torch.storage._load_from_bytes(data)`` with chosen bytes."""
+
+    def __init__(self, data):
+        self.data = data
+
+    def __reduce__(self):
+        return torch.storage._load_from_bytes, (self.data,)
+
+
+def _deflated_zip_bomb(nbytes: int) -> bytes:
+    """A small zip archive in torch's checkpoint layout whose one member inflates to ``nbytes`` zeros."""
+    buf = io.BytesIO()
+    torch.save(torch.zeros(2), buf)
+    with zipfile.ZipFile(io.BytesIO(buf.getvalue())) as src:
+        members = {info.filename: src.read(info.filename) for info in src.infolist()}
+    data_member = next(name for name in members if "/data/" in name)
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED) as dst:
+        for name, content in members.items():
+            dst.writestr(name, bytes(nbytes) if name == data_member else content)
+    return out.getvalue()
+
+
+# a few bytes of pickle that declare gigabytes: each is refused before anything is allocated
+PICKLE_BOMBS = {
+    "stride0-tensor": lambda T: torch.zeros(1).as_strided((T, 7, 2_000_000_000), (0, 0, 0)),
+    "bytes-3e9": lambda T: _Reduces(bytes, 3_000_000_000),
+    "set-of-range": lambda T: _Reduces(set, range(10 ** 10)),
+    "numpy-shape": lambda T: _Reduces(np.ndarray, (T, 7, 2_000_000_000)),
+}
+
+
+def _bounded_python(code: str, *, headroom_gib: float = 1.0, cwd=ROOT, timeout=300) -> subprocess.CompletedProcess:
+    """Runs ``code`` in a child whose address space is capped at what it uses after its imports plus
+    ``headroom_gib``: a regression that allocates what a bomb declares fails instead of eating the RAM."""
+    prelude = (
+        "import resource, torch, numpy, torchrl_tdqc.data.importers, envs.policy\n"
+        "vm = int(next(l for l in open('/proc/self/status') if l.startswith('VmSize')).split()[1]) * 1024\n"
+        f"resource.setrlimit(resource.RLIMIT_AS, (vm + int({headroom_gib} * 2 ** 30), resource.RLIM_INFINITY))\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-c", prelude + code], capture_output=True, text=True, cwd=cwd, env=env,
+                          timeout=timeout)
+
+
+def _refusals_in_bounded_memory(paths, call="safe_load(p)"):
+    """``{path: first line of the error}`` from loading each path in one memory-capped child."""
+    code = (
+        "import json\n"
+        "from torchrl_tdqc.data.importers import safe_load, import_openvla\n"
+        "from envs.policy import TokenPolicy\n"
+        "out = {}\n"
+        f"for p in {[str(p) for p in paths]!r}:\n"
+        "    try:\n"
+        f"        {call}\n"
+        "        out[p] = 'loaded'\n"
+        "    except Exception as err:\n"
+        "        out[p] = f'{type(err).__name__}: {err}'\n"
+        "print('RESULT', json.dumps(out))\n"
+    )
+    child = _bounded_python(code)
+    lines = [line for line in child.stdout.splitlines() if line.startswith("RESULT ")]
+    assert child.returncode == 0 and lines, child.stderr[-2000:]
+    return json.loads(lines[0].removeprefix("RESULT "))
+
+
+def test_a_pickle_bomb_is_refused_naming_the_file_before_allocating(tmp_path):
+    paths = {}
+    for name, bomb in PICKLE_BOMBS.items():
+        paths[name] = tmp_path / f"{name}.pkl"
+        paths[name].write_bytes(pickle.dumps({"hidden_states": bomb(5), "task_id": 0}))
+        assert paths[name].stat().st_size < 5000
+    paths["zip-in-storage"] = tmp_path / "zip-in-storage.pkl"
+    paths["zip-in-storage"].write_bytes(pickle.dumps({"x": _StorageFromBytes(_deflated_zip_bomb(1 << 24))}))
+    assert paths["zip-in-storage"].stat().st_size < 100_000
+    found = _refusals_in_bounded_memory(paths.values())
+    for name, path in paths.items():
+        assert found[str(path)].startswith("UnsafePickleError: "), (name, found[str(path)])
+        assert str(path) in found[str(path)] and "declare" in found[str(path)], (name, found[str(path)])
+        assert "refused before" in found[str(path)]
+
+
+def test_a_pickle_of_shared_references_is_walked_once(tmp_path):
+    """264 bytes of memo references nest one list 2 ** 40 times over: it loads, in one pass."""
+    nested = [1]
+    for _ in range(40):
+        nested = [nested, nested]
+    path = tmp_path / "nested.pkl"
+    path.write_bytes(pickle.dumps({"x": nested}))
+    assert path.stat().st_size < 1000
+    # in a child: a walk of every path (2 ** 40) would never end, so its watchdog ends it
+    found = _refusals_in_bounded_memory([path], call="r = safe_load(p)['x']\n        for _ in range(40): r = r[1]")
+    assert found[str(path)] == "loaded", found
+
+
+def test_repeated_references_to_one_tensor_count_as_what_stacking_them_allocates(tmp_path):
+    """A list of 100 000 references to one 4 KB tensor is 200 KB of pickle and 400 MB once stacked."""
+    path = tmp_path / "task0--ep0--succ1.pkl"
+    path.write_bytes(pickle.dumps({"hidden_states": [torch.zeros(1000)] * 100_000}))
+    with pytest.raises(UnsafePickleError, match=rf"its tensors and arrays \(each reference counted.*\) in {path} "
+                                                r"declares 400000000 bytes, more than the file holds"):
+        safe_load(path)
+    shared = torch.arange(6.0)
+    path.write_bytes(pickle.dumps({"a": shared, "b": [shared, (shared,)]}))  # a few repeats fit in the file
+    out = safe_load(path)
+    assert torch.equal(out["b"][1][0], shared) and out["a"] is out["b"][0]
+
+
+def test_a_pickle_cap_below_the_file_size_is_honoured(tmp_path):
+    path = tmp_path / "r.pkl"
+    path.write_bytes(pickle.dumps({"x": torch.zeros(1000)}))
+    assert safe_load(path)["x"].shape == (1000,)
+    with pytest.raises(UnsafePickleError, match=r"declares 4000 bytes, more than the cap max_bytes=1000"):
+        safe_load(path, max_bytes=1000)
+    with pytest.raises(ValueError, match=r"max_bytes=-1"):
+        safe_load(path, max_bytes=-1)
+
+
+def test_a_pickle_bomb_in_a_rollout_folder_fails_fast_in_bounded_memory_naming_the_file(tmp_path):
+    sources = []
+    for bomb in ("stride0-tensor", "bytes-3e9"):
+        written = write_openvla_fixture(tmp_path / bomb, tasks=1, episodes_per_task=3, top_k=None)
+        bad = tmp_path / bomb / f"{written[1].name}.pkl"  # the next episode's files are good
+        record = pickle.loads(bad.read_bytes())
+        if bomb == "stride0-tensor":
+            record["hidden_states"] = PICKLE_BOMBS[bomb](written[1].length)
+        else:
+            record["mp4_path"] = PICKLE_BOMBS[bomb](0)
+        bad.write_bytes(pickle.dumps(record))
+        sources.append((tmp_path / bomb, bad))
+    found = _refusals_in_bounded_memory([src for src, _ in sources], call="import_openvla(p, p + '-out')")
+    for src, bad in sources:
+        assert found[str(src)].startswith(f"RolloutImportError: {bad}: "), found[str(src)]
+        assert "refused before allocating it" in found[str(src)]
+        assert not Path(f"{src}-out").exists()
+
+
+def _recompressed(raw: bytes, extra: dict[str, bytes]) -> bytes:
+    """``raw`` (a zip archive) with its members deflated and ``extra`` members added."""
+    with zipfile.ZipFile(io.BytesIO(raw)) as src:
+        members = {info.filename: src.read(info.filename) for info in src.infolist()}
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED) as dst:
+        for name, content in {**members, **extra}.items():
+            dst.writestr(name, content)
+    return out.getvalue()
+
+
+def _checkpoint_damages():
+    def truncated(raw):
+        return raw[: len(raw) // 2]
+
+    def overwritten(raw):  # inside data.pkl, the header intact
+        start = raw.index(b"data.pkl") + 60
+        return raw[:start] + b"x" * 200 + raw[start + 200:]
+
+    def empty(raw):
+        return b""
+
+    def zip_bomb(raw):
+        return _recompressed(raw, {"archive/data/99": bytes(1 << 24)})
+
+    def stride0_weight(raw):
+        payload = torch.load(io.BytesIO(raw), weights_only=True)
+        name = next(iter(payload["state_dict"]))
+        payload["state_dict"][name] = torch.zeros(1).as_strided((10 ** 9,), (0,))
+        buf = io.BytesIO()
+        torch.save(payload, buf)
+        return buf.getvalue()
+
+    return {f.__name__: f for f in (truncated, overwritten, empty, zip_bomb, stride0_weight)}
+
+
+CHECKPOINT_DAMAGES = _checkpoint_damages()
+
+
+@pytest.mark.parametrize("damage", sorted(CHECKPOINT_DAMAGES))
+def test_a_damaged_cached_policy_names_the_file_and_how_to_rebuild_it(tmp_path, monkeypatch, damage):
+    from envs.bc import BCConfig, load_or_train_policy, policy_path
+    from envs.policy import TokenPolicy
+
+    monkeypatch.setenv("TORCHRL_TDQC_HOME", str(tmp_path / "home"))
+    path = policy_path(BCConfig())
+    TokenPolicy(num_tasks=10).save(path)
+    path.write_bytes(CHECKPOINT_DAMAGES[damage](path.read_bytes()))
+    before = path.read_bytes()
+    with pytest.raises(ValueError, match=rf"TokenPolicy: (checkpoint )?{path}[: ].*; delete {path} \(or its cache "
+                                         rf"folder {path.parent}\)") as info:
+        load_or_train_policy(BCConfig())
+    assert "weights_only=False" not in str(info.value) and "weights_only" not in str(info.value)
+    assert path.read_bytes() == before  # nothing rewritten behind the user's back
+
+
+def test_a_checkpoint_bomb_is_refused_in_bounded_memory(tmp_path):
+    from envs.policy import TokenPolicy
+
+    path = TokenPolicy(num_tasks=3).save(tmp_path / "p.pt")
+    path.write_bytes(_recompressed(path.read_bytes(), {"archive/data/99": bytes(1 << 24)}))
+    small = path.read_bytes()
+    # the member declares 3 GB: written by hand, as zipfile would have to compress 3 GB of zeros
+    with zipfile.ZipFile(io.BytesIO(small)) as archive:
+        info = archive.getinfo("archive/data/99")
+    assert info.file_size == 1 << 24
+    bomb = small.replace((1 << 24).to_bytes(4, "little"), (3_000_000_000).to_bytes(4, "little"))
+    path.write_bytes(bomb)
+    found = _refusals_in_bounded_memory([path], call="TokenPolicy.from_checkpoint(p)")
+    assert found[str(path)].startswith(f"ValueError: TokenPolicy: checkpoint {path}: its members declare"), found
+
+
+# ------------------------------------------------------------------------ token signals out of range
+def _with_signals(**values):
+    """A 2-episode dataset whose second episode's step 1, dimension 2 holds ``values[key]``."""
+    g = torch.Generator().manual_seed(0)
+    eps = []
+    for t in (3, 4):
+        probs = torch.rand(t, 7, 5, generator=g).sort(-1, descending=True).values / 5
+        eps.append(TensorDict({"token_probs": probs, "chosen_token_probs": probs[..., 0].clone(),
+                               "token_entropy": torch.rand(t, 7, generator=g)}, [t]))
+    for key, value in values.items():
+        eps[1][key][1, 2] = value
+    return build_dataset(eps, labels=[1, 0], task_ids=[0, 0])
+
+
+@pytest.mark.parametrize("key, value", [("chosen_token_probs", 5.0), ("chosen_token_probs", -7.0),
+                                        ("token_probs", 1.5), ("token_entropy", -9.0)])
+def test_a_probability_out_of_range_or_a_negative_entropy_is_refused_on_save(tmp_path, key, value):
+    td = _with_signals(**{key: value})
+    with pytest.raises(ValueError, match=rf"key '{key}': value {value:g} out of range in episode 1; expected an? "
+                                         rf"(probability in \[0, 1\]|entropy \(nats\) >= 0)"):
+        save_dataset(td, tmp_path / "ds", {"tasks": ["a"]})
+    assert not (tmp_path / "ds").exists()
+    # the bounds themselves are valid values
+    save_dataset(_with_signals(chosen_token_probs=1.0, token_entropy=0.0), tmp_path / "ok", {"tasks": ["a"]})
+
+
+def _set_csv_cell(path: Path, column: str, row: int, value: str) -> None:
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[row + 1].split(",")
+    cells[header.index(column)] = value
+    lines[row + 1] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize("column, value, key", [("action/token_3_prob", "7.5", "chosen_token_probs"),
+                                                ("action/token_0_entropy", "-9", "token_entropy")])
+def test_a_probability_out_of_range_or_a_negative_entropy_is_refused_on_import(tmp_path, column, value, key):
+    written = write_openvla_fixture(tmp_path / "src", tasks=1, episodes_per_task=3, top_k=None)
+    bad = tmp_path / "src" / f"{written[1].name}.csv"
+    _set_csv_cell(bad, column, 1, value)
+    with pytest.raises(RolloutImportError, match=rf"key '{key}': value {float(value):g} out of range in episode 1"):
+        import_openvla(tmp_path / "src", tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    summary = import_openvla(tmp_path / "src", tmp_path / "out", on_error="skip")
+    assert [Path(s["file"]).name for s in summary.skipped] == [bad.name]
+    td, _ = load_dataset(tmp_path / "out")
+    assert float(td["chosen_token_probs"].max()) <= 1 and float(td["token_entropy"].min()) >= 0

@@ -14,6 +14,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_tdqc.data.importers.safe_pickle import UnsafePickleError, safe_load
+from torchrl_tdqc.data.trajectories import check_signal_ranges
 from torchrl_tdqc.data.writer import StreamingDatasetWriter
 
 __all__ = [
@@ -25,6 +26,9 @@ __all__ = [
     "as_tensor",
     "natural_sorted",
     "load_record",
+    "require",
+    "check_max_bytes",
+    "feature_key_hint",
     "write_dataset",
     "FEATURE_POOLING",
 ]
@@ -96,10 +100,11 @@ def natural_sorted(paths: Iterable[Path]) -> list[Path]:
     return sorted(paths, key=key)
 
 
-def load_record(path: Path) -> dict[str, Any]:
-    """A pickled dict read with :func:`~torchrl_tdqc.data.importers.safe_load`; errors name the file."""
+def load_record(path: Path, *, max_bytes: int | None = None) -> dict[str, Any]:
+    """A pickled dict read with :func:`~torchrl_tdqc.data.importers.safe_load` (``max_bytes``: its
+    cap on one object's declared size); errors name the file."""
     try:
-        record = safe_load(path)
+        record = safe_load(path, max_bytes=max_bytes)
     except UnsafePickleError as err:
         raise RolloutImportError(path, str(err)) from None
     except ValueError as err:
@@ -109,10 +114,26 @@ def load_record(path: Path) -> dict[str, Any]:
     return record
 
 
-def require(record: dict[str, Any], keys: Sequence[str], path: Path) -> None:
+def check_max_bytes(max_bytes: Any, owner: str) -> int | None:
+    """``max_bytes`` if it is ``None`` or a non-negative int, else a ``ValueError`` naming ``owner``."""
+    if max_bytes is not None and (isinstance(max_bytes, bool) or not isinstance(max_bytes, int) or max_bytes < 0):
+        raise ValueError(f"{owner}: max_bytes={max_bytes!r}; expected a non-negative number of bytes or None")
+    return max_bytes
+
+
+def require(record: dict[str, Any], keys: Sequence[str], path: Path, *, hints: dict[str, str] | None = None) -> None:
+    """Refuses a record without every key of ``keys``; ``hints[key]`` says which option fixes a missing one."""
     missing = [k for k in keys if k not in record]
     if missing:
-        raise RolloutImportError(path, f"missing key(s) {missing}; found {sorted(record)}")
+        fixes = [hints[k] for k in missing if hints and k in hints]
+        raise RolloutImportError(path, f"missing key(s) {missing}; found {sorted(record)}"
+                                       + "".join(f"; {fix}" for fix in fixes))
+
+
+def feature_key_hint(key: str, *, option: bool = True) -> dict[str, str]:
+    """The hint for a missing hidden-state entry: the options that name another one or none."""
+    name = "pass feature_key=<the entry that holds the hidden states>, or " if option else "pass "
+    return {key: f"{name}features=none to import without features"}
 
 
 def as_tensor(value: Any, what: str, path: Path, *, dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -253,7 +274,8 @@ def write_dataset(
 ) -> ImportSummary:
     """Reads ``sources`` one at a time with ``read`` and streams them into a dataset at ``out``.
 
-    Memory holds one episode at a time. Task ids are given in order of first appearance.
+    Memory holds one episode at a time. Task ids are given in order of first appearance. A
+    token probability outside [0, 1] or an entropy below 0 is a bad episode, as NaN is.
     With ``on_error="raise"`` the first unreadable episode stops the import (``out`` is left
     as it was); with ``"skip"`` it is skipped and listed in the metadata and the summary.
     """
@@ -274,6 +296,8 @@ def write_dataset(
                 length = next(iter(episode.steps.values())).shape[0]
                 try:
                     td = TensorDict(episode.steps, [length])
+                    # before append: an appended episode is in the file, even if it is then skipped
+                    check_signal_ranges(td, writer.num_episodes)
                     writer.append(td, label=float(episode.success), task_id=task_id)
                 except (ValueError, RuntimeError) as err:
                     raise RolloutImportError(describe(source), str(err)) from None

@@ -13,6 +13,10 @@ One episode is a pair of files in one folder (an ``.mp4`` beside them is ignored
 
 The pickles are read with :func:`~torchrl_tdqc.data.importers.safe_load`. The file name, the
 CSV and the pickle must agree (task, episode, outcome, number of steps).
+
+A folder of CSVs without any pickle (the layout SAFE publishes) imports too: task, episode and
+outcome come from the file name, the action and token signals from the CSV, and there are no
+features (only black-box methods apply); the task names are ``"task {t}"``.
 """
 from __future__ import annotations
 
@@ -25,6 +29,7 @@ from typing import Literal
 import torch
 
 from torchrl_tdqc.data.importers._common import (
+    FEATURE_POOLING,
     ImportedEpisode,
     ImportSummary,
     RolloutImportError,
@@ -32,6 +37,8 @@ from torchrl_tdqc.data.importers._common import (
     as_int,
     as_tensor,
     check_length,
+    check_max_bytes,
+    feature_key_hint,
     load_record,
     natural_sorted,
     pool_features,
@@ -93,15 +100,20 @@ def read_openvla_episode(
     features: Literal["mean", "flat", "none"] = "mean",
     top_k_kind: Literal["auto", "probs", "logits"] = "auto",
     top_k_logits: Literal["refuse", "renormalise"] = "refuse",
+    csv_only: bool = False,
+    max_bytes: int | None = None,
 ) -> ImportedEpisode:
     """One episode from its CSV and pickle; every disagreement is a :class:`RolloutImportError`.
+
+    With ``csv_only`` (a folder without pickles) ``pkl_path`` is ``None`` and the episode is
+    its CSV and its file name alone (no ``"features"``, no top-k entries).
 
     Returns an :class:`ImportedEpisode` whose steps hold ``"action"`` ``[T, 7]``,
     ``"chosen_token_probs"`` / ``"token_entropy"`` ``[T, 7]`` (from the CSV),
     ``"token_probs"`` ``[T, 7, 10]`` (with top-10 entries) and ``"features"`` (hidden states
     pooled as ``features`` says: ``[T, 4096]`` for ``"mean"``, ``[T, 28672]`` for ``"flat"``).
     """
-    if csv_path is None or pkl_path is None:
+    if csv_path is None or (pkl_path is None and not csv_only):
         have, lacking = (pkl_path, ".csv") if csv_path is None else (csv_path, ".pkl")
         raise RolloutImportError(have, f"mismatched pair: no {have.stem}{lacking} beside it")
     match = EPISODE_NAME.match(csv_path.stem)
@@ -112,11 +124,18 @@ def read_openvla_episode(
         raise RolloutImportError(csv_path, f"succ{name_success} in the name; expected succ0 or succ1")
     steps = _read_csv(csv_path)
     length = steps["action"].shape[0]
+    if pkl_path is None:
+        return ImportedEpisode(steps=steps, success=bool(name_success), task=("openvla", name_task),
+                               task_name=f"task {name_task}",
+                               source={"file": csv_path.name, "source_episode": name_episode})
 
-    record = load_record(pkl_path)
+    record = load_record(pkl_path, max_bytes=max_bytes)
     if "eposide_idx" in record and "episode_idx" not in record:
         record["episode_idx"] = record.pop("eposide_idx")  # the published files' spelling
-    require(record, ["hidden_states", "task_id", "task_description", "episode_idx", "episode_success"], pkl_path)
+    needed = ["task_id", "task_description", "episode_idx", "episode_success"]
+    if features != "none":  # without features the hidden states are not needed
+        needed.insert(0, "hidden_states")
+    require(record, needed, pkl_path, hints=feature_key_hint("hidden_states", option=False))
     success = as_flag(record["episode_success"], "episode_success", pkl_path)
     for what, stored, named in (("episode_success", int(success), name_success),
                                 ("task_id", as_int(record["task_id"], "task_id", pkl_path), name_task),
@@ -124,13 +143,14 @@ def read_openvla_episode(
         if stored != named:
             raise RolloutImportError(pkl_path, f"{what}={stored} contradicts the file name {csv_path.name}")
 
-    hidden = as_tensor(record["hidden_states"], "hidden_states", pkl_path)
-    if hidden.dim() < 2:
-        raise RolloutImportError(pkl_path, f"hidden_states has shape {tuple(hidden.shape)}; expected [T, tokens, F]")
-    check_length("hidden_states", hidden, length, pkl_path)
-    pooled = pool_features(hidden, features)
-    if pooled is not None:
-        steps["features"] = pooled
+    if "hidden_states" in record:
+        hidden = as_tensor(record["hidden_states"], "hidden_states", pkl_path)
+        if hidden.dim() < 2:
+            raise RolloutImportError(pkl_path, f"hidden_states has shape {tuple(hidden.shape)}; expected [T, tokens, F]")
+        check_length("hidden_states", hidden, length, pkl_path)
+        pooled = pool_features(hidden, features)
+        if pooled is not None:
+            steps["features"] = pooled
 
     probs = None
     if "probs" in record:
@@ -169,12 +189,14 @@ def import_openvla(
     top_k_kind: Literal["auto", "probs", "logits"] = "auto",
     top_k_logits: Literal["refuse", "renormalise"] = "refuse",
     on_error: Literal["raise", "skip"] = "raise",
+    max_bytes: int | None = None,
     progress: bool = False,
 ) -> ImportSummary:
     """Imports a folder of OpenVLA episodes into a dataset at ``out``, one episode at a time.
 
     Args:
-        src: the folder of ``task{t}--ep{e}--succ{0|1}.csv`` / ``.pkl`` pairs.
+        src: the folder of ``task{t}--ep{e}--succ{0|1}.csv`` / ``.pkl`` pairs, or of such CSVs
+            alone (no features then: ``features`` does not apply).
         out: the dataset folder to write (replaced atomically if it is a dataset already).
 
     Keyword Args:
@@ -185,12 +207,17 @@ def import_openvla(
         top_k_logits: logits without a top-1 probability: ``"refuse"`` or ``"renormalise"``.
         on_error: ``"raise"`` (the first bad episode stops the import, ``out`` untouched) or
             ``"skip"`` (bad episodes are left out and listed in the metadata).
+        max_bytes: the most bytes one object of a pickle may declare (each file's own size
+            bounds it in any case; see :func:`~torchrl_tdqc.data.importers.safe_load`).
         progress: a tqdm bar.
 
     Returns:
         an :class:`~torchrl_tdqc.data.importers.ImportSummary`.
     """
     src = Path(src)
+    if features not in FEATURE_POOLING:
+        raise ValueError(f"import_openvla: features={features!r}; expected one of {FEATURE_POOLING}")
+    check_max_bytes(max_bytes, "import_openvla")
     if not src.is_dir():
         raise FileNotFoundError(f"import_openvla: src={str(src)!r} is not a folder")
     csvs = {p.stem: p for p in src.glob("*.csv")}
@@ -200,14 +227,19 @@ def import_openvla(
                          ".pkl pairs")
     stems = natural_sorted(Path(s) for s in set(csvs) | set(pkls))
     pairs = [(csvs.get(s.name), pkls.get(s.name)) for s in stems]
+    # no pickle at all is SAFE's published layout; some pickles missing is a broken folder
+    csv_only = not pkls
     return write_dataset(
         pairs,
-        lambda pair: read_openvla_episode(*pair, features=features, top_k_kind=top_k_kind, top_k_logits=top_k_logits),
+        lambda pair: read_openvla_episode(*pair, features=features, top_k_kind=top_k_kind, top_k_logits=top_k_logits,
+                                          csv_only=csv_only, max_bytes=max_bytes),
         out,
         describe=lambda pair: pair[0] or pair[1],
         on_error=on_error,
         progress=progress,
         desc="import openvla",
         metadata={"kind": "imported", "format": "openvla", "source": str(src.resolve()),
-                  "features": {"pooling": features, "from": "hidden_states"}},
+                  "layout": "csv-only" if csv_only else "csv+pkl",
+                  "features": ({"pooling": "none", "from": None} if csv_only else
+                               {"pooling": features, "from": "hidden_states"})},
     )
