@@ -426,3 +426,47 @@ def test_monitor_running_max_in_rollout():
     for row in stop:
         if row.any():
             assert row[row.argmax():].all()
+
+
+# The monitor's recurrent inputs: a missing primer or InitTracker is named, never papered over.
+def _recurrent_predictors():
+    from torchrl_tdqc.modules import RecurrentSuccessPredictor
+
+    torch.manual_seed(5)
+    return {
+        "GRUModule": make_gru_predictor(),
+        "gru": RecurrentSuccessPredictor("observation", (3,), hidden_size=8),
+        "lstm": RecurrentSuccessPredictor("observation", (3,), hidden_size=8, rnn="lstm"),
+    }
+
+
+@pytest.mark.parametrize("kind", ["GRUModule", "gru", "lstm"])
+def test_monitor_without_the_primer_names_it(kind):
+    monitor = EarlyStoppingMonitor(predictor=_recurrent_predictors()[kind], band=0.5)
+    env = make_env(None)  # InitTracker and StepCounter, but not monitor.make_tensordict_primer()
+    env.set_seed(0)
+    # Step 0 (is_init) starts from zero either way; step 1 would silently restart the state.
+    with torch.no_grad(), pytest.raises(KeyError, match=r"primer.*make_tensordict_primer"):
+        env.rollout(5, TensorDictSequential(monitor, make_actor()), break_when_any_done=False)
+    with torch.no_grad():  # with the primer the same rollout runs
+        assert rollout(monitor, make_actor(), steps=5)["stop"].shape == (5, 1)
+
+
+@pytest.mark.parametrize("kind", ["GRUModule", "gru", "lstm"])
+def test_monitor_without_init_tracker_names_it(kind):
+    monitor = EarlyStoppingMonitor(predictor=_recurrent_predictors()[kind], band=0.5)
+    env = TransformedEnv(GymEnv("Pendulum-v1"), Compose(StepCounter(max_steps=12), monitor.make_tensordict_primer()))
+    with torch.no_grad(), pytest.raises(KeyError, match=r"'is_init'.*InitTracker"):
+        env.rollout(3, TensorDictSequential(monitor, make_actor()), break_when_any_done=False)
+
+
+def test_monitor_checks_recurrent_inputs_in_step_mode_only():
+    from tensordict import TensorDict
+
+    monitor = EarlyStoppingMonitor(predictor=_recurrent_predictors()["gru"], band=0.5)
+    is_init = torch.zeros(2, 4, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    episodes = TensorDict({"observation": torch.randn(2, 4, 3), "is_init": is_init,
+                           "step_count": torch.arange(4).expand(2, 4).unsqueeze(-1)}, [2, 4])
+    with torch.no_grad(), set_recurrent_mode(True):  # whole episodes: no state to carry in
+        assert monitor(episodes)["stop"].shape == (2, 4, 1)

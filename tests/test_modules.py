@@ -176,7 +176,8 @@ def test_hidden_state_resets_at_is_init_within_a_row():
         together = net(joined.select(*net.in_keys, strict=False))["state_value"].squeeze(-1)[0]
     torch.testing.assert_close(together, torch.cat([separate[0, :4], separate[1, :3]]), atol=1e-6, rtol=0)
     # outside recurrent mode each step is scored from a zero state: different from the history-aware output
-    single = net(padded.select(*net.in_keys, strict=False))["state_value"].squeeze(-1)
+    with pytest.warns(UserWarning, match="outside recurrent mode"):
+        single = net(padded.select(*net.in_keys, strict=False))["state_value"].squeeze(-1)
     assert not torch.allclose(single[0, 1:4], separate[0, 1:4], atol=1e-4)
 
 
@@ -310,3 +311,18 @@ def test_bad_inputs_raise_clear_errors():
         StaticSuccessScorer(kind="avg_prob").fit(TensorDict({}, [3]))
     with pytest.raises(ValueError, match="'mask'"):
         StaticSuccessScorer(kind="avg_prob").fit(TensorDict({"chosen_token_probs": torch.rand(2, 3, 4)}, [2, 3]))
+
+
+@pytest.mark.parametrize("rnn", ["gru", "lstm"])
+def test_wrong_input_shape_is_named_by_the_predictor(rnn):
+    net = RecurrentSuccessPredictor("token_probs", (4, 10), hidden_size=8, rnn=rnn)
+    step = TensorDict({"token_probs": torch.rand(3, 4, 9), "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3])
+    # not torch's "mat1 and mat2 shapes cannot be multiplied" from inside the projection
+    with pytest.raises(ValueError, match=r"input_shape=\(4, 10\).*\(3, 4, 9\).*\[\.\.\., 4, 10\]"):
+        net(step)
+    with pytest.raises(ValueError, match=r"input_shape=\(4, 10\)"), set_recurrent_mode(True):
+        net(step.unsqueeze(0))
+    if rnn == "gru":
+        with pytest.raises(ValueError, match=r"input_shape=\(4, 10\)"):
+            net.step(torch.rand(3, 40), None, torch.ones(3, 1, dtype=torch.bool))
+    assert net(step.set("token_probs", torch.rand(3, 4, 10)))["state_value"].shape == (3, 1)

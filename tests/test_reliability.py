@@ -514,3 +514,86 @@ def test_ctrl_c_stops_collection_within_seconds_leaving_whole_shards(tmp_path):
     assert shards and all(load_tensors(s) is not None for s in shards)  # every shard on disk is whole
     assert len(shards) < 100 and partial.is_dir()  # stopped part-way: the dataset was not finalised
     assert not [d for d in (home / "datasets").iterdir() if not d.name.endswith(".partial")]
+
+
+# ------------------------------------------------------------- issue 41: the online monitor's inputs
+def _monitor(band=0.5):
+    from torchrl_tdqc.conformal import EarlyStoppingMonitor
+    from torchrl_tdqc.modules import RecurrentSuccessPredictor
+
+    torch.manual_seed(0)
+    return EarlyStoppingMonitor(predictor=RecurrentSuccessPredictor("obs", (3,), hidden_size=8), band=band)
+
+
+def _monitor_step(step_count):
+    from tensordict import TensorDict
+
+    step_count = torch.as_tensor(step_count).reshape(2, 1)
+    return TensorDict({"obs": torch.zeros(2, 3), "step_count": step_count,
+                       "is_init": torch.ones(2, 1, dtype=torch.bool)}, [2])
+
+
+@pytest.mark.parametrize("threshold", [float("nan"), torch.tensor(float("nan"))])
+def test_a_nan_threshold_is_refused_not_read_as_no_alarm(threshold):
+    import numpy as np
+
+    from torchrl_tdqc.conformal import evaluate_band
+    from torchrl_tdqc.metrics import first_alarm
+
+    score, mask = np.ones((2, 3)), np.ones((2, 3), dtype=bool)
+    with pytest.raises(ValueError, match="threshold is NaN"):
+        first_alarm(score, mask, threshold)
+    with pytest.raises(ValueError, match="threshold is NaN"):
+        evaluate_band(threshold, score, mask, np.array([0, 1]))
+    with pytest.raises(ValueError, match="NaN"):
+        _monitor(band=threshold)
+
+
+@pytest.mark.parametrize("band", [[[0.5] * 3] * 2, torch.full((1, 4), 0.5)])
+def test_the_monitor_refuses_a_2d_band_naming_the_expected_shape(band):
+    with pytest.raises(ValueError, match=r"scalar threshold or a \[T\] band.*got shape \(\d, \d\)"):
+        _monitor(band=band)
+    assert _monitor(band=torch.as_tensor(band).reshape(-1))  # the [T] band it meant is accepted
+
+
+@pytest.mark.parametrize("step_count, error, match", [
+    ([-1, 2], ValueError, r"'step_count' must be >= 0.*got -1"),
+    ([1.0, 2.5], TypeError, r"'step_count' must hold integer.*float32"),
+    ([True, False], TypeError, r"'step_count' must hold integer.*bool"),
+])
+def test_the_monitor_refuses_a_negative_or_float_step_count(step_count, error, match):
+    monitor = _monitor(band=torch.tensor([0.1, 0.2, 0.3]))
+    with pytest.raises(error, match=match), torch.no_grad():
+        monitor(_monitor_step(step_count))
+    with torch.no_grad():  # past the band's end, its last value: that clamp is documented and kept
+        assert monitor(_monitor_step([0, 7]))["band"].squeeze(-1).tolist() == pytest.approx([0.1, 0.3])
+
+
+def test_a_b_t_call_outside_recurrent_mode_warns_and_differs_from_predict_padded():
+    import warnings
+
+    from tensordict import TensorDict
+    from torchrl.modules import set_recurrent_mode
+
+    from torchrl_tdqc.modules import RecurrentSuccessPredictor
+    from torchrl_tdqc.training import predict_padded
+
+    torch.manual_seed(0)
+    net = RecurrentSuccessPredictor("obs", (3,), hidden_size=8)
+    is_init = torch.zeros(2, 6, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    episodes = TensorDict({"obs": torch.randn(2, 6, 3), "is_init": is_init,
+                           "mask": torch.ones(2, 6, dtype=torch.bool)}, [2, 6])
+    with torch.no_grad(), pytest.warns(UserWarning, match=r"\[2, 6\] call outside recurrent mode.*set_recurrent_mode"):
+        single = net(episodes.select("obs", "is_init"))["state_value"].squeeze(-1)
+    with torch.no_grad():
+        whole = predict_padded(net, episodes)
+    assert not torch.allclose(single, torch.as_tensor(whole, dtype=single.dtype), atol=1e-4)
+    # no warning where a [B, T] call is right: in recurrent mode, or a step of a 2-D batched env
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with torch.no_grad(), set_recurrent_mode(True):
+            net(episodes.select("obs", "is_init"))
+        state = torch.zeros(2, 6, 1, 8)
+        with torch.no_grad():
+            net(episodes.select("obs", "is_init").set("recurrent_state", state))

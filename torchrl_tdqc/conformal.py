@@ -585,8 +585,13 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         if isinstance(band, FunctionalConformalBand):
             band._require_fit("EarlyStoppingMonitor")
             band = band.band()
-        values = torch.as_tensor(np.asarray(to_numpy("band", band), dtype=np.float64))
-        values = values.to(torch.get_default_dtype()).reshape(-1)
+        array = np.asarray(to_numpy("band", band), dtype=np.float64)
+        if array.ndim > 1:
+            # a [B, T] array of curves is not a band; flattening it would index the wrong steps
+            raise ValueError(
+                f"{where}band: expected a scalar threshold or a [T] band of delta_t, got shape {tuple(array.shape)}"
+            )
+        values = torch.as_tensor(array).to(torch.get_default_dtype()).reshape(-1)
         if values.numel() == 0 or torch.isnan(values).any():
             raise ValueError(f"{where}band: expected a non-empty band without NaN, got {tuple(values.shape)}")
         self.predictor = predictor
@@ -623,6 +628,7 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         if self.running_max:
             self.out_keys += [keys.running_max, ("next", keys.running_max)]
         self._fast = self._lean_step_keys()
+        self._recurrent = _recurrent_inputs(predictor)
 
     def _lean_step_keys(self) -> tuple | None:
         """The keys of the plain-tensor step of a GRU RecurrentSuccessPredictor, else ``None``."""
@@ -673,6 +679,18 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
             raise KeyError(
                 f"EarlyStoppingMonitor: {keys.step_count!r} is missing; add torchrl.envs.StepCounter to the env"
             )
+        if step.dtype.is_floating_point or step.dtype == torch.bool or step.is_complex():
+            raise TypeError(
+                f"EarlyStoppingMonitor: {keys.step_count!r} must hold integer step counts (StepCounter writes "
+                f"int64), got dtype {step.dtype}"
+            )
+        if bool((step < 0).any()):
+            raise ValueError(
+                f"EarlyStoppingMonitor: {keys.step_count!r} must be >= 0 (the step within the episode), "
+                f"got {int(step.min())}"
+            )
+        if self._recurrent:
+            self._check_recurrent_inputs(tensordict)
         if self.signals is not None:
             tensordict = self.signals(tensordict)
         if self._fast is not None and not self._fast[-1].recurrent_mode:
@@ -699,6 +717,31 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
             failure = self._running_max(tensordict, failure)
         tensordict.set(keys.stop, failure > band)
         return tensordict
+
+    def _check_recurrent_inputs(self, tensordict: TensorDictBase) -> None:
+        """A step of a recurrent predictor needs ``is_init`` and, past an episode's first step, its state.
+
+        Without the primer, TorchRL drops the state between steps and the predictor restarts from
+        zero at every step: plausible numbers that drift from the whole-episode pass, so this is
+        an error rather than a fallback (the monitor cannot add a transform to an env it does not own).
+        """
+        for rnn, state_keys, init_key in self._recurrent:
+            if rnn.recurrent_mode:
+                continue  # whole [B, T] episodes: the state starts from zero by design
+            is_init = tensordict.get(init_key, None)
+            if is_init is None:
+                raise KeyError(
+                    f"EarlyStoppingMonitor: the recurrent predictor reads {init_key!r} (where an episode starts), "
+                    "which is missing; add torchrl.envs.InitTracker() to the env"
+                )
+            missing = [key for key in state_keys if tensordict.get(key, None) is None]
+            if missing and not bool(is_init.all()):
+                raise KeyError(
+                    f"EarlyStoppingMonitor: the recurrent state {missing} is missing at a step that is not an "
+                    "episode's first (is_init is False), so the predictor would restart from zero at every "
+                    "step; the env lacks the predictor's primer: add env.append_transform("
+                    "monitor.make_tensordict_primer()) (TorchRL's get_primers_from_module)"
+                )
 
     def _lean_step(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The GRU predictor's step on plain tensors; writes its logits, value and next state."""
@@ -738,3 +781,15 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         tensordict.set(keys.running_max, current)
         tensordict.set(("next", keys.running_max), current)
         return current
+
+
+def _recurrent_inputs(predictor: TensorDictModuleBase) -> tuple:
+    """``(module, state keys, is_init key)`` of each TorchRL GRU/LSTM module inside ``predictor``."""
+    from torchrl.modules import GRUModule, LSTMModule
+
+    found = []
+    for module in predictor.modules():
+        if isinstance(module, (GRUModule, LSTMModule)):
+            # in_keys: [input, *state keys, is_init]
+            found.append((module, tuple(module.in_keys[1:-1]), module.in_keys[-1]))
+    return tuple(found)

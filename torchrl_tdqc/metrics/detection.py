@@ -52,6 +52,8 @@ def first_alarm(failure_score: ArrayLike, mask: ArrayLike, threshold: ArrayLike 
 def _band_values(threshold: ArrayLike | float, length: int, where: str) -> np.ndarray:
     band = np.asarray(to_numpy("threshold", threshold), dtype=np.float64)
     if band.ndim == 0:
+        if np.isnan(band):  # score > NaN is False: a NaN threshold would mean "never alarm"
+            raise ValueError(f"{where}threshold is NaN; expected a number (or a [T] band)")
         return np.full(length, float(band))
     if band.ndim != 1 or band.shape[0] == 0:
         raise ValueError(f"{where}threshold: expected a scalar or a non-empty [T] band, got shape {tuple(band.shape)}")

@@ -1,10 +1,12 @@
 """Recurrent success predictor: input projection, TorchRL GRU/LSTM module, MLP head."""
 from __future__ import annotations
 
-from typing import Literal, Sequence
+import warnings
+from typing import Any, Literal, Sequence
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential, dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP, GRUModule, LSTMModule
@@ -27,7 +29,9 @@ class RecurrentSuccessPredictor(TensorDictSequential):
     - over ``[B, T]`` whole episodes inside ``torchrl.modules.set_recurrent_mode(True)``
       (training, packed evaluation); the hidden state starts from zero (or from the
       recurrent-state key at the first step, if present) and resets where ``"is_init"`` is
-      True. Outside recurrent mode a ``[B, T]`` batch is treated as ``B * T`` single steps;
+      True. Outside recurrent mode a ``[B, T]`` batch is treated as ``B * T`` single steps,
+      and a call on one that looks like whole episodes (its last dim named ``"time"``, or no
+      recurrent state in it) warns (``UserWarning``): its numbers differ from the episode pass;
     - step by step in ``env.rollout`` or a collector, with the recurrent state carried in
       ``("next", recurrent_state_key)``: add :meth:`make_tensordict_primer` and an
       ``InitTracker`` to the environment.
@@ -137,6 +141,34 @@ class RecurrentSuccessPredictor(TensorDictSequential):
         self.hidden_size = hidden_size
         self.recurrent_state_keys = state_keys
 
+    @dispatch(auto_batch_size=False)
+    def forward(
+        self, tensordict: TensorDictBase, tensordict_out: TensorDictBase | None = None, **kwargs: Any
+    ) -> TensorDictBase:
+        inputs = tensordict.get(self.in_key, None)
+        if inputs is not None:
+            self._check_input_shape(inputs.shape)
+        if tensordict.batch_dims >= 2 and not self.rnn_module.recurrent_mode:
+            names = tensordict.names if tensordict._has_names() else [None]
+            if names[-1] == "time" or any(tensordict.get(k, None) is None for k in self.recurrent_state_keys):
+                warnings.warn(
+                    f"RecurrentSuccessPredictor: a {list(tensordict.batch_size)} call outside recurrent mode runs "
+                    "every entry as a single step, not whole episodes; wrap it in "
+                    "torchrl.modules.set_recurrent_mode(True) for the episode pass (what predict_padded does)",
+                    UserWarning,
+                    stacklevel=2,
+                )
+        return super().forward(tensordict, tensordict_out, **kwargs)
+
+    def _check_input_shape(self, shape: torch.Size) -> None:
+        # Otherwise a wrong per-step shape surfaces as a matmul error deep in the projection.
+        ndims = len(self.input_shape)
+        if len(shape) < ndims or tuple(shape[len(shape) - ndims:]) != self.input_shape:
+            raise ValueError(
+                f"RecurrentSuccessPredictor({self.in_key!r}, input_shape={self.input_shape}): {self.in_key!r} "
+                f"has shape {tuple(shape)}; expected [..., {', '.join(map(str, self.input_shape))}]"
+            )
+
     @property
     def rnn_module(self) -> GRUModule | LSTMModule:
         return self.module[1]
@@ -169,6 +201,12 @@ class RecurrentSuccessPredictor(TensorDictSequential):
         if self.rnn_type != "gru":
             raise NotImplementedError("RecurrentSuccessPredictor.step: only the GRU predictor has a tensor step")
         embed_layers, gru, cell_weights, head_layers, value_head = self._step_plan
+        if inputs.shape[1:] != self.input_shape:
+            self._check_input_shape(inputs.shape)
+            raise ValueError(
+                f"RecurrentSuccessPredictor.step: inputs has shape {tuple(inputs.shape)}; expected "
+                f"[N, {', '.join(map(str, self.input_shape))}]"
+            )
         # Layers are called through .forward: one step is a handful of small matmuls, and
         # the per-call hook dispatch of nn.Module would cost about as much as the maths.
         # (Module hooks therefore do not run on this path.)
