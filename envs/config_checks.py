@@ -333,3 +333,34 @@ def check_synthetic_demo_config(cfg: Mapping[str, Any]) -> None:
         positive_int(f"model.{name}", cfg["model"][name])
     check_train_settings(cfg["train"])
     positive_int("threads", cfg["threads"])
+
+
+def check_watch_config(cfg: Mapping[str, Any]) -> None:
+    """Every setting of ``watch_episode.yaml`` that can be checked without data, a policy or a display."""
+    from torchrl_tdqc.methods import METHODS
+
+    method = cfg["method"]
+    if method not in METHODS or not METHODS[method].trained or not METHODS[method].has_brier:
+        raise ValueError(f"method={method!r}: expected a learned P(success) method such as RNN-TDQC or RNN-BCE")
+    for name in ("max_steps", "max_variations"):
+        positive_int(name, cfg[name])
+    if isinstance(cfg.get("variation"), bool) or not isinstance(cfg.get("variation"), int) or cfg["variation"] < 0:
+        _fail("variation", cfg.get("variation"), "an int >= 0")
+    if isinstance(cfg.get("variation_seed_offset"), bool) or not isinstance(cfg.get("variation_seed_offset", 0), int):
+        _fail("variation_seed_offset", cfg.get("variation_seed_offset"), "an int")
+    open_unit("alpha", cfg["alpha"])
+    split = cfg["split"]
+    if isinstance(split.get("seed"), bool) or not isinstance(split.get("seed"), int):
+        _fail("split.seed", split.get("seed"), "an int")
+    _check_split(split)
+    check_train_settings(cfg["train"])
+    for name in ("size", "frame_every", "fps"):
+        positive_int(f"render.{name}", cfg["render"][name])
+    if cfg["render"]["size"] < 16:
+        _fail("render.size", cfg["render"]["size"], "an int >= 16 (pixels)")
+    if not (cfg.get("mp4") or cfg.get("gif")):
+        raise ValueError("mp4=false and gif=false: nothing to write; keep at least one")
+    if cfg["dataset"].get("kind") == "metaworld":
+        _check_tasks("task", str(cfg["dataset"].get("suite")), [cfg["task"]])
+    _check_dataset(cfg["dataset"])
+    _check_logger(cfg.get("logger") or {})

@@ -1,0 +1,82 @@
+"""Rendered monitored episodes (envs.watch, trainers/watch_episode.py).
+
+The rendering tests need off-screen OpenGL (``libosmesa6``; conftest.py chooses it before MuJoCo's
+first import): without it they skip and say why.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict.nn import TensorDictSequential
+
+from envs.factory import make_env
+from envs.policy import TokenPolicy
+from envs.offscreen import rendering_available
+from envs.watch import draw_frames, play_episode, write_video
+from torchrl_tdqc.conformal import EarlyStoppingMonitor
+from torchrl_tdqc.modules import RecurrentSuccessPredictor
+from torchrl_tdqc.search import SamplingTokenPolicy
+
+RENDERING, WHY = rendering_available()
+needs_rendering = pytest.mark.skipif(not RENDERING, reason=f"no off-screen rendering: {WHY}")
+
+
+def make_monitor(seed=0):
+    torch.manual_seed(seed)
+    policy = TokenPolicy(num_tasks=10, hidden_sizes=(16,))
+    predictor = RecurrentSuccessPredictor("token_probs", (4, 10), hidden_size=8).eval()
+    # a band that the untrained predictor crosses part-way, so the alarm is drawn
+    return policy, EarlyStoppingMonitor(predictor=predictor, band=torch.linspace(0.2, 0.8, 6))
+
+
+def test_unrendered_episode_holds_the_monitor_values_of_the_rollout():
+    policy, monitor = make_monitor()
+    episode = play_episode(policy, monitor, "reach-v3", 3, max_steps=7, render=False)
+    # the same rollout, written out by hand
+    env = make_env("reach-v3", 3, max_steps=7)
+    env.append_transform(monitor.make_tensordict_primer())
+    with torch.no_grad():
+        rollout = env.rollout(7, TensorDictSequential(SamplingTokenPolicy(policy=policy), monitor))
+    np.testing.assert_allclose(episode.success_prob, rollout["state_value"].reshape(-1).numpy(), rtol=0, atol=0)
+    np.testing.assert_array_equal(episode.stop, rollout["stop"].reshape(-1).numpy())
+    assert episode.frames is None and len(episode.success_prob) == 7
+
+
+@needs_rendering
+def test_frames_count_size_and_plotted_probability_equal_the_monitor(tmp_path):
+    policy, monitor = make_monitor()
+    episodes = [play_episode(policy, monitor, "reach-v3", v, max_steps=steps, size=32, frame_every=3)
+                for v, steps in ((3, 8), (4, 5))]
+    for ep, steps in zip(episodes, (8, 5)):
+        assert ep.frames.shape == (len(range(0, steps, 3)), 32, 32, 3) and ep.frames.dtype == np.uint8
+        assert ep.frame_steps.tolist() == list(range(0, steps, 3))
+        assert ep.frames.std() > 0  # a scene, not a blank buffer
+    video = draw_frames(episodes, title="test")
+    # every rendered step of either episode, and each one's last step
+    assert video.steps.tolist() == [0, 3, 4, 6, 7]
+    assert video.frames.shape[0] == 5 and video.frames.shape[3] == 3
+    assert video.frames.shape[1] % 16 == 0 and video.frames.shape[2] % 16 == 0
+    for plotted, ep in zip(video.plotted, episodes):
+        np.testing.assert_array_equal(plotted, ep.success_prob)  # what the curve holds is the monitor's reading
+    assert not np.array_equal(video.frames[0], video.frames[-1])
+    written = write_video(video, tmp_path / "watch", fps=5)
+    assert [p.name for p in written] == ["watch.mp4", "watch.gif"]
+    import imageio.v3 as iio
+
+    gif = iio.imread(tmp_path / "watch.gif", index=None)
+    assert gif.shape[:3] == video.frames.shape[:3]
+    assert iio.improps(tmp_path / "watch.mp4", plugin="FFMPEG").shape[1:3] == video.frames.shape[1:3]
+    assert not list(tmp_path.glob("*.partial*"))
+
+
+def test_bad_settings_are_refused_before_any_work():
+    policy, monitor = make_monitor()
+    with pytest.raises(ValueError, match="size=8"):
+        play_episode(policy, monitor, "reach-v3", 3, max_steps=5, size=8)
+    with pytest.raises(ValueError, match="frame_every=0"):
+        play_episode(policy, monitor, "reach-v3", 3, max_steps=5, frame_every=0)
+    with pytest.raises(ValueError, match="fps=0"):
+        write_video(None, "unused", fps=0)
+    with pytest.raises(ValueError, match="rendered episodes"):
+        draw_frames([])
