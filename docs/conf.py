@@ -25,6 +25,12 @@ os.environ.setdefault("WANDB_MODE", "offline")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+# MuJoCo picks its OpenGL backend at its first import (torchrl_tdqc's import reaches it):
+# off-screen osmesa where installed, for the tutorial that renders episodes.
+from envs.offscreen import use_osmesa  # noqa: E402
+
+use_osmesa()
+
 import torchrl_tdqc  # noqa: E402
 # the docs' own Sphinx helpers sit beside this file; loaded by path (docs/ is not a package)
 _spec = importlib.util.spec_from_file_location("tdqc_sphinx", ROOT / "docs" / "tdqc_sphinx.py")

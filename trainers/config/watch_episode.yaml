@@ -38,7 +38,10 @@ train:
   epochs: 30
   patience: 5
   batch_episodes: 8
+  weight_decay: 0.01
+  target_update_interval: 10
   class_weights: null
+  grad_clip: 1.0
   model:
     rnn_hidden: 32
     safe_hidden: 32
