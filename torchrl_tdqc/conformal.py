@@ -679,21 +679,23 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
             raise KeyError(
                 f"EarlyStoppingMonitor: {keys.step_count!r} is missing; add torchrl.envs.StepCounter to the env"
             )
-        if step.dtype.is_floating_point or step.dtype == torch.bool or step.is_complex():
+        if step.dtype not in _STEP_DTYPES:
             raise TypeError(
                 f"EarlyStoppingMonitor: {keys.step_count!r} must hold integer step counts (StepCounter writes "
                 f"int64), got dtype {step.dtype}"
             )
-        if bool((step < 0).any()):
+        # a clamp would otherwise read a negative count as step 0; one .item() is cheaper than .any()
+        if (step.item() < 0) if step.numel() == 1 else bool((step < 0).any()):
             raise ValueError(
                 f"EarlyStoppingMonitor: {keys.step_count!r} must be >= 0 (the step within the episode), "
                 f"got {int(step.min())}"
             )
-        if self._recurrent:
+        lean = self._fast is not None and not self._fast[-1].recurrent_mode
+        if self._recurrent and not lean:  # the lean step checks the entries it reads itself
             self._check_recurrent_inputs(tensordict)
         if self.signals is not None:
             tensordict = self.signals(tensordict)
-        if self._fast is not None and not self._fast[-1].recurrent_mode:
+        if lean:
             value = self._lean_step(tensordict)
         else:
             tensordict = self.predictor(tensordict)
@@ -749,8 +751,10 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         batch = tensordict.batch_size
         flat = len(batch) == 1  # the usual [B] step: no reshapes needed
         inputs = tensordict.get(in_key)
-        is_init = tensordict.get(init_key)
+        is_init = tensordict.get(init_key, None)
         hidden = tensordict.get(state_key, None)
+        if is_init is None or (hidden is None and not bool(is_init.all())):
+            self._check_recurrent_inputs(tensordict)  # raises, naming InitTracker or the primer
         if not flat:
             inputs = inputs.reshape(-1, *inputs.shape[inputs.dim() - ndims:])
             is_init = is_init.reshape(-1, 1)
@@ -781,6 +785,9 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         tensordict.set(keys.running_max, current)
         tensordict.set(("next", keys.running_max), current)
         return current
+
+
+_STEP_DTYPES = frozenset((torch.int64, torch.int32, torch.int16, torch.int8, torch.uint8))
 
 
 def _recurrent_inputs(predictor: TensorDictModuleBase) -> tuple:

@@ -245,9 +245,7 @@ class RecurrentSuccessPredictor(TensorDictSequential):
                     (f"weight_ih_l{k}", f"weight_hh_l{k}", f"bias_ih_l{k}", f"bias_hh_l{k}")
                     for k in range(gru.num_layers)
                 )
-            head_module = head.module
-            head_layers = tuple(head_module) if isinstance(head_module, nn.Sequential) else (head_module,)
-            plan = (tuple(embed.module), gru, cell_weights, head_layers, value_head)
+            plan = (_leaves(embed.module), gru, cell_weights, _leaves(head.module), value_head)
             self.__dict__["_step_plan_cache"] = plan
         return plan
 
@@ -258,3 +256,16 @@ class RecurrentSuccessPredictor(TensorDictSequential):
     def make_tensordict_primer(self):
         """The environment transform that creates the recurrent-state entries at reset."""
         return self.rnn_module.make_tensordict_primer()
+
+
+def _leaves(module: nn.Module) -> tuple[nn.Module, ...]:
+    """The layers of nested ``nn.Sequential`` containers (torchrl's ``MLP`` is one), in call order.
+
+    The plain-tensor step calls these through ``.forward``: a container's own forward would
+    call its children through ``nn.Module.__call__`` again, with its hook dispatch per layer.
+    A torchrl ``MLP`` is a plain chain of its layers unless it reshapes its output.
+    """
+    chain = type(module).forward is nn.Sequential.forward or (isinstance(module, MLP) and not module._reshape_out)
+    if isinstance(module, nn.Sequential) and chain:
+        return tuple(leaf for child in module for leaf in _leaves(child))
+    return (module,)
