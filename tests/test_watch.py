@@ -80,3 +80,26 @@ def test_bad_settings_are_refused_before_any_work():
         write_video(None, "unused", fps=0)
     with pytest.raises(ValueError, match="rendered episodes"):
         draw_frames([])
+
+
+@pytest.mark.parametrize("override, match", [
+    (["render.size=8"], r"render.size"),
+    (["render.frame_every=0"], r"render.frame_every"),
+    (["alpha=1.5"], r"alpha"),
+    (["method=max_prob"], r"method='max_prob'"),
+    (["task=no-such-task"], r"no-such-task"),
+    (["mp4=false", "gif=false"], r"nothing to write"),
+    (["train.epochs=0"], r"train.epochs"),
+])
+def test_watch_episode_checks_its_config_before_any_work(override, match):
+    from hydra import compose, initialize_config_dir
+
+    from envs.config_checks import check_watch_config
+    from trainer_scripts import TRAINERS
+
+    with initialize_config_dir(config_dir=str(TRAINERS / "config"), version_base=None):
+        for name in ("watch_episode", "watch_episode_ci"):
+            check_watch_config(compose(name, overrides=["run_dir=/tmp/unused"]))  # the shipped configs pass
+        bad = compose("watch_episode", overrides=["run_dir=/tmp/unused", *override])
+    with pytest.raises(ValueError, match=match):
+        check_watch_config(bad)
