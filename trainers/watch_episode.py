@@ -33,7 +33,6 @@ from envs.offscreen import rendering_available, use_osmesa
 use_osmesa()  # before MuJoCo's first import (torchrl's import makes it): off-screen rendering
 
 import hydra  # noqa: E402
-import numpy as np  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 import torch  # noqa: E402
 from torchrl.record.loggers import generate_exp_name  # noqa: E402
