@@ -597,3 +597,7 @@ def test_a_b_t_call_outside_recurrent_mode_warns_and_differs_from_predict_padded
         state = torch.zeros(2, 6, 1, 8)
         with torch.no_grad():
             net(episodes.select("obs", "is_init").set("recurrent_state", state))
+    rollout = episodes.select("obs", "is_init").set("recurrent_state", state)
+    rollout.names = [None, "time"]  # what env.rollout returns: whole episodes, even with a state in it
+    with torch.no_grad(), pytest.warns(UserWarning, match="outside recurrent mode"):
+        net(rollout)

@@ -149,8 +149,7 @@ class RecurrentSuccessPredictor(TensorDictSequential):
         if inputs is not None:
             self._check_input_shape(inputs.shape)
         if tensordict.batch_dims >= 2 and not self.rnn_module.recurrent_mode:
-            names = tensordict.names if tensordict._has_names() else [None]
-            if names[-1] == "time" or any(tensordict.get(k, None) is None for k in self.recurrent_state_keys):
+            if tensordict.names[-1] == "time" or any(tensordict.get(k, None) is None for k in self.recurrent_state_keys):
                 warnings.warn(
                     f"RecurrentSuccessPredictor: a {list(tensordict.batch_size)} call outside recurrent mode runs "
                     "every entry as a single step, not whole episodes; wrap it in "
