@@ -217,8 +217,8 @@ def draw_frames(episodes: Sequence[WatchedEpisode], *, title: str = "") -> Video
 def write_video(video: Video, stem: str | os.PathLike, *, fps: int = 10, mp4: bool = True, gif: bool = True) -> list[Path]:
     """``<stem>.mp4`` (H.264 through imageio-ffmpeg) and ``<stem>.gif``; returns the paths written.
 
-    Each file is written next to its final name and moved there whole, so an interrupted
-    run leaves no half-written video.
+    Each file is written next to its final name and moved there whole (a failed write removes
+    its partial file), so an interrupted run leaves no half-written video and keeps a previous one.
     """
     import imageio.v3 as iio
 
@@ -232,10 +232,14 @@ def write_video(video: Video, stem: str | os.PathLike, *, fps: int = 10, mp4: bo
             continue
         final = stem.with_suffix(suffix)
         partial = final.with_name(final.name + ".partial" + suffix)
-        if suffix == ".mp4":
-            iio.imwrite(partial, video.frames, plugin="FFMPEG", extension=".mp4", fps=fps, codec="libx264")
-        else:
-            iio.imwrite(partial, video.frames, plugin="pillow", extension=".gif", duration=int(1000 / fps), loop=0)
+        try:
+            if suffix == ".mp4":
+                iio.imwrite(partial, video.frames, plugin="FFMPEG", extension=".mp4", fps=fps, codec="libx264")
+            else:
+                iio.imwrite(partial, video.frames, plugin="pillow", extension=".gif", duration=int(1000 / fps), loop=0)
+        except BaseException:  # Ctrl-C or a full disk: no half-written file left behind
+            partial.unlink(missing_ok=True)
+            raise
         os.replace(partial, final)
         written.append(final)
     return written

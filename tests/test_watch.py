@@ -5,6 +5,8 @@ first import): without it they skip and say why.
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -103,3 +105,23 @@ def test_watch_episode_checks_its_config_before_any_work(override, match):
         bad = compose("watch_episode", overrides=["run_dir=/tmp/unused", *override])
     with pytest.raises(ValueError, match=match):
         check_watch_config(bad)
+
+
+def test_a_failed_write_keeps_the_previous_video_and_leaves_no_partial_file(tmp_path, monkeypatch):
+    import imageio.v3 as iio
+
+    from envs.watch import Video
+
+    video = Video(frames=np.zeros((2, 16, 16, 3), dtype=np.uint8), steps=np.arange(2))
+    write_video(video, tmp_path / "watch", fps=5, mp4=False)
+    before = (tmp_path / "watch.gif").read_bytes()
+
+    def full_disk(path, *args, **kwargs):
+        Path(path).write_bytes(b"half")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(iio, "imwrite", full_disk)
+    with pytest.raises(OSError, match="No space"):
+        write_video(video, tmp_path / "watch", fps=5, mp4=False)
+    assert (tmp_path / "watch.gif").read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["watch.gif"]
