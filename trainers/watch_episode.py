@@ -32,7 +32,6 @@ from envs.offscreen import rendering_available, use_osmesa
 
 use_osmesa()  # before MuJoCo's first import (torchrl's import makes it): off-screen rendering
 
-import hydra  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 import torch  # noqa: E402
 from torchrl.record.loggers import generate_exp_name  # noqa: E402
@@ -45,6 +44,7 @@ from envs.suites import suite_tasks  # noqa: E402
 from envs.watch import draw_frames, play_episode, write_video  # noqa: E402
 from torchrl_tdqc.conformal import EarlyStoppingMonitor, FunctionalConformalBand  # noqa: E402
 from torchrl_tdqc.data import split_by_task, to_padded_episodes  # noqa: E402
+from torchrl_tdqc.experiment.cli import hydra_cli  # noqa: E402
 from torchrl_tdqc.loggers import make_logger  # noqa: E402
 from torchrl_tdqc.methods import METHODS  # noqa: E402
 from torchrl_tdqc.training import predict_padded  # noqa: E402
@@ -77,7 +77,7 @@ def fit_band(predictor, split, alpha: float, seed: int) -> FunctionalConformalBa
     )
 
 
-@hydra.main(version_base=None, config_path="config", config_name="watch_episode")
+@hydra_cli(config_name="watch_episode")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(1)
     started = time.perf_counter()
