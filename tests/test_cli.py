@@ -100,10 +100,17 @@ def test_expected_errors_are_sorted_by_kind_not_by_message():
     assert is_expected_error(OSError(errno.ENOSPC, "No space left on device"))
     assert not is_expected_error(OSError(errno.EIO, "Input/output error"))
     assert not is_expected_error(RuntimeError("x")) and not is_expected_error(KeyError("x"))
-    try:
+    from hydra.errors import ConfigCompositionException
+
+    def raised(error, cause):
         try:
-            raise KeyError("epochz")
-        except KeyError as cause:
-            raise ValueError("Could not override 'train.epochz'") from cause
-    except ValueError as error:
-        assert error_message(error) == "Could not override 'train.epochz'\n'epochz'"
+            raise error from cause
+        except Exception as caught:  # noqa: BLE001
+            return caught
+
+    wrapped = raised(ConfigCompositionException("Could not override 'train.epochz'"), KeyError("epochz"))
+    assert error_message(wrapped) == "Could not override 'train.epochz'\n'epochz'"
+    # the project's own errors are whole: the OSError a full disk raised is not repeated under them
+    full = raised(OSError(errno.ENOSPC, "no space left on device writing /d (No space left on device)"),
+                  OSError(errno.ENOSPC, "No space left on device"))
+    assert error_message(full) == "[Errno 28] no space left on device writing /d (No space left on device)"

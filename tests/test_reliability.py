@@ -1131,7 +1131,8 @@ def test_a_trainer_on_a_full_disk_exits_non_zero_naming_the_path(tmp_path):
         left = [p.name for p in (home / "datasets").iterdir()]
     finally:
         subprocess.run(["umount", str(home)], timeout=30, check=False)
-    assert done.returncode == 1, done.stderr[-3000:]
+    assert done.returncode == 2, done.stderr[-3000:]  # an expected error: one message, no traceback
+    assert "Traceback" not in done.stderr
     assert f"no space left on device writing {home / 'datasets'}/synthetic-" in done.stderr
     assert left == []  # no temporary folder
 

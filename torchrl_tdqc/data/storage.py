@@ -55,6 +55,7 @@ __all__ = [
     "check_json",
     "check_name_fits",
     "disk_full_error",
+    "full_disk_named",
     "memmap_allocated",
     "MANIFEST_FILE",
     "StorageError",
@@ -343,6 +344,17 @@ def disk_full_error(path: str | os.PathLike, err: OSError) -> OSError:
                               "its temporary files were removed: free some space and run again")
 
 
+@contextlib.contextmanager
+def full_disk_named(path: str | os.PathLike) -> Iterator[None]:
+    """Re-raises an :class:`OSError` of a full disk (or quota, or file-size limit) as :func:`disk_full_error`."""
+    try:
+        yield
+    except OSError as err:
+        if err.errno in _FULL:
+            raise disk_full_error(path, err) from err
+        raise
+
+
 def _allocate(file: Path) -> None:
     """Reserves ``file``'s blocks, so that writing its memory map cannot meet a full disk (SIGBUS)."""
     fd = os.open(file, os.O_RDWR | os.O_CLOEXEC)
@@ -467,14 +479,11 @@ def atomic_dir(
         tmp = _tmp_name(path, "tmp")
         tmp.mkdir()
         try:
-            yield tmp
-            _step("written")
-            _check_replaceable(path, may_replace, what)
-            _put_in_place(tmp, path)
-        except OSError as err:
-            if err.errno in _FULL:
-                raise disk_full_error(path, err) from err
-            raise
+            with full_disk_named(path):
+                yield tmp
+                _step("written")
+                _check_replaceable(path, may_replace, what)
+                _put_in_place(tmp, path)
         finally:
             _remove(tmp)
     finally:
@@ -499,13 +508,10 @@ def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
         raise IsADirectoryError(f"{path} is a folder; expected a file path (nothing was written)")
     tmp = _tmp_name(path, "tmp")
     try:
-        yield tmp
-        _step("written")
-        os.replace(tmp, path)
-    except OSError as err:
-        if err.errno in _FULL:
-            raise disk_full_error(path, err) from err
-        raise
+        with full_disk_named(path):
+            yield tmp
+            _step("written")
+            os.replace(tmp, path)
     finally:
         _remove(tmp)
 

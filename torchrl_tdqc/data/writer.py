@@ -163,14 +163,13 @@ class StreamingDatasetWriter:
                 f"(key, its (shape, dtype), the first's): {diff}"
             )
         try:
-            for key, handle in self._files.items():
-                value = steps.get(key).contiguous()
-                handle.write(memoryview(value.reshape(-1).view(torch.uint8).numpy()))
-        except OSError as err:
+            with storage.full_disk_named(self.path):
+                for key, handle in self._files.items():
+                    value = steps.get(key).contiguous()
+                    handle.write(memoryview(value.reshape(-1).view(torch.uint8).numpy()))
+        except OSError:
             # rows of this episode are half written: the staging folder cannot be finished
             self.abort()
-            if err.errno in storage._FULL:
-                raise storage.disk_full_error(self.path, err) from err
             raise
         self.num_steps += steps.batch_size[0]
         self.num_episodes += 1
@@ -227,12 +226,8 @@ class StreamingDatasetWriter:
         text = storage.check_json(metadata, "StreamingDatasetWriter")
         try:
             for handle in self._files.values():
-                try:
+                with storage.full_disk_named(self.path):
                     handle.close()  # buffered rows reach the disk here: it may be full
-                except OSError as err:
-                    if err.errno in storage._FULL:
-                        raise storage.disk_full_error(self.path, err) from err
-                    raise
             # save_dataset's own atomic swap and manifest, under the lock held since the first
             # row; the rows are moved in, not copied
             with atomic_dir(self.path, may_replace=_is_dataset, what="dataset", locked=True) as tmp:

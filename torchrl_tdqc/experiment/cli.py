@@ -38,14 +38,14 @@ def is_expected_error(error: BaseException) -> bool:
 
 
 def error_message(error: BaseException) -> str:
-    """The message of ``error`` and of the errors it was raised from (hydra wraps omegaconf's)."""
-    parts, seen = [], set()
-    while error is not None and id(error) not in seen:
-        seen.add(id(error))
-        text = str(error).strip() or type(error).__name__
-        if text not in parts:
-            parts.append(text)
+    """The message of ``error``; for hydra's composition errors also of the omegaconf error they wrap
+    (which names the key). The project's own errors say everything in their first line."""
+    parts = [str(error).strip() or type(error).__name__]
+    while isinstance(error, HydraException) and error.__cause__ is not None:
         error = error.__cause__
+        text = str(error).strip()
+        if text and text not in parts:
+            parts.append(text)
     return "\n".join(parts)
 
 
