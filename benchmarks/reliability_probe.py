@@ -1275,6 +1275,16 @@ counts = Counter(cat for _, cat, _ in RESULTS)
 print()
 print(f"{len(RESULTS)} cases: " + ", ".join(f"{counts[c]} {c}" for c in
                                            ("clear", "right", "deep", "silent", "data loss", "code run")))
+# one row per family (the case name's prefix before ":"): the table docs/reliability.rst shows
+CATEGORIES = ("clear", "right", "deep", "silent", "data loss", "code run")
+families: dict[str, Counter] = {}
+for case_name, cat, _ in RESULTS:
+    families.setdefault(case_name.split(":", 1)[0], Counter())[cat] += 1
+print()
+print("| family | cases | " + " | ".join(CATEGORIES) + " |")
+print("|---|---|" + "---|" * len(CATEGORIES))
+for family, got in families.items():
+    print(f"| {family} | {sum(got.values())} | " + " | ".join(str(got[c]) for c in CATEGORIES) + " |")
 (TMP / "results.json").write_text(json.dumps(RESULTS, indent=1))
 print(f"details: {TMP / 'results.json'}")
 shutil.rmtree(TMP / "home", ignore_errors=True)
