@@ -712,8 +712,12 @@ def test_every_shipped_experiment_passes_the_known_key_check(tmp_path):
     from envs.config_checks import check_offline_calibrate_config
 
     for experiment in sorted(p.stem for p in (TRAINERS / "config" / "experiment").glob("*.yaml")):
-        for dataset_option in ("mt10", "mt10_graded", "synthetic"):
+        # ml45 names mt50's held-out tasks: it is an experiment of that suite only
+        options = ("mt50",) if experiment == "ml45" else ("mt10", "mt10_graded", "mt50", "synthetic")
+        for dataset_option in options:
             check_offline_calibrate_config(compose_cfg(tmp_path, f"experiment={experiment}", f"dataset={dataset_option}"))
+    with pytest.raises(ValueError, match=r"split.unseen_tasks: unknown task\(s\) \['bin-picking-v3'"):
+        check_offline_calibrate_config(compose_cfg(tmp_path, "experiment=ml45", "dataset=mt10"))
 
 
 def test_a_string_format_version_says_it_has_the_wrong_type(saved):
