@@ -190,6 +190,7 @@ _WHITE = "Learned Predictors (white box)"
 _BLACK = "Learned predictors (black box)"
 _ABLATION = "Ablations of RNN-TDQC (black box)"
 _WHITE_LEVEL = "White-box TD predictors, level learned online"
+_STATE = "Learned predictors (robot state, no policy internals)"
 
 
 def _static(name: str, display: str) -> MethodSpec:
@@ -223,6 +224,15 @@ def _black(name: str, display: str, group: str = _BLACK, **kwargs) -> MethodSpec
     return MethodSpec(
         name=name, display=display, family="learned", group=group, in_key="token_probs", predictor="gru", loss="tdqc",
         **kwargs,
+    )
+
+
+def _state(name: str, display: str, **kwargs) -> MethodSpec:
+    # RNN-TDQC's network on the robot's observed state (proprioception, object and goal positions)
+    # instead of the policy's tokens: what a monitor can read without any access to the policy
+    return MethodSpec(
+        name=name, display=display, family="learned", group=_STATE, in_key="observation", predictor="gru",
+        loss="tdqc", **kwargs,
     )
 
 
@@ -264,6 +274,10 @@ _ALL: tuple[MethodSpec, ...] = (
          estimator="td0", loss_function="l2", twin="SAFE-MLP-BCE", hparams_from="SAFE-MLP-TDQC",
          network_from="SAFE-MLP-TDQC", level_anchor=True, online_level_std=1.0),
     _black("RNN-BCE", "RNN-BCE", estimator="td1", loss_function="bce"),
+    # opt-in by name: the same pair on the observed state (the transfer study, experiment=state_inputs)
+    _state("RNN-BCE-state", "RNN-BCE on the robot state", estimator="td1", loss_function="bce"),
+    _state("RNN-TDQC-state", "RNN-TDQC on the robot state (Ours)", estimator="td0", loss_function="l2",
+           twin="RNN-BCE-state"),
     _black("RNN-TDQC", "RNN-TDQC (Ours)", estimator="td0", loss_function="l2", twin="RNN-BCE"),
     # RNN-TDQC's own network (its job seed and hyperparameters), each task's level set by what is known
     # of it: the seen tasks' training rates, the task-rate reference's guess for the others
