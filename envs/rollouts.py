@@ -189,7 +189,7 @@ def collect_episodes(
             # collector's steps/s in benchmarks/bench_collection.py), with the same data
             device="cpu",
         )
-        for batch in collector:
+        for batch in _batches(collector):
             batch = batch.reshape(streams, -1)
             for w in range(streams):
                 for piece in _episode_pieces(batch[w]):
@@ -222,6 +222,30 @@ def collect_episodes(
         if collector is not None:
             _shutdown(collector)
         cursor.close()
+
+
+def _batches(collector: MultiSyncCollector) -> Iterator[TensorDictBase]:
+    """The collector's batches; a failed worker ends them with torchrl's "At least one process failed".
+
+    On a failed worker torchrl terminates the others and closes them 0.1 s later; a worker that
+    has not exited by then (a busy machine) makes ``Process.close`` raise "Cannot close a process
+    while it is still running", which hides which worker failed and why. That error is turned back
+    into the failure it interrupted; :func:`_shutdown` then stops the straggler.
+    """
+    iterator = iter(collector)
+    while True:
+        try:
+            batch = next(iterator)
+        except StopIteration:
+            return
+        except ValueError as err:
+            if "Cannot close a process while it is still running" not in str(err):
+                raise
+            failed = [f"worker {i} (exit code {proc.exitcode})" for i, proc in enumerate(collector.procs)
+                      if not proc._closed and proc.exitcode not in (None, 0)]
+            raise RuntimeError(f"At least one process failed: {', '.join(failed) or 'a worker'}. "
+                               "Check for more infos in the log.") from err
+        yield batch
 
 
 def _shutdown(collector: MultiSyncCollector) -> None:

@@ -1063,13 +1063,23 @@ import os
 from envs.policy import TokenPolicy
 
 
+def _first_to_fail(marker):
+    try:
+        os.close(os.open(marker, os.O_CREAT | os.O_EXCL))
+        return True
+    except FileExistsError:
+        return False
+
+
 class FailingPolicy(TokenPolicy):
-    """Raises on its 40th call in a collection worker when FAIL_IN=worker."""
+    """Raises on its 40th call in a collection worker when FAIL_IN=worker (in one worker only with FAIL_ONCE)."""
 
     def forward(self, tensordict):
         self.calls = getattr(self, "calls", 0) + 1
         if self.calls == 40 and os.environ.get("FAIL_IN") == "worker":
-            raise RuntimeError("injected worker failure")
+            marker = os.environ.get("FAIL_ONCE")
+            if marker is None or _first_to_fail(marker):
+                raise RuntimeError("injected worker failure")
         return super().forward(tensordict)
 '''
 
@@ -1090,6 +1100,11 @@ if os.environ.get("FAIL_IN") == "main":  # the disk fills under the second shard
 
     rollouts.save_tensors = save_tensors
 
+if os.environ.get("SLOW_EXIT"):  # a busy machine: the surviving worker is still running when torchrl closes it
+    import multiprocessing.process
+
+    multiprocessing.process.BaseProcess.terminate = lambda self: None
+
 if __name__ == "__main__":
     # uncaught, as in a hydra script: the traceback keeps the failed loop's frames alive
     rollouts.collect_dataset(FailingPolicy(num_tasks=10), sys.argv[1], tasks=["reach-v3"], num_episodes=4,
@@ -1098,17 +1113,22 @@ if __name__ == "__main__":
 '''
 
 
-@pytest.mark.parametrize("fail_in,message", [
-    ("main", "OSError: [Errno 28] no space left on device writing"),
-    ("worker", "RuntimeError: At least one process failed"),
+@pytest.mark.parametrize("fail_in,message,slow_exit", [
+    ("main", "OSError: [Errno 28] no space left on device writing", False),
+    ("worker", "RuntimeError: At least one process failed: worker", False),
+    # torchrl closes the other workers 0.1 s after terminating them; one still running then raised
+    # "Cannot close a process while it is still running" instead, hiding the failed worker
+    ("worker", "RuntimeError: At least one process failed: worker", True),
 ])
-def test_a_failure_mid_collection_ends_the_collection_with_its_error(tmp_path, fail_in, message):
+def test_a_failure_mid_collection_ends_the_collection_with_its_error(tmp_path, fail_in, message, slow_exit):
     """Before, an error in the collecting process (a full disk under a shard) printed its
     message and never exited: the collector's workers kept polling and the process waited."""
     pytest.importorskip("metaworld")
     (tmp_path / "failing_policy.py").write_text(_FAILING_POLICY)
     (tmp_path / "collect.py").write_text(_COLLECT)
     env = dict(os.environ, FAIL_IN=fail_in, PYTHONPATH=str(ROOT), TORCHRL_TDQC_HOME=str(tmp_path / "home"))
+    if slow_exit:  # one worker fails, the other outlives torchrl's wait for it
+        env.update(SLOW_EXIT="1", FAIL_ONCE=str(tmp_path / "failed"))
     proc = subprocess.Popen([sys.executable, str(tmp_path / "collect.py"), str(tmp_path / "ds")], env=env, cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     try:
