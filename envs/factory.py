@@ -135,8 +135,8 @@ def task_env(task: str, *, terminate_on_success: bool = True, max_steps: int = M
     """``gymnasium.make("Meta-World/MT1", env_name=task, seed=0, ...)`` without MT1's 50 training goals.
 
     MetaWorld's ``MT1`` benchmark, which ``gymnasium.make`` builds first, draws its 50 training
-    variations by resetting a second copy of the env 52 times: about 0.7 s per task, 7 s for a
-    collection worker that holds the ten mt10 tasks. A :class:`MetaWorldSchedule` never plays
+    variations by resetting a second copy of the env 52 times, a cost every collection worker
+    would pay for every task it holds. A :class:`MetaWorldSchedule` never plays
     them (it sets its own variation before every episode), so this builds the env with the
     same MetaWorld builder, seed and wrappers as ``gymnasium.make`` (an outer ``TimeLimit`` of
     ``max_steps`` over ``OrderEnforcing`` over MetaWorld's stack), with an empty task list:

@@ -162,8 +162,8 @@ def collect_episodes(
         policy = copy.copy(policy)
         policy.batch_invariant = True
     # Every worker holds the whole plan and takes its next episode from one shared cursor when
-    # it resets, so the workers finish together; fixed shares (every num_workers-th episode)
-    # gave one worker 28% more steps than the other on mt10, and it then ran alone.
+    # it resets, so the workers finish together: with fixed shares (every num_workers-th
+    # episode) one worker can draw far more steps than the other and then run alone.
     cursor = ScheduleCursor(shared=True)
     env_fn = partial(
         make_schedule_env, suite, plan, max_steps=max_steps, terminate_on_success=terminate_on_success, repeat=False,
@@ -185,8 +185,8 @@ def collect_episodes(
             num_threads=1,
             exploration_type=exploration_type,
             # env and policy both run on the CPU: naming the device stops the collector from casting
-            # every step's data to the env's device and back (two TensorDict copies a step; 1.66x the
-            # collector's steps/s in benchmarks/bench_collection.py), with the same data
+            # every step's data to the env's device and back (two TensorDict copies a step), with the
+            # same data
             device="cpu",
         )
         for batch in _batches(collector):

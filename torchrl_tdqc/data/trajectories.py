@@ -586,7 +586,7 @@ def to_padded_episodes(td: TensorDictBase, *, mask_key: NestedKey = "mask") -> T
         raise ValueError("to_padded_episodes: key 'episode' not found (see build_dataset)")
     # One scatter per entry into zero-filled [B, T] buffers: the values, order and padding of
     # split_trajectories (tests/test_data.py checks they are equal), without its per-episode pad
-    # and stack (an evaluation job's three mt10 splits: 16 ms instead of 158 ms).
+    # and stack, which dominated an evaluation job's small splits.
     first, length = segment_bounds(id_changes(td.get("episode")))
     num_episodes, longest = int(first.numel()), int(length.max())
     rows = torch.repeat_interleave(torch.arange(num_episodes), length)

@@ -64,8 +64,8 @@ methods:
   - RNN-BCE
   - RNN-TDQC
   - SAFE-MLP-TDQC       # white box: the policy's features, per step
-  - RNN-TDQC@0.43       # search only where RNN-TDQC predicts failure above 0.43: on the seen tasks (seed 0, H = 80)
-                        # 0.4 kept the full search's success at 78% of its extra steps, 0.43 at 46%, 0.45 lost it
+  - RNN-TDQC@0.43       # search only where RNN-TDQC predicts failure above 0.43 (chosen on the seen tasks of
+                        # seed 0, H = 80; the Results page has the sweep)
 
 seeds: [0, 1, 2]        # predictor training, task variations and candidate sampling
 episodes_per_task: 20   # seeded variations per task and seed, the same for every method: 3 x 20 x 3 = 180 matched episodes

@@ -3,11 +3,8 @@
 #   python trainers/offline_calibrate.py experiment=seeds19
 # 2 tuning + 19 evaluation seeds, everything else as the default run (mt10_graded, hidden 32/64,
 # at most 20 epochs, patience 5, 8 episodes per step; the 13 methods and 3 references of the default
-# list). Measured cost with the dataset cached, 313 jobs on 2 CPU cores (an AMD EPYC VM, nothing else
-# running): 24 min 22 s in hours when the same 200-episode collection took 110-130 s instead of 54 s (the default run
-# then took 13 min, later 6 min 17 s); on another day the plain mt10 suite with 16 episodes per step
-# took 14 min 31 s (1708 job-seconds over 2 workers). The TD ablations
-# are experiment=td_ablation with these seeds.
+# list): 313 jobs (its time on 2 cores is on the docs' Results page). The TD ablations are
+# experiment=td_ablation with these seeds.
 # The paper's widths and epochs are experiment=paper_widths (a Ray cluster job).
 seeds:
   tuning: [0, 1]
