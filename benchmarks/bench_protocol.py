@@ -241,14 +241,14 @@ def sample_costs(jobs: list[Job], *, epochs: int | None) -> dict[str, JobCost]:
     """One evaluation job per method (the first evaluation seed); ``epochs`` caps a learned job's epochs."""
     costs = {}
     for job in jobs:
-        if job.phase != "eval" or job.variant is not None or job.method in costs:
+        if job.phase != "eval" or job.variant is not None or job.method.name in costs:
             continue
         if epochs is not None:
             train = dict(job.train, epochs=epochs, patience=epochs + 1)
             job = replace(job, train=train)
         start = time.perf_counter()
-        cost = costs[job.method] = timed_job(job)
-        print(f"  sample {job.method} seed {job.seed}: {cost.seconds:.1f} CPU s, {time.perf_counter() - start:.1f} s "
+        cost = costs[job.method.name] = timed_job(job)
+        print(f"  sample {job.method.name} seed {job.seed}: {cost.seconds:.1f} CPU s, {time.perf_counter() - start:.1f} s "
               f"wall ({cost.epochs_run} epochs, {cost.per_epoch:.2f} CPU s/epoch)", flush=True)
     return costs
 
@@ -268,7 +268,7 @@ def project(jobs: list[Job], costs: dict[str, JobCost], epochs) -> dict[str, flo
     """Job-seconds of ``jobs`` (``epochs(job)`` epochs each), per phase, and the longest job per phase."""
     out = {"tune": 0.0, "eval": 0.0, "longest_tune": 0.0, "longest_eval": 0.0}
     for job in jobs:
-        cost = costs[job.method]
+        cost = costs[job.method.name]
         seconds = cost.at(epochs(job)) if cost.epochs_run else cost.seconds
         out[job.phase] += seconds
         out[f"longest_{job.phase}"] = max(out[f"longest_{job.phase}"], seconds)
@@ -296,8 +296,8 @@ def projection(path: str, args) -> None:
     paper_costs = sample_costs(jobs["paper_widths"], epochs=args.paper_epochs)
 
     def default_epochs(job: Job) -> float:
-        return measured.get((job.phase, job.method), measured.get(("eval", job.method),
-                                                                    default_costs[job.method].epochs_run))
+        return measured.get((job.phase, job.method.name), measured.get(("eval", job.method.name),
+                                                                    default_costs[job.method.name].epochs_run))
 
     cap, patience = int(configs["paper_widths"].train.epochs), int(configs["paper_widths"].train.patience)
     source = f"mean epochs run of {args.epochs_from}" if measured else "the sample's epochs run"

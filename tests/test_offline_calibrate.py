@@ -316,23 +316,27 @@ def test_cross_suite_of_a_dataset_folder_stops_before_training(tmp_path, no_trai
 
 
 def _record_anchored(monkeypatch) -> dict:
-    """Wraps ``jobs._anchored``; returns ``{method: {"raw", "prob", "fail", "arrays"}}``, each
-    ``{set name: array}``: what it was given (the network's own P(success)), what it returned,
-    and the sets' episode arrays, from the last call per method."""
+    """Wraps ``jobs._score_sets`` for the level-anchored methods; returns ``{method: {"raw", "prob",
+    "fail", "arrays"}}``, each ``{set name: array}``: what the anchor was given (the network's own
+    P(success), its scorer's ``inner``), what the anchored scorer returned, and the sets' episode
+    arrays, from the last call per method."""
     import torchrl_tdqc.jobs as jobs
 
     calls = {}
-    real = jobs._anchored
+    real = jobs._score_sets
 
-    def spy(spec, scored, sets, *args):
-        out = real(spec, scored, sets, *args)
-        calls[spec.name] = {"raw": {k: v.success_prob for k, v in scored.items()},
-                            "prob": {k: v.success_prob for k, v in out.items()},
-                            "fail": {k: v.failure_score for k, v in out.items()},
-                            "arrays": {k: arrays for k, (_, arrays) in sets.items()}}
+    def spy(method, scorer, sets):
+        out = real(method, scorer, sets)
+        if getattr(method, "post_steps", ()):
+            raw = {k: scorer.inner(padded, other_suite=k.startswith("cross:")).success_prob
+                   for k, (padded, _) in sets.items()}
+            calls[method.name] = {"raw": raw,
+                                  "prob": {k: v.success_prob for k, v in out.items()},
+                                  "fail": {k: v.failure_score for k, v in out.items()},
+                                  "arrays": {k: arrays for k, (_, arrays) in sets.items()}}
         return out
 
-    monkeypatch.setattr(jobs, "_anchored", spy)
+    monkeypatch.setattr(jobs, "_score_sets", spy)
     return calls
 
 
@@ -371,7 +375,7 @@ def test_a_cross_suite_run_reads_the_second_suites_tasks_as_tasks_not_trained_on
 
 @pytest.fixture(scope="module")
 def level_run(tmp_path_factory):
-    """One small protocol run of RNN-TDQC and its four level variants, with what ``_anchored`` saw
+    """One small protocol run of RNN-TDQC and its four level variants, with what the level anchor saw
     and returned per method: ``(out, calls)`` (see :func:`_record_anchored`). Shared because each
     run trains the network again (tuning grid and eval seed)."""
     tmp = tmp_path_factory.mktemp("level_run")
@@ -625,15 +629,19 @@ def test_graded_suite_knobs_reach_the_dataset_key(tmp_path, no_training):
 
 def test_task_input_appends_the_task_one_hot(tmp_path):
     from torchrl_tdqc.jobs import _padded
+    from torchrl_tdqc.methods import task_onehot
 
     td = HiddenProgressTask(num_tasks=3).sample(12, seed=0)
     spec = METHODS["RNN-TDQC"]
-    plain, informed = _padded(td, spec), _padded(td, spec, num_tasks=3)
-    x = plain["token_probs"]
+    plain = _padded(td, spec)
+    x = plain["token_probs"].clone()
+    informed = task_onehot(plain, spec.in_key, 3)
     assert informed["token_probs"].shape == (*x.shape[:2], x.shape[2] * x.shape[3] + 3)
     assert torch.equal(informed["token_probs"][..., :-3], x.flatten(2))
     assert torch.equal(informed["token_probs"][..., -3:].argmax(-1), plain["task_id"])
-    assert (_padded(td, spec, num_tasks=3, other_suite=True)["token_probs"][..., -3:] == 0).all()
+    assert torch.equal(plain["token_probs"], x)   # the job's episodes are left as they were
+    assert (task_onehot(plain, spec.in_key, 3, other_suite=True)["token_probs"][..., -3:] == 0).all()
+    assert task_onehot(plain, spec.in_key, 0) is plain
     cfg = compose_cfg(tmp_path, *SYNTHETIC, *SMALL, "logger=none", "methods=[RNN-TDQC,SAFE-MLP-BCE]",
                       "seeds.tuning=[]", "seeds.eval=[1]", "train.task_input=true")
     out = offline_calibrate.run(cfg)

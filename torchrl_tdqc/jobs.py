@@ -12,9 +12,10 @@ in the documentation's Architecture page and :mod:`torchrl_tdqc.protocol`):
 1. ``split_by_task(dataset, seed)``: seen/unseen tasks, train/val-seen episodes, the same
    split for every method of a seed; optionally keep only a fraction of the failed
    training episodes (the failed-episode ablation);
-2. fit the method on the training episodes only (constant: the train success rate; static
-   scorers: an isotonic map; learned: its loss, early-stopped on the val-seen Brier at
-   stop time, or val-seen ROC-AUC for SAFE-MLP which has no probability);
+2. fit the method on the training episodes only (:meth:`~torchrl_tdqc.methods.Method.fit`;
+   constant: the train success rate; static scorers: an isotonic map; learned: its loss,
+   early-stopped on the val-seen Brier at stop time, or val-seen ROC-AUC for SAFE-MLP which
+   has no probability);
 3. evaluate on val-seen, unseen and any cross-suite dataset; in the evaluation phase, fit
    the functional conformal band on the val-seen successes and measure TPR/FPR on unseen.
 """
@@ -38,22 +39,8 @@ from torchrl_tdqc.evaluation import (
     split_arrays,
     split_metrics,
 )
-from torchrl_tdqc.methods import METHODS, MethodSpec
+from torchrl_tdqc.methods import FitContext, Method, Scorer, Scores, resolve_methods
 from torchrl_tdqc.metrics import task_min_lengths
-from torchrl_tdqc.metrics.indexing import time_indices
-from torchrl_tdqc.reference import (
-    fit_first_step_reference,
-    fit_pooled_first_step_reference,
-    fit_task_rate_reference,
-    reference_folds,
-)
-from torchrl_tdqc.task_level import (
-    cross_fitted_task_levels,
-    online_task_levels,
-    shift_to_task_levels,
-    task_level_shifts,
-)
-from torchrl_tdqc.training import fit_learned, predict_padded
 
 __all__ = ["Job", "JobResult", "run_job", "job_seed", "dataset_cache_clear"]
 
@@ -78,7 +65,8 @@ class Job:
     Attributes:
         phase: ``"tune"`` (val-seen numbers only, for hyperparameter selection) or ``"eval"``.
         seed: the split seed (also seeds the network initialisation and batch sampling).
-        method: a registry name of :data:`~torchrl_tdqc.methods.METHODS`.
+        method: the :class:`~torchrl_tdqc.methods.Method` itself (a registry name is resolved to
+            its :class:`~torchrl_tdqc.methods.MethodSpec`); it travels with the job to a worker.
         hparams: the method's hyperparameters (``lr``, ...); empty for untrained methods.
         dataset: path of the dataset (``torchrl_tdqc.data.save_dataset`` format).
         cross_datasets: ``{suite: path}`` of datasets evaluated whole as extra unseen sets.
@@ -93,7 +81,7 @@ class Job:
 
     phase: str
     seed: int
-    method: str
+    method: Method
     hparams: dict[str, Any]
     dataset: str
     split: dict[str, float]
@@ -104,11 +92,15 @@ class Job:
     variant: str | None = None
     progress: bool = False
 
+    def __post_init__(self) -> None:
+        if isinstance(self.method, str):
+            object.__setattr__(self, "method", resolve_methods([self.method])[0])
+
     @property
     def label(self) -> str:
         hp = ",".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in sorted(self.hparams.items()))
         extra = f" [{self.variant}]" if self.variant else ""
-        return f"{self.method}{' ' + hp if hp else ''}{extra}"
+        return f"{self.method.name}{' ' + hp if hp else ''}{extra}"
 
 
 @dataclass
@@ -116,7 +108,8 @@ class JobResult:
     """What one (seed, method) job measured.
 
     Attributes:
-        phase, seed, method, hparams, variant, failed_fraction: the :class:`Job`'s.
+        phase, seed, hparams, variant, failed_fraction: the :class:`Job`'s.
+        method: the job's method's name.
         seen_tasks, unseen_tasks: the split's task ids.
         num_train_episodes: training episodes (after the failed-episode ablation's cut).
         train_success_rate: their success rate.
@@ -166,96 +159,14 @@ def _dataset_min_lengths(path: str) -> dict:
     return _MIN_LENGTHS[path]
 
 
-def _keys_for(spec: MethodSpec) -> list:
-    return list(_CONTRACT_KEYS) + list(spec.signal_keys)
-
-
-def _padded(td: TensorDictBase, spec: MethodSpec, num_tasks: int = 0, other_suite: bool = False) -> TensorDictBase:
-    """``[B, T]`` episodes with the method's keys; with ``num_tasks`` > 0 a learned method's input
-    gains the task one-hot (flattened input, then ``num_tasks`` entries): the task a monitor is
-    asked about is known at deployment, and the predictors otherwise share one model across tasks.
-    Another suite's ids mean other tasks: its episodes get an all-zero one-hot."""
-    padded = to_padded_episodes(td.select(*_keys_for(spec)).to_tensordict())
-    if num_tasks and spec.trained:
-        x = padded.get(spec.in_key)
-        onehot = torch.nn.functional.one_hot(padded.get("task_id").clamp(0, num_tasks - 1), num_tasks).to(x.dtype)
-        if other_suite:
-            onehot = torch.zeros_like(onehot)
-        padded.set(spec.in_key, torch.cat([x.flatten(2), onehot], dim=-1))
-    return padded
+def _padded(td: TensorDictBase, method: Method) -> TensorDictBase:
+    """``[B, T]`` episodes with the contract's keys and the method's :attr:`~torchrl_tdqc.methods.Method.signal_keys`."""
+    return to_padded_episodes(td.select(*_CONTRACT_KEYS, *method.signal_keys).to_tensordict())
 
 
 def job_seed(seed: int, method: str) -> int:
     """The torch seed of a job: a stable function of (split seed, method), shared by its grid points."""
     return zlib.crc32(f"{seed}/{method}".encode()) & 0x7FFFFFFF
-
-
-class _Scored:
-    """A fitted method's outputs on a split: ``success_prob`` (or None) and ``failure_score``, ``[B, T]`` numpy."""
-
-    def __init__(self, success_prob: np.ndarray | None, failure_score: np.ndarray) -> None:
-        self.success_prob = success_prob
-        self.failure_score = failure_score
-
-
-def _fit_untrained(spec: MethodSpec, train: TensorDictBase):
-    """The constant predictor or a static scorer, fitted on the training episodes."""
-    if spec.family == "constant":
-        labels = train.get("success")[:, 0].reshape(-1)
-        rate = float(labels.float().mean())
-
-        def score(padded: TensorDictBase, *, other_suite: bool = False) -> _Scored:
-            shape = padded.batch_size
-            return _Scored(np.full(tuple(shape), rate), np.full(tuple(shape), 1.0 - rate))
-
-        return score, {"train_success_rate": rate}
-    from torchrl_tdqc.modules import StaticSuccessScorer
-
-    scorer = StaticSuccessScorer(kind=spec.static_kind).fit(train)
-
-    @torch.no_grad()
-    def score(padded: TensorDictBase, *, other_suite: bool = False) -> _Scored:
-        out = scorer(padded.clone(False))
-        # ROC-AUC and bands use the raw uncertainty (higher = more likely to fail, as in the
-        # paper); the Brier uses the fitted monotone map to P(success).
-        return _Scored(
-            out.get("state_value").squeeze(-1).double().numpy(), out.get("uncertainty_score").double().numpy()
-        )
-
-    return score, {}
-
-
-def _fit_reference(spec: MethodSpec, train: TensorDictBase, seed: int, folds: str):
-    """A reference fitted on the training episodes (see :mod:`torchrl_tdqc.reference`): the
-    first-step classifiers, one per task (a task without training episodes cross-validated on
-    ``folds``) or one across the training tasks, or the task-rate line across tasks."""
-    if spec.reference_model == "task_rate":
-        predict = fit_task_rate_reference(spec.in_key, train)
-        what = f"a line across the training tasks from their mean early {spec.in_key} to their rate"
-    elif spec.reference_pooled:
-        predict = fit_pooled_first_step_reference(spec.reference_model, spec.in_key, train, seed=seed)
-        what = f"{spec.reference_model} on step-0 {spec.in_key}, one classifier across the training tasks"
-    else:
-        predict = fit_first_step_reference(spec.reference_model, spec.in_key, train, seed=seed, folds=folds)
-        what = f"{spec.reference_model} on step-0 {spec.in_key}, one classifier per task ({folds} folds)"
-
-    def score(padded: TensorDictBase, *, other_suite: bool = False) -> _Scored:
-        prob = predict(padded, other_suite=other_suite)
-        return _Scored(prob, 1.0 - prob)
-
-    return score, {"reference": what}
-
-
-def _learned_scorer(spec: MethodSpec, predictor: torch.nn.Module):
-    def score(padded: TensorDictBase, *, other_suite: bool = False) -> _Scored:
-        # another suite's episodes already read an all-zero task one-hot (see _padded)
-        value = predict_padded(predictor, padded)
-        if spec.has_brier:
-            prob = value.double().numpy()
-            return _Scored(prob, 1.0 - prob)
-        return _Scored(None, cumulative_score(value, padded).double().numpy())
-
-    return score
 
 
 def _other_suite(name: str) -> bool:
@@ -269,44 +180,25 @@ def _task_min_length(name: str, min_length: dict[int, int] | None) -> dict[int, 
     return None if _other_suite(name) else min_length
 
 
-def _anchored(spec: MethodSpec, scored: dict, sets: dict, train: TensorDictBase, seen_rates: dict, min_length,
-              time_index: str, seed: int) -> dict:
-    """Each evaluated task's outputs moved to its level (see ``MethodSpec.level_anchor``): a
-    seen task's training rate, for any other task the task-rate reference's guess, fitted on
-    the training episodes (after any failed-episode cut) and read from the evaluated episodes'
-    inputs (never their labels). With ``MethodSpec.online_level_std`` that level is the prior
-    centre of a level learned online: each episode's probability is moved by the offset fitted
-    to the outcomes of its task's episodes before it in the split's order (never its own), while
-    its failure score (ranking, bands) stays at the anchored level; ``MethodSpec.online_slope_std``
-    learns a slope per task as well. With ``MethodSpec.level_folds``
-    the offset is fitted on the task's other folds instead (:func:`cross_fitted_task_levels`, folds
-    shuffled with ``seed``). Another suite's task ids name other tasks: every task of a ``cross:``
-    set gets the guess, and its own minimum lengths."""
-    guess = fit_task_rate_reference(METHODS["task_rate_entropy"].in_key, train)
+def _score_sets(method: Method, scorer: Scorer, sets: dict) -> dict[str, Scores]:
+    """``{set name: scorer's Scores}``, each checked: ``[B, T]`` arrays, a probability where the
+    method has a Brier. A user's method that returns anything else is named here, not deep in a metric."""
     out = {}
-    for name, (padded, arrays) in sets.items():
-        other_suite = _other_suite(name)
-        tasks = arrays["task_id"]
-        other = guess(padded, other_suite=other_suite)[:, 0]
-        known = {} if other_suite else seen_rates
-        levels = {int(k): known.get(int(k), float(other[tasks == k][0])) for k in np.unique(tasks)}
-        read = time_indices(arrays["mask"].sum(1), tasks, "stop", _task_min_length(name, min_length),
-                            "level anchor: ", time_index)
-        raw = scored[name].success_prob
-        anchored = shift_to_task_levels(raw, tasks, read, levels)
-        prob = anchored
-        if spec.online_level_std is not None:
-            centres = task_level_shifts(raw, tasks, read, levels)
-            if spec.level_folds is not None:
-                prob = cross_fitted_task_levels(raw, tasks, read, arrays["success"], prior_std=spec.online_level_std,
-                                                prior_shift=centres, folds=spec.level_folds, seed=seed,
-                                                slope_std=spec.online_slope_std)
-            else:
-                prob = online_task_levels(raw, tasks, read, arrays["success"], prior_std=spec.online_level_std,
-                                          prior_shift=centres, slope_std=spec.online_slope_std)
-        # the failure score stays at the anchored level: an offset that moves from episode to
-        # episode would rank a task's episodes by when they were played, not by how they go
-        out[name] = _Scored(prob, 1.0 - anchored)
+    for name, (padded, _) in sets.items():
+        scores = scorer(padded, other_suite=_other_suite(name))
+        shape = tuple(padded.batch_size)
+        if not isinstance(scores, Scores):
+            raise ValueError(f"method {method.name!r}: its scorer returned a {type(scores).__name__} on {name}; "
+                             "expected torchrl_tdqc.methods.Scores(success_prob, failure_score)")
+        if scores.success_prob is None and method.has_brier:
+            raise ValueError(f"method {method.name!r}: success_prob is None on {name}, but has_brier=True "
+                             "(set has_brier = False for a method without a probability)")
+        for what in ("success_prob", "failure_score"):
+            value = getattr(scores, what)
+            if value is not None and np.shape(value) != shape:
+                raise ValueError(f"method {method.name!r}: {what} has shape {tuple(np.shape(value))} on {name}; "
+                                 f"expected [B, T] = {list(shape)}, one value per episode and step")
+        out[name] = scores
     return out
 
 
@@ -314,8 +206,8 @@ def run_job(job: Job) -> JobResult:
     """Runs one job: split, fit on the training episodes, evaluate; see :class:`JobResult`."""
     start = time.perf_counter()
     torch.set_num_threads(1)
-    spec = METHODS[job.method]
-    network_seed = job_seed(job.seed, spec.network_from or job.method)
+    method = job.method
+    network_seed = job_seed(job.seed, method.network_from or method.name)
     torch.manual_seed(network_seed)
     quantiles = [float(q) for q in job.evaluation["quantiles"]]
     ece_bins = int(job.evaluation.get("ece_bins", 12))
@@ -326,38 +218,32 @@ def run_job(job: Job) -> JobResult:
         train_td = keep_failed_fraction(train_td, job.failed_fraction, seed=job.seed)
     # the one-hot spans every task id of the dataset, so seen and unseen tasks get distinct entries
     num_tasks = int(_dataset(job.dataset).get("task_id").max()) + 1 if job.train.get("task_input") else 0
-    train, val = _padded(train_td, spec, num_tasks), _padded(split.val_seen, spec, num_tasks)
+    train, val = _padded(train_td, method), _padded(split.val_seen, method)
     val_arrays = split_arrays(val)
     conventions = evaluation_conventions(job.evaluation.get("conventions"))
     min_length = _dataset_min_lengths(job.dataset) if conventions["task_min_length"] == "dataset" else None
-
-    training: dict[str, Any] = {}
-    if spec.trained:
-        predictor, training = fit_learned(
-            spec, train, val, val_arrays, hparams=job.hparams, settings=job.train, seed=network_seed,
-            progress=job.progress, desc=f"seed {job.seed} {job.label}",
-        )
-        score = _learned_scorer(spec, predictor)
-    elif spec.family == "reference":
-        score, training = _fit_reference(spec, train, seed=job.seed,
-                                         folds=reference_folds(job.evaluation.get("reference_folds")))
-    else:
-        score, training = _fit_untrained(spec, train)
-
-    sets = {"val_seen": (val, val_arrays)}
-    if job.phase == "eval":
-        unseen = _padded(split.unseen, spec, num_tasks)
-        sets["unseen"] = (unseen, split_arrays(unseen))
-        for suite, path in sorted(job.cross_datasets.items()):
-            cross = _padded(_dataset(path), spec, num_tasks, other_suite=True)
-            sets[f"cross:{suite}"] = (cross, split_arrays(cross))
-
-    scored = {name: score(padded, other_suite=_other_suite(name)) for name, (padded, _) in sets.items()}
     # the seen-train per-task rates; unseen tasks are not in them (their skill uses the oracle rate)
     train_labels, train_tasks = train.get("success")[:, 0].reshape(-1).float(), train.get("task_id")[:, 0].reshape(-1)
     seen_rates = {int(k): float(train_labels[train_tasks == k].mean()) for k in torch.unique(train_tasks).tolist()}
-    if spec.level_anchor:
-        scored = _anchored(spec, scored, sets, train, seen_rates, min_length, conventions["time_index"], job.seed)
+
+    context = FitContext(
+        seed=int(job.seed), network_seed=network_seed, hparams=dict(job.hparams), settings=dict(job.train),
+        evaluation=dict(job.evaluation), val=val, val_arrays=val_arrays, num_tasks=num_tasks, seen_rates=seen_rates,
+        min_length=min_length, time_index=conventions["time_index"], progress=job.progress,
+        desc=f"seed {job.seed} {job.label}",
+    )
+    scorer = method.fit(train, context)
+    training: dict[str, Any] = dict(getattr(scorer, "summary", None) or {})
+
+    sets = {"val_seen": (val, val_arrays)}
+    if job.phase == "eval":
+        unseen = _padded(split.unseen, method)
+        sets["unseen"] = (unseen, split_arrays(unseen))
+        for suite, path in sorted(job.cross_datasets.items()):
+            cross = _padded(_dataset(path), method)
+            sets[f"cross:{suite}"] = (cross, split_arrays(cross))
+
+    scored = _score_sets(method, scorer, sets)
     splits = {
         name: split_metrics(scored[name].success_prob, scored[name].failure_score, arrays, quantiles=quantiles,
                             ece_bins=ece_bins, base_rate=seen_rates if name == "val_seen" else None,
@@ -366,7 +252,7 @@ def run_job(job: Job) -> JobResult:
         for name, (_, arrays) in sets.items()
     }
     result = JobResult(
-        phase=job.phase, seed=int(job.seed), method=job.method, hparams=dict(job.hparams), variant=job.variant,
+        phase=job.phase, seed=int(job.seed), method=method.name, hparams=dict(job.hparams), variant=job.variant,
         failed_fraction=float(job.failed_fraction), seen_tasks=[int(k) for k in split.seen_tasks],
         unseen_tasks=[int(k) for k in split.unseen_tasks], num_train_episodes=int(train.batch_size[0]),
         train_success_rate=float(train.get("success")[:, 0].float().mean()), splits=splits, training=training,

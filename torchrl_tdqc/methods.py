@@ -21,6 +21,15 @@ Families:
   ``"td_lambda"``), ``loss_function`` and ``num_bins`` (categorical TD), or
   ``loss="safe_cumulative"`` (SAFE-MLP, whose score is not a probability: ROC-AUC only).
 
+A method is an object: :class:`Method` is what the protocol reads of one (its name, where its
+rows sit, the dataset keys it reads) and its one entry point, :meth:`Method.fit`, which fits it
+on a split's training episodes and returns a scorer (padded episodes to per-step P(success) and a
+failure score). :class:`MethodSpec` is the data of the built-in methods; its :meth:`~MethodSpec.fit`
+runs its family's fit and then its post-steps (:class:`LevelAnchor`). A method defined anywhere
+else (a subclass of :class:`Method` in a user's own file) runs through
+:func:`~torchrl_tdqc.protocol.run_protocol` and the report the same way: jobs carry the method
+object, not its name.
+
 A spec owns everything a protocol needs to know about its method: the dataset key it reads
 (:attr:`MethodSpec.signal_key`), how its network and loss are built (:func:`build_predictor`,
 :func:`build_loss`) and the validation metric that selects its hyperparameters and early-stops
@@ -29,17 +38,42 @@ contract's keys and the method's signal can be used.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Iterable, Literal, Mapping, Sequence
+import pickle
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Literal, Mapping, Protocol, Sequence
 
+import numpy as np
 import torch
+from tensordict import TensorDictBase
 from torchrl.objectives.utils import ValueEstimators
 
+from torchrl_tdqc.evaluation import cumulative_score, split_arrays
+from torchrl_tdqc.metrics.indexing import time_indices
 from torchrl_tdqc.modules import MLPSuccessPredictor, RecurrentSuccessPredictor
 from torchrl_tdqc.modules.static import static_signal
 from torchrl_tdqc.objectives import SafeCumulativeLoss, TDQCLoss
+from torchrl_tdqc.reference import (
+    fit_first_step_reference,
+    fit_pooled_first_step_reference,
+    fit_task_rate_reference,
+    reference_folds,
+)
+from torchrl_tdqc.task_level import (
+    cross_fitted_task_levels,
+    online_task_levels,
+    shift_to_task_levels,
+    task_level_shifts,
+)
 
 __all__ = [
+    "Method",
+    "Scores",
+    "Scorer",
+    "FitContext",
+    "LevelAnchor",
+    "LEVEL_GUESS_KEY",
+    "check_methods",
+    "task_onehot",
     "MethodSpec",
     "METHODS",
     "REFERENCE_GROUP",
@@ -57,8 +91,254 @@ __all__ = [
 ]
 
 
+#: The dataset key the level anchor's guess for a task without training episodes reads (the
+#: task-rate reference's line, :func:`~torchrl_tdqc.reference.fit_task_rate_reference`).
+LEVEL_GUESS_KEY = "token_entropy"
+
+
+@dataclass
+class Scores:
+    """A fitted method's outputs on one split's ``[B, T]`` padded episodes.
+
+    Attributes:
+        success_prob: ``[B, T]`` per-step P(success), or ``None`` for a method without a
+            probability (``has_brier=False``: no Brier, no ECE).
+        failure_score: ``[B, T]`` per-step failure score, higher = more likely to fail (the
+            ROC-AUCs and the conformal band read it).
+    """
+
+    success_prob: np.ndarray | None
+    failure_score: np.ndarray
+
+
+class Scorer(Protocol):
+    """What :meth:`Method.fit` returns: ``scorer(padded, other_suite=False) -> Scores``.
+
+    ``padded`` holds ``[B, T]`` episodes with the trajectory contract's keys, ``"mask"`` and the
+    method's :attr:`Method.signal_keys`; ``other_suite`` is true for another suite's episodes, whose
+    task ids name tasks the method never saw. A plain function does; an optional ``summary``
+    attribute (a dict) is recorded as the job's ``training`` entry.
+    """
+
+    def __call__(self, padded: TensorDictBase, *, other_suite: bool = False) -> Scores: ...
+
+
+@dataclass
+class FitContext:
+    """What a job gives :meth:`Method.fit` besides the training episodes.
+
+    Attributes:
+        seed: the split seed (seeds the references' folds and the level anchor's cross-fitting).
+        network_seed: the torch seed of the job (:func:`~torchrl_tdqc.jobs.job_seed`), already set.
+        hparams: the method's frozen (or grid point's) hyperparameters; empty for untrained methods.
+        settings: the protocol's ``train`` settings (epochs, batch size, ``model`` sizes, class weights...).
+        evaluation: the protocol's ``evaluation`` settings (``reference_folds``, ...).
+        val: ``[B, T]`` val-seen episodes (early stopping, never fitted on); ``val_arrays`` their
+            :func:`~torchrl_tdqc.evaluation.split_arrays`.
+        num_tasks: the width of the task one-hot a learned method appends to its input (0: none).
+        seen_rates: ``{task id: training success rate}`` of the seen tasks.
+        min_length: each task's minimum length when the conventions read it from the whole dataset.
+        time_index: the evaluation conventions' time index (``"stop"`` steps are read through it).
+        progress: show an epoch bar; ``desc`` its title.
+    """
+
+    seed: int
+    network_seed: int
+    hparams: dict[str, Any]
+    settings: dict[str, Any]
+    evaluation: dict[str, Any]
+    val: TensorDictBase
+    val_arrays: dict[str, np.ndarray]
+    num_tasks: int = 0
+    seen_rates: dict[int, float] = field(default_factory=dict)
+    min_length: dict[int, int] | None = None
+    time_index: str = "stop"
+    progress: bool = False
+    desc: str = ""
+
+
+class Method:
+    """A method the protocol evaluates: its rows' names and place, the keys it reads, and :meth:`fit`.
+
+    Subclass it in any file and pass an instance to :func:`~torchrl_tdqc.protocol.run_protocol`
+    (and the same objects to :func:`~torchrl_tdqc.report.build_report` and
+    :func:`~torchrl_tdqc.figures.draw_figures`). A job carries the object to a worker, so with a
+    process pool or Ray it must pickle: a module-level class whose attributes are data, not lambdas.
+    :class:`MethodSpec` is the built-in methods' subclass.
+
+    Attributes:
+        name: the method's key in ``results.json``, the hyperparameters and the tables.
+        display: its name in tables and figures.
+        group: the table section it sits in.
+        family: its role in the figures: ``"constant"`` is drawn as the baseline line, ``"learned"``
+            as a curve; anything else (``"custom"``) only in the tables.
+        signal_keys: the dataset keys it reads besides the trajectory contract's (loaded for it).
+        trained: whether the tuning grid applies (its points reach :meth:`fit` as ``context.hparams``).
+        has_brier: whether ``Scores.success_prob`` is a probability (a Brier entry).
+        select_by: the validation metric that picks its hyperparameters (:func:`selection_metric`).
+        twin, hparams_from, network_from: by name, the method it is paired with in the paired test,
+            whose tuned hyperparameters it reuses, whose job seed it takes.
+        relative_cost: a job's cost relative to an MLP job's (a pool starts the costliest first).
+        ablation: an ablation of another method (left out of the detection figure, which would crowd).
+
+    Examples:
+        >>> class Half(Method):
+        ...     name, display, group = "half", "One half everywhere", "Mine"
+        ...     def fit(self, train, context):
+        ...         return lambda padded, other_suite=False: Scores(
+        ...             np.full(tuple(padded.batch_size), 0.5), np.full(tuple(padded.batch_size), 0.5))
+        >>> check_methods([Half()], in_process=True)
+        >>> from tensordict import TensorDict
+        >>> Half().fit(None, None)(TensorDict(batch_size=[2, 3])).success_prob.shape
+        (2, 3)
+    """
+
+    name: str
+    display: str
+    group: str
+    family: str = "custom"
+    signal_keys: tuple[str, ...] = ()
+    trained: bool = False
+    has_brier: bool = True
+    select_by: str = "brier"
+    twin: str | None = None
+    hparams_from: str | None = None
+    network_from: str | None = None
+    relative_cost: float = 0.1
+    ablation: bool = False
+
+    def fit(self, train: TensorDictBase, context: FitContext) -> Scorer:
+        """Fits the method on ``[B, T]`` training episodes (``train``: the seen tasks' training
+        split with the contract's keys, ``"mask"`` and :attr:`signal_keys`); returns its scorer."""
+        raise NotImplementedError(f"method {getattr(self, 'name', type(self).__name__)!r}: {type(self).__name__} "
+                                  "defines no fit(train, context)")
+
+
+def check_methods(methods: Sequence[Method], *, in_process: bool) -> None:
+    """Checks ``methods`` before any job runs: :class:`Method` objects with a name, display and group
+    (strings), distinct names, and (``in_process=False``: a process pool or Ray) picklable.
+
+    Raises:
+        ValueError: naming the method and what it lacks.
+    """
+    seen: set[str] = set()
+    for i, method in enumerate(methods):
+        if not isinstance(method, Method):
+            raise ValueError(f"methods[{i}]: {method!r} is a {type(method).__name__}, not a "
+                             "torchrl_tdqc.methods.Method (resolve names with resolve_methods)")
+        for attr in ("name", "display", "group"):
+            if not isinstance(getattr(method, attr, None), str):
+                raise ValueError(f"methods[{i}] ({type(method).__name__}): {attr}={getattr(method, attr, None)!r}; "
+                                 "expected a string")
+        if method.name in seen:
+            raise ValueError(f"methods: {method.name!r} is listed twice")
+        seen.add(method.name)
+        if not in_process:
+            try:
+                pickle.dumps(method)
+            except Exception as err:  # pickling raises PicklingError, AttributeError or TypeError
+                raise ValueError(f"method {method.name!r}: it does not pickle ({type(err).__name__}: {err}), and the "
+                                 "launcher sends each job to a worker process; define it as a module-level class "
+                                 "whose attributes are data (no lambdas or local functions), or run in process "
+                                 "(launcher=None)") from err
+
+
+def task_onehot(padded: TensorDictBase, in_key: str, num_tasks: int, *, other_suite: bool = False) -> TensorDictBase:
+    """``padded`` (a shallow copy) with ``in_key`` flattened and the task one-hot appended.
+
+    The task a monitor is asked about is known at deployment, and the learned predictors otherwise
+    share one model across tasks. Another suite's ids mean other tasks: its episodes get an all-zero
+    one-hot. ``num_tasks=0``: ``padded`` itself.
+    """
+    if not num_tasks:
+        return padded
+    x = padded.get(in_key)
+    onehot = torch.nn.functional.one_hot(padded.get("task_id").clamp(0, num_tasks - 1), num_tasks).to(x.dtype)
+    if other_suite:
+        onehot = torch.zeros_like(onehot)
+    padded = padded.clone(False)
+    padded.set(in_key, torch.cat([x.flatten(2), onehot], dim=-1))
+    return padded
+
+
+class _FitScorer:
+    """A scorer from a function, with the fit's ``summary``."""
+
+    def __init__(self, score: Callable[..., Scores], summary: dict[str, Any]) -> None:
+        self.score, self.summary = score, summary
+
+    def __call__(self, padded: TensorDictBase, *, other_suite: bool = False) -> Scores:
+        return self.score(padded, other_suite=other_suite)
+
+
 @dataclass(frozen=True)
-class MethodSpec:
+class LevelAnchor:
+    """A post-step: moves a probability scorer's outputs to each evaluated task's level.
+
+    The level is a seen task's training rate, for any other task the task-rate reference's guess
+    (fitted on the training episodes, read from the evaluated episodes' :data:`LEVEL_GUESS_KEY`,
+    never their labels). With ``online_std`` that level is the prior centre of a level learned
+    online: each episode's probability is moved by the offset fitted to the outcomes of its task's
+    episodes before it in the split's order (never its own; ``slope_std``: a slope per task too,
+    :func:`~torchrl_tdqc.task_level.online_task_levels`), or with ``folds`` on the task's other folds
+    (:func:`~torchrl_tdqc.task_level.cross_fitted_task_levels`, shuffled with the split seed). The
+    failure score stays at the anchored level: an offset that moves from episode to episode would
+    rank a task's episodes by when they were played, not by how they go. Another suite's task ids
+    name other tasks: every task of its episodes gets the guess, and its own minimum lengths.
+
+    Examples:
+        >>> METHODS["RNN-TDQC-online-slope"].post_steps
+        (LevelAnchor(online_std=1.0, slope_std=1.0, folds=None),)
+    """
+
+    online_std: float | None = None
+    slope_std: float | None = None
+    folds: int | None = None
+
+    def wrap(self, scorer: Scorer, train: TensorDictBase, context: FitContext) -> Scorer:
+        """``scorer`` (a probability's) with its outputs moved to each task's level."""
+        if LEVEL_GUESS_KEY not in train.keys():
+            raise ValueError(f"{context.desc}: LevelAnchor reads {LEVEL_GUESS_KEY!r}, which the training episodes "
+                             f"lack; add it to the method's signal_keys")
+        return _AnchoredScorer(self, scorer, fit_task_rate_reference(LEVEL_GUESS_KEY, train), context)
+
+    def anchor(self, raw: np.ndarray, padded: TensorDictBase, guess: Callable[..., np.ndarray], context: FitContext,
+               *, other_suite: bool) -> Scores:
+        """The anchored (and online-learned) :class:`Scores` of ``raw`` ``[B, T]`` P(success) on ``padded``."""
+        arrays = split_arrays(padded)
+        tasks = arrays["task_id"]
+        other = guess(padded, other_suite=other_suite)[:, 0]
+        known = {} if other_suite else context.seen_rates
+        levels = {int(k): known.get(int(k), float(other[tasks == k][0])) for k in np.unique(tasks)}
+        read = time_indices(arrays["mask"].sum(1), tasks, "stop", None if other_suite else context.min_length,
+                            "level anchor: ", context.time_index)
+        anchored = shift_to_task_levels(raw, tasks, read, levels)
+        prob = anchored
+        if self.online_std is not None:
+            centres = task_level_shifts(raw, tasks, read, levels)
+            if self.folds is not None:
+                prob = cross_fitted_task_levels(raw, tasks, read, arrays["success"], prior_std=self.online_std,
+                                                prior_shift=centres, folds=self.folds, seed=context.seed,
+                                                slope_std=self.slope_std)
+            else:
+                prob = online_task_levels(raw, tasks, read, arrays["success"], prior_std=self.online_std,
+                                          prior_shift=centres, slope_std=self.slope_std)
+        return Scores(prob, 1.0 - anchored)
+
+
+class _AnchoredScorer:
+    def __init__(self, anchor: LevelAnchor, inner: Scorer, guess: Callable[..., np.ndarray],
+                 context: FitContext) -> None:
+        self.anchor, self.inner, self.guess, self.context = anchor, inner, guess, context
+        self.summary = getattr(inner, "summary", {})
+
+    def __call__(self, padded: TensorDictBase, *, other_suite: bool = False) -> Scores:
+        raw = self.inner(padded, other_suite=other_suite).success_prob
+        return self.anchor.anchor(raw, padded, self.guess, self.context, other_suite=other_suite)
+
+
+@dataclass(frozen=True)
+class MethodSpec(Method):
     """One method of the paper's tables.
 
     Attributes:
@@ -112,7 +392,8 @@ class MethodSpec:
 
     name: str
     display: str
-    family: Literal["constant", "static", "reference", "learned"]
+    # field(): a required field, not Method's class-level default "custom"
+    family: Literal["constant", "static", "reference", "learned"] = field()
     group: str
     in_key: str | None = None
     predictor: Literal["gru", "lstm", "mlp"] | None = None
@@ -138,6 +419,9 @@ class MethodSpec:
     level_folds: int | None = None
 
     def __post_init__(self) -> None:
+        if self.family not in _FAMILY_FITS:
+            raise ValueError(f"MethodSpec {self.name!r}: family={self.family!r}; expected one of {list(_FAMILY_FITS)} "
+                             "(a method of another kind subclasses torchrl_tdqc.methods.Method)")
         if isinstance(self.projection_layers, bool) or not isinstance(self.projection_layers, int) or (
             self.projection_layers < 0
         ):
@@ -176,7 +460,117 @@ class MethodSpec:
         """Every dataset key the method reads: :attr:`signal_key`, and for a level-anchored method
         the task-rate reference's ``"token_entropy"`` too."""
         keys = () if self.signal_key is None else (self.signal_key,)
-        return keys + (("token_entropy",) if self.level_anchor and "token_entropy" not in keys else ())
+        return keys + ((LEVEL_GUESS_KEY,) if self.level_anchor and LEVEL_GUESS_KEY not in keys else ())
+
+    @property
+    def ablation(self) -> bool:
+        """Whether the method is one of the RNN-TDQC ablations (:data:`ABLATION_METHODS`)."""
+        return self.group == _ABLATION
+
+    @property
+    def relative_cost(self) -> float:
+        """A job's cost relative to an MLP job's, by predictor (untrained methods are the cheapest)."""
+        return _RELATIVE_COST.get(self.predictor, 0.1)
+
+    @property
+    def post_steps(self) -> tuple[LevelAnchor, ...]:
+        """What :meth:`fit` applies to the family's scorer, in order: the level anchor, if any."""
+        if not self.level_anchor:
+            return ()
+        return (LevelAnchor(online_std=self.online_level_std, slope_std=self.online_slope_std,
+                            folds=self.level_folds),)
+
+    def fit(self, train: TensorDictBase, context: FitContext) -> Scorer:
+        """The family's fit (:data:`_FAMILY_FITS`) on ``[B, T]`` training episodes, then :attr:`post_steps`."""
+        scorer = _FAMILY_FITS[self.family](self, train, context)
+        for step in self.post_steps:
+            scorer = step.wrap(scorer, train, context)
+        return scorer
+
+
+# a GRU job costs about three MLP jobs, an LSTM one and a half (SAFE-LSTM is narrower)
+_RELATIVE_COST = {"gru": 3.0, "lstm": 1.5, "mlp": 1.0}
+
+
+def _fit_constant(spec: MethodSpec, train: TensorDictBase, context: FitContext) -> Scorer:
+    """The seen-train success rate everywhere."""
+    rate = float(train.get("success")[:, 0].reshape(-1).float().mean())
+
+    def score(padded: TensorDictBase, *, other_suite: bool = False) -> Scores:
+        shape = tuple(padded.batch_size)
+        return Scores(np.full(shape, rate), np.full(shape, 1.0 - rate))
+
+    return _FitScorer(score, {"train_success_rate": rate})
+
+
+def _fit_static(spec: MethodSpec, train: TensorDictBase, context: FitContext) -> Scorer:
+    """A static score mapped to P(success) by an isotonic map fitted on the training steps."""
+    from torchrl_tdqc.modules import StaticSuccessScorer
+
+    scorer = StaticSuccessScorer(kind=spec.static_kind).fit(train)
+
+    @torch.no_grad()
+    def score(padded: TensorDictBase, *, other_suite: bool = False) -> Scores:
+        out = scorer(padded.clone(False))
+        # ROC-AUC and bands use the raw uncertainty (higher = more likely to fail, as in the
+        # paper); the Brier uses the fitted monotone map to P(success).
+        return Scores(out.get("state_value").squeeze(-1).double().numpy(), out.get("uncertainty_score").double().numpy())
+
+    return _FitScorer(score, {})
+
+
+def _fit_reference(spec: MethodSpec, train: TensorDictBase, context: FitContext) -> Scorer:
+    """A reference (:mod:`torchrl_tdqc.reference`): the first-step classifiers, one per task (a task
+    without training episodes cross-validated on ``evaluation.reference_folds``) or one across the
+    training tasks, or the task-rate line across tasks."""
+    if spec.reference_model == "task_rate":
+        predict = fit_task_rate_reference(spec.in_key, train)
+        what = f"a line across the training tasks from their mean early {spec.in_key} to their rate"
+    elif spec.reference_pooled:
+        predict = fit_pooled_first_step_reference(spec.reference_model, spec.in_key, train, seed=context.seed)
+        what = f"{spec.reference_model} on step-0 {spec.in_key}, one classifier across the training tasks"
+    else:
+        folds = reference_folds(context.evaluation.get("reference_folds"))
+        predict = fit_first_step_reference(spec.reference_model, spec.in_key, train, seed=context.seed, folds=folds)
+        what = f"{spec.reference_model} on step-0 {spec.in_key}, one classifier per task ({folds} folds)"
+
+    def score(padded: TensorDictBase, *, other_suite: bool = False) -> Scores:
+        prob = predict(padded, other_suite=other_suite)
+        return Scores(prob, 1.0 - prob)
+
+    return _FitScorer(score, {"reference": what})
+
+
+def _fit_learned(spec: MethodSpec, train: TensorDictBase, context: FitContext) -> Scorer:
+    """The network trained with its loss, early-stopped on val-seen (:func:`~torchrl_tdqc.training.fit_learned`)."""
+    # imported here: training imports this module (build_predictor, build_loss, selection_metric)
+    from torchrl_tdqc.training import fit_learned, predict_padded
+
+    predictor, summary = fit_learned(
+        spec, task_onehot(train, spec.in_key, context.num_tasks), task_onehot(context.val, spec.in_key,
+                                                                              context.num_tasks),
+        context.val_arrays, hparams=context.hparams, settings=context.settings, seed=context.network_seed,
+        progress=context.progress, desc=context.desc,
+    )
+
+    def score(padded: TensorDictBase, *, other_suite: bool = False) -> Scores:
+        padded = task_onehot(padded, spec.in_key, context.num_tasks, other_suite=other_suite)
+        value = predict_padded(predictor, padded)
+        if spec.has_brier:
+            prob = value.double().numpy()
+            return Scores(prob, 1.0 - prob)
+        return Scores(None, cumulative_score(value, padded).double().numpy())
+
+    return _FitScorer(score, summary)
+
+
+#: Each built-in family's fit: ``(spec, train, context) -> scorer``.
+_FAMILY_FITS: dict[str, Callable[[MethodSpec, TensorDictBase, FitContext], Scorer]] = {
+    "constant": _fit_constant,
+    "static": _fit_static,
+    "reference": _fit_reference,
+    "learned": _fit_learned,
+}
 
 
 _STATIC = "Static Predictors"
@@ -298,9 +692,9 @@ _ALL: tuple[MethodSpec, ...] = (
 #: Every method, by registry name, in table order.
 METHODS: dict[str, MethodSpec] = {spec.name: spec for spec in _ALL}
 #: The methods of the paper's Tables 1-2 (plus the constant predictor), in table order.
-MAIN_METHODS: tuple[str, ...] = tuple(s.name for s in _ALL if s.group != _ABLATION)
+MAIN_METHODS: tuple[str, ...] = tuple(s.name for s in _ALL if not s.ablation)
 #: The RNN-TDQC ablations (TD(lambda), categorical TD) and the two they are read against.
-ABLATION_METHODS: tuple[str, ...] = ("RNN-BCE", "RNN-TDQC") + tuple(s.name for s in _ALL if s.group == _ABLATION)
+ABLATION_METHODS: tuple[str, ...] = ("RNN-BCE", "RNN-TDQC") + tuple(s.name for s in _ALL if s.ablation)
 
 
 def _normalise(name: str) -> str:

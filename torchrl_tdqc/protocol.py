@@ -24,13 +24,9 @@ import numpy as np
 
 from torchrl_tdqc.jobs import Job, JobResult, run_job
 from torchrl_tdqc.launchers import Launcher, LocalLauncher
-from torchrl_tdqc.methods import METHODS, MethodSpec, selection_key, selection_metric
+from torchrl_tdqc.methods import Method, check_methods, selection_key, selection_metric
 
 __all__ = ["ProtocolResult", "run_protocol", "grid_points", "tuning_jobs", "select_hparams", "eval_jobs", "longest_first"]
-
-# A job's cost relative to the others, by predictor (mt10, default widths: a GRU job ~20-30 s,
-# an LSTM ~10 s, an MLP ~8 s, an untrained scorer or a first-step reference ~1 s).
-_RELATIVE_COST = {"gru": 3.0, "lstm": 1.5, "mlp": 1.0}
 
 
 def grid_points(grid: Mapping[str, Sequence[Any]] | None) -> list[dict[str, Any]]:
@@ -50,7 +46,7 @@ def grid_points(grid: Mapping[str, Sequence[Any]] | None) -> list[dict[str, Any]
 
 
 def tuning_jobs(
-    specs: Sequence[MethodSpec], seeds: Sequence[int], grid: Mapping[str, Sequence[Any]] | None, **common: Any
+    specs: Sequence[Method], seeds: Sequence[int], grid: Mapping[str, Sequence[Any]] | None, **common: Any
 ) -> list[Job]:
     """Jobs of the tuning phase: learned methods only, one per (seed, method, grid point).
 
@@ -59,7 +55,7 @@ def tuning_jobs(
     points = grid_points(grid)
     names = {s.name for s in specs}
     return [
-        Job(phase="tune", seed=int(seed), method=spec.name, hparams=dict(point), **common)
+        Job(phase="tune", seed=int(seed), method=spec, hparams=dict(point), **common)
         for seed in seeds
         for spec in specs
         if spec.trained and spec.hparams_from not in names
@@ -68,7 +64,7 @@ def tuning_jobs(
 
 
 def select_hparams(
-    specs: Sequence[MethodSpec], results: Sequence[JobResult], default: Mapping[str, Any],
+    specs: Sequence[Method], results: Sequence[JobResult], default: Mapping[str, Any],
     select_by: str | None = None,
 ) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
     """Frozen hyperparameters per method, and the tuning table (every grid point's mean score).
@@ -112,7 +108,7 @@ def select_hparams(
 
 
 def eval_jobs(
-    specs: Sequence[MethodSpec],
+    specs: Sequence[Method],
     seeds: Sequence[int],
     hparams: Mapping[str, Mapping[str, Any]],
     *,
@@ -124,21 +120,22 @@ def eval_jobs(
     jobs = []
     for seed in seeds:
         for spec in specs:
-            jobs.append(Job(phase="eval", seed=int(seed), method=spec.name, hparams=dict(hparams[spec.name]), **common))
+            jobs.append(Job(phase="eval", seed=int(seed), method=spec, hparams=dict(hparams[spec.name]), **common))
         for fraction in failed_fractions:
             if float(fraction) >= 1.0:
                 continue
             for spec in specs:
                 if spec.name in failed_methods:
                     jobs.append(
-                        Job(phase="eval", seed=int(seed), method=spec.name, hparams=dict(hparams[spec.name]),
+                        Job(phase="eval", seed=int(seed), method=spec, hparams=dict(hparams[spec.name]),
                             failed_fraction=float(fraction), variant=f"failed_fraction={float(fraction):g}", **common)
                     )
     return jobs
 
 
 def longest_first(jobs: Sequence[Job]) -> list[int]:
-    """The order in which a pool should start ``jobs``: the costliest predictors first.
+    """The order in which a pool should start ``jobs``: the costliest methods first
+    (:attr:`~torchrl_tdqc.methods.Method.relative_cost`).
 
     Started in list order, the last seed's GRU jobs run alone at the end while the other
     workers idle; started longest first, the cheap jobs fill the tail. Only the start order
@@ -151,8 +148,7 @@ def longest_first(jobs: Sequence[Job]) -> list[int]:
         >>> longest_first(jobs)
         [2, 3, 1, 0]
     """
-    # untrained methods have no predictor: they get the cheap default
-    return sorted(range(len(jobs)), key=lambda i: -_RELATIVE_COST.get(METHODS[jobs[i].method].predictor, 0.1))
+    return sorted(range(len(jobs)), key=lambda i: -float(jobs[i].method.relative_cost))
 
 
 def _map_longest_first(launcher: Launcher, jobs: Sequence[Job], *, desc: str) -> list[JobResult]:
@@ -184,7 +180,7 @@ class ProtocolResult:
 
 
 def run_protocol(
-    specs: Sequence[MethodSpec],
+    specs: Sequence[Method],
     dataset: str,
     *,
     tuning_seeds: Sequence[int],
@@ -202,7 +198,9 @@ def run_protocol(
     """Tunes every learned method on the tuning seeds, freezes it, evaluates every method on the evaluation seeds.
 
     Args:
-        specs: the methods (:func:`~torchrl_tdqc.methods.resolve_methods`).
+        specs: the methods: :class:`~torchrl_tdqc.methods.Method` objects, the registry's
+            (:func:`~torchrl_tdqc.methods.resolve_methods`) or a user's own; each job carries its
+            method object, so a method need not be in the registry.
         dataset: a dataset folder; check it first with :func:`torchrl_tdqc.inputs.check_dataset`
             and :func:`~torchrl_tdqc.inputs.check_protocol`.
 
@@ -221,6 +219,10 @@ def run_protocol(
         launcher: where the jobs run (default: one after the other in this process).
         progress: per-epoch bars inside in-process jobs.
 
+    Raises:
+        ValueError: before any job starts, naming a method that is not a
+            :class:`~torchrl_tdqc.methods.Method`, is listed twice, or (a pool or Ray launcher) does not pickle.
+
     Examples:
         >>> import tempfile
         >>> from torchrl_tdqc.data import save_dataset
@@ -237,6 +239,8 @@ def run_protocol(
         ({'constant': {}, 'RNN-TDQC': {'lr': 0.001}}, ['constant', 'RNN-TDQC'])
     """
     launcher = launcher if launcher is not None else LocalLauncher(progress=False)
+    specs = list(specs)
+    check_methods(specs, in_process=launcher.in_process)
     common = dict(
         dataset=str(dataset),
         cross_datasets=dict(cross_datasets or {}),
