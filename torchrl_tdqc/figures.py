@@ -26,8 +26,8 @@ from torchrl_tdqc.plotting import (
     plot_roc_auc_vs_brier,
 )
 
-from torchrl_tdqc.methods import METHODS
-from torchrl_tdqc.report import split_title
+from torchrl_tdqc.methods import Method
+from torchrl_tdqc.report import as_methods, split_title
 
 __all__ = ["draw_figures"]
 
@@ -59,20 +59,24 @@ def _outcome(example: BandExample) -> str:
 
 def draw_figures(
     results: Sequence[JobResult],
-    methods: Sequence[str],
+    methods: Sequence[Method | str],
     splits: Sequence[str],
     out_dir: str | Path,
     *,
     example_method: str | None = None,
 ) -> dict[str, str]:
-    """Draws every figure it has data for; returns ``{figure name: path}``."""
+    """Draws every figure it has data for; returns ``{figure name: path}``.
+
+    ``methods`` are the methods given to :func:`~torchrl_tdqc.protocol.run_protocol` (a registry
+    name stands for its spec); results of other methods are not drawn."""
     out_dir = Path(out_dir)
-    results = _main(results)
+    by_name = {m.name: m for m in as_methods(methods)}
+    results = [r for r in _main(results) if r.method in by_name]
     paths: dict[str, str] = {}
     for split in splits:
         curves: dict[str, list[dict[float, float]]] = {}
         constant = None
-        for name in methods:
+        for name, spec in by_name.items():
             runs = [
                 dict(r.splits[split]["brier_q"])
                 for r in results
@@ -80,10 +84,10 @@ def draw_figures(
             ]
             if not runs:
                 continue
-            if METHODS[name].family == "constant":
+            if spec.family == "constant":
                 constant = runs
-            elif METHODS[name].trained:  # as the paper's figure: learned methods, constant line
-                curves[METHODS[name].display] = runs
+            elif spec.trained:  # as the paper's figure: learned methods, constant line
+                curves[spec.display] = runs
         if curves:
             path = plot_brier_by_quantile(
                 curves, out_dir / f"brier_by_quantile_{split.replace(':', '_')}.png", constant=constant,
@@ -93,7 +97,7 @@ def draw_figures(
 
     brier, roc, groups = [], [], []
     for r in results:
-        spec = METHODS[r.method]
+        spec = by_name[r.method]
         if not (spec.trained and spec.has_brier):
             continue
         for split in splits:
@@ -110,7 +114,7 @@ def draw_figures(
 
     ece, brier_q, ece_groups = [], [], []
     for r in results:
-        spec = METHODS[r.method]
+        spec = by_name[r.method]
         if not spec.has_brier:
             continue
         for split in splits:
@@ -128,12 +132,12 @@ def draw_figures(
 
     for split in splits:
         sweeps = {}
-        for name in methods:
+        for name, spec in by_name.items():
             runs = [r.conformal[split] for r in results if r.method == name and split in r.conformal]
             sweep = _mean_sweep(runs)
             # the TDQC methods and their BCE twins (the ablations would crowd the figure)
-            if sweep is not None and (METHODS[name].twin or any(s.twin == name for s in METHODS.values())) and (
-                "Ablation" not in METHODS[name].group
+            if sweep is not None and (spec.twin or any(s.twin == name for s in by_name.values())) and (
+                not spec.ablation
             ):
                 sweeps[name] = sweep
         if sweeps:
@@ -144,7 +148,7 @@ def draw_figures(
 
     candidates = [r for r in results if "unseen" in r.conformal and r.conformal["unseen"].example is not None]
     preferred = [r for r in candidates if r.method == example_method] or [
-        r for r in candidates if METHODS[r.method].trained
+        r for r in candidates if by_name[r.method].trained
     ] or candidates
     if preferred:
         r = min(preferred, key=lambda r: r.seed)
@@ -152,7 +156,7 @@ def draw_figures(
         paths["episode_band"] = str(plot_episode_band(
             np.asarray(ex.failure_score), np.asarray(ex.band), out_dir / "episode_band.png",
             success=bool(ex.success),
-            title=f"{METHODS[r.method].display}, seed {r.seed}, unseen episode {ex.episode} "
+            title=f"{by_name[r.method].display}, seed {r.seed}, unseen episode {ex.episode} "
                   f"(task {ex.task_id}), alpha={ex.alpha:g}\n{_outcome(ex)}",
         ))
     return paths

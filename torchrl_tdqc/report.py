@@ -1,7 +1,9 @@
 """From per-(seed, method) results to the paper's tables, paired tests and correlations.
 
 Inputs are the :class:`~torchrl_tdqc.jobs.JobResult` of :func:`torchrl_tdqc.jobs.run_job` (evaluation
-phase); everything here is arithmetic on them, no training. Means and standard
+phase) and the methods they are of (:class:`~torchrl_tdqc.methods.Method` objects, a user's own
+included; a registry name stands for its :class:`~torchrl_tdqc.methods.MethodSpec`); everything
+here is arithmetic on them, no training. Means and standard
 deviations are over evaluation seeds; the standard deviation is the sample one
 (``ddof=1``), ``nan`` with a single seed.
 """
@@ -21,11 +23,12 @@ import torch
 
 from torchrl_tdqc.evaluation import CONVENTIONS, within_task_metric
 from torchrl_tdqc.jobs import JobResult
-from torchrl_tdqc.methods import METHODS, MethodSpec
+from torchrl_tdqc.methods import METHODS, Method
 from torchrl_tdqc.stats import paired_wilcoxon, spearman
 
 __all__ = [
     "SPLIT_TITLES",
+    "as_methods",
     "collect",
     "metric_table",
     "table_markdown",
@@ -54,6 +57,19 @@ READOUT_WORDS = {
 
 #: Column titles of the evaluated splits.
 SPLIT_TITLES = {"val_seen": "Seen", "unseen": "Unseen"}
+
+
+def as_methods(methods: Iterable[Method | str]) -> list[Method]:
+    """``methods`` as :class:`~torchrl_tdqc.methods.Method` objects: a name is the registry's method."""
+    out = []
+    for m in methods:
+        if not isinstance(m, Method):
+            if m not in METHODS:
+                raise ValueError(f"methods: {m!r} is not a registry method; pass the Method object itself "
+                                 f"(the one given to run_protocol), or one of {list(METHODS)}")
+            m = METHODS[m]
+        out.append(m)
+    return out
 
 
 def split_title(split: str) -> str:
@@ -96,7 +112,7 @@ def collect(results: Sequence[JobResult], metric: str, *, variant: str | None = 
 def metric_table(
     results: Sequence[JobResult],
     metric: str,
-    methods: Sequence[str],
+    methods: Sequence[Method | str],
     splits: Sequence[str],
     *,
     scale: float = 1.0,
@@ -105,8 +121,8 @@ def metric_table(
     """Rows ``{"method", "display", "group", <split>: (mean, std, n)}``; ``None`` where undefined."""
     values = collect(results, metric, variant=variant)
     rows = []
-    for name in methods:
-        spec = METHODS[name]
+    for spec in as_methods(methods):
+        name = spec.name
         row: dict[str, Any] = {"method": name, "display": spec.display, "group": spec.group}
         for split in splits:
             per_seed = values.get(name, {}).get(split, {})
@@ -235,7 +251,7 @@ def tests_markdown(tests: Sequence[Mapping[str, Any]]) -> str:
 # Correlations
 # ----------------------------------------------------------------------------------------
 def spearman_roc_vs_brier(
-    results: Sequence[JobResult], methods: Sequence[str], splits: Sequence[str]
+    results: Sequence[JobResult], methods: Sequence[Method | str], splits: Sequence[str]
 ) -> dict[str, Any]:
     """Spearman rho between ROC-AUC and Brier at stop time over (learned method, split) seed means.
 
@@ -244,8 +260,8 @@ def spearman_roc_vs_brier(
     brier = collect(results, "brier_stop")
     roc = collect(results, "roc_auc")
     points = []
-    for m in methods:
-        spec: MethodSpec = METHODS[m]
+    for spec in as_methods(methods):
+        m = spec.name
         if not (spec.trained and spec.has_brier):
             continue
         for s in splits:
@@ -257,12 +273,13 @@ def spearman_roc_vs_brier(
 
 
 def quantile_table(
-    results: Sequence[JobResult], metric: str, methods: Sequence[str], splits: Sequence[str]
+    results: Sequence[JobResult], metric: str, methods: Sequence[Method | str], splits: Sequence[str]
 ) -> dict[str, dict[str, dict[str, tuple[float, float, int]]]]:
     """``{method: {split: {q: (mean, std, n)}}}`` of a per-quantile metric (``"brier_q"``, ``"ece_q"``)."""
     out: dict[str, dict[str, dict[str, tuple[float, float, int]]]] = {}
+    names = {m.name for m in as_methods(methods)}
     for res in results:
-        if res.variant is not None or res.method not in methods:
+        if res.variant is not None or res.method not in names:
             continue
         for split in splits:
             per_q = res.splits.get(split, {}).get(metric)
@@ -277,14 +294,15 @@ def quantile_table(
 
 
 def spearman_ece_vs_brier(
-    results: Sequence[JobResult], methods: Sequence[str], splits: Sequence[str]
+    results: Sequence[JobResult], methods: Sequence[Method | str], splits: Sequence[str]
 ) -> dict[str, Any]:
     """Spearman rho between ECE and sequential Brier over (method, split, time quantile) seed means."""
     brier = quantile_table(results, "brier_q", methods, splits)
     ece = quantile_table(results, "ece_q", methods, splits)
     points = []
-    for m in methods:
-        if not METHODS[m].has_brier:
+    for spec in as_methods(methods):
+        m = spec.name
+        if not spec.has_brier:
             continue
         for s in splits:
             for q, (b, _, _) in brier.get(m, {}).get(s, {}).items():
@@ -296,7 +314,7 @@ def spearman_ece_vs_brier(
 
 
 def failed_fraction_table(
-    results: Sequence[JobResult], methods: Sequence[str], fractions: Sequence[float], split: str = "unseen"
+    results: Sequence[JobResult], methods: Sequence[Method | str], fractions: Sequence[float], split: str = "unseen"
 ) -> tuple[str, list[dict[str, Any]]]:
     """The paper's failed-trajectory ablation: Brier and ROC-AUC on ``split`` per kept fraction."""
     rows = []
@@ -306,7 +324,8 @@ def failed_fraction_table(
         "| Method | Failed traj. % | Brier ↓ | ROC-AUC ↑ |",
         "|---|---|---|---|",
     ]
-    for m in methods:
+    for spec in as_methods(methods):
+        m = spec.name
         for f in fractions:
             variant = _fraction_variant(f)
             brier = mean_std(collect(results, "brier_stop", variant=variant).get(m, {}).get(split, {}).values())
@@ -314,7 +333,7 @@ def failed_fraction_table(
             rows.append({"method": m, "fraction": f, "brier": brier, "roc_auc": roc})
             b = "-" if brier[2] == 0 else _cell(brier, 3)
             r = "-" if roc[2] == 0 else _cell(roc, 2)
-            lines.append(f"| {METHODS[m].display} | {round(100 * f)}% | {b} | {r} |")
+            lines.append(f"| {spec.display} | {round(100 * f)}% | {b} | {r} |")
     return "\n".join(lines), rows
 
 
@@ -323,13 +342,14 @@ def _fraction_variant(fraction: float) -> str | None:
 
 
 def pooled_within_markdown(
-    results: Sequence[JobResult], methods: Sequence[str], splits: Sequence[str], *,
+    results: Sequence[JobResult], methods: Sequence[Method | str], splits: Sequence[str], *,
     within_task_readout: str = "at_time",
 ) -> tuple[str, list[dict[str, Any]]]:
     """Pooled and within-task numbers side by side, per split: ROC-AUC x 100 pooled | within
     tasks (read through ``within_task_readout``), Brier | Brier skill over the per-task base
     rate (seed means ± std)."""
     within = within_task_metric(within_task_readout)
+    methods = as_methods(methods)
     columns = (("roc_auc", 100.0, 2), (within, 100.0, 2), ("brier_stop", 1.0, 3),
                ("brier_skill_task", 1.0, 3))
     tables = {metric: metric_table(results, metric, methods, splits, scale=scale) for metric, scale, _ in columns}
@@ -346,8 +366,8 @@ def pooled_within_markdown(
         "|---|---|" + "---|" * (len(splits) * len(columns)),
     ]
     rows, previous_group = [], None
-    for i, name in enumerate(methods):
-        spec = METHODS[name]
+    for i, spec in enumerate(methods):
+        name = spec.name
         group = spec.group if spec.group != previous_group else ""
         previous_group = spec.group
         cells, row = [], {"method": name, "display": spec.display, "group": spec.group}
@@ -365,9 +385,10 @@ def pooled_within_markdown(
 # The whole report
 # ----------------------------------------------------------------------------------------
 def ece_quantile_markdown(
-    results: Sequence[JobResult], methods: Sequence[str], splits: Sequence[str]
+    results: Sequence[JobResult], methods: Sequence[Method | str], splits: Sequence[str]
 ) -> tuple[str, str]:
     """Brier and ECE by time quantile side by side (seed means), markdown and CSV."""
+    methods = as_methods(methods)
     brier = quantile_table(results, "brier_q", methods, splits)
     ece = quantile_table(results, "ece_q", methods, splits)
     buf = io.StringIO()
@@ -379,7 +400,7 @@ def ece_quantile_markdown(
     ]
     for split in splits:
         qs = None
-        for m in methods:
+        for m in (spec.name for spec in methods):
             if m in brier and split in brier[m]:
                 qs = list(brier[m][split])
                 break
@@ -387,7 +408,8 @@ def ece_quantile_markdown(
             continue
         lines += [f"*{split_title(split)}* (cells: Brier / ECE)", "",
                   "| Method | " + " | ".join(f"q={q:g}" for q in qs) + " |", "|---|" + "---|" * len(qs)]
-        for m in methods:
+        for spec in methods:
+            m = spec.name
             if m not in brier or split not in brier[m]:
                 continue
             cells = []
@@ -395,7 +417,7 @@ def ece_quantile_markdown(
                 b, e = brier[m][split].get(q), ece[m][split].get(q)
                 cells.append(f"{b[0]:.3f} / {e[0]:.3f}")
                 writer.writerow([m, split, f"{q:g}", f"{b[0]:.6f}", f"{b[1]:.6f}", f"{e[0]:.6f}", f"{e[1]:.6f}", b[2]])
-            lines.append(f"| {METHODS[m].display} | " + " | ".join(cells) + " |")
+            lines.append(f"| {spec.display} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines), buf.getvalue()
 
@@ -403,11 +425,11 @@ def ece_quantile_markdown(
 def build_report(
     results: Sequence[JobResult],
     *,
-    methods: Sequence[str],
+    methods: Sequence[Method | str],
     splits: Sequence[str],
     pairs: Sequence[tuple[str, str]],
     failed_fractions: Sequence[float] = (1.0,),
-    failed_methods: Sequence[str] = (),
+    failed_methods: Sequence[Method | str] = (),
     within_task_readout: str = "at_time",
 ) -> tuple[str, dict[str, Any], dict[str, str]]:
     """``(markdown, summary, files)``: the printed report, the aggregate numbers for
@@ -416,8 +438,14 @@ def build_report(
     The within-task ROC-AUC columns read each episode's failure score at its task's minimum
     length through ``within_task_readout`` (``evaluation.conventions.within_task_readout``: the
     score at that step, its running max or its trailing mean); the pooled ROC-AUC keeps the
-    paper's running max. ``roc_auc_task_mean_by_readout.md`` has every readout side by side."""
+    paper's running max. ``roc_auc_task_mean_by_readout.md`` has every readout side by side.
+
+    ``methods`` (and ``failed_methods``) are the methods given to
+    :func:`~torchrl_tdqc.protocol.run_protocol` (a registry name stands for its spec), in table order."""
     files: dict[str, str] = {}
+    methods = as_methods(methods)
+    by_name = {m.name: m for m in methods}
+    failed_methods = [by_name.get(m, m) if isinstance(m, str) else m for m in failed_methods]
     brier_rows = metric_table(results, "brier_stop", methods, splits)
     roc_rows = metric_table(results, "roc_auc", methods, splits, scale=100.0)
     brier_md = table_markdown(brier_rows, splits, title="Brier score at stop time (mean ± std over evaluation seeds)",
