@@ -139,3 +139,27 @@ def test_a_name_or_a_repeated_method_is_refused_before_any_job():
     with pytest.raises(ValueError, match="methods: 'fixed' is listed twice"):
         run_protocol([FixedProbability(), FixedProbability(value=0.5)], "unused", tuning_seeds=[], eval_seeds=[1],
                      split=SPLIT, train=TRAIN, evaluation=EVALUATION)
+
+
+def test_an_anchored_user_method_without_the_guess_key_is_named(dataset):
+    bare = FixedProbability(anchored=True, name="anchored_bare")   # signal_keys lacks "token_entropy"
+    with pytest.raises(ValueError, match=r"seed 1 anchored_bare: LevelAnchor reads 'token_entropy', which the "
+                                         r"training episodes lack; add it to the method's signal_keys"):
+        run_protocol([bare], dataset, tuning_seeds=[], eval_seeds=[1], split=SPLIT, train=TRAIN, evaluation=EVALUATION)
+
+
+def test_a_pool_starts_a_costly_user_method_first_and_a_spec_of_no_family_is_refused():
+    from torchrl_tdqc.jobs import Job
+    from torchrl_tdqc.methods import MethodSpec
+    from torchrl_tdqc.protocol import longest_first
+
+    @dataclass(frozen=True)
+    class Costly(FixedProbability):
+        relative_cost: float = 10.0
+
+    jobs = [Job(phase="eval", seed=1, method=m, hparams={}, dataset="d", split={}, train={}, evaluation={})
+            for m in (METHODS["constant"], METHODS["RNN-TDQC"], Costly(name="costly"))]
+    assert longest_first(jobs) == [2, 1, 0]
+    with pytest.raises(ValueError, match=r"MethodSpec 'x': family='custom'; expected one of \['constant', 'static', "
+                                         r"'reference', 'learned'\]"):
+        MethodSpec(name="x", display="x", family="custom", group="g")
