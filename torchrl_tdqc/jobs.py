@@ -34,7 +34,6 @@ from torchrl_tdqc.data import keep_failed_fraction, load_dataset, split_by_task,
 from torchrl_tdqc.evaluation import (
     ConformalResult,
     conformal_metrics,
-    cumulative_score,
     evaluation_conventions,
     split_arrays,
     split_metrics,
@@ -160,7 +159,8 @@ def _dataset_min_lengths(path: str) -> dict:
 
 
 def _padded(td: TensorDictBase, method: Method) -> TensorDictBase:
-    """``[B, T]`` episodes with the contract's keys and the method's :attr:`~torchrl_tdqc.methods.Method.signal_keys`."""
+    """``[B, T]`` episodes with the contract's keys and the method's
+    :attr:`~torchrl_tdqc.methods.Method.signal_keys`."""
     return to_padded_episodes(td.select(*_CONTRACT_KEYS, *method.signal_keys).to_tensordict())
 
 

@@ -514,7 +514,8 @@ def _fit_static(spec: MethodSpec, train: TensorDictBase, context: FitContext) ->
         out = scorer(padded.clone(False))
         # ROC-AUC and bands use the raw uncertainty (higher = more likely to fail, as in the
         # paper); the Brier uses the fitted monotone map to P(success).
-        return Scores(out.get("state_value").squeeze(-1).double().numpy(), out.get("uncertainty_score").double().numpy())
+        return Scores(out.get("state_value").squeeze(-1).double().numpy(),
+                      out.get("uncertainty_score").double().numpy())
 
     return _FitScorer(score, {})
 
