@@ -163,3 +163,26 @@ def test_a_pool_starts_a_costly_user_method_first_and_a_spec_of_no_family_is_ref
     with pytest.raises(ValueError, match=r"MethodSpec 'x': family='custom'; expected one of \['constant', 'static', "
                                          r"'reference', 'learned'\]"):
         MethodSpec(name="x", display="x", family="custom", group="g")
+
+
+def test_a_registry_row_copied_under_another_name_runs_on_a_pool_and_trains_the_same_network(dataset):
+    """A learned method that is a MethodSpec of the user's (not in METHODS), tuned with the grid's
+    choice of the row it copies and sent to worker processes: with that row's job seed it gives
+    the same numbers to the last bit."""
+    from dataclasses import replace
+
+    mine = replace(METHODS["RNN-TDQC"], name="my-RNN-TDQC", display="My RNN-TDQC", hparams_from="RNN-TDQC",
+                   network_from="RNN-TDQC")
+    assert mine.name not in METHODS
+    launcher = LocalLauncher(num_workers=2, progress=False)
+    try:
+        out = run_protocol([*resolve_methods(["RNN-TDQC"]), mine], dataset, tuning_seeds=[0], eval_seeds=[1],
+                           split=SPLIT, train=TRAIN, evaluation=EVALUATION, grid={"lr": [1e-3, 3e-3]},
+                           launcher=launcher)
+    finally:
+        launcher.close()
+    assert {r.method for r in out.tune_results} == {"RNN-TDQC"}
+    assert out.hparams["my-RNN-TDQC"] == out.hparams["RNN-TDQC"]
+    theirs, ours = out.eval_results
+    assert (theirs.method, ours.method) == ("RNN-TDQC", "my-RNN-TDQC")
+    assert ours.splits == theirs.splits and ours.training == theirs.training
