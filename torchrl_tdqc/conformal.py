@@ -27,7 +27,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from torchrl_tdqc._keys import KeyedModuleMixin
+from torchrl_tdqc._keys import KeyedModuleMixin, direct_access, key_tuple, read_entry, write_entry
 from torchrl_tdqc.metrics.detection import DetectionMetrics, detection_metrics, first_alarm
 from torchrl_tdqc.metrics.indexing import pad_with_last
 from torchrl_tdqc.metrics.validation import ArrayLike, check_seed, to_numpy, validate_episodes
@@ -635,6 +635,9 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
             self.out_keys += [keys.running_max, ("next", keys.running_max)]
         self._fast = self._lean_step_keys()
         self._recurrent = _recurrent_inputs(predictor)
+        # Unravelled once here (and at set_keys): a step reads and writes these tuples as they are.
+        self._step_keys = {name: key_tuple(getattr(keys, name)) for name in keys.__dataclass_fields__}
+        self._step_keys["next_running_max"] = ("next", *self._step_keys["running_max"])
 
     def _lean_step_keys(self) -> tuple | None:
         """The keys of the plain-tensor step of a GRU RecurrentSuccessPredictor, else ``None``."""
@@ -646,14 +649,14 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         embed, rnn, head, value_head = predictor.module
         if value_head.out_keys[0] != self._tensor_keys.value:
             return None
-        state_key = rnn.in_keys[1]
+        state_key = key_tuple(rnn.in_keys[1])
         return (
-            predictor.in_key,
+            key_tuple(predictor.in_key),
             embed.module[0].ndims,
             state_key,
-            rnn.in_keys[-1],
-            head.out_keys[0],
-            ("next", *((state_key,) if isinstance(state_key, str) else state_key)),
+            key_tuple(rnn.in_keys[-1]),
+            key_tuple(head.out_keys[0]),
+            ("next", *state_key),
             rnn,
         )
 
@@ -680,7 +683,12 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self._tensor_keys
-        step = tensordict.get(keys.step_count, None)
+        band_values = self.band_values
+        # Every check below runs at every step, before any work: they read entries the step
+        # needs anyway, so they cost a few dictionary look-ups, and a tensordict that changes
+        # layout mid-episode (a lost primer, a renamed key) is caught at the step it changes.
+        direct = direct_access(tensordict, band_values.device)
+        step = read_entry(tensordict, self._step_keys["step_count"], direct)
         if step is None:
             raise KeyError(
                 f"EarlyStoppingMonitor: {keys.step_count!r} is missing; add torchrl.envs.StepCounter to the env"
@@ -690,8 +698,11 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
                 f"EarlyStoppingMonitor: {keys.step_count!r} must hold integer step counts (StepCounter writes "
                 f"int64), got dtype {step.dtype}"
             )
-        # a clamp would otherwise read a negative count as step 0; one .item() is cheaper than .any()
-        if (step.item() < 0) if step.numel() == 1 else bool((step < 0).any()):
+        # One env's step (the usual online case) is read once as a Python int: its sign check
+        # and its band look-up then need no tensor op.
+        first = step.item() if step.numel() == 1 else None
+        # a clamp would otherwise read a negative count as step 0
+        if (first < 0) if first is not None else bool((step < 0).any()):
             raise ValueError(
                 f"EarlyStoppingMonitor: {keys.step_count!r} must be >= 0 (the step within the episode), "
                 f"got {int(step.min())}"
@@ -702,29 +713,45 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         if self.signals is not None:
             tensordict = self.signals(tensordict)
         if lean:
-            value = self._lean_step(tensordict)
+            value = self._lean_step(tensordict, direct)
         else:
             tensordict = self.predictor(tensordict)
             value = tensordict.get(keys.value)
-        failure = 1.0 - value
-        if not bool(torch.isfinite(failure).all()):
+        failure = torch.rsub(value, 1.0)  # 1 - value, without Tensor.__rsub__'s Python wrapper
+        finite = math.isfinite(failure.item()) if failure.numel() == 1 else bool(torch.isfinite(failure).all())
+        if not finite:
             # NaN > band is False: a broken predictor would silently never stop the episode
             raise ValueError(
                 f"EarlyStoppingMonitor: the predictor wrote NaN or inf to {keys.value!r}; no stop decision can "
                 "be made from it"
             )
-        if step.dim() == failure.dim() - 1:
-            step = step.unsqueeze(-1)
-        index = step.clamp(0, self.band_values.numel() - 1)
-        band = self.band_values[index if index.dtype == torch.int64 else index.long()]
-        if band.dtype != failure.dtype:
-            band = band.to(failure.dtype)
-        tensordict.set(keys.failure_score, failure)
-        tensordict.set(keys.band, band)
+        band = self._band_at(step, first, failure)
+        # failure and band have the shape of the predictor's value, which it wrote into this tensordict
+        direct = direct and band.shape == failure.shape
+        write_entry(tensordict, self._step_keys["failure_score"], failure, direct)
+        write_entry(tensordict, self._step_keys["band"], band, direct)
         if self.running_max:
-            failure = self._running_max(tensordict, failure)
-        tensordict.set(keys.stop, failure > band)
+            failure = self._running_max(tensordict, failure, direct)
+        write_entry(tensordict, self._step_keys["stop"], failure > band, direct)
         return tensordict
+
+    def _band_at(self, step: torch.Tensor, first: int | None, failure: torch.Tensor) -> torch.Tensor:
+        """``delta_t`` at ``t = step`` (past the band's end its last value), shaped like ``failure``."""
+        values = self.band_values
+        last = values.numel() - 1
+        if first is not None and failure.dim() == 2 and failure.shape[0] == 1:
+            # One env's [1, 1] step: the band's entry as a [1, 1] view built once, no tensor op a
+            # step (a view of the buffer, as the indexing below is a copy: do not write into it).
+            cached = self.__dict__.get("_band_rows")
+            if cached is None or cached[0] is not values:  # built again once .to() replaces the buffer
+                cached = self.__dict__["_band_rows"] = (values, values.view(-1, 1, 1).unbind(0))
+            band = cached[1][min(first, last)]
+        else:
+            if step.dim() == failure.dim() - 1:
+                step = step.unsqueeze(-1)
+            index = step.clamp(0, last)
+            band = values[index if index.dtype == torch.int64 else index.long()]
+        return band if band.dtype == failure.dtype else band.to(failure.dtype)
 
     def _check_recurrent_inputs(self, tensordict: TensorDictBase) -> None:
         """A step of a recurrent predictor needs ``is_init`` and, past an episode's first step, its state.
@@ -751,16 +778,20 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
                     "monitor.make_tensordict_primer()) (TorchRL's get_primers_from_module)"
                 )
 
-    def _lean_step(self, tensordict: TensorDictBase) -> torch.Tensor:
+    def _lean_step(self, tensordict: TensorDictBase, direct: bool) -> torch.Tensor:
         """The GRU predictor's step on plain tensors; writes its logits, value and next state."""
         in_key, ndims, state_key, init_key, logits_key, next_state_key, _ = self._fast
         batch = tensordict.batch_size
         flat = len(batch) == 1  # the usual [B] step: no reshapes needed
-        inputs = tensordict.get(in_key)
-        is_init = tensordict.get(init_key, None)
-        hidden = tensordict.get(state_key, None)
+        inputs = read_entry(tensordict, in_key, direct)
+        is_init = read_entry(tensordict, init_key, direct)
+        hidden = read_entry(tensordict, state_key, direct)
         if is_init is None or (hidden is None and not bool(is_init.all())):
             self._check_recurrent_inputs(tensordict)  # raises, naming InitTracker or the primer
+        if inputs is None:
+            raise KeyError(
+                f"EarlyStoppingMonitor: the predictor's input {self.predictor.in_key!r} is missing from the step"
+            )
         if not flat:
             inputs = inputs.reshape(-1, *inputs.shape[inputs.dim() - ndims:])
             is_init = is_init.reshape(-1, 1)
@@ -771,25 +802,27 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
             logits = logits.reshape(*batch, logits.shape[-1])
             value = value.reshape(*batch, 1)
             next_hidden = next_hidden.reshape(*batch, *next_hidden.shape[-2:])
-        tensordict.set(logits_key, logits)
-        tensordict.set(self._tensor_keys.value, value)
-        tensordict.set(next_state_key, next_hidden)
+        # [*batch, ...] by construction: the step's rows are the tensordict's
+        write_entry(tensordict, logits_key, logits, direct)
+        write_entry(tensordict, self._step_keys["value"], value, direct)
+        write_entry(tensordict, next_state_key, next_hidden, direct)
         return value
 
-    def _running_max(self, tensordict: TensorDictBase, failure: torch.Tensor) -> torch.Tensor:
+    def _running_max(self, tensordict: TensorDictBase, failure: torch.Tensor, direct: bool) -> torch.Tensor:
         keys = self._tensor_keys
-        is_init = tensordict.get(keys.is_init, None)
+        is_init = read_entry(tensordict, self._step_keys["is_init"], direct)
         if is_init is None:
             raise KeyError(
                 f"EarlyStoppingMonitor(running_max=True): {keys.is_init!r} is missing; add torchrl.envs.InitTracker"
             )
-        previous = tensordict.get(keys.running_max, None)
+        previous = read_entry(tensordict, self._step_keys["running_max"], direct)
         if previous is None:
             current = failure
         else:
             current = torch.where(is_init, failure, torch.maximum(previous.to(failure.dtype), failure))
-        tensordict.set(keys.running_max, current)
-        tensordict.set(("next", keys.running_max), current)
+        direct = direct and current.shape == failure.shape
+        write_entry(tensordict, self._step_keys["running_max"], current, direct)
+        write_entry(tensordict, self._step_keys["next_running_max"], current, direct)
         return current
 
 

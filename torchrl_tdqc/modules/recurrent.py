@@ -206,29 +206,27 @@ class RecurrentSuccessPredictor(TensorDictSequential):
                 f"RecurrentSuccessPredictor.step: inputs has shape {tuple(inputs.shape)}; expected "
                 f"[N, {', '.join(map(str, self.input_shape))}]"
             )
-        # Layers are called through .forward: one step is a handful of small matmuls, and
-        # the per-call hook dispatch of nn.Module would cost about as much as the maths.
-        # (Module hooks therefore do not run on this path.)
-        x = inputs
-        for layer in embed_layers:
-            x = layer.forward(x)
+        # One step is a handful of ops on [N, 64] tensors, each costing about as much in
+        # Python dispatch as in arithmetic: the layers run as their ATen calls on the
+        # modules' own parameters (read at each call, so training or loading weights
+        # later is seen), without nn.Module.__call__ (module hooks do not run here).
+        x = _run_layers(embed_layers, inputs)
         if hidden is None:
             hidden = x.new_zeros(x.shape[0], gru.num_layers, gru.hidden_size)
         else:
-            hidden = torch.where(is_init.reshape(-1, 1, 1), 0, hidden)
+            hidden = hidden.masked_fill(is_init.reshape(-1, 1, 1), 0)
         if cell_weights is not None and (gru.dropout == 0 or not gru.training):
             # torch.nn.GRU's own cell, one layer after the other, without its sequence wrapper.
+            params = gru._parameters
             states = []
-            for layer, names in enumerate(cell_weights):
-                x = torch.gru_cell(x, hidden[:, layer], *(getattr(gru, name) for name in names))
+            for layer, (w_ih, w_hh, b_ih, b_hh) in enumerate(cell_weights):
+                x = torch.gru_cell(x, hidden.select(1, layer), params[w_ih], params[w_hh], params[b_ih], params[b_hh])
                 states.append(x)
-            next_hidden = states[0].unsqueeze(1) if len(states) == 1 else torch.stack(states, 1)
+            next_hidden = x.unsqueeze(1) if len(states) == 1 else torch.stack(states, 1)
         else:  # as GRUModule does for one step: time dim 1, layers first in the state
             out, next_hidden = gru(x.unsqueeze(1), hidden.transpose(0, 1).contiguous())
             x, next_hidden = out.squeeze(1), next_hidden.transpose(0, 1)
-        logits = x
-        for layer in head_layers:
-            logits = layer.forward(logits)
+        logits = _run_layers(head_layers, x)
         return logits, value_head.value_of(logits), next_hidden
 
     @property
@@ -244,7 +242,7 @@ class RecurrentSuccessPredictor(TensorDictSequential):
                     (f"weight_ih_l{k}", f"weight_hh_l{k}", f"bias_ih_l{k}", f"bias_hh_l{k}")
                     for k in range(gru.num_layers)
                 )
-            plan = (_leaves(embed.module), gru, cell_weights, _leaves(head.module), value_head)
+            plan = (_layer_calls(embed.module), gru, cell_weights, _layer_calls(head.module), value_head)
             self.__dict__["_step_plan_cache"] = plan
         return plan
 
@@ -268,3 +266,41 @@ def _leaves(module: nn.Module) -> tuple[nn.Module, ...]:
     if isinstance(module, nn.Sequential) and chain:
         return tuple(leaf for child in module for leaf in _leaves(child))
     return (module,)
+
+
+def _layer_calls(module: nn.Module) -> tuple[tuple[str, nn.Module], ...]:
+    """``(kind, layer)`` for each of :func:`_leaves`, ``kind`` naming the ATen call :func:`_run_layers`
+    makes for it (``"forward"``: the layer's own ``forward``, for any layer not listed)."""
+    calls = []
+    for layer in _leaves(module):
+        kind = "forward"
+        if type(layer) is nn.Linear:
+            kind = "linear"
+        elif type(layer) is nn.LayerNorm:
+            kind = "layer_norm"
+        elif type(layer) is nn.ReLU:
+            kind = "relu"
+        elif type(layer) is FlattenLast:
+            kind = "flatten" if layer.ndims > 1 else "identity"
+        elif type(layer) is nn.Identity:
+            kind = "identity"
+        calls.append((kind, layer))
+    return tuple(calls)
+
+
+def _run_layers(calls: tuple[tuple[str, nn.Module], ...], x: torch.Tensor) -> torch.Tensor:
+    """``x`` through the layers of :func:`_layer_calls`: the numbers of their ``forward``."""
+    for kind, layer in calls:
+        if kind == "linear":
+            params = layer._parameters
+            x = torch._C._nn.linear(x, params["weight"], params["bias"])
+        elif kind == "layer_norm":
+            params = layer._parameters
+            x = torch.layer_norm(x, layer.normalized_shape, params["weight"], params["bias"], layer.eps)
+        elif kind == "relu":
+            x = torch.relu(x)
+        elif kind == "flatten":
+            x = x.flatten(-layer.ndims)
+        elif kind == "forward":
+            x = layer.forward(x)
+    return x
