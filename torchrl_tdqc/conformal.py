@@ -717,7 +717,8 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         else:
             tensordict = self.predictor(tensordict)
             value = tensordict.get(keys.value)
-        failure = torch.rsub(value, 1.0)  # 1 - value, without Tensor.__rsub__'s Python wrapper
+        # 1 - value: a 0-dim tensor operand is a plain broadcast, a Python float is wrapped at every call
+        failure = torch.sub(_ONE, value)
         finite = math.isfinite(failure.item()) if failure.numel() == 1 else bool(torch.isfinite(failure).all())
         if not finite:
             # NaN > band is False: a broken predictor would silently never stop the episode
@@ -826,6 +827,7 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         return current
 
 
+_ONE = torch.ones(())  # a CPU 0-dim tensor: valid with a value on any device, and it does not promote its dtype
 _STEP_DTYPES = frozenset((torch.int64, torch.int32, torch.int16, torch.int8, torch.uint8))
 
 

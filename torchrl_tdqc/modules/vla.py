@@ -26,7 +26,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.modules.vla import VLAWrapperBase
 
-from torchrl_tdqc._keys import KeyedModuleMixin
+from torchrl_tdqc._keys import KeyedModuleMixin, direct_access, key_tuple, read_entry, write_entry
 
 __all__ = ["TokenSignals", "token_signals", "VLATokenSignals", "check_token_vla"]
 
@@ -190,9 +190,11 @@ class VLATokenSignals(KeyedModuleMixin, TensorDictModuleBase):
         self.out_keys = [keys.token_probs, keys.token_entropy, keys.chosen_token_probs] + (
             [keys.action] if self.write_action else []
         )
+        # Unravelled once: a monitor's step reads and writes these tuples as they are.
+        self._step_keys = {name: key_tuple(getattr(keys, name)) for name in keys.__dataclass_fields__}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        keys = self._tensor_keys
+        keys, step_keys = self._tensor_keys, self._step_keys
         logits = tensordict.get(keys.action_logits, None)
         if logits is None:
             raise KeyError(
@@ -202,11 +204,17 @@ class VLATokenSignals(KeyedModuleMixin, TensorDictModuleBase):
             raise ValueError(
                 f"VLATokenSignals: logits {tuple(logits.shape)} are not [..., H, D, V] with H > chunk_step={self.chunk_step}"
             )
-        tokens = tensordict.get(keys.action_tokens)[..., self.chunk_step, :]
-        signals = token_signals(logits[..., self.chunk_step, :, :], tokens, top_k=self.top_k)
-        tensordict.set(keys.token_probs, signals.token_probs)
-        tensordict.set(keys.token_entropy, signals.token_entropy)
-        tensordict.set(keys.chosen_token_probs, signals.chosen_token_probs)
+        # the signals are [*batch, D, ...] slices of the tensordict's own entries
+        direct = direct_access(tensordict, logits.device)
+        tokens = read_entry(tensordict, step_keys["action_tokens"], direct)
+        if tokens is None:
+            raise KeyError(f"VLATokenSignals: no executed tokens at {keys.action_tokens!r}")
+        # select, not [..., k, :]: the same view without Tensor.__getitem__'s index parsing
+        tokens = tokens.select(-2, self.chunk_step)
+        signals = token_signals(logits.select(-3, self.chunk_step), tokens, top_k=self.top_k)
+        write_entry(tensordict, step_keys["token_probs"], signals.token_probs, direct)
+        write_entry(tensordict, step_keys["token_entropy"], signals.token_entropy, direct)
+        write_entry(tensordict, step_keys["chosen_token_probs"], signals.chosen_token_probs, direct)
         if self.write_action:
             chunk = tensordict.get(keys.action_chunk, None)
             if chunk is None:
