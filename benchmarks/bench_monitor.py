@@ -7,13 +7,20 @@ as in ``env.rollout``):
 - monitor: :class:`~torchrl_tdqc.conformal.EarlyStoppingMonitor` over
   ``RecurrentSuccessPredictor("token_probs", (4, 10), hidden_size=H)``: its lean step
   (the GRU predictor on plain tensors, :meth:`RecurrentSuccessPredictor.step`);
+- monitor + VLATokenSignals: the same, fed by
+  :class:`~torchrl_tdqc.modules.VLATokenSignals` from a token head's ``[1, 4, 256]``
+  logits (what ``VLATokenSignals.from_vla(vla)`` monitors);
 - monitor (TensorDict path): the same predictor run as a TensorDict module (the path
   every other predictor takes, and the only one before the lean step existed);
+- predictor.step: :meth:`RecurrentSuccessPredictor.step` alone on plain tensors (the
+  network's own cost, without the monitor or the TensorDict);
 - GRU cell: the bare ``torch.gru_cell`` step of the predictor's weights (the floor).
 
 Rounds alternate the variants so that a shared machine's load hits all of them alike;
-the medians over rounds are printed in microseconds per step, with the ratios. The two
-monitor paths are checked to give the same values (to 1e-6) first.
+the medians over rounds are printed in microseconds per step, with the ratios to the GRU
+cell. Before timing, the failure scores of every monitor variant are checked against the
+whole-episode pass of the predictor (``set_recurrent_mode(True)`` over the ``[1, T]``
+episodes, resets where ``"is_init"``) to 1e-6.
 
 Run: ``python benchmarks/bench_monitor.py [--hidden 64] [--steps 500] [--rounds 15]``
 """
@@ -27,27 +34,50 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 
+from torchrl.modules import set_recurrent_mode
+
 from torchrl_tdqc.conformal import EarlyStoppingMonitor
-from torchrl_tdqc.modules import RecurrentSuccessPredictor
+from torchrl_tdqc.modules import RecurrentSuccessPredictor, VLATokenSignals
+
+VOCAB = 256  # a token head's bins per action dimension (TinyVLA's default)
 
 
 def step_inputs(steps: int, seed: int) -> TensorDict:
-    """``[steps]`` single-env steps (batch 1 each): top-10 probs of 4 dims, step counts, episode starts."""
+    """``[steps]`` single-env steps (batch 1 each), episodes of 100 steps: a token head's logits
+    ``[1, 1, 4, 256]`` and executed tokens, their top-10 probabilities of 4 dims, step counts,
+    episode starts."""
     gen = torch.Generator().manual_seed(seed)
-    probs = torch.rand(steps, 1, 4, 10, generator=gen).sort(-1, descending=True).values
+    logits = 3 * torch.randn(steps, 1, 1, 4, VOCAB, generator=gen)
+    probs = torch.softmax(logits[:, :, 0], -1).topk(10, -1).values
     step_count = (torch.arange(steps) % 100).reshape(steps, 1, 1)
     return TensorDict(
-        {"token_probs": probs, "step_count": step_count, "is_init": step_count == 0}, [steps, 1]
+        {
+            ("vla_action", "logits"): logits,
+            ("vla_action", "tokens"): logits.argmax(-1),
+            "token_probs": probs,
+            "step_count": step_count,
+            "is_init": step_count == 0,
+        },
+        [steps, 1],
     )
 
 
-def run_monitor(monitor: EarlyStoppingMonitor, inputs: TensorDict, hidden: int) -> tuple[float, torch.Tensor]:
+def episode_pass(predictor: RecurrentSuccessPredictor, inputs: TensorDict) -> torch.Tensor:
+    """``[steps, 1, 1]`` failure scores of the predictor's whole-episode pass over the steps."""
+    episodes = inputs.select("token_probs", "is_init").transpose(0, 1)  # [1, steps]: one env's run
+    with torch.no_grad(), set_recurrent_mode(True):
+        return 1 - predictor(episodes)["state_value"].transpose(0, 1)
+
+
+def run_monitor(
+    monitor: EarlyStoppingMonitor, inputs: TensorDict, hidden: int, keys: list
+) -> tuple[float, torch.Tensor]:
     """Seconds per monitor step and the ``[steps]`` failure scores, carrying the state like ``step_mdp``.
 
-    The per-step TensorDicts are built before the clock starts: only the monitor's call
-    and the state hand-over are timed.
+    The per-step TensorDicts (with the entries ``keys`` only) are built before the clock
+    starts: only the monitor's call and the state hand-over are timed.
     """
-    steps = [inputs[t].clone() for t in range(inputs.batch_size[0])]
+    steps = [inputs[t].select(*keys).clone() for t in range(inputs.batch_size[0])]
     state = torch.zeros(1, 1, hidden)
     with torch.no_grad():
         start = time.perf_counter()
@@ -55,7 +85,19 @@ def run_monitor(monitor: EarlyStoppingMonitor, inputs: TensorDict, hidden: int) 
             td.set("recurrent_state", state)
             state = monitor(td).get(("next", "recurrent_state"))
         elapsed = time.perf_counter() - start
-    return elapsed / len(steps), torch.cat([td.get("failure_score") for td in steps])
+    return elapsed / len(steps), torch.stack([td.get("failure_score") for td in steps])
+
+
+def run_step(predictor: RecurrentSuccessPredictor, inputs: TensorDict, hidden: int) -> float:
+    """Seconds per :meth:`RecurrentSuccessPredictor.step` on plain tensors, the state carried."""
+    probs = inputs["token_probs"].unbind(0)
+    is_init = inputs["is_init"].unbind(0)
+    state = torch.zeros(1, 1, hidden)
+    with torch.no_grad():
+        start = time.perf_counter()
+        for x, init in zip(probs, is_init):
+            state = predictor.step(x, state, init)[2]
+        return (time.perf_counter() - start) / len(probs)
 
 
 def run_cell(gru: torch.nn.GRU, steps: int, hidden: int) -> float:
@@ -81,30 +123,37 @@ def main() -> None:
     predictor = RecurrentSuccessPredictor("token_probs", (4, 10), hidden_size=args.hidden).eval()
     band = torch.linspace(0.4, 0.7, 100)
     lean = EarlyStoppingMonitor(predictor=predictor, band=band)
+    with_signals = EarlyStoppingMonitor(predictor=predictor, band=band, signals=VLATokenSignals(top_k=10))
     # The same predictor behind a plain TensorDictSequential: the monitor's TensorDict path.
     plain = EarlyStoppingMonitor(predictor=TensorDictSequential(predictor), band=band)
     inputs = step_inputs(args.steps, args.seed)
+    probs_keys = ["token_probs", "step_count", "is_init"]
+    logits_keys = [("vla_action", "logits"), ("vla_action", "tokens"), "step_count", "is_init"]
+    variants = {
+        "monitor": lambda: run_monitor(lean, inputs, args.hidden, probs_keys),
+        "monitor + VLATokenSignals": lambda: run_monitor(with_signals, inputs, args.hidden, logits_keys),
+        "monitor (TensorDict path)": lambda: run_monitor(plain, inputs, args.hidden, probs_keys),
+    }
 
-    _, lean_scores = run_monitor(lean, inputs, args.hidden)
-    _, plain_scores = run_monitor(plain, inputs, args.hidden)
-    torch.testing.assert_close(lean_scores, plain_scores, atol=1e-6, rtol=0)
+    expected = episode_pass(predictor, inputs)
+    for name, run in variants.items():
+        torch.testing.assert_close(run()[1], expected, atol=1e-6, rtol=0, msg=lambda m: f"{name}: {m}")
 
-    times = {"monitor": [], "monitor (TensorDict path)": [], "GRU cell": []}
+    times = {name: [] for name in [*variants, "predictor.step", "GRU cell"]}
     gru = predictor.rnn_module.gru
     for _ in range(args.rounds):
-        times["monitor"].append(run_monitor(lean, inputs, args.hidden)[0])
-        times["monitor (TensorDict path)"].append(run_monitor(plain, inputs, args.hidden)[0])
+        for name, run in variants.items():
+            times[name].append(run()[0])
+        times["predictor.step"].append(run_step(predictor, inputs, args.hidden))
         times["GRU cell"].append(run_cell(gru, args.steps, args.hidden))
     median = {name: statistics.median(values) * 1e6 for name, values in times.items()}
     print(
         f"one step, batch 1, 1 thread, hidden {args.hidden}, median of {args.rounds} rounds x {args.steps} steps "
-        f"(seed {args.seed}); failure scores of both paths agree to 1e-6"
+        f"(seed {args.seed}); every monitor's failure scores equal the whole-episode pass to 1e-6"
     )
-    for name, us in median.items():
-        print(f"  {name:<28} {us:8.1f} us/step")
     cell = median["GRU cell"]
-    print(f"  monitor / GRU cell            {median['monitor'] / cell:8.2f}x")
-    print(f"  TensorDict path / monitor     {median['monitor (TensorDict path)'] / median['monitor']:8.2f}x")
+    for name, us in median.items():
+        print(f"  {name:<28} {us:8.1f} us/step  {us / cell:6.2f}x GRU cell")
     print(f"  50 Hz budget used by monitor  {median['monitor'] / 20_000:8.2%}")
 
 
