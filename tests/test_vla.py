@@ -173,6 +173,86 @@ def test_lean_monitor_step_matches_recurrent_mode(num_bins):
     assert torch.equal(online["stop"], online["failure_score"] > band)
 
 
+def _episodes_of_logits(steps: int, envs: int, starts: list[list[int]], seed: int = 0) -> TensorDict:
+    """``[steps, envs]`` token-head steps whose episodes start at ``starts[env]`` (resets mid-run)."""
+    gen = torch.Generator().manual_seed(seed)
+    logits = 3 * torch.randn(steps, envs, 1, 4, V, generator=gen)
+    is_init = torch.zeros(steps, envs, 1, dtype=torch.bool)
+    step_count = torch.zeros(steps, envs, 1, dtype=torch.long)
+    for env, env_starts in enumerate(starts):
+        is_init[env_starts, env] = True
+        for t in range(1, steps):
+            step_count[t, env] = 0 if is_init[t, env] else step_count[t - 1, env] + 1
+    return TensorDict({("vla_action", "logits"): logits, ("vla_action", "tokens"): logits.argmax(-1),
+                       "is_init": is_init, "step_count": step_count}, [steps, envs])
+
+
+def _run_online(monitor, steps: TensorDict, hidden: int) -> TensorDict:
+    """The monitor one step at a time over ``[T, B]`` steps, the state handed over as step_mdp does."""
+    state, online = torch.zeros(steps.batch_size[1], 1, hidden), []
+    with torch.no_grad():
+        for t in range(steps.batch_size[0]):
+            td = monitor(steps[t].clone().set("recurrent_state", state))
+            state = td["next", "recurrent_state"]
+            online.append(td)
+    return torch.stack(online)
+
+
+@pytest.mark.parametrize("envs, starts", [(1, [[0, 7, 19]]), (3, [[0, 11], [0, 4, 5, 20], [0, 16]])])
+def test_fast_monitor_step_matches_the_episode_pass_with_vla_signals(envs, starts):
+    torch.manual_seed(1)
+    predictor = RecurrentSuccessPredictor("token_probs", (4, K), hidden_size=16).eval()
+    band = torch.linspace(0.35, 0.65, 9)
+    monitor = EarlyStoppingMonitor(predictor=predictor, band=band, signals=VLATokenSignals(top_k=K))
+    steps = _episodes_of_logits(26, envs, starts)
+    online = _run_online(monitor, steps, 16)
+    # Independently: the signals recomputed from all logits at once, the predictor over each
+    # env's whole run in recurrent mode (resets where is_init), the band read by hand.
+    signals = token_signals(steps["vla_action", "logits"][..., 0, :, :], top_k=K)
+    episodes = TensorDict({"token_probs": signals.token_probs, "is_init": steps["is_init"]}, [26, envs])
+    with torch.no_grad(), set_recurrent_mode(True):
+        expected = predictor(episodes.transpose(0, 1))["state_value"].transpose(0, 1)
+    torch.testing.assert_close(online["token_probs"], signals.token_probs, atol=0, rtol=0)
+    torch.testing.assert_close(online["state_value"], expected, atol=1e-6, rtol=0)
+    torch.testing.assert_close(online["failure_score"], 1 - expected, atol=1e-6, rtol=0)
+    expected_band = band[steps["step_count"].clamp_max(8)]
+    assert torch.equal(online["band"], expected_band)
+    assert torch.equal(online["stop"], online["failure_score"] > expected_band)
+    assert online["stop"].any() and not online["stop"].all()  # the alarms are a real test
+    # Offline alarms from the episode pass: the first step over the band, per episode.
+    offline_stop = (1 - expected) > expected_band
+    assert torch.equal(online["stop"], offline_stop)
+
+
+def test_fast_monitor_step_refuses_a_layout_change_mid_run():
+    # The checks are not cached after a good step: a later step that lost an entry is refused.
+    predictor = RecurrentSuccessPredictor("token_probs", (4, K), hidden_size=8).eval()
+    monitor = EarlyStoppingMonitor(predictor=predictor, band=0.5, signals=VLATokenSignals(top_k=K))
+    steps = _episodes_of_logits(3, 1, [[0]])
+    with torch.no_grad():
+        state = monitor(steps[0].clone())["next", "recurrent_state"]
+        good = steps[1].clone().set("recurrent_state", state)
+        assert monitor(good.clone())["stop"].shape == (1, 1)
+        with pytest.raises(KeyError, match=r"primer.*make_tensordict_primer"):
+            monitor(steps[1].clone())  # the primer's state is gone at a step that is not a start
+        with pytest.raises(KeyError, match=r"'is_init'.*InitTracker"):
+            monitor(good.clone().exclude("is_init"))
+        with pytest.raises(KeyError, match="StepCounter"):
+            monitor(good.clone().exclude("step_count"))
+        with pytest.raises(TypeError, match="integer step counts"):
+            monitor(good.clone().set("step_count", good["step_count"].float()))
+        with pytest.raises(ValueError, match=r">= 0.*got -3"):
+            monitor(good.clone().set("step_count", torch.full((1, 1), -3)))
+        wrong = EarlyStoppingMonitor(predictor=predictor, band=0.5, signals=VLATokenSignals(top_k=K - 1))
+        with pytest.raises(ValueError, match=r"input_shape=\(4, 10\).*expected \[\.\.\., 4, 10\]"):
+            wrong(good.clone())  # top-9 signals for a predictor of top-10 probabilities
+        nan = good.clone()
+        nan["vla_action", "logits"][..., 0] = float("nan")
+        with pytest.raises(ValueError, match="NaN or inf"):
+            monitor(nan)
+        assert monitor(good.clone())["stop"].shape == (1, 1)  # and the good layout still runs
+
+
 def test_monitor_keys_are_configurable():
     predictor = RecurrentSuccessPredictor("token_probs", (4, K), hidden_size=8)
     monitor = EarlyStoppingMonitor(predictor=predictor, band=0.5).set_keys(stop="alarm", step_count="t")
