@@ -683,7 +683,7 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self._tensor_keys
-        band_values = self.band_values
+        band_values = self._buffers["band_values"]  # not nn.Module.__getattr__'s search, once a step
         # Every check below runs at every step, before any work: they read entries the step
         # needs anyway, so they cost a few dictionary look-ups, and a tensordict that changes
         # layout mid-episode (a lost primer, a renamed key) is caught at the step it changes.
@@ -738,7 +738,7 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
 
     def _band_at(self, step: torch.Tensor, first: int | None, failure: torch.Tensor) -> torch.Tensor:
         """``delta_t`` at ``t = step`` (past the band's end its last value), shaped like ``failure``."""
-        values = self.band_values
+        values = self._buffers["band_values"]
         last = values.numel() - 1
         if first is not None and failure.dim() == 2 and failure.shape[0] == 1:
             # One env's [1, 1] step: the band's entry as a [1, 1] view built once, no tensor op a

@@ -211,9 +211,9 @@ class RecurrentSuccessPredictor(TensorDictSequential):
         # modules' own parameters (read at each call, so training or loading weights
         # later is seen), without nn.Module.__call__ (module hooks do not run here).
         x = _run_layers(embed_layers, inputs)
-        if hidden is None:
+        if hidden is None or (is_init.item() if is_init.numel() == 1 else False):
             hidden = x.new_zeros(x.shape[0], gru.num_layers, gru.hidden_size)
-        else:
+        elif is_init.numel() > 1:  # one env's step decides in Python: no masking op for one row
             hidden = hidden.masked_fill(is_init.reshape(-1, 1, 1), 0)
         if cell_weights is not None and (gru.dropout == 0 or not gru.training):
             # torch.nn.GRU's own cell, one layer after the other, without its sequence wrapper.
