@@ -22,13 +22,18 @@ cell. Before timing, the failure scores of every monitor variant are checked aga
 whole-episode pass of the predictor (``set_recurrent_mode(True)`` over the ``[1, T]``
 episodes, resets where ``"is_init"``) to 1e-6.
 
-Run: ``python benchmarks/bench_monitor.py [--hidden 64] [--steps 500] [--rounds 15]``
+``--clock cpu`` times the thread's CPU time (``time.thread_time``) instead of the wall clock:
+on a shared machine it leaves out the time the process waits for a core, which the wall clock
+counts and which varies from round to round.
+
+Run: ``python benchmarks/bench_monitor.py [--hidden 64] [--steps 500] [--rounds 15] [--clock wall|cpu]``
 """
 from __future__ import annotations
 
 import argparse
 import statistics
 import time
+from typing import Callable
 
 import torch
 from tensordict import TensorDict
@@ -40,6 +45,7 @@ from torchrl_tdqc.conformal import EarlyStoppingMonitor
 from torchrl_tdqc.modules import RecurrentSuccessPredictor, VLATokenSignals
 
 VOCAB = 256  # a token head's bins per action dimension (TinyVLA's default)
+CLOCKS: dict[str, Callable[[], float]] = {"wall": time.perf_counter, "cpu": time.thread_time}
 
 
 def step_inputs(steps: int, seed: int) -> TensorDict:
@@ -70,7 +76,7 @@ def episode_pass(predictor: RecurrentSuccessPredictor, inputs: TensorDict) -> to
 
 
 def run_monitor(
-    monitor: EarlyStoppingMonitor, inputs: TensorDict, hidden: int, keys: list
+    monitor: EarlyStoppingMonitor, inputs: TensorDict, hidden: int, keys: list, clock: Callable[[], float]
 ) -> tuple[float, torch.Tensor]:
     """Seconds per monitor step and the ``[steps]`` failure scores, carrying the state like ``step_mdp``.
 
@@ -80,35 +86,35 @@ def run_monitor(
     steps = [inputs[t].select(*keys).clone() for t in range(inputs.batch_size[0])]
     state = torch.zeros(1, 1, hidden)
     with torch.no_grad():
-        start = time.perf_counter()
+        start = clock()
         for td in steps:
             td.set("recurrent_state", state)
             state = monitor(td).get(("next", "recurrent_state"))
-        elapsed = time.perf_counter() - start
+        elapsed = clock() - start
     return elapsed / len(steps), torch.stack([td.get("failure_score") for td in steps])
 
 
-def run_step(predictor: RecurrentSuccessPredictor, inputs: TensorDict, hidden: int) -> float:
+def run_step(predictor: RecurrentSuccessPredictor, inputs: TensorDict, hidden: int, clock: Callable[[], float]) -> float:
     """Seconds per :meth:`RecurrentSuccessPredictor.step` on plain tensors, the state carried."""
     probs = inputs["token_probs"].unbind(0)
     is_init = inputs["is_init"].unbind(0)
     state = torch.zeros(1, 1, hidden)
     with torch.no_grad():
-        start = time.perf_counter()
+        start = clock()
         for x, init in zip(probs, is_init):
             state = predictor.step(x, state, init)[2]
-        return (time.perf_counter() - start) / len(probs)
+        return (clock() - start) / len(probs)
 
 
-def run_cell(gru: torch.nn.GRU, steps: int, hidden: int) -> float:
+def run_cell(gru: torch.nn.GRU, steps: int, hidden: int, clock: Callable[[], float]) -> float:
     """Seconds per bare GRU-cell step at the predictor's sizes."""
     x, h = torch.randn(1, gru.input_size), torch.zeros(1, hidden)
     weights = (gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
     with torch.no_grad():
-        start = time.perf_counter()
+        start = clock()
         for _ in range(steps):
             h = torch.gru_cell(x, h, *weights)
-        return (time.perf_counter() - start) / steps
+        return (clock() - start) / steps
 
 
 def main() -> None:
@@ -117,7 +123,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=500, help="steps per round and variant")
     parser.add_argument("--rounds", type=int, default=15)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall", help="wall time or the thread's CPU time")
     args = parser.parse_args()
+    clock = CLOCKS[args.clock]
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     predictor = RecurrentSuccessPredictor("token_probs", (4, 10), hidden_size=args.hidden).eval()
@@ -130,9 +138,9 @@ def main() -> None:
     probs_keys = ["token_probs", "step_count", "is_init"]
     logits_keys = [("vla_action", "logits"), ("vla_action", "tokens"), "step_count", "is_init"]
     variants = {
-        "monitor": lambda: run_monitor(lean, inputs, args.hidden, probs_keys),
-        "monitor + VLATokenSignals": lambda: run_monitor(with_signals, inputs, args.hidden, logits_keys),
-        "monitor (TensorDict path)": lambda: run_monitor(plain, inputs, args.hidden, probs_keys),
+        "monitor": lambda: run_monitor(lean, inputs, args.hidden, probs_keys, clock),
+        "monitor + VLATokenSignals": lambda: run_monitor(with_signals, inputs, args.hidden, logits_keys, clock),
+        "monitor (TensorDict path)": lambda: run_monitor(plain, inputs, args.hidden, probs_keys, clock),
     }
 
     expected = episode_pass(predictor, inputs)
@@ -144,12 +152,12 @@ def main() -> None:
     for _ in range(args.rounds):
         for name, run in variants.items():
             times[name].append(run()[0])
-        times["predictor.step"].append(run_step(predictor, inputs, args.hidden))
-        times["GRU cell"].append(run_cell(gru, args.steps, args.hidden))
+        times["predictor.step"].append(run_step(predictor, inputs, args.hidden, clock))
+        times["GRU cell"].append(run_cell(gru, args.steps, args.hidden, clock))
     median = {name: statistics.median(values) * 1e6 for name, values in times.items()}
     print(
         f"one step, batch 1, 1 thread, hidden {args.hidden}, median of {args.rounds} rounds x {args.steps} steps "
-        f"(seed {args.seed}); every monitor's failure scores equal the whole-episode pass to 1e-6"
+        f"({args.clock} clock, seed {args.seed}); every monitor's failure scores equal the whole-episode pass to 1e-6"
     )
     cell = median["GRU cell"]
     for name, us in median.items():
