@@ -513,6 +513,12 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
     numbers, without TensorDict plumbing around the GRU cell); it writes the predictor's
     ``"state_value_logits"``, ``"state_value"`` and next state, not its scratch entries
     (``"tdqc_embedding"``, ``"tdqc_rnn_output"``). Other predictors run as TensorDict modules.
+    On a plain ``TensorDict`` the step reads and writes its entries directly (keys resolved
+    once, at construction and :meth:`set_keys`), without the public ``get``/``set`` checks that
+    cost about as much as the network at batch 1; every check of the inputs above still runs at
+    every step, before any work. For one env (``[1]`` batch) the ``"band"`` entry is a view of
+    the monitor's band: read it, do not write into it. ``benchmarks/bench_monitor.py`` measures
+    the step against a bare GRU cell.
 
     With ``running_max=True`` the rule compares the running maximum of the failure score
     since the episode's first step (reset where ``"is_init"`` is True) with the band, for
