@@ -198,17 +198,21 @@ def _run_online(monitor, steps: TensorDict, hidden: int) -> TensorDict:
     return torch.stack(online)
 
 
+@pytest.mark.parametrize("with_signals", [True, False], ids=["VLATokenSignals", "token_probs"])
 @pytest.mark.parametrize("envs, starts", [(1, [[0, 7, 19]]), (3, [[0, 11], [0, 4, 5, 20], [0, 16]])])
-def test_fast_monitor_step_matches_the_episode_pass_with_vla_signals(envs, starts):
+def test_fast_monitor_step_matches_the_episode_pass(envs, starts, with_signals):
     torch.manual_seed(1)
     predictor = RecurrentSuccessPredictor("token_probs", (4, K), hidden_size=16).eval()
     band = torch.linspace(0.35, 0.65, 9)
-    monitor = EarlyStoppingMonitor(predictor=predictor, band=band, signals=VLATokenSignals(top_k=K))
+    monitor = EarlyStoppingMonitor(predictor=predictor, band=band,
+                                   signals=VLATokenSignals(top_k=K) if with_signals else None)
     steps = _episodes_of_logits(26, envs, starts)
-    online = _run_online(monitor, steps, 16)
     # Independently: the signals recomputed from all logits at once, the predictor over each
     # env's whole run in recurrent mode (resets where is_init), the band read by hand.
     signals = token_signals(steps["vla_action", "logits"][..., 0, :, :], top_k=K)
+    if not with_signals:  # the predictor's input given as the env would give it
+        steps = steps.exclude("vla_action").set("token_probs", signals.token_probs)
+    online = _run_online(monitor, steps, 16)
     episodes = TensorDict({"token_probs": signals.token_probs, "is_init": steps["is_init"]}, [26, envs])
     with torch.no_grad(), set_recurrent_mode(True):
         expected = predictor(episodes.transpose(0, 1))["state_value"].transpose(0, 1)
