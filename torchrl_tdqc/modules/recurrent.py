@@ -274,9 +274,12 @@ def _layer_calls(module: nn.Module) -> tuple[tuple[str, nn.Module], ...]:
     calls = []
     for layer in _leaves(module):
         kind = "forward"
-        if type(layer) is nn.Linear:
+        # exact types with their own weight and bias entries: a parametrized or weight-normed
+        # layer (another class, or a weight computed by a hook) keeps its forward
+        own = "weight" in layer._parameters and "bias" in layer._parameters
+        if type(layer) is nn.Linear and own:
             kind = "linear"
-        elif type(layer) is nn.LayerNorm:
+        elif type(layer) is nn.LayerNorm and own:
             kind = "layer_norm"
         elif type(layer) is nn.ReLU:
             kind = "relu"
