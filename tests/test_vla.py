@@ -237,8 +237,10 @@ def test_fast_monitor_step_refuses_a_layout_change_mid_run():
         state = monitor(steps[0].clone())["next", "recurrent_state"]
         good = steps[1].clone().set("recurrent_state", state)
         assert monitor(good.clone())["stop"].shape == (1, 1)
+        lost = steps[1].clone()  # the primer's state is gone at a step that is not a start
         with pytest.raises(KeyError, match=r"primer.*make_tensordict_primer"):
-            monitor(steps[1].clone())  # the primer's state is gone at a step that is not a start
+            monitor(lost)
+        assert "token_probs" not in lost.keys()  # refused before any work: the signals did not run
         with pytest.raises(KeyError, match=r"'is_init'.*InitTracker"):
             monitor(good.clone().exclude("is_init"))
         with pytest.raises(KeyError, match="StepCounter"):

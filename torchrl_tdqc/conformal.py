@@ -714,12 +714,17 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
                 f"got {int(step.min())}"
             )
         lean = self._fast is not None and not self._fast[-1].recurrent_mode
-        if self._recurrent and not lean:  # the lean step checks the entries it reads itself
+        if lean:  # its recurrent inputs, read once here, before the signals run
+            is_init = read_entry(tensordict, self._fast[3], direct)
+            hidden = read_entry(tensordict, self._fast[2], direct)
+            if is_init is None or (hidden is None and not bool(is_init.all())):
+                self._check_recurrent_inputs(tensordict)  # raises, naming InitTracker or the primer
+        elif self._recurrent:
             self._check_recurrent_inputs(tensordict)
         if self.signals is not None:
             tensordict = self.signals(tensordict)
         if lean:
-            value = self._lean_step(tensordict, direct)
+            value = self._lean_step(tensordict, direct, is_init, hidden)
         else:
             tensordict = self.predictor(tensordict)
             value = tensordict.get(keys.value)
@@ -785,16 +790,15 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
                     "monitor.make_tensordict_primer()) (TorchRL's get_primers_from_module)"
                 )
 
-    def _lean_step(self, tensordict: TensorDictBase, direct: bool) -> torch.Tensor:
-        """The GRU predictor's step on plain tensors; writes its logits, value and next state."""
-        in_key, ndims, state_key, init_key, logits_key, next_state_key, _ = self._fast
+    def _lean_step(
+        self, tensordict: TensorDictBase, direct: bool, is_init: torch.Tensor, hidden: torch.Tensor | None
+    ) -> torch.Tensor:
+        """The GRU predictor's step on plain tensors (``is_init`` and ``hidden`` checked by the
+        caller); writes its logits, value and next state."""
+        in_key, ndims, _, _, logits_key, next_state_key, _ = self._fast
         batch = tensordict.batch_size
         flat = len(batch) == 1  # the usual [B] step: no reshapes needed
         inputs = read_entry(tensordict, in_key, direct)
-        is_init = read_entry(tensordict, init_key, direct)
-        hidden = read_entry(tensordict, state_key, direct)
-        if is_init is None or (hidden is None and not bool(is_init.all())):
-            self._check_recurrent_inputs(tensordict)  # raises, naming InitTracker or the primer
         if inputs is None:
             raise KeyError(
                 f"EarlyStoppingMonitor: the predictor's input {self.predictor.in_key!r} is missing from the step"
