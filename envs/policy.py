@@ -74,6 +74,16 @@ class TokenPolicy(VLAWrapperBase):
     the task one-hot, passed through an MLP (ReLU), and a linear head gives
     ``action_dim x num_bins`` logits (chunk size 1).
 
+    With ``ensemble_size`` ``K > 1`` the policy is a deep ensemble of ``K`` such MLPs
+    (members ``trunks[k]``, ``heads[k]``, sharing the normalisation). Its token
+    distribution is the members' mixture, ``probs = mean_k softmax(logits_k)``, and the
+    logits it exposes are ``log(probs)`` (computed as ``logsumexp_k log_softmax(logits_k) -
+    log K``), so the greedy argmax, sampling, ``"token_probs"``, ``"token_entropy"`` and
+    ``"chosen_token_probs"`` all read the mixture: members that disagree flatten it. Its
+    ``"features"`` are the mean of the members' last hidden layers (same ``[hidden_sizes[-1]]``
+    shape). ``K = 1`` is the single MLP (``trunk``, ``head``), with the same parameters,
+    state dict and checkpoint config as before the knob existed.
+
     Keyword Args:
         num_tasks (int): size of the task one-hot.
         obs_dim (int): observation size. Defaults to 39 (MetaWorld).
@@ -93,6 +103,7 @@ class TokenPolicy(VLAWrapperBase):
             :class:`~torchrl.modules.vla.VLAWrapperBase`'s (``set_keys``).
         return_logits (bool): write ``("vla_action", "logits")``. Defaults to ``True``
             (the search reads them).
+        ensemble_size (int): number of members ``K`` (see above). Defaults to 1.
         batch_invariant (bool): run the network one row at a time, so that every row's outputs
             are bit for bit the ones it gets alone, whatever shares its batch. A batched
             matmul rounds differently from a single row's, and a last-bit change can flip a
@@ -127,6 +138,12 @@ class TokenPolicy(VLAWrapperBase):
         >>> alone = policy(td[1].clone())
         >>> torch.equal(policy(td.clone())["features"][1], alone["features"])
         True
+        >>> ensemble = TokenPolicy(num_tasks=10, ensemble_size=3)
+        >>> ensemble.member_logits(td).shape  # [K, ..., action_dim, num_bins]
+        torch.Size([3, 3, 4, 256])
+        >>> mixture = ensemble.member_logits(td).softmax(-1).mean(0)
+        >>> torch.allclose(ensemble.action_logits(td).exp(), mixture, atol=1e-6)
+        True
     """
 
     @dataclass
@@ -154,6 +171,7 @@ class TokenPolicy(VLAWrapperBase):
         state_key: NestedKey = "observation",
         task_key: NestedKey = "task_onehot",
         return_logits: bool = True,
+        ensemble_size: int = 1,
         batch_invariant: bool = False,
     ) -> None:
         if num_tasks < 1 or obs_dim < 1 or action_dim < 1 or num_bins < 2 or not hidden_sizes:
@@ -169,6 +187,8 @@ class TokenPolicy(VLAWrapperBase):
             math.isfinite(temperature) and temperature > 0
         ):
             raise ValueError(f"TokenPolicy: temperature={temperature!r}; expected a finite float > 0")
+        if isinstance(ensemble_size, bool) or not isinstance(ensemble_size, int) or ensemble_size < 1:
+            raise ValueError(f"TokenPolicy: ensemble_size={ensemble_size!r}; expected an int >= 1 (1: one MLP)")
         super().__init__(
             action_dim=action_dim,
             chunk_size=1,
@@ -193,21 +213,76 @@ class TokenPolicy(VLAWrapperBase):
             top_k=int(top_k),
             task_names=list(task_names) if task_names is not None else None,
         )
+        if ensemble_size != 1:
+            # only an ensemble records its size, so a single policy's checkpoint is the one it always was
+            self.config["ensemble_size"] = int(ensemble_size)
         self.temperature = float(temperature)
         self.batch_invariant = bool(batch_invariant)
         self.register_buffer("obs_mean", torch.zeros(obs_dim))
         self.register_buffer("obs_std", torch.ones(obs_dim))
-        layers: list[nn.Module] = []
-        width = obs_dim + num_tasks
-        for hidden in hidden_sizes:
-            layers += [nn.Linear(width, hidden), nn.ReLU()]
-            width = hidden
-        self.trunk = nn.Sequential(*layers)
-        self.head = nn.Linear(width, action_dim * num_bins)
+        # members are built in order (trunk, head, next trunk, ...): K=1 draws today's initial weights
+        members = [self._member(obs_dim + num_tasks, hidden_sizes, action_dim * num_bins) for _ in range(ensemble_size)]
+        if ensemble_size == 1:
+            self.trunk, self.head = members[0]
+        else:
+            self.trunks = nn.ModuleList(trunk for trunk, _ in members)
+            self.heads = nn.ModuleList(head for _, head in members)
         # Not part of the state dict: the tokenizer's bin centres, for a one-op decode per step.
         self.register_buffer(
             "_bin_centres", self.action_tokenizer.decode(torch.arange(num_bins)), persistent=False
         )
+
+    @staticmethod
+    def _member(width: int, hidden_sizes: Sequence[int], out: int) -> tuple[nn.Sequential, nn.Linear]:
+        layers: list[nn.Module] = []
+        for hidden in hidden_sizes:
+            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        return nn.Sequential(*layers), nn.Linear(width, out)
+
+    @property
+    def ensemble_size(self) -> int:
+        """The number of members ``K`` (1: a single MLP)."""
+        return int(self.config.get("ensemble_size", 1))
+
+    def members(self) -> list[tuple[nn.Sequential, nn.Linear]]:
+        """The ``(trunk, head)`` of each member, in order (one pair for ``K = 1``)."""
+        if self.ensemble_size == 1:
+            return [(self.trunk, self.head)]
+        return list(zip(self.trunks, self.heads))
+
+    @classmethod
+    def ensemble(cls, members: Sequence["TokenPolicy"], **kwargs) -> "TokenPolicy":
+        """A ``K = len(members)`` ensemble holding copies of single policies' weights.
+
+        The members must share their config (sizes, task names) and observation
+        normalisation. Keyword arguments are the constructor's (keys, ``temperature``, ...).
+
+        Examples:
+            >>> singles = [TokenPolicy(num_tasks=2, hidden_sizes=[8]) for _ in range(3)]
+            >>> TokenPolicy.ensemble(singles).ensemble_size
+            3
+        """
+        if len(members) < 2:
+            raise ValueError(f"TokenPolicy.ensemble: {len(members)} members; expected at least 2")
+        first = members[0]
+        for k, member in enumerate(members):
+            if member.ensemble_size != 1:
+                raise ValueError(f"TokenPolicy.ensemble: member {k} is itself an ensemble "
+                                 f"(ensemble_size={member.ensemble_size}); pass single policies")
+            if member.config != first.config:
+                raise ValueError(f"TokenPolicy.ensemble: member {k}'s config {member.config} differs from "
+                                 f"member 0's {first.config}")
+            if not (torch.equal(member.obs_mean, first.obs_mean) and torch.equal(member.obs_std, first.obs_std)):
+                raise ValueError(f"TokenPolicy.ensemble: member {k}'s observation normalisation differs from "
+                                 "member 0's; the members share one normalisation (train them on the same demos)")
+        config = {k: v for k, v in first.config.items() if k != "ensemble_size"}
+        policy = cls(**config, ensemble_size=len(members), **kwargs)
+        policy.set_normalization(first.obs_mean, first.obs_std, min_std=0.0)
+        for (trunk, head), member in zip(policy.members(), members):
+            trunk.load_state_dict(member.trunk.state_dict())
+            head.load_state_dict(member.head.state_dict())
+        return policy.train(first.training)
 
     def _update_keys(self) -> None:
         # No image and no language instruction: the state and the task one-hot are the
@@ -235,19 +310,32 @@ class TokenPolicy(VLAWrapperBase):
         rows = [layer(row) for row in x.reshape(-1, x.shape[-1]).unbind(0)]
         return torch.stack(rows, 0).reshape(*x.shape[:-1], -1)
 
-    def _features(self, observation: torch.Tensor, task_onehot: torch.Tensor) -> torch.Tensor:
+    def _member_outputs(self, observation: torch.Tensor, task_onehot: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Each member's ``(features [..., hidden], logits [..., action_dim, num_bins])``."""
         obs = (observation.to(self.obs_mean.dtype) - self.obs_mean) / self.obs_std
-        return self._layer(self.trunk, torch.cat([obs, task_onehot.to(obs.dtype)], -1))
+        x = torch.cat([obs, task_onehot.to(obs.dtype)], -1)
+        shape = (self.config["action_dim"], self.config["num_bins"])
+        outputs = []
+        for trunk, head in self.members():
+            features = self._layer(trunk, x)
+            outputs.append((features, self._layer(head, features).unflatten(-1, shape)))
+        return outputs
 
-    def _logits(self, features: torch.Tensor) -> torch.Tensor:
-        logits = self._layer(self.head, features)
-        return logits.unflatten(-1, (self.config["action_dim"], self.config["num_bins"]))
+    def _outputs(self, observation: torch.Tensor, task_onehot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The policy's ``(features, logits)``: a single member's, or the ensemble's mean and mixture."""
+        outputs = self._member_outputs(observation, task_onehot)
+        if len(outputs) == 1:
+            return outputs[0]
+        features = torch.stack([f for f, _ in outputs]).mean(0)
+        log_probs = torch.stack([torch.log_softmax(logits, -1) for _, logits in outputs])
+        # log of the mean of the members' softmaxes, without underflowing a bin that one member rules out
+        return features, torch.logsumexp(log_probs, 0) - math.log(len(outputs))
 
-    def _td_features(self, td: TensorDictBase) -> torch.Tensor:
-        return self._features(td.get(self._tensor_keys.state), td.get(self._tensor_keys.task))
+    def _td_outputs(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._outputs(td.get(self._tensor_keys.state), td.get(self._tensor_keys.task))
 
     def _action_logits(self, tensordict: TensorDictBase) -> torch.Tensor:
-        return self._logits(self._td_features(tensordict)).unsqueeze(-3)
+        return self._td_outputs(tensordict)[1].unsqueeze(-3)
 
     def _dist_from_logits(self, logits: torch.Tensor, mask: torch.Tensor | None = None) -> torch_dist.Distribution:
         # Sampling (and the log-probs of what is sampled) follows softmax(logits / temperature);
@@ -255,8 +343,16 @@ class TokenPolicy(VLAWrapperBase):
         return super()._dist_from_logits(logits if self.temperature == 1.0 else logits / self.temperature, mask)
 
     def action_logits(self, td: TensorDictBase) -> torch.Tensor:
-        """Logits ``[..., action_dim, num_bins]`` for the observations and tasks of ``td``."""
-        return self._logits(self._td_features(td))
+        """Logits ``[..., action_dim, num_bins]`` for the observations and tasks of ``td``.
+
+        For an ensemble, the log of the members' mean softmax (see the class docstring).
+        """
+        return self._td_outputs(td)[1]
+
+    def member_logits(self, td: TensorDictBase) -> torch.Tensor:
+        """Each member's own logits ``[K, ..., action_dim, num_bins]`` (``K = 1``: ``action_logits`` unsqueezed)."""
+        outputs = self._member_outputs(td.get(self._tensor_keys.state), td.get(self._tensor_keys.task))
+        return torch.stack([logits for _, logits in outputs])
 
     def decode(self, tokens: torch.Tensor) -> torch.Tensor:
         """Actions ``[..., action_dim]`` (bin centres) for tokens ``[..., action_dim]``."""
@@ -283,11 +379,12 @@ class TokenPolicy(VLAWrapperBase):
             out = super().forward(tensordict, tensordict_out=tensordict_out, logits_only=logits_only, **kwargs)
             if logits_only or self.logits_only:
                 return out
-            return self._write_signals(out, out.get(keys.action_tokens), self._td_features(tensordict))
+            features, logits = self._td_outputs(tensordict)
+            return self._write_signals(out, out.get(keys.action_tokens), features, logits=logits.unsqueeze(-3))
         # The per-step path: the same entries as the base class writes in place, without
         # its intermediate output TensorDict (the policy runs at every env step).
-        features = self._td_features(tensordict)
-        logits = self._logits(features).unsqueeze(-3)
+        features, logits = self._td_outputs(tensordict)
+        logits = logits.unsqueeze(-3)
         interaction = interaction_type()
         if (self.default_interaction_type if interaction is None else interaction) == InteractionType.RANDOM:
             dist = self._dist_from_logits(logits)
@@ -315,11 +412,12 @@ class TokenPolicy(VLAWrapperBase):
             tensordict.set(keys.action_logits, logits)
         return self._write_signals(tensordict, tokens, features, signals=signals)
 
-    def _write_signals(self, td: TensorDictBase, tokens: torch.Tensor, features: torch.Tensor, *, signals=None):
+    def _write_signals(self, td: TensorDictBase, tokens: torch.Tensor, features: torch.Tensor, *, logits=None,
+                       signals=None):
         """Writes the env action and the predictors' signals next to the schema entries."""
         keys = self._tensor_keys
         if signals is None:
-            logits = td.get(keys.action_logits) if self.return_logits else self._logits(features).unsqueeze(-3)
+            logits = td.get(keys.action_logits) if self.return_logits else logits
             signals = token_signals(logits[..., 0, :, :], tokens[..., 0, :], top_k=self.config["top_k"])
         td.set(keys.action, td.get(keys.action_chunk)[..., 0, :])
         td.set(keys.token_probs, signals.token_probs)
@@ -363,6 +461,10 @@ class TokenPolicy(VLAWrapperBase):
             for key, value in self.config.items()
             if payload["config"].get(key) != value
         ]
+        # a single policy's config has no ensemble_size (checkpoints from before the knob included)
+        stored = payload["config"].get("ensemble_size", 1)
+        if stored != self.ensemble_size and "ensemble_size" not in self.config:
+            mismatched.append(f"ensemble_size: checkpoint {stored!r}, policy {self.ensemble_size!r}")
         state = payload["state_dict"]
         own = self.state_dict()
         mismatched += [f"missing weight {key!r}" for key in own if key not in state]
