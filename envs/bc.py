@@ -2,7 +2,8 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
 from pathlib import Path
 
 import torch
@@ -29,6 +30,19 @@ class BCConfig:
     trains on the first ``n`` of its demonstrations (MetaWorld's training variations in order,
     as :func:`envs.demos.record_demos` plays them). ``steps`` is the checkpoint: fewer steps is
     an earlier policy. Both are in :meth:`name`, so a policy's cache key says how it was made.
+
+    ``ensemble_size`` ``K > 1`` makes the policy a deep ensemble (:class:`~envs.policy.TokenPolicy`
+    with ``ensemble_size=K``): member ``k`` is exactly the single policy this config trains with
+    ``seed + k`` (its own initial weights and minibatch stream, the same demonstrations), and the
+    policy's token distribution is the members' mean softmax, so their disagreement flattens it.
+    ``K = 1`` is the single policy; only ``K != 1`` extends :meth:`name` (``-ens{K}``) and
+    :meth:`to_dict`, so the default policy, its checkpoint and every dataset keep their keys.
+
+    Examples:
+        >>> BCConfig(suite="mt50", ensemble_size=5).name().endswith("-seed0-ens5")
+        True
+        >>> BCConfig().name() == BCConfig(ensemble_size=1).name()
+        True
     """
 
     suite: str = "mt10"
@@ -41,11 +55,16 @@ class BCConfig:
     lr: float = 1e-3
     weight_decay: float = 0.01
     seed: int = 0
+    ensemble_size: int = 1
 
     def __post_init__(self) -> None:
         # plain containers (a Hydra config passes DictConfig/ListConfig), so asdict() is JSON-ready
         self.task_num_demos = {str(k): int(v) for k, v in dict(self.task_num_demos or {}).items()}
         self.hidden_sizes = [int(h) for h in self.hidden_sizes]
+        k = self.ensemble_size
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise ValueError(f"BCConfig.ensemble_size={k!r} ({type(k).__name__}); expected an int >= 1 "
+                             "(1: a single policy, K > 1: an ensemble of K)")
 
     def name(self) -> str:
         hidden = "x".join(map(str, self.hidden_sizes))
@@ -54,7 +73,19 @@ class BCConfig:
         return (
             f"{self.suite}-n{self.num_demos}{per_task}-noise{self.action_noise:g}-mlp{hidden}-steps{self.steps}"
             f"-bs{self.batch_size}-lr{self.lr:g}-wd{self.weight_decay:g}-seed{self.seed}"
+            + (f"-ens{self.ensemble_size}" if self.ensemble_size != 1 else "")
         )
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields as a JSON-ready dict (what checkpoints and dataset metadata record).
+
+        ``ensemble_size`` is left out at 1, so a single policy's record is the one it had
+        before the knob existed; ``BCConfig(**config.to_dict()) == config``.
+        """
+        record = json.loads(json.dumps(asdict(self)))
+        if self.ensemble_size == 1:
+            del record["ensemble_size"]
+        return record
 
     def task_demo_counts(self) -> dict[str, int]:
         """``{task: demonstrations}`` for every task of the suite; checks ``task_num_demos``.
@@ -79,10 +110,24 @@ class BCConfig:
 def train_token_policy(demos: TensorDictBase, config: BCConfig, *, progress: bool = True) -> TokenPolicy:
     """Trains a :class:`TokenPolicy` by cross-entropy on the demonstrations' binned actions.
 
+    An ensemble (``config.ensemble_size`` ``K > 1``) trains its members one after the other,
+    member ``k`` as the single policy of ``seed + k``, and holds their weights.
+
     Args:
         demos: ``[N]`` steps with ``"observation"``, ``"action"`` (in ``[-1, 1]``), ``"task_id"``.
-        config: sizes, steps and seed.
+        config: sizes, steps, seed and ensemble size.
     """
+    if config.ensemble_size == 1:
+        return _train_single(demos, config, progress=progress)
+    members = [
+        _train_single(demos, replace(config, seed=config.seed + k, ensemble_size=1), progress=progress)
+        for k in range(config.ensemble_size)
+    ]
+    return TokenPolicy.ensemble(members).eval()
+
+
+def _train_single(demos: TensorDictBase, config: BCConfig, *, progress: bool) -> TokenPolicy:
+    """One MLP trained by cross-entropy (``config.seed`` fixes its initial weights and minibatches)."""
     tasks = suite_tasks(config.suite)
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
@@ -94,7 +139,7 @@ def train_token_policy(demos: TensorDictBase, config: BCConfig, *, progress: boo
     optimizer = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     for _ in trange(config.steps, desc="behaviour cloning", disable=not progress, leave=False):
         rows = torch.randint(len(observation), (config.batch_size,), generator=generator)
-        logits = policy._logits(policy._features(observation[rows], onehot[rows]))
+        _, logits = policy._outputs(observation[rows], onehot[rows])
         loss = torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets[rows].reshape(-1))
         optimizer.zero_grad()
         loss.backward()
@@ -150,5 +195,5 @@ def load_or_train_policy(config: BCConfig | None = None, *, retrain: bool = Fals
         demos = _select_demos(config)
         torch.set_num_threads(1)
         policy = train_token_policy(demos, config)
-        policy.save(path, extra={"bc_config": json.loads(json.dumps(asdict(config)))})
+        policy.save(path, extra={"bc_config": config.to_dict()})
     return TokenPolicy.from_checkpoint(path), path

@@ -1,7 +1,6 @@
 """The cached labelled-rollout datasets of the benchmark: build once, then load."""
 from __future__ import annotations
 
-from dataclasses import asdict
 from pathlib import Path
 from typing import Sequence
 
@@ -109,7 +108,7 @@ def rollout_dataset(
     if offline:
         raise FileNotFoundError(f"rollout_dataset: no dataset at {path} and offline=True (run python trainers/collect_rollouts.py)")
     actor, checkpoint = load_or_train_policy(policy_config)
-    metadata = dict(policy_checkpoint=str(checkpoint), bc_config=asdict(policy_config))
+    metadata = dict(policy_checkpoint=str(checkpoint), bc_config=policy_config.to_dict())
     if diversity is not None and diversity.active:
         plan = episode_plan(suite, tasks, num_episodes, seed)
         metadata["action_diversity"] = dict(

@@ -18,6 +18,7 @@ policy:
   lr: 0.001
   weight_decay: 0.01
   seed: 0
+  ensemble_size: 1      # K > 1: a deep ensemble of K MLPs (seeds seed..seed+K-1); the policy is their mean softmax
 
 retrain: false          # true: train even if the cache holds this policy
 
