@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any
 from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase

@@ -252,7 +252,7 @@ class TokenPolicy(VLAWrapperBase):
         return list(zip(self.trunks, self.heads))
 
     @classmethod
-    def ensemble(cls, members: Sequence["TokenPolicy"], **kwargs) -> "TokenPolicy":
+    def ensemble(cls, members: Sequence[TokenPolicy], **kwargs) -> TokenPolicy:
         """A ``K = len(members)`` ensemble holding copies of single policies' weights.
 
         The members must share their config (sizes, task names) and observation
@@ -456,15 +456,13 @@ class TokenPolicy(VLAWrapperBase):
                 shape differs between the checkpoint and this policy.
         """
         payload = self._read(path)
-        mismatched = [
-            f"{key}: checkpoint {payload['config'].get(key)!r}, policy {value!r}"
-            for key, value in self.config.items()
-            if payload["config"].get(key) != value
-        ]
         # a single policy's config has no ensemble_size (checkpoints from before the knob included)
-        stored = payload["config"].get("ensemble_size", 1)
-        if stored != self.ensemble_size and "ensemble_size" not in self.config:
-            mismatched.append(f"ensemble_size: checkpoint {stored!r}, policy {self.ensemble_size!r}")
+        stored = {"ensemble_size": 1, **payload["config"]}
+        mismatched = [
+            f"{key}: checkpoint {stored.get(key)!r}, policy {value!r}"
+            for key, value in dict(self.config, ensemble_size=self.ensemble_size).items()
+            if stored.get(key) != value
+        ]
         state = payload["state_dict"]
         own = self.state_dict()
         mismatched += [f"missing weight {key!r}" for key in own if key not in state]
