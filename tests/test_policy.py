@@ -148,7 +148,7 @@ def test_ensemble_checkpoint_round_trip_and_mismatches(tmp_path):
                            ensemble(td.clone())["token_probs"])
 
 
-def test_ensemble_size_is_in_the_cache_keys_only_when_not_one(tmp_path):
+def test_ensemble_size_is_in_the_cache_keys_only_when_not_one(tmp_path, monkeypatch):
     from envs.datasets import dataset_path
     from envs.experiment_data import metaworld_dataset
 
@@ -163,6 +163,7 @@ def test_ensemble_size_is_in_the_cache_keys_only_when_not_one(tmp_path):
     k1 = dataset_path("mt50", policy_config=BCConfig(suite="mt50", ensemble_size=1), num_episodes=30, obs_noise=0.01)
     assert k1.name == "mt50-all-ep30-seed0-max500-obsnoise0.01-by-" + default
     # a dataset config's policy block reaches BCConfig (+dataset.policy.ensemble_size=5 on the command line)
+    monkeypatch.setenv("TORCHRL_TDQC_HOME", str(tmp_path))  # an empty cache, whatever the caller's holds
     dcfg = dict(kind="metaworld", suite="mt50", tasks=None, num_episodes=30, seed=0, max_steps=500,
                 policy={"ensemble_size": 5}, deployment={"obs_noise": 0.01})
     with pytest.raises(FileNotFoundError, match=f"by-{default}-ens5"):
