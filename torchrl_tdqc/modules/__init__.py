@@ -3,6 +3,7 @@ from torchrl_tdqc.modules.gru import BPTTGRU
 from torchrl_tdqc.modules.heads import ValueHead, start_head_at, value_support
 from torchrl_tdqc.modules.level import TaskLevelShift
 from torchrl_tdqc.modules.mlp import MLPSuccessPredictor
+from torchrl_tdqc.modules.q_guide import RecurrentQGuide
 from torchrl_tdqc.modules.recurrent import RecurrentSuccessPredictor
 from torchrl_tdqc.modules.static import STATIC_SCORES, StaticSuccessScorer, static_uncertainty
 from torchrl_tdqc.modules.vla import TokenSignals, VLATokenSignals, check_token_vla, token_signals
@@ -10,6 +11,7 @@ from torchrl_tdqc.modules.vla import TokenSignals, VLATokenSignals, check_token_
 __all__ = [
     "BPTTGRU",
     "MLPSuccessPredictor",
+    "RecurrentQGuide",
     "RecurrentSuccessPredictor",
     "STATIC_SCORES",
     "StaticSuccessScorer",
