@@ -8,12 +8,15 @@ predictor is confident enough in the greedy action, the search is skipped and it
 compute saved.
 
 Everything here is env-agnostic: the simulator is reached only through a
-``lookahead(td, actions) -> TensorDict`` callable supplied by the caller.
+``lookahead(td, actions) -> TensorDict`` callable supplied by the caller. With
+``selection="q"`` it is not reached at all: an action-conditioned guide Q(h_t, a)
+(:class:`~torchrl_tdqc.modules.RecurrentQGuide`) scores the candidates at the current
+step, with zero simulator steps -- the mode a real robot, which has no simulator, can run.
 """
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Callable, Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -34,8 +37,11 @@ __all__ = [
     "exact_outcome_scores",
 ]
 
-#: Candidate selection rules of :class:`ValueGuidedPolicy`.
-SELECTIONS = ("value", "entropy")
+#: Candidate selection rules of :class:`ValueGuidedPolicy` (``"q"``: the simulator-free Q-guide).
+SELECTIONS = ("value", "entropy", "q")
+
+#: What a Q-guide reads as its candidate action: the token ids or the decoded env action.
+Q_CANDIDATES = ("tokens", "action")
 
 Lookahead = Callable[[TensorDictBase, torch.Tensor], TensorDictBase]
 """``lookahead(td, actions) -> next_td``: ``td`` is the current step (batch ``[]``),
@@ -247,6 +253,16 @@ class ValueGuidedPolicy(TensorDictModuleBase):
 
        the best-scoring candidate is executed (ties: the first).
 
+    With ``selection="q"`` (simulator-free) step 3 has no lookahead: the ``q_guide``
+    scores the M candidates at the current step, Q(h_t, a_m) = P(success | history, take
+    a_m now), in one call on a batch ``[M]`` of the current history (its recurrent state
+    copied) with the M candidate actions; ``lookahead`` is never called and
+    ``"extra_sim_steps"`` is 0. The threshold reads the ``predictor``'s ``"state_value"``
+    when one is given, else the Q-guide's value of the greedy action (the value of acting
+    greedily now). The Q-guide's recurrent state is carried in the tensordict like the
+    predictor's (its ``make_tensordict_primer()`` on the env), advanced on the executed
+    action, and its Q of the executed action is written at ``q_value_key``.
+
     The policy's and the predictor's forwards at the executed candidate's next observation
     are kept and serve as step 1 of the next call when its inputs are exactly those (the
     same observation, recurrent state and ``"is_init"``), so after the first step a searched
@@ -283,13 +299,14 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             (``policy.set_keys(...)``).
         lookahead: ``lookahead(td, actions [M, A]) -> TensorDict [M]`` of next
             observations, the simulator left exactly as before (see :data:`Lookahead`).
+            Required except with ``selection="q"``, which never calls it.
         predictor: a frozen TensorDict module writing ``value_key`` ``[..., 1]`` in
             (0, 1). Required for ``selection="value"`` and for a ``threshold``.
         num_candidates: M >= 1. Default 10 (the paper).
         temperature: candidate sampling temperature tau > 0. Default 1.5 (the paper).
         threshold: search only when ``1 - state_value > threshold``; ``None`` searches
             at every step. Default ``None``.
-        selection: ``"value"`` or ``"entropy"``.
+        selection: ``"value"``, ``"entropy"`` or ``"q"`` (the simulator-free Q-guide).
         include_greedy: make the greedy action the first of the M candidates (M - 1
             are sampled), so the search departs from the greedy policy only when another
             candidate scores strictly higher. Default ``False`` (the paper: all M sampled).
@@ -318,6 +335,19 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             terminal reward the guide's value estimates; it matters once the lookahead is
             deep enough to reach the end of the task. Default ``"success"``; a lookahead
             that does not write it leaves the scores as the guide's.
+        q_guide: for ``selection="q"`` (only), a frozen action-conditioned TensorDict module
+            writing ``q_value_key`` ``[..., 1]`` = P(success | history, action), e.g. a
+            trained :class:`~torchrl_tdqc.modules.RecurrentQGuide`. It reads its history
+            keys from the step (the policy's outputs, ``"is_init"``, its recurrent state)
+            and the candidate at ``q_action_key``.
+        q_value_key: what the Q-guide writes. Default ``"state_action_value"``.
+        q_action_key: where the Q-guide reads the candidate action; ``None`` (default): its
+            ``tensor_keys.action``.
+        q_candidates: ``"tokens"`` (int64 token ids ``[M, D]``) or ``"action"`` (the decoded
+            env actions ``[M, A]``); reshaped to the guide's ``action_shape`` when it has one
+            (``[M, 1, D]`` for a VLA's ``("vla_action", "tokens")``). ``None`` (default):
+            ``"tokens"`` for a guide with ``num_tokens`` set, ``"action"`` for one with
+            ``num_tokens=None``; a guide without that attribute needs it named.
         value_key, entropy_key, action_key, chosen_token_probs_key, searched_key, extra_sim_steps_key, step_count_key, done_key:
             key names.
 
@@ -328,9 +358,11 @@ class ValueGuidedPolicy(TensorDictModuleBase):
     executed candidate's, with ``("vla_action", "tokens")`` ``[1, D]``,
     ``("vla_action", "chunk")``, ``("vla_action", "log_probs")`` and
     ``"chosen_token_probs"`` ``[D]`` to match), the predictor's outputs for the
-    executed step (``"state_value"`` ``[1]``, ``("next", <state>)``), ``"searched"``
-    bool ``[1]`` and ``"extra_sim_steps"`` int64 ``[1]`` (the looked-ahead steps: M
-    for a one-step lookahead when searched, else 0).
+    executed step (``"state_value"`` ``[1]``, ``("next", <state>)``), with ``selection="q"``
+    the Q-guide's (``"state_action_value"`` ``[1]`` of the executed action, ``("next",
+    <its state>)``), ``"searched"`` bool ``[1]`` and ``"extra_sim_steps"`` int64 ``[1]``
+    (the looked-ahead steps: M for a one-step lookahead when searched, else 0; always 0
+    with ``selection="q"``).
 
     Examples:
         >>> import torch
@@ -357,13 +389,24 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         >>> out = search(TensorDict({"observation": torch.ones(2)}, []))
         >>> out["searched"], out["extra_sim_steps"]
         (tensor([True]), tensor([4]))
+
+        Simulator-free, with an action-conditioned guide that prefers small first action
+        components (no lookahead: nothing is simulated):
+
+        >>> q_guide = TensorDictModule(
+        ...     lambda a: torch.sigmoid(-3.0 * a[..., :1]), ["action"], ["state_action_value"])
+        >>> q_search = ValueGuidedPolicy(policy=Policy(), q_guide=q_guide, selection="q",
+        ...                              q_action_key="action", q_candidates="action", num_candidates=4, top_k=3)
+        >>> out = q_search(TensorDict({"observation": torch.ones(2)}, []))
+        >>> out["searched"], out["extra_sim_steps"], out["state_action_value"].shape
+        (tensor([True]), tensor([0]), torch.Size([1]))
     """
 
     def __init__(
         self,
         *,
         policy: VLAWrapperBase,
-        lookahead: Lookahead,
+        lookahead: Lookahead | None = None,
         predictor: TensorDictModuleBase | None = None,
         num_candidates: int = 10,
         temperature: float = 1.5,
@@ -385,6 +428,10 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         step_count_key: NestedKey = "step_count",
         done_key: NestedKey = "done",
         success_key: NestedKey | None = "success",
+        q_guide: TensorDictModuleBase | None = None,
+        q_value_key: NestedKey = "state_action_value",
+        q_action_key: NestedKey | None = None,
+        q_candidates: Literal["tokens", "action"] | None = None,
     ) -> None:
         super().__init__()
         vla = _TokenVLA(
@@ -401,7 +448,8 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             raise ValueError(f"search_until_step must be an int >= 0 or None; got {search_until_step!r}.")
         if isinstance(search_every, bool) or not isinstance(search_every, int) or search_every < 1:
             raise ValueError(f"search_every must be an int >= 1; got {search_every!r}.")
-        if not callable(lookahead):
+        # the Q-guide needs no simulator: its lookahead may be absent (and is never called)
+        if not callable(lookahead) and not (lookahead is None and selection == "q"):
             raise TypeError(f"lookahead must be callable (td, actions) -> TensorDict; got {lookahead!r}.")
         if isinstance(num_candidates, bool) or not isinstance(num_candidates, int):
             raise TypeError(f"num_candidates must be an int >= 1; got {num_candidates!r}.")
@@ -421,7 +469,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
                 raise ValueError(f"threshold must be a float (failure level) or None; got {threshold!r}.")
             threshold = float(threshold)
         self.value_key = unravel_key(value_key)
-        if predictor is None and (selection == "value" or threshold is not None):
+        if predictor is None and (selection == "value" or (threshold is not None and selection != "q")):
             raise ValueError(
                 f"a predictor is required for selection='value' or a threshold "
                 f"(got selection={selection!r}, threshold={threshold!r}, predictor=None)."
@@ -453,6 +501,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
                 unravel_key(("next", k)) for k in self._state_keys
             ]
 
+        self._setup_q_guide(vla, q_guide, selection, q_value_key, q_action_key, q_candidates)
         self._vla = vla
         self._next_step: tuple[TensorDictBase, TensorDictBase] | None = None
         self.policy = vla.vla
@@ -479,11 +528,141 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         if predictor is not None:
             in_keys += [k for k in self._predictor_in_keys if k not in in_keys and k not in vla.out_keys]
             out_keys += [k for k in self._predictor_out_keys if k not in out_keys]
+        if q_guide is not None:
+            in_keys += [k for k in self._q_in_keys if k not in in_keys and k not in vla.out_keys]
+            out_keys += [k for k in self._q_out_keys if k not in out_keys]
         if (search_until_step is not None or search_every > 1) and self.step_count_key not in in_keys:
             in_keys.append(self.step_count_key)
         out_keys += [self.searched_key, self.extra_sim_steps_key]
         self.in_keys = in_keys
         self.out_keys = out_keys
+
+    def _setup_q_guide(
+        self,
+        vla: _TokenVLA,
+        q_guide: TensorDictModuleBase | None,
+        selection: str,
+        q_value_key: NestedKey,
+        q_action_key: NestedKey | None,
+        q_candidates: str | None,
+    ) -> None:
+        """Checks the Q-guide against the policy and sets its keys (``selection="q"`` only)."""
+        self.q_guide = q_guide
+        self.q_value_key = unravel_key(q_value_key)
+        self._q_state_keys: list[NestedKey] = []
+        self._q_in_keys: list[NestedKey] = []
+        self._q_out_keys: list[NestedKey] = []
+        self.q_action_key = None
+        self.q_candidates = None
+        if selection == "q" and q_guide is None:
+            raise ValueError("selection='q' scores the candidates with a Q-guide: pass q_guide=... (e.g. a RecurrentQGuide).")
+        if q_guide is None:
+            return
+        if selection != "q":
+            # it would be silently ignored: the lookahead modes score next states, not actions
+            raise ValueError(f"q_guide is read by selection='q' only; got selection={selection!r}.")
+        out_keys = [unravel_key(k) for k in getattr(q_guide, "out_keys", ())]
+        if self.q_value_key not in out_keys:
+            raise ValueError(
+                f"q_guide must write {self.q_value_key!r} (P(success | history, action)); its out_keys are "
+                f"{out_keys} (see q_value_key)."
+            )
+        if q_action_key is None:
+            keys = getattr(q_guide, "tensor_keys", None)
+            if keys is None or not hasattr(keys, "action"):
+                raise ValueError(
+                    "q_guide has no tensor_keys.action: name the key it reads the candidate action from (q_action_key=...)."
+                )
+            q_action_key = keys.action
+        self.q_action_key = unravel_key(q_action_key)
+        in_keys = [unravel_key(k) for k in q_guide.in_keys]
+        if self.q_action_key not in in_keys:
+            raise ValueError(f"q_guide does not read q_action_key={self.q_action_key!r}; its in_keys are {in_keys}.")
+        if q_candidates is None:
+            if not hasattr(q_guide, "num_tokens"):
+                raise ValueError(
+                    f"q_guide has no num_tokens attribute: say what it reads as a candidate, q_candidates='tokens' "
+                    f"(token ids [M, D]) or 'action' (env actions [M, A]); one of {Q_CANDIDATES}."
+                )
+            q_candidates = "action" if q_guide.num_tokens is None else "tokens"
+        if q_candidates not in Q_CANDIDATES:
+            raise ValueError(f"q_candidates must be one of {Q_CANDIDATES} or None; got {q_candidates!r}.")
+        self.q_candidates = q_candidates
+        # A guide that declares its action layout must match the policy's candidates: found
+        # here rather than as a reshape error at the first searched step.
+        shape = getattr(q_guide, "action_shape", None)
+        self._q_action_shape = None if shape is None else tuple(shape)
+        if shape is not None and math.prod(shape) != vla.vla.action_dim:
+            raise ValueError(
+                f"q_guide's action_shape {tuple(shape)} holds {math.prod(shape)} entries; the policy's candidates "
+                f"have {vla.vla.action_dim} ({'token ids' if q_candidates == 'tokens' else 'action dims'})."
+            )
+        num_tokens = getattr(q_guide, "num_tokens", None)
+        if q_candidates == "tokens" and num_tokens is not None and num_tokens != vla.vla.vocab_size:
+            raise ValueError(
+                f"q_guide's num_tokens={num_tokens} differs from the policy's vocab_size={vla.vla.vocab_size}."
+            )
+        self._q_state_keys = [unravel_key(k[1:]) for k in out_keys if isinstance(k, tuple) and k[0] == "next"]
+        clash = [k for k in self._q_state_keys if k in self._state_keys]
+        if clash:
+            raise ValueError(
+                f"the predictor and the q_guide both carry recurrent state at {clash}: give the Q-guide its own "
+                "recurrent_state_key."
+            )
+        # the candidate is written by the search: not an input of the step
+        self._q_in_keys = [k for k in in_keys if k != self.q_action_key]
+        self._q_out_keys = [self.q_value_key] + [unravel_key(("next", k)) for k in self._q_state_keys]
+
+    def _q_values(self, td: TensorDictBase, tokens: torch.Tensor) -> TensorDictBase:
+        """The Q-guide's outputs ``[N]`` for the ``N`` token vectors ``tokens`` ``[N, D]`` at step ``td``.
+
+        One call on ``N`` copies of the step's history (inputs and recurrent state), each with
+        its candidate at ``q_action_key``: no simulator step.
+        """
+        missing = [k for k in self._q_in_keys if k not in td.keys(True)]
+        if missing:
+            hint = (
+                " Recurrent state keys come from the Q-guide's make_tensordict_primer() "
+                "and 'is_init' from an InitTracker on the env."
+                if any(k in self._q_state_keys or k == "is_init" for k in missing)
+                else ""
+            )
+            raise ValueError(f"q_guide input keys {missing} missing from the tensordict.{hint}")
+        num = tokens.shape[0]
+        candidates = tokens if self.q_candidates == "tokens" else self._vla.decode(tokens)
+        if self._q_action_shape is not None:
+            candidates = candidates.reshape(num, *self._q_action_shape)
+        step = td.select(*self._q_in_keys).expand(num).clone()
+        step.set(self.q_action_key, candidates)
+        return self.q_guide(step)
+
+    def _q_step(self, tensordict: TensorDictBase) -> tuple[bool, TensorDictBase]:
+        """A simulator-free step on ``tensordict`` (the policy's greedy forward done): whether it
+        searched, and the Q-guide's outputs (batch ``[]``) for the action it executes."""
+        greedy = None
+        value = None
+        if self.predictor is not None:
+            value = tensordict.get(self.value_key)
+        elif self.threshold is not None:
+            # no state-value predictor: the failure predicted for acting greedily now
+            greedy = self._q_values(tensordict, tensordict.get(self._vla.tokens_key)[..., 0, :].reshape(1, -1))[0]
+            value = greedy.get(self.q_value_key)
+        if not self._search_needed(tensordict, value):
+            if greedy is None:
+                greedy = self._q_values(tensordict, tensordict.get(self._vla.tokens_key)[..., 0, :].reshape(1, -1))[0]
+            return False, greedy
+        logits = self._vla.logits(tensordict)
+        tokens = candidate_tokens(
+            logits, self.num_candidates, self.temperature, generator=self.generator,
+            include_greedy=self.include_greedy, dedupe=self.dedupe,
+        )
+        out = self._q_values(tensordict, tokens)
+        scores = out.get(self.q_value_key).reshape(len(tokens))
+        best = int(torch.argmax(scores))
+        if self.include_greedy and float(scores[best] - scores[0]) <= self.margin:
+            best = 0  # the greedy candidate (candidate_tokens keeps it first)
+        self._vla.write(tensordict, tokens[best], logits)
+        return True, out[best]
 
     def _predict(self, td: TensorDictBase) -> TensorDictBase:
         """Run the predictor on a copy holding only its inputs (it writes intermediates)."""
@@ -627,6 +806,12 @@ class ValueGuidedPolicy(TensorDictModuleBase):
             if self.predictor is not None:
                 predicted = self._predict(tensordict)
                 tensordict.update(predicted.select(*self._predictor_out_keys))
+        if self.selection == "q":
+            search, executed = self._q_step(tensordict)
+            tensordict.update(executed.select(*self._q_out_keys))
+            tensordict.set(self.searched_key, torch.tensor([search]))
+            tensordict.set(self.extra_sim_steps_key, torch.zeros(1, dtype=torch.int64))  # no simulator
+            return tensordict
         search = self._search_needed(tensordict, None if predicted is None else predicted.get(self.value_key))
         extra_steps = 0
         if search:
