@@ -9,7 +9,9 @@ Value-guided action search, and what it costs
   the one whose continuation the predictor likes best
   (:class:`~torchrl_tdqc.search.ValueGuidedPolicy`);
 * how a threshold on the predicted failure limits the search to the steps that need it;
-* how to count the cost: extra simulator steps per episode.
+* how to count the cost: extra simulator steps per episode;
+* how to search without a simulator: an action-conditioned guide Q(h_t, a)
+  (:class:`~torchrl_tdqc.modules.RecurrentQGuide`) scores the candidates directly.
 
 It reuses the cached MetaWorld rollouts of the :ref:`calibration tutorial <sphx_glr_auto_tutorials_02_metaworld_calibration.py>` and runs in about two
 minutes.
@@ -178,5 +180,58 @@ fig.tight_layout()
 # paper reports +13 % absolute success on three unseen LIBERO-10 tasks with ``M = 10``;
 # ``python trainers/action_search.py`` runs the MetaWorld version over several seeds and
 # tasks and reports mean and standard error, against the extra simulator steps.
+
+# %%
+# Without a simulator: a Q-guide
+# ------------------------------
+#
+# Everything above scores a candidate through the state it leads to, so it needs a simulator
+# to get there; a real robot has none. An *action-conditioned* success predictor
+# :class:`~torchrl_tdqc.modules.RecurrentQGuide` estimates Q(h_t, a) = P(success | history,
+# take ``a`` now) directly: a recurrent summary of the history (here the token probabilities)
+# and an embedding of the candidate's token ids go through one head. With
+# ``selection="q"``, :class:`~torchrl_tdqc.search.ValueGuidedPolicy` scores the ``M``
+# candidates of a step with it, in one batched call on copies of the current history, and
+# takes **zero** simulator steps (no ``lookahead`` is needed, and one given is never called).
+# The ``threshold`` keeps its meaning: search where the predicted failure of the greedy action,
+# ``1 - Q(h_t, a_greedy)`` (or ``1 - f(h_t)`` of a ``predictor``, if one is given), is high.
+#
+# It trains with the same :class:`~torchrl_tdqc.objectives.TDQCLoss`, told where the guide
+# writes its value: the loss runs the guide over each episode with the actions actually
+# taken, so the TD(0) target of step ``t`` is ``Q(h_{t+1}, a_{t+1})`` (SARSA: through the
+# next *taken* action) and the success label at the last step. Its fixed point is the value of
+# the policy that collected the rollouts, so a useful Q-guide needs rollouts with off-greedy
+# actions: collect them with ``rollout_dataset(..., diversity=ActionDiversity(share=0.5,
+# step_prob=0.1))`` (:mod:`envs.diversity`). The rollouts of this tutorial are greedy, so the
+# guide below has never seen another action: the cell shows the calls, it measures nothing.
+
+from torchrl_tdqc.modules import RecurrentQGuide
+from torchrl_tdqc.search import ValueGuidedPolicy
+from torchrl_tdqc.training import predict_padded, stepwise_brier
+
+torch.manual_seed(2)
+q_guide = RecurrentQGuide(history_shape=tuple(train["token_probs"].shape[2:]), action_shape=(1, policy.action_dim),
+                          num_tokens=policy.vocab_size, hidden_size=32)  # reads ("vla_action", "tokens") [1, D]
+q_loss = TDQCLoss(q_guide, class_weights=None)
+q_loss.set_keys(value="state_action_value", value_logits="state_action_value_logits")
+with warnings.catch_warnings():
+    warnings.filterwarnings("ignore", message="No target network updater")
+    fit_predictor(q_guide, q_loss, train, val_seen, epochs=30, patience=5, lr=3e-3, batch_size=16,
+                  target_update_interval=2, seed=2,
+                  # the Brier of Q(h_t, a_t) at the taken actions against the label
+                  val_score=lambda net, padded: stepwise_brier(
+                      predict_padded(net, padded, out_key="state_action_value"), padded))
+q_guide.eval().requires_grad_(False)
+
+env = make_env(TASK, variation_seed(5000, TASK, 0), max_steps=MAX_STEPS)
+env.append_transform(q_guide.make_tensordict_primer())  # the guide's recurrent state rides in the rollout
+q_search = ValueGuidedPolicy(policy=policy, q_guide=q_guide, selection="q", num_candidates=M,
+                             temperature=TEMPERATURE, threshold=0.6, generator=torch.Generator().manual_seed(0))
+with torch.no_grad():
+    rollout = env.rollout(MAX_STEPS, q_search, break_when_any_done=True)
+env.close()
+print(f"Q-guided, no simulator: success {float(rollout['next', 'success'].max() > 0):.0f}  "
+      f"extra sim steps {int(rollout['extra_sim_steps'].sum())}  "
+      f"searched {int(rollout['searched'].sum())} of {rollout.batch_size[0]} steps")
 
 print(f"tutorial ran in {time.perf_counter() - started:.0f} s")

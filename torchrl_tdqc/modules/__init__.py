@@ -1,4 +1,8 @@
-"""Success predictors as TensorDict modules: each writes ``"state_value"`` = P(success) in (0, 1)."""
+"""Success predictors as TensorDict modules: each writes ``"state_value"`` = P(success) in (0, 1).
+
+The action-conditioned :class:`RecurrentQGuide` writes ``"state_action_value"`` = P(success |
+history, action) instead, for the simulator-free search (``ValueGuidedPolicy(selection="q")``).
+"""
 from torchrl_tdqc.modules.gru import BPTTGRU
 from torchrl_tdqc.modules.heads import ValueHead, start_head_at, value_support
 from torchrl_tdqc.modules.level import TaskLevelShift
