@@ -450,3 +450,10 @@ def test_search_refuses_a_step_without_the_guides_state():
     td = TensorDict({"observation": torch.zeros(2), "is_init": torch.ones(1, dtype=torch.bool)}, [])
     with pytest.raises(ValueError, match=r"q_guide input keys \['q_recurrent_state'\] missing.*make_tensordict_primer"):
         search(td)
+
+
+def test_loss_without_the_guides_value_keys_says_to_set_them():
+    batch = to_padded_episodes(build_dataset([episode([1, 0, 2])], labels=[1]))
+    loss = TDQCLoss(table_guide(TABLE), class_weights=None)  # keys not set: it looks for "state_value"
+    with pytest.raises(ValueError, match=r"wrote no 'state_value'.*'state_action_value'.*set_keys\(value="):
+        loss(batch)

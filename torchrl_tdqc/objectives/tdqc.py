@@ -113,11 +113,19 @@ class TDQCLoss(LossModule):
     it is the sum of the rewards still to come (a reverse cumulative sum: the estimator's
     numbers, without its step-by-step recursion).
 
+    An action-conditioned predictor Q(h_t, a) (:class:`~torchrl_tdqc.modules.RecurrentQGuide`)
+    trains through the same path once the loss reads its value keys
+    (``loss.set_keys(value="state_action_value", value_logits="state_action_value_logits")``):
+    the executed action is one of the network's per-step inputs, so the bootstrapped value
+    of step ``t`` is ``Q(h_{t+1}, a_{t+1})`` at the action actually taken next (SARSA), and
+    the terminal target is the label; the value learned is that of the rollouts' policy.
+
     Args:
         value_network (TensorDictModule): a success predictor writing ``"state_value"``
             ``[B, T, 1]`` (and ``"state_value_logits"``); e.g.
             :class:`~torchrl_tdqc.modules.RecurrentSuccessPredictor`. Its ``num_bins``
-            attribute, if not ``None``, selects the categorical loss.
+            attribute, if not ``None``, selects the categorical loss. A network writing
+            elsewhere (a Q-guide) needs :meth:`set_keys` (``value``, ``value_logits``).
 
     Keyword Args:
         loss_function (str): ``"l2"`` (default, squared error) or ``"bce"`` (binary
@@ -488,7 +496,19 @@ class TDQCLoss(LossModule):
             self.value_network, preserve_module_state=False
         ):
             out = self.value_network(extended)
-        return out.get(self.tensor_keys.value)[:, 1:]
+        return self._read_value(out)[:, 1:]
+
+    def _read_value(self, out: TensorDictBase) -> torch.Tensor:
+        """The network's P(success) at ``tensor_keys.value``, or an error saying which key it wrote."""
+        value = out.get(self.tensor_keys.value, None)
+        if value is None:
+            # typically a Q-guide (it writes "state_action_value") whose keys were not set
+            written = [k for k in getattr(self.value_network, "out_keys", []) if "value" in str(k)]
+            raise ValueError(
+                f"TDQCLoss: the value network wrote no {self.tensor_keys.value!r}; its value outputs are {written}. "
+                "Point the loss at them: loss.set_keys(value=..., value_logits=...)"
+            )
+        return value
 
     def _weights(self, tensordict: TensorDictBase, mask: torch.Tensor) -> torch.Tensor | None:
         if self.class_weights is None:
@@ -587,7 +607,7 @@ class TDQCLoss(LossModule):
             self.value_network, preserve_module_state=False
         ):
             out = self.value_network(net_in.clone(False))
-        value = out.get(self.tensor_keys.value).reshape(batch, time, 1)
+        value = self._read_value(out).reshape(batch, time, 1)
         target = self._targets(tensordict, net_in, mask)
         per_step = self._distance(value, out, target).reshape(batch, time)
         loss = masked_mean(per_step, mask, self._weights(tensordict, mask))
