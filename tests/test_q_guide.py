@@ -457,3 +457,28 @@ def test_loss_without_the_guides_value_keys_says_to_set_them():
     loss = TDQCLoss(table_guide(TABLE), class_weights=None)  # keys not set: it looks for "state_value"
     with pytest.raises(ValueError, match=r"wrote no 'state_value'.*'state_action_value'.*set_keys\(value="):
         loss(batch)
+
+
+def test_white_box_guide_reads_the_policys_features():
+    # the benchmark's token policy writes its hidden features; a Q-guide on them is set_keys(history=...)
+    from envs.policy import TokenPolicy
+
+    torch.manual_seed(0)
+    policy = TokenPolicy(num_tasks=3)
+    guide = RecurrentQGuide(history_shape=(64,), action_shape=(1, policy.action_dim), num_tokens=policy.vocab_size,
+                            hidden_size=8).set_keys(history="features")
+    search = ValueGuidedPolicy(policy=policy, q_guide=guide, selection="q", num_candidates=6, top_k=10,
+                               generator=torch.Generator().manual_seed(3))
+    td = TensorDict({"observation": torch.randn(39), "task_onehot": torch.eye(3)[1],
+                     "is_init": torch.ones(1, dtype=torch.bool), "q_recurrent_state": torch.zeros(1, 8)}, [])
+    out = search(td.clone())
+    assert out["searched"].item() and out["extra_sim_steps"].item() == 0
+    # recompute: the candidates the search drew, scored by the guide on the step's features
+    logits = policy(td.clone())["vla_action", "logits"][0]
+    cands = candidate_tokens(logits, 6, 1.5, generator=torch.Generator().manual_seed(3))
+    probe = out.select("features", "is_init", "q_recurrent_state").expand(6).clone()
+    probe.set(("vla_action", "tokens"), cands.unsqueeze(1))
+    with torch.no_grad():
+        scores = guide(probe)["state_action_value"].squeeze(-1)
+    assert torch.equal(out["vla_action", "tokens"][0], cands[int(scores.argmax())])
+    assert float(out["state_action_value"]) == pytest.approx(float(scores.max()))
