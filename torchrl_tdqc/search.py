@@ -554,6 +554,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         self._q_out_keys: list[NestedKey] = []
         self.q_action_key = None
         self.q_candidates = None
+        self._q_action_shape: tuple[int, ...] | None = None
         if selection == "q" and q_guide is None:
             raise ValueError("selection='q' scores the candidates with a Q-guide: pass q_guide=... (e.g. a RecurrentQGuide).")
         if q_guide is None:
@@ -639,18 +640,20 @@ class ValueGuidedPolicy(TensorDictModuleBase):
     def _q_step(self, tensordict: TensorDictBase) -> tuple[bool, TensorDictBase]:
         """A simulator-free step on ``tensordict`` (the policy's greedy forward done): whether it
         searched, and the Q-guide's outputs (batch ``[]``) for the action it executes."""
+        def greedy_q() -> TensorDictBase:
+            # the policy's greedy tokens [1, D] (chunk step 0), as one candidate
+            return self._q_values(tensordict, tensordict.get(self._vla.tokens_key)[..., 0, :].reshape(1, -1))[0]
+
         greedy = None
         value = None
         if self.predictor is not None:
             value = tensordict.get(self.value_key)
         elif self.threshold is not None:
             # no state-value predictor: the failure predicted for acting greedily now
-            greedy = self._q_values(tensordict, tensordict.get(self._vla.tokens_key)[..., 0, :].reshape(1, -1))[0]
+            greedy = greedy_q()
             value = greedy.get(self.q_value_key)
         if not self._search_needed(tensordict, value):
-            if greedy is None:
-                greedy = self._q_values(tensordict, tensordict.get(self._vla.tokens_key)[..., 0, :].reshape(1, -1))[0]
-            return False, greedy
+            return False, greedy if greedy is not None else greedy_q()
         logits = self._vla.logits(tensordict)
         tokens = candidate_tokens(
             logits, self.num_candidates, self.temperature, generator=self.generator,
