@@ -178,7 +178,7 @@ class TDQCLoss(LossModule):
         ...        for t in (5, 3)]
         >>> batch = to_padded_episodes(build_dataset(eps, labels=[1, 0]))
         >>> loss = TDQCLoss(RecurrentSuccessPredictor("features", 3, hidden_size=8), class_weights=None)
-        >>> loss.make_value_estimator(ValueEstimators.TDLambda, lmbda=0.8)
+        >>> _ = loss.make_value_estimator(ValueEstimators.TDLambda, lmbda=0.8)  # returns the loss
         >>> updater = SoftUpdate(loss, tau=0.05)
         >>> out = loss(batch)
         >>> out["loss_value"].backward()
