@@ -27,7 +27,8 @@ One module per concept, everything re-exported here:
 * :mod:`~torchrl_tdqc.metrics.brier`: sequential Brier, Brier skill over the task rate;
 * :mod:`~torchrl_tdqc.metrics.roc`: ROC-AUC at each task's minimum length;
 * :mod:`~torchrl_tdqc.metrics.calibration`: reliability diagram, ECE, Brier decomposition;
-* :mod:`~torchrl_tdqc.metrics.detection`: alarms and their detection rates and times.
+* :mod:`~torchrl_tdqc.metrics.detection`: alarms and their detection rates and times;
+* :mod:`~torchrl_tdqc.metrics.selection`: the validation metrics that select a predictor, with their direction.
 """
 from __future__ import annotations
 
@@ -50,6 +51,7 @@ from torchrl_tdqc.metrics.indexing import (
     task_min_lengths,
 )
 from torchrl_tdqc.metrics.roc import READOUTS, RocAuc, roc_auc_at_min_length
+from torchrl_tdqc.metrics.selection import SELECTION_METRICS, Metric, resolve_metric
 from torchrl_tdqc.metrics.validation import ArrayLike
 
 __all__ = [
@@ -75,4 +77,7 @@ __all__ = [
     "brier_decomposition",
     "first_alarm",
     "detection_metrics",
+    "Metric",
+    "SELECTION_METRICS",
+    "resolve_metric",
 ]

@@ -1,0 +1,67 @@
+"""The types behind the selection metric's direction, the split names and the ablation's variant names."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torchrl_tdqc.data import to_padded_episodes
+from torchrl_tdqc.data.synthetic import HiddenProgressTask
+from torchrl_tdqc.metrics import SELECTION_METRICS, Metric, resolve_metric
+from torchrl_tdqc.modules import RecurrentSuccessPredictor
+from torchrl_tdqc.objectives import TDQCLoss
+from torchrl_tdqc.training import fit_predictor
+
+#: One val-seen value per epoch (epoch 0: the untrained network): lowest at epoch 1, highest at epoch 2.
+EPOCH_VALUES = [0.5, 0.3, 0.7, 0.6]
+#: The epoch each metric must keep, by hand: the Brier the lowest value, the ROC-AUCs the highest.
+BEST_EPOCH = {"brier": 1, "roc_auc": 2, "roc_auc_task_mean": 2}
+
+
+def test_every_metric_has_a_case_here():
+    assert set(SELECTION_METRICS) == set(BEST_EPOCH)
+    assert all(name == metric.name for name, metric in SELECTION_METRICS.items())
+
+
+@pytest.mark.parametrize("name", sorted(BEST_EPOCH))
+def test_direction_picks_the_right_epoch(name):
+    metric = SELECTION_METRICS[name]
+    assert metric.best(EPOCH_VALUES) == BEST_EPOCH[name]
+    # early stopping itself: fit_predictor minimises the metric's loss, scripted epoch by epoch
+    task = HiddenProgressTask()
+    train, val = (to_padded_episodes(task.sample(32, seed=s)) for s in (0, 1))
+    torch.manual_seed(0)
+    net = RecurrentSuccessPredictor("features", (8,), hidden_size=8)
+    values = iter(EPOCH_VALUES)
+    result = fit_predictor(net, TDQCLoss(net, class_weights=None), train, val, epochs=len(EPOCH_VALUES) - 1,
+                           batch_size=32, patience=None, val_score=lambda _net, _val: metric.loss(next(values)))
+    assert result.best_epoch == BEST_EPOCH[name]
+    assert metric.from_loss(result.best_val) == EPOCH_VALUES[BEST_EPOCH[name]]
+
+
+def test_better_and_best_follow_the_direction_and_skip_nan():
+    brier, auc = SELECTION_METRICS["brier"], SELECTION_METRICS["roc_auc"]
+    assert brier.better(0.1, 0.2) and not brier.better(0.2, 0.1) and not brier.better(0.2, 0.2)
+    assert auc.better(0.9, 0.8) and not auc.better(0.8, 0.9)
+    assert not auc.better(math.nan, 0.5) and not auc.better(0.5, math.nan)
+    assert (brier.alternative, auc.alternative) == ("less", "greater")
+    assert auc.best([math.nan, 0.7, 0.7]) == 1  # the first of equals, NaN never
+    assert brier.best([math.nan, math.nan]) is None and brier.best([]) is None
+
+
+def test_loss_round_trips_to_the_last_bit():
+    for metric in SELECTION_METRICS.values():
+        for value in (0.1 + 0.2, 1 / 3, 0.0, math.inf):
+            assert metric.from_loss(metric.loss(value)) == value
+        assert math.isnan(metric.loss(math.nan))
+
+
+@pytest.mark.parametrize("bad", ["ece", "Brier", "brier_stop", "", 3])
+def test_bad_metric_name_is_refused_with_the_valid_ones(bad):
+    valid = "one of ('brier', 'roc_auc', 'roc_auc_task_mean')"
+    with pytest.raises(ValueError) as error:
+        resolve_metric(bad, where="train.select_by")
+    assert str(error.value) == f"train.select_by={bad!r}; expected {valid}"
+    assert resolve_metric(SELECTION_METRICS["brier"]) is SELECTION_METRICS["brier"]
+    assert isinstance(resolve_metric("roc_auc"), Metric)
