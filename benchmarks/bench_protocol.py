@@ -127,7 +127,7 @@ class FullMetricsScore(SelectionScore):
         else:
             metrics = split_metrics(None, cumulative_score(value, val).double().numpy(), self._arrays,
                                     quantiles=quantiles)
-        chosen = metrics["brier_stop"] if self.metric == "brier" else -metrics[self.metric]
+        chosen = self.metric.loss(self.metric.of(metrics))
         return math.inf if math.isnan(chosen) else float(chosen)
 
 

@@ -18,7 +18,8 @@ from typing import Any
 
 from torchrl_tdqc.evaluation import evaluation_conventions
 from torchrl_tdqc.loggers import LOGGER_BACKENDS
-from torchrl_tdqc.methods import SELECTION_METRICS, resolve_methods
+from torchrl_tdqc.methods import resolve_methods
+from torchrl_tdqc.metrics import resolve_metric
 from torchrl_tdqc.reference import reference_folds
 
 __all__ = [
@@ -107,9 +108,8 @@ def check_train_settings(train: Mapping[str, Any], prefix: str = "train") -> Non
         non_negative(f"{prefix}.weight_decay", train["weight_decay"])
     if train.get("grad_clip") is not None:
         positive(f"{prefix}.grad_clip", train["grad_clip"])
-    if train.get("select_by") is not None and train["select_by"] not in SELECTION_METRICS:
-        raise ValueError(f"{prefix}.select_by={train['select_by']!r}; expected null (the method's own) or one of "
-                         f"{SELECTION_METRICS}")
+    if train.get("select_by") is not None:
+        resolve_metric(train["select_by"], where=f"{prefix}.select_by", expected="null (the method's own) or ")
     if train.get("class_weights") not in (None, "balanced"):
         _fail(f"{prefix}.class_weights", train["class_weights"], "null or 'balanced'")
     for name, size in dict(train.get("model") or {}).items():

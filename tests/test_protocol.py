@@ -101,9 +101,9 @@ def test_only_a_first_step_classifier_can_be_pooled(base):
 
 
 def test_selection_metric_rule():
-    assert selection_metric(METHODS["SAFE-MLP"]) == "roc_auc"
-    assert selection_metric(METHODS["SAFE-MLP"], "brier") == "roc_auc"  # no probability: keeps its ROC-AUC
-    assert selection_metric(METHODS["RNN-BCE"], "roc_auc_task_mean") == "roc_auc_task_mean"
+    assert selection_metric(METHODS["SAFE-MLP"]).name == "roc_auc"
+    assert selection_metric(METHODS["SAFE-MLP"], "brier").name == "roc_auc"  # no probability: keeps its ROC-AUC
+    assert selection_metric(METHODS["RNN-BCE"], "roc_auc_task_mean").name == "roc_auc_task_mean"
     with pytest.raises(ValueError, match="select_by"):
         selection_metric(METHODS["RNN-BCE"], "ece")
 

@@ -8,15 +8,26 @@ import torch
 
 from torchrl_tdqc.data import to_padded_episodes
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
+from torchrl_tdqc.jobs import JobResult
+from torchrl_tdqc.methods import METHODS, selection_metric
 from torchrl_tdqc.metrics import SELECTION_METRICS, Metric, resolve_metric
 from torchrl_tdqc.modules import RecurrentSuccessPredictor
 from torchrl_tdqc.objectives import TDQCLoss
+from torchrl_tdqc.protocol import select_hparams
+from torchrl_tdqc.report import paired_tests
 from torchrl_tdqc.training import fit_predictor
 
 #: One val-seen value per epoch (epoch 0: the untrained network): lowest at epoch 1, highest at epoch 2.
 EPOCH_VALUES = [0.5, 0.3, 0.7, 0.6]
 #: The epoch each metric must keep, by hand: the Brier the lowest value, the ROC-AUCs the highest.
 BEST_EPOCH = {"brier": 1, "roc_auc": 2, "roc_auc_task_mean": 2}
+
+
+def _result(method: str, seed: int, value: float, *, hparams=None, key: str = "brier_stop", split: str = "val_seen",
+            phase: str = "tune") -> JobResult:
+    return JobResult(phase=phase, seed=seed, method=method, hparams=dict(hparams or {}), variant=None,
+                     failed_fraction=1.0, seen_tasks=[0], unseen_tasks=[1], num_train_episodes=1,
+                     train_success_rate=0.5, splits={split: {key: value}}, training={})
 
 
 def test_every_metric_has_a_case_here():
@@ -57,11 +68,48 @@ def test_loss_round_trips_to_the_last_bit():
         assert math.isnan(metric.loss(math.nan))
 
 
+def test_tuning_grid_keeps_the_best_point_in_each_metric_direction():
+    # one tuning seed, two grid points: lr=0.1 has the lower Brier and the lower ROC-AUC
+    results = [
+        _result("RNN-TDQC", 0, 0.20, hparams={"lr": 0.1}), _result("RNN-TDQC", 0, 0.25, hparams={"lr": 0.01}),
+        _result("SAFE-MLP", 0, 0.60, hparams={"lr": 0.1}, key="roc_auc"),
+        _result("SAFE-MLP", 0, 0.80, hparams={"lr": 0.01}, key="roc_auc"),
+    ]
+    specs = [METHODS["RNN-TDQC"], METHODS["SAFE-MLP"]]
+    chosen, table = select_hparams(specs, results, default={"lr": 1.0})
+    assert chosen == {"RNN-TDQC": {"lr": 0.1}, "SAFE-MLP": {"lr": 0.01}}
+    assert {row["metric"] for row in table} == {"val_seen brier_stop", "val_seen roc_auc"}
+
+
+def test_paired_test_counts_wins_in_each_metric_direction():
+    # TDQC has the lower Brier and the lower ROC-AUC on every seed: it wins the Brier, loses the ROC-AUC
+    results = []
+    for seed in (1, 2, 3):
+        for method, brier, auc in (("RNN-TDQC", 0.1, 0.6), ("RNN-BCE", 0.2, 0.7)):
+            row = _result(method, seed, brier, split="unseen", phase="eval")
+            row.splits["unseen"]["roc_auc"] = auc
+            results.append(row)
+    tests = {t["metric"]: t for t in paired_tests(results, [("RNN-TDQC", "RNN-BCE")], ["unseen"])}
+    assert (tests["brier_stop"]["wins"], tests["roc_auc"]["wins"]) == (3, 0)
+    assert (tests["brier_stop"]["alternative"], tests["roc_auc"]["alternative"]) == ("TDQC < twin", "TDQC > twin")
+
+
+def test_method_metric_and_override():
+    assert selection_metric(METHODS["RNN-TDQC"]) is SELECTION_METRICS["brier"]
+    assert selection_metric(METHODS["RNN-TDQC"], "roc_auc_task_mean") is SELECTION_METRICS["roc_auc_task_mean"]
+    # SAFE-MLP has no probability: the Brier cannot judge it, it keeps its ROC-AUC
+    assert selection_metric(METHODS["SAFE-MLP"], "brier") is SELECTION_METRICS["roc_auc"]
+
+
 @pytest.mark.parametrize("bad", ["ece", "Brier", "brier_stop", "", 3])
 def test_bad_metric_name_is_refused_with_the_valid_ones(bad):
     valid = "one of ('brier', 'roc_auc', 'roc_auc_task_mean')"
     with pytest.raises(ValueError) as error:
         resolve_metric(bad, where="train.select_by")
     assert str(error.value) == f"train.select_by={bad!r}; expected {valid}"
+    given = bad or "ece"  # an empty override is no override: the method's own metric
+    with pytest.raises(ValueError) as error:
+        selection_metric(METHODS["RNN-TDQC"], given)
+    assert str(error.value) == f"train.select_by={given!r}; expected null (the method's own) or {valid}"
     assert resolve_metric(SELECTION_METRICS["brier"]) is SELECTION_METRICS["brier"]
     assert isinstance(resolve_metric("roc_auc"), Metric)

@@ -19,10 +19,12 @@ from torchrl_tdqc.conformal import FunctionalConformalBand, min_calibration_size
 from sklearn.metrics import roc_auc_score
 
 from torchrl_tdqc.metrics import (
+    Metric,
     brier_decomposition,
     brier_skill_over_task_rate,
     episode_lengths,
     expected_calibration_error,
+    resolve_metric,
     roc_auc_at_min_length,
     sequential_brier,
     stop_indices,
@@ -202,9 +204,10 @@ class SelectionScore:
     before it.
 
     Keyword Args:
-        metric: ``"brier"`` (Brier at stop time), ``"roc_auc"`` (pooled ROC-AUC of the max
-            failure score before the stop time) or ``"roc_auc_task_mean"`` (its mean over the
-            tasks with both outcomes); see :func:`~torchrl_tdqc.methods.selection_metric`.
+        metric: a :class:`~torchrl_tdqc.metrics.Metric` or its name: ``"brier"`` (Brier at stop
+            time), ``"roc_auc"`` (pooled ROC-AUC of the max failure score before the stop time) or
+            ``"roc_auc_task_mean"`` (its mean over the tasks with both outcomes); see
+            :func:`~torchrl_tdqc.methods.selection_metric`.
         has_brier: whether the predictor's ``state_value`` is P(success); otherwise its
             failure score is SAFE-MLP's cumulative score (:func:`cumulative_score`) and the
             metric must be a ROC-AUC.
@@ -212,7 +215,8 @@ class SelectionScore:
 
     Calling it with ``(state_value, val)``, the predictor's ``[B, T]`` output on ``val`` (the
     ``[B, T]`` padded val-seen episodes, e.g. :func:`~torchrl_tdqc.training.predict_padded`),
-    returns the value to minimise: the Brier, or minus the ROC-AUC; ``inf`` where undefined.
+    returns the value to minimise, :meth:`Metric.loss <torchrl_tdqc.metrics.Metric.loss>` (the
+    Brier, or minus the ROC-AUC); ``inf`` where undefined.
 
     Examples:
         >>> import torch
@@ -229,11 +233,10 @@ class SelectionScore:
         -1.0
     """
 
-    def __init__(self, *, metric: str, has_brier: bool, arrays: Mapping[str, np.ndarray]) -> None:
-        if metric not in ("brier", "roc_auc", "roc_auc_task_mean"):
-            raise ValueError(f"SelectionScore: metric={metric!r}; expected 'brier', 'roc_auc' or 'roc_auc_task_mean'")
-        if metric == "brier" and not has_brier:
-            raise ValueError("SelectionScore: metric='brier' needs a predictor of P(success) (has_brier=True)")
+    def __init__(self, *, metric: Metric | str, has_brier: bool, arrays: Mapping[str, np.ndarray]) -> None:
+        metric = resolve_metric(metric, where="SelectionScore: metric")
+        if metric.needs_probability and not has_brier:
+            raise ValueError(f"SelectionScore: metric={metric.name!r} needs a predictor of P(success) (has_brier=True)")
         self.metric, self.has_brier = metric, has_brier
         mask = np.asarray(arrays["mask"], dtype=bool)
         self._labels = np.asarray(arrays["success"], dtype=np.int64)
@@ -259,15 +262,16 @@ class SelectionScore:
             failure = cumulative_score(value, val).double().numpy()
         if not np.isfinite(failure[self._mask]).all():
             raise ValueError("SelectionScore: the predictor gave non-finite values on unpadded val-seen steps")
-        if self.metric == "brier":
-            chosen = float(np.mean((prob[self._rows, self._stop] - self._labels) ** 2))
+        if self.metric.name == "brier":
+            value = float(np.mean((prob[self._rows, self._stop] - self._labels) ** 2))
         else:
             at_stop = np.where(self._before_stop, failure, -np.inf).max(axis=1)
-            if self.metric == "roc_auc":
-                chosen = -self._auc(at_stop)
+            if self.metric.name == "roc_auc":
+                value = self._auc(at_stop)
             else:
                 per_task = [v for v in (self._auc(at_stop, rows) for rows in self._task_rows) if not math.isnan(v)]
-                chosen = -float(np.mean(per_task)) if per_task else math.nan
+                value = float(np.mean(per_task)) if per_task else math.nan
+        chosen = self.metric.loss(value)
         return math.inf if math.isnan(chosen) else chosen
 
 

@@ -49,6 +49,7 @@ from torchrl.objectives.utils import ValueEstimators
 
 from torchrl_tdqc.evaluation import cumulative_score, split_arrays
 from torchrl_tdqc.metrics.indexing import time_indices
+from torchrl_tdqc.metrics.selection import SELECTION_METRICS, Metric, resolve_metric
 from torchrl_tdqc.modules import MLPSuccessPredictor, RecurrentSuccessPredictor
 from torchrl_tdqc.modules.static import static_signal
 from torchrl_tdqc.objectives import SafeCumulativeLoss, TDQCLoss
@@ -85,7 +86,6 @@ __all__ = [
     "resolve_methods",
     "paired_methods",
     "selection_metric",
-    "selection_key",
     "build_predictor",
     "build_loss",
 ]
@@ -759,33 +759,23 @@ def paired_methods(specs: Iterable[MethodSpec]) -> list[tuple[str, str]]:
     return [(s.name, s.twin) for s in specs if s.twin is not None and s.twin in names]
 
 
-#: What early stopping and the tuning grid can select on (Brier: lower is better; ROC-AUCs: higher).
-SELECTION_METRICS = ("brier", "roc_auc", "roc_auc_task_mean")
-
-
-def selection_metric(spec: MethodSpec, override: str | None = None) -> str:
+def selection_metric(spec: MethodSpec, override: Metric | str | None = None) -> Metric:
     """The validation metric that selects ``spec``'s hyperparameters and its early-stopping epoch.
 
-    ``override`` (a config's ``train.select_by``) replaces the method's own metric, except
-    ``"brier"`` for a method without a probability (SAFE-MLP keeps its ROC-AUC).
+    ``override`` (a config's ``train.select_by``) replaces the method's own metric, except one
+    that needs a probability (the Brier) for a method without one (SAFE-MLP keeps its ROC-AUC).
+    The metrics and their direction are :data:`~torchrl_tdqc.metrics.SELECTION_METRICS`.
 
     Examples:
-        >>> selection_metric(METHODS["RNN-TDQC"]), selection_metric(METHODS["SAFE-MLP"], "brier")
+        >>> selection_metric(METHODS["RNN-TDQC"]).name, selection_metric(METHODS["SAFE-MLP"], "brier").name
         ('brier', 'roc_auc')
-        >>> selection_metric(METHODS["RNN-TDQC"], "roc_auc_task_mean")
+        >>> selection_metric(METHODS["RNN-TDQC"], "roc_auc_task_mean").key
         'roc_auc_task_mean'
     """
-    metric = override or spec.select_by
-    if metric not in SELECTION_METRICS:
-        raise ValueError(f"train.select_by={metric!r}; expected null (the method's own) or one of {SELECTION_METRICS}")
-    if metric == "brier" and not spec.has_brier:
-        return spec.select_by
+    metric = resolve_metric(override or spec.select_by, where="train.select_by", expected="null (the method's own) or ")
+    if metric.needs_probability and not spec.has_brier:
+        return resolve_metric(spec.select_by, where=f"{spec.name}: select_by")
     return metric
-
-
-def selection_key(metric: str) -> str:
-    """The key of a split's metrics that ``metric`` reads (the Brier is read at stop time)."""
-    return "brier_stop" if metric == "brier" else metric
 
 
 def build_predictor(spec: MethodSpec, input_shape: Sequence[int], model: Mapping[str, Any]) -> torch.nn.Module:

@@ -24,7 +24,7 @@ import numpy as np
 
 from torchrl_tdqc.jobs import Job, JobResult, run_job
 from torchrl_tdqc.launchers import Launcher, LocalLauncher
-from torchrl_tdqc.methods import Method, check_methods, selection_key, selection_metric
+from torchrl_tdqc.methods import Method, check_methods, selection_metric
 
 __all__ = ["ProtocolResult", "run_protocol", "grid_points", "tuning_jobs", "select_hparams", "eval_jobs", "longest_first"]
 
@@ -87,23 +87,20 @@ def select_hparams(
         if not rows:
             chosen[spec.name] = dict(default)
             continue
-        chosen_by = selection_metric(spec, select_by)
-        metric = selection_key(chosen_by)
+        metric = selection_metric(spec, select_by)
         points: list[dict[str, Any]] = []
         for r in rows:
             if r.hparams not in points:
                 points.append(r.hparams)
-        best, best_score = None, math.inf
+        means = []
         for point in points:
-            values = [r.splits["val_seen"][metric] for r in rows if r.hparams == point]
+            values = [metric.of(r.splits["val_seen"]) for r in rows if r.hparams == point]
             finite = [v for v in values if not math.isnan(v)]
-            mean = float(np.mean(finite)) if finite else math.nan
-            score = mean if chosen_by == "brier" else -mean
-            table.append({"method": spec.name, "hparams": dict(point), "metric": f"val_seen {metric}",
-                          "mean": mean, "seeds": [int(r.seed) for r in rows if r.hparams == point]})
-            if not math.isnan(score) and score < best_score:
-                best, best_score = point, score
-        chosen[spec.name] = dict(best if best is not None else points[0])
+            means.append(float(np.mean(finite)) if finite else math.nan)
+            table.append({"method": spec.name, "hparams": dict(point), "metric": f"val_seen {metric.key}",
+                          "mean": means[-1], "seeds": [int(r.seed) for r in rows if r.hparams == point]})
+        best = metric.best(means)
+        chosen[spec.name] = dict(points[best if best is not None else 0])
     return {spec.name: chosen[spec.name] for spec in specs}, table
 
 

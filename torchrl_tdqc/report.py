@@ -24,6 +24,7 @@ import torch
 from torchrl_tdqc.evaluation import CONVENTIONS, within_task_metric
 from torchrl_tdqc.jobs import JobResult
 from torchrl_tdqc.methods import METHODS, Method
+from torchrl_tdqc.metrics import SELECTION_METRICS
 from torchrl_tdqc.stats import paired_wilcoxon, spearman
 
 __all__ = [
@@ -202,17 +203,17 @@ def paired_tests(
     ``2 / 2**n`` (0.25 with 3 seeds): few seeds cannot show significance.
     """
     out = []
-    for metric, better in (("brier_stop", "less"), ("roc_auc", "greater")):
-        values = collect(results, metric, variant=variant)
+    for metric in (SELECTION_METRICS["brier"], SELECTION_METRICS["roc_auc"]):
+        values = collect(results, metric.key, variant=variant)
         for method, twin in pairs:
             for split in splits:
                 a, b = values.get(method, {}).get(split, {}), values.get(twin, {}).get(split, {})
                 seeds = sorted(s for s in set(a) & set(b) if not (math.isnan(a[s]) or math.isnan(b[s])))
                 x, y = [a[s] for s in seeds], [b[s] for s in seeds]
-                wins = sum((xi < yi) if better == "less" else (xi > yi) for xi, yi in zip(x, y))
+                wins = sum(metric.better(xi, yi) for xi, yi in zip(x, y))
                 out.append(
                     {
-                        "metric": metric,
+                        "metric": metric.key,
                         "split": split,
                         "method": method,
                         "twin": twin,
@@ -221,8 +222,8 @@ def paired_tests(
                         "mean_difference": float(np.mean(np.subtract(x, y))) if seeds else math.nan,
                         "wins": int(wins),
                         "p_two_sided": paired_wilcoxon(x, y, alternative="two-sided") if seeds else math.nan,
-                        "p_one_sided": paired_wilcoxon(x, y, alternative=better) if seeds else math.nan,
-                        "alternative": f"TDQC {'<' if better == 'less' else '>'} twin",
+                        "p_one_sided": paired_wilcoxon(x, y, alternative=metric.alternative) if seeds else math.nan,
+                        "alternative": f"TDQC {'>' if metric.higher_is_better else '<'} twin",
                     }
                 )
     return out

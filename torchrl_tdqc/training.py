@@ -22,7 +22,7 @@ from torchrl.objectives import HardUpdate, LossModule, SoftUpdate
 from tqdm.auto import tqdm
 
 from torchrl_tdqc.evaluation import SelectionScore
-from torchrl_tdqc.methods import MethodSpec, build_loss, build_predictor, selection_key, selection_metric
+from torchrl_tdqc.methods import MethodSpec, build_loss, build_predictor, selection_metric
 from torchrl_tdqc.modules import start_head_at
 from torchrl_tdqc.metrics import sequential_brier
 
@@ -262,7 +262,7 @@ def fit_learned(
         settings: ``epochs``, ``patience``, ``min_epochs`` (optional, default 0), ``batch_episodes``, ``weight_decay``,
             ``target_update_interval``, ``class_weights``, ``grad_clip``, ``model`` sizes and
             ``select_by`` (``None``: the method's own metric; else one of
-            :data:`~torchrl_tdqc.methods.SELECTION_METRICS`).
+            :data:`~torchrl_tdqc.metrics.SELECTION_METRICS`).
         seed: seeds the episode shuffling.
 
     Returns:
@@ -304,11 +304,12 @@ def fit_learned(
     finally:
         bar.close()
     predictor.eval()
-    best = result.best_val if metric == "brier" else -result.best_val
+    # fit_predictor minimised the metric's loss; the summary keeps the metric's own value
+    best = metric.from_loss(result.best_val)
     return predictor, {
         "history": result.history,
         "best_epoch": int(result.best_epoch),
         "epochs_run": len(result.history),
-        "selected_by": f"val_seen {selection_key(metric)}",
+        "selected_by": f"val_seen {metric.key}",
         "best_val": float(best),
     }
