@@ -8,13 +8,13 @@ import torch
 
 from torchrl_tdqc.data import to_padded_episodes
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
-from torchrl_tdqc.jobs import JobResult
+from torchrl_tdqc.jobs import JobResult, SplitName
 from torchrl_tdqc.methods import METHODS, selection_metric
 from torchrl_tdqc.metrics import SELECTION_METRICS, Metric, resolve_metric
 from torchrl_tdqc.modules import RecurrentSuccessPredictor
 from torchrl_tdqc.objectives import TDQCLoss
 from torchrl_tdqc.protocol import select_hparams
-from torchrl_tdqc.report import paired_tests
+from torchrl_tdqc.report import paired_tests, split_title
 from torchrl_tdqc.training import fit_predictor
 
 #: One val-seen value per epoch (epoch 0: the untrained network): lowest at epoch 1, highest at epoch 2.
@@ -113,3 +113,35 @@ def test_bad_metric_name_is_refused_with_the_valid_ones(bad):
     assert str(error.value) == f"train.select_by={given!r}; expected null (the method's own) or {valid}"
     assert resolve_metric(SELECTION_METRICS["brier"]) is SELECTION_METRICS["brier"]
     assert isinstance(resolve_metric("roc_auc"), Metric)
+
+
+#: Every split name results.json and the tables use (cross_suite: mt5x in the configs; ml45 as another suite).
+SPLIT_NAMES = ["val_seen", "unseen", "cross:mt5x", "cross:ml45"]
+
+
+@pytest.mark.parametrize("name", SPLIT_NAMES)
+def test_split_name_round_trips(name):
+    split = SplitName.parse(name)
+    assert str(split) == name and SplitName.parse(str(split)) == split
+    assert split.other_suite == name.startswith("cross:")
+
+
+def test_split_name_builds_todays_strings():
+    assert [str(SplitName(kind=k)) for k in ("val_seen", "unseen")] == ["val_seen", "unseen"]
+    assert str(SplitName(kind="cross", suite="mt5x")) == "cross:mt5x"
+    assert SplitName.parse("cross:mt5x") == SplitName(kind="cross", suite="mt5x")
+    assert [split_title(n) for n in SPLIT_NAMES] == ["Seen", "Unseen", "Cross-suite mt5x", "Cross-suite ml45"]
+    assert split_title("train") == "train"  # a name of the user's own reads as it is
+
+
+@pytest.mark.parametrize("bad", ["cross", "cross:", "seen", "Unseen", "unseen:mt5x", "val-seen", "", None])
+def test_bad_split_name_is_refused_with_the_valid_ones(bad):
+    with pytest.raises(ValueError) as error:
+        SplitName.parse(bad)
+    assert str(error.value) == f"split name {bad!r}; expected 'val_seen', 'unseen' or 'cross:<suite>'"
+
+
+@pytest.mark.parametrize("kind,suite", [("seen", None), ("cross", None), ("cross", ""), ("unseen", "mt5x")])
+def test_inconsistent_split_name_is_refused(kind, suite):
+    with pytest.raises(ValueError, match=rf"SplitName: kind={kind!r}"):
+        SplitName(kind=kind, suite=suite)

@@ -24,7 +24,7 @@ from __future__ import annotations
 import time
 import zlib
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -41,7 +41,7 @@ from torchrl_tdqc.evaluation import (
 from torchrl_tdqc.methods import FitContext, Method, Scorer, Scores, resolve_methods
 from torchrl_tdqc.metrics import task_min_lengths
 
-__all__ = ["Job", "JobResult", "run_job", "job_seed", "dataset_cache_clear"]
+__all__ = ["SplitName", "Job", "JobResult", "run_job", "job_seed", "dataset_cache_clear"]
 
 _CONTRACT_KEYS = (
     "episode",
@@ -55,6 +55,62 @@ _CONTRACT_KEYS = (
 )
 _DATASETS: dict[str, TensorDictBase] = {}
 _MIN_LENGTHS: dict[str, dict] = {}
+
+
+@dataclass(frozen=True, kw_only=True)
+class SplitName:
+    """The name of an evaluated set: val-seen, unseen, or another suite's dataset (evaluated whole).
+
+    Its string is the key of :attr:`JobResult.splits`, ``results.json`` and the tables
+    (``"val_seen"``, ``"unseen"``, ``"cross:<suite>"``); :meth:`parse` reads one back, so no
+    caller builds or splits the ``"cross:"`` prefix itself.
+
+    Attributes:
+        kind: ``"val_seen"``, ``"unseen"`` or ``"cross"``.
+        suite: the other suite's name (``kind="cross"`` only).
+
+    Examples:
+        >>> str(SplitName(kind="cross", suite="mt5x")), SplitName.parse("cross:mt5x").suite
+        ('cross:mt5x', 'mt5x')
+        >>> SplitName.parse("unseen").other_suite, SplitName.parse("cross:mt5x").other_suite
+        (False, True)
+        >>> SplitName.parse("cross")
+        Traceback (most recent call last):
+        ...
+        ValueError: split name 'cross'; expected 'val_seen', 'unseen' or 'cross:<suite>'
+    """
+
+    kind: Literal["val_seen", "unseen", "cross"]
+    suite: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("val_seen", "unseen", "cross"):
+            raise ValueError(f"SplitName: kind={self.kind!r}; expected 'val_seen', 'unseen' or 'cross'")
+        # a suite exactly for "cross": a cross set without one would print as "cross:None"
+        if (self.kind == "cross") != (isinstance(self.suite, str) and self.suite != ""):
+            raise ValueError(f"SplitName: kind={self.kind!r}, suite={self.suite!r}; expected a suite name "
+                             "with kind='cross' and none with the others")
+
+    def __str__(self) -> str:
+        return f"cross:{self.suite}" if self.kind == "cross" else self.kind
+
+    @classmethod
+    def parse(cls, name: str) -> SplitName:
+        """The :class:`SplitName` whose string is ``name`` (``str(SplitName.parse(name)) == name``).
+
+        Raises:
+            ValueError: ``name`` is none of ``"val_seen"``, ``"unseen"``, ``"cross:<suite>"``.
+        """
+        kind, colon, suite = name.partition(":") if isinstance(name, str) else ("", "", "")
+        if (kind in ("val_seen", "unseen") and not colon) or (kind == "cross" and suite):
+            return cls(kind=kind, suite=suite or None)
+        raise ValueError(f"split name {name!r}; expected 'val_seen', 'unseen' or 'cross:<suite>'")
+
+    @property
+    def other_suite(self) -> bool:
+        """Whether it is another suite's set: its task ids name other tasks, so no seen task's
+        fit, rate or minimum length applies to them."""
+        return self.kind == "cross"
 
 
 @dataclass(frozen=True)
@@ -169,15 +225,9 @@ def job_seed(seed: int, method: str) -> int:
     return zlib.crc32(f"{seed}/{method}".encode()) & 0x7FFFFFFF
 
 
-def _other_suite(name: str) -> bool:
-    """Whether an evaluated set is another suite's (``"cross:<suite>"``): its task ids name other
-    tasks, so no seen task's fit, rate or minimum length applies to them."""
-    return name.startswith("cross:")
-
-
 def _task_min_length(name: str, min_length: dict[int, int] | None) -> dict[int, int] | None:
     """The per-task minimum lengths a set is read at: this suite's, or (another suite) its own."""
-    return None if _other_suite(name) else min_length
+    return None if SplitName.parse(name).other_suite else min_length
 
 
 def _score_sets(method: Method, scorer: Scorer, sets: dict) -> dict[str, Scores]:
@@ -185,7 +235,7 @@ def _score_sets(method: Method, scorer: Scorer, sets: dict) -> dict[str, Scores]
     method has a Brier. A user's method that returns anything else is named here, not deep in a metric."""
     out = {}
     for name, (padded, _) in sets.items():
-        scores = scorer(padded, other_suite=_other_suite(name))
+        scores = scorer(padded, other_suite=SplitName.parse(name).other_suite)
         shape = tuple(padded.batch_size)
         if not isinstance(scores, Scores):
             raise ValueError(f"method {method.name!r}: its scorer returned a {type(scores).__name__} on {name}; "
@@ -241,7 +291,7 @@ def run_job(job: Job) -> JobResult:
         sets["unseen"] = (unseen, split_arrays(unseen))
         for suite, path in sorted(job.cross_datasets.items()):
             cross = _padded(_dataset(path), method)
-            sets[f"cross:{suite}"] = (cross, split_arrays(cross))
+            sets[str(SplitName(kind="cross", suite=suite))] = (cross, split_arrays(cross))
 
     scored = _score_sets(method, scorer, sets)
     splits = {

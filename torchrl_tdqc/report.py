@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from torchrl_tdqc.evaluation import CONVENTIONS, within_task_metric
-from torchrl_tdqc.jobs import JobResult
+from torchrl_tdqc.jobs import JobResult, SplitName
 from torchrl_tdqc.methods import METHODS, Method
 from torchrl_tdqc.metrics import SELECTION_METRICS
 from torchrl_tdqc.stats import paired_wilcoxon, spearman
@@ -74,11 +74,14 @@ def as_methods(methods: Iterable[Method | str]) -> list[Method]:
 
 
 def split_title(split: str) -> str:
+    """A split's name in the tables (``"val_seen"``: ``"Seen"``, ``"cross:mt5x"``: ``"Cross-suite mt5x"``)."""
     if split in SPLIT_TITLES:
         return SPLIT_TITLES[split]
-    if split.startswith("cross:"):
-        return f"Cross-suite {split.split(':', 1)[1]}"
-    return split
+    try:
+        name = SplitName.parse(split)
+    except ValueError:
+        return split  # a set this module does not name (a user's own) reads as it is
+    return f"Cross-suite {name.suite}" if name.other_suite else split
 
 
 def _finite(values: Iterable[float]) -> list[float]:

@@ -38,6 +38,7 @@ from torchrl_tdqc.evaluation import evaluation_conventions
 from torchrl_tdqc.experiment.cli import hydra_cli
 from torchrl_tdqc.figures import draw_figures
 from torchrl_tdqc.inputs import check_dataset, check_protocol, methods_with_inputs, resolve_split
+from torchrl_tdqc.jobs import SplitName
 from torchrl_tdqc.launchers import make_launcher
 from torchrl_tdqc.loggers import log_results, log_text, make_logger
 from torchrl_tdqc.methods import paired_methods, resolve_methods
@@ -104,7 +105,7 @@ def run(cfg: DictConfig) -> dict:
     log_results(logger, results, phase="eval")
 
     # 3. report
-    splits = ["val_seen", "unseen"] + [f"cross:{s}" for s in sorted(cross)]
+    splits = ["val_seen", "unseen"] + [str(SplitName(kind="cross", suite=s)) for s in sorted(cross)]
     markdown, summary, files = build_report(
         results, methods=names, splits=splits, pairs=paired_methods(specs),
         failed_fractions=list(cfg.ablation.failed_fractions), failed_methods=failed_methods,
