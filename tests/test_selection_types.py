@@ -8,13 +8,13 @@ import torch
 
 from torchrl_tdqc.data import to_padded_episodes
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
-from torchrl_tdqc.jobs import JobResult, SplitName
+from torchrl_tdqc.jobs import JobResult, SplitName, failed_fraction_variant
 from torchrl_tdqc.methods import METHODS, selection_metric
 from torchrl_tdqc.metrics import SELECTION_METRICS, Metric, resolve_metric
 from torchrl_tdqc.modules import RecurrentSuccessPredictor
 from torchrl_tdqc.objectives import TDQCLoss
-from torchrl_tdqc.protocol import select_hparams
-from torchrl_tdqc.report import paired_tests, split_title
+from torchrl_tdqc.protocol import eval_jobs, select_hparams
+from torchrl_tdqc.report import failed_fraction_table, paired_tests, split_title
 from torchrl_tdqc.training import fit_predictor
 
 #: One val-seen value per epoch (epoch 0: the untrained network): lowest at epoch 1, highest at epoch 2.
@@ -24,8 +24,8 @@ BEST_EPOCH = {"brier": 1, "roc_auc": 2, "roc_auc_task_mean": 2}
 
 
 def _result(method: str, seed: int, value: float, *, hparams=None, key: str = "brier_stop", split: str = "val_seen",
-            phase: str = "tune") -> JobResult:
-    return JobResult(phase=phase, seed=seed, method=method, hparams=dict(hparams or {}), variant=None,
+            phase: str = "tune", variant: str | None = None) -> JobResult:
+    return JobResult(phase=phase, seed=seed, method=method, hparams=dict(hparams or {}), variant=variant,
                      failed_fraction=1.0, seen_tasks=[0], unseen_tasks=[1], num_train_episodes=1,
                      train_success_rate=0.5, splits={split: {key: value}}, training={})
 
@@ -145,3 +145,18 @@ def test_bad_split_name_is_refused_with_the_valid_ones(bad):
 def test_inconsistent_split_name_is_refused(kind, suite):
     with pytest.raises(ValueError, match=rf"SplitName: kind={kind!r}"):
         SplitName(kind=kind, suite=suite)
+
+
+def test_failed_fraction_variant_names_the_jobs_and_finds_their_results():
+    fractions = [1.0, 0.6, 0.3, 0.1]
+    assert [failed_fraction_variant(f) for f in fractions] == [
+        None, "failed_fraction=0.6", "failed_fraction=0.3", "failed_fraction=0.1"]
+    assert failed_fraction_variant(1) is None and failed_fraction_variant(0.25) == "failed_fraction=0.25"
+    jobs = eval_jobs([METHODS["RNN-TDQC"]], [1], {"RNN-TDQC": {"lr": 0.1}}, failed_fractions=fractions,
+                     failed_methods=["RNN-TDQC"], dataset="unused", split={}, train={}, evaluation={})
+    assert [(j.variant, j.failed_fraction) for j in jobs] == [
+        (None, 1.0), ("failed_fraction=0.6", 0.6), ("failed_fraction=0.3", 0.3), ("failed_fraction=0.1", 0.1)]
+    # the report finds each fraction's results by the variant its jobs carry: Brier = the fraction here
+    results = [_result("RNN-TDQC", 1, j.failed_fraction, split="unseen", phase="eval", variant=j.variant) for j in jobs]
+    _, rows = failed_fraction_table(results, ["RNN-TDQC"], fractions)
+    assert [(row["fraction"], row["brier"][0]) for row in rows] == [(f, f) for f in fractions]

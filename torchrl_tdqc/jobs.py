@@ -41,7 +41,7 @@ from torchrl_tdqc.evaluation import (
 from torchrl_tdqc.methods import FitContext, Method, Scorer, Scores, resolve_methods
 from torchrl_tdqc.metrics import task_min_lengths
 
-__all__ = ["SplitName", "Job", "JobResult", "run_job", "job_seed", "dataset_cache_clear"]
+__all__ = ["SplitName", "failed_fraction_variant", "Job", "JobResult", "run_job", "job_seed", "dataset_cache_clear"]
 
 _CONTRACT_KEYS = (
     "episode",
@@ -113,6 +113,19 @@ class SplitName:
         return self.kind == "cross"
 
 
+def failed_fraction_variant(fraction: float) -> str | None:
+    """The :attr:`Job.variant` of the failed-episode ablation that keeps ``fraction`` of the failed
+    training episodes; ``None`` at 1.0 (every failed episode kept: the main experiment).
+
+    The protocol names its jobs and the report finds their results by this one string.
+
+    Examples:
+        >>> failed_fraction_variant(0.3), failed_fraction_variant(1.0)
+        ('failed_fraction=0.3', None)
+    """
+    return None if float(fraction) >= 1.0 else f"failed_fraction={float(fraction):g}"
+
+
 @dataclass(frozen=True)
 class Job:
     """A (seed, method, hyperparameters) job.
@@ -130,7 +143,8 @@ class Job:
         evaluation: quantiles, ECE bins, conformal alphas, conventions, the first-step references' folds
             (``reference_folds``: ``"stratified"``, the default, or ``"unstratified"``).
         failed_fraction: share of the failed training episodes kept (1.0: all).
-        variant: name of the ablation variant (``None``: the main experiment).
+        variant: name of the ablation variant (``None``: the main experiment; the failed-episode
+            ablation's: :func:`failed_fraction_variant`).
         progress: show an epoch bar.
     """
 

@@ -22,7 +22,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from torchrl_tdqc.jobs import Job, JobResult, run_job
+from torchrl_tdqc.jobs import Job, JobResult, failed_fraction_variant, run_job
 from torchrl_tdqc.launchers import Launcher, LocalLauncher
 from torchrl_tdqc.methods import Method, check_methods, selection_metric
 
@@ -125,7 +125,7 @@ def eval_jobs(
                 if spec.name in failed_methods:
                     jobs.append(
                         Job(phase="eval", seed=int(seed), method=spec, hparams=dict(hparams[spec.name]),
-                            failed_fraction=float(fraction), variant=f"failed_fraction={float(fraction):g}", **common)
+                            failed_fraction=float(fraction), variant=failed_fraction_variant(fraction), **common)
                     )
     return jobs
 

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from torchrl_tdqc.evaluation import CONVENTIONS, within_task_metric
-from torchrl_tdqc.jobs import JobResult, SplitName
+from torchrl_tdqc.jobs import JobResult, SplitName, failed_fraction_variant
 from torchrl_tdqc.methods import METHODS, Method
 from torchrl_tdqc.metrics import SELECTION_METRICS
 from torchrl_tdqc.stats import paired_wilcoxon, spearman
@@ -331,7 +331,7 @@ def failed_fraction_table(
     for spec in as_methods(methods):
         m = spec.name
         for f in fractions:
-            variant = _fraction_variant(f)
+            variant = failed_fraction_variant(f)
             brier = mean_std(collect(results, "brier_stop", variant=variant).get(m, {}).get(split, {}).values())
             roc = mean_std([v * 100 for v in collect(results, "roc_auc", variant=variant).get(m, {}).get(split, {}).values()])
             rows.append({"method": m, "fraction": f, "brier": brier, "roc_auc": roc})
@@ -339,10 +339,6 @@ def failed_fraction_table(
             r = "-" if roc[2] == 0 else _cell(roc, 2)
             lines.append(f"| {spec.display} | {round(100 * f)}% | {b} | {r} |")
     return "\n".join(lines), rows
-
-
-def _fraction_variant(fraction: float) -> str | None:
-    return None if fraction >= 1.0 else f"failed_fraction={fraction:g}"
 
 
 def pooled_within_markdown(
