@@ -22,8 +22,9 @@ import numpy as np
 import torch
 
 from torchrl_tdqc.evaluation import CONVENTIONS, within_task_metric
-from torchrl_tdqc.jobs import JobResult
+from torchrl_tdqc.jobs import JobResult, SplitName, failed_fraction_variant
 from torchrl_tdqc.methods import METHODS, Method
+from torchrl_tdqc.metrics import SELECTION_METRICS
 from torchrl_tdqc.stats import paired_wilcoxon, spearman
 
 __all__ = [
@@ -73,11 +74,14 @@ def as_methods(methods: Iterable[Method | str]) -> list[Method]:
 
 
 def split_title(split: str) -> str:
+    """A split's name in the tables (``"val_seen"``: ``"Seen"``, ``"cross:mt5x"``: ``"Cross-suite mt5x"``)."""
     if split in SPLIT_TITLES:
         return SPLIT_TITLES[split]
-    if split.startswith("cross:"):
-        return f"Cross-suite {split.split(':', 1)[1]}"
-    return split
+    try:
+        name = SplitName.parse(split)
+    except ValueError:
+        return split  # a set this module does not name (a user's own) reads as it is
+    return f"Cross-suite {name.suite}" if name.other_suite else split
 
 
 def _finite(values: Iterable[float]) -> list[float]:
@@ -202,17 +206,17 @@ def paired_tests(
     ``2 / 2**n`` (0.25 with 3 seeds): few seeds cannot show significance.
     """
     out = []
-    for metric, better in (("brier_stop", "less"), ("roc_auc", "greater")):
-        values = collect(results, metric, variant=variant)
+    for metric in (SELECTION_METRICS["brier"], SELECTION_METRICS["roc_auc"]):
+        values = collect(results, metric.key, variant=variant)
         for method, twin in pairs:
             for split in splits:
                 a, b = values.get(method, {}).get(split, {}), values.get(twin, {}).get(split, {})
                 seeds = sorted(s for s in set(a) & set(b) if not (math.isnan(a[s]) or math.isnan(b[s])))
                 x, y = [a[s] for s in seeds], [b[s] for s in seeds]
-                wins = sum((xi < yi) if better == "less" else (xi > yi) for xi, yi in zip(x, y))
+                wins = sum(metric.better(xi, yi) for xi, yi in zip(x, y))
                 out.append(
                     {
-                        "metric": metric,
+                        "metric": metric.key,
                         "split": split,
                         "method": method,
                         "twin": twin,
@@ -221,8 +225,8 @@ def paired_tests(
                         "mean_difference": float(np.mean(np.subtract(x, y))) if seeds else math.nan,
                         "wins": int(wins),
                         "p_two_sided": paired_wilcoxon(x, y, alternative="two-sided") if seeds else math.nan,
-                        "p_one_sided": paired_wilcoxon(x, y, alternative=better) if seeds else math.nan,
-                        "alternative": f"TDQC {'<' if better == 'less' else '>'} twin",
+                        "p_one_sided": paired_wilcoxon(x, y, alternative=metric.alternative) if seeds else math.nan,
+                        "alternative": f"TDQC {'>' if metric.higher_is_better else '<'} twin",
                     }
                 )
     return out
@@ -327,7 +331,7 @@ def failed_fraction_table(
     for spec in as_methods(methods):
         m = spec.name
         for f in fractions:
-            variant = _fraction_variant(f)
+            variant = failed_fraction_variant(f)
             brier = mean_std(collect(results, "brier_stop", variant=variant).get(m, {}).get(split, {}).values())
             roc = mean_std([v * 100 for v in collect(results, "roc_auc", variant=variant).get(m, {}).get(split, {}).values()])
             rows.append({"method": m, "fraction": f, "brier": brier, "roc_auc": roc})
@@ -335,10 +339,6 @@ def failed_fraction_table(
             r = "-" if roc[2] == 0 else _cell(roc, 2)
             lines.append(f"| {spec.display} | {round(100 * f)}% | {b} | {r} |")
     return "\n".join(lines), rows
-
-
-def _fraction_variant(fraction: float) -> str | None:
-    return None if fraction >= 1.0 else f"failed_fraction={fraction:g}"
 
 
 def pooled_within_markdown(
