@@ -5,7 +5,8 @@ seeded task variation with the token policy and an
 :class:`~torchrl_tdqc.conformal.EarlyStoppingMonitor` after it (the TorchRL rollout, the
 predictor's primer on the env), rendering the scene off-screen; :func:`draw_frames` puts
 each rendered scene beside the probability curve so far, the conformal threshold, the alarm
-step and the true outcome; :func:`write_video` writes an MP4 and a GIF.
+step and the true outcome; :func:`write_video` writes an MP4 and a GIF;
+:func:`pick_variations` chooses the watched variations by their outcome alone.
 
 Rendering needs an OpenGL that works without a display: ``MUJOCO_GL=osmesa`` and the
 system library ``libosmesa6`` (Debian/Ubuntu: ``apt-get install libosmesa6``);
@@ -18,7 +19,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Collection, Sequence
 
 import numpy as np
 import torch
@@ -30,7 +31,8 @@ from envs.offscreen import rendering_available, use_osmesa
 from torchrl_tdqc.conformal import EarlyStoppingMonitor
 from torchrl_tdqc.search import SamplingTokenPolicy
 
-__all__ = ["WatchedEpisode", "Video", "use_osmesa", "rendering_available", "play_episode", "draw_frames", "write_video"]
+__all__ = ["WatchedEpisode", "Video", "use_osmesa", "rendering_available", "play_episode", "pick_variations",
+           "draw_frames", "write_video"]
 
 
 @dataclass
@@ -72,11 +74,16 @@ class Video:
         steps: ``[F]`` the step of each frame.
         plotted: per episode, the ``[T]`` probabilities the curve of the last frame holds
             (read back from the plot, not from the episode).
+        alarms: per episode, the step where the alarm line is drawn (read back from the plot;
+            ``None``: no alarm line is ever shown).
+        alarm_shown: ``[F, E]`` bool, whether frame ``f`` shows episode ``e``'s alarm line.
     """
 
     frames: np.ndarray
     steps: np.ndarray
     plotted: list[np.ndarray] = field(default_factory=list)
+    alarms: list[int | None] = field(default_factory=list)
+    alarm_shown: np.ndarray | None = None
 
 
 def play_episode(
@@ -153,6 +160,45 @@ def play_episode(
     )
 
 
+def pick_variations(
+    outcome_of: Callable[[int], bool],
+    seeds: Sequence[int],
+    *,
+    dataset_seeds: Collection[int],
+) -> dict[bool, int]:
+    """The first successful and the first failed variation among ``seeds``, tried in order.
+
+    The rule reads each episode's true outcome and nothing else (not the monitor's alarms), so
+    the failure shown is the first one met, whether the monitor catches it or not.
+
+    Args:
+        outcome_of: plays variation ``seed`` and returns whether it succeeded.
+        seeds: the variation seeds to try, in order; trying stops once both outcomes are found.
+
+    Keyword Args:
+        dataset_seeds: the variation seeds of the dataset the predictor and band came from;
+            a watched variation among them would show an episode the predictor may have
+            trained on, so one is refused.
+
+    Returns:
+        ``{True: seed, False: seed}``, without the outcome never met.
+
+    Raises:
+        ValueError: when a seed to try is one of ``dataset_seeds``.
+    """
+    dataset_seeds = {int(s) for s in dataset_seeds}
+    reused = sorted({int(s) for s in seeds} & dataset_seeds)
+    if reused:
+        raise ValueError(f"pick_variations: variation seeds {reused} are the dataset's; watched episodes must be "
+                         "held out (change variation_seed_offset)")
+    found: dict[bool, int] = {}
+    for seed in seeds:
+        found.setdefault(bool(outcome_of(int(seed))), int(seed))
+        if len(found) == 2:
+            break
+    return found
+
+
 def draw_frames(episodes: Sequence[WatchedEpisode], *, title: str = "") -> Video:
     """One frame per rendered step: each episode's scene beside its probability curve so far.
 
@@ -200,7 +246,7 @@ def draw_frames(episodes: Sequence[WatchedEpisode], *, title: str = "") -> Video
         panels.append((ep, image, line, alarm))
     # every rendered step, and each episode's last step (its whole curve, beside its last scene)
     all_steps = sorted({int(s) for ep in episodes for s in ep.frame_steps} | {len(ep.success_prob) - 1 for ep in episodes})
-    frames = []
+    frames, alarm_rows = [], []
     for step in all_steps:
         for ep, image, line, alarm in panels:
             shown = min(step, len(ep.success_prob) - 1)
@@ -209,9 +255,15 @@ def draw_frames(episodes: Sequence[WatchedEpisode], *, title: str = "") -> Video
             alarm.set_visible(ep.alarm_step is not None and ep.alarm_step <= shown)
         fig.canvas.draw()
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
+        alarm_rows.append([alarm.get_visible() for _, _, _, alarm in panels])
     plotted = [np.asarray(line.get_ydata(), dtype=np.float64) for _, _, line, _ in panels]
+    # where the red line stands, read back from the plot: what a viewer sees, to compare with the monitor
+    alarm_shown = np.asarray(alarm_rows, dtype=bool).reshape(len(all_steps), len(panels))
+    alarms = [int(round(alarm.get_xdata()[0])) if alarm_shown[:, k].any() else None
+              for k, (_, _, _, alarm) in enumerate(panels)]
     plt.close(fig)
-    return Video(frames=np.stack(frames), steps=np.asarray(all_steps, dtype=np.int64), plotted=plotted)
+    return Video(frames=np.stack(frames), steps=np.asarray(all_steps, dtype=np.int64), plotted=plotted,
+                 alarms=alarms, alarm_shown=alarm_shown)
 
 
 def write_video(video: Video, stem: str | os.PathLike, *, fps: int = 10, mp4: bool = True, gif: bool = True) -> list[Path]:

@@ -15,7 +15,7 @@ from tensordict.nn import TensorDictSequential
 from envs.factory import make_env
 from envs.policy import TokenPolicy
 from envs.offscreen import rendering_available
-from envs.watch import draw_frames, play_episode, write_video
+from envs.watch import draw_frames, pick_variations, play_episode, write_video
 from torchrl_tdqc.conformal import EarlyStoppingMonitor
 from torchrl_tdqc.modules import RecurrentSuccessPredictor
 from torchrl_tdqc.search import SamplingTokenPolicy
@@ -70,6 +70,70 @@ def test_frames_count_size_and_plotted_probability_equal_the_monitor(tmp_path):
     assert gif.shape[:3] == video.frames.shape[:3]
     assert iio.improps(tmp_path / "watch.mp4", plugin="FFMPEG").shape[1:3] == video.frames.shape[1:3]
     assert not list(tmp_path.glob("*.partial*"))
+
+
+@needs_rendering
+def test_the_alarm_drawn_is_the_monitors_first_alarm():
+    policy, monitor = make_monitor()
+    # wide for three steps, then narrow: the untrained predictor (P near 0.5) crosses it at step 3,
+    # between two rendered steps (every 2nd), so the line must stand at its own step, not a frame's
+    monitor = EarlyStoppingMonitor(predictor=monitor.predictor, band=torch.tensor([0.9, 0.9, 0.9, 0.2]))
+    episode = play_episode(policy, monitor, "reach-v3", 3, max_steps=9, size=32, frame_every=2)
+    # the monitor's first alarm, from its own outputs: the first step where 1 - P(success) > delta_t
+    first = int(np.flatnonzero(1 - episode.success_prob > episode.band)[0])
+    assert first == int(np.flatnonzero(episode.stop)[0]) == episode.alarm_step
+    video = draw_frames([episode])
+    assert video.alarms == [first]  # where the red line stands in the plot
+    # the line appears on the first frame at or after the alarm step and stays
+    np.testing.assert_array_equal(video.alarm_shown[:, 0], video.steps >= first)
+    assert first == 3 and video.steps.tolist() == [0, 2, 4, 6, 8]
+    assert video.alarm_shown[:, 0].tolist() == [False, False, True, True, True]
+
+
+@needs_rendering
+def test_an_episode_without_alarm_draws_none():
+    policy, _ = make_monitor()
+    never = EarlyStoppingMonitor(predictor=RecurrentSuccessPredictor("token_probs", (4, 10), hidden_size=8).eval(),
+                                 band=torch.full((1,), 2.0))  # a failure score is at most 1: no alarm
+    episode = play_episode(policy, never, "reach-v3", 3, max_steps=5, size=32, frame_every=2)
+    video = draw_frames([episode])
+    assert episode.alarm_step is None and video.alarms == [None] and not video.alarm_shown.any()
+
+
+def test_the_watched_failure_is_the_first_held_out_one_by_outcome_alone():
+    outcomes = {11: True, 12: False, 13: False, 14: True}
+    played = []
+
+    def outcome_of(seed):
+        played.append(seed)
+        return outcomes[seed]
+
+    found = pick_variations(outcome_of, [11, 12, 13, 14], dataset_seeds={1, 2, 3})
+    assert found == {True: 11, False: 12} and played == [11, 12]  # stops once both are found
+    # a seed of the dataset (one the predictor may have trained on) is refused before any episode
+    played.clear()
+    with pytest.raises(ValueError, match=r"\[12\] are the dataset's"):
+        pick_variations(outcome_of, [11, 12], dataset_seeds={12})
+    assert played == []
+
+
+def test_the_default_config_watches_variations_outside_its_dataset():
+    from hydra import compose, initialize_config_dir
+
+    from envs.factory import variation_seed
+    from envs.rollouts import episode_plan
+    from trainer_scripts import TRAINERS
+
+    for name in ("watch_episode", "watch_episode_ci"):
+        with initialize_config_dir(config_dir=str(TRAINERS / "config"), version_base=None):
+            cfg = compose(name, overrides=["run_dir=/tmp/unused"])
+        data = cfg.dataset
+        plan = episode_plan(data.suite, list(data.tasks), int(data.num_episodes), int(data.seed))
+        dataset_seeds = {spec.variation_seed for spec in plan}
+        watched = [variation_seed(int(cfg.variation_seed_offset) + int(cfg.split.seed), cfg.task, i)
+                   for i in range(int(cfg.max_variations))]
+        assert len(dataset_seeds) == len(data.tasks) * int(data.num_episodes)
+        assert not dataset_seeds & set(watched)  # none of them is one the predictor trained on (nor the band's)
 
 
 def test_bad_settings_are_refused_before_any_work():
