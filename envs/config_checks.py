@@ -458,7 +458,7 @@ def check_watch_config(cfg: Mapping[str, Any]) -> None:
     split = cfg["split"]
     if isinstance(split.get("seed"), bool) or not isinstance(split.get("seed"), int):
         _fail("split.seed", split.get("seed"), "an int")
-    _check_split(split)
+    _check_split(split, cfg["dataset"])  # with the dataset: split.unseen_tasks must be among its tasks
     check_train_settings(cfg["train"])
     for name in ("size", "frame_every", "fps"):
         positive_int(f"render.{name}", cfg["render"][name])

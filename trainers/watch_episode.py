@@ -9,13 +9,16 @@ Rendering is off-screen: ``MUJOCO_GL=osmesa`` (set here) and the system library
 ``libosmesa6`` (``apt-get install libosmesa6``).
 
 1. build or load the cached token policy and labelled dataset (the calibration experiment's,
-   ``dataset`` group), split its tasks seen/unseen with ``split_by_task``;
+   ``dataset`` group), split its tasks seen/unseen with ``split_by_task`` (``split.unseen_tasks``
+   names the held-out tasks; the default holds out the other task, so the predictor learns the
+   watched one);
 2. load the predictor (``predictor_from``: an ``action_search`` run; else the cache) or train
    a small one on the split's training episodes with offline_calibrate's code and cache it;
 3. fit a functional conformal band at ``alpha`` on the failure scores of the successful
    episodes outside training, and put predictor and band in an ``EarlyStoppingMonitor``;
 4. play seeded variations of ``task`` greedily (unrendered) until a success and a failure
-   are found (``side_by_side``), then play them again rendered, the monitor stepping in
+   are found (``side_by_side``: the first of each, by outcome alone, never by alarm; the
+   variations are never the dataset's), then play them again rendered, the monitor stepping in
    the TorchRL rollout; draw each frame (scene, P(success) so far, threshold, alarm, true
    outcome) and write ``watch.mp4``, ``watch.gif`` and ``watch.json`` (the values drawn) in
    the run folder, and the video to the run's logger.
@@ -41,10 +44,11 @@ from envs.config_checks import check_watch_config  # noqa: E402
 from envs.factory import variation_seed  # noqa: E402
 from envs.search_experiment import load_inputs, load_predictors, save_predictors, train_predictors  # noqa: E402
 from envs.suites import suite_tasks  # noqa: E402
-from envs.watch import draw_frames, play_episode, write_video  # noqa: E402
+from envs.watch import draw_frames, pick_variations, play_episode, write_video  # noqa: E402
 from torchrl_tdqc.conformal import EarlyStoppingMonitor, FunctionalConformalBand  # noqa: E402
 from torchrl_tdqc.data import split_by_task, to_padded_episodes  # noqa: E402
 from torchrl_tdqc.experiment.cli import hydra_cli  # noqa: E402
+from torchrl_tdqc.inputs import resolve_split  # noqa: E402
 from torchrl_tdqc.loggers import make_logger  # noqa: E402
 from torchrl_tdqc.methods import METHODS  # noqa: E402
 from torchrl_tdqc.training import predict_padded  # noqa: E402
@@ -94,8 +98,10 @@ def main(cfg: DictConfig) -> None:
     task = str(cfg.task)
     if task not in suite_tasks(suite):
         raise ValueError(f"task={task!r} is not a task of suite {suite!r}: {list(suite_tasks(suite))}")
-    split = split_by_task(dataset, seed=int(cfg.split.seed), unseen_fraction=float(cfg.split.unseen_fraction),
-                          train_fraction=float(cfg.split.train_fraction))
+    split_args = {k: v for k, v in OmegaConf.to_container(cfg.split, resolve=True).items() if k != "seed"}
+    split = split_by_task(dataset, seed=int(cfg.split.seed), **resolve_split(split_args, metadata, path=dataset_path))
+    names = list(metadata.get("tasks") or [])
+    seen = task in names and names.index(task) in split.seen_tasks
     predictor = predictor_for(cfg, split, dataset_path).eval()
     band = fit_band(predictor, split, float(cfg.alpha), int(cfg.split.seed))
     monitor = EarlyStoppingMonitor(predictor=predictor, band=band)
@@ -103,19 +109,22 @@ def main(cfg: DictConfig) -> None:
     seeds = [variation_seed(int(cfg.variation_seed_offset) + int(cfg.split.seed), task, i)
              for i in range(int(cfg.max_variations) if cfg.side_by_side else int(cfg.variation) + 1)]
     max_steps = int(cfg.max_steps)
+    # the dataset's variations (the predictor trained on some, the band fitted on others): never watched;
+    # an imported dataset may not list them (held_out: None, unknown)
+    dataset_seeds = {int(ep["variation_seed"]) for ep in metadata.get("episodes") or [] if "variation_seed" in ep}
+    known = bool(dataset_seeds)
     if cfg.side_by_side:
-        found: dict[bool, int] = {}
-        for seed in seeds:  # greedy episodes are deterministic: found unrendered, replayed rendered
-            outcome = play_episode(policy, monitor, task, seed, max_steps=max_steps, render=False).success
-            found.setdefault(outcome, seed)
-            if len(found) == 2:
-                break
+        # greedy episodes are deterministic: found unrendered, replayed rendered
+        found = pick_variations(
+            lambda seed: play_episode(policy, monitor, task, seed, max_steps=max_steps, render=False).success,
+            seeds, dataset_seeds=dataset_seeds)
         chosen = [found[k] for k in (True, False) if k in found]
         if len(found) < 2:
             missing = "success" if True not in found else "failure"
             print(f"side_by_side: no {missing} among the first {len(seeds)} variations of {task}; showing one episode")
     else:
         chosen = [seeds[-1]]
+        pick_variations(lambda seed: True, chosen, dataset_seeds=dataset_seeds)  # refuses a dataset variation
     render = cfg.render
     episodes = [play_episode(policy, monitor, task, seed, max_steps=max_steps, size=int(render.size),
                              frame_every=int(render.frame_every)) for seed in chosen]
@@ -127,9 +136,12 @@ def main(cfg: DictConfig) -> None:
         frames=int(video.frames.shape[0]), frame_size=list(video.frames.shape[1:3]),
         files=[p.name for p in written], seconds=round(time.perf_counter() - started, 1), command=" ".join(sys.argv),
         config=OmegaConf.to_container(cfg, resolve=True),
-        episodes=[dict(variation=ep.variation, success=ep.success, alarm_step=ep.alarm_step, steps=len(ep.success_prob),
-                       success_prob=ep.success_prob.tolist(), band=ep.band.tolist(), frame_steps=ep.frame_steps.tolist())
-                  for ep in episodes],
+        task_seen=seen, calibration_successes=int(band.num_fit_ + band.num_calibration_),
+        episodes=[dict(variation=ep.variation, held_out=(ep.variation not in dataset_seeds) if known else None,
+                       success=ep.success, alarm_step=ep.alarm_step, alarm_step_drawn=drawn, steps=len(ep.success_prob),
+                       success_prob=ep.success_prob.tolist(), band=ep.band.tolist(),
+                       frame_steps=ep.frame_steps.tolist())
+                  for ep, drawn in zip(episodes, video.alarms)],
     )
     (run_dir / "watch.json").write_text(json.dumps(summary, indent=2))
     if logger is not None:
@@ -143,9 +155,12 @@ def main(cfg: DictConfig) -> None:
 
             # a file path: wandb copies it (an array would need moviepy to encode)
             logger.experiment.log({"watch/video": wandb.Video(str(mp4), format="mp4")})
+    print(f"{cfg.method} on {task} ({'a seen' if seen else 'an unseen'} task), band at alpha = {float(cfg.alpha):g} on "
+          f"{summary['calibration_successes']} held-out successes")
     for ep in episodes:
-        print(f"{task} variation {ep.variation}: {'success' if ep.success else 'failure'} after {len(ep.success_prob)} "
-              f"steps, first alarm at step {ep.alarm_step}")
+        outcome = "success" if ep.success else "failure"
+        print(f"{task} variation {ep.variation}{' (held out)' if known else ''}: {outcome} after "
+              f"{len(ep.success_prob)} steps, first alarm at step {ep.alarm_step}")
     print(f"{video.frames.shape[0]} frames of {video.frames.shape[2]}x{video.frames.shape[1]}: "
           f"{', '.join(str(run_dir / p.name) for p in written)} ({summary['seconds']} s)")
 

@@ -1,12 +1,18 @@
 # python trainers/watch_episode.py --config-name watch_episode_ci
 #
-# CI: the same code path in small: offline_calibrate's CI dataset (CI builds it first), a
-# tiny predictor, 40-step episodes rendered at 64 x 64 every 4th step (a few seconds of
-# frames), the CSV logger.
+# CI: the same code path in small: offline_calibrate's CI dataset (16 episodes a task; CI
+# builds it first), the seed's own task split (push-v3 held out: with it seen, its 6 held-out
+# episodes give too few successes for the band), a tiny predictor, 40-step episodes rendered
+# at 64 x 64 every 4th step (a few seconds of frames), the CSV logger.
 defaults:
   - watch_episode
   - override logger: csv
   - _self_
+
+dataset:
+  num_episodes: 16
+split:
+  unseen_tasks: null
 
 train:
   epochs: 3
