@@ -11,13 +11,17 @@ Watch the monitor work
   threshold, the alarm step and the true outcome, and write the frames as a GIF (and an MP4);
 * that the curve in the frames is the monitor's own reading, step by step.
 
-``python trainers/watch_episode.py`` does the same from a config (a success and a failure
-of one task, side by side, and the video in the run's wandb log). Rendering needs the
-system library ``libosmesa6`` (``apt-get install libosmesa6``) and ``MUJOCO_GL=osmesa``
-before MuJoCo is first imported: :func:`envs.offscreen.use_osmesa` sets it where the
-library exists (the docs configuration calls it). Without it this page plots the curve
-alone. The configuration is small: it takes about a minute on two CPU cores once the
-dataset is cached (the calibration experiment's CI dataset, built first when missing).
+``python trainers/watch_episode.py`` does the same from a config (the first success and the
+first failure among new variations of one task, picked by outcome alone, side by side, and the
+video in the run's wandb log). Its default trains the predictor on 58 push-v3 episodes (96 a
+task, about 5 minutes on two CPU cores from an empty cache): in the README's GIF the failure's
+P(success) sinks to about 0.2 and the monitor alarms at step 77 of 150, while the success never
+crosses the threshold. Rendering needs the system library ``libosmesa6``
+(``apt-get install libosmesa6``) and ``MUJOCO_GL=osmesa`` before MuJoCo is first imported:
+:func:`envs.offscreen.use_osmesa` sets it where the library exists (the docs configuration
+calls it). Without it this page plots the curve alone. This page's configuration is smaller:
+it takes about a minute on two CPU cores once the dataset is cached (the calibration
+experiment's CI dataset, built first when missing).
 """
 
 # %%
@@ -67,8 +71,9 @@ print("off-screen rendering:", "yes" if RENDERING else f"no ({WHY})")
 # The token policy and its labelled rollouts on two MT10 tasks (16 episodes each, the
 # calibration experiment's CI dataset), then an RNN-TDQC predictor on the policy's top-10
 # token probabilities, trained on the seen task's training episodes. It is tiny and its data
-# are few: expect a curve that moves little. The default run of ``offline_calibrate``
-# trains on far more.
+# are few (10 training episodes): expect a curve that moves little, and perhaps no alarm. The
+# script's default trains on 58 episodes of the watched task, enough for P(success) to fall on
+# a failure and cross the band; the default run of ``offline_calibrate`` trains on far more.
 
 quiet = contextlib.nullcontext() if sys.stderr.isatty() else contextlib.redirect_stderr(io.StringIO())
 with quiet:
