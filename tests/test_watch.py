@@ -156,6 +156,7 @@ def test_bad_settings_are_refused_before_any_work():
     (["task=no-such-task"], r"no-such-task"),
     (["mp4=false", "gif=false"], r"nothing to write"),
     (["train.epochs=0"], r"train.epochs"),
+    (["split.unseen_tasks=[reach-v3]"], r"split.unseen_tasks: \['reach-v3'\] are not among dataset.tasks"),
 ])
 def test_watch_episode_checks_its_config_before_any_work(override, match):
     from hydra import compose, initialize_config_dir

@@ -129,6 +129,10 @@ def main(cfg: DictConfig) -> None:
     episodes = [play_episode(policy, monitor, task, seed, max_steps=max_steps, size=int(render.size),
                              frame_every=int(render.frame_every)) for seed in chosen]
     video = draw_frames(episodes, title=f"{cfg.method} monitor, alpha = {float(cfg.alpha):g}")
+    # the red line a viewer sees must be the monitor's first alarm (CI runs this check end to end)
+    if video.alarms != [ep.alarm_step for ep in episodes]:
+        raise RuntimeError(f"watch_episode: alarm lines drawn at {video.alarms}, the monitor's first alarms at "
+                           f"{[ep.alarm_step for ep in episodes]}")
     written = write_video(video, run_dir / "watch", fps=int(render.fps), mp4=bool(cfg.mp4), gif=bool(cfg.gif))
 
     summary = dict(
