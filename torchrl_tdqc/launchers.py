@@ -1,7 +1,8 @@
 """Where the (seed, method) jobs run: in this process, over local worker processes, or on Ray.
 
 A launcher maps a job function over a list of jobs and returns the results in the jobs'
-order. Jobs are pure functions of their arguments (each seeds torch itself and uses one
+order (``map``), or streams them as each job finishes (``imap_unordered``: the rollout
+collection writes each job's shard as it arrives). Jobs are pure functions of their arguments (each seeds torch itself and uses one
 thread), so every launcher gives the same numbers for the same jobs. The two pooled
 launchers share one code path over the ``multiprocessing.Pool`` interface: a spawned
 ``multiprocessing`` pool on this machine, ``ray.util.multiprocessing.Pool`` on a Ray cluster.
@@ -14,7 +15,7 @@ import functools
 import multiprocessing
 import sys
 import threading
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Callable, Iterator, Protocol, Sequence
 
 from tqdm.auto import tqdm
 from tqdm.std import tqdm as std_tqdm
@@ -26,6 +27,8 @@ class Launcher(Protocol):
     name: str
 
     def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str) -> list[Any]: ...
+
+    def imap_unordered(self, fn: Callable[[Any], Any], jobs: Sequence[Any]) -> Iterator[tuple[int, Any]]: ...
 
     def start(self) -> None: ...
 
@@ -60,11 +63,19 @@ def _indexed(fn: Callable[[Any], Any], item: tuple[int, Any]) -> tuple[int, Any]
     return index, fn(job)
 
 
+def _pool_imap(pool: Any, fn: Callable[[Any], Any], jobs: Sequence[Any]) -> Iterator[tuple[int, Any]]:
+    """``(index, fn(job))`` for ``jobs`` on a ``multiprocessing.Pool``-like ``pool``, as each finishes.
+
+    The one code path of both pooled launchers: ``map`` puts these back in the jobs' order.
+    """
+    yield from pool.imap_unordered(functools.partial(_indexed, fn), list(enumerate(jobs)))
+
+
 def _pool_map(pool: Any, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str, progress: bool) -> list[Any]:
     """``fn`` over ``jobs`` on a ``multiprocessing.Pool``-like ``pool``, in the jobs' order, with a bar."""
     results: dict[int, Any] = {}
     with tqdm(total=len(jobs), desc=desc, disable=not progress, file=sys.stderr) as bar:
-        for index, result in pool.imap_unordered(functools.partial(_indexed, fn), list(enumerate(jobs))):
+        for index, result in _pool_imap(pool, fn, jobs):
             results[index] = result
             bar.set_postfix_str(f"seed {_seed_of(jobs[index])} {_label(jobs[index])}")
             bar.update(1)
@@ -133,6 +144,21 @@ class LocalLauncher:
                 results[i] = fn(jobs[i])
         return [results[i] for i in range(len(jobs))]
 
+    def imap_unordered(self, fn: Callable[[Any], Any], jobs: Sequence[Any]) -> Iterator[tuple[int, Any]]:
+        """``(index, fn(job))`` for every job as it finishes (in order in this process); no bar: the caller's.
+
+        Examples:
+            >>> sorted(LocalLauncher(progress=False).imap_unordered(abs, [-2, 3]))
+            [(0, 2), (1, 3)]
+        """
+        jobs = list(jobs)
+        if not self.in_process and len(jobs) > 1:
+            self.start()
+            yield from _pool_imap(self._pool, fn, jobs)
+            return
+        for index, job in enumerate(jobs):
+            yield index, fn(job)
+
     def close(self) -> None:
         if self._pool is not None:
             self._pool.terminate()
@@ -198,6 +224,10 @@ class RayLauncher:
     def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str) -> list[Any]:
         return _pool_map(self._pool, fn, list(jobs), desc=f"{desc}: (seed, method) jobs on Ray",
                          progress=self.progress)
+
+    def imap_unordered(self, fn: Callable[[Any], Any], jobs: Sequence[Any]) -> Iterator[tuple[int, Any]]:
+        """``(index, fn(job))`` for every job as its Ray worker finishes it; no bar: the caller's."""
+        yield from _pool_imap(self._pool, fn, list(jobs))
 
     def close(self) -> None:
         self._pool.terminate()
