@@ -14,6 +14,10 @@ the seed alone, whatever the numbers of workers and envs.
 :func:`collect_dataset` writes finished episodes in atomic shards beside the output;
 an interrupted collection resumes by skipping the shards' episodes, and the final
 dataset (``torchrl_tdqc.data.save_dataset``) is the same as an uninterrupted run's.
+With a ``launcher`` (:mod:`torchrl_tdqc.launchers`: a local pool or a Ray cluster) the
+plan is cut into shard-sized chunks, each a job that plays its chunk in its worker
+(``collect_episodes(num_workers=0)``); the driver writes each chunk's shard as it arrives,
+and the same resume and plan-order build make the same dataset bit for bit.
 """
 from __future__ import annotations
 
@@ -22,13 +26,14 @@ import copy
 import json
 import shutil
 import sys
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Iterator, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.collectors import MultiSyncCollector
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data.vla import validate_vla_tensordict
 from torchrl.envs.utils import ExplorationType
 from tqdm.auto import tqdm
@@ -38,6 +43,9 @@ from torchrl_tdqc.data.storage import check_name_fits, read_json
 from envs.factory import MAX_STEPS, EpisodeSpec, ScheduleCursor, make_schedule_env, variation_seed
 from envs.policy import TokenPolicy
 from envs.suites import suite_tasks
+
+if TYPE_CHECKING:
+    from torchrl_tdqc.launchers import Launcher
 
 __all__ = ["ENVS_PER_WORKER", "episode_plan", "collect_episodes", "collect_dataset", "success_table", "check_vla_schema"]
 
@@ -125,7 +133,9 @@ def collect_episodes(
         suite (str): the suite indexing ``"task_onehot"``.
         max_steps (int): episode cap.
         terminate_on_success (bool): end episodes at their first success.
-        num_workers (int): collector worker processes.
+        num_workers (int): collector worker processes; 0 plays in this process (one TorchRL
+            :class:`~torchrl.collectors.Collector`, no process of its own: what a launcher's job
+            does, inside a pool worker that may not start processes). The episodes are the same.
         envs_per_worker (int, optional): envs each worker steps as one batch
             (``make_schedule_env``'s ``num_envs``): TorchRL's per-step work is shared by the
             batch (``benchmarks/bench_collection.py`` measures it). The episodes do not
@@ -152,8 +162,11 @@ def collect_episodes(
             f"as if alone (a batch_invariant attribute, as envs.policy.TokenPolicy has); {type(policy).__name__} "
             "has none: use envs_per_worker=1"
         )
+    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 0:
+        raise ValueError(f"collect_episodes: num_workers={num_workers!r}; expected an int >= 0 (0: in this process)")
     if not plan:
         return
+    in_process = num_workers == 0
     num_workers = max(1, min(num_workers, len(plan)))
     envs_per_worker = max(1, min(envs_per_worker, -(-len(plan) // num_workers)))
     streams = num_workers * envs_per_worker  # the (worker, env) rows, each a run of whole episodes
@@ -164,7 +177,7 @@ def collect_episodes(
     # Every worker holds the whole plan and takes its next episode from one shared cursor when
     # it resets, so the workers finish together: with fixed shares (every num_workers-th
     # episode) one worker can draw far more steps than the other and then run alone.
-    cursor = ScheduleCursor(shared=True)
+    cursor = ScheduleCursor(shared=not in_process)
     env_fn = partial(
         make_schedule_env, suite, plan, max_steps=max_steps, terminate_on_success=terminate_on_success, repeat=False,
         obs_noise=obs_noise, action_noise=action_noise, cursor=cursor, num_envs=envs_per_worker,
@@ -175,20 +188,21 @@ def collect_episodes(
     pending: list[list[TensorDictBase]] = [[] for _ in range(streams)]
     collector = None
     try:
-        collector = MultiSyncCollector(
-            env_fns,
-            policy,
+        common = dict(
             frames_per_batch=-(-max(frames_per_batch, streams) // streams) * streams,
             total_frames=-1,
             split_trajs=False,
-            cat_results="stack",
-            num_threads=1,
             exploration_type=exploration_type,
             # env and policy both run on the CPU: naming the device stops the collector from casting
             # every step's data to the env's device and back (two TensorDict copies a step), with the
             # same data
             device="cpu",
         )
+        if in_process:
+            # the same env and policy as one worker's, stepped here: the same episodes
+            collector = Collector(env_fn(), policy, **common)
+        else:
+            collector = MultiSyncCollector(env_fns, policy, cat_results="stack", num_threads=1, **common)
         for batch in _batches(collector):
             batch = batch.reshape(streams, -1)
             for w in range(streams):
@@ -297,6 +311,64 @@ def _read_shards(partial_dir: Path) -> list[TensorDict]:
     return episodes
 
 
+@dataclass(frozen=True)
+class _Chunk:
+    """One launcher job of :func:`collect_dataset`: play ``plan`` (a shard's worth of episodes) with ``policy``."""
+
+    policy: Any
+    plan: tuple[EpisodeSpec, ...]
+    suite: str
+    max_steps: int
+    terminate_on_success: bool
+    envs_per_worker: int | None
+    frames_per_batch: int
+    obs_noise: float
+    action_noise: float
+
+    @property
+    def label(self) -> str:  # the launchers' bar names a job by its label
+        return f"episodes {self.plan[0].episode}..{self.plan[-1].episode}"
+
+
+def _play_chunk(chunk: _Chunk) -> list[TensorDict]:
+    """A chunk's episodes in plan order, played in this process on one thread (as a collector worker runs)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        episodes = list(collect_episodes(
+            chunk.policy, chunk.plan, suite=chunk.suite, max_steps=chunk.max_steps,
+            terminate_on_success=chunk.terminate_on_success, num_workers=0, envs_per_worker=chunk.envs_per_worker,
+            frames_per_batch=chunk.frames_per_batch, obs_noise=chunk.obs_noise, action_noise=chunk.action_noise,
+        ))
+    finally:
+        torch.set_num_threads(threads)
+    return sorted(episodes, key=lambda ep: int(ep.get("episode_index")[0]))
+
+
+def _launched_episodes(
+    launcher: Launcher, policy: Any, todo: Sequence[EpisodeSpec], *, shard_size: int, max_new_episodes: int | None,
+    **play: Any,
+) -> tuple[Iterator[list[TensorDict]], bool]:
+    """The launcher's chunks of ``todo`` (each a list of episodes) as they finish, and whether some were held back.
+
+    Only the chunks ``max_new_episodes`` needs are sent: a pool runs what it is given to the
+    end, so a stop after the first shards would leave the others running.
+    """
+    if not callable(getattr(launcher, "imap_unordered", None)):
+        raise TypeError(
+            f"collect_dataset: launcher={launcher!r} has no imap_unordered(fn, jobs); pass a "
+            "torchrl_tdqc.launchers launcher (LocalLauncher, RayLauncher, make_launcher) or None"
+        )
+    chunks = [tuple(todo[i : i + shard_size]) for i in range(0, len(todo), shard_size)]
+    held_back = False
+    if max_new_episodes is not None:
+        wanted = max(1, -(-max_new_episodes // shard_size))
+        held_back = wanted < len(chunks)
+        chunks = chunks[:wanted]
+    jobs = [_Chunk(policy, chunk, **play) for chunk in chunks]
+    return (episodes for _, episodes in launcher.imap_unordered(_play_chunk, jobs)), held_back
+
+
 def collect_dataset(
     policy: TokenPolicy,
     path: str | Path,
@@ -317,6 +389,7 @@ def collect_dataset(
     progress: bool = True,
     obs_noise: float = 0.0,
     action_noise: float = 0.0,
+    launcher: Launcher | None = None,
 ) -> Path | None:
     """Collects ``num_episodes`` labelled episodes per task and saves them as a dataset.
 
@@ -342,6 +415,13 @@ def collect_dataset(
         progress (bool): show a tqdm bar with episodes and success rate.
         obs_noise, action_noise (float): deployment noise (see :class:`envs.factory.MetaWorldSchedule`),
             recorded in the metadata under ``"deployment"``.
+        launcher (Launcher, optional): where the episodes are played. ``None`` (the default): a
+            ``num_workers``-process TorchRL collector here. A :mod:`torchrl_tdqc.launchers` launcher
+            (``RayLauncher`` for a Ray cluster, ``LocalLauncher`` for a local pool): each chunk of
+            ``shard_size`` episodes is a job that plays it in its worker (one thread,
+            ``envs_per_worker`` envs; ``num_workers`` is unused), and each chunk's shard is written
+            as it arrives. The dataset is the same either way; only ``"command"`` in the metadata differs.
+            The policy travels with every job (pickled), and the caller starts and closes the launcher.
 
     Returns:
         the dataset folder, or ``None`` if the collection stopped at ``max_new_episodes``.
@@ -355,6 +435,11 @@ def collect_dataset(
         >>> td, meta = load_dataset(path)  # doctest: +SKIP
         >>> meta["num_episodes"], td["token_probs"].shape[1:]  # doctest: +SKIP
         (2, torch.Size([4, 10]))
+        >>> from torchrl_tdqc.launchers import RayLauncher
+        >>> ray_launcher = RayLauncher(num_cpus=2)  # doctest: +SKIP
+        >>> collect_dataset(policy, "/tmp/tdqc-demo-ray", tasks=["reach-v3"], num_episodes=2, max_steps=20,
+        ...                 shard_size=1, launcher=ray_launcher)  # doctest: +SKIP
+        >>> ray_launcher.close()  # doctest: +SKIP
     """
     tasks = list(suite_tasks(suite) if tasks is None else tasks)
     plan = episode_plan(suite, tasks, num_episodes, seed)
@@ -399,7 +484,21 @@ def collect_dataset(
             buffer = []
 
     stopped = False
-    if todo:
+    if todo and launcher is not None:
+        chunks, stopped = _launched_episodes(
+            launcher, policy, todo, shard_size=shard_size, max_new_episodes=max_new_episodes, suite=suite,
+            max_steps=max_steps, terminate_on_success=terminate_on_success, envs_per_worker=envs_per_worker,
+            frames_per_batch=frames_per_batch, **deployment,
+        )
+        bar.set_description(f"collect {suite} on {launcher.name}")
+        # one shard per chunk, written as it arrives: an interruption loses only the chunks in flight
+        for chunk in chunks:
+            buffer = chunk
+            successes += sum(float(ep.get(("next", "success"))[-1]) for ep in chunk)
+            flush()
+            bar.update(len(chunk))
+            bar.set_postfix(success=f"{successes / max(len(done), 1):.2f}")
+    elif todo:
         episodes = collect_episodes(
             policy,
             todo,
