@@ -360,9 +360,7 @@ def check_offline_calibrate_config(cfg: Mapping[str, Any]) -> None:
         if cfg["dataset"].get("kind") == "path":
             raise ValueError(f"cross_suite={cfg['cross_suite']!r} needs dataset=mt10 (MetaWorld) or dataset=synthetic: "
                              "a dataset folder (dataset=path) has no second suite")
-    launcher = cfg.get("launcher") or {}
-    if launcher.get("num_workers") is not None:
-        positive_int("launcher.num_workers", launcher["num_workers"])
+    check_launcher_config(cfg.get("launcher") or {})
     _check_logger(cfg.get("logger") or {})
 
 
@@ -396,9 +394,24 @@ def check_action_search_config(cfg: Mapping[str, Any]) -> None:
     _check_logger(cfg.get("logger") or {})
 
 
+def check_launcher_config(launcher: Mapping[str, Any]) -> None:
+    """A ``launcher`` group (``trainers/config/launcher``): a known name and positive sizes, before any work."""
+    name = launcher.get("name", "local")
+    if name not in ("local", "ray"):
+        _fail("launcher.name", name, "'local' or 'ray'")
+    if launcher.get("num_workers") is not None:
+        positive_int("launcher.num_workers", launcher["num_workers"])
+    if name == "ray":
+        if launcher.get("num_cpus") is not None:
+            positive_int("launcher.num_cpus", launcher["num_cpus"])
+        positive("launcher.num_cpus_per_job", launcher.get("num_cpus_per_job", 1))
+
+
 def check_collect_config(cfg: Mapping[str, Any]) -> None:
     """``collect_rollouts.yaml``: suite and tasks known, counts >= 1, before the policy is built."""
     _check_tasks("tasks", str(cfg["suite"]), cfg.get("tasks"))
+    if cfg.get("launcher") is not None:
+        check_launcher_config(cfg["launcher"])
     for name in ("num_episodes", "max_steps", "num_workers", "frames_per_batch", "shard_size"):
         positive_int(name, cfg[name])
     if cfg.get("envs_per_worker") is not None:

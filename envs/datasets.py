@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 from envs.bc import BCConfig, load_or_train_policy
 from envs.cache import announce, cache_path
@@ -11,6 +11,9 @@ from envs.factory import MAX_STEPS
 from envs.policy import checkpoint_hash
 from envs.rollouts import collect_dataset, episode_plan
 from envs.suites import suite_tasks
+
+if TYPE_CHECKING:
+    from torchrl_tdqc.launchers import Launcher
 
 __all__ = ["dataset_path", "rollout_dataset"]
 
@@ -66,6 +69,7 @@ def rollout_dataset(
     diversity: ActionDiversity | None = None,
     obs_noise: float = 0.0,
     action_noise: float = 0.0,
+    launcher: Launcher | None = None,
 ) -> Path:
     """The cached rollout dataset of the policy of ``policy_config`` on ``suite``; collected if missing.
 
@@ -84,6 +88,9 @@ def rollout_dataset(
             diverse episodes' ids go into the metadata (``"action_diversity"``).
         obs_noise, action_noise (float): deployment sensor and actuation noise
             (:class:`envs.factory.MetaWorldSchedule`); in the cache key and the metadata.
+        launcher (Launcher, optional): play the episodes as jobs on this launcher (a Ray
+            cluster: :class:`torchrl_tdqc.launchers.RayLauncher`) instead of the collector's own
+            workers; the same dataset (:func:`envs.rollouts.collect_dataset`), so not in the cache key.
 
     Returns:
         the dataset folder, readable with :func:`torchrl_tdqc.data.load_dataset`.
@@ -133,5 +140,6 @@ def rollout_dataset(
         progress=progress,
         obs_noise=obs_noise,
         action_noise=action_noise,
+        launcher=launcher,
     )
     return path

@@ -4,9 +4,11 @@
     python trainers/collect_rollouts.py size=ci     # two tasks, three short episodes each
     python trainers/collect_rollouts.py suite=mt5x  # the cross-suite set (its own policy)
     python trainers/collect_rollouts.py diversity.share=0.5 diversity.step_prob=0.1  # half the episodes perturbed
+    python trainers/collect_rollouts.py launcher=ray launcher.address=auto  # on a Ray cluster, the same dataset
 
 Steps: load or train the policy (envs.bc) -> play num_episodes seeded variations per
-task with a 2-worker TorchRL collector -> atomic shards -> the dataset, saved with
+task with a 2-worker TorchRL collector (or, with launcher=ray|local, shard_size-episode jobs
+on the launcher's workers) -> atomic shards -> the dataset, saved with
 torchrl_tdqc.data.save_dataset under $TORCHRL_TDQC_HOME/datasets.
 """
 from __future__ import annotations
@@ -23,6 +25,7 @@ from envs.datasets import rollout_dataset
 from envs.diversity import ActionDiversity
 from torchrl_tdqc.data import load_dataset
 from torchrl_tdqc.experiment.cli import hydra_cli
+from torchrl_tdqc.launchers import make_launcher
 
 
 @hydra_cli(config_name="collect_rollouts")
@@ -45,6 +48,18 @@ def main(cfg: DictConfig) -> None:
 
 
 def _collect(cfg: DictConfig):
+    # no launcher group (the default): the collector's own workers, unchanged
+    launcher = None
+    if cfg.get("launcher") is not None:
+        launcher = make_launcher(OmegaConf.to_container(cfg.launcher, resolve=True), progress=bool(cfg.progress))
+    try:
+        return _rollouts(cfg, launcher)
+    finally:
+        if launcher is not None:
+            launcher.close()
+
+
+def _rollouts(cfg: DictConfig, launcher):
     return rollout_dataset(
         cfg.suite,
         policy_config=BCConfig(**OmegaConf.to_container(cfg.policy, resolve=True)),
@@ -58,6 +73,7 @@ def _collect(cfg: DictConfig):
         shard_size=cfg.shard_size,
         progress=cfg.progress,
         diversity=ActionDiversity(**OmegaConf.to_container(cfg.diversity, resolve=True)) if cfg.get("diversity") else None,
+        launcher=launcher,
     )
 
 

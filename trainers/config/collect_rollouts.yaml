@@ -1,4 +1,4 @@
-# python trainers/collect_rollouts.py [size=ci] [key=value ...]
+# python trainers/collect_rollouts.py [size=ci] [launcher=ray] [key=value ...]
 #
 # Labelled rollouts of the token policy on a task suite, written to the cache in the
 # trajectory contract (torchrl_tdqc.data). Trains or loads the cached policy first.
@@ -6,6 +6,10 @@
 defaults:
   - _self_
   - size: default
+  # null: the num_workers-process TorchRL collector on this machine. launcher=ray (a Ray
+  # cluster, launcher.address=auto) or launcher=local (a local pool of launcher.num_workers):
+  # every shard_size episodes are a job; the dataset is the same bit for bit
+  - launcher: null
 
 suite: mt10
 tasks: null             # null: all tasks of the suite
