@@ -41,7 +41,9 @@ def _build_synthetic(dcfg: Mapping[str, Any], path: Path) -> Path:
     return save_dataset(td, path, meta)
 
 
-def prepare_dataset(dcfg: Mapping[str, Any], *, offline: bool, cache_root: Path, suite: str | None = None) -> Path:
+def prepare_dataset(
+    dcfg: Mapping[str, Any], *, offline: bool, cache_root: Path, suite: str | None = None, launcher: Any = None,
+) -> Path:
     """The folder of the dataset ``dcfg`` describes, building it first when needed and allowed.
 
     ``dcfg["kind"]``:
@@ -52,7 +54,8 @@ def prepare_dataset(dcfg: Mapping[str, Any], *, offline: bool, cache_root: Path,
       synthetic set with another token projection and other draws (the cross-suite stand-in);
     - ``"metaworld"``: the token policy's labelled rollouts on a suite, built through
       ``trainers/collect_rollouts.py``'s cache (``suite`` overrides ``dcfg["suite"]``, for the
-      cross-suite set). With ``offline`` a missing cache is an error.
+      cross-suite set). With ``offline`` a missing cache is an error. A ``launcher``
+      (:mod:`torchrl_tdqc.launchers`) plays a missing collection's episodes as its jobs (the same dataset).
     """
     kind = dcfg.get("kind")
     if kind == "path":
@@ -78,13 +81,13 @@ def prepare_dataset(dcfg: Mapping[str, Any], *, offline: bool, cache_root: Path,
             _build_synthetic(dcfg, path)
         return path
     if kind == "metaworld":
-        return metaworld_dataset(dcfg, offline=offline, suite=suite)
+        return metaworld_dataset(dcfg, offline=offline, suite=suite, launcher=launcher)
     raise ValueError(f"dataset.kind={kind!r}; expected 'metaworld', 'synthetic' or 'path'")
 
 
 
 
-def metaworld_dataset(dcfg: Mapping[str, Any], *, offline: bool, suite: str | None = None) -> Path:
+def metaworld_dataset(dcfg: Mapping[str, Any], *, offline: bool, suite: str | None = None, launcher: Any = None) -> Path:
     """The cached rollouts ``dcfg`` describes (``suite`` overrides its suite: the cross-suite set).
 
     ``dcfg`` keys: ``suite``, ``tasks`` (``None``: all of the suite's; ignored for another
@@ -92,6 +95,7 @@ def metaworld_dataset(dcfg: Mapping[str, Any], *, offline: bool, suite: str | No
     fields; the policy is trained on the dataset's suite), ``deployment`` (``obs_noise``,
     ``action_noise``: the deployment noise of ``envs.factory.MetaWorldSchedule``), ``num_workers``,
     ``diversity`` (``envs.diversity.ActionDiversity`` fields, or ``None`` for greedy rollouts).
+    ``launcher``: where a missing collection runs (``None``: the ``num_workers``-process collector).
     """
     from envs.bc import BCConfig
     from envs.datasets import dataset_path, rollout_dataset
@@ -122,4 +126,5 @@ def metaworld_dataset(dcfg: Mapping[str, Any], *, offline: bool, suite: str | No
                 f"to build it now (TORCHRL_TDQC_HOME={path.parents[1]})"
             )
         return path
-    return rollout_dataset(suite, num_workers=int(dcfg.get("num_workers", 2)), offline=False, **kwargs)
+    return rollout_dataset(suite, num_workers=int(dcfg.get("num_workers", 2)), offline=False, launcher=launcher,
+                           **kwargs)

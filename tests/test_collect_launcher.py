@@ -6,18 +6,16 @@ bad launcher, not the policy.
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from trainer_scripts import TRAINERS, load_trainer
 
 from envs.policy import TokenPolicy
 from envs.rollouts import collect_dataset
 from torchrl_tdqc.data import load_dataset
 from torchrl_tdqc.launchers import LocalLauncher, make_launcher
 
-TRAINERS = Path(__file__).resolve().parents[1] / "trainers"
 TINY = dict(suite="mt10", tasks=["reach-v3", "push-v3"], num_episodes=3, max_steps=20, shard_size=2, progress=False)
 
 
@@ -104,3 +102,29 @@ def test_a_bad_launcher_is_refused(tmp_path):
 def _collect_cfg(*overrides: str):
     with initialize_config_dir(config_dir=str(TRAINERS / "config"), version_base=None):
         return compose("collect_rollouts", overrides=list(overrides))
+
+
+@pytest.mark.parametrize("launcher", ["local", pytest.param("ray", marks=pytest.mark.slow)])
+def test_offline_calibrate_collects_on_a_ray_launcher_only(tmp_path, monkeypatch, launcher):
+    if launcher == "ray":
+        pytest.importorskip("ray")
+    offline_calibrate = load_trainer("offline_calibrate")
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def record(*args, **kwargs):
+        seen["launcher"] = kwargs.get("launcher")
+        raise Stop
+
+    monkeypatch.setattr(offline_calibrate, "prepare_dataset", record)
+    with initialize_config_dir(config_dir=str(TRAINERS / "config"), version_base=None):
+        cfg = compose("offline_calibrate", overrides=[f"run_dir={tmp_path / 'run'}", "logger=none", "progress=false",
+                                                      f"launcher={launcher}",
+                                                      "launcher.num_workers=1" if launcher == "local" else
+                                                      "launcher.num_cpus=1"])
+    with pytest.raises(Stop):
+        offline_calibrate.run(cfg)
+    # locally the collector's own workers collect (the default path); on Ray the cluster does
+    assert (seen["launcher"] is None) if launcher == "local" else (seen["launcher"].name == "ray")

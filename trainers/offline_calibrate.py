@@ -60,8 +60,11 @@ def run(cfg: DictConfig) -> dict:
     # cloning (one thread) leave idle, rather than when the first job waits for them
     launcher = make_launcher(OmegaConf.to_container(cfg.launcher, resolve=True), progress=bool(cfg.progress))
     launcher.start()
+    # a missing MetaWorld collection runs on the Ray cluster too (the same dataset); locally the
+    # collector's own workers collect, as they always did, and the pool waits for the jobs
+    collect_on = launcher if launcher.name == "ray" else None
     try:
-        dataset = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home())
+        dataset = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home(), launcher=collect_on)
         specs, skipped = methods_with_inputs(specs, dataset, missing=str(cfg.dataset.get("missing_inputs", "error")))
         for name, why in skipped.items():
             print(f"[offline_calibrate] skipping {name}: {why}", flush=True)
@@ -76,7 +79,7 @@ def run(cfg: DictConfig) -> dict:
         cross = {}
         if cfg.cross_suite:
             cross_path = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home(),
-                                         suite=str(cfg.cross_suite))
+                                         suite=str(cfg.cross_suite), launcher=collect_on)
             _, _, cross_shapes = check_dataset(cross_path, specs)
             if cross_shapes != shapes:
                 raise ValueError(f"cross_suite={cfg.cross_suite}: per-step shapes {cross_shapes} differ from the main "
