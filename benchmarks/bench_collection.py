@@ -19,6 +19,15 @@ schedule, mt10, sensor noise 0.01), its worker start-up included, with each work
 env against ``envs_per_worker`` envs as one batch (the default, 8): the same episodes bit for bit,
 TorchRL's per-step work shared by the batch.
 Numbers from one run on this machine (2 shared cores): compare ratios, not absolutes.
+
+    python benchmarks/bench_collection.py --launcher ray [--tasks reach-v3 push-v3] [--episodes-per-task 4]
+        [--max-steps 200] [--num-cpus 2] [--shard-size 2]
+
+(f) only: a whole envs.rollouts.collect_dataset, the default (the 2-worker collector) against
+the same collection on a launcher (``ray``: a local Ray instance of ``--num-cpus`` CPUs;
+``local``: a local pool of as many processes), shard_size-episode chunks as jobs; each timed
+from the call to the saved dataset (worker start-up included, the launcher's own start reported
+apart), steps/s and their ratio, the load average, and a check that both datasets are equal.
 """
 from __future__ import annotations
 
@@ -112,6 +121,68 @@ def collection_seconds(policy, episodes_per_task: int, envs_per_worker: int) -> 
     return time.perf_counter() - start, steps
 
 
+def _same_dataset(a, b) -> bool:
+    from torchrl_tdqc.data import load_dataset
+
+    (td_a, meta_a), (td_b, meta_b) = load_dataset(a), load_dataset(b)
+    keys = set(td_a.keys(True, True))
+    same = keys == set(td_b.keys(True, True)) and all(torch.equal(td_a[k], td_b[k]) for k in keys)
+    return same and {k: v for k, v in meta_a.items() if k != "command"} == {
+        k: v for k, v in meta_b.items() if k != "command"}
+
+
+def launcher_comparison(args: argparse.Namespace) -> None:
+    """(f): collect_dataset's default collector against a launcher, on one plan, one process."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    from envs.policy import TokenPolicy
+    from envs.rollouts import collect_dataset
+    from torchrl_tdqc.data import load_dataset
+    from torchrl_tdqc.launchers import make_launcher
+
+    torch.manual_seed(0)
+    policy = TokenPolicy.from_checkpoint(args.policy) if args.policy else TokenPolicy(num_tasks=10)
+    plan = dict(suite="mt10", tasks=args.tasks, num_episodes=args.episodes_per_task, max_steps=args.max_steps,
+                shard_size=args.shard_size, progress=False)
+    loads = [os.getloadavg()[0]]
+    with tempfile.TemporaryDirectory(prefix="tdqc-bench-launcher-") as tmp:
+        start = time.perf_counter()
+        default = collect_dataset(policy, Path(tmp) / "default", num_workers=2, **plan)
+        default_s = time.perf_counter() - start
+        loads.append(os.getloadavg()[0])
+        start = time.perf_counter()
+        cfg = {"name": "ray", "num_cpus": args.num_cpus} if args.launcher == "ray" else {
+            "name": "local", "num_workers": args.num_cpus}
+        launcher = make_launcher(cfg, progress=False)
+        launcher.start()
+        launcher_start_s = time.perf_counter() - start
+        try:
+            start = time.perf_counter()
+            launched = collect_dataset(policy, Path(tmp) / "launched", launcher=launcher, **plan)
+            launched_s = time.perf_counter() - start
+        finally:
+            launcher.close()
+        loads.append(os.getloadavg()[0])
+        steps = int(load_dataset(default)[1]["num_steps"])
+        same = _same_dataset(default, launched)
+    episodes = len(args.tasks) * args.episodes_per_task
+    print(f"(f) collect_dataset of {episodes} mt10 episodes ({len(args.tasks)} tasks x {args.episodes_per_task}, "
+          f"max_steps {args.max_steps}, {steps} steps), shard_size {args.shard_size}, torch threads 1")
+    print(f"{'setting':<52}{'seconds':>9}{'steps/s':>10}")
+    print(f"{'default: MultiSyncCollector, 2 workers':<52}{default_s:>9.1f}{steps / default_s:>10.0f}")
+    name = f"launcher={args.launcher} ({args.num_cpus} CPUs, {-(-episodes // args.shard_size)} jobs)"
+    print(f"{name:<52}{launched_s:>9.1f}{steps / launched_s:>10.0f}")
+    print(f"launcher / default steps/s: {default_s / launched_s:.2f}x; the launcher's own start "
+          f"(not in its time): {launcher_start_s:.1f} s")
+    print(f"same dataset (every tensor, metadata but the command): {same}")
+    print(f"load average (1 min) before / after default / after launcher: {' / '.join(f'{x:.2f}' for x in loads)} "
+          f"on {os.cpu_count()} CPUs")
+    if not same:
+        raise SystemExit("the launcher's dataset differs from the default's")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=4000)
@@ -119,8 +190,17 @@ def main() -> None:
     parser.add_argument("--episodes-per-task", type=int, default=4, help="(e)'s plan: this many episodes of each mt10 task")
     parser.add_argument("--policy", default=None, help="(e)'s policy checkpoint (default: an untrained TokenPolicy, "
                         "whose episodes all run 500 steps)")
+    parser.add_argument("--launcher", choices=("ray", "local"), default=None,
+                        help="run (f) only: collect_dataset's default collector against this launcher")
+    parser.add_argument("--tasks", nargs="+", default=["reach-v3", "push-v3"], help="(f)'s mt10 tasks")
+    parser.add_argument("--max-steps", type=int, default=200, help="(f)'s episode cap")
+    parser.add_argument("--num-cpus", type=int, default=2, help="(f)'s launcher CPUs (Ray) or processes (local)")
+    parser.add_argument("--shard-size", type=int, default=2, help="(f)'s episodes per shard: per launcher job")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.launcher is not None:
+        launcher_comparison(args)
+        return
     torch.manual_seed(0)
     from envs.policy import TokenPolicy
 
