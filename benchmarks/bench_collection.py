@@ -28,6 +28,9 @@ the same collection on a launcher (``ray``: a local Ray instance of ``--num-cpus
 ``local``: a local pool of as many processes), shard_size-episode chunks as jobs; each timed
 from the call to the saved dataset (worker start-up included, the launcher's own start reported
 apart), steps/s and their ratio, the load average, and a check that both datasets are equal.
+A job steps its chunk's envs as one batch (at most ``envs_per_worker``), so small shards give
+it small batches and more env builds per episode: on mt10 (2 shared cores, load 5.5-7) 2 x 10
+500-step episodes ran 1.04x the default's steps/s at --shard-size 10, 0.87x at 2.
 """
 from __future__ import annotations
 

@@ -354,11 +354,6 @@ def _launched_episodes(
     Only the chunks ``max_new_episodes`` needs are sent: a pool runs what it is given to the
     end, so a stop after the first shards would leave the others running.
     """
-    if not callable(getattr(launcher, "imap_unordered", None)):
-        raise TypeError(
-            f"collect_dataset: launcher={launcher!r} has no imap_unordered(fn, jobs); pass a "
-            "torchrl_tdqc.launchers launcher (LocalLauncher, RayLauncher, make_launcher) or None"
-        )
     chunks = [tuple(todo[i : i + shard_size]) for i in range(0, len(todo), shard_size)]
     held_back = False
     if max_new_episodes is not None:
@@ -445,6 +440,12 @@ def collect_dataset(
     plan = episode_plan(suite, tasks, num_episodes, seed)
     if shard_size < 1:
         raise ValueError(f"collect_dataset: shard_size={shard_size}; expected >= 1")
+    if launcher is not None and not callable(getattr(launcher, "imap_unordered", None)):
+        # refused before the partial folder is made: nothing to clean up after a wrong argument
+        raise TypeError(
+            f"collect_dataset: launcher={launcher!r} has no imap_unordered(fn, jobs); pass a "
+            "torchrl_tdqc.launchers launcher (LocalLauncher, RayLauncher, make_launcher) or None"
+        )
     path = Path(path)
     check_name_fits(path, suffixes=(".partial",), what="collect_dataset: dataset")
     partial_dir = path.parent / f"{path.name}.partial"
@@ -490,7 +491,7 @@ def collect_dataset(
             max_steps=max_steps, terminate_on_success=terminate_on_success, envs_per_worker=envs_per_worker,
             frames_per_batch=frames_per_batch, **deployment,
         )
-        bar.set_description(f"collect {suite} on {launcher.name}")
+        bar.set_description(f"collect {suite} on {getattr(launcher, 'name', type(launcher).__name__)}")
         # one shard per chunk, written as it arrives: an interruption loses only the chunks in flight
         for chunk in chunks:
             buffer = chunk

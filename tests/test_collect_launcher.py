@@ -85,6 +85,7 @@ def test_a_ray_launcher_collects_the_default_dataset(default_dataset, tmp_path):
 def test_a_bad_launcher_is_refused(tmp_path):
     with pytest.raises(TypeError, match="has no imap_unordered"):
         collect_dataset(_policy(), tmp_path / "bad", launcher=object(), **TINY)
+    assert not (tmp_path / "bad.partial").exists()  # refused before any work
     with pytest.raises(ValueError, match="launcher.name='slurm'"):
         make_launcher({"name": "slurm"})
     from envs.config_checks import check_collect_config
