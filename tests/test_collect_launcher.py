@@ -129,3 +129,32 @@ def test_offline_calibrate_collects_on_a_ray_launcher_only(tmp_path, monkeypatch
         offline_calibrate.run(cfg)
     # locally the collector's own workers collect (the default path); on Ray the cluster does
     assert (seen["launcher"] is None) if launcher == "local" else (seen["launcher"].name == "ray")
+
+
+@pytest.mark.parametrize("launcher", ["local", pytest.param("ray", marks=pytest.mark.slow)])
+def test_transfer_curve_collects_a_missing_dataset_on_a_ray_launcher_only(tmp_path, monkeypatch, launcher):
+    if launcher == "ray":
+        pytest.importorskip("ray")
+    load_trainer("offline_calibrate")  # the sibling script transfer_curve imports
+    transfer_curve = load_trainer("transfer_curve")
+    seen = {}
+
+    def missing(*args, offline, launcher=None, **kwargs):
+        if offline:
+            raise FileNotFoundError("not cached")
+        seen["launcher"] = launcher
+        raise KeyboardInterrupt  # stop there: nothing below is under test
+
+    monkeypatch.setattr(transfer_curve, "prepare_dataset", missing)
+    with initialize_config_dir(config_dir=str(TRAINERS / "config"), version_base=None):
+        cfg = compose("transfer_curve", overrides=[f"run_dir={tmp_path / 'run'}", "logger=none", "progress=false",
+                                                   "dataset=mt10", f"launcher={launcher}",
+                                                   "launcher.num_workers=1" if launcher == "local" else
+                                                   "launcher.num_cpus=1"])
+    with pytest.raises(KeyboardInterrupt):
+        transfer_curve._dataset(cfg)
+    assert (seen["launcher"] is None) if launcher == "local" else (seen["launcher"].name == "ray")
+    if launcher == "ray":
+        import ray
+
+        assert not ray.is_initialized()  # closed before the points would start theirs

@@ -30,6 +30,7 @@ from torchrl_tdqc.experiment.cli import hydra_cli
 from torchrl_tdqc.experiment.transfer import (TRANSFER_METRICS, plot_transfer_curve, transfer_markdown, transfer_table,
                                               unseen_tasks_by_seed)
 from torchrl_tdqc.inputs import check_dataset, check_protocol, resolve_split
+from torchrl_tdqc.launchers import make_launcher
 from torchrl_tdqc.methods import resolve_methods
 from torchrl_tdqc.report import write_json
 
@@ -64,7 +65,7 @@ def run(cfg: DictConfig) -> dict:
         check_offline_calibrate_config(point)
     specs = resolve_methods(cfg.methods)
     # the data first (what the first point would build anyway), then every point's split on every seed
-    dataset = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home())
+    dataset = _dataset(cfg)
     index, metadata, _ = check_dataset(dataset, specs)
     for n, point in configs.items():
         try:
@@ -101,6 +102,26 @@ def run(cfg: DictConfig) -> dict:
     print(f"[transfer_curve] wrote {run_dir}/results.json, transfer.md, transfer.csv and {figure.name} "
           f"({output['seconds']:.0f} s)", flush=True)
     return output
+
+
+def _dataset(cfg: DictConfig) -> Path:
+    """The dataset; with ``launcher=ray`` a missing MetaWorld collection (mt50's) runs on the cluster.
+
+    The Ray instance is started only for a collection that is missing (a cached dataset costs no
+    start) and closed before the points start their own launchers; otherwise the collector's own
+    workers collect, as they always did.
+    """
+    collect_on = None
+    if cfg.launcher.get("name") == "ray" and cfg.dataset.get("kind") == "metaworld" and not bool(cfg.offline):
+        try:
+            return prepare_dataset(cfg.dataset, offline=True, cache_root=cache_home())
+        except FileNotFoundError:
+            collect_on = make_launcher(OmegaConf.to_container(cfg.launcher, resolve=True), progress=bool(cfg.progress))
+    try:
+        return prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home(), launcher=collect_on)
+    finally:
+        if collect_on is not None:
+            collect_on.close()
 
 
 def _csv(rows) -> str:
