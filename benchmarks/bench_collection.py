@@ -29,8 +29,9 @@ the same collection on a launcher (``ray``: a local Ray instance of ``--num-cpus
 from the call to the saved dataset (worker start-up included, the launcher's own start reported
 apart), steps/s and their ratio, the load average, and a check that both datasets are equal.
 A job steps its chunk's envs as one batch (at most ``envs_per_worker``), so small shards give
-it small batches and more env builds per episode: on mt10 (2 shared cores, load 5.5-7) 2 x 10
-500-step episodes ran 1.04x the default's steps/s at --shard-size 10, 0.87x at 2.
+it small batches and more env builds per episode: on mt10 (2 shared cores, load 4.5-7) 2 x 10
+500-step episodes ran 1.04x and 1.13x the default's steps/s at --shard-size 10 (two runs), 0.87x
+at 2; 2 x 4 200-step episodes at 2 ran 1.09x and 0.90x: parity within this machine's noise.
 """
 from __future__ import annotations
 
