@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import hashlib
+from dataclasses import replace
 
 import pytest
 import torch
@@ -10,7 +11,8 @@ from tensordict.nn import InteractionType
 from torchrl.envs.utils import set_exploration_type
 
 from envs.bc import BCConfig, train_token_policy
-from envs.policy import TokenPolicy
+from envs.policy import TokenPolicy, tokenize
+from envs.suites import suite_tasks
 
 NUM_TASKS = 3
 
@@ -45,7 +47,7 @@ def _mlp(trunk, head, x):
 
 def test_single_policy_is_bit_for_bit_the_policy_from_before_the_knob():
     # Digests recorded with the code before the knob existed (commit 759a9bd): the same seed gives
-    # the same initial weights, state-dict keys, logits and behaviour-cloned weights.
+    # the same initial weights, state-dict keys and logits; then the same behaviour-cloned weights.
     for kwargs in ({}, {"ensemble_size": 1}):
         torch.manual_seed(0)
         policy = TokenPolicy(num_tasks=NUM_TASKS, hidden_sizes=[8, 8], **kwargs)
@@ -59,8 +61,37 @@ def test_single_policy_is_bit_for_bit_the_policy_from_before_the_knob():
         assert _digest(policy.state_dict().items())[:16] == "2ca3ef41eb6f7455"
         assert hashlib.sha256(logits.numpy().tobytes()).hexdigest()[:16] == "d245c0d8391f5379"
         assert "ensemble_size" not in policy.config and policy.ensemble_size == 1
-    trained = train_token_policy(_demos(), BCConfig(hidden_sizes=[16], steps=5, batch_size=32), progress=False)
-    assert _digest(trained.state_dict().items()) == "3e4cada052dee074f3e5427aabe3cb61db3fa9c75612213a8ab35b62e60e9ef8"
+    # Trained weights depend on the CPU's kernels (AVX-512 or not round differently), so they are
+    # checked against the behaviour-cloning loop as it was before the knob, written out here.
+    config = BCConfig(hidden_sizes=[16], steps=5, batch_size=32)
+    trained = train_token_policy(_demos(), config, progress=False)
+    assert torch.equal(_flat(trained), _flat(_bc_before_the_knob(_demos(), config)))
+    assert not torch.equal(_flat(trained), _flat(_bc_before_the_knob(_demos(), replace(config, steps=4))))
+
+
+def _flat(policy: TokenPolicy) -> torch.Tensor:
+    return torch.cat([v.flatten().float() for v in policy.state_dict().values()])
+
+
+def _bc_before_the_knob(demos: TensorDict, config: BCConfig) -> TokenPolicy:
+    """Commit 759a9bd's ``train_token_policy``: one MLP through its ``trunk`` and ``head``."""
+    tasks = suite_tasks(config.suite)
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    policy = TokenPolicy(num_tasks=len(tasks), hidden_sizes=config.hidden_sizes, task_names=tasks)
+    observation, onehot = demos["observation"], torch.nn.functional.one_hot(demos["task_id"], len(tasks)).float()
+    targets = tokenize(demos["action"], policy.config["num_bins"])
+    policy.set_normalization(observation.mean(0), observation.std(0))
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    for _ in range(config.steps):
+        rows = torch.randint(len(observation), (config.batch_size,), generator=generator)
+        x = torch.cat([(observation[rows] - policy.obs_mean) / policy.obs_std, onehot[rows]], -1)
+        logits = policy.head(policy.trunk(x)).unflatten(-1, (4, policy.config["num_bins"]))
+        loss = torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets[rows].reshape(-1))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    return policy
 
 
 def test_ensemble_reads_the_mean_of_its_members_softmaxes():
