@@ -16,6 +16,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+import envs.progress  # noqa: F401  (registers the task-progress methods, so configs can name them)
 from torchrl_tdqc.evaluation import evaluation_conventions
 from torchrl_tdqc.loggers import LOGGER_BACKENDS
 from torchrl_tdqc.methods import resolve_methods

@@ -74,6 +74,7 @@ __all__ = [
     "LevelAnchor",
     "LEVEL_GUESS_KEY",
     "check_methods",
+    "register_methods",
     "task_onehot",
     "MethodSpec",
     "METHODS",
@@ -720,6 +721,31 @@ _ALIASES: dict[str, str] = {}
 for _spec in _ALL:
     for _alias in (_spec.name, _spec.display, _spec.display.replace(" (Ours)", "")):
         _ALIASES[_normalise(_alias)] = _spec.name
+
+
+def register_methods(*specs: MethodSpec) -> None:
+    """Adds ``specs`` to :data:`METHODS`, so that configs and :func:`resolve_methods` name them.
+
+    For methods that need a layer the registry cannot import (a benchmark's own inputs, defined
+    in ``envs/``). Registering the same spec again is a no-op; another spec under a taken name
+    is refused.
+
+    Raises:
+        ValueError: a spec that is not a :class:`MethodSpec`, or a name or alias already taken.
+    """
+    for spec in specs:
+        if not isinstance(spec, MethodSpec):
+            raise ValueError(f"register_methods: {spec!r} is a {type(spec).__name__}, not a MethodSpec")
+        if METHODS.get(spec.name) == spec:
+            continue
+        aliases = {_normalise(a) for a in (spec.name, spec.display, spec.display.replace(" (Ours)", ""))}
+        taken = sorted(a for a in aliases if a in _ALIASES)
+        if spec.name in METHODS or taken:
+            raise ValueError(f"register_methods: {spec.name!r} (or its display name) is already a method "
+                             f"({[_ALIASES.get(a, spec.name) for a in taken] or [spec.name]})")
+        METHODS[spec.name] = spec
+        for alias in aliases:
+            _ALIASES[alias] = spec.name
 
 
 def resolve_methods(names: Iterable[str]) -> list[MethodSpec]:

@@ -1,0 +1,110 @@
+"""Learned monitors on MetaWorld's task progress: RNN-TDQC and RNN-BCE reading distances, not the raw state.
+
+The transfer study found that a GRU on the raw 39-dim observation (``RNN-TDQC-state``) ranks a
+seen task's episodes well but not a new task's: the raw numbers carry each task's geometry (where
+its object and goal lie). These methods read what the state says the same way on every task
+(:func:`task_progress`): the object's distance to the goal, the hand's to the object and to the
+goal, how much closer the object came since the episode began and how far it moved, all computed
+causally (step ``t`` reads steps ``0..t``). Importing this module registers them
+(:func:`torchrl_tdqc.methods.register_methods`): ``methods=[RNN-TDQC-progress, RNN-BCE-progress]``.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from tensordict import TensorDictBase
+
+from envs.signals import _GOAL, _HAND, _OBJECT
+from torchrl_tdqc.methods import LEVEL_GUESS_KEY, FitContext, MethodSpec, Scorer, Scores, register_methods
+
+__all__ = ["PROGRESS_KEY", "PROGRESS_FEATURES", "task_progress", "with_task_progress", "TaskProgressSpec",
+           "PROGRESS_METHODS"]
+
+#: The derived per-step key the progress methods' networks read.
+PROGRESS_KEY = "task_progress"
+#: Its features, in order (each in decimetres).
+PROGRESS_FEATURES = ("object_goal_distance", "hand_object_distance", "hand_goal_distance",
+                     "object_progress", "object_travel")
+# MetaWorld's distances are a few centimetres to half a metre: in decimetres the GRU's inputs are
+# O(1), as the token probabilities the black-box predictors read are
+_SCALE = 10.0
+
+
+def task_progress(observation: torch.Tensor) -> torch.Tensor:
+    """``[..., T, 39]`` MetaWorld observations (step 0 first) to ``[..., T, 5]`` progress features.
+
+    Step ``t``'s features read steps ``0`` and ``t`` only (:data:`PROGRESS_FEATURES`, in decimetres).
+
+    Examples:
+        >>> obs = torch.zeros(1, 2, 39)
+        >>> obs[0, :, 36:39] = torch.tensor([0.3, 0.0, 0.0])   # the goal
+        >>> obs[0, 1, 4:7] = torch.tensor([0.1, 0.0, 0.0])     # the object moves 10 cm towards it
+        >>> [round(v, 4) for v in task_progress(obs)[0, 1].tolist()]
+        [2.0, 1.0, 3.0, 1.0, 1.0]
+    """
+    if observation.shape[-1] != 39 or observation.dim() < 2:
+        raise ValueError(f"task_progress: expected [..., T, 39] MetaWorld observations, got {tuple(observation.shape)}")
+    obs = observation.float()
+    hand, obj, goal = obs[..., _HAND], obs[..., _OBJECT], obs[..., _GOAL]
+    object_goal = torch.linalg.vector_norm(obj - goal, dim=-1)
+    features = (
+        object_goal,
+        torch.linalg.vector_norm(hand - obj, dim=-1),
+        torch.linalg.vector_norm(hand - goal, dim=-1),
+        object_goal[..., :1] - object_goal,
+        torch.linalg.vector_norm(obj - obj[..., :1, :], dim=-1),
+    )
+    return torch.stack(features, dim=-1) * _SCALE
+
+
+def with_task_progress(padded: TensorDictBase) -> TensorDictBase:
+    """A shallow copy of ``[B, T]`` episodes with :data:`PROGRESS_KEY` added from ``"observation"``."""
+    if "observation" not in padded.keys():
+        raise ValueError("the task-progress methods read 'observation' (MetaWorld's 39-dim state); the episodes "
+                         f"have {sorted(map(str, padded.keys()))}")
+    out = padded.copy()
+    out.set(PROGRESS_KEY, task_progress(padded.get("observation")))
+    return out
+
+
+class _ProgressScorer:
+    """The inner scorer on episodes given the progress features first."""
+
+    def __init__(self, inner: Scorer) -> None:
+        self.inner = inner
+        self.summary = getattr(inner, "summary", {})
+
+    def __call__(self, padded: TensorDictBase, *, other_suite: bool = False) -> Scores:
+        return self.inner(with_task_progress(padded), other_suite=other_suite)
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskProgressSpec(MethodSpec):
+    """A learned method whose network reads :data:`PROGRESS_KEY`, derived from the loaded ``"observation"``."""
+
+    @property
+    def signal_keys(self) -> tuple[str, ...]:
+        return ("observation",) + ((LEVEL_GUESS_KEY,) if self.level_anchor else ())
+
+    def fit(self, train: TensorDictBase, context: FitContext) -> Scorer:
+        context = dataclasses.replace(context, val=with_task_progress(context.val))
+        return _ProgressScorer(super().fit(with_task_progress(train), context))
+
+
+_GROUP = "Learned predictors (task progress in the state)"
+
+
+def _progress(name: str, display: str, **kwargs) -> TaskProgressSpec:
+    return TaskProgressSpec(name=name, display=display, family="learned", group=_GROUP, in_key=PROGRESS_KEY,
+                            predictor="gru", loss="tdqc", **kwargs)
+
+
+#: RNN-BCE and RNN-TDQC on the progress features (opt-in by name, as the raw-state pair).
+PROGRESS_METHODS: tuple[TaskProgressSpec, ...] = (
+    _progress("RNN-BCE-progress", "RNN-BCE on task progress", estimator="td1", loss_function="bce"),
+    _progress("RNN-TDQC-progress", "RNN-TDQC on task progress (Ours)", estimator="td0", loss_function="l2",
+              twin="RNN-BCE-progress"),
+)
+
+register_methods(*PROGRESS_METHODS)
