@@ -1,0 +1,111 @@
+"""The task-progress methods (envs/progress.py): their features on hand-built MetaWorld observations,
+computed causally, derived when loaded so that the protocol gives what a dataset that stored them
+gives, and the registry hook that names them in configs."""
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from envs.progress import PROGRESS_KEY, PROGRESS_METHODS, TaskProgressSpec, task_progress, with_task_progress
+from torchrl_tdqc.data import save_dataset
+from torchrl_tdqc.data.synthetic import HiddenProgressTask
+from torchrl_tdqc.methods import METHODS, MethodSpec, register_methods, resolve_methods
+from torchrl_tdqc.protocol import run_protocol
+
+SPLIT = {"unseen_fraction": 0.25, "train_fraction": 0.6}
+TRAIN = {"epochs": 2, "patience": 2, "batch_episodes": 16, "lr": 3e-3, "weight_decay": 0.0,
+         "target_update_interval": 2, "model": {"rnn_hidden": 8, "head_hidden": 8}}
+EVALUATION = {"quantiles": [0.0, 0.5, 1.0], "ece_bins": 5, "alphas": [0.3], "fit_fraction": 0.5, "example_alpha": 0.3}
+
+
+def _observation(hand, obj, goal) -> torch.Tensor:
+    """One MetaWorld observation: hand 0:3, object 4:7, goal 36:39 (everything else a distractor)."""
+    obs = torch.full((39,), 7.0)
+    obs[0:3], obs[4:7], obs[36:39] = torch.tensor(hand), torch.tensor(obj), torch.tensor(goal)
+    return obs
+
+
+def test_features_on_a_hand_built_episode_in_decimetres():
+    goal = [0.0, 0.5, 0.0]
+    episode = torch.stack([
+        _observation([0.0, 0.0, 0.3], [0.0, 0.0, 0.0], goal),
+        _observation([0.0, 0.1, 0.0], [0.0, 0.1, 0.0], goal),
+        _observation([0.0, 0.4, 0.0], [0.0, 0.4, 0.0], goal),
+    ])
+    got = task_progress(episode)
+    # object-goal 0.5, 0.4, 0.1; hand-object 0.3, 0, 0; hand-goal sqrt(0.34), 0.4, 0.1;
+    # progress 0, 0.1, 0.4; object travel 0, 0.1, 0.4 (metres; the features are in decimetres)
+    expected = torch.tensor([[0.5, 0.3, 0.34 ** 0.5, 0.0, 0.0],
+                             [0.4, 0.0, 0.4, 0.1, 0.1],
+                             [0.1, 0.0, 0.1, 0.4, 0.4]]) * 10
+    torch.testing.assert_close(got, expected, atol=1e-5, rtol=0)
+    # batched episodes read each episode's own first step
+    batch = torch.stack([episode, episode.flip(0)])
+    torch.testing.assert_close(task_progress(batch)[0], got)
+    torch.testing.assert_close(task_progress(batch)[1, 0, 3:], torch.zeros(2))
+
+
+def test_step_t_reads_steps_0_to_t_only():
+    gen = torch.Generator().manual_seed(0)
+    episode = torch.rand(1, 12, 39, generator=gen)
+    changed = episode.clone()
+    changed[0, 6:] = torch.rand(6, 39, generator=gen)
+    assert torch.equal(task_progress(episode)[0, :6], task_progress(changed)[0, :6])
+    assert not torch.equal(task_progress(episode)[0, 6:], task_progress(changed)[0, 6:])
+
+
+def test_bad_observations_are_named():
+    with pytest.raises(ValueError, match=r"\[\.\.\., T, 39\].*\(2, 5, 12\)"):
+        task_progress(torch.zeros(2, 5, 12))
+    from tensordict import TensorDict
+
+    with pytest.raises(ValueError, match="read 'observation'.*token_probs"):
+        with_task_progress(TensorDict({"token_probs": torch.zeros(2, 3, 4)}, [2, 3]))
+
+
+def test_the_methods_are_registered_and_named_in_configs_after_one_import():
+    assert [s.name for s in resolve_methods(["RNN-TDQC-progress", "rnn-bce on task progress"])] == [
+        "RNN-TDQC-progress", "RNN-BCE-progress"]
+    tdqc = METHODS["RNN-TDQC-progress"]
+    assert isinstance(tdqc, TaskProgressSpec) and tdqc.signal_keys == ("observation",) and tdqc.in_key == PROGRESS_KEY
+    assert (tdqc.twin, tdqc.estimator, tdqc.loss_function) == ("RNN-BCE-progress", "td0", "l2")
+    register_methods(*PROGRESS_METHODS)  # again: a no-op
+    with pytest.raises(ValueError, match="'RNN-TDQC' .*already a method"):
+        register_methods(dataclasses.replace(METHODS["RNN-TDQC"], predictor="mlp"))
+    with pytest.raises(ValueError, match="already a method.*'RNN-TDQC'"):
+        register_methods(dataclasses.replace(METHODS["RNN-TDQC"], name="mine", display="RNN-TDQC (Ours)"))
+    with pytest.raises(ValueError, match="not a MethodSpec"):
+        register_methods("RNN-TDQC")
+    assert "mine" not in METHODS
+
+
+def _with_observations(td, *, store_progress: bool):
+    """Random MetaWorld-shaped observations; with ``store_progress`` the features too, computed
+    episode by episode from the flat steps (an independent path from the padded one)."""
+    gen = torch.Generator().manual_seed(3)
+    obs = torch.rand(td.shape[0], 39, generator=gen) * 0.5
+    td = td.clone()
+    td.set("observation", obs)
+    if store_progress:
+        starts = torch.nonzero(td.get("is_init").reshape(-1)).reshape(-1).tolist() + [td.shape[0]]
+        progress = torch.cat([task_progress(obs[a:b].unsqueeze(0))[0] for a, b in zip(starts[:-1], starts[1:])])
+        td.set(PROGRESS_KEY, progress)
+    return td
+
+
+def test_the_protocol_on_derived_features_equals_it_on_stored_ones(tmp_path):
+    """Derived when loaded (train, val-seen and every scored split) or stored in the dataset: the
+    same network and the same numbers to the last bit."""
+    td = HiddenProgressTask(num_tasks=4).sample(120, seed=0)
+    meta = {"tasks": ["a", "b", "c", "d"]}
+    derived = save_dataset(_with_observations(td, store_progress=False), tmp_path / "derived", meta)
+    stored = save_dataset(_with_observations(td, store_progress=True), tmp_path / "stored", meta)
+    spec = METHODS["RNN-TDQC-progress"]
+    plain = MethodSpec(**{f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)})
+    assert type(plain) is MethodSpec and plain.signal_keys == (PROGRESS_KEY,)
+    runs = [run_protocol([method], str(path), tuning_seeds=[], eval_seeds=[1], split=SPLIT, train=TRAIN,
+                         evaluation=EVALUATION).eval_results[0]
+            for method, path in ((spec, derived), (plain, stored))]
+    assert runs[0].splits == runs[1].splits and runs[0].training == runs[1].training
