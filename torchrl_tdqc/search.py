@@ -231,6 +231,19 @@ class _TokenVLA:
             self.vla.log_prob(td)
 
 
+def _require_inputs(td: TensorDictBase, keys: list, state_keys: list, name: str, owner: str) -> None:
+    """Refuses ``td`` without every one of ``keys``, naming the transform that provides a missing state."""
+    missing = [k for k in keys if k not in td.keys(True)]
+    if missing:
+        hint = (
+            f" Recurrent state keys come from the {owner}'s make_tensordict_primer() "
+            "and 'is_init' from an InitTracker on the env."
+            if any(k in state_keys or k == "is_init" for k in missing)
+            else ""
+        )
+        raise ValueError(f"{name} input keys {missing} missing from the tensordict.{hint}")
+
+
 class ValueGuidedPolicy(TensorDictModuleBase):
     """Value-guided test-time action search (Algorithm 3 of the TDQC paper).
 
@@ -620,15 +633,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
         One call on ``N`` copies of the step's history (inputs and recurrent state), each with
         its candidate at ``q_action_key``: no simulator step.
         """
-        missing = [k for k in self._q_in_keys if k not in td.keys(True)]
-        if missing:
-            hint = (
-                " Recurrent state keys come from the Q-guide's make_tensordict_primer() "
-                "and 'is_init' from an InitTracker on the env."
-                if any(k in self._q_state_keys or k == "is_init" for k in missing)
-                else ""
-            )
-            raise ValueError(f"q_guide input keys {missing} missing from the tensordict.{hint}")
+        _require_inputs(td, self._q_in_keys, self._q_state_keys, "q_guide", "Q-guide")
         num = tokens.shape[0]
         candidates = tokens if self.q_candidates == "tokens" else self._vla.decode(tokens)
         if self._q_action_shape is not None:
@@ -669,15 +674,7 @@ class ValueGuidedPolicy(TensorDictModuleBase):
 
     def _predict(self, td: TensorDictBase) -> TensorDictBase:
         """Run the predictor on a copy holding only its inputs (it writes intermediates)."""
-        missing = [k for k in self._predictor_in_keys if k not in td.keys(True)]
-        if missing:
-            hint = (
-                " Recurrent state keys come from the predictor's make_tensordict_primer() "
-                "and 'is_init' from an InitTracker on the env."
-                if any(k in self._state_keys or k == "is_init" for k in missing)
-                else ""
-            )
-            raise ValueError(f"predictor input keys {missing} missing from the tensordict.{hint}")
+        _require_inputs(td, self._predictor_in_keys, self._state_keys, "predictor", "predictor")
         return self.predictor(td.select(*self._predictor_in_keys))
 
     def _search_needed(self, td: TensorDictBase, value: torch.Tensor | None) -> bool:

@@ -14,8 +14,8 @@ from torch import nn
 from torchrl.modules import MLP, GRUModule, LSTMModule
 
 from torchrl_tdqc._keys import KeyedModuleMixin
-from torchrl_tdqc.modules.gru import BPTTGRU
-from torchrl_tdqc.modules.heads import FlattenLast, ValueHead, input_size, projection
+from torchrl_tdqc.modules.heads import ValueHead
+from torchrl_tdqc.modules.recurrent import recurrent_trunk
 
 __all__ = ["RecurrentQGuide"]
 
@@ -182,27 +182,12 @@ class RecurrentQGuide(KeyedModuleMixin, TensorDictSequential):
         action_shape = (int(action_shape),) if isinstance(action_shape, int) else tuple(int(d) for d in action_shape)
         if not action_shape or min(action_shape) < 1:
             raise ValueError(f"{name}: action_shape={action_shape}; expected positive dimensions")
-        flat, ndims = input_size(history_shape)
-        projection_size = hidden_size if projection_size is None else projection_size
+        flat, embed, rnn_module, state_keys = recurrent_trunk(
+            history_shape, hidden_size=hidden_size, projection_size=projection_size,
+            projection_layers=projection_layers, rnn=rnn, num_layers=num_layers,
+            recurrent_state_key=recurrent_state_key, prefix="tdqc_q",
+        )
         head_hidden = hidden_size if head_hidden is None else head_hidden
-        embed = nn.Sequential(FlattenLast(ndims), *projection(flat, projection_size, projection_layers))
-        rnn_input = projection_size if projection_layers > 0 else flat
-        if rnn == "gru":
-            state_keys = [recurrent_state_key]
-            rnn_module = GRUModule(
-                gru=BPTTGRU(input_size=rnn_input, hidden_size=hidden_size, num_layers=num_layers, batch_first=True),
-                in_keys=["tdqc_q_embedding", *state_keys],
-                out_keys=["tdqc_q_rnn_output", *[("next", k) for k in state_keys]],
-            )
-        else:
-            state_keys = [f"{recurrent_state_key}_h", f"{recurrent_state_key}_c"]
-            rnn_module = LSTMModule(
-                input_size=rnn_input,
-                hidden_size=hidden_size,
-                num_layers=num_layers,
-                in_keys=["tdqc_q_embedding", *state_keys],
-                out_keys=["tdqc_q_rnn_output", *[("next", k) for k in state_keys]],
-            )
         encoder = _ActionEncoder(action_shape, num_tokens, action_embed_size)
         out_dim = 1 if num_bins is None else num_bins
         joint = hidden_size + encoder.out_features

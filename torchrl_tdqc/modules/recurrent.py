@@ -6,7 +6,7 @@ from typing import Any, Literal, Sequence
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential, dispatch
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential, dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP, GRUModule, LSTMModule
@@ -102,28 +102,12 @@ class RecurrentSuccessPredictor(TensorDictSequential):
             raise ValueError(f"RecurrentSuccessPredictor: hidden_size={hidden_size!r}; expected a positive int")
         if num_bins is not None and (not isinstance(num_bins, int) or num_bins < 2):
             raise ValueError(f"RecurrentSuccessPredictor: num_bins={num_bins!r}; expected None or an int >= 2")
-        flat, ndims = input_size(input_shape)
-        projection_size = hidden_size if projection_size is None else projection_size
+        flat, embed, rnn_module, state_keys = recurrent_trunk(
+            input_shape, hidden_size=hidden_size, projection_size=projection_size,
+            projection_layers=projection_layers, rnn=rnn, num_layers=num_layers,
+            recurrent_state_key=recurrent_state_key, prefix="tdqc",
+        )
         head_hidden = hidden_size if head_hidden is None else head_hidden
-        embed = nn.Sequential(FlattenLast(ndims), *projection(flat, projection_size, projection_layers))
-        rnn_input = projection_size if projection_layers > 0 else flat
-        if rnn == "gru":
-            state_keys = [recurrent_state_key]
-            rnn_module = GRUModule(
-                # torch.nn.GRU's numbers, its training pass without autograd's per-step graph
-                gru=BPTTGRU(input_size=rnn_input, hidden_size=hidden_size, num_layers=num_layers, batch_first=True),
-                in_keys=["tdqc_embedding", *state_keys],
-                out_keys=["tdqc_rnn_output", *[("next", k) for k in state_keys]],
-            )
-        else:
-            state_keys = [f"{recurrent_state_key}_h", f"{recurrent_state_key}_c"]
-            rnn_module = LSTMModule(
-                input_size=rnn_input,
-                hidden_size=hidden_size,
-                num_layers=num_layers,
-                in_keys=["tdqc_embedding", *state_keys],
-                out_keys=["tdqc_rnn_output", *[("next", k) for k in state_keys]],
-            )
         out_dim = 1 if num_bins is None else num_bins
         if head_hidden:
             head = MLP(in_features=hidden_size, out_features=out_dim, num_cells=[head_hidden], activation_class=nn.ReLU)
@@ -253,6 +237,53 @@ class RecurrentSuccessPredictor(TensorDictSequential):
     def make_tensordict_primer(self):
         """The environment transform that creates the recurrent-state entries at reset."""
         return self.rnn_module.make_tensordict_primer()
+
+
+def recurrent_trunk(
+    input_shape: int | Sequence[int],
+    *,
+    hidden_size: int,
+    projection_size: int | None,
+    projection_layers: int,
+    rnn: Literal["gru", "lstm"],
+    num_layers: int,
+    recurrent_state_key: str,
+    prefix: str,
+) -> tuple[int, nn.Module, TensorDictModuleBase, list[str]]:
+    """The input embedding and the recurrent module a recurrent predictor runs first.
+
+    Shared by :class:`RecurrentSuccessPredictor` and the Q-guide
+    (:class:`~torchrl_tdqc.modules.q_guide.RecurrentQGuide`), built in this order (so a seed
+    gives the same initial weights). The embedding reads ``[..., *input_shape]`` and its
+    ``[..., projection_size]`` output goes to ``f"{prefix}_embedding"``; the recurrent module
+    writes ``f"{prefix}_rnn_output"`` ``[..., hidden_size]`` and its next state.
+
+    Returns:
+        ``(flat input size, embedding, recurrent TensorDict module, recurrent state keys)``.
+    """
+    flat, ndims = input_size(input_shape)
+    projection_size = hidden_size if projection_size is None else projection_size
+    embed = nn.Sequential(FlattenLast(ndims), *projection(flat, projection_size, projection_layers))
+    rnn_input = projection_size if projection_layers > 0 else flat
+    in_keys, out_key = [f"{prefix}_embedding"], f"{prefix}_rnn_output"
+    if rnn == "gru":
+        state_keys = [recurrent_state_key]
+        rnn_module = GRUModule(
+            # torch.nn.GRU's numbers, its training pass without autograd's per-step graph
+            gru=BPTTGRU(input_size=rnn_input, hidden_size=hidden_size, num_layers=num_layers, batch_first=True),
+            in_keys=[*in_keys, *state_keys],
+            out_keys=[out_key, *[("next", k) for k in state_keys]],
+        )
+    else:
+        state_keys = [f"{recurrent_state_key}_h", f"{recurrent_state_key}_c"]
+        rnn_module = LSTMModule(
+            input_size=rnn_input,
+            hidden_size=hidden_size,
+            num_layers=num_layers,
+            in_keys=[*in_keys, *state_keys],
+            out_keys=[out_key, *[("next", k) for k in state_keys]],
+        )
+    return flat, embed, rnn_module, state_keys
 
 
 def _leaves(module: nn.Module) -> tuple[nn.Module, ...]:
