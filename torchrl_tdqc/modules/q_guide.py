@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 from typing import Any, Literal, Sequence
 
@@ -15,7 +14,7 @@ from torchrl.modules import MLP, GRUModule, LSTMModule
 
 from torchrl_tdqc._keys import KeyedModuleMixin
 from torchrl_tdqc.modules.heads import ValueHead
-from torchrl_tdqc.modules.recurrent import recurrent_trunk
+from torchrl_tdqc.modules.recurrent import recurrent_trunk, warn_outside_recurrent_mode
 
 __all__ = ["RecurrentQGuide"]
 
@@ -243,15 +242,7 @@ class RecurrentQGuide(KeyedModuleMixin, TensorDictSequential):
         self, tensordict: TensorDictBase, tensordict_out: TensorDictBase | None = None, **kwargs: Any
     ) -> TensorDictBase:
         self.check_inputs(tensordict)
-        if tensordict.batch_dims >= 2 and not self.rnn_module.recurrent_mode:
-            if tensordict.names[-1] == "time" or any(tensordict.get(k, None) is None for k in self.recurrent_state_keys):
-                warnings.warn(
-                    f"{type(self).__name__}: a {list(tensordict.batch_size)} call outside recurrent mode runs "
-                    "every entry as a single step, not whole episodes; wrap it in "
-                    "torchrl.modules.set_recurrent_mode(True) for the episode pass",
-                    UserWarning,
-                    stacklevel=2,
-                )
+        warn_outside_recurrent_mode(self, tensordict)
         return super().forward(tensordict, tensordict_out, **kwargs)
 
     def check_inputs(self, tensordict: TensorDictBase) -> None:

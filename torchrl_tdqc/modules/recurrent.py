@@ -132,15 +132,7 @@ class RecurrentSuccessPredictor(TensorDictSequential):
         inputs = tensordict.get(self.in_key, None)
         if inputs is not None:
             self._check_input_shape(inputs.shape)
-        if tensordict.batch_dims >= 2 and not self.rnn_module.recurrent_mode:
-            if tensordict.names[-1] == "time" or any(tensordict.get(k, None) is None for k in self.recurrent_state_keys):
-                warnings.warn(
-                    f"RecurrentSuccessPredictor: a {list(tensordict.batch_size)} call outside recurrent mode runs "
-                    "every entry as a single step, not whole episodes; wrap it in "
-                    "torchrl.modules.set_recurrent_mode(True) for the episode pass (what predict_padded does)",
-                    UserWarning,
-                    stacklevel=2,
-                )
+        warn_outside_recurrent_mode(self, tensordict, hint=" (what predict_padded does)")
         return super().forward(tensordict, tensordict_out, **kwargs)
 
     def _check_input_shape(self, shape: torch.Size) -> None:
@@ -237,6 +229,25 @@ class RecurrentSuccessPredictor(TensorDictSequential):
     def make_tensordict_primer(self):
         """The environment transform that creates the recurrent-state entries at reset."""
         return self.rnn_module.make_tensordict_primer()
+
+
+def warn_outside_recurrent_mode(module: nn.Module, tensordict: TensorDictBase, *, hint: str = "") -> None:
+    """Warns when ``[B, T]`` episodes reach a recurrent ``module`` outside recurrent mode.
+
+    There the recurrent module runs every entry as a single step from the state it is given
+    (or from zeros): numbers, but not the episode pass. ``module`` has ``rnn_module`` and
+    ``recurrent_state_keys``; ``hint`` ends the message.
+    """
+    if tensordict.batch_dims < 2 or module.rnn_module.recurrent_mode:
+        return
+    if tensordict.names[-1] == "time" or any(tensordict.get(k, None) is None for k in module.recurrent_state_keys):
+        warnings.warn(
+            f"{type(module).__name__}: a {list(tensordict.batch_size)} call outside recurrent mode runs "
+            "every entry as a single step, not whole episodes; wrap it in "
+            f"torchrl.modules.set_recurrent_mode(True) for the episode pass{hint}",
+            UserWarning,
+            stacklevel=3,
+        )
 
 
 def recurrent_trunk(
