@@ -670,7 +670,8 @@ _ALL: tuple[MethodSpec, ...] = (
          estimator="td0", loss_function="l2", twin="SAFE-MLP-BCE", hparams_from="SAFE-MLP-TDQC",
          network_from="SAFE-MLP-TDQC", level_anchor=True, online_level_std=1.0),
     _black("RNN-BCE", "RNN-BCE", estimator="td1", loss_function="bce"),
-    # opt-in by name: the same pair on the observed state (the transfer study, experiment=state_inputs)
+    # opt-in by name: the same pair on the observed state (the transfer study, experiment=state_inputs;
+    # the pair on task progress derived from it lives in envs/progress.py)
     _state("RNN-BCE-state", "RNN-BCE on the robot state", estimator="td1", loss_function="bce"),
     _state("RNN-TDQC-state", "RNN-TDQC on the robot state (Ours)", estimator="td0", loss_function="l2",
            twin="RNN-BCE-state"),
