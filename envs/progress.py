@@ -5,7 +5,8 @@ seen task's episodes well but not a new task's: the raw numbers carry each task'
 its object and goal lie). These methods read what the state says the same way on every task
 (:func:`task_progress`): the object's distance to the goal, the hand's to the object and to the
 goal, how much closer the object came since the episode began and how far it moved, all computed
-causally (step ``t`` reads steps ``0..t``). Importing this module registers them
+causally (step ``t`` reads steps ``0`` and ``t``), offline from a dataset's observations and online
+by the :class:`TaskProgress` transform. Importing this module registers them
 (:func:`torchrl_tdqc.methods.register_methods`): ``methods=[RNN-TDQC-progress, RNN-BCE-progress]``.
 """
 from __future__ import annotations
@@ -14,12 +15,15 @@ import dataclasses
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform
 
 from envs.signals import _GOAL, _HAND, _OBJECT
 from torchrl_tdqc.methods import LEVEL_GUESS_KEY, FitContext, MethodSpec, Scorer, Scores, register_methods
 
-__all__ = ["PROGRESS_KEY", "PROGRESS_FEATURES", "task_progress", "with_task_progress", "TaskProgressSpec",
-           "PROGRESS_METHODS"]
+__all__ = ["PROGRESS_KEY", "PROGRESS_FEATURES", "task_progress", "progress_from_start", "TaskProgress",
+           "with_task_progress", "TaskProgressSpec", "PROGRESS_METHODS"]
 
 #: The derived per-step key the progress methods' networks read.
 PROGRESS_KEY = "task_progress"
@@ -45,17 +49,75 @@ def task_progress(observation: torch.Tensor) -> torch.Tensor:
     """
     if observation.shape[-1] != 39 or observation.dim() < 2:
         raise ValueError(f"task_progress: expected [..., T, 39] MetaWorld observations, got {tuple(observation.shape)}")
-    obs = observation.float()
+    return progress_from_start(observation, observation[..., :1, :])
+
+
+def progress_from_start(observation: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+    """:data:`PROGRESS_FEATURES` of ``observation`` ``[..., 39]`` given its episode's first observation
+    ``start`` (broadcast against it): what :class:`TaskProgress` computes at each step."""
+    obs, start = observation.float(), start.float()
     hand, obj, goal = obs[..., _HAND], obs[..., _OBJECT], obs[..., _GOAL]
     object_goal = torch.linalg.vector_norm(obj - goal, dim=-1)
+    start_object_goal = torch.linalg.vector_norm(start[..., _OBJECT] - start[..., _GOAL], dim=-1)
     features = (
         object_goal,
         torch.linalg.vector_norm(hand - obj, dim=-1),
         torch.linalg.vector_norm(hand - goal, dim=-1),
-        object_goal[..., :1] - object_goal,
-        torch.linalg.vector_norm(obj - obj[..., :1, :], dim=-1),
+        start_object_goal - object_goal,
+        torch.linalg.vector_norm(obj - start[..., _OBJECT], dim=-1),
     )
     return torch.stack(features, dim=-1) * _SCALE
+
+
+class TaskProgress(Transform):
+    """A TorchRL transform that writes :data:`PROGRESS_KEY` ``[..., 5]`` at every reset and step.
+
+    What the progress monitors read online: the features of :func:`task_progress`, from the
+    current observation and the episode's first one, which it keeps at ``start_key`` (set at
+    reset, carried through the steps; a partial reset of a batched env renews only the envs it
+    resets).
+
+    Examples:
+        >>> from envs.factory import make_env
+        >>> env = make_env("reach-v3", 3, max_steps=20).append_transform(TaskProgress())
+        >>> td = env.rollout(4)
+        >>> td[PROGRESS_KEY].shape, bool((td[PROGRESS_KEY][0, 3:] == 0).all())
+        (torch.Size([4, 5]), True)
+    """
+
+    def __init__(self, *, in_key: NestedKey = "observation", out_key: NestedKey = PROGRESS_KEY,
+                 start_key: NestedKey = "observation_start") -> None:
+        super().__init__(in_keys=[in_key], out_keys=[out_key, start_key])
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        in_key, (out_key, start_key) = self.in_keys[0], self.out_keys
+        # every env in tensordict_reset starts here; on a partial reset TorchRL's reset then keeps
+        # the other envs' entries (their start included) from the tensordict it was given
+        obs = tensordict_reset.get(in_key)
+        tensordict_reset.set(start_key, obs.clone())
+        tensordict_reset.set(out_key, progress_from_start(obs, obs))
+        return tensordict_reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        in_key, (out_key, start_key) = self.in_keys[0], self.out_keys
+        start = tensordict.get(start_key, None)
+        if start is None:
+            raise ValueError(f"TaskProgress: {start_key!r} missing from the step's input; it is written at "
+                             "reset: reset the env through the transform first")
+        next_tensordict.set(start_key, start)
+        next_tensordict.set(out_key, progress_from_start(next_tensordict.get(in_key), start))
+        return next_tensordict
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        in_spec = observation_spec[self.in_keys[0]]
+        if in_spec.shape[-1:] != torch.Size([39]):
+            raise ValueError(f"TaskProgress: {self.in_keys[0]!r} has shape {tuple(in_spec.shape)}; expected "
+                             "MetaWorld's [..., 39] observation")
+        out_key, start_key = self.out_keys
+        observation_spec[start_key] = in_spec.clone()
+        observation_spec[out_key] = Unbounded(shape=(*in_spec.shape[:-1], len(PROGRESS_FEATURES)),
+                                              dtype=torch.float32, device=in_spec.device)
+        return observation_spec
 
 
 def with_task_progress(padded: TensorDictBase) -> TensorDictBase:

@@ -8,7 +8,15 @@ import dataclasses
 import pytest
 import torch
 
-from envs.progress import PROGRESS_KEY, PROGRESS_METHODS, TaskProgressSpec, task_progress, with_task_progress
+from envs.progress import (
+    PROGRESS_KEY,
+    PROGRESS_METHODS,
+    TaskProgress,
+    TaskProgressSpec,
+    progress_from_start,
+    task_progress,
+    with_task_progress,
+)
 from torchrl_tdqc.data import save_dataset
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
 from torchrl_tdqc.methods import METHODS, MethodSpec, register_methods, resolve_methods
@@ -109,3 +117,74 @@ def test_the_protocol_on_derived_features_equals_it_on_stored_ones(tmp_path):
                          evaluation=EVALUATION).eval_results[0]
             for method, path in ((spec, derived), (plain, stored))]
     assert runs[0].splits == runs[1].splits and runs[0].training == runs[1].training
+
+
+def _reference(obs: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+    """Step t's features from the observation at the start of its episode (a step after a done)."""
+    out, start = [], obs[0]
+    for t in range(len(obs)):
+        if t > 0 and bool(done[t - 1]):
+            start = obs[t]
+        out.append(progress_from_start(obs[t], start))
+    return torch.stack(out)
+
+
+def test_the_transform_writes_the_features_of_the_episode_so_far_on_metaworld():
+    from torchrl.envs.utils import check_env_specs
+
+    from envs.factory import make_env
+
+    env = make_env("push-v3", 3, max_steps=30).append_transform(TaskProgress())
+    check_env_specs(env)
+    torch.manual_seed(0)
+    td = env.rollout(30)
+    obs = torch.cat([td["observation"][:1], td["next", "observation"]])
+    torch.testing.assert_close(td[PROGRESS_KEY], task_progress(td["observation"].unsqueeze(0))[0], atol=1e-6, rtol=0)
+    torch.testing.assert_close(td["next", PROGRESS_KEY], task_progress(obs.unsqueeze(0))[0, 1:], atol=1e-6, rtol=0)
+    assert float(td["next", PROGRESS_KEY][..., 4].max()) > 0  # the features move with the episode
+
+
+def test_a_partial_reset_renews_only_the_reset_env_start():
+    from torchrl.envs import SerialEnv
+
+    from envs.factory import make_env
+
+    env = SerialEnv(2, [lambda: make_env("reach-v3", 1, max_steps=7),
+                        lambda: make_env("push-v3", 2, max_steps=11)]).append_transform(TaskProgress())
+    torch.manual_seed(0)
+    td = env.rollout(25, break_when_any_done=False)
+    for b in range(2):
+        done = td["next", "done"][b].reshape(-1)
+        assert int(done.sum()) >= 2  # each env reset at least twice, at different steps
+        torch.testing.assert_close(td[PROGRESS_KEY][b], _reference(td["observation"][b], done), atol=1e-6, rtol=0)
+
+
+def test_a_partial_reset_call_keeps_the_other_envs_start():
+    from torchrl.envs import SerialEnv
+    from torchrl.envs.utils import step_mdp
+
+    from envs.factory import make_env
+
+    env = SerialEnv(2, [lambda: make_env("reach-v3", 1, max_steps=20),
+                        lambda: make_env("push-v3", 2, max_steps=20)]).append_transform(TaskProgress())
+    torch.manual_seed(0)
+    td = env.reset()
+    start = td["observation_start"].clone()
+    for _ in range(3):
+        td = step_mdp(env.step(td.set("action", env.action_spec.rand())))
+    assert not torch.equal(td["observation"][1], start[1])  # the second env moved
+    td.set("_reset", torch.tensor([[True], [False]]))
+    out = env.reset(td)
+    assert torch.equal(out["observation_start"][0], out["observation"][0])
+    assert torch.equal(out["observation_start"][1], start[1])
+    torch.testing.assert_close(out[PROGRESS_KEY][1], progress_from_start(out["observation"][1], start[1]))
+
+
+def test_a_step_without_the_reset_start_is_refused():
+    from envs.factory import make_env
+
+    env = make_env("reach-v3", 1, max_steps=5).append_transform(TaskProgress())
+    td = env.reset().exclude("observation_start")
+    td.set("action", env.action_spec.rand())
+    with pytest.raises(ValueError, match="'observation_start' missing.*reset the env through the transform"):
+        env.step(td)
