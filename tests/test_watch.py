@@ -153,6 +153,7 @@ def test_bad_settings_are_refused_before_any_work():
     (["render.frame_every=0"], r"render.frame_every"),
     (["alpha=1.5"], r"alpha"),
     (["method=max_prob"], r"method='max_prob'"),
+    (["method=RNN-TDQC-progress"], r"method='RNN-TDQC-progress' reads 'task_progress', derived when a dataset"),
     (["task=no-such-task"], r"no-such-task"),
     (["mp4=false", "gif=false"], r"nothing to write"),
     (["train.epochs=0"], r"train.epochs"),
