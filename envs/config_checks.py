@@ -462,7 +462,7 @@ def check_watch_config(cfg: Mapping[str, Any]) -> None:
     method = cfg["method"]
     if method not in METHODS or not METHODS[method].trained or not METHODS[method].has_brier:
         raise ValueError(f"method={method!r}: expected a learned P(success) method such as RNN-TDQC or RNN-BCE")
-    if METHODS[method].in_key not in METHODS[method].signal_keys:
+    if not METHODS[method].input_recorded:
         raise ValueError(f"method={method!r} reads {METHODS[method].in_key!r}, derived when a dataset is loaded; the "
                          "watched monitor reads what the env writes: choose a method that reads a recorded signal "
                          "(RNN-TDQC, RNN-BCE, RNN-TDQC-state, ...)")

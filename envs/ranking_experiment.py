@@ -54,6 +54,9 @@ def parse_guides(names: Sequence[str]) -> tuple[list[str], list[str]]:
                 raise ValueError(f"guides: {name!r} is neither {UNTRAINED_GUIDES} nor a predictor method: {error}") from None
             if not spec.trained or not spec.has_brier:
                 raise ValueError(f"guides: {name!r}: a guide must be a learned predictor of P(success); {spec.name} is not")
+            if not spec.input_recorded:
+                raise ValueError(f"guides: {name!r} reads {spec.in_key!r}, derived when a dataset is loaded; a guide "
+                                 "reads what the env writes (e.g. RNN-TDQC, SAFE-MLP-TDQC)")
             name = spec.name
             learned.append(name)
         guides.append(name)

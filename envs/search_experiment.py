@@ -106,6 +106,9 @@ def parse_methods(names: Sequence[str]) -> list[SearchMethod]:
                     f"(e.g. RNN-TDQC, RNN-BCE, SAFE-RNN-TDQC, SAFE-MLP-TDQC); {spec.name} is a {spec.family} "
                     f"{spec.predictor} method"
                 )
+            if not spec.input_recorded:
+                raise ValueError(f"methods: {name!r} reads {spec.in_key!r}, derived when a dataset is loaded; a "
+                                 "search guide reads what the env writes (e.g. RNN-TDQC, SAFE-MLP-TDQC)")
             value = None
             if threshold:
                 try:

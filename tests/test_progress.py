@@ -188,3 +188,16 @@ def test_a_step_without_the_reset_start_is_refused():
     td.set("action", env.action_spec.rand())
     with pytest.raises(ValueError, match="'observation_start' missing.*reset the env through the transform"):
         env.step(td)
+
+
+def test_a_derived_input_method_cannot_guide_a_search_or_a_ranking():
+    from envs.ranking_experiment import parse_guides
+    from envs.search_experiment import parse_methods
+
+    assert not METHODS["RNN-TDQC-progress"].input_recorded
+    assert METHODS["RNN-TDQC"].input_recorded and METHODS["RNN-TDQC-state"].input_recorded
+    assert [m.name for m in parse_methods(["greedy", "RNN-TDQC"])] == ["greedy", "RNN-TDQC"]
+    with pytest.raises(ValueError, match="'RNN-TDQC-progress@0.4' reads 'task_progress', derived when a dataset"):
+        parse_methods(["greedy", "RNN-TDQC-progress@0.4"])
+    with pytest.raises(ValueError, match="guides: 'RNN-BCE-progress' reads 'task_progress'"):
+        parse_guides(["RNN-TDQC", "RNN-BCE-progress"])

@@ -464,6 +464,13 @@ class MethodSpec(Method):
         return keys + ((LEVEL_GUESS_KEY,) if self.level_anchor and LEVEL_GUESS_KEY not in keys else ())
 
     @property
+    def input_recorded(self) -> bool:
+        """Whether the network reads a recorded key (one an env or a dataset holds), not one derived
+        from the recorded keys when a dataset is loaded (``envs/progress.py``'s methods): only the
+        former can guide a search or watch an episode from what the env writes."""
+        return self.in_key is None or self.in_key in self.signal_keys
+
+    @property
     def ablation(self) -> bool:
         """Whether the method is one of the RNN-TDQC ablations (:data:`ABLATION_METHODS`)."""
         return self.group == _ABLATION
