@@ -54,7 +54,7 @@ from envs.bc import BCConfig, load_or_train_policy
 from envs.datasets import rollout_dataset
 from envs.factory import variation_seed
 from envs.watch import draw_frames, play_episode, write_video
-from torchrl_tdqc.conformal import EarlyStoppingMonitor, FunctionalConformalBand
+from torchrl_tdqc.conformal import EarlyStoppingMonitor, FunctionalConformalBand, min_calibration_size
 from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes
 from torchrl_tdqc.modules import RecurrentSuccessPredictor
 from torchrl_tdqc.objectives import TDQCLoss
@@ -93,14 +93,22 @@ predictor.eval()
 # %%
 # The band and the monitor
 # ------------------------
-# A functional conformal band at ``alpha = 0.2`` on the failure score of the successful
-# episodes the predictor was not trained on; the monitor alarms at the first step where
-# ``1 - P(success)`` exceeds it, i.e. where ``P(success)`` falls below ``1 - delta_t``.
+# A functional conformal band on the failure score of the successful episodes the predictor
+# was not trained on; the monitor alarms at the first step where ``1 - P(success)`` exceeds
+# it, i.e. where ``P(success)`` falls below ``1 - delta_t``. The band's second half needs
+# :func:`~torchrl_tdqc.conformal.min_calibration_size` successes for a level ``alpha``; this
+# small dataset has only a handful (how many depends on the CPU that behaviour-cloned the
+# policy), so it takes ``alpha = 0.2`` where they suffice and the smallest of 0.25, 0.3, 0.4
+# that they allow otherwise.
 
 calibration = to_padded_episodes(torch.cat([split.val_seen, split.unseen]))
+successes = int(calibration["success"][:, 0].sum())
+ALPHA = next(a for a in (0.2, 0.25, 0.3, 0.4)
+             if FunctionalConformalBand(a).split_sizes(successes)[1] >= min_calibration_size(a))
+print(f"{successes} successful calibration episodes: alpha = {ALPHA}")
 failure = 1 - predict_padded(predictor, calibration)
-band = FunctionalConformalBand(0.2, seed=0).fit(failure, calibration["mask"],
-                                                success=calibration["success"][:, 0].reshape(-1))
+band = FunctionalConformalBand(ALPHA, seed=0).fit(failure, calibration["mask"],
+                                                  success=calibration["success"][:, 0].reshape(-1))
 monitor = EarlyStoppingMonitor(predictor=predictor, band=band)
 
 # %%
@@ -127,7 +135,7 @@ print(f"push-v3 variation {variation}: {'success' if episode.success else 'failu
 out = Path(tempfile.mkdtemp())
 Path("figures").mkdir(exist_ok=True)
 if RENDERING:
-    video = draw_frames([episode], title="RNN-TDQC monitor, alpha = 0.2")
+    video = draw_frames([episode], title=f"RNN-TDQC monitor, alpha = {ALPHA}")
     assert np.array_equal(video.plotted[0], episode.success_prob)
     written = write_video(video, out / "watch", fps=8)
     print(f"{video.frames.shape[0]} frames of {video.frames.shape[2]} x {video.frames.shape[1]} pixels:",
