@@ -12,6 +12,7 @@ by the :class:`TaskProgress` transform. Importing this module registers them
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import torch
 from tensordict import TensorDictBase
@@ -22,11 +23,13 @@ from torchrl.envs.transforms import Transform
 from envs.signals import _GOAL, _HAND, _OBJECT
 from torchrl_tdqc.methods import LEVEL_GUESS_KEY, FitContext, MethodSpec, Scorer, Scores, register_methods
 
-__all__ = ["PROGRESS_KEY", "PROGRESS_FEATURES", "task_progress", "progress_from_start", "TaskProgress",
+__all__ = ["PROGRESS_KEY", "PROGRESS_TOKENS_KEY", "PROGRESS_FEATURES", "task_progress", "progress_from_start", "TaskProgress",
            "with_task_progress", "TaskProgressSpec", "PROGRESS_METHODS"]
 
 #: The derived per-step key the progress methods' networks read.
 PROGRESS_KEY = "task_progress"
+#: The progress features and the policy's token probabilities, side by side (the ``-tokens`` methods).
+PROGRESS_TOKENS_KEY = "task_progress_tokens"
 #: Its features, in order (each in decimetres).
 PROGRESS_FEATURES = ("object_goal_distance", "hand_object_distance", "hand_goal_distance",
                      "object_progress", "object_travel")
@@ -120,46 +123,62 @@ class TaskProgress(Transform):
         return observation_spec
 
 
-def with_task_progress(padded: TensorDictBase) -> TensorDictBase:
-    """A shallow copy of ``[B, T]`` episodes with :data:`PROGRESS_KEY` added from ``"observation"``."""
-    if "observation" not in padded.keys():
-        raise ValueError("the task-progress methods read 'observation' (MetaWorld's 39-dim state); the episodes "
-                         f"have {sorted(map(str, padded.keys()))}")
+def with_task_progress(padded: TensorDictBase, *, tokens_key: str | None = None) -> TensorDictBase:
+    """A shallow copy of ``[B, T]`` episodes with :data:`PROGRESS_KEY` added from ``"observation"``.
+
+    With ``tokens_key`` (e.g. ``"token_probs"``, ``[B, T, *shape]``), :data:`PROGRESS_TOKENS_KEY`
+    too: the progress features followed by that signal, flattened, ``[B, T, 5 + prod(shape)]``.
+    """
+    needed = ["observation"] + ([tokens_key] if tokens_key else [])
+    missing = [k for k in needed if k not in padded.keys()]
+    if missing:
+        raise ValueError(f"the task-progress methods read {needed} ('observation': MetaWorld's 39-dim state); the "
+                         f"episodes lack {missing} and have {sorted(map(str, padded.keys()))}")
     out = padded.copy()
-    out.set(PROGRESS_KEY, task_progress(padded.get("observation")))
+    progress = task_progress(padded.get("observation"))
+    out.set(PROGRESS_KEY, progress)
+    if tokens_key:
+        tokens = padded.get(tokens_key)
+        out.set(PROGRESS_TOKENS_KEY, torch.cat([progress, tokens.flatten(2).to(progress.dtype)], dim=-1))
     return out
 
 
 class _ProgressScorer:
     """The inner scorer on episodes given the progress features first."""
 
-    def __init__(self, inner: Scorer) -> None:
-        self.inner = inner
+    def __init__(self, inner: Scorer, tokens_key: str | None) -> None:
+        self.inner, self.tokens_key = inner, tokens_key
         self.summary = getattr(inner, "summary", {})
 
     def __call__(self, padded: TensorDictBase, *, other_suite: bool = False) -> Scores:
-        return self.inner(with_task_progress(padded), other_suite=other_suite)
+        return self.inner(with_task_progress(padded, tokens_key=self.tokens_key), other_suite=other_suite)
 
 
 @dataclasses.dataclass(frozen=True)
 class TaskProgressSpec(MethodSpec):
-    """A learned method whose network reads :data:`PROGRESS_KEY`, derived from the loaded ``"observation"``."""
+    """A learned method whose network reads :data:`PROGRESS_KEY`, derived from the loaded ``"observation"``
+    (with ``tokens_key``: :data:`PROGRESS_TOKENS_KEY`, the features and that recorded signal side by side)."""
+
+    tokens_key: str | None = None
 
     @property
     def signal_keys(self) -> tuple[str, ...]:
-        return ("observation",) + ((LEVEL_GUESS_KEY,) if self.level_anchor else ())
+        keys = ("observation",) + ((self.tokens_key,) if self.tokens_key else ())
+        return keys + ((LEVEL_GUESS_KEY,) if self.level_anchor else ())
 
     def fit(self, train: TensorDictBase, context: FitContext) -> Scorer:
-        context = dataclasses.replace(context, val=with_task_progress(context.val))
-        return _ProgressScorer(super().fit(with_task_progress(train), context))
+        derive = functools.partial(with_task_progress, tokens_key=self.tokens_key)
+        context = dataclasses.replace(context, val=derive(context.val))
+        return _ProgressScorer(super().fit(derive(train), context), self.tokens_key)
 
 
 _GROUP = "Learned predictors (task progress in the state)"
 
 
 def _progress(name: str, display: str, **kwargs) -> TaskProgressSpec:
-    return TaskProgressSpec(name=name, display=display, family="learned", group=_GROUP, in_key=PROGRESS_KEY,
-                            predictor="gru", loss="tdqc", **kwargs)
+    kwargs.setdefault("in_key", PROGRESS_KEY)
+    return TaskProgressSpec(name=name, display=display, family="learned", group=_GROUP, predictor="gru",
+                            loss="tdqc", **kwargs)
 
 
 #: RNN-BCE and RNN-TDQC on the progress features (opt-in by name, as the raw-state pair).
@@ -167,6 +186,11 @@ PROGRESS_METHODS: tuple[TaskProgressSpec, ...] = (
     _progress("RNN-BCE-progress", "RNN-BCE on task progress", estimator="td1", loss_function="bce"),
     _progress("RNN-TDQC-progress", "RNN-TDQC on task progress (Ours)", estimator="td0", loss_function="l2",
               twin="RNN-BCE-progress"),
+    # both inputs: does the policy's uncertainty add to the state's progress on a new task?
+    _progress("RNN-BCE-progress-tokens", "RNN-BCE on task progress and tokens", in_key=PROGRESS_TOKENS_KEY,
+              tokens_key="token_probs", estimator="td1", loss_function="bce"),
+    _progress("RNN-TDQC-progress-tokens", "RNN-TDQC on task progress and tokens (Ours)", in_key=PROGRESS_TOKENS_KEY,
+              tokens_key="token_probs", estimator="td0", loss_function="l2", twin="RNN-BCE-progress-tokens"),
 )
 
 register_methods(*PROGRESS_METHODS)

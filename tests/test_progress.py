@@ -11,6 +11,7 @@ import torch
 from envs.progress import (
     PROGRESS_KEY,
     PROGRESS_METHODS,
+    PROGRESS_TOKENS_KEY,
     TaskProgress,
     TaskProgressSpec,
     progress_from_start,
@@ -69,8 +70,10 @@ def test_bad_observations_are_named():
         task_progress(torch.zeros(2, 5, 12))
     from tensordict import TensorDict
 
-    with pytest.raises(ValueError, match="read 'observation'.*token_probs"):
+    with pytest.raises(ValueError, match=r"read \['observation'\].*lack \['observation'\].*token_probs"):
         with_task_progress(TensorDict({"token_probs": torch.zeros(2, 3, 4)}, [2, 3]))
+    with pytest.raises(ValueError, match=r"lack \['token_probs'\]"):
+        with_task_progress(TensorDict({"observation": torch.zeros(2, 3, 39)}, [2, 3]), tokens_key="token_probs")
 
 
 def test_the_methods_are_registered_and_named_in_configs_after_one_import():
@@ -100,19 +103,21 @@ def _with_observations(td, *, store_progress: bool):
         starts = torch.nonzero(td.get("is_init").reshape(-1)).reshape(-1).tolist() + [td.shape[0]]
         progress = torch.cat([task_progress(obs[a:b].unsqueeze(0))[0] for a, b in zip(starts[:-1], starts[1:])])
         td.set(PROGRESS_KEY, progress)
+        td.set(PROGRESS_TOKENS_KEY, torch.cat([progress, td.get("token_probs").flatten(1).float()], -1))
     return td
 
 
-def test_the_protocol_on_derived_features_equals_it_on_stored_ones(tmp_path):
+@pytest.mark.parametrize("name", ["RNN-TDQC-progress", "RNN-TDQC-progress-tokens"])
+def test_the_protocol_on_derived_features_equals_it_on_stored_ones(tmp_path, name):
     """Derived when loaded (train, val-seen and every scored split) or stored in the dataset: the
     same network and the same numbers to the last bit."""
     td = HiddenProgressTask(num_tasks=4).sample(120, seed=0)
     meta = {"tasks": ["a", "b", "c", "d"]}
     derived = save_dataset(_with_observations(td, store_progress=False), tmp_path / "derived", meta)
     stored = save_dataset(_with_observations(td, store_progress=True), tmp_path / "stored", meta)
-    spec = METHODS["RNN-TDQC-progress"]
-    plain = MethodSpec(**{f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)})
-    assert type(plain) is MethodSpec and plain.signal_keys == (PROGRESS_KEY,)
+    spec = METHODS[name]
+    plain = MethodSpec(**{f.name: getattr(spec, f.name) for f in dataclasses.fields(MethodSpec)})
+    assert type(plain) is MethodSpec and plain.signal_keys == (spec.in_key,)
     runs = [run_protocol([method], str(path), tuning_seeds=[], eval_seeds=[1], split=SPLIT, train=TRAIN,
                          evaluation=EVALUATION).eval_results[0]
             for method, path in ((spec, derived), (plain, stored))]
