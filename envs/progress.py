@@ -20,10 +20,10 @@ from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from envs.signals import _GOAL, _HAND, _OBJECT
 from torchrl_tdqc.methods import LEVEL_GUESS_KEY, FitContext, MethodSpec, Scorer, Scores, register_methods
 
-__all__ = ["PROGRESS_KEY", "PROGRESS_TOKENS_KEY", "PROGRESS_FEATURES", "task_progress", "progress_from_start", "TaskProgress",
+__all__ = ["PROGRESS_KEY", "PROGRESS_TOKENS_KEY", "PROGRESS_FEATURES", "task_progress", "progress_from_start",
+           "progress_distances", "TaskProgress",
            "with_task_progress", "TaskProgressSpec", "PROGRESS_METHODS"]
 
 #: The derived per-step key the progress methods' networks read.
@@ -36,6 +36,9 @@ PROGRESS_FEATURES = ("object_goal_distance", "hand_object_distance", "hand_goal_
 # MetaWorld's distances are a few centimetres to half a metre: in decimetres the GRU's inputs are
 # O(1), as the token probabilities the black-box predictors read are
 _SCALE = 10.0
+# MetaWorld v3's 39-dim observation: hand xyz, gripper, object xyz and quaternion, a second
+# object's, the previous frame (18:36) and the goal xyz
+_HAND, _OBJECT, _GOAL = slice(0, 3), slice(4, 7), slice(36, 39)
 
 
 def task_progress(observation: torch.Tensor) -> torch.Tensor:
@@ -58,6 +61,12 @@ def task_progress(observation: torch.Tensor) -> torch.Tensor:
 def progress_from_start(observation: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
     """:data:`PROGRESS_FEATURES` of ``observation`` ``[..., 39]`` given its episode's first observation
     ``start`` (broadcast against it): what :class:`TaskProgress` computes at each step."""
+    return progress_distances(observation, start) * _SCALE
+
+
+def progress_distances(observation: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+    """:data:`PROGRESS_FEATURES` in metres (the transfer study's state signals read them at the
+    window's end, :mod:`envs.signals`)."""
     obs, start = observation.float(), start.float()
     hand, obj, goal = obs[..., _HAND], obs[..., _OBJECT], obs[..., _GOAL]
     object_goal = torch.linalg.vector_norm(obj - goal, dim=-1)
@@ -69,7 +78,7 @@ def progress_from_start(observation: torch.Tensor, start: torch.Tensor) -> torch
         start_object_goal - object_goal,
         torch.linalg.vector_norm(obj - start[..., _OBJECT], dim=-1),
     )
-    return torch.stack(features, dim=-1) * _SCALE
+    return torch.stack(features, dim=-1)
 
 
 class TaskProgress(Transform):

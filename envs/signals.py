@@ -12,50 +12,43 @@ from __future__ import annotations
 from typing import Mapping
 
 import numpy as np
+import torch
 
+from envs.progress import _HAND, PROGRESS_FEATURES, progress_distances
 from torchrl_tdqc.experiment.signals import ACTION_SIGNALS, TOKEN_SIGNALS, EpisodeSignal
 
 __all__ = ["STATE_SIGNALS", "FEATURE_SIGNALS", "ALL_SIGNALS"]
 
-_HAND, _OBJECT, _GOAL = slice(0, 3), slice(4, 7), slice(36, 39)
 _LAYOUT = {"observation": (39,)}
 
 
-def _travel(part: slice):
+def _hand_travel(steps: Mapping[str, np.ndarray]) -> float:
+    obs = steps["observation"]
+    return float(np.linalg.norm(obs[-1, _HAND] - obs[0, _HAND]))
+
+
+def _at_window_end(feature: str):
+    """The progress feature ``feature`` (in metres) of the window's last step."""
+    index = PROGRESS_FEATURES.index(feature)
+
     def reduce(steps: Mapping[str, np.ndarray]) -> float:
-        obs = steps["observation"]
-        return float(np.linalg.norm(obs[-1, part] - obs[0, part]))
+        first, last = torch.tensor(np.asarray(steps["observation"])[[0, -1]])
+        return float(progress_distances(last, first)[index])
 
     return reduce
-
-
-def _object_progress(steps: Mapping[str, np.ndarray]) -> float:
-    obs = steps["observation"]
-    start = np.linalg.norm(obs[0, _OBJECT] - obs[0, _GOAL])
-    end = np.linalg.norm(obs[-1, _OBJECT] - obs[-1, _GOAL])
-    return float(start - end)
-
-
-def _object_goal_distance(steps: Mapping[str, np.ndarray]) -> float:
-    obs = steps["observation"]
-    return float(np.linalg.norm(obs[-1, _OBJECT] - obs[-1, _GOAL]))
-
-
-def _hand_object_distance(steps: Mapping[str, np.ndarray]) -> float:
-    obs = steps["observation"]
-    return float(np.linalg.norm(obs[-1, _HAND] - obs[-1, _OBJECT]))
 
 
 #: Task progress in MetaWorld's observed state (needs the state, not the policy).
 STATE_SIGNALS: tuple[EpisodeSignal, ...] = (
     EpisodeSignal("object_progress", "how much closer the object came to the goal", ("observation",),
-                  _object_progress, "state", _LAYOUT),
-    EpisodeSignal("object_travel", "how far the object moved", ("observation",), _travel(_OBJECT), "state", _LAYOUT),
-    EpisodeSignal("hand_travel", "how far the hand moved", ("observation",), _travel(_HAND), "state", _LAYOUT),
+                  _at_window_end("object_progress"), "state", _LAYOUT),
+    EpisodeSignal("object_travel", "how far the object moved", ("observation",), _at_window_end("object_travel"),
+                  "state", _LAYOUT),
+    EpisodeSignal("hand_travel", "how far the hand moved", ("observation",), _hand_travel, "state", _LAYOUT),
     EpisodeSignal("object_goal_distance", "object-to-goal distance at the window's end", ("observation",),
-                  _object_goal_distance, "state", _LAYOUT),
+                  _at_window_end("object_goal_distance"), "state", _LAYOUT),
     EpisodeSignal("hand_object_distance", "hand-to-object distance at the window's end", ("observation",),
-                  _hand_object_distance, "state", _LAYOUT),
+                  _at_window_end("hand_object_distance"), "state", _LAYOUT),
 )
 
 #: The policy's hidden state (white box).
