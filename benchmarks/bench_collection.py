@@ -144,7 +144,7 @@ def launcher_comparison(args: argparse.Namespace) -> None:
     from envs.policy import TokenPolicy
     from envs.rollouts import collect_dataset
     from torchrl_tdqc.data import load_dataset
-    from torchrl_tdqc.launchers import make_launcher
+    from torchrl_tdqc.experiment.launchers import make_launcher
 
     torch.manual_seed(0)
     policy = TokenPolicy.from_checkpoint(args.policy) if args.policy else TokenPolicy(num_tasks=10)

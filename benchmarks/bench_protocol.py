@@ -6,7 +6,7 @@ projected time of the protocol's configs.
         --epochs-from <a finished offline_calibrate run>/results.json
 
 Part 1. Every epoch a learned method's job scores its val-seen episodes to decide when to stop.
-The library computes only the metric it selects on (``torchrl_tdqc.evaluation.SelectionScore``:
+The library computes only the metric it selects on (``torchrl_tdqc.experiment.evaluation.SelectionScore``:
 the Brier at stop time, or a ROC-AUC, from indices built once per job); before, every epoch ran
 the whole ``split_metrics`` (ECE at every quantile, the Brier decomposition, the Brier skill,
 three ROC-AUC variants) to read that one number. Measured in one run, on the same jobs
@@ -103,10 +103,10 @@ from omegaconf import OmegaConf
 import torchrl_tdqc.training as training
 from torchrl_tdqc.data import save_dataset
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
-from torchrl_tdqc.evaluation import SelectionScore, cumulative_score, split_metrics
-from torchrl_tdqc.jobs import Job, dataset_cache_clear, run_job
-from torchrl_tdqc.methods import resolve_methods
-from torchrl_tdqc.protocol import eval_jobs, select_hparams, tuning_jobs
+from torchrl_tdqc.experiment.evaluation import SelectionScore, cumulative_score, split_metrics
+from torchrl_tdqc.experiment.jobs import Job, dataset_cache_clear, run_job
+from torchrl_tdqc.experiment.methods import resolve_methods
+from torchrl_tdqc.experiment.protocol import eval_jobs, select_hparams, tuning_jobs
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "trainers" / "config"
 

@@ -84,7 +84,7 @@ import torch
 from torch import nn
 from torch.func import functional_call, stack_module_state
 
-from torchrl_tdqc.methods import METHODS, build_predictor
+from torchrl_tdqc.experiment.methods import METHODS, build_predictor
 
 MODEL = {"rnn_hidden": 32, "safe_hidden": 32, "mlp_hidden": 64, "head_hidden": 32}
 

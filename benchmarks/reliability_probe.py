@@ -135,7 +135,7 @@ def run_trainer(overrides, script="offline_calibrate"):
     import importlib.util
 
     import envs.experiment_data as inputs
-    import torchrl_tdqc.protocol as protocol
+    import torchrl_tdqc.experiment.protocol as protocol
 
     if "offline_calibrate" not in sys.modules:  # a script, not a package: loaded by its path
         spec = importlib.util.spec_from_file_location("offline_calibrate", ROOT / "trainers" / "offline_calibrate.py")
@@ -893,7 +893,7 @@ def _(name):
     home.mkdir(exist_ok=True)
     run_dir = TMP / "wandb-run"
     code = (
-        "from pathlib import Path; from torchrl_tdqc.loggers import make_logger;"
+        "from pathlib import Path; from torchrl_tdqc.experiment.loggers import make_logger;"
         "lg = make_logger({'backend': 'wandb', 'offline': True, 'project': 'p'}, Path(%r), exp_name='x');"
         "lg.log_scalar('a', 1.0, step=0); lg.experiment.finish()"
     ) % (str(run_dir),)
@@ -1053,7 +1053,7 @@ def _(name):
         "def job(x):\n    sum(tqdm(range(x), disable=True))\n"
         "    return getattr(TqdmDefaultWriteLock, 'mp_lock', None) is not None\n")
     (TMP / "probe_bar_main.py").write_text(
-        "from torchrl_tdqc.launchers import LocalLauncher\nfrom probe_bar_job import job\n"
+        "from torchrl_tdqc.experiment.launchers import LocalLauncher\nfrom probe_bar_job import job\n"
         "if __name__ == '__main__':\n    launcher = LocalLauncher(num_workers=2, progress=False)\n"
         "    print(sum(launcher.map(job, [2, 3], desc='probe')))\n    launcher.close()\n")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TMP), str(ROOT)]))

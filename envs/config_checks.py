@@ -17,11 +17,11 @@ from pathlib import Path
 from typing import Any
 
 import envs.progress  # noqa: F401  (registers the task-progress methods, so configs can name them)
-from torchrl_tdqc.evaluation import evaluation_conventions
-from torchrl_tdqc.loggers import LOGGER_BACKENDS
-from torchrl_tdqc.methods import resolve_methods
+from torchrl_tdqc.experiment.evaluation import evaluation_conventions
+from torchrl_tdqc.experiment.loggers import LOGGER_BACKENDS
+from torchrl_tdqc.experiment.methods import resolve_methods
 from torchrl_tdqc.metrics import resolve_metric
-from torchrl_tdqc.reference import reference_folds
+from torchrl_tdqc.experiment.reference import reference_folds
 
 __all__ = [
     "check_offline_calibrate_config",
@@ -303,7 +303,7 @@ def check_offline_calibrate_config(cfg: Mapping[str, Any]) -> None:
     Methods (and ``ablation.failed_methods``, ``evaluation.example_method``) must be known
     registry names, seeds disjoint, fractions, alphas and quantiles in range, hyperparameters
     positive, the dataset's tasks known. Alphas too small for the data are checked once the
-    dataset's episode index is known (:func:`torchrl_tdqc.inputs.check_protocol`).
+    dataset's episode index is known (:func:`torchrl_tdqc.experiment.inputs.check_protocol`).
     """
     _check_known_keys(cfg, "offline_calibrate")
     specs = resolve_methods(cfg["methods"])
@@ -457,7 +457,7 @@ def check_synthetic_demo_config(cfg: Mapping[str, Any]) -> None:
 
 def check_watch_config(cfg: Mapping[str, Any]) -> None:
     """Every setting of ``watch_episode.yaml`` that can be checked without data, a policy or a display."""
-    from torchrl_tdqc.methods import METHODS
+    from torchrl_tdqc.experiment.methods import METHODS
 
     method = cfg["method"]
     if method not in METHODS or not METHODS[method].trained or not METHODS[method].has_brier:

@@ -13,7 +13,7 @@ from envs.rollouts import collect_dataset, episode_plan
 from envs.suites import suite_tasks
 
 if TYPE_CHECKING:
-    from torchrl_tdqc.launchers import Launcher
+    from torchrl_tdqc.experiment.launchers import Launcher
 
 __all__ = ["dataset_path", "rollout_dataset"]
 
@@ -89,7 +89,7 @@ def rollout_dataset(
         obs_noise, action_noise (float): deployment sensor and actuation noise
             (:class:`envs.factory.MetaWorldSchedule`); in the cache key and the metadata.
         launcher (Launcher, optional): play the episodes as jobs on this launcher (a Ray
-            cluster: :class:`torchrl_tdqc.launchers.RayLauncher`) instead of the collector's own
+            cluster: :class:`torchrl_tdqc.experiment.launchers.RayLauncher`) instead of the collector's own
             workers; the same dataset (:func:`envs.rollouts.collect_dataset`), so not in the cache key.
 
     Returns:

@@ -55,7 +55,7 @@ def prepare_dataset(
     - ``"metaworld"``: the token policy's labelled rollouts on a suite, built through
       ``trainers/collect_rollouts.py``'s cache (``suite`` overrides ``dcfg["suite"]``, for the
       cross-suite set). With ``offline`` a missing cache is an error. A ``launcher``
-      (:mod:`torchrl_tdqc.launchers`) plays a missing collection's episodes as its jobs (the same dataset).
+      (:mod:`torchrl_tdqc.experiment.launchers`) plays a missing collection's episodes as its jobs (the same dataset).
     """
     kind = dcfg.get("kind")
     if kind == "path":

@@ -7,7 +7,7 @@ its object and goal lie). These methods read what the state says the same way on
 goal, how much closer the object came since the episode began and how far it moved, all computed
 causally (step ``t`` reads steps ``0`` and ``t``), offline from a dataset's observations and online
 by the :class:`TaskProgress` transform. Importing this module registers them
-(:func:`torchrl_tdqc.methods.register_methods`): ``methods=[RNN-TDQC-progress, RNN-BCE-progress]``.
+(:func:`torchrl_tdqc.experiment.methods.register_methods`): ``methods=[RNN-TDQC-progress, RNN-BCE-progress]``.
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from torchrl_tdqc.methods import LEVEL_GUESS_KEY, FitContext, MethodSpec, Scorer, Scores, register_methods
+from torchrl_tdqc.experiment.methods import LEVEL_GUESS_KEY, FitContext, MethodSpec, Scorer, Scores, register_methods
 
 __all__ = ["PROGRESS_KEY", "PROGRESS_TOKENS_KEY", "PROGRESS_FEATURES", "task_progress", "progress_from_start",
            "progress_distances", "TaskProgress",

@@ -20,7 +20,7 @@ from torchrl.modules import set_recurrent_mode
 from envs.action_ranking import probe_greedy_episode
 from envs.factory import EpisodeSpec, make_schedule_env, variation_seed
 from envs.suites import suite_tasks
-from torchrl_tdqc.methods import resolve_methods
+from torchrl_tdqc.experiment.methods import resolve_methods
 from torchrl_tdqc.search import exact_outcome_scores
 from torchrl_tdqc.search_diagnostics import (
     continuation_values,

@@ -14,7 +14,7 @@ the seed alone, whatever the numbers of workers and envs.
 :func:`collect_dataset` writes finished episodes in atomic shards beside the output;
 an interrupted collection resumes by skipping the shards' episodes, and the final
 dataset (``torchrl_tdqc.data.save_dataset``) is the same as an uninterrupted run's.
-With a ``launcher`` (:mod:`torchrl_tdqc.launchers`: a local pool or a Ray cluster) the
+With a ``launcher`` (:mod:`torchrl_tdqc.experiment.launchers`: a local pool or a Ray cluster) the
 plan is cut into shard-sized chunks, each a job that plays its chunk in its worker
 (``collect_episodes(num_workers=0)``); the driver writes each chunk's shard as it arrives,
 and the same resume and plan-order build make the same dataset bit for bit.
@@ -45,7 +45,7 @@ from envs.policy import TokenPolicy
 from envs.suites import suite_tasks
 
 if TYPE_CHECKING:
-    from torchrl_tdqc.launchers import Launcher
+    from torchrl_tdqc.experiment.launchers import Launcher
 
 __all__ = ["ENVS_PER_WORKER", "episode_plan", "collect_episodes", "collect_dataset", "success_table", "check_vla_schema"]
 
@@ -411,7 +411,7 @@ def collect_dataset(
         obs_noise, action_noise (float): deployment noise (see :class:`envs.factory.MetaWorldSchedule`),
             recorded in the metadata under ``"deployment"``.
         launcher (Launcher, optional): where the episodes are played. ``None`` (the default): a
-            ``num_workers``-process TorchRL collector here. A :mod:`torchrl_tdqc.launchers` launcher
+            ``num_workers``-process TorchRL collector here. A :mod:`torchrl_tdqc.experiment.launchers` launcher
             (``RayLauncher`` for a Ray cluster, ``LocalLauncher`` for a local pool): each chunk of
             ``shard_size`` episodes is a job that plays it in its worker (one thread,
             ``envs_per_worker`` envs; ``num_workers`` is unused), and each chunk's shard is written
@@ -430,7 +430,7 @@ def collect_dataset(
         >>> td, meta = load_dataset(path)  # doctest: +SKIP
         >>> meta["num_episodes"], td["token_probs"].shape[1:]  # doctest: +SKIP
         (2, torch.Size([4, 10]))
-        >>> from torchrl_tdqc.launchers import RayLauncher
+        >>> from torchrl_tdqc.experiment.launchers import RayLauncher
         >>> ray_launcher = RayLauncher(num_cpus=2)  # doctest: +SKIP
         >>> collect_dataset(policy, "/tmp/tdqc-demo-ray", tasks=["reach-v3"], num_episodes=2, max_steps=20,
         ...                 shard_size=1, launcher=ray_launcher)  # doctest: +SKIP
@@ -444,7 +444,7 @@ def collect_dataset(
         # refused before the partial folder is made: nothing to clean up after a wrong argument
         raise TypeError(
             f"collect_dataset: launcher={launcher!r} has no imap_unordered(fn, jobs); pass a "
-            "torchrl_tdqc.launchers launcher (LocalLauncher, RayLauncher, make_launcher) or None"
+            "torchrl_tdqc.experiment.launchers launcher (LocalLauncher, RayLauncher, make_launcher) or None"
         )
     path = Path(path)
     check_name_fits(path, suffixes=(".partial",), what="collect_dataset: dataset")

@@ -4,7 +4,7 @@ The methods a search run compares (:class:`SearchMethod`: greedy, temperature sa
 "probs entropy" selection, guided search with a registry predictor, optionally under a
 threshold), the run's inputs (the cached token policy and labelled dataset), its guides
 (trained on the seen tasks' training episodes with the calibration experiment's
-:func:`~torchrl_tdqc.training.fit_learned`, saved and reloaded), the actor of each method over a
+:func:`~torchrl_tdqc.experiment.methods.fit_learned`, saved and reloaded), the actor of each method over a
 MetaWorld env with an exact save/step/restore lookahead, and the evaluation of one (seed,
 task) block of seeded task variations, run in worker processes or in this one.
 """
@@ -29,10 +29,10 @@ from envs.policy import TokenPolicy
 from envs.search import MetaWorldLookahead
 from envs.suites import suite_tasks
 from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes
-from torchrl_tdqc.evaluation import split_arrays
-from torchrl_tdqc.methods import METHODS, build_predictor, resolve_methods
+from torchrl_tdqc.experiment.evaluation import split_arrays
+from torchrl_tdqc.experiment.methods import METHODS, build_predictor, resolve_methods
 from torchrl_tdqc.search import SamplingTokenPolicy, ValueGuidedPolicy
-from torchrl_tdqc.training import fit_learned
+from torchrl_tdqc.experiment.methods import fit_learned
 
 _PREDICTOR_FORMAT = "action_search.predictor/1"
 

@@ -4,7 +4,7 @@ Everything here is arithmetic on the per-episode rows that
 :func:`envs.search_experiment.evaluate_task` returns (one row per (seed, task, variation,
 method): success, extra simulator steps, episode length, deviated steps): means and standard
 errors over seeds, exact McNemar tests on matched episodes
-(:func:`torchrl_tdqc.stats.mcnemar_exact`), the markdown table and the figure.
+(:func:`torchrl_tdqc.experiment.stats.mcnemar_exact`), the markdown table and the figure.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from omegaconf import DictConfig
 
 from envs.search_experiment import SearchMethod
 from torchrl_tdqc.data import atomic_file
-from torchrl_tdqc.stats import mcnemar_exact
+from torchrl_tdqc.experiment.stats import mcnemar_exact
 
 
 def mean_se(values: Sequence[float]) -> tuple[float, float]:

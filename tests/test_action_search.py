@@ -162,7 +162,7 @@ def test_primers_are_shared_per_key_and_conflicts_are_named():
 def test_saved_predictors_reload_identically(tmp_path):
     from omegaconf import OmegaConf
 
-    from torchrl_tdqc.methods import METHODS, build_predictor
+    from torchrl_tdqc.experiment.methods import METHODS, build_predictor
 
     model = dict(rnn_hidden=8, safe_hidden=8, mlp_hidden=8, head_hidden=8)
     cfg = OmegaConf.create(dict(train=dict(model=model)))

@@ -14,7 +14,7 @@ from trainer_scripts import TRAINERS, load_trainer
 from envs.policy import TokenPolicy
 from envs.rollouts import collect_dataset
 from torchrl_tdqc.data import load_dataset
-from torchrl_tdqc.launchers import LocalLauncher, make_launcher
+from torchrl_tdqc.experiment.launchers import LocalLauncher, make_launcher
 
 TINY = dict(suite="mt10", tasks=["reach-v3", "push-v3"], num_episodes=3, max_steps=20, shard_size=2, progress=False)
 
@@ -69,7 +69,7 @@ def test_the_default_path_resumes_a_launcher_collection(default_dataset, tmp_pat
 @pytest.mark.slow
 def test_a_ray_launcher_collects_the_default_dataset(default_dataset, tmp_path):
     pytest.importorskip("ray")
-    from torchrl_tdqc.launchers import RayLauncher
+    from torchrl_tdqc.experiment.launchers import RayLauncher
 
     launcher = RayLauncher(num_cpus=2, progress=False)
     try:

@@ -19,9 +19,9 @@ from trainer_scripts import TRAINERS, load_trainer
 
 from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
-from torchrl_tdqc.jobs import JobResult
-from torchrl_tdqc.methods import METHODS, resolve_methods
-from torchrl_tdqc.report import READOUT_WORDS, build_report
+from torchrl_tdqc.experiment.jobs import JobResult
+from torchrl_tdqc.experiment.methods import METHODS, resolve_methods
+from torchrl_tdqc.experiment.report import READOUT_WORDS, build_report
 
 offline_calibrate = load_trainer("offline_calibrate")
 
@@ -56,9 +56,9 @@ def no_training(monkeypatch):
     def fail(job):
         raise AssertionError(f"a job started: {job.label}")
 
-    import torchrl_tdqc.protocol
+    import torchrl_tdqc.experiment.protocol
 
-    monkeypatch.setattr(torchrl_tdqc.protocol, "run_job", fail)
+    monkeypatch.setattr(torchrl_tdqc.experiment.protocol, "run_job", fail)
 
 
 def _episode_arrays(padded):
@@ -274,7 +274,7 @@ def test_monte_carlo_target_is_torchrl_td1(tmp_path):
     """The BCE baselines' TD(lambda = 1) recursion gives TorchRL's TD1 loss exactly."""
     from torchrl.objectives.utils import ValueEstimators
 
-    from torchrl_tdqc.methods import build_loss, build_predictor
+    from torchrl_tdqc.experiment.methods import build_loss, build_predictor
     from torchrl_tdqc.objectives import TDQCLoss
 
     padded = to_padded_episodes(HiddenProgressTask(num_tasks=3, top_k=5).sample(24, seed=3))
@@ -320,7 +320,7 @@ def _record_anchored(monkeypatch) -> dict:
     "fail", "arrays"}}``, each ``{set name: array}``: what the anchor was given (the network's own
     P(success), its scorer's ``inner``), what the anchored scorer returned, and the sets' episode
     arrays, from the last call per method."""
-    import torchrl_tdqc.jobs as jobs
+    import torchrl_tdqc.experiment.jobs as jobs
 
     calls = {}
     real = jobs._score_sets
@@ -341,7 +341,7 @@ def _record_anchored(monkeypatch) -> dict:
 
 
 def test_a_cross_suite_run_reads_the_second_suites_tasks_as_tasks_not_trained_on(tmp_path, monkeypatch):
-    from torchrl_tdqc.reference import fit_first_step_reference, fit_task_rate_reference
+    from torchrl_tdqc.experiment.reference import fit_first_step_reference, fit_task_rate_reference
 
     calls = _record_anchored(monkeypatch)
     methods = "[first_step_logistic,task_rate_entropy,RNN-TDQC-anchored]"
@@ -492,7 +492,7 @@ def test_the_cross_fitted_level_predictor_gives_each_fold_of_a_task_its_own_leve
 
 
 def test_conformal_example_is_a_failure_the_band_stops():
-    from torchrl_tdqc.evaluation import conformal_metrics
+    from torchrl_tdqc.experiment.evaluation import conformal_metrics
 
     rng = np.random.default_rng(0)
     T = 30
@@ -628,8 +628,8 @@ def test_graded_suite_knobs_reach_the_dataset_key(tmp_path, no_training):
 
 
 def test_task_input_appends_the_task_one_hot(tmp_path):
-    from torchrl_tdqc.jobs import _padded
-    from torchrl_tdqc.methods import task_onehot
+    from torchrl_tdqc.experiment.jobs import _padded
+    from torchrl_tdqc.experiment.methods import task_onehot
 
     td = HiddenProgressTask(num_tasks=3).sample(12, seed=0)
     spec = METHODS["RNN-TDQC"]

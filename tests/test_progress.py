@@ -20,8 +20,8 @@ from envs.progress import (
 )
 from torchrl_tdqc.data import save_dataset
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
-from torchrl_tdqc.methods import METHODS, MethodSpec, register_methods, resolve_methods
-from torchrl_tdqc.protocol import run_protocol
+from torchrl_tdqc.experiment.methods import METHODS, MethodSpec, register_methods, resolve_methods
+from torchrl_tdqc.experiment.protocol import run_protocol
 
 SPLIT = {"unseen_fraction": 0.25, "train_fraction": 0.6}
 TRAIN = {"epochs": 2, "patience": 2, "batch_episodes": 16, "lr": 3e-3, "weight_decay": 0.0,

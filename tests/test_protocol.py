@@ -10,10 +10,10 @@ from sklearn.metrics import brier_score_loss
 
 from torchrl_tdqc.data import load_dataset, save_dataset, split_by_task
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
-from torchrl_tdqc.inputs import check_dataset, check_protocol
-from torchrl_tdqc.methods import METHODS, resolve_methods, selection_metric
-from torchrl_tdqc.protocol import run_protocol
-from torchrl_tdqc.report import build_report
+from torchrl_tdqc.experiment.inputs import check_dataset, check_protocol
+from torchrl_tdqc.experiment.methods import METHODS, resolve_methods, selection_metric
+from torchrl_tdqc.experiment.protocol import run_protocol
+from torchrl_tdqc.experiment.report import build_report
 
 SPLIT = {"unseen_fraction": 0.25, "train_fraction": 0.6}
 TRAIN = {"epochs": 2, "patience": 2, "batch_episodes": 16, "lr": 3e-3, "weight_decay": 0.01,
@@ -29,8 +29,8 @@ def dataset(tmp_path_factory):
 
 
 def test_protocol_library_imports_no_trainer_and_no_simulator():
-    code = ("import sys, torchrl_tdqc.protocol, torchrl_tdqc.report, torchrl_tdqc.figures, torchrl_tdqc.inputs, "
-            "torchrl_tdqc.launchers, torchrl_tdqc.loggers; "
+    code = ("import sys, torchrl_tdqc.experiment.protocol, torchrl_tdqc.experiment.report, torchrl_tdqc.experiment.figures, torchrl_tdqc.experiment.inputs, "
+            "torchrl_tdqc.experiment.launchers, torchrl_tdqc.experiment.loggers; "
             "files = [getattr(m, '__file__', None) or '' for m in list(sys.modules.values())]; "
             "print(any('/trainers/' in f for f in files), 'metaworld' in sys.modules, 'envs' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300)
@@ -115,7 +115,7 @@ def test_selection_score_is_split_metrics_number_to_the_last_digit(metric, has_b
     import torch
 
     from torchrl_tdqc.data import to_padded_episodes
-    from torchrl_tdqc.evaluation import SelectionScore, cumulative_score, split_arrays, split_metrics
+    from torchrl_tdqc.experiment.evaluation import SelectionScore, cumulative_score, split_arrays, split_metrics
 
     val = to_padded_episodes(HiddenProgressTask(num_tasks=3).sample(60, seed=3))
     arrays = split_arrays(val)
@@ -132,7 +132,7 @@ def test_selection_score_is_split_metrics_number_to_the_last_digit(metric, has_b
 def test_evaluation_conventions_reach_every_job(dataset):
     """SAFE's conventions as config values: T_k over all of a task's rollouts, its quantile step."""
     from torchrl_tdqc.data import to_padded_episodes
-    from torchrl_tdqc.evaluation import evaluation_conventions
+    from torchrl_tdqc.experiment.evaluation import evaluation_conventions
     from torchrl_tdqc.metrics import task_min_lengths
 
     td, _ = load_dataset(dataset)
@@ -175,7 +175,7 @@ def test_local_pool_serves_every_map_until_closed():
     """The tuning and the evaluation phase run on one pool: no second start, no reloaded datasets."""
     import os
 
-    from torchrl_tdqc.launchers import LocalLauncher
+    from torchrl_tdqc.experiment.launchers import LocalLauncher
 
     launcher = LocalLauncher(num_workers=2, progress=False)
     try:
@@ -195,7 +195,7 @@ def test_local_pool_starts_before_the_first_map_and_serves_it():
     import multiprocessing
     import os
 
-    from torchrl_tdqc.launchers import LocalLauncher
+    from torchrl_tdqc.experiment.launchers import LocalLauncher
 
     before = {p.pid for p in multiprocessing.active_children()}
     in_process = LocalLauncher(num_workers=1, progress=False)
@@ -214,8 +214,8 @@ def test_local_pool_starts_before_the_first_map_and_serves_it():
 
 
 def test_longest_first_starts_gru_jobs_before_cheap_ones_and_keeps_ties_in_order():
-    from torchrl_tdqc.jobs import Job
-    from torchrl_tdqc.protocol import longest_first
+    from torchrl_tdqc.experiment.jobs import Job
+    from torchrl_tdqc.experiment.protocol import longest_first
 
     methods = ["constant", "RNN-BCE", "SAFE-MLP", "first_step_forest", "SAFE-RNN", "RNN-TDQC", "max_prob"]
     jobs = [Job(phase="eval", seed=1, method=m, hparams={}, dataset="d", split={}, train={}, evaluation={})
@@ -230,7 +230,7 @@ def test_the_reference_folds_reach_every_job_and_cut_only_the_tasks_without_trai
     from sklearn.model_selection import KFold
 
     from torchrl_tdqc.data import to_padded_episodes
-    from torchrl_tdqc.reference import first_step_inputs, make_classifier
+    from torchrl_tdqc.experiment.reference import first_step_inputs, make_classifier
 
     specs = resolve_methods(["first_step_forest_tokens"])
     runs = {folds: run_protocol(specs, dataset, tuning_seeds=[0], eval_seeds=[1], split=SPLIT, train=TRAIN,
@@ -275,7 +275,7 @@ def test_a_white_box_online_level_method_keeps_its_networks_ranking_and_moves_it
 def test_the_pooled_reference_job_is_one_forest_fitted_on_the_seeds_training_episodes(dataset):
     """The pooled first-step reference through ``run_protocol``, against a forest fitted here."""
     from torchrl_tdqc.data import to_padded_episodes
-    from torchrl_tdqc.reference import first_step_inputs, make_classifier
+    from torchrl_tdqc.experiment.reference import first_step_inputs, make_classifier
 
     result = run_protocol(resolve_methods(["first_step_pooled_forest_features"]), dataset, tuning_seeds=[0],
                           eval_seeds=[2], split=SPLIT, train=TRAIN, evaluation=EVALUATION, grid=None).eval_results[0]

@@ -7,7 +7,7 @@ from sklearn.model_selection import KFold, StratifiedKFold, cross_val_predict
 from tensordict import TensorDict
 
 from torchrl_tdqc.metrics import brier_skill_over_task_rate
-from torchrl_tdqc.reference import (
+from torchrl_tdqc.experiment.reference import (
     early_signal_mean,
     fit_first_step_reference,
     fit_pooled_first_step_reference,

@@ -460,7 +460,7 @@ def test_wandb_writes_under_the_run_folder_only(tmp_path):
     home = tmp_path / "home"
     home.mkdir()
     code = (
-        "from pathlib import Path; from torchrl_tdqc.loggers import make_logger;"
+        "from pathlib import Path; from torchrl_tdqc.experiment.loggers import make_logger;"
         f"lg = make_logger({{'backend': 'wandb', 'offline': True, 'project': 'p'}}, Path({str(tmp_path / 'run')!r}),"
         " exp_name='x'); lg.log_scalar('a', 1.0, step=0); lg.experiment.finish()"
     )
@@ -559,7 +559,7 @@ def test_class_weights_without_success_name_the_missing_key(batch, weights):
 def test_projection_layers_are_checked_at_construction(layers):
     with pytest.raises(ValueError, match=rf"projection_layers={layers!r}; expected an int >= 0"):
         RecurrentSuccessPredictor("features", 3, hidden_size=8, projection_layers=layers)
-    from torchrl_tdqc.methods import MethodSpec
+    from torchrl_tdqc.experiment.methods import MethodSpec
 
     with pytest.raises(ValueError, match="projection_layers"):
         MethodSpec(name="x", display="x", family="learned", group="g", projection_layers=layers)
@@ -673,7 +673,7 @@ def test_pool_workers_make_no_multiprocessing_lock_for_their_bars(tmp_path, monk
     # tqdm's first bar in a process made a named multiprocessing semaphore; a worker the pool
     # terminates never unregisters it, so successful runs ended with "leaked semaphore objects"
     # (whether a worker is killed before it exits on its own is a race: the lock itself is checked)
-    from torchrl_tdqc.launchers import LocalLauncher
+    from torchrl_tdqc.experiment.launchers import LocalLauncher
 
     (tmp_path / "bar_job.py").write_text(
         "from tqdm.auto import tqdm\n"

@@ -8,13 +8,13 @@ import torch
 
 from torchrl_tdqc.data import to_padded_episodes
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
-from torchrl_tdqc.jobs import JobResult, SplitName, failed_fraction_variant
-from torchrl_tdqc.methods import METHODS, selection_metric
+from torchrl_tdqc.experiment.jobs import JobResult, SplitName, failed_fraction_variant
+from torchrl_tdqc.experiment.methods import METHODS, selection_metric
 from torchrl_tdqc.metrics import SELECTION_METRICS, Metric, resolve_metric
 from torchrl_tdqc.modules import RecurrentSuccessPredictor
 from torchrl_tdqc.objectives import TDQCLoss
-from torchrl_tdqc.protocol import eval_jobs, select_hparams
-from torchrl_tdqc.report import failed_fraction_table, paired_tests, split_title
+from torchrl_tdqc.experiment.protocol import eval_jobs, select_hparams
+from torchrl_tdqc.experiment.report import failed_fraction_table, paired_tests, split_title
 from torchrl_tdqc.training import fit_predictor
 
 #: One val-seen value per epoch (epoch 0: the untrained network): lowest at epoch 1, highest at epoch 2.

@@ -1,11 +1,11 @@
-"""Exact McNemar (torchrl_tdqc.stats.mcnemar_exact) against scipy's exact binomial test."""
+"""Exact McNemar (torchrl_tdqc.experiment.stats.mcnemar_exact) against scipy's exact binomial test."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from scipy.stats import binomtest
 
-from torchrl_tdqc.stats import mcnemar_exact
+from torchrl_tdqc.experiment.stats import mcnemar_exact
 
 
 def _paired(b: int, c: int, both: int, neither: int, rng) -> tuple[np.ndarray, np.ndarray]:

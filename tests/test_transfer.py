@@ -10,10 +10,10 @@ from tensordict import TensorDict
 
 from torchrl_tdqc.data import build_dataset, save_dataset, split_by_task
 from torchrl_tdqc.experiment.transfer import TRANSFER_METRICS, transfer_markdown, transfer_table
-from torchrl_tdqc.inputs import resolve_split
-from torchrl_tdqc.methods import resolve_methods
-from torchrl_tdqc.protocol import run_protocol
-from torchrl_tdqc.report import build_report, plain
+from torchrl_tdqc.experiment.inputs import resolve_split
+from torchrl_tdqc.experiment.methods import resolve_methods
+from torchrl_tdqc.experiment.protocol import run_protocol
+from torchrl_tdqc.experiment.report import build_report, plain
 
 
 def _dataset(num_tasks=12, per_task=20, seed=0):

@@ -10,11 +10,11 @@ from sklearn.metrics import brier_score_loss
 
 from torchrl_tdqc.data import load_dataset, save_dataset, split_by_task
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
-from torchrl_tdqc.figures import draw_figures
-from torchrl_tdqc.launchers import LocalLauncher
-from torchrl_tdqc.methods import LEVEL_GUESS_KEY, METHODS, LevelAnchor, Method, Scores, resolve_methods
-from torchrl_tdqc.protocol import run_protocol
-from torchrl_tdqc.report import build_report
+from torchrl_tdqc.experiment.figures import draw_figures
+from torchrl_tdqc.experiment.launchers import LocalLauncher
+from torchrl_tdqc.experiment.methods import LEVEL_GUESS_KEY, METHODS, LevelAnchor, Method, Scores, resolve_methods
+from torchrl_tdqc.experiment.protocol import run_protocol
+from torchrl_tdqc.experiment.report import build_report
 
 SPLIT = {"unseen_fraction": 0.25, "train_fraction": 0.6}
 TRAIN = {"epochs": 1, "patience": 1, "batch_episodes": 16, "lr": 3e-3, "weight_decay": 0.0,
@@ -133,7 +133,7 @@ def test_a_user_method_that_does_not_pickle_is_named_before_the_pool_starts(data
 
 
 def test_a_name_or_a_repeated_method_is_refused_before_any_job():
-    with pytest.raises(ValueError, match=r"methods\[0\]: 'constant' is a str, not a torchrl_tdqc.methods.Method"):
+    with pytest.raises(ValueError, match=r"methods\[0\]: 'constant' is a str, not a torchrl_tdqc.experiment.methods.Method"):
         run_protocol(["constant"], "unused", tuning_seeds=[], eval_seeds=[1], split=SPLIT, train=TRAIN,
                      evaluation=EVALUATION)
     with pytest.raises(ValueError, match="methods: 'fixed' is listed twice"):
@@ -149,9 +149,9 @@ def test_an_anchored_user_method_without_the_guess_key_is_named(dataset):
 
 
 def test_a_pool_starts_a_costly_user_method_first_and_a_spec_of_no_family_is_refused():
-    from torchrl_tdqc.jobs import Job
-    from torchrl_tdqc.methods import MethodSpec
-    from torchrl_tdqc.protocol import longest_first
+    from torchrl_tdqc.experiment.jobs import Job
+    from torchrl_tdqc.experiment.methods import MethodSpec
+    from torchrl_tdqc.experiment.protocol import longest_first
 
     @dataclass(frozen=True)
     class Costly(FixedProbability):

@@ -1,32 +1,25 @@
-"""Fitting success predictors: a config-free, logger-free loop over a TorchRL loss, and a method's fit.
+"""Fitting success predictors: a config-free, logger-free loop over a TorchRL loss.
 
 :func:`fit_predictor` trains any predictor through any loss on whole padded episodes with
-early stopping; :func:`fit_learned` builds a registered method's network and loss
-(:mod:`torchrl_tdqc.methods`) and early-stops it on that method's selection metric.
+early stopping. The experiment layer's fit of a registered method (its network, loss and
+selection metric from a config) is :func:`torchrl_tdqc.experiment.methods.fit_learned`.
 """
 from __future__ import annotations
 
 import copy
 import math
-import sys
-import warnings
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any, Callable
 
-import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import HardUpdate, LossModule, SoftUpdate
-from tqdm.auto import tqdm
 
-from torchrl_tdqc.evaluation import SelectionScore
-from torchrl_tdqc.methods import MethodSpec, build_loss, build_predictor, selection_metric
-from torchrl_tdqc.modules import start_head_at
 from torchrl_tdqc.metrics import sequential_brier
 
-__all__ = ["FitResult", "fit_predictor", "fit_learned", "predict_padded", "quantile_brier", "stepwise_brier"]
+__all__ = ["FitResult", "fit_predictor", "predict_padded", "quantile_brier", "stepwise_brier"]
 
 
 @torch.no_grad()
@@ -232,84 +225,3 @@ def fit_predictor(
     if restore_best:
         predictor.load_state_dict(best_state)
     return FitResult(best_state=best_state, best_epoch=best_epoch, best_val=best_val, history=history)
-
-
-def fit_learned(
-    spec: MethodSpec,
-    train: TensorDictBase,
-    val: TensorDictBase,
-    val_arrays: Mapping[str, np.ndarray],
-    *,
-    hparams: Mapping[str, Any],
-    settings: Mapping[str, Any],
-    seed: int,
-    progress: bool = False,
-    desc: str = "",
-) -> tuple[torch.nn.Module, dict[str, Any]]:
-    """Trains a learned method on ``[B, T]`` training episodes, early-stopped on val-seen.
-
-    The loop is :func:`torchrl_tdqc.training.fit_predictor` (shuffled whole episodes, AdamW,
-    hard target copy, best val-seen weights restored); the validation score is the method's
-    selection metric (:func:`~torchrl_tdqc.methods.selection_metric`).
-
-    Args:
-        spec: the method.
-        train, val: ``[B, T]`` padded episodes (training, val-seen).
-        val_arrays: ``split_arrays(val)``.
-
-    Keyword Args:
-        hparams: the tuned hyperparameters (``lr``, or any ``settings`` key to override).
-        settings: ``epochs``, ``patience``, ``min_epochs`` (optional, default 0), ``batch_episodes``, ``weight_decay``,
-            ``target_update_interval``, ``class_weights``, ``grad_clip``, ``model`` sizes and
-            ``select_by`` (``None``: the method's own metric; else one of
-            :data:`~torchrl_tdqc.metrics.SELECTION_METRICS`).
-        seed: seeds the episode shuffling.
-
-    Returns:
-        ``(predictor with the best val-seen weights, summary)``; the summary holds the
-        per-epoch history (``train_loss``, ``val``: the selection metric, minimised),
-        ``best_epoch`` (0: the untrained network was best) and ``epochs_run``.
-    """
-    cfg = {**settings, **hparams}
-    metric = selection_metric(spec, cfg.get("select_by"))
-    input_shape = train.get(spec.in_key).shape[2:]
-    predictor = build_predictor(spec, input_shape, cfg["model"])
-    if spec.num_bins is not None:
-        # a categorical head started near uniform spends the budget drifting to the base rate
-        # and stays one constant; started at the training success rate it learns (start_head_at)
-        rate = float(train.get("success")[:, 0].float().mean())
-        start_head_at(predictor, min(max(rate, 0.01), 0.99), sigma_ratio=spec.sigma_ratio)
-    loss = build_loss(spec, predictor, class_weights=cfg.get("class_weights") or None)
-    # the selection metric alone, from indices built once (every epoch scores val-seen once)
-    score = SelectionScore(metric=metric, has_brier=spec.has_brier, arrays=val_arrays)
-    bar = tqdm(total=int(cfg["epochs"]), desc=f"{desc}: epochs", leave=False, disable=not progress, file=sys.stderr)
-
-    def on_epoch(record: dict[str, float]) -> None:
-        bar.update(1)
-        bar.set_postfix(loss=f"{record['train_loss']:.4f}", val=f"{record['val']:.4f}")
-
-    try:
-        with warnings.catch_warnings():
-            # fit_predictor probes the loss's target parameters before attaching its updater
-            warnings.filterwarnings("ignore", message="No target network updater")
-            result = fit_predictor(
-                predictor, loss, train, val,
-                epochs=int(cfg["epochs"]), lr=float(cfg["lr"]), weight_decay=float(cfg["weight_decay"]),
-                batch_size=int(cfg["batch_episodes"]), patience=int(cfg["patience"]),
-                min_epochs=int(cfg.get("min_epochs") or 0),
-                target_update_interval=int(cfg["target_update_interval"]), max_grad_norm=cfg.get("grad_clip"),
-                seed=int(seed), val_score=lambda net, padded: score(predict_padded(net, padded), padded),
-                callback=on_epoch,
-            )
-    finally:
-        bar.close()
-    predictor.eval()
-    # fit_predictor minimised the metric's loss; the summary keeps the metric's own value
-    best = metric.from_loss(result.best_val)
-    return predictor, {
-        "history": result.history,
-        "best_epoch": int(result.best_epoch),
-        "epochs_run": len(result.history),
-        "selected_by": f"val_seen {metric.key}",
-        "best_val": float(best),
-    }

@@ -52,7 +52,7 @@ from envs.search_report import write_csv
 from envs.suites import suite_tasks
 from torchrl_tdqc.data import split_by_task
 from torchrl_tdqc.experiment.cli import hydra_cli
-from torchrl_tdqc.methods import METHODS
+from torchrl_tdqc.experiment.methods import METHODS
 
 
 @hydra_cli(config_name="action_ranking")

@@ -53,8 +53,8 @@ from envs.search_report import (
 from envs.suites import suite_tasks
 from torchrl_tdqc.data import split_by_task
 from torchrl_tdqc.experiment.cli import hydra_cli
-from torchrl_tdqc.loggers import make_logger
-from torchrl_tdqc.methods import METHODS
+from torchrl_tdqc.experiment.loggers import make_logger
+from torchrl_tdqc.experiment.methods import METHODS
 
 
 @hydra_cli(config_name="action_search")

@@ -25,7 +25,7 @@ from envs.datasets import rollout_dataset
 from envs.diversity import ActionDiversity
 from torchrl_tdqc.data import load_dataset
 from torchrl_tdqc.experiment.cli import hydra_cli
-from torchrl_tdqc.launchers import make_launcher
+from torchrl_tdqc.experiment.launchers import make_launcher
 
 
 @hydra_cli(config_name="collect_rollouts")

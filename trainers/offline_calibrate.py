@@ -7,7 +7,7 @@
     python trainers/offline_calibrate.py experiment=failed_fraction | cross_suite | td_ablation
     python trainers/offline_calibrate.py dataset=synthetic    # no simulator: exact-value synthetic task
 
-Protocol (the paper's section 6 and appendix; :mod:`torchrl_tdqc.protocol` runs steps 1-2):
+Protocol (the paper's section 6 and appendix; :mod:`torchrl_tdqc.experiment.protocol` runs steps 1-2):
 
 0. build or load the token policy and its labelled rollouts (``trainers/collect_rollouts.py``'s
    cache) and check every input before any training;
@@ -34,16 +34,16 @@ from torchrl.record.loggers import generate_exp_name
 from envs.cache import cache_home
 from envs.config_checks import check_offline_calibrate_config, recorded_config
 from envs.experiment_data import prepare_dataset
-from torchrl_tdqc.evaluation import evaluation_conventions
+from torchrl_tdqc.experiment.evaluation import evaluation_conventions
 from torchrl_tdqc.experiment.cli import hydra_cli
-from torchrl_tdqc.figures import draw_figures
-from torchrl_tdqc.inputs import check_dataset, check_protocol, methods_with_inputs, resolve_split
-from torchrl_tdqc.jobs import SplitName
-from torchrl_tdqc.launchers import make_launcher
-from torchrl_tdqc.loggers import log_results, log_text, make_logger
-from torchrl_tdqc.methods import paired_methods, resolve_methods
-from torchrl_tdqc.protocol import run_protocol
-from torchrl_tdqc.report import build_report, plain, write_json
+from torchrl_tdqc.experiment.figures import draw_figures
+from torchrl_tdqc.experiment.inputs import check_dataset, check_protocol, methods_with_inputs, resolve_split
+from torchrl_tdqc.experiment.jobs import SplitName
+from torchrl_tdqc.experiment.launchers import make_launcher
+from torchrl_tdqc.experiment.loggers import log_results, log_text, make_logger
+from torchrl_tdqc.experiment.methods import paired_methods, resolve_methods
+from torchrl_tdqc.experiment.protocol import run_protocol
+from torchrl_tdqc.experiment.report import build_report, plain, write_json
 
 
 def run(cfg: DictConfig) -> dict:

@@ -5,7 +5,7 @@
 
 1. sample train / val / test episodes of ``HiddenProgressTask`` (a hidden progress state
    seen through noisy observations, terminal success label, exact values by an HMM filter);
-2. for each method of the registry (:mod:`torchrl_tdqc.methods`: ``RNN-TDQC``, TD(0);
+2. for each method of the registry (:mod:`torchrl_tdqc.experiment.methods`: ``RNN-TDQC``, TD(0);
    ``RNN-TDQC-lambda0.8``, TD(lambda); ``RNN-BCE``, the Monte-Carlo target with BCE;
    ``RNN-TDQC-categorical``, HL-Gauss TD(0)) and seed, build its network and loss reading
    ``model.in_key``, and train it early-stopped on the validation per-step Brier;
@@ -25,8 +25,8 @@ from envs.config_checks import check_synthetic_demo_config
 from torchrl_tdqc.data import to_padded_episodes
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
 from torchrl_tdqc.experiment.cli import hydra_cli
-from torchrl_tdqc.methods import build_loss, build_predictor, resolve_methods
-from torchrl_tdqc.report import write_json
+from torchrl_tdqc.experiment.methods import build_loss, build_predictor, resolve_methods
+from torchrl_tdqc.experiment.report import write_json
 from torchrl_tdqc.training import fit_predictor, predict_padded, quantile_brier, stepwise_brier
 
 

@@ -29,10 +29,10 @@ from offline_calibrate import run as calibrate
 from torchrl_tdqc.experiment.cli import hydra_cli
 from torchrl_tdqc.experiment.transfer import (TRANSFER_METRICS, plot_transfer_curve, transfer_markdown, transfer_table,
                                               unseen_tasks_by_seed)
-from torchrl_tdqc.inputs import check_dataset, check_protocol, resolve_split
-from torchrl_tdqc.launchers import make_launcher
-from torchrl_tdqc.methods import resolve_methods
-from torchrl_tdqc.report import write_json
+from torchrl_tdqc.experiment.inputs import check_dataset, check_protocol, resolve_split
+from torchrl_tdqc.experiment.launchers import make_launcher
+from torchrl_tdqc.experiment.methods import resolve_methods
+from torchrl_tdqc.experiment.report import write_json
 
 
 def _points(value) -> list[int]:

@@ -27,8 +27,8 @@ from envs.signals import ALL_SIGNALS
 from torchrl_tdqc.data import episode_index, load_dataset
 from torchrl_tdqc.experiment.cli import hydra_cli
 from torchrl_tdqc.experiment.signals import signal_transfer_markdown, signal_transfer_table
-from torchrl_tdqc.inputs import check_protocol, resolve_split
-from torchrl_tdqc.report import plain, write_json
+from torchrl_tdqc.experiment.inputs import check_protocol, resolve_split
+from torchrl_tdqc.experiment.report import plain, write_json
 
 _BY_NAME = {signal.name: signal for signal in ALL_SIGNALS}
 

@@ -48,9 +48,9 @@ from envs.watch import draw_frames, pick_variations, play_episode, write_video  
 from torchrl_tdqc.conformal import EarlyStoppingMonitor, FunctionalConformalBand  # noqa: E402
 from torchrl_tdqc.data import split_by_task, to_padded_episodes  # noqa: E402
 from torchrl_tdqc.experiment.cli import hydra_cli  # noqa: E402
-from torchrl_tdqc.inputs import resolve_split  # noqa: E402
-from torchrl_tdqc.loggers import make_logger  # noqa: E402
-from torchrl_tdqc.methods import METHODS  # noqa: E402
+from torchrl_tdqc.experiment.inputs import resolve_split  # noqa: E402
+from torchrl_tdqc.experiment.loggers import make_logger  # noqa: E402
+from torchrl_tdqc.experiment.methods import METHODS  # noqa: E402
 from torchrl_tdqc.training import predict_padded  # noqa: E402
 
 

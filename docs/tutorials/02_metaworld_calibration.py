@@ -208,16 +208,16 @@ for name in ("constant", "RNN-BCE", "RNN-TDQC"):
 # The experiment's tables
 # -----------------------
 #
-# ``trainers/offline_calibrate.py`` runs that protocol (:func:`torchrl_tdqc.protocol.run_protocol`):
-# one job per (seed, method), each a pure function of a :class:`torchrl_tdqc.jobs.Job` (split,
+# ``trainers/offline_calibrate.py`` runs that protocol (:func:`torchrl_tdqc.experiment.protocol.run_protocol`):
+# one job per (seed, method), each a pure function of a :class:`torchrl_tdqc.experiment.jobs.Job` (split,
 # fit with early stopping on the val-seen Brier at stop time, evaluate), then the tables of
-# :mod:`torchrl_tdqc.report`. Here the same job function and table code run on three
+# :mod:`torchrl_tdqc.experiment.report`. Here the same job function and table code run on three
 # evaluation seeds, with the settings above, for the constant predictor, the static
 # "max prob." score (an isotonic map of the policy's own confidence, fitted on the training
 # episodes) and the two calibrators.
 
-from torchrl_tdqc.jobs import Job, run_job  # noqa: E402
-from torchrl_tdqc.report import metric_table, table_markdown  # noqa: E402
+from torchrl_tdqc.experiment.jobs import Job, run_job  # noqa: E402
+from torchrl_tdqc.experiment.report import metric_table, table_markdown  # noqa: E402
 
 METHODS = ["constant", "max_prob", "RNN-BCE", "RNN-TDQC"]
 EVAL_SEEDS = [1, 2, 3]

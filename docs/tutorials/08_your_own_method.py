@@ -4,12 +4,12 @@ Evaluate your own method
 
 **What you will learn**
 
-* what a method is to the protocol: a :class:`~torchrl_tdqc.methods.Method` object with one
+* what a method is to the protocol: a :class:`~torchrl_tdqc.experiment.methods.Method` object with one
   entry point, ``fit(train, context) -> scorer``;
 * how to write one in your own file, here a logistic map from the running top-1 token
   confidence to P(success), and how to add the level anchor to it as a post-step
-  (:class:`~torchrl_tdqc.methods.LevelAnchor`);
-* how to run :func:`~torchrl_tdqc.protocol.run_protocol` on it next to the built-in methods,
+  (:class:`~torchrl_tdqc.experiment.methods.LevelAnchor`);
+* how to run :func:`~torchrl_tdqc.experiment.protocol.run_protocol` on it next to the built-in methods,
   and read it in the report's tables.
 
 Everything runs on the synthetic task (:mod:`torchrl_tdqc.data.synthetic`) in a few seconds.
@@ -21,16 +21,16 @@ Everything runs on the synthetic task (:mod:`torchrl_tdqc.data.synthetic`) in a 
 #
 # The protocol asks three things of a method: its name and where its rows sit (``name``,
 # ``display``, ``group``), the dataset keys it reads besides the trajectory contract's
-# (``signal_keys``), and :meth:`~torchrl_tdqc.methods.Method.fit`. ``fit`` gets the seen tasks'
+# (``signal_keys``), and :meth:`~torchrl_tdqc.experiment.methods.Method.fit`. ``fit`` gets the seen tasks'
 # training episodes, padded to ``[B, T]`` (with a ``"mask"`` of the real steps), and a
-# :class:`~torchrl_tdqc.methods.FitContext` (the split seed, the job's hyperparameters and
+# :class:`~torchrl_tdqc.experiment.methods.FitContext` (the split seed, the job's hyperparameters and
 # training settings, the val-seen episodes for early stopping, the seen tasks' rates...). It
 # returns a scorer: a function from a split's padded episodes to
-# :class:`~torchrl_tdqc.methods.Scores`, a ``[B, T]`` P(success) and a ``[B, T]`` failure score
+# :class:`~torchrl_tdqc.experiment.methods.Scores`, a ``[B, T]`` P(success) and a ``[B, T]`` failure score
 # (higher = more likely to fail; the ROC-AUCs and the conformal band read it).
 #
 # The built-in methods are the same kind of object: each row of
-# :data:`~torchrl_tdqc.methods.METHODS` is a :class:`~torchrl_tdqc.methods.MethodSpec`, whose
+# :data:`~torchrl_tdqc.experiment.methods.METHODS` is a :class:`~torchrl_tdqc.experiment.methods.MethodSpec`, whose
 # ``fit`` runs its family's (constant, static, reference, learned), then its post-steps.
 #
 # The method below reads ``"token_probs"`` (``[B, T, D, K]``: the top-K probabilities of each of
@@ -49,9 +49,9 @@ from sklearn.linear_model import LogisticRegression
 
 from torchrl_tdqc.data import save_dataset
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
-from torchrl_tdqc.methods import LEVEL_GUESS_KEY, LevelAnchor, Method, Scores, resolve_methods
-from torchrl_tdqc.protocol import run_protocol
-from torchrl_tdqc.report import build_report
+from torchrl_tdqc.experiment.methods import LEVEL_GUESS_KEY, LevelAnchor, Method, Scores, resolve_methods
+from torchrl_tdqc.experiment.protocol import run_protocol
+from torchrl_tdqc.experiment.report import build_report
 
 
 def running_confidence(padded) -> np.ndarray:
@@ -87,8 +87,8 @@ class ConfidenceLogistic(Method):
 # Run the protocol on it
 # ----------------------
 #
-# :func:`~torchrl_tdqc.protocol.run_protocol` takes method objects: the registry's
-# (:func:`~torchrl_tdqc.methods.resolve_methods`) and yours, side by side. Each job carries its
+# :func:`~torchrl_tdqc.experiment.protocol.run_protocol` takes method objects: the registry's
+# (:func:`~torchrl_tdqc.experiment.methods.resolve_methods`) and yours, side by side. Each job carries its
 # method object, so nothing has to be registered. Neither method here is trained with a loss
 # (``trained`` is ``False``), so there is no tuning grid: two evaluation seeds, each a fresh
 # split into seen and unseen tasks.
@@ -112,7 +112,7 @@ print([(r.seed, r.method, round(r.splits["unseen"]["brier_stop"], 4)) for r in o
 # Read it in the report
 # ---------------------
 #
-# :func:`~torchrl_tdqc.report.build_report` takes the same objects and lays the methods out in
+# :func:`~torchrl_tdqc.experiment.report.build_report` takes the same objects and lays the methods out in
 # the order given, each under its ``group``; the markdown tables are the ones
 # ``trainers/offline_calibrate.py`` writes.
 
@@ -138,4 +138,4 @@ print({name: rows[name]["unseen"][0] for name in (mine.name, anchored.name)})
 #   in a module the workers can import, with plain data as attributes (a lambda attribute is
 #   refused, naming the method, before any job starts).
 # * To give the trainer scripts a new method by name, add one row to ``_ALL`` in
-#   ``torchrl_tdqc/methods.py``: a :class:`~torchrl_tdqc.methods.MethodSpec` of an existing family.
+#   ``torchrl_tdqc/experiment/methods.py``: a :class:`~torchrl_tdqc.experiment.methods.MethodSpec` of an existing family.

@@ -20,9 +20,9 @@ class Metric:
     """A scalar validation metric of one split, and which way is better.
 
     Attributes:
-        name: the name configs use (``train.select_by``, :attr:`~torchrl_tdqc.methods.Method.select_by`).
-        key: the key of a split's metrics (:func:`~torchrl_tdqc.evaluation.split_metrics`) it reads;
-            :class:`~torchrl_tdqc.evaluation.SelectionScore` computes that one number alone.
+        name: the name configs use (``train.select_by``, :attr:`~torchrl_tdqc.experiment.methods.Method.select_by`).
+        key: the key of a split's metrics (:func:`~torchrl_tdqc.experiment.evaluation.split_metrics`) it reads;
+            :class:`~torchrl_tdqc.experiment.evaluation.SelectionScore` computes that one number alone.
         higher_is_better: the direction.
         needs_probability: whether it reads P(success) (a method without one cannot be judged by it).
 

@@ -17,7 +17,7 @@ split:
   train_fraction: 0.6
 
 # Guiding predictors: trained per seed on the split's training episodes with
-# offline_calibrate's own code (torchrl_tdqc.training.fit_learned: early stopping on
+# offline_calibrate's own code (torchrl_tdqc.experiment.methods.fit_learned: early stopping on
 # val-seen Brier at stop time), unless predictors_from names an earlier action_search run.
 predictors_from: null
 train:

@@ -1,7 +1,7 @@
 # python trainers/offline_calibrate.py [experiment=default|seeds19|paper_widths|ci|failed_fraction|cross_suite|td_ablation|first_step_references] [key=value ...]
 #
 # The paper's calibration experiment (its Tables 1-2, Brier-by-quantile, ROC-AUC-vs-Brier and
-# conformal TPR/FPR figures) on the MetaWorld benchmark. Protocol (torchrl_tdqc.protocol):
+# conformal TPR/FPR figures) on the MetaWorld benchmark. Protocol (torchrl_tdqc.experiment.protocol):
 # each seed draws a task split (split_by_task); every method is trained on the seen tasks'
 # training episodes and selected/early-stopped on val-seen only; hyperparameters are chosen
 # on the tuning seeds' val-seen Brier, then frozen for the evaluation seeds.
@@ -12,7 +12,7 @@ defaults:
   - _self_
   - experiment: default
 
-# Registry names (torchrl_tdqc/methods.py) or the paper's names ("Max prob.").
+# Registry names (torchrl_tdqc/experiment/methods.py) or the paper's names ("Max prob.").
 methods:
   - constant
   - max_prob

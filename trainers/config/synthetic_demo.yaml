@@ -25,7 +25,7 @@ train:
   weight_decay: 0.01
   target_update_interval: 10
   class_weights: null     # balanced weights move the minimiser away from P(success)
-# registry names (torchrl_tdqc.methods): TD(0), Monte-Carlo BCE, TD(lambda = 0.8), categorical TD (21 bins)
+# registry names (torchrl_tdqc.experiment.methods): TD(0), Monte-Carlo BCE, TD(lambda = 0.8), categorical TD (21 bins)
 methods: [RNN-TDQC, RNN-BCE, RNN-TDQC-lambda0.8, RNN-TDQC-categorical]
 seeds: [0]                # each seed draws new data, initialisation and batch order
 threads: 1

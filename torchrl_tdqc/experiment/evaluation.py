@@ -207,7 +207,7 @@ class SelectionScore:
         metric: a :class:`~torchrl_tdqc.metrics.Metric` or its name: ``"brier"`` (Brier at stop
             time), ``"roc_auc"`` (pooled ROC-AUC of the max failure score before the stop time) or
             ``"roc_auc_task_mean"`` (its mean over the tasks with both outcomes); see
-            :func:`~torchrl_tdqc.methods.selection_metric`.
+            :func:`~torchrl_tdqc.experiment.methods.selection_metric`.
         has_brier: whether the predictor's ``state_value`` is P(success); otherwise its
             failure score is SAFE-MLP's cumulative score (:func:`cumulative_score`) and the
             metric must be a ROC-AUC.

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 from torchrl.record.loggers import Logger, get_logger
 
 if TYPE_CHECKING:  # the loggers need no job code at run time
-    from torchrl_tdqc.jobs import JobResult
+    from torchrl_tdqc.experiment.jobs import JobResult
 
 __all__ = ["LOGGER_BACKENDS", "make_logger", "log_results", "log_text"]
 

@@ -12,7 +12,7 @@ from typing import Any, Mapping, Sequence
 
 from torchrl_tdqc.conformal import FunctionalConformalBand, min_calibration_size
 from torchrl_tdqc.data import EpisodeIndex, load_dataset, split_by_task
-from torchrl_tdqc.methods import MethodSpec
+from torchrl_tdqc.experiment.methods import MethodSpec
 
 __all__ = ["check_dataset", "check_protocol", "required_keys", "methods_with_inputs", "resolve_split"]
 

@@ -2,7 +2,7 @@
 
 :func:`run_protocol` runs it end to end on a dataset folder (``torchrl_tdqc.data.save_dataset``
 format: MetaWorld rollouts, a VLA's imported rollouts, or synthetic episodes) and returns a
-:class:`ProtocolResult`; :mod:`torchrl_tdqc.report` turns its evaluation results into tables.
+:class:`ProtocolResult`; :mod:`torchrl_tdqc.experiment.report` turns its evaluation results into tables.
 Its steps are plain functions of (dataset, method, hyperparameters, seed) jobs:
 
 1. :func:`tuning_jobs`: every learned method x every grid point x every tuning seed
@@ -22,9 +22,9 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from torchrl_tdqc.jobs import Job, JobResult, failed_fraction_variant, run_job
-from torchrl_tdqc.launchers import Launcher, LocalLauncher
-from torchrl_tdqc.methods import Method, check_methods, selection_metric
+from torchrl_tdqc.experiment.jobs import Job, JobResult, failed_fraction_variant, run_job
+from torchrl_tdqc.experiment.launchers import Launcher, LocalLauncher
+from torchrl_tdqc.experiment.methods import Method, check_methods, selection_metric
 
 __all__ = ["ProtocolResult", "run_protocol", "grid_points", "tuning_jobs", "select_hparams", "eval_jobs", "longest_first"]
 
@@ -132,14 +132,14 @@ def eval_jobs(
 
 def longest_first(jobs: Sequence[Job]) -> list[int]:
     """The order in which a pool should start ``jobs``: the costliest methods first
-    (:attr:`~torchrl_tdqc.methods.Method.relative_cost`).
+    (:attr:`~torchrl_tdqc.experiment.methods.Method.relative_cost`).
 
     Started in list order, the last seed's GRU jobs run alone at the end while the other
     workers idle; started longest first, the cheap jobs fill the tail. Only the start order
     changes: every job is a pure function of itself, so the numbers are the same.
 
     Examples:
-        >>> from torchrl_tdqc.jobs import Job
+        >>> from torchrl_tdqc.experiment.jobs import Job
         >>> jobs = [Job(phase="eval", seed=1, method=m, hparams={}, dataset="d", split={}, train={}, evaluation={})
         ...         for m in ("constant", "SAFE-MLP-TDQC", "RNN-TDQC", "SAFE-RNN")]
         >>> longest_first(jobs)
@@ -167,7 +167,7 @@ class ProtocolResult:
         hparams: ``{method: frozen hyperparameters}`` chosen on the tuning seeds.
         tuning_table: every grid point's mean selection metric (:func:`select_hparams`).
         tune_results: the tuning jobs' results (val-seen only).
-        eval_results: the evaluation jobs' results (:func:`~torchrl_tdqc.jobs.run_job`).
+        eval_results: the evaluation jobs' results (:func:`~torchrl_tdqc.experiment.jobs.run_job`).
     """
 
     hparams: dict[str, dict[str, Any]]
@@ -195,11 +195,11 @@ def run_protocol(
     """Tunes every learned method on the tuning seeds, freezes it, evaluates every method on the evaluation seeds.
 
     Args:
-        specs: the methods: :class:`~torchrl_tdqc.methods.Method` objects, the registry's
-            (:func:`~torchrl_tdqc.methods.resolve_methods`) or a user's own; each job carries its
+        specs: the methods: :class:`~torchrl_tdqc.experiment.methods.Method` objects, the registry's
+            (:func:`~torchrl_tdqc.experiment.methods.resolve_methods`) or a user's own; each job carries its
             method object, so a method need not be in the registry.
-        dataset: a dataset folder; check it first with :func:`torchrl_tdqc.inputs.check_dataset`
-            and :func:`~torchrl_tdqc.inputs.check_protocol`.
+        dataset: a dataset folder; check it first with :func:`torchrl_tdqc.experiment.inputs.check_dataset`
+            and :func:`~torchrl_tdqc.experiment.inputs.check_protocol`.
 
     Keyword Args:
         tuning_seeds, eval_seeds: disjoint split seeds (empty ``tuning_seeds``: no tuning,
@@ -218,13 +218,13 @@ def run_protocol(
 
     Raises:
         ValueError: before any job starts, naming a method that is not a
-            :class:`~torchrl_tdqc.methods.Method`, is listed twice, or (a pool or Ray launcher) does not pickle.
+            :class:`~torchrl_tdqc.experiment.methods.Method`, is listed twice, or (a pool or Ray launcher) does not pickle.
 
     Examples:
         >>> import tempfile
         >>> from torchrl_tdqc.data import save_dataset
         >>> from torchrl_tdqc.data.synthetic import HiddenProgressTask
-        >>> from torchrl_tdqc.methods import resolve_methods
+        >>> from torchrl_tdqc.experiment.methods import resolve_methods
         >>> folder = save_dataset(HiddenProgressTask(num_tasks=4).sample(80, seed=0), tempfile.mkdtemp() + "/d", {})
         >>> result = run_protocol(
         ...     resolve_methods(["constant", "RNN-TDQC"]), str(folder), tuning_seeds=[0], eval_seeds=[1],

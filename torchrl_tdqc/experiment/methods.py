@@ -11,7 +11,7 @@ Families:
   paper's Brier figure);
 - ``"static"``: one of the five token-probability scores, mapped to P(success) by
   :class:`~torchrl_tdqc.modules.StaticSuccessScorer` (isotonic map fitted on training steps);
-- ``"reference"``: yardsticks, not monitors (:mod:`torchrl_tdqc.reference`): the first-step
+- ``"reference"``: yardsticks, not monitors (:mod:`torchrl_tdqc.experiment.reference`): the first-step
   reference, a per-task scikit-learn classifier on step 0's inputs (how much within-task signal
   there is), its pooled form, one classifier across the seen tasks (how much of it carries over
   to a task without labels), and the task-rate reference, a line across the seen tasks from the early token
@@ -27,7 +27,7 @@ on a split's training episodes and returns a scorer (padded episodes to per-step
 failure score). :class:`MethodSpec` is the data of the built-in methods; its :meth:`~MethodSpec.fit`
 runs its family's fit and then its post-steps (:class:`LevelAnchor`). A method defined anywhere
 else (a subclass of :class:`Method` in a user's own file) runs through
-:func:`~torchrl_tdqc.protocol.run_protocol` and the report the same way: jobs carry the method
+:func:`~torchrl_tdqc.experiment.protocol.run_protocol` and the report the same way: jobs carry the method
 object, not its name.
 
 A spec owns everything a protocol needs to know about its method: the dataset key it reads
@@ -39,6 +39,8 @@ contract's keys and the method's signal can be used.
 from __future__ import annotations
 
 import pickle
+import sys
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Literal, Mapping, Protocol, Sequence
 
@@ -46,14 +48,15 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.objectives.utils import ValueEstimators
+from tqdm.auto import tqdm
 
-from torchrl_tdqc.evaluation import cumulative_score, split_arrays
+from torchrl_tdqc.experiment.evaluation import SelectionScore, cumulative_score, split_arrays
 from torchrl_tdqc.metrics.indexing import time_indices
 from torchrl_tdqc.metrics.selection import SELECTION_METRICS, Metric, resolve_metric
-from torchrl_tdqc.modules import MLPSuccessPredictor, RecurrentSuccessPredictor
+from torchrl_tdqc.modules import MLPSuccessPredictor, RecurrentSuccessPredictor, start_head_at
 from torchrl_tdqc.modules.static import static_signal
 from torchrl_tdqc.objectives import SafeCumulativeLoss, TDQCLoss
-from torchrl_tdqc.reference import (
+from torchrl_tdqc.experiment.reference import (
     fit_first_step_reference,
     fit_pooled_first_step_reference,
     fit_task_rate_reference,
@@ -65,6 +68,7 @@ from torchrl_tdqc.task_level import (
     shift_to_task_levels,
     task_level_shifts,
 )
+from torchrl_tdqc.training import fit_predictor, predict_padded
 
 __all__ = [
     "Method",
@@ -89,11 +93,12 @@ __all__ = [
     "selection_metric",
     "build_predictor",
     "build_loss",
+    "fit_learned",
 ]
 
 
 #: The dataset key the level anchor's guess for a task without training episodes reads (the
-#: task-rate reference's line, :func:`~torchrl_tdqc.reference.fit_task_rate_reference`).
+#: task-rate reference's line, :func:`~torchrl_tdqc.experiment.reference.fit_task_rate_reference`).
 LEVEL_GUESS_KEY = "token_entropy"
 
 
@@ -130,12 +135,12 @@ class FitContext:
 
     Attributes:
         seed: the split seed (seeds the references' folds and the level anchor's cross-fitting).
-        network_seed: the torch seed of the job (:func:`~torchrl_tdqc.jobs.job_seed`), already set.
+        network_seed: the torch seed of the job (:func:`~torchrl_tdqc.experiment.jobs.job_seed`), already set.
         hparams: the method's frozen (or grid point's) hyperparameters; empty for untrained methods.
         settings: the protocol's ``train`` settings (epochs, batch size, ``model`` sizes, class weights...).
         evaluation: the protocol's ``evaluation`` settings (``reference_folds``, ...).
         val: ``[B, T]`` val-seen episodes (early stopping, never fitted on); ``val_arrays`` their
-            :func:`~torchrl_tdqc.evaluation.split_arrays`.
+            :func:`~torchrl_tdqc.experiment.evaluation.split_arrays`.
         num_tasks: the width of the task one-hot a learned method appends to its input (0: none).
         seen_rates: ``{task id: training success rate}`` of the seen tasks.
         min_length: each task's minimum length when the conventions read it from the whole dataset.
@@ -161,9 +166,9 @@ class FitContext:
 class Method:
     """A method the protocol evaluates: its rows' names and place, the keys it reads, and :meth:`fit`.
 
-    Subclass it in any file and pass an instance to :func:`~torchrl_tdqc.protocol.run_protocol`
-    (and the same objects to :func:`~torchrl_tdqc.report.build_report` and
-    :func:`~torchrl_tdqc.figures.draw_figures`). A job carries the object to a worker, so with a
+    Subclass it in any file and pass an instance to :func:`~torchrl_tdqc.experiment.protocol.run_protocol`
+    (and the same objects to :func:`~torchrl_tdqc.experiment.report.build_report` and
+    :func:`~torchrl_tdqc.experiment.figures.draw_figures`). A job carries the object to a worker, so with a
     process pool or Ray it must pickle: a module-level class whose attributes are data, not lambdas.
     :class:`MethodSpec` is the built-in methods' subclass.
 
@@ -226,7 +231,7 @@ def check_methods(methods: Sequence[Method], *, in_process: bool) -> None:
     for i, method in enumerate(methods):
         if not isinstance(method, Method):
             raise ValueError(f"methods[{i}]: {method!r} is a {type(method).__name__}, not a "
-                             "torchrl_tdqc.methods.Method (resolve names with resolve_methods)")
+                             "torchrl_tdqc.experiment.methods.Method (resolve names with resolve_methods)")
         for attr in ("name", "display", "group"):
             if not isinstance(getattr(method, attr, None), str):
                 raise ValueError(f"methods[{i}] ({type(method).__name__}): {attr}={getattr(method, attr, None)!r}; "
@@ -354,7 +359,7 @@ class MethodSpec(Method):
             ``"task_rate"`` (the task-rate reference).
         reference_pooled: a first-step reference fitted once across the training tasks and applied
             to every task, instead of one classifier per task
-            (:func:`~torchrl_tdqc.reference.fit_pooled_first_step_reference`).
+            (:func:`~torchrl_tdqc.experiment.reference.fit_pooled_first_step_reference`).
         loss: ``"tdqc"`` (:class:`~torchrl_tdqc.objectives.TDQCLoss`) or ``"safe_cumulative"``.
         estimator: ``"td0"``, ``"td1"`` or ``"td_lambda"`` (TDQC loss only).
         loss_function: ``"l2"`` or ``"bce"`` (TDQC loss only).
@@ -422,7 +427,7 @@ class MethodSpec(Method):
     def __post_init__(self) -> None:
         if self.family not in _FAMILY_FITS:
             raise ValueError(f"MethodSpec {self.name!r}: family={self.family!r}; expected one of {list(_FAMILY_FITS)} "
-                             "(a method of another kind subclasses torchrl_tdqc.methods.Method)")
+                             "(a method of another kind subclasses torchrl_tdqc.experiment.methods.Method)")
         if isinstance(self.projection_layers, bool) or not isinstance(self.projection_layers, int) or (
             self.projection_layers < 0
         ):
@@ -529,7 +534,7 @@ def _fit_static(spec: MethodSpec, train: TensorDictBase, context: FitContext) ->
 
 
 def _fit_reference(spec: MethodSpec, train: TensorDictBase, context: FitContext) -> Scorer:
-    """A reference (:mod:`torchrl_tdqc.reference`): the first-step classifiers, one per task (a task
+    """A reference (:mod:`torchrl_tdqc.experiment.reference`): the first-step classifiers, one per task (a task
     without training episodes cross-validated on ``evaluation.reference_folds``) or one across the
     training tasks, or the task-rate line across tasks."""
     if spec.reference_model == "task_rate":
@@ -550,11 +555,89 @@ def _fit_reference(spec: MethodSpec, train: TensorDictBase, context: FitContext)
     return _FitScorer(score, {"reference": what})
 
 
-def _fit_learned(spec: MethodSpec, train: TensorDictBase, context: FitContext) -> Scorer:
-    """The network trained with its loss, early-stopped on val-seen (:func:`~torchrl_tdqc.training.fit_learned`)."""
-    # imported here: training imports this module (build_predictor, build_loss, selection_metric)
-    from torchrl_tdqc.training import fit_learned, predict_padded
+def fit_learned(
+    spec: MethodSpec,
+    train: TensorDictBase,
+    val: TensorDictBase,
+    val_arrays: Mapping[str, np.ndarray],
+    *,
+    hparams: Mapping[str, Any],
+    settings: Mapping[str, Any],
+    seed: int,
+    progress: bool = False,
+    desc: str = "",
+) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """Trains a learned method on ``[B, T]`` training episodes, early-stopped on val-seen.
 
+    The loop is :func:`torchrl_tdqc.training.fit_predictor` (shuffled whole episodes, AdamW,
+    hard target copy, best val-seen weights restored); the validation score is the method's
+    selection metric (:func:`selection_metric`).
+
+    Args:
+        spec: the method.
+        train, val: ``[B, T]`` padded episodes (training, val-seen).
+        val_arrays: ``split_arrays(val)``.
+
+    Keyword Args:
+        hparams: the tuned hyperparameters (``lr``, or any ``settings`` key to override).
+        settings: ``epochs``, ``patience``, ``min_epochs`` (optional, default 0), ``batch_episodes``, ``weight_decay``,
+            ``target_update_interval``, ``class_weights``, ``grad_clip``, ``model`` sizes and
+            ``select_by`` (``None``: the method's own metric; else one of
+            :data:`~torchrl_tdqc.metrics.SELECTION_METRICS`).
+        seed: seeds the episode shuffling.
+
+    Returns:
+        ``(predictor with the best val-seen weights, summary)``; the summary holds the
+        per-epoch history (``train_loss``, ``val``: the selection metric, minimised),
+        ``best_epoch`` (0: the untrained network was best) and ``epochs_run``.
+    """
+    cfg = {**settings, **hparams}
+    metric = selection_metric(spec, cfg.get("select_by"))
+    input_shape = train.get(spec.in_key).shape[2:]
+    predictor = build_predictor(spec, input_shape, cfg["model"])
+    if spec.num_bins is not None:
+        # a categorical head started near uniform spends the budget drifting to the base rate
+        # and stays one constant; started at the training success rate it learns (start_head_at)
+        rate = float(train.get("success")[:, 0].float().mean())
+        start_head_at(predictor, min(max(rate, 0.01), 0.99), sigma_ratio=spec.sigma_ratio)
+    loss = build_loss(spec, predictor, class_weights=cfg.get("class_weights") or None)
+    # the selection metric alone, from indices built once (every epoch scores val-seen once)
+    score = SelectionScore(metric=metric, has_brier=spec.has_brier, arrays=val_arrays)
+    bar = tqdm(total=int(cfg["epochs"]), desc=f"{desc}: epochs", leave=False, disable=not progress, file=sys.stderr)
+
+    def on_epoch(record: dict[str, float]) -> None:
+        bar.update(1)
+        bar.set_postfix(loss=f"{record['train_loss']:.4f}", val=f"{record['val']:.4f}")
+
+    try:
+        with warnings.catch_warnings():
+            # fit_predictor probes the loss's target parameters before attaching its updater
+            warnings.filterwarnings("ignore", message="No target network updater")
+            result = fit_predictor(
+                predictor, loss, train, val,
+                epochs=int(cfg["epochs"]), lr=float(cfg["lr"]), weight_decay=float(cfg["weight_decay"]),
+                batch_size=int(cfg["batch_episodes"]), patience=int(cfg["patience"]),
+                min_epochs=int(cfg.get("min_epochs") or 0),
+                target_update_interval=int(cfg["target_update_interval"]), max_grad_norm=cfg.get("grad_clip"),
+                seed=int(seed), val_score=lambda net, padded: score(predict_padded(net, padded), padded),
+                callback=on_epoch,
+            )
+    finally:
+        bar.close()
+    predictor.eval()
+    # fit_predictor minimised the metric's loss; the summary keeps the metric's own value
+    best = metric.from_loss(result.best_val)
+    return predictor, {
+        "history": result.history,
+        "best_epoch": int(result.best_epoch),
+        "epochs_run": len(result.history),
+        "selected_by": f"val_seen {metric.key}",
+        "best_val": float(best),
+    }
+
+
+def _fit_learned(spec: MethodSpec, train: TensorDictBase, context: FitContext) -> Scorer:
+    """The network trained with its loss, early-stopped on val-seen (:func:`fit_learned`)."""
     predictor, summary = fit_learned(
         spec, task_onehot(train, spec.in_key, context.num_tasks), task_onehot(context.val, spec.in_key,
                                                                               context.num_tasks),

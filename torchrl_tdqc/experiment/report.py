@@ -1,8 +1,8 @@
 """From per-(seed, method) results to the paper's tables, paired tests and correlations.
 
-Inputs are the :class:`~torchrl_tdqc.jobs.JobResult` of :func:`torchrl_tdqc.jobs.run_job` (evaluation
-phase) and the methods they are of (:class:`~torchrl_tdqc.methods.Method` objects, a user's own
-included; a registry name stands for its :class:`~torchrl_tdqc.methods.MethodSpec`); everything
+Inputs are the :class:`~torchrl_tdqc.experiment.jobs.JobResult` of :func:`torchrl_tdqc.experiment.jobs.run_job` (evaluation
+phase) and the methods they are of (:class:`~torchrl_tdqc.experiment.methods.Method` objects, a user's own
+included; a registry name stands for its :class:`~torchrl_tdqc.experiment.methods.MethodSpec`); everything
 here is arithmetic on them, no training. Means and standard
 deviations are over evaluation seeds; the standard deviation is the sample one
 (``ddof=1``), ``nan`` with a single seed.
@@ -21,11 +21,11 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 import torch
 
-from torchrl_tdqc.evaluation import CONVENTIONS, within_task_metric
-from torchrl_tdqc.jobs import JobResult, SplitName, failed_fraction_variant
-from torchrl_tdqc.methods import METHODS, Method
+from torchrl_tdqc.experiment.evaluation import CONVENTIONS, within_task_metric
+from torchrl_tdqc.experiment.jobs import JobResult, SplitName, failed_fraction_variant
+from torchrl_tdqc.experiment.methods import METHODS, Method
 from torchrl_tdqc.metrics import SELECTION_METRICS
-from torchrl_tdqc.stats import paired_wilcoxon, spearman
+from torchrl_tdqc.experiment.stats import paired_wilcoxon, spearman
 
 __all__ = [
     "SPLIT_TITLES",
@@ -61,7 +61,7 @@ SPLIT_TITLES = {"val_seen": "Seen", "unseen": "Unseen"}
 
 
 def as_methods(methods: Iterable[Method | str]) -> list[Method]:
-    """``methods`` as :class:`~torchrl_tdqc.methods.Method` objects: a name is the registry's method."""
+    """``methods`` as :class:`~torchrl_tdqc.experiment.methods.Method` objects: a name is the registry's method."""
     out = []
     for m in methods:
         if not isinstance(m, Method):
@@ -441,7 +441,7 @@ def build_report(
     paper's running max. ``roc_auc_task_mean_by_readout.md`` has every readout side by side.
 
     ``methods`` (and ``failed_methods``) are the methods given to
-    :func:`~torchrl_tdqc.protocol.run_protocol` (a registry name stands for its spec), in table order."""
+    :func:`~torchrl_tdqc.experiment.protocol.run_protocol` (a registry name stands for its spec), in table order."""
     files: dict[str, str] = {}
     methods = as_methods(methods)
     by_name = {m.name: m for m in methods}
@@ -523,7 +523,7 @@ def _key(key: Any) -> str:
 
 
 def plain(value: Any) -> Any:
-    """``value`` with every dataclass (:class:`~torchrl_tdqc.jobs.JobResult`, ...) as a dict of its
+    """``value`` with every dataclass (:class:`~torchrl_tdqc.experiment.jobs.JobResult`, ...) as a dict of its
     fields, numpy and torch scalars and arrays as Python numbers and lists, and dict keys as strings
     (quantiles ``0``, ``0.2``); ``nan`` stays ``nan``. The one conversion results go through, at the edge.
 

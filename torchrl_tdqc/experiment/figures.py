@@ -17,8 +17,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from torchrl_tdqc.conformal import AlphaSweep
-from torchrl_tdqc.evaluation import BandExample, ConformalResult
-from torchrl_tdqc.jobs import JobResult
+from torchrl_tdqc.experiment.evaluation import BandExample, ConformalResult
+from torchrl_tdqc.experiment.jobs import JobResult
 from torchrl_tdqc.plotting import (
     plot_brier_by_quantile,
     plot_detection_vs_alpha,
@@ -26,8 +26,8 @@ from torchrl_tdqc.plotting import (
     plot_roc_auc_vs_brier,
 )
 
-from torchrl_tdqc.methods import Method
-from torchrl_tdqc.report import as_methods, split_title
+from torchrl_tdqc.experiment.methods import Method
+from torchrl_tdqc.experiment.report import as_methods, split_title
 
 __all__ = ["draw_figures"]
 
@@ -67,7 +67,7 @@ def draw_figures(
 ) -> dict[str, str]:
     """Draws every figure it has data for; returns ``{figure name: path}``.
 
-    ``methods`` are the methods given to :func:`~torchrl_tdqc.protocol.run_protocol` (a registry
+    ``methods`` are the methods given to :func:`~torchrl_tdqc.experiment.protocol.run_protocol` (a registry
     name stands for its spec); results of other methods are not drawn."""
     out_dir = Path(out_dir)
     by_name = {m.name: m for m in as_methods(methods)}

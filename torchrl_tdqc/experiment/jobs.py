@@ -3,16 +3,16 @@
 A :class:`Job` is a plain, picklable description; :func:`run_job` is a pure function of it
 (it seeds torch from the job and uses one thread), so the local and the Ray launcher give
 the same numbers. It returns a :class:`JobResult` with every number of the job, which the
-driver aggregates (:mod:`torchrl_tdqc.report`), logs, and serialises once at the end
-(:func:`torchrl_tdqc.report.write_json`).
+driver aggregates (:mod:`torchrl_tdqc.experiment.report`), logs, and serialises once at the end
+(:func:`torchrl_tdqc.experiment.report.write_json`).
 
 The steps follow the paper's protocol (its section 6 and appendix; the protocol is laid out
-in the documentation's Architecture page and :mod:`torchrl_tdqc.protocol`):
+in the documentation's Architecture page and :mod:`torchrl_tdqc.experiment.protocol`):
 
 1. ``split_by_task(dataset, seed)``: seen/unseen tasks, train/val-seen episodes, the same
    split for every method of a seed; optionally keep only a fraction of the failed
    training episodes (the failed-episode ablation);
-2. fit the method on the training episodes only (:meth:`~torchrl_tdqc.methods.Method.fit`;
+2. fit the method on the training episodes only (:meth:`~torchrl_tdqc.experiment.methods.Method.fit`;
    constant: the train success rate; static scorers: an isotonic map; learned: its loss,
    early-stopped on the val-seen Brier at stop time, or val-seen ROC-AUC for SAFE-MLP which
    has no probability);
@@ -31,14 +31,14 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_tdqc.data import keep_failed_fraction, load_dataset, split_by_task, to_padded_episodes
-from torchrl_tdqc.evaluation import (
+from torchrl_tdqc.experiment.evaluation import (
     ConformalResult,
     conformal_metrics,
     evaluation_conventions,
     split_arrays,
     split_metrics,
 )
-from torchrl_tdqc.methods import FitContext, Method, Scorer, Scores, resolve_methods
+from torchrl_tdqc.experiment.methods import FitContext, Method, Scorer, Scores, resolve_methods
 from torchrl_tdqc.metrics import task_min_lengths
 
 __all__ = ["SplitName", "failed_fraction_variant", "Job", "JobResult", "run_job", "job_seed", "dataset_cache_clear"]
@@ -133,8 +133,8 @@ class Job:
     Attributes:
         phase: ``"tune"`` (val-seen numbers only, for hyperparameter selection) or ``"eval"``.
         seed: the split seed (also seeds the network initialisation and batch sampling).
-        method: the :class:`~torchrl_tdqc.methods.Method` itself (a registry name is resolved to
-            its :class:`~torchrl_tdqc.methods.MethodSpec`); it travels with the job to a worker.
+        method: the :class:`~torchrl_tdqc.experiment.methods.Method` itself (a registry name is resolved to
+            its :class:`~torchrl_tdqc.experiment.methods.MethodSpec`); it travels with the job to a worker.
         hparams: the method's hyperparameters (``lr``, ...); empty for untrained methods.
         dataset: path of the dataset (``torchrl_tdqc.data.save_dataset`` format).
         cross_datasets: ``{suite: path}`` of datasets evaluated whole as extra unseen sets.
@@ -182,7 +182,7 @@ class JobResult:
         seen_tasks, unseen_tasks: the split's task ids.
         num_train_episodes: training episodes (after the failed-episode ablation's cut).
         train_success_rate: their success rate.
-        splits: ``{split: metrics}``: :func:`~torchrl_tdqc.evaluation.split_metrics` of
+        splits: ``{split: metrics}``: :func:`~torchrl_tdqc.experiment.evaluation.split_metrics` of
             ``"val_seen"``, and in the evaluation phase ``"unseen"`` and ``"cross:<suite>"``.
         training: the fit's summary (learned methods: per-epoch ``history``, ``best_epoch``,
             ``epochs_run``, ``selected_by``, ``best_val``; others what they fitted).
@@ -230,7 +230,7 @@ def _dataset_min_lengths(path: str) -> dict:
 
 def _padded(td: TensorDictBase, method: Method) -> TensorDictBase:
     """``[B, T]`` episodes with the contract's keys and the method's
-    :attr:`~torchrl_tdqc.methods.Method.signal_keys`."""
+    :attr:`~torchrl_tdqc.experiment.methods.Method.signal_keys`."""
     return to_padded_episodes(td.select(*_CONTRACT_KEYS, *method.signal_keys).to_tensordict())
 
 
@@ -253,7 +253,7 @@ def _score_sets(method: Method, scorer: Scorer, sets: dict) -> dict[str, Scores]
         shape = tuple(padded.batch_size)
         if not isinstance(scores, Scores):
             raise ValueError(f"method {method.name!r}: its scorer returned a {type(scores).__name__} on {name}; "
-                             "expected torchrl_tdqc.methods.Scores(success_prob, failure_score)")
+                             "expected torchrl_tdqc.experiment.methods.Scores(success_prob, failure_score)")
         if scores.success_prob is None and method.has_brier:
             raise ValueError(f"method {method.name!r}: success_prob is None on {name}, but has_brier=True "
                              "(set has_brier = False for a method without a probability)")
