@@ -88,16 +88,16 @@ def test_a_bad_launcher_is_refused(tmp_path):
     assert not (tmp_path / "bad.partial").exists()  # refused before any work
     with pytest.raises(ValueError, match="launcher.name='slurm'"):
         make_launcher({"name": "slurm"})
-    from envs.config_checks import check_collect_config
+    from envs.configs import validate
 
-    check_collect_config(_collect_cfg())  # no launcher: the default collector
-    check_collect_config(_collect_cfg("launcher=ray", "launcher.num_cpus=2"))
+    validate(_collect_cfg())  # no launcher: the default collector
+    validate(_collect_cfg("launcher=ray", "launcher.num_cpus=2"))
     for overrides, message in ((["launcher=local", "launcher.num_workers=0"], "launcher.num_workers=0"),
                                (["launcher=local", "launcher.name=slurm"], "launcher.name='slurm'"),
                                (["launcher=ray", "launcher.num_cpus_per_job=0"], "launcher.num_cpus_per_job=0"),
                                (["launcher=ray", "launcher.num_cpus=-1"], "launcher.num_cpus=-1")):
         with pytest.raises(ValueError, match=message):
-            check_collect_config(_collect_cfg(*overrides))
+            validate(_collect_cfg(*overrides))
 
 
 def _collect_cfg(*overrides: str):

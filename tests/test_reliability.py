@@ -420,7 +420,7 @@ def test_offline_calibrate_checks_the_whole_config_first(tmp_path, monkeypatch, 
 
 
 def test_other_trainers_check_their_configs():
-    from envs.config_checks import check_action_search_config, check_collect_config
+    from envs.configs import validate
 
     with initialize_config_dir(config_dir=str(TRAINERS / "config"), version_base=None):
         search = compose("action_search", overrides=["run_dir=/tmp/unused", "search.temperature=0"])
@@ -431,19 +431,19 @@ def test_other_trainers_check_their_configs():
                    for o in (["envs_per_worker=0"], ["envs_per_worker=4", "diversity.share=0.5"])]
         demo = compose("synthetic_demo", overrides=["methods=[RNN-TDQC,td9]", "run_dir=/tmp/unused"])
     with pytest.raises(ValueError, match="search.temperature"):
-        check_action_search_config(search)
+        validate(search)
     for cfg, match in zip(margins, ("search.margin", "include_greedy=true")):
         with pytest.raises(ValueError, match=match):
-            check_action_search_config(cfg)
+            validate(cfg)
     with pytest.raises(ValueError, match="nope-v3"):
-        check_collect_config(collect)
+        validate(collect)
     for cfg, match in zip(batched, ("envs_per_worker", "envs_per_worker=4 with diversity.share=0.5")):
         with pytest.raises(ValueError, match=match):
-            check_collect_config(cfg)
-    from envs.config_checks import check_synthetic_demo_config
+            validate(cfg)
+    from envs.configs import validate
 
     with pytest.raises(ValueError, match="td9"):
-        check_synthetic_demo_config(demo)
+        validate(demo)
 
 
 def test_synthetic_dataset_with_ci_overrides_has_json_metadata(tmp_path, monkeypatch):
@@ -709,15 +709,15 @@ def test_config_mistakes_are_named_before_any_work(tmp_path, monkeypatch, overri
 
 
 def test_every_shipped_experiment_passes_the_known_key_check(tmp_path):
-    from envs.config_checks import check_offline_calibrate_config
+    from envs.configs import validate
 
     for experiment in sorted(p.stem for p in (TRAINERS / "config" / "experiment").glob("*.yaml")):
         # ml45 names mt50's held-out tasks: it is an experiment of that suite only
         options = ("mt50",) if experiment == "ml45" else ("mt10", "mt10_graded", "mt50", "synthetic")
         for dataset_option in options:
-            check_offline_calibrate_config(compose_cfg(tmp_path, f"experiment={experiment}", f"dataset={dataset_option}"))
+            validate(compose_cfg(tmp_path, f"experiment={experiment}", f"dataset={dataset_option}"))
     with pytest.raises(ValueError, match=r"split.unseen_tasks: unknown task\(s\) \['bin-picking-v3'"):
-        check_offline_calibrate_config(compose_cfg(tmp_path, "experiment=ml45", "dataset=mt10"))
+        validate(compose_cfg(tmp_path, "experiment=ml45", "dataset=mt10"))
 
 
 def test_a_string_format_version_says_it_has_the_wrong_type(saved):
@@ -732,7 +732,7 @@ def test_a_string_format_version_says_it_has_the_wrong_type(saved):
 def test_a_path_dataset_run_records_only_the_path_datasets_keys(tmp_path):
     from omegaconf import OmegaConf
 
-    from envs.config_checks import recorded_config
+    from envs.configs import recorded_config
 
     path_run = compose_cfg(tmp_path, "experiment=ci", "dataset=path", "dataset.path=/some/folder")
     assert "tasks" in path_run.dataset  # what experiment=ci sets for the suite it builds

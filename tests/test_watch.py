@@ -162,15 +162,15 @@ def test_bad_settings_are_refused_before_any_work():
 def test_watch_episode_checks_its_config_before_any_work(override, match):
     from hydra import compose, initialize_config_dir
 
-    from envs.config_checks import check_watch_config
+    from envs.configs import validate
     from trainer_scripts import TRAINERS
 
     with initialize_config_dir(config_dir=str(TRAINERS / "config"), version_base=None):
         for name in ("watch_episode", "watch_episode_ci"):
-            check_watch_config(compose(name, overrides=["run_dir=/tmp/unused"]))  # the shipped configs pass
+            validate(compose(name, overrides=["run_dir=/tmp/unused"]))  # the shipped configs pass
         bad = compose("watch_episode", overrides=["run_dir=/tmp/unused", *override])
     with pytest.raises(ValueError, match=match):
-        check_watch_config(bad)
+        validate(bad)
 
 
 def test_a_failed_write_keeps_the_previous_video_and_leaves_no_partial_file(tmp_path, monkeypatch):

@@ -33,6 +33,7 @@ from torchrl_tdqc.metrics.indexing import pad_with_last
 from torchrl_tdqc.metrics.validation import ArrayLike, check_seed, to_numpy, validate_episodes
 
 __all__ = [
+    "FIT_FRACTION",
     "conformal_rank",
     "min_calibration_size",
     "split_conformal_threshold",
@@ -43,6 +44,10 @@ __all__ = [
     "sweep_alpha",
     "EarlyStoppingMonitor",
 ]
+
+#: The share of successful calibration episodes a functional band fits its mean and modulation on
+#: (the rest set its threshold); every default of ``fit_fraction`` is this one.
+FIT_FRACTION = 0.5
 
 # (n + 1)(1 - alpha) is often an integer in exact arithmetic (n = 19, alpha = 0.05); without
 # the slack, float rounding would push ceil() one rank up and make the band needlessly wide.
@@ -238,7 +243,7 @@ class FunctionalConformalBand:
         self,
         alpha: float,
         *,
-        fit_fraction: float = 0.5,
+        fit_fraction: float = FIT_FRACTION,
         seed: int = 0,
         min_modulation: float = 1e-6,
     ) -> None:
@@ -421,7 +426,7 @@ def sweep_alpha(
     alphas: Sequence[float] = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3),
     calibration_success: ArrayLike | None = None,
     test_task_id: ArrayLike | None = None,
-    fit_fraction: float = 0.5,
+    fit_fraction: float = FIT_FRACTION,
     seed: int = 0,
     horizon: str = "episode",
     test_task_min_length: Mapping[int, int] | None = None,

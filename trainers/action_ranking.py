@@ -37,6 +37,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
+from envs.configs import validate
 from envs.ranking_experiment import (
     UNTRAINED_GUIDES,
     format_number,
@@ -57,6 +58,7 @@ from torchrl_tdqc.experiment.methods import METHODS
 
 @hydra_cli(config_name="action_ranking")
 def main(cfg: DictConfig) -> None:
+    validate(cfg)
     torch.set_num_threads(1)
     started = time.perf_counter()
     run_dir = Path(cfg.run_dir)

@@ -39,7 +39,7 @@ from omegaconf import DictConfig, OmegaConf
 import torch
 from torchrl.record.loggers import generate_exp_name
 
-from envs.config_checks import check_action_search_config
+from envs.configs import validate
 from envs.search_experiment import evaluate_task, load_inputs, parse_methods, run_jobs, save_predictors, seed_predictors
 from envs.search_report import (
     comparison_pairs,
@@ -61,7 +61,7 @@ from torchrl_tdqc.experiment.methods import METHODS
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(1)
     started = time.perf_counter()
-    check_action_search_config(cfg)
+    validate(cfg)
     methods = parse_methods(cfg.methods)
     group, workers = cfg.get("task_group", "unseen"), cfg.get("workers", 1)
     if group not in ("seen", "unseen"):

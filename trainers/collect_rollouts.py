@@ -20,7 +20,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from envs.bc import BCConfig
-from envs.config_checks import check_collect_config
+from envs.configs import validate
 from envs.datasets import rollout_dataset
 from envs.diversity import ActionDiversity
 from torchrl_tdqc.data import load_dataset
@@ -32,7 +32,7 @@ from torchrl_tdqc.experiment.launchers import make_launcher
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(1)
     start = time.perf_counter()
-    check_collect_config(cfg)
+    validate(cfg)
     try:
         path = _collect(cfg)
     except KeyboardInterrupt:

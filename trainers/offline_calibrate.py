@@ -32,7 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import generate_exp_name
 
 from envs.cache import cache_home
-from envs.config_checks import check_offline_calibrate_config, recorded_config
+from envs.configs import recorded_config, validate
 from envs.experiment_data import prepare_dataset
 from torchrl_tdqc.experiment.evaluation import evaluation_conventions
 from torchrl_tdqc.experiment.cli import hydra_cli
@@ -55,7 +55,7 @@ def run(cfg: DictConfig) -> dict:
     print(f"[offline_calibrate] run folder: {run_dir}", flush=True)
 
     # 0. the whole config first, then the inputs, all checked before any training
-    check_offline_calibrate_config(cfg)
+    validate(cfg)
     specs = resolve_methods(cfg.methods)
     # the job pool's workers start now, on the core that recording demonstrations and behaviour
     # cloning (one thread) leave idle, rather than when the first job waits for them
@@ -76,7 +76,7 @@ def run(cfg: DictConfig) -> dict:
         index, metadata, shapes = check_dataset(dataset, specs)
         split = resolve_split(OmegaConf.to_container(cfg.split), metadata, path=dataset)
         check_protocol(index, tuning_seeds=cfg.seeds.tuning, eval_seeds=cfg.seeds.eval, split=split, path=dataset,
-                       alphas=list(cfg.evaluation.alphas), fit_fraction=float(cfg.evaluation.get("fit_fraction", 0.5)))
+                       alphas=list(cfg.evaluation.alphas), fit_fraction=float(cfg.evaluation.fit_fraction))
         cross = {}
         if cfg.cross_suite:
             cross_path = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home(),

@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from envs.config_checks import check_synthetic_demo_config
+from envs.configs import validate
 from torchrl_tdqc.data import to_padded_episodes
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
 from torchrl_tdqc.experiment.cli import hydra_cli
@@ -46,7 +46,7 @@ def train_method(spec, cfg: DictConfig, splits: dict, seed: int):
 
 @hydra_cli(config_name="synthetic_demo")
 def main(cfg: DictConfig) -> None:
-    check_synthetic_demo_config(cfg)
+    validate(cfg)
     specs = resolve_methods(cfg.methods)
     torch.set_num_threads(int(cfg.threads))
     task = HiddenProgressTask(num_tasks=cfg.task.num_tasks,

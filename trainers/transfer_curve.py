@@ -12,7 +12,6 @@ point's settings are checked, and its split tried on every seed, before the firs
 """
 from __future__ import annotations
 
-import copy
 import csv
 import io
 import sys
@@ -20,13 +19,14 @@ import time
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, OmegaConf
 
 from envs.cache import cache_home
-from envs.config_checks import check_offline_calibrate_config
+from envs.configs import validate
 from envs.experiment_data import prepare_dataset
 from offline_calibrate import run as calibrate
 from torchrl_tdqc.experiment.cli import hydra_cli
+from torchrl_tdqc.experiment.configs import OfflineCalibrateConfig
 from torchrl_tdqc.experiment.transfer import (TRANSFER_METRICS, plot_transfer_curve, transfer_markdown, transfer_table,
                                               unseen_tasks_by_seed)
 from torchrl_tdqc.experiment.inputs import check_dataset, check_protocol, resolve_split
@@ -35,23 +35,13 @@ from torchrl_tdqc.experiment.methods import resolve_methods
 from torchrl_tdqc.experiment.report import write_json
 
 
-def _points(value) -> list[int]:
-    points = list(value) if isinstance(value, (list, tuple)) or OmegaConf.is_list(value) else None
-    if not points or any(isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in points) or \
-            len(set(points)) != len(points):
-        raise ValueError(f"transfer.num_seen_tasks={value!r}; expected a non-empty list of distinct ints >= 1 "
-                         "(numbers of training tasks)")
-    return sorted(points)
-
-
 def point_config(cfg: DictConfig, n: int, run_dir: Path) -> DictConfig:
     """``cfg`` as the ``offline_calibrate`` config of the point with ``n`` training tasks."""
-    point = copy.deepcopy(cfg)
-    with open_dict(point):
-        point.pop("transfer")
-        point.split.num_seen_tasks = int(n)
-        point.run_dir = str(run_dir / f"n{n}")
-    return point
+    point = OmegaConf.to_container(cfg, resolve=False)
+    point.pop("transfer")
+    point["split"]["num_seen_tasks"] = int(n)
+    point["run_dir"] = str(run_dir / f"n{n}")
+    return OmegaConf.merge(OmegaConf.structured(OfflineCalibrateConfig), point)
 
 
 def run(cfg: DictConfig) -> dict:
@@ -59,10 +49,9 @@ def run(cfg: DictConfig) -> dict:
     started = time.perf_counter()
     torch.set_num_threads(1)
     run_dir = Path(cfg.run_dir).expanduser().resolve()
-    points = _points(cfg.transfer.num_seen_tasks)
+    validate(cfg)  # the protocol's rules and the points' (distinct ints >= 1) before any work
+    points = sorted(int(n) for n in cfg.transfer.num_seen_tasks)
     configs = {n: point_config(cfg, n, run_dir) for n in points}
-    for point in configs.values():
-        check_offline_calibrate_config(point)
     specs = resolve_methods(cfg.methods)
     # the data first (what the first point would build anyway), then every point's split on every seed
     dataset = _dataset(cfg)

@@ -13,15 +13,14 @@ whose keys the dataset lacks is skipped with a word. Writes ``transfer_signals.m
 """
 from __future__ import annotations
 
-import copy
 import sys
 import time
 from pathlib import Path
 
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, OmegaConf
 
 from envs.cache import cache_home
-from envs.config_checks import check_offline_calibrate_config, recorded_config
+from envs.configs import recorded_config, validate
 from envs.experiment_data import prepare_dataset
 from envs.signals import ALL_SIGNALS
 from torchrl_tdqc.data import episode_index, load_dataset
@@ -50,14 +49,9 @@ def run(cfg: DictConfig) -> dict:
     """Computes the table for ``cfg``; returns the ``results.json`` content."""
     started = time.perf_counter()
     run_dir = Path(cfg.run_dir).expanduser().resolve()
+    validate(cfg)
     signals = chosen_signals(cfg.signals.names)
     window = cfg.signals.window
-    if window != "task_min_length" and (isinstance(window, bool) or not isinstance(window, int) or window < 1):
-        raise ValueError(f"signals.window={window!r}; expected 'task_min_length' or an int >= 1 (steps)")
-    protocol_cfg = copy.deepcopy(cfg)
-    with open_dict(protocol_cfg):
-        protocol_cfg.pop("signals")
-    check_offline_calibrate_config(protocol_cfg)
     dataset = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home())
     td, metadata = load_dataset(dataset)
     kept = []

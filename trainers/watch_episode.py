@@ -40,7 +40,7 @@ import torch  # noqa: E402
 from torchrl.record.loggers import generate_exp_name  # noqa: E402
 
 from envs.cache import cache_home  # noqa: E402
-from envs.config_checks import check_watch_config  # noqa: E402
+from envs.configs import validate  # noqa: E402
 from envs.factory import variation_seed  # noqa: E402
 from envs.search_experiment import load_inputs, load_predictors, save_predictors, train_predictors  # noqa: E402
 from envs.suites import suite_tasks  # noqa: E402
@@ -85,7 +85,7 @@ def fit_band(predictor, split, alpha: float, seed: int) -> FunctionalConformalBa
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(1)
     started = time.perf_counter()
-    check_watch_config(cfg)
+    validate(cfg)
     ok, why = rendering_available()
     if not ok:
         raise SystemExit(f"watch_episode: cannot render off-screen: {why}")

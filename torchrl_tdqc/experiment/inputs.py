@@ -10,11 +10,11 @@ import sys
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from torchrl_tdqc.conformal import FunctionalConformalBand, min_calibration_size
+from torchrl_tdqc.conformal import FIT_FRACTION, FunctionalConformalBand, min_calibration_size
 from torchrl_tdqc.data import EpisodeIndex, load_dataset, split_by_task
 from torchrl_tdqc.experiment.methods import MethodSpec
 
-__all__ = ["check_dataset", "check_protocol", "required_keys", "methods_with_inputs", "resolve_split"]
+__all__ = ["check_dataset", "check_protocol", "check_seeds", "required_keys", "methods_with_inputs", "resolve_split"]
 
 
 def required_keys(specs: Sequence[MethodSpec]) -> list[str]:
@@ -100,6 +100,22 @@ def resolve_split(split: Mapping[str, Any], metadata: Mapping[str, Any], *, path
     return resolved
 
 
+def check_seeds(tuning_seeds: Sequence[int], eval_seeds: Sequence[int]) -> None:
+    """At least one evaluation seed, no seed repeated, no seed both tuning and evaluation."""
+    tuning_seeds, eval_seeds = [int(s) for s in tuning_seeds], [int(s) for s in eval_seeds]
+    if not eval_seeds:
+        raise ValueError("seeds.eval is empty: list at least one evaluation seed (the paper uses 19)")
+    for name, seeds in (("seeds.tuning", tuning_seeds), ("seeds.eval", eval_seeds)):
+        if len(set(seeds)) != len(seeds):
+            raise ValueError(f"{name}={seeds} repeats a seed")
+    overlap = sorted(set(tuning_seeds) & set(eval_seeds))
+    if overlap:
+        raise ValueError(
+            f"seeds {overlap} are both tuning and evaluation seeds; the protocol keeps them apart "
+            "(hyperparameters chosen on tuning seeds are frozen for the evaluation seeds)"
+        )
+
+
 def check_protocol(
     index: EpisodeIndex,
     *,
@@ -108,7 +124,7 @@ def check_protocol(
     split: Mapping[str, float],
     path: str | Path,
     alphas: Sequence[float] = (),
-    fit_fraction: float = 0.5,
+    fit_fraction: float = FIT_FRACTION,
 ) -> None:
     """Seeds and splits: disjoint tuning/evaluation seeds, enough tasks, both classes to train on.
 
@@ -117,18 +133,7 @@ def check_protocol(
     seeds' val-seen successes are too few for is announced here, before any job (the jobs skip
     it on those seeds and list it under ``conformal.skipped``).
     """
-    tuning_seeds, eval_seeds = [int(s) for s in tuning_seeds], [int(s) for s in eval_seeds]
-    if not eval_seeds:
-        raise ValueError("seeds.eval is empty: list at least one evaluation seed (the paper uses 19)")
-    overlap = sorted(set(tuning_seeds) & set(eval_seeds))
-    if overlap:
-        raise ValueError(
-            f"seeds {overlap} are both tuning and evaluation seeds; the protocol keeps them apart "
-            "(hyperparameters chosen on tuning seeds are frozen for the evaluation seeds)"
-        )
-    for name, seeds in (("seeds.tuning", tuning_seeds), ("seeds.eval", eval_seeds)):
-        if len(set(seeds)) != len(seeds):
-            raise ValueError(f"{name}={seeds} repeats a seed")
+    check_seeds(tuning_seeds, eval_seeds)
     tasks = sorted(set(index.task_id.tolist()))
     if len(tasks) < 2:
         raise ValueError(

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_tdqc.conformal import FIT_FRACTION
 from torchrl_tdqc.data import keep_failed_fraction, load_dataset, split_by_task, to_padded_episodes
 from torchrl_tdqc.experiment.evaluation import (
     ConformalResult,
@@ -326,7 +327,7 @@ def run_job(job: Job) -> JobResult:
             result.conformal[name] = conformal_metrics(
                 scored["val_seen"].failure_score, val_arrays, scored[name].failure_score, sets[name][1],
                 alphas=[float(a) for a in job.evaluation["alphas"]],
-                fit_fraction=float(job.evaluation.get("fit_fraction", 0.5)), seed=job.seed,
+                fit_fraction=float(job.evaluation.get("fit_fraction", FIT_FRACTION)), seed=job.seed,
                 example_alpha=float(job.evaluation.get("example_alpha", 0.1)),
                 horizon=conventions["detection_horizon"],
                 test_task_min_length=_task_min_length(name, min_length),

@@ -6,6 +6,7 @@
 # action_search's dataset, split, guide training (`train`) and candidate settings (`search`).
 defaults:
   - action_search
+  - action_ranking_schema
   - _self_
 
 # Learned predictor methods (trained as action_search trains them, or predictors_from=<run>),

@@ -5,6 +5,7 @@
 # dataset is cached.
 defaults:
   - action_search_ci
+  - action_ranking_schema
   - _self_
 
 guides: [RNN-TDQC, SAFE-MLP-TDQC, probs_entropy, random]

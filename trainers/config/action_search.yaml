@@ -7,6 +7,7 @@
 # The search settings were chosen on the split's SEEN tasks only (task_group=seen, seed 0,
 # 4 variations per task) and the action-ranking diagnostic; the reported tasks are unseen.
 defaults:
+  - action_search_schema
   - dataset: mt10
   - logger: csv
   - _self_

@@ -4,6 +4,7 @@
 # trajectory contract (torchrl_tdqc.data). Trains or loads the cached policy first.
 # Resumable: rerun the same command after an interruption.
 defaults:
+  - collect_rollouts_schema
   - _self_
   - size: default
   # null: the num_workers-process TorchRL collector on this machine. launcher=ray (a Ray

@@ -6,6 +6,7 @@
 # training episodes and selected/early-stopped on val-seen only; hyperparameters are chosen
 # on the tuning seeds' val-seen Brier, then frozen for the evaluation seeds.
 defaults:
+  - offline_calibrate_schema
   - dataset: mt10_graded  # graded tasks (6 of 10 with greedy success in [0.2, 0.85]); dataset=mt10 for the plain suite
   - launcher: local
   - logger: wandb

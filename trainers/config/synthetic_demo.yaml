@@ -4,6 +4,10 @@
 # task, where the exact P(success | history) is known: prints each method's sequential Brier
 # on held-out episodes next to the Bayes-optimal one. About a minute per method and seed on
 # one CPU core.
+defaults:
+  - synthetic_demo_schema
+  - _self_
+
 task:
   num_tasks: 4
   horizons: null          # null: 60, 70, 80, 90

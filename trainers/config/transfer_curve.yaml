@@ -6,6 +6,7 @@
 # results.json beside one run folder per point (n<n>/).
 defaults:
   - offline_calibrate
+  - transfer_curve_schema
   - _self_
 
 transfer:

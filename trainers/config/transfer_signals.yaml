@@ -5,6 +5,7 @@
 # tasks. The seeds, split and dataset keys are offline_calibrate.yaml's.
 defaults:
   - offline_calibrate
+  - transfer_signals_schema
   - override dataset: mt50
   - _self_
 

@@ -13,6 +13,7 @@
 # cores and about a minute once cached. `dataset=mt10` watches with the full dataset's
 # predictor once offline_calibrate's default run has cached it.
 defaults:
+  - watch_episode_schema
   - dataset: mt10
   - logger: wandb
   - _self_
