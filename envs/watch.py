@@ -199,6 +199,9 @@ def pick_variations(
     return found
 
 
+LEGEND_WIDTH = 0.2  # share of the frame's width right of the curve, for its legend
+
+
 def draw_frames(episodes: Sequence[WatchedEpisode], *, title: str = "") -> Video:
     """One frame per rendered step: each episode's scene beside its probability curve so far.
 
@@ -211,6 +214,7 @@ def draw_frames(episodes: Sequence[WatchedEpisode], *, title: str = "") -> Video
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     if not episodes or any(ep.frames is None for ep in episodes):
         raise ValueError("draw_frames: expected rendered episodes (play_episode(render=True))")
@@ -229,7 +233,10 @@ def draw_frames(episodes: Sequence[WatchedEpisode], *, title: str = "") -> Video
         scene = fig.add_axes((0.0, top, size / width_px, 1 / rows * (0.88 if title else 1)))
         scene.set_axis_off()
         image = scene.imshow(ep.frames[0])
-        curve_ax = fig.add_axes((size / width_px + 0.08, top + 0.18 / rows, 1 - size / width_px - 0.11, 0.62 / rows))
+        # the legend gets a column of its own right of the curve: inside the axes, any corner is
+        # crossed by some episode's curve once it is drawn to the end
+        curve_left = size / width_px + 0.08
+        curve_ax = fig.add_axes((curve_left, top + 0.18 / rows, 1 - curve_left - LEGEND_WIDTH, 0.62 / rows))
         T = len(ep.success_prob)
         curve_ax.set_xlim(0, max(T - 1, 1))
         curve_ax.set_ylim(0, 1)
@@ -240,7 +247,10 @@ def draw_frames(episodes: Sequence[WatchedEpisode], *, title: str = "") -> Video
         (line,) = curve_ax.plot([], [], color="tab:blue", lw=1.2, label="P(success)")
         alarm = curve_ax.axvline(ep.alarm_step if ep.alarm_step is not None else 0, color="tab:red", lw=1.0,
                                  visible=False, label="alarm")
-        curve_ax.legend(fontsize=font - 1.5, loc="lower left", frameon=False)
+        # the alarm's entry drawn from a visible stand-in: the line itself is hidden until the alarm
+        handles = [*curve_ax.get_lines()[:2], Line2D([], [], color="tab:red", lw=1.0, label="alarm")]
+        curve_ax.legend(handles=handles, fontsize=font - 1.5, loc="center left", bbox_to_anchor=(1.01, 0.5),
+                        frameon=False, borderaxespad=0, handlelength=1.5)
         outcome = "success" if ep.success else "failure"
         curve_ax.set_title(f"{ep.task}  (true outcome: {outcome})", fontsize=font, pad=2)
         panels.append((ep, image, line, alarm))
