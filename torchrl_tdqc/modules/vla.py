@@ -17,6 +17,7 @@ tensors; :class:`VLATokenSignals` is the TensorDict module to put after the VLA.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -81,6 +82,38 @@ def token_signals(logits: torch.Tensor, tokens: torch.Tensor | None = None, *, t
     chosen_log = None if tokens is None else log_probs.gather(-1, tokens.long().unsqueeze(-1)).squeeze(-1)
     chosen = None if chosen_log is None else chosen_log.exp()  # the same numbers as gathering probs
     return TokenSignals(probs.topk(top_k, dim=-1).values, -(probs * log_probs).sum(-1), chosen, chosen_log)
+
+
+def _step_signals(
+    logits: torch.Tensor, tokens: torch.Tensor, chunk_step: int, top_k: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`token_signals`' ``token_probs``, ``token_entropy`` and ``chosen_token_probs`` at one chunk
+    step of ``[..., H, D, V]`` logits and ``[..., H, D]`` tokens (checked by the caller), with its ops
+    in its order: the same numbers."""
+    log_probs = torch.log_softmax(logits.select(-3, chunk_step), -1)
+    probs = log_probs.exp()
+    chosen = log_probs.gather(-1, tokens.select(-2, chunk_step).long().unsqueeze(-1)).squeeze(-1).exp()
+    return probs.topk(top_k, dim=-1).values, -(probs * log_probs).sum(-1), chosen
+
+
+_SCRIPTED: list = []
+
+
+def _signals_step():
+    """:func:`_step_signals` under TorchScript (compiled at first use), or itself without TorchScript.
+
+    A monitor's step calls it once per env step on ``[1, 4, 256]`` logits, where each of its ten
+    ops costs more in Python dispatch than in arithmetic; TorchScript's interpreter calls the same
+    kernels in the same order with less overhead each.
+    """
+    if not _SCRIPTED:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit is deprecated, not gone
+                _SCRIPTED.append(torch.jit.script(_step_signals))
+        except Exception:  # noqa: BLE001 - a torch without TorchScript: the Python function, same numbers
+            _SCRIPTED.append(_step_signals)
+    return _SCRIPTED[0]
 
 
 def check_token_vla(
@@ -209,12 +242,19 @@ class VLATokenSignals(KeyedModuleMixin, TensorDictModuleBase):
         tokens = read_entry(tensordict, step_keys["action_tokens"], direct)
         if tokens is None:
             raise KeyError(f"VLATokenSignals: no executed tokens at {keys.action_tokens!r}")
-        # select, not [..., k, :]: the same view without Tensor.__getitem__'s index parsing
-        tokens = tokens.select(-2, self.chunk_step)
-        signals = token_signals(logits.select(-3, self.chunk_step), tokens, top_k=self.top_k)
-        write_entry(tensordict, step_keys["token_probs"], signals.token_probs, direct)
-        write_entry(tensordict, step_keys["token_entropy"], signals.token_entropy, direct)
-        write_entry(tensordict, step_keys["chosen_token_probs"], signals.chosen_token_probs, direct)
+        # token_signals' own checks, on the whole [..., H, D] tokens and [..., H, D, V] logits
+        if not self.top_k <= logits.shape[-1]:
+            raise ValueError(f"token_signals: top_k={self.top_k!r}; expected an int in [1, V={logits.shape[-1]}]")
+        if tokens.shape != logits.shape[:-1]:
+            raise ValueError(
+                f"token_signals: tokens shape {tuple(tokens.select(-2, self.chunk_step).shape)} does not match "
+                f"logits {tuple(logits.select(-3, self.chunk_step).shape)} (expected "
+                f"{tuple(logits.shape[:-3] + logits.shape[-2:-1])})"
+            )
+        probs, entropy, chosen = _signals_step()(logits, tokens, self.chunk_step, self.top_k)
+        write_entry(tensordict, step_keys["token_probs"], probs, direct)
+        write_entry(tensordict, step_keys["token_entropy"], entropy, direct)
+        write_entry(tensordict, step_keys["chosen_token_probs"], chosen, direct)
         if self.write_action:
             chunk = tensordict.get(keys.action_chunk, None)
             if chunk is None:
