@@ -510,8 +510,7 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
 
     With a GRU :class:`~torchrl_tdqc.modules.RecurrentSuccessPredictor` outside recurrent
     mode, the step runs on plain tensors (:meth:`RecurrentSuccessPredictor.step`: the same
-    numbers, without TensorDict plumbing around the GRU cell; with ``1 - value`` and the band
-    comparison in the same TorchScript call where the step has one); it writes the predictor's
+    numbers, without TensorDict plumbing around the GRU cell); it writes the predictor's
     ``"state_value_logits"``, ``"state_value"`` and next state, not its scratch entries
     (``"tdqc_embedding"``, ``"tdqc_rnn_output"``). Other predictors run as TensorDict modules.
     On a plain ``TensorDict`` the step reads and writes its entries directly (keys resolved
@@ -725,40 +724,34 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         if self.signals is not None:
             tensordict = self.signals(tensordict)
         if lean:
-            failure, band, stop = self._lean_step(tensordict, direct, is_init, hidden, step, first)
+            value = self._lean_step(tensordict, direct, is_init, hidden)
         else:
             tensordict = self.predictor(tensordict)
             value = tensordict.get(keys.value)
-            # 1 - value: a 0-dim tensor operand is a plain broadcast, a Python float is wrapped at every call
-            failure = torch.sub(_ONE, value)
-            finite = math.isfinite(failure.item()) if failure.numel() == 1 else bool(torch.isfinite(failure).all())
-            if not finite:
-                self._refuse_non_finite()
-            band = self._band_at(step, first, failure.shape, failure.dtype)
-            stop = None
+        # 1 - value: a 0-dim tensor operand is a plain broadcast, a Python float is wrapped at every call
+        failure = torch.sub(_ONE, value)
+        finite = math.isfinite(failure.item()) if failure.numel() == 1 else bool(torch.isfinite(failure).all())
+        if not finite:
+            # NaN > band is False: a broken predictor would silently never stop the episode
+            raise ValueError(
+                f"EarlyStoppingMonitor: the predictor wrote NaN or inf to {keys.value!r}; no stop decision can "
+                "be made from it"
+            )
+        band = self._band_at(step, first, failure)
         # failure and band have the shape of the predictor's value, which it wrote into this tensordict
         direct = direct and band.shape == failure.shape
         write_entry(tensordict, self._step_keys["failure_score"], failure, direct)
         write_entry(tensordict, self._step_keys["band"], band, direct)
         if self.running_max:
             failure = self._running_max(tensordict, failure, direct)
-            stop = None  # the rule compares the running maximum
-        write_entry(tensordict, self._step_keys["stop"], failure > band if stop is None else stop, direct)
+        write_entry(tensordict, self._step_keys["stop"], failure > band, direct)
         return tensordict
 
-    def _refuse_non_finite(self) -> None:
-        # NaN > band is False: a broken predictor would silently never stop the episode
-        raise ValueError(
-            f"EarlyStoppingMonitor: the predictor wrote NaN or inf to {self._tensor_keys.value!r}; no stop "
-            "decision can be made from it"
-        )
-
-    def _band_at(self, step: torch.Tensor, first: int | None, shape: torch.Size, dtype: torch.dtype) -> torch.Tensor:
-        """``delta_t`` at ``t = step`` (past the band's end its last value), of the failure score's
-        ``shape`` (``[*batch, 1]``) and ``dtype``."""
+    def _band_at(self, step: torch.Tensor, first: int | None, failure: torch.Tensor) -> torch.Tensor:
+        """``delta_t`` at ``t = step`` (past the band's end its last value), shaped like ``failure``."""
         values = self._buffers["band_values"]
         last = values.numel() - 1
-        if first is not None and len(shape) == 2 and shape[0] == 1:
+        if first is not None and failure.dim() == 2 and failure.shape[0] == 1:
             # One env's [1, 1] step: the band's entry as a [1, 1] view built once, no tensor op a
             # step (a view of the buffer, as the indexing below is a copy: do not write into it).
             cached = self.__dict__.get("_band_rows")
@@ -766,11 +759,11 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
                 cached = self.__dict__["_band_rows"] = (values, values.view(-1, 1, 1).unbind(0))
             band = cached[1][min(first, last)]
         else:
-            if step.dim() == len(shape) - 1:
+            if step.dim() == failure.dim() - 1:
                 step = step.unsqueeze(-1)
             index = step.clamp(0, last)
             band = values[index if index.dtype == torch.int64 else index.long()]
-        return band if band.dtype == dtype else band.to(dtype)
+        return band if band.dtype == failure.dtype else band.to(failure.dtype)
 
     def _check_recurrent_inputs(self, tensordict: TensorDictBase) -> None:
         """A step of a recurrent predictor needs ``is_init`` and, past an episode's first step, its state.
@@ -798,45 +791,33 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
                 )
 
     def _lean_step(
-        self,
-        tensordict: TensorDictBase,
-        direct: bool,
-        is_init: torch.Tensor,
-        hidden: torch.Tensor | None,
-        step: torch.Tensor,
-        first: int | None,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The GRU predictor's step on plain tensors and the rule after it, in one compiled call
-        where the predictor has one (``is_init`` and ``hidden`` checked by the caller); writes its
-        logits, value and next state, returns ``(failure_score, band, stop)``."""
+        self, tensordict: TensorDictBase, direct: bool, is_init: torch.Tensor, hidden: torch.Tensor | None
+    ) -> torch.Tensor:
+        """The GRU predictor's step on plain tensors (``is_init`` and ``hidden`` checked by the
+        caller); writes its logits, value and next state."""
         in_key, ndims, _, _, logits_key, next_state_key, _ = self._fast
-        predictor = self.predictor
         batch = tensordict.batch_size
         flat = len(batch) == 1  # the usual [B] step: no reshapes needed
         inputs = read_entry(tensordict, in_key, direct)
         if inputs is None:
-            raise KeyError(f"EarlyStoppingMonitor: the predictor's input {predictor.in_key!r} is missing from the step")
-        # the band before the network: the compiled step compares with it
-        band = self._band_at(step, first, (*batch, 1), predictor._step_dtype)
-        rows = band
+            raise KeyError(
+                f"EarlyStoppingMonitor: the predictor's input {self.predictor.in_key!r} is missing from the step"
+            )
         if not flat:
             inputs = inputs.reshape(-1, *inputs.shape[inputs.dim() - ndims:])
             is_init = is_init.reshape(-1, 1)
-            rows = band.reshape(-1, 1)
             if hidden is not None:
                 hidden = hidden.reshape(inputs.shape[0], *hidden.shape[-2:])
-        logits, value, next_hidden, failure, stop, finite = predictor._monitor_step(inputs, hidden, is_init, rows)
-        if not finite:
-            self._refuse_non_finite()
+        logits, value, next_hidden = self.predictor.step(inputs, hidden, is_init)
         if not flat:
             logits = logits.reshape(*batch, logits.shape[-1])
-            value, failure, stop = value.reshape(*batch, 1), failure.reshape(*batch, 1), stop.reshape(*batch, 1)
+            value = value.reshape(*batch, 1)
             next_hidden = next_hidden.reshape(*batch, *next_hidden.shape[-2:])
         # [*batch, ...] by construction: the step's rows are the tensordict's
         write_entry(tensordict, logits_key, logits, direct)
         write_entry(tensordict, self._step_keys["value"], value, direct)
         write_entry(tensordict, next_state_key, next_hidden, direct)
-        return failure, band, stop
+        return value
 
     def _running_max(self, tensordict: TensorDictBase, failure: torch.Tensor, direct: bool) -> torch.Tensor:
         keys = self._tensor_keys

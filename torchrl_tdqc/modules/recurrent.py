@@ -1,7 +1,6 @@
 """Recurrent success predictor: input projection, TorchRL GRU/LSTM module, MLP head."""
 from __future__ import annotations
 
-import math
 import warnings
 from typing import Any, Literal, Sequence
 
@@ -159,13 +158,6 @@ class RecurrentSuccessPredictor(TensorDictSequential):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One step of a GRU predictor on plain tensors (the numbers of the TensorDict path).
 
-        The step runs as one TorchScript call generated for this predictor's layers when they
-        are all linear, affine ``LayerNorm``, ``ReLU`` or flattening layers (the same ATen calls
-        in the same order: the same numbers, with less dispatch overhead at batch 1); otherwise,
-        or for a training GRU with dropout, op by op from Python. Both read the modules'
-        parameters at every call, so training or loading weights later is seen; module hooks
-        do not run here.
-
         Args:
             inputs: ``[N, *input_shape]`` the per-step input.
             hidden: ``[N, num_layers, hidden_size]`` the carried state, or ``None`` (zeros).
@@ -183,69 +175,13 @@ class RecurrentSuccessPredictor(TensorDictSequential):
         """
         if self.rnn_type != "gru":
             raise NotImplementedError("RecurrentSuccessPredictor.step: only the GRU predictor has a tensor step")
-        self._check_step_inputs(inputs)
-        compiled = self._compiled_step
-        if compiled is not None and self._compiled_step_applies():
-            return compiled[0](inputs, hidden, is_init, *[owner[name] for owner, name in compiled[2]])
-        return self._eager_step(inputs, hidden, is_init)
-
-    def _monitor_step(
-        self, inputs: torch.Tensor, hidden: torch.Tensor | None, is_init: torch.Tensor, band: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, bool]:
-        """:meth:`step` and the early-stopping rule after it, for
-        :class:`~torchrl_tdqc.conformal.EarlyStoppingMonitor`: ``(logits, state_value, next_hidden,
-        failure_score, stop, finite)``, ``failure_score = 1 - state_value`` and ``stop =
-        failure_score > band`` (``band`` ``[N, 1]``), ``finite`` whether every failure score is
-        finite. One compiled call where :meth:`step` has one."""
-        self._check_step_inputs(inputs)
-        compiled = self._compiled_step
-        if compiled is not None and self._compiled_step_applies():
-            return compiled[1](inputs, hidden, is_init, band, *[owner[name] for owner, name in compiled[2]])
-        logits, value, next_hidden = self._eager_step(inputs, hidden, is_init)
-        failure = torch.sub(_ONE, value)
-        finite = math.isfinite(failure.item()) if failure.numel() == 1 else bool(torch.isfinite(failure).all())
-        return logits, value, next_hidden, failure, failure > band, finite
-
-    def _check_step_inputs(self, inputs: torch.Tensor) -> None:
+        embed_layers, gru, cell_weights, head_layers, value_head = self._step_plan
         if inputs.shape[1:] != self.input_shape:
             self._check_input_shape(inputs.shape)
             raise ValueError(
                 f"RecurrentSuccessPredictor.step: inputs has shape {tuple(inputs.shape)}; expected "
                 f"[N, {', '.join(map(str, self.input_shape))}]"
             )
-
-    def _compiled_step_applies(self) -> bool:
-        # the compiled cell skips the dropout between layers that a training GRU applies
-        gru = self._step_plan[1]
-        return gru.dropout == 0 or not gru.training
-
-    @property
-    def _step_dtype(self) -> torch.dtype:
-        """The dtype of the step's outputs: that of the GRU's weights."""
-        return self._step_plan[1]._parameters["weight_hh_l0"].dtype
-
-    @property
-    def _compiled_step(self) -> tuple | None:
-        """``(step, monitor_step, parameter references)`` under TorchScript (see :func:`_step_source`),
-        or ``None`` where the layers are not all of the kinds it knows; built at first use."""
-        # the source and references live on the module, the compiled functions in a table by
-        # source: a ScriptFunction in the module's __dict__ would make it unpicklable
-        plan = self.__dict__.get("_compiled_step_plan")
-        if plan is None:
-            plan = self.__dict__["_compiled_step_plan"] = (_step_source(*self._step_plan),)
-        if plan[0] is None:
-            return None
-        source, refs = plan[0]
-        functions = _COMPILED.get(source)
-        if functions is None:
-            functions = _COMPILED[source] = _compile_source(source)
-        return None if functions is False else (*functions, refs)
-
-    def _eager_step(
-        self, inputs: torch.Tensor, hidden: torch.Tensor | None, is_init: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:meth:`step` op by op from Python (any layer kind, a training GRU's dropout)."""
-        embed_layers, gru, cell_weights, head_layers, value_head = self._step_plan
         # One step is a handful of ops on [N, 64] tensors, each costing about as much in
         # Python dispatch as in arithmetic: the layers run as their ATen calls on the
         # modules' own parameters (read at each call, so training or loading weights
@@ -413,126 +349,3 @@ def _run_layers(calls: tuple[tuple[str, nn.Module], ...], x: torch.Tensor) -> to
         elif kind == "forward":
             x = layer.forward(x)
     return x
-
-
-LINEAR = "x = torch.nn.functional.linear(x, {w}, {b})"
-_ONE = torch.ones(())  # 1 - value with a 0-dim operand: a plain broadcast, not a Python float wrapped at each call
-
-
-_COMPILED: dict[str, tuple | bool] = {}  # TorchScript source -> (step, monitor_step), False where it failed
-
-
-def _step_source(
-    embed_calls: tuple, gru: nn.Module, cell_weights: tuple | None, head_calls: tuple, value_head: ValueHead
-) -> tuple[str, tuple] | None:
-    """The plain-tensor step of a GRU predictor as the source of TorchScript functions, or ``None``.
-
-    At batch 1 each ATen op of the step costs a few microseconds of dispatch from Python, more
-    than its arithmetic, and the step is some twenty of them; TorchScript's interpreter calls
-    the same kernels, in the same order, with less overhead each, so the numbers are those of
-    the Python step bit for bit. The source is generated for this predictor's layers (no loop
-    or branch over a layer list at run time) and takes the parameters as arguments: the caller
-    reads them from the modules at every call, so later training, loading or ``.to()`` is seen.
-
-    Returns:
-        ``(source, references)``: the source defines ``step(inputs, hidden, is_init, *params)``,
-        which returns :meth:`RecurrentSuccessPredictor.step`'s tuple, and ``monitor_step(inputs,
-        hidden, is_init, band, *params)``, which adds ``1 - value``, ``1 - value > band`` and
-        whether all of the failure scores are finite (see :func:`_compile_source`);
-        ``references`` are the ``(dict, name)`` pairs to read ``params`` from. ``None`` where a
-        layer is of another kind (its own ``forward``), a layer lacks a bias or an affine norm,
-        or the GRU is not a plain one.
-    """
-    if cell_weights is None:
-        return None
-    refs: list[tuple[dict, str]] = []
-
-    def param(owner: dict, name: str) -> str:
-        refs.append((owner, name))
-        return f"p{len(refs) - 1}"
-
-    def layer_lines(calls: tuple, x_is_fresh: bool) -> list[str] | None:
-        lines = []
-        for kind, layer in calls:
-            if kind in ("linear", "layer_norm"):
-                own = layer._parameters
-                if own["weight"] is None or own["bias"] is None:
-                    return None
-                w, b = param(own, "weight"), param(own, "bias")
-                if kind == "linear":
-                    lines.append(LINEAR.format(w=w, b=b))
-                else:
-                    shape = list(layer.normalized_shape)
-                    lines.append(f"x = torch.layer_norm(x, {shape}, {w}, {b}, {float(layer.eps)!r})")
-                x_is_fresh = True
-            elif kind == "relu":
-                # in place only on the step's own intermediate, never on the caller's input
-                lines.append("x = torch.relu_(x)" if x_is_fresh else "x = torch.relu(x)")
-                x_is_fresh = True
-            elif kind == "flatten":
-                lines.append(f"x = x.flatten({-int(layer.ndims)})")
-            elif kind != "identity":
-                return None
-        return lines
-
-    embed = layer_lines(embed_calls, False)
-    head = layer_lines(head_calls, True)
-    if embed is None or head is None:
-        return None
-    gru_lines = []
-    params = gru._parameters
-    for layer, names in enumerate(cell_weights):
-        w_ih, w_hh, b_ih, b_hh = (param(params, name) for name in names)
-        gru_lines.append(f"x = torch.gru_cell(x, hidden.select(1, {layer}), {w_ih}, {w_hh}, {b_ih}, {b_hh})")
-        gru_lines.append(f"h{layer} = x")
-    layers = len(cell_weights)
-    next_hidden = "h0.unsqueeze(1)" if layers == 1 else f"torch.stack([{', '.join(f'h{k}' for k in range(layers))}], 1)"
-    if value_head.num_bins is None:
-        value = "torch.sigmoid(x)"
-    else:
-        value = f"(torch.softmax(x, -1) * {param(value_head._buffers, 'support')}).sum(-1, keepdim=True)"
-    args = "".join(f", p{k}: Tensor" for k in range(len(refs)))
-    names = "".join(f", p{k}" for k in range(len(refs)))
-    body = "\n    ".join([
-        *embed,
-        "if hidden is None:",
-        f"    hidden = torch.zeros([x.shape[0], {layers}, {int(gru.hidden_size)}], dtype=x.dtype, device=x.device)",
-        # one env's start read as a bool: no masking op (a copy of the state) for one row
-        "elif is_init.numel() == 1:",
-        "    if bool(is_init):",
-        f"        hidden = torch.zeros([x.shape[0], {layers}, {int(gru.hidden_size)}], dtype=x.dtype, device=x.device)",
-        "else:",
-        "    hidden = hidden.masked_fill(is_init.reshape(-1, 1, 1), 0.0)",
-        *gru_lines,
-        f"next_hidden = {next_hidden}",
-        *head,
-        f"return x, {value}, next_hidden",
-    ])
-    source = f"""
-def step(inputs: Tensor, hidden: Optional[Tensor], is_init: Tensor{args}) -> Tuple[Tensor, Tensor, Tensor]:
-    x = inputs
-    {body}
-
-def monitor_step(inputs: Tensor, hidden: Optional[Tensor], is_init: Tensor, band: Tensor{args}) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, bool]:
-    logits, value, next_hidden = step(inputs, hidden, is_init{names})
-    failure = 1.0 - value
-    # isfinite is six ops (abs, ne, a copy...); one value is read as a float instead
-    if failure.numel() == 1:
-        finite = math.isfinite(float(failure))
-    else:
-        finite = bool(torch.isfinite(failure).all())
-    return logits, value, next_hidden, failure, failure > band, finite
-"""
-    return source, tuple(refs)
-
-
-def _compile_source(source: str) -> tuple | bool:
-    """``(step, monitor_step)`` of :func:`_step_source`'s source under TorchScript, ``False``
-    where TorchScript is unavailable (the predictor then runs its Python step: the same numbers)."""
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit is deprecated, not gone
-            unit = torch.jit.CompilationUnit(source)
-    except Exception:  # noqa: BLE001
-        return False
-    return unit.step, unit.monitor_step
