@@ -143,6 +143,27 @@ def test_token_signals_reject_bad_input():
         VLATokenSignals()(TensorDict({("vla_action", "tokens"): torch.zeros(1, 1, D, dtype=torch.long)}, [1]))
     with pytest.raises(ValueError, match="not an accepted key"):
         VLATokenSignals().set_keys(logits="x")
+    # the module checks before its scripted step, as token_signals does
+    logits = torch.randn(2, 3, D, V)
+    with pytest.raises(ValueError, match=r"tokens shape \(2, 3, 1\) does not match"):
+        VLATokenSignals()(TensorDict({("vla_action", "logits"): logits,
+                                      ("vla_action", "tokens"): torch.zeros(2, 3, 1, dtype=torch.long)}, [2]))
+    with pytest.raises(ValueError, match=rf"top_k={V + 1}.*V={V}"):
+        VLATokenSignals(top_k=V + 1)(TensorDict({("vla_action", "logits"): logits,
+                                                 ("vla_action", "tokens"): logits.argmax(-1)}, [2]))
+
+
+@pytest.mark.parametrize("chunk_step", [0, 2])
+def test_vla_token_signals_are_token_signals_bit_for_bit(chunk_step):
+    # the module's scripted step runs token_signals' ops in its order: the datasets' numbers
+    logits = 3 * torch.randn(5, 3, D, V)
+    tokens = torch.randint(0, V, (5, 3, D))
+    out = VLATokenSignals(top_k=K, chunk_step=chunk_step)(
+        TensorDict({("vla_action", "logits"): logits, ("vla_action", "tokens"): tokens}, [5]))
+    expected = token_signals(logits[:, chunk_step], tokens[:, chunk_step], top_k=K)
+    assert torch.equal(out["token_probs"], expected.token_probs)
+    assert torch.equal(out["token_entropy"], expected.token_entropy)
+    assert torch.equal(out["chosen_token_probs"], expected.chosen_token_probs)
 
 
 # -- the monitor --------------------------------------------------------------------------

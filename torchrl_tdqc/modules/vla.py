@@ -242,14 +242,14 @@ class VLATokenSignals(KeyedModuleMixin, TensorDictModuleBase):
         tokens = read_entry(tensordict, step_keys["action_tokens"], direct)
         if tokens is None:
             raise KeyError(f"VLATokenSignals: no executed tokens at {keys.action_tokens!r}")
-        # token_signals' own checks, on the whole [..., H, D] tokens and [..., H, D, V] logits
+        # token_signals' checks, before the scripted step, on the whole [..., H, D] tokens and
+        # [..., H, D, V] logits
         if not self.top_k <= logits.shape[-1]:
-            raise ValueError(f"token_signals: top_k={self.top_k!r}; expected an int in [1, V={logits.shape[-1]}]")
+            raise ValueError(f"VLATokenSignals: top_k={self.top_k!r}; expected an int in [1, V={logits.shape[-1]}]")
         if tokens.shape != logits.shape[:-1]:
             raise ValueError(
-                f"token_signals: tokens shape {tuple(tokens.select(-2, self.chunk_step).shape)} does not match "
-                f"logits {tuple(logits.select(-3, self.chunk_step).shape)} (expected "
-                f"{tuple(logits.shape[:-3] + logits.shape[-2:-1])})"
+                f"VLATokenSignals: tokens shape {tuple(tokens.shape)} does not match logits {tuple(logits.shape)} "
+                f"(expected {tuple(logits.shape[:-1])}: [..., H, D])"
             )
         probs, entropy, chosen = _signals_step()(logits, tokens, self.chunk_step, self.top_k)
         write_entry(tensordict, step_keys["token_probs"], probs, direct)
