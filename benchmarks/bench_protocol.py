@@ -100,7 +100,8 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-import torchrl_tdqc.training as training
+import envs.configs  # noqa: F401  (registers the trainer schemas hydra composes)
+import torchrl_tdqc.experiment.methods as methods
 from torchrl_tdqc.data import save_dataset
 from torchrl_tdqc.data.synthetic import HiddenProgressTask
 from torchrl_tdqc.experiment.evaluation import SelectionScore, cumulative_score, split_metrics
@@ -145,13 +146,13 @@ def selection_vs_full(path: str, args) -> None:
 
     timings, histories = {}, {}
     for name, score in (("selection only", SelectionScore), ("full split metrics", FullMetricsScore)):
-        training.SelectionScore = score
+        methods.SelectionScore = score  # what fit_learned builds its early-stopping score from
         start = time.process_time()
         results = [run_job(job) for job in jobs]
         timings[name] = time.process_time() - start
         histories[name] = [(r.training["best_epoch"], [h["val"] for h in r.training["history"]])
                            for r in results]
-    training.SelectionScore = SelectionScore
+    methods.SelectionScore = SelectionScore
 
     same = histories["selection only"] == histories["full split metrics"]
     print(f"{len(jobs)} jobs (seeds {args.seeds} x {args.methods}), {args.epochs} epochs each, one thread")
@@ -204,7 +205,8 @@ def timed_job(job: Job) -> JobCost:
     Times are this process's CPU seconds (one thread): on a shared machine, wall time would
     count the other processes' load.
     """
-    original = training.fit_predictor
+    # fit_learned (experiment.methods) calls the core's fit_predictor through its module global
+    original = methods.fit_predictor
     marks: dict[str, list[float]] = {"val": [], "epoch": []}
 
     def fit(*args, val_score, callback, **kwargs):
@@ -221,14 +223,14 @@ def timed_job(job: Job) -> JobCost:
         marks["start"] = [time.process_time()]
         return original(*args, val_score=score, callback=on_epoch, **kwargs)
 
-    training.fit_predictor = fit
+    methods.fit_predictor = fit
     start = time.process_time()
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # scikit-learn's isotonic fit on small samples
             run_job(job)
     finally:
-        training.fit_predictor = original
+        methods.fit_predictor = original
     seconds = time.process_time() - start
     if not marks["epoch"]:
         return JobCost(seconds=seconds)

@@ -15,6 +15,7 @@ from envs.policy import TokenPolicy
 from envs.rollouts import collect_dataset
 from torchrl_tdqc.data import load_dataset
 from torchrl_tdqc.experiment.launchers import LocalLauncher, make_launcher
+import envs.configs  # noqa: F401, E402  (registers the trainer schemas hydra composes)
 
 TINY = dict(suite="mt10", tasks=["reach-v3", "push-v3"], num_episodes=3, max_steps=20, shard_size=2, progress=False)
 

@@ -32,6 +32,7 @@ from torchrl_tdqc.data.importers import (
 )
 from torchrl_tdqc.data.importers.fixtures import task_min_steps, write_openvla_fixture, write_records_fixture
 from torchrl_tdqc.data.writer import StreamingDatasetWriter
+import envs.configs  # noqa: F401, E402  (registers the trainer schemas hydra composes)
 
 TRAINERS = Path(__file__).resolve().parents[1] / "trainers"
 

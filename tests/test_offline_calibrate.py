@@ -22,6 +22,7 @@ from torchrl_tdqc.data.synthetic import HiddenProgressTask
 from torchrl_tdqc.experiment.jobs import JobResult
 from torchrl_tdqc.experiment.methods import METHODS, resolve_methods
 from torchrl_tdqc.experiment.report import READOUT_WORDS, build_report
+import envs.configs  # noqa: F401, E402  (registers the trainer schemas hydra composes)
 
 offline_calibrate = load_trainer("offline_calibrate")
 

@@ -37,6 +37,7 @@ from torchrl_tdqc.modules import MLPSuccessPredictor, RecurrentSuccessPredictor
 from torchrl_tdqc.objectives import SafeCumulativeLoss, TDQCLoss
 
 from trainer_scripts import TRAINERS, load_trainer
+import envs.configs  # noqa: F401, E402  (registers the trainer schemas hydra composes)
 
 ROOT = TRAINERS.parent
 offline_calibrate = load_trainer("offline_calibrate")

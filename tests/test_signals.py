@@ -17,6 +17,7 @@ from torchrl_tdqc.experiment.signals import (
     signal_transfer_table,
     within_task_auc,
 )
+import envs.configs  # noqa: F401, E402  (registers the trainer schemas hydra composes)
 
 _CHOSEN = next(s for s in TOKEN_SIGNALS if s.name == "chosen_prob")
 

@@ -14,6 +14,7 @@ from torchrl_tdqc.experiment.inputs import resolve_split
 from torchrl_tdqc.experiment.methods import resolve_methods
 from torchrl_tdqc.experiment.protocol import run_protocol
 from torchrl_tdqc.experiment.report import build_report, plain
+import envs.configs  # noqa: F401, E402  (registers the trainer schemas hydra composes)
 
 
 def _dataset(num_tasks=12, per_task=20, seed=0):

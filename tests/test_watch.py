@@ -19,6 +19,7 @@ from envs.watch import draw_frames, pick_variations, play_episode, write_video
 from torchrl_tdqc.conformal import EarlyStoppingMonitor
 from torchrl_tdqc.modules import RecurrentSuccessPredictor
 from torchrl_tdqc.search import SamplingTokenPolicy
+import envs.configs  # noqa: F401, E402  (registers the trainer schemas hydra composes)
 
 RENDERING, WHY = rendering_available()
 needs_rendering = pytest.mark.skipif(not RENDERING, reason=f"no off-screen rendering: {WHY}")
