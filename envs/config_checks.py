@@ -378,6 +378,15 @@ def check_action_search_config(cfg: Mapping[str, Any]) -> None:
     _check_split(split)
     check_train_settings(cfg["train"])
     _quantiles("quantiles", cfg["quantiles"])
+    q_guide = cfg.get("q_guide")
+    if q_guide is not None:
+        for name in ("hidden_size", "action_embed_size"):
+            positive_int(f"q_guide.{name}", q_guide[name])
+        if q_guide.get("history") not in ("token_probs", "token_entropy", "features"):
+            _fail("q_guide.history", q_guide.get("history"), "an action-independent history signal: 'token_probs', "
+                  "'token_entropy' or 'features'")
+        if q_guide.get("train"):
+            check_train_settings({**cfg["train"], **q_guide["train"]})
     positive_int("search.num_candidates", cfg["search"]["num_candidates"])
     positive("search.temperature", cfg["search"]["temperature"])
     positive_int("search.search_every", cfg["search"].get("search_every", 1))

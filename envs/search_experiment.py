@@ -31,8 +31,10 @@ from envs.suites import suite_tasks
 from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes
 from torchrl_tdqc.evaluation import split_arrays
 from torchrl_tdqc.methods import METHODS, build_predictor, resolve_methods
+from torchrl_tdqc.modules import RecurrentQGuide
+from torchrl_tdqc.objectives import TDQCLoss
 from torchrl_tdqc.search import SamplingTokenPolicy, ValueGuidedPolicy
-from torchrl_tdqc.training import fit_learned
+from torchrl_tdqc.training import fit_learned, fit_predictor, predict_padded, stepwise_brier
 
 _PREDICTOR_FORMAT = "action_search.predictor/1"
 
@@ -44,19 +46,25 @@ class SearchMethod:
 
     Attributes:
         name: as written in the config (``"greedy"``, ``"temperature"``, ``"probs_entropy"``,
-            ``"lookahead"``, a predictor method such as ``"RNN-TDQC"``, or ``"RNN-TDQC@0.35"``
-            for a threshold).
+            ``"lookahead"``, a predictor method such as ``"RNN-TDQC"``, ``"RNN-TDQC@0.35"``
+            for a threshold, ``"RNN-TDQC/H1"`` for its own lookahead depth, or the
+            simulator-free ``"Q-TDQC"`` / ``"Q-TDQC@0.4"``).
         kind: ``"greedy"``, ``"sample"``, ``"entropy"``, ``"lookahead"`` (the search with a
             constant guide: only the exact outcomes of lookaheads that end decide, which says
-            what the learned value adds) or ``"value"``.
-        predictor: registry name of the guiding predictor (``"value"`` only).
-        threshold: search only when predicted failure exceeds it (``None``: always).
+            what the learned value adds), ``"value"`` or ``"q"`` (the action-conditioned
+            :class:`~torchrl_tdqc.modules.RecurrentQGuide` scores the candidates: no simulator).
+        predictor: registry name of the guiding predictor (``"value"`` only; ``Q_GUIDE`` for ``"q"``).
+        threshold: search only when predicted failure exceeds it (``None``: always). For
+            ``"q"`` the failure is ``1 - Q(h_t, greedy action)``.
+        depth: this method's lookahead depth H (``None``: ``search.depth``); searched kinds
+            with a lookahead only.
     """
 
     name: str
     kind: str
     predictor: str | None = None
     threshold: float | None = None
+    depth: int | None = None
 
     def display(self, temperature: float) -> str:
         if self.kind == "greedy":
@@ -64,41 +72,83 @@ class SearchMethod:
         if self.kind == "sample":
             return f"Temperature {temperature:g} (no search)"
         if self.kind == "entropy":
-            return "Probs entropy"
+            return "Probs entropy" + ("" if self.depth is None else f" (H = {self.depth})")
+        depth = "" if self.depth is None else f", H = {self.depth}"
+        thresh = "" if self.threshold is None else f", thresh {self.threshold:g}"
         if self.kind == "lookahead":
-            return "Lookahead only (no value)"
+            return f"Lookahead only (no value{depth})"
+        if self.kind == "q":
+            return f"Q-TDQC guided (no simulator{thresh})"
         base = METHODS[self.predictor].display.replace(" (Ours)", "")
-        return f"{base} guided" + ("" if self.threshold is None else f", thresh {self.threshold:g}")
+        return f"{base} guided{thresh}{depth}"
+
+
+#: The simulator-free method's name: the Q-guide (trained with TDQC, SARSA through the taken action).
+Q_GUIDE = "Q-TDQC"
+
+
+def _threshold(name: str, text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"methods: {name!r}: threshold {text!r} is not a number") from None
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"methods: {name!r}: threshold {value} is a failure level, expected in [0, 1]")
+    return value
+
+
+def _depth(name: str, text: str) -> int:
+    if not text.startswith("H") or not text[1:].isdigit() or int(text[1:]) < 1:
+        raise ValueError(f"methods: {name!r}: depth {'/' + text!r} is not '/H<int >= 1>' (e.g. 'RNN-TDQC/H1')")
+    return int(text[1:])
 
 
 def parse_methods(names: Sequence[str]) -> list[SearchMethod]:
     """The methods of the config, checked before any work.
 
+    A name is ``greedy``, ``temperature``, or a searched method ``<base>[/H<depth>][@<threshold>]``
+    whose base is ``probs_entropy``, ``lookahead``, a learned predictor method (``RNN-TDQC``) or
+    ``Q-TDQC`` (simulator-free: no depth); ``/H<depth>`` overrides ``search.depth`` for that
+    method, ``@<threshold>`` (a predictor or ``Q-TDQC``) searches only above that predicted failure.
+
     Examples:
         >>> [m.kind for m in parse_methods(["greedy", "temperature", "probs_entropy", "lookahead", "RNN-TDQC@0.35"])]
         ['greedy', 'sample', 'entropy', 'lookahead', 'value']
+        >>> [(m.kind, m.depth, m.threshold) for m in parse_methods(["RNN-TDQC/H1", "Q-TDQC@0.4"])]
+        [('value', 1, None), ('q', None, 0.4)]
     """
     if not names:
         raise ValueError("methods: the list is empty")
     methods = []
     for raw in names:
         name = str(raw)
-        if name == "greedy":
-            methods.append(SearchMethod(name, "greedy"))
-        elif name == "temperature":
-            methods.append(SearchMethod(name, "sample"))
-        elif name == "probs_entropy":
-            methods.append(SearchMethod(name, "entropy"))
-        elif name == "lookahead":
-            methods.append(SearchMethod(name, "lookahead"))
+        base, at, threshold_text = name.partition("@")
+        base, slash, depth_text = base.partition("/")
+        if at and not threshold_text:
+            raise ValueError(f"methods: {name!r}: nothing after '@' (expected a failure threshold in [0, 1])")
+        depth = _depth(name, depth_text) if slash else None
+        threshold = _threshold(name, threshold_text) if at else None
+        if base in ("greedy", "temperature"):
+            if slash or at:
+                raise ValueError(f"methods: {name!r}: {base} does not search, so it takes no '/H<depth>' or '@<threshold>'")
+            methods.append(SearchMethod(name, "greedy" if base == "greedy" else "sample"))
+        elif base in ("probs_entropy", "lookahead"):
+            if at:
+                raise ValueError(f"methods: {name!r}: {base} has no predicted failure to threshold; a threshold "
+                                 "needs a predictor method (e.g. 'RNN-TDQC@0.43') or 'Q-TDQC@0.4'")
+            methods.append(SearchMethod(name, "entropy" if base == "probs_entropy" else "lookahead", depth=depth))
+        elif base.upper() == Q_GUIDE:
+            if slash:
+                raise ValueError(f"methods: {name!r}: {Q_GUIDE} scores the candidates without a simulator; it has "
+                                 "no lookahead depth (drop '/H...')")
+            methods.append(SearchMethod(name, "q", Q_GUIDE, threshold))
         else:
-            predictor, _, threshold = name.partition("@")
             try:
-                spec = resolve_methods([predictor])[0]
+                spec = resolve_methods([base])[0]
             except ValueError as error:
                 raise ValueError(
-                    f"methods: {name!r} is neither 'greedy', 'temperature', 'probs_entropy', 'lookahead' nor a "
-                    f"predictor method[@threshold]: {error}"
+                    f"methods: {name!r} is neither 'greedy', 'temperature', 'probs_entropy', 'lookahead', "
+                    f"'{Q_GUIDE}' nor a predictor method[/H<depth>][@threshold]: {error}"
                 ) from None
             if not spec.trained or not spec.has_brier:
                 raise ValueError(
@@ -109,15 +159,7 @@ def parse_methods(names: Sequence[str]) -> list[SearchMethod]:
             if not spec.input_recorded:
                 raise ValueError(f"methods: {name!r} reads {spec.in_key!r}, derived when a dataset is loaded; a "
                                  "search guide reads what the env writes (e.g. RNN-TDQC, SAFE-MLP-TDQC)")
-            value = None
-            if threshold:
-                try:
-                    value = float(threshold)
-                except ValueError:
-                    raise ValueError(f"methods: {name!r}: threshold {threshold!r} is not a number") from None
-                if not 0.0 <= value <= 1.0:
-                    raise ValueError(f"methods: {name!r}: threshold {value} is a failure level, expected in [0, 1]")
-            methods.append(SearchMethod(name, "value", spec.name, value))
+            methods.append(SearchMethod(name, "value", spec.name, threshold, depth))
     if len({m.name for m in methods}) != len(methods):
         raise ValueError(f"methods: repeated entries in {list(names)}")
     return methods
@@ -186,6 +228,101 @@ def load_predictors(names: Sequence[str], seed: int, source: str) -> dict:
     return predictors
 
 
+_Q_KEYS = dict(value="state_action_value", value_logits="state_action_value_logits")
+
+
+def q_guide_dataset_config(cfg: DictConfig) -> DictConfig:
+    """The Q-guide's rollouts: the main dataset's settings with ``q_guide.diversity`` (off-greedy episodes)."""
+    dcfg = cfg.dataset.copy()
+    diversity = cfg.q_guide.get("diversity")
+    dcfg.diversity = None if diversity is None else OmegaConf.to_container(diversity, resolve=True)
+    return dcfg
+
+
+def q_guide_split(cfg: DictConfig, unseen_tasks: Sequence[int], *, offline: bool = True) -> Any:
+    """The Q-guide's rollouts split as the main dataset's: the same unseen tasks held out (``unseen_tasks``),
+    each seen task's episodes into train and val-seen by ``split.seed``."""
+    td, _ = load_dataset(prepare_dataset(q_guide_dataset_config(cfg), offline=offline, cache_root=cache_home()))
+    return split_by_task(td, seed=int(cfg.split.seed), unseen_tasks=list(unseen_tasks),
+                         train_fraction=float(cfg.split.train_fraction))
+
+
+def build_q_guide(policy_shapes: dict, cfg: DictConfig) -> RecurrentQGuide:
+    """An untrained :class:`~torchrl_tdqc.modules.RecurrentQGuide` on ``q_guide.history``.
+
+    ``policy_shapes``: ``history_shape`` (per-step shape of the history signal),
+    ``action_shape`` (``[1, D]``: the token policy's ``("vla_action", "tokens")``) and ``num_tokens``.
+    """
+    q = cfg.q_guide
+    guide = RecurrentQGuide(
+        history_shape=tuple(policy_shapes["history_shape"]), action_shape=tuple(policy_shapes["action_shape"]),
+        num_tokens=int(policy_shapes["num_tokens"]), hidden_size=int(q.hidden_size),
+        action_embed_size=int(q.action_embed_size), head_hidden=int(q.get("head_hidden") or q.hidden_size),
+    )
+    return guide.set_keys(history=str(q.history))
+
+
+def train_q_guide(split: Any, seed: int, cfg: DictConfig, num_tokens: int) -> tuple[RecurrentQGuide, dict, dict]:
+    """The Q-guide trained on ``split.train`` (off-greedy rollouts) with TDQC, SARSA through the taken
+    action, early-stopped on the val-seen Brier of Q(h_t, a_t) at the taken actions.
+
+    Returns ``(guide, shapes, report)``; ``shapes`` rebuilds it (:func:`build_q_guide`).
+    """
+    settings = {**OmegaConf.to_container(cfg.train, resolve=True),
+                **OmegaConf.to_container(cfg.q_guide.get("train") or {}, resolve=True)}
+    train = to_padded_episodes(split.train)
+    val = to_padded_episodes(split.val_seen)
+    action_key = RecurrentQGuide.default_keys.action
+    shapes = dict(history_shape=list(train.get(str(cfg.q_guide.history)).shape[2:]),
+                  action_shape=list(train.get(action_key).shape[2:]), num_tokens=num_tokens)
+    torch.manual_seed(seed)
+    start = time.perf_counter()
+    guide = build_q_guide(shapes, cfg)
+    loss = TDQCLoss(guide, class_weights=settings.get("class_weights") or None)
+    loss.set_keys(**_Q_KEYS)
+    import warnings
+
+    with warnings.catch_warnings():
+        # fit_predictor probes the loss's target parameters before attaching its updater
+        warnings.filterwarnings("ignore", message="No target network updater")
+        result = fit_predictor(
+            guide, loss, train, val, epochs=int(settings["epochs"]), lr=float(settings["lr"]),
+            weight_decay=float(settings["weight_decay"]), batch_size=int(settings["batch_episodes"]),
+            patience=int(settings["patience"]), min_epochs=int(settings.get("min_epochs") or 0),
+            target_update_interval=int(settings["target_update_interval"]), max_grad_norm=settings.get("grad_clip"),
+            seed=int(seed),
+            # the Brier of Q(h_t, a_t) at the actions the rollouts took, against the episode's label
+            val_score=lambda net, padded: stepwise_brier(predict_padded(net, padded, out_key=_Q_KEYS["value"]), padded),
+        )
+    guide.eval().requires_grad_(False)
+    report = dict(best_epoch=int(result.best_epoch), epochs_run=len(result.history), best_val=float(result.best_val),
+                  selected_by="val_seen stepwise Brier of Q(h_t, a_t)", train_episodes=int(train.batch_size[0]),
+                  seconds=round(time.perf_counter() - start, 1))
+    return guide, shapes, report
+
+
+def save_q_guide(guide: RecurrentQGuide, shapes: dict, seed: int, cfg: DictConfig, run_dir: Path) -> None:
+    """``<run>/predictors/seed<k>/Q-TDQC.pt``, reloadable with ``predictors_from=<run>``."""
+    folder = run_dir / "predictors" / f"seed{seed}"
+    folder.mkdir(parents=True, exist_ok=True)
+    payload = dict(format=_PREDICTOR_FORMAT, method=Q_GUIDE, shapes=shapes,
+                   q_guide=OmegaConf.to_container(cfg.q_guide, resolve=True), state_dict=guide.state_dict())
+    atomic_torch_save(payload, folder / f"{Q_GUIDE}.pt")
+
+
+def load_q_guide(seed: int, source: str) -> RecurrentQGuide:
+    """The Q-guide saved by :func:`save_q_guide` in the run folder ``source``."""
+    path = Path(source).expanduser() / "predictors" / f"seed{seed}" / f"{Q_GUIDE}.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"predictors_from={source}: no {path} (seed {seed}, method {Q_GUIDE})")
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    if payload.get("format") != _PREDICTOR_FORMAT or payload.get("method") != Q_GUIDE:
+        raise ValueError(f"{path}: not an action_search {Q_GUIDE} guide (format {payload.get('format')!r})")
+    guide = build_q_guide(payload["shapes"], OmegaConf.create(dict(q_guide=payload["q_guide"])))
+    guide.load_state_dict(payload["state_dict"])
+    return guide.eval().requires_grad_(False)
+
+
 def add_primers(env, predictors: dict) -> None:
     """One primer per distinct recurrent-state key (methods use one predictor at a time).
 
@@ -228,8 +365,11 @@ def make_actor(method: SearchMethod, policy, predictors, env, generator, cfg: Di
     if method.kind == "sample":
         return SamplingTokenPolicy(policy=policy, temperature=float(search.temperature), generator=generator)
     until = search.get("search_until_step")
+    depth = int(search.get("depth", 1)) if method.depth is None else method.depth
+    # the Q-guide has no simulator to reach: no lookahead is built, so none can be called
+    lookahead = None if method.kind == "q" else MetaWorldLookahead(env, policy=policy, depth=depth)
     common = dict(
-        policy=policy, lookahead=MetaWorldLookahead(env, policy=policy, depth=int(search.get("depth", 1))),
+        policy=policy, lookahead=lookahead,
         num_candidates=int(search.num_candidates), temperature=float(search.temperature),
         include_greedy=bool(search.include_greedy), dedupe=bool(search.get("dedupe", False)),
         margin=float(search.get("margin", 0.0)), search_until_step=None if until is None else int(until),
@@ -239,6 +379,8 @@ def make_actor(method: SearchMethod, policy, predictors, env, generator, cfg: Di
         return ValueGuidedPolicy(selection="entropy", **common)
     if method.kind == "lookahead":
         return ValueGuidedPolicy(predictor=constant_guide(), **common)
+    if method.kind == "q":
+        return ValueGuidedPolicy(selection="q", q_guide=predictors[Q_GUIDE], threshold=method.threshold, **common)
     return ValueGuidedPolicy(predictor=predictors[method.predictor], threshold=method.threshold, **common)
 
 
@@ -268,7 +410,9 @@ def evaluate_task(
             generator = torch.Generator().manual_seed(seed * 1_000_003 + suite_tasks(suite).index(task))
             actor = make_actor(method, policy, predictors, env, generator, cfg)
             for i, v in enumerate(variations):
+                tick = time.perf_counter()
                 rollout = env.rollout(int(cfg.max_steps), actor, break_when_any_done=True)
+                seconds = time.perf_counter() - tick
                 assert int(rollout["episode_index"][0]) == i and int(rollout["step_count"][0]) == 0
                 rows.append(
                     dict(
@@ -278,6 +422,8 @@ def evaluate_task(
                         extra_sim_steps=int(rollout["extra_sim_steps"].sum()),
                         searched_steps=int(rollout["searched"].sum()),
                         deviated_steps=deviated_steps(rollout, policy),
+                        # the episode's wall clock: the actor's decisions, their lookaheads and the env's own steps
+                        seconds=round(seconds, 4),
                     )
                 )
     finally:
@@ -300,14 +446,28 @@ def run_jobs(fn, jobs: Sequence[tuple], workers: int) -> Iterator:
         yield from pool.map(fn, *zip(*jobs))
 
 
-def seed_predictors(names: Sequence[str], seed: int, cfg: DictConfig, split: Any = None) -> tuple[dict, Any]:
-    """One seed's guides: loaded from ``predictors_from``, or trained (on ``split``, loaded from the cache if None)."""
+def seed_predictors(
+    names: Sequence[str], seed: int, cfg: DictConfig, split: Any = None, q_guide: bool = False, num_tokens: int = 0,
+) -> tuple[dict, Any]:
+    """One seed's guides: loaded from ``predictors_from``, or trained (on ``split``, loaded from the cache if None).
+
+    With ``q_guide``, also the seed's Q-guide (under :data:`Q_GUIDE`), trained on the off-greedy
+    rollouts' split (:func:`q_guide_split`, same unseen tasks); its report holds ``"shapes"``.
+    """
     if cfg.predictors_from is not None:
-        return load_predictors(names, seed, str(cfg.predictors_from)), "loaded"
+        nets = load_predictors(names, seed, str(cfg.predictors_from))
+        if q_guide:
+            nets[Q_GUIDE] = load_q_guide(seed, str(cfg.predictors_from))
+        return nets, "loaded"
     if split is None:
         td, _ = load_dataset(prepare_dataset(cfg.dataset, offline=True, cache_root=cache_home()))
         split = split_by_task(td, seed=int(cfg.split.seed), unseen_fraction=float(cfg.split.unseen_fraction),
                               train_fraction=float(cfg.split.train_fraction))
-    return train_predictors(names, split, seed, cfg)
+    nets, report = train_predictors(names, split, seed, cfg)
+    if q_guide:
+        guide, shapes, q_report = train_q_guide(q_guide_split(cfg, split.unseen_tasks), seed, cfg, num_tokens)
+        nets[Q_GUIDE] = guide
+        report[Q_GUIDE] = dict(q_report, shapes=shapes)
+    return nets, report
 
 

@@ -39,6 +39,44 @@ def test_parse_methods_rejects_bad_names(names, match):
         search_experiment.parse_methods(names)
 
 
+def test_parse_methods_q_guide_and_depths():
+    methods = search_experiment.parse_methods(
+        ["Q-TDQC", "Q-TDQC@0.4", "q-tdqc@0.5", "RNN-TDQC/H1", "RNN-TDQC/H1@0.43", "lookahead/H1", "probs_entropy/H20"]
+    )
+    assert [m.kind for m in methods] == ["q", "q", "q", "value", "value", "lookahead", "entropy"]
+    assert [m.predictor for m in methods[:5]] == ["Q-TDQC"] * 3 + ["RNN-TDQC"] * 2
+    assert [m.threshold for m in methods] == [None, 0.4, 0.5, None, 0.43, None, None]
+    assert [m.depth for m in methods] == [None, None, None, 1, 1, 1, 20]
+    assert methods[0].display(1.5) == "Q-TDQC guided (no simulator)"
+    assert methods[1].display(1.5) == "Q-TDQC guided (no simulator, thresh 0.4)"
+    assert methods[4].display(1.5) == "RNN-TDQC guided, thresh 0.43, H = 1"
+    assert methods[5].display(1.5) == "Lookahead only (no value, H = 1)"
+    # the default depth stays the config's
+    assert search_experiment.parse_methods(["RNN-TDQC"])[0].depth is None
+
+
+@pytest.mark.parametrize(
+    "names, match",
+    [
+        (["Q-TDQC/H1"], "no lookahead depth"),
+        (["Q-TDQC@"], "nothing after '@'"),
+        (["Q-TDQC@x"], "not a number"),
+        (["Q-TDQC@-0.1"], r"\[0, 1\]"),
+        (["RNN-TDQC/H0"], "'/H<int >= 1>'"),
+        (["RNN-TDQC/80"], "'/H<int >= 1>'"),
+        (["RNN-TDQC/Hx"], "'/H<int >= 1>'"),
+        (["greedy/H1"], "does not search"),
+        (["temperature@0.4"], "does not search"),
+        (["lookahead@0.4"], "no predicted failure"),
+        (["Q-RNN/H1"], "neither"),
+        (["Q-TDQC", "Q-TDQC"], "repeated"),
+    ],
+)
+def test_parse_methods_rejects_bad_q_and_depth_names(names, match):
+    with pytest.raises(ValueError, match=match):
+        search_experiment.parse_methods(names)
+
+
 def _rows():
     # Two seeds, two tasks, two episodes each; success chosen by hand.
     rows = []

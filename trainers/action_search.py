@@ -40,7 +40,19 @@ import torch
 from torchrl.record.loggers import generate_exp_name
 
 from envs.config_checks import check_action_search_config
-from envs.search_experiment import evaluate_task, load_inputs, parse_methods, run_jobs, save_predictors, seed_predictors
+from envs.cache import cache_home
+from envs.experiment_data import prepare_dataset
+from envs.search_experiment import (
+    Q_GUIDE,
+    evaluate_task,
+    load_inputs,
+    parse_methods,
+    q_guide_dataset_config,
+    run_jobs,
+    save_predictors,
+    save_q_guide,
+    seed_predictors,
+)
 from envs.search_report import (
     comparison_pairs,
     paired_differences,
@@ -88,20 +100,26 @@ def main(cfg: DictConfig) -> None:
     if cfg.tasks is not None:
         tasks = [t for t in tasks if t in set(cfg.tasks)] or list(cfg.tasks)
     predictor_names = sorted({m.predictor for m in methods if m.kind == "value"})
+    uses_q = any(m.kind == "q" for m in methods)
+    if uses_q and cfg.predictors_from is None:
+        # the Q-guide's off-greedy rollouts (same policy, tasks and variations), built here once if missing
+        print(f"Q-guide rollouts: {prepare_dataset(q_guide_dataset_config(cfg), offline=bool(cfg.offline), cache_root=cache_home())}")
     print(f"run folder: {run_dir}\n{group} tasks (split seed {cfg.split.seed}): {tasks}\nmethods: {[m.name for m in methods]}")
 
     rows: list[dict] = []
     training: dict[str, Any] = {}
     tick = time.perf_counter()
     # Every seed's guides first, then every (seed, task) block: both sets of jobs are independent.
-    trained = list(run_jobs(seed_predictors, [(predictor_names, seed, cfg, split if workers == 1 else None) for seed in seeds],
-                       workers))
+    jobs = [(predictor_names, seed, cfg, split if workers == 1 else None, uses_q, int(policy.vocab_size)) for seed in seeds]
+    trained = list(run_jobs(seed_predictors, jobs, workers))
     predictors = {}
     for seed, (nets, report) in zip(seeds, trained):
         predictors[seed], training[str(seed)] = nets, report
         if cfg.predictors_from is None:
             shapes = {n: split.train.get(METHODS[n].in_key).shape[1:] for n in predictor_names}
-            save_predictors(nets, shapes, seed, cfg, run_dir)
+            save_predictors({n: nets[n] for n in predictor_names}, shapes, seed, cfg, run_dir)
+            if uses_q:
+                save_q_guide(nets[Q_GUIDE], report[Q_GUIDE]["shapes"], seed, cfg, run_dir)
     timings["training"] = time.perf_counter() - tick
     tick = time.perf_counter()
     blocks = [(task, suite, methods, policy, predictors[seed], seed, cfg) for seed in seeds for task in tasks]

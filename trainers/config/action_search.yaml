@@ -38,6 +38,20 @@ train:
     head_hidden: 64
 quantiles: [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
 
+# The simulator-free Q-guide (methods Q-TDQC, Q-TDQC@<threshold>): a RecurrentQGuide Q(h_t, a)
+# trained per seed with TDQC (SARSA through the taken action) on the seen tasks' training episodes
+# of a second collection with off-greedy actions (the dataset above plus `diversity`, same
+# policy, tasks and variations; built once and cached), early-stopped on the val-seen Brier of
+# Q at the taken actions. Its fixed point is the collecting policy's value, so the rollouts must
+# take the actions a search asks about.
+q_guide:
+  diversity: {share: 0.5, temperature: 1.5, step_prob: 0.1, seed: 0}  # half the episodes, a sampled step about every 10
+  history: token_probs  # the history signal (action-independent: token_probs, token_entropy, features)
+  hidden_size: 64
+  action_embed_size: 16
+  head_hidden: 64
+  train: {}             # overrides of `train` for the Q-guide (lr, epochs, patience, ...)
+
 search:
   num_candidates: 10    # M (the paper)
   temperature: 1.5      # tau (the paper)

@@ -1,0 +1,84 @@
+"""The simulator-free Q-guide inside the search experiment: counted MetaWorld steps, per-method depths."""
+from __future__ import annotations
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from envs import search_experiment
+from envs.policy import TokenPolicy
+from torchrl_tdqc.modules import RecurrentSuccessPredictor
+
+metaworld_env = pytest.importorskip("metaworld.sawyer_xyz_env")
+
+TASK, STEPS, EPISODES = "reach-v3", 12, 2
+
+
+def _cfg(**search):
+    return OmegaConf.create(dict(
+        episodes_per_task=EPISODES, variation_seed_offset=5000, max_steps=STEPS,
+        search=dict(num_candidates=3, temperature=1.5, include_greedy=True, dedupe=True, depth=4, margin=0.0,
+                    search_until_step=None, search_every=1, **search),
+        q_guide=dict(history="token_probs", hidden_size=8, action_embed_size=4, head_hidden=8),
+    ))
+
+
+@pytest.fixture
+def raw_steps(monkeypatch):
+    """Counts every MetaWorld physics step (the executed ones and any lookahead's)."""
+    calls = []
+    step = metaworld_env.SawyerXYZEnv.step
+
+    def counted(self, action):
+        calls.append(1)
+        return step(self, action)
+
+    monkeypatch.setattr(metaworld_env.SawyerXYZEnv, "step", counted)
+    return calls
+
+
+def _guides():
+    torch.manual_seed(0)
+    policy = TokenPolicy(num_tasks=10)
+    shapes = dict(history_shape=[policy.action_dim, 10], action_shape=[1, policy.action_dim], num_tokens=policy.vocab_size)
+    guide = search_experiment.build_q_guide(shapes, _cfg()).eval().requires_grad_(False)
+    rnn = RecurrentSuccessPredictor("token_probs", (policy.action_dim, 10), hidden_size=8).eval().requires_grad_(False)
+    return policy, {search_experiment.Q_GUIDE: guide, "RNN-TDQC": rnn}
+
+
+def _play(names, raw_steps, cfg):
+    policy, guides = _guides()
+    counts = {}
+    rows = []
+    for method in search_experiment.parse_methods(names):
+        before = len(raw_steps)
+        rows += search_experiment.evaluate_task(TASK, "mt10", [method], policy, guides, 0, cfg)
+        counts[method.name] = len(raw_steps) - before
+    return rows, counts
+
+
+def test_the_q_guide_takes_no_simulator_step_in_the_experiment(raw_steps):
+    rows, counts = _play(["greedy", "Q-TDQC", "Q-TDQC@0.3", "RNN-TDQC/H1", "RNN-TDQC"], raw_steps, _cfg())
+    by = {name: [r for r in rows if r["method"] == name] for name in counts}
+    for name in ("greedy", "Q-TDQC", "Q-TDQC@0.3"):
+        # exactly the executed steps: no physics step beyond the episode's own
+        assert counts[name] == sum(r["length"] for r in by[name]), name
+        assert all(r["extra_sim_steps"] == 0 for r in by[name])
+    assert sum(r["searched_steps"] for r in by["Q-TDQC"]) == sum(r["length"] for r in by["Q-TDQC"])
+    # the counter sees lookaheads: the simulator methods' extra steps are all physics steps
+    for name, depth in (("RNN-TDQC/H1", 1), ("RNN-TDQC", 4)):
+        extra = sum(r["extra_sim_steps"] for r in by[name])
+        assert extra > 0 and counts[name] == sum(r["length"] for r in by[name]) + extra, name
+        assert extra <= 3 * depth * sum(r["searched_steps"] for r in by[name])
+    assert all(r["seconds"] > 0 for r in rows)
+
+
+def test_a_method_depth_overrides_the_config_depth(raw_steps):
+    rows, _ = _play(["RNN-TDQC/H1"], raw_steps, _cfg())
+    rows_default, _ = _play(["RNN-TDQC"], raw_steps, _cfg())
+    one_step = OmegaConf.merge(_cfg(), {"search": {"depth": 1}})
+    rows_h1, _ = _play(["RNN-TDQC"], raw_steps, one_step)
+    keys = ("success", "length", "extra_sim_steps", "searched_steps", "deviated_steps")
+    # RNN-TDQC/H1 under depth 4 plays exactly what RNN-TDQC plays under depth 1
+    assert [[r[k] for k in keys] for r in rows] == [[r[k] for k in keys] for r in rows_h1]
+    assert [r["extra_sim_steps"] for r in rows_default] != [r["extra_sim_steps"] for r in rows]
