@@ -19,10 +19,12 @@ from torchrl.modules import set_recurrent_mode
 
 from envs.action_ranking import probe_greedy_episode
 from envs.factory import EpisodeSpec, make_schedule_env, variation_seed
+from envs.search_experiment import Q_GUIDE
 from envs.suites import suite_tasks
 from torchrl_tdqc.methods import resolve_methods
 from torchrl_tdqc.search import exact_outcome_scores
 from torchrl_tdqc.search_diagnostics import (
+    action_values,
     continuation_values,
     deviation_success,
     ranking_auc,
@@ -38,6 +40,10 @@ UNTRAINED_GUIDES = ("probs_entropy", "random")
 def parse_guides(names: Sequence[str]) -> tuple[list[str], list[str]]:
     """``(all guide names in order, the learned ones)``, checked before any work.
 
+    ``Q-TDQC`` (the simulator-free action-conditioned guide, trained as ``action_search``
+    trains it) is a guide but not a registry predictor: it is in neither ``UNTRAINED_GUIDES``
+    nor the learned list.
+
     Examples:
         >>> parse_guides(["RNN-TDQC", "probs_entropy", "random"])
         (['RNN-TDQC', 'probs_entropy', 'random'], ['RNN-TDQC'])
@@ -47,7 +53,9 @@ def parse_guides(names: Sequence[str]) -> tuple[list[str], list[str]]:
     guides, learned = [], []
     for raw in names:
         name = str(raw)
-        if name not in UNTRAINED_GUIDES:
+        if name.upper() == Q_GUIDE:
+            name = Q_GUIDE
+        elif name not in UNTRAINED_GUIDES:
             try:
                 spec = resolve_methods([name])[0]
             except ValueError as error:
@@ -78,14 +86,21 @@ def guide_scores(probe, history, guides: Sequence[str], predictors: dict, rng: n
     where it ended sooner), as :class:`~torchrl_tdqc.search.ValueGuidedPolicy` with an
     ``H``-deep lookahead does; as there, a learned guide's score of a row whose
     continuation ended within those ``H`` steps is its exact outcome (the lookahead saw
-    the success, or the end without one).
+    the success, or the end without one). The Q-guide (:data:`~envs.search_experiment.Q_GUIDE`)
+    reads no lookahead: its score Q(h_t, a) of each row's action is the same at every depth
+    and never an exact outcome (the robot has no simulator to see one).
     """
     scores: dict[str, np.ndarray] = {}
     rows = len(probe.lookahead)
+    q_scores = None
+    if Q_GUIDE in guides:
+        q_scores = action_values(predictors[Q_GUIDE], history, probe.tokens).numpy()
     for depth in depths:
         looked = [la[:depth] for la in probe.lookahead]
         for name in guides:
-            if name == "random":
+            if name == Q_GUIDE:
+                values = q_scores
+            elif name == "random":
                 values = rng.random(rows)
             elif name == "probs_entropy":
                 # The search's "probs entropy" selection: minus the mean token entropy at the last looked-ahead step.
@@ -163,7 +178,7 @@ def probe_task(task: str, group: str, suite: str, policy, predictors: dict, guid
                 continue
             # Calibration for the deployed policy: each guide's Brier over this greedy episode's steps.
             for g in guides:
-                if g in predictors:
+                if g in predictors and g != Q_GUIDE:  # the Q-guide writes no "state_value"
                     with set_recurrent_mode(True), torch.no_grad():
                         steps = probed.steps.select(*[k for k in probed.steps.keys() if k != "next"]).unsqueeze(0)
                         values = predictors[g](steps.clone()).get("state_value").reshape(-1)

@@ -268,8 +268,9 @@ def train_q_guide(split: Any, seed: int, cfg: DictConfig, num_tokens: int) -> tu
 
     Returns ``(guide, shapes, report)``; ``shapes`` rebuilds it (:func:`build_q_guide`).
     """
+    overrides = cfg.q_guide.get("train")
     settings = {**OmegaConf.to_container(cfg.train, resolve=True),
-                **OmegaConf.to_container(cfg.q_guide.get("train") or {}, resolve=True)}
+                **(OmegaConf.to_container(overrides, resolve=True) if overrides else {})}
     train = to_padded_episodes(split.train)
     val = to_padded_episodes(split.val_seen)
     action_key = RecurrentQGuide.default_keys.action

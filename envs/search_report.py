@@ -34,7 +34,7 @@ def summarise(rows: list[dict], methods: Sequence[SearchMethod], tasks: Sequence
     for method in methods:
         mine = [r for r in rows if r["method"] == method.name]
         entry: dict[str, Any] = dict(method=method.name)
-        per_seed_avg, per_seed_extra, per_seed_searched, per_seed_len = [], [], [], []
+        per_seed_avg, per_seed_extra, per_seed_searched, per_seed_len, per_seed_ms = [], [], [], [], []
         for task in tasks:
             per_seed = [np.mean([r["success"] for r in mine if r["seed"] == s and r["task"] == task]) for s in seeds]
             entry[f"success/{task}"] = mean_se(per_seed)
@@ -44,10 +44,13 @@ def summarise(rows: list[dict], methods: Sequence[SearchMethod], tasks: Sequence
             per_seed_extra.append(np.mean([r["extra_sim_steps"] for r in ep]))
             per_seed_searched.append(np.sum([r["searched_steps"] for r in ep]) / np.sum([r["length"] for r in ep]))
             per_seed_len.append(np.mean([r["length"] for r in ep]))
+            # wall clock per executed step (the decision, its lookaheads, the env's step); NaN for rows without it
+            per_seed_ms.append(1000 * np.sum([r.get("seconds", np.nan) for r in ep]) / np.sum([r["length"] for r in ep]))
         entry["success/average"] = mean_se(per_seed_avg)
         entry["extra_sim_steps"] = mean_se(per_seed_extra)
         entry["searched_fraction"] = mean_se(per_seed_searched)
         entry["episode_length"] = mean_se(per_seed_len)
+        entry["ms_per_decision"] = mean_se(per_seed_ms)
         entry["per_seed_average"] = [float(v) for v in per_seed_avg]
         summary.append(entry)
     return summary
@@ -80,15 +83,15 @@ def comparison_pairs(methods: Sequence[SearchMethod]) -> list[tuple[str, str]]:
     """
     names = {m.name for m in methods}
     pairs = [(m.name, "greedy") for m in methods if m.name != "greedy" and "greedy" in names]
-    guided = [m for m in methods if m.kind == "value"]
+    guided = [m for m in methods if m.kind in ("value", "q")]
     for i, a in enumerate(guided):
         for b in guided[:i]:
             if a.threshold == b.threshold:
                 pairs.append((a.name, b.name))
         if a.threshold is None:
             pairs += [(a.name, m.name) for m in methods if m.kind in ("entropy", "lookahead")]
-        elif a.predictor in names:
-            pairs.append((a.name, a.predictor))
+        elif a.name.partition("@")[0] in names:
+            pairs.append((a.name, a.name.partition("@")[0]))
     return pairs
 
 
@@ -98,13 +101,16 @@ def _cell(value: tuple[float, float], digits: int = 2) -> str:
 
 
 def table_markdown(summary, methods, tasks, temperature: float) -> str:
-    header = ["Method", *[t.replace("-v3", "") for t in tasks], "Average", "Extra sim steps / episode", "Searched steps", "Episode length"]
+    header = ["Method", *[t.replace("-v3", "") for t in tasks], "Average", "Extra sim steps / episode", "Searched steps",
+              "Episode length", "Wall clock / decision (ms)"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for entry, method in zip(summary, methods):
+        ms = entry.get("ms_per_decision", (float("nan"), float("nan")))  # n/a: rows written before episodes were timed
         cells = [method.display(temperature)]
         cells += [_cell(entry[f"success/{t}"]) for t in tasks]
         cells += [f"**{_cell(entry['success/average'])}**", _cell(entry["extra_sim_steps"], 0),
-                  f"{100 * entry['searched_fraction'][0]:.0f}%", _cell(entry["episode_length"], 0)]
+                  f"{100 * entry['searched_fraction'][0]:.0f}%", _cell(entry["episode_length"], 0),
+                  _cell(ms, 1) if not math.isnan(ms[0]) else "n/a"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -125,7 +131,7 @@ def plot_success_vs_compute(path: Path, summary, methods, temperature: float, ti
     ax = fig.add_subplot()
     for entry, method in zip(summary, methods):
         (x, xe), (y, ye) = entry["extra_sim_steps"], entry["success/average"]
-        marker = {"greedy": "s", "sample": "D", "entropy": "^", "lookahead": "v"}.get(method.kind, "o")
+        marker = {"greedy": "s", "sample": "D", "entropy": "^", "lookahead": "v", "q": "*"}.get(method.kind, "o")
         ax.errorbar(x, y, xerr=None if math.isnan(xe) else xe, yerr=None if math.isnan(ye) else ye,
                     fmt=marker, capsize=3, label=method.display(temperature))
     ax.set_ylim(-0.03, 1.03)

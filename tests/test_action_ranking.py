@@ -203,3 +203,28 @@ def test_learned_guides_score_continuations_that_end_within_the_lookahead_by_the
     assert h2[1] == 1.0 and h2[2] == 0.0 and 0 < h2[0] < 1   # within two, row 2's failure is exact too
     # The guide's own estimate elsewhere; the entropy score is not a value and keeps its reading.
     assert h1[0] != h2[0] and scores["score/probs_entropy@H2"][2] == -float(probe.lookahead[2]["token_entropy"][-1].mean())
+
+
+def test_the_q_guide_scores_each_row_action_without_the_lookahead():
+    import numpy as np
+    from tensordict import TensorDict
+
+    from envs.action_ranking import Probe
+    from envs.ranking_experiment import guide_scores, parse_guides
+    from torchrl_tdqc.modules import RecurrentQGuide
+    from torchrl_tdqc.search_diagnostics import action_values
+
+    assert parse_guides(["q-tdqc", "RNN-TDQC"]) == (["Q-TDQC", "RNN-TDQC"], ["RNN-TDQC"])
+    torch.manual_seed(0)
+    q = RecurrentQGuide(history_shape=(3,), action_shape=(1, 4), num_tokens=8, hidden_size=4).set_keys(history="features")
+    steps = lambda h: TensorDict({"features": torch.randn(h, 3)}, [h])  # noqa: E731
+    tokens = torch.randint(8, (3, 4))
+    # row 1 succeeds within the lookahead: a value guide would read 1.0, the Q-guide cannot see it
+    probe = Probe(step=5, tokens=tokens, outcome=torch.tensor([0.0, 1.0, 0.0]), end_step=torch.tensor([200, 6, 200]),
+                  lookahead=[steps(2), steps(1), steps(2)])
+    history = steps(6)
+    scores = guide_scores(probe, history, ["Q-TDQC"], {"Q-TDQC": q}, np.random.default_rng(0), [1, 2])
+    expected = action_values(q, history, tokens).numpy()
+    np.testing.assert_array_equal(scores["score/Q-TDQC"], expected)
+    np.testing.assert_array_equal(scores["score/Q-TDQC@H2"], expected)
+    assert 0 < expected[1] < 1

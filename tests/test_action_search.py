@@ -170,7 +170,7 @@ def test_table_has_a_row_per_method_and_a_column_per_task():
     table = search_report.table_markdown(summary, methods, ["a", "b"], 1.5)
     lines = table.splitlines()
     assert len(lines) == 4 and lines[0].startswith("| Method | a | b | Average")
-    assert "| RNN-TDQC guided | 0.75 ± 0.25 | 0.25 ± 0.25 | **0.50 ± 0.25** | 42 ± 0 | 52% | 20 ± 0 |" == lines[3]
+    assert "| RNN-TDQC guided | 0.75 ± 0.25 | 0.25 ± 0.25 | **0.50 ± 0.25** | 42 ± 0 | 52% | 20 ± 0 | n/a |" == lines[3]
 
 
 def test_primers_are_shared_per_key_and_conflicts_are_named():
@@ -212,3 +212,19 @@ def test_saved_predictors_reload_identically(tmp_path):
     assert torch.equal(net(td.clone())["state_value"], loaded(td.clone())["state_value"])
     with pytest.raises(FileNotFoundError, match="seed 4"):
         search_experiment.load_predictors(["RNN-TDQC"], 4, str(tmp_path))
+
+
+def test_q_methods_are_compared_with_greedy_their_full_search_and_the_simulator_guides():
+    methods = search_experiment.parse_methods(["greedy", "RNN-TDQC", "RNN-TDQC/H1", "Q-TDQC", "Q-TDQC@0.4"])
+    pairs = search_report.comparison_pairs(methods)
+    assert ("Q-TDQC", "greedy") in pairs and ("Q-TDQC@0.4", "greedy") in pairs
+    assert ("Q-TDQC@0.4", "Q-TDQC") in pairs
+    assert ("Q-TDQC", "RNN-TDQC") in pairs and ("Q-TDQC", "RNN-TDQC/H1") in pairs
+
+
+def test_summary_reports_wall_clock_per_decision():
+    rows = [dict(r, seconds=0.02 * r["length"] * (1 + r["seed"])) for r in _rows()]
+    methods = search_experiment.parse_methods(["greedy", "RNN-TDQC"])
+    greedy, _ = search_report.summarise(rows, methods, ["a", "b"], [0, 1])
+    assert greedy["ms_per_decision"] == pytest.approx((30.0, 10.0))  # 20 and 40 ms per step on seeds 0 and 1
+    assert "Wall clock / decision (ms)" in search_report.table_markdown([greedy], methods[:1], ["a", "b"], 1.5)

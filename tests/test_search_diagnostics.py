@@ -150,3 +150,26 @@ def test_top_choice_success_by_hand(seed):
     # A guide scoring the exact outcome always picks a success where one exists.
     exact = top_choice_success(table["outcome"], table["outcome"], table["state"])[0]
     assert exact == pytest.approx(np.mean([table["outcome"][table["state"] == s].max() for s in np.unique(table["state"])]))
+
+
+def test_action_values_equal_the_q_guide_carried_step_by_step():
+    import torch
+    from tensordict import TensorDict
+
+    from torchrl_tdqc.modules import RecurrentQGuide
+    from torchrl_tdqc.search_diagnostics import action_values
+
+    torch.manual_seed(0)
+    q = RecurrentQGuide(history_shape=(2, 3), action_shape=(1, 2), num_tokens=5, hidden_size=6).eval()
+    history = TensorDict({"token_probs": torch.rand(4, 2, 3)}, [4])
+    candidates = torch.randint(5, (3, 2))
+    values = action_values(q, history, candidates)
+    # step by step, the state carried as a rollout carries it, the candidate at the last step
+    state = torch.zeros(1, 6)
+    for t in range(4):
+        step = TensorDict({"token_probs": history["token_probs"][t].expand(3, 2, 3),
+                           "is_init": torch.full((3, 1), t == 0), "q_recurrent_state": state.expand(3, 1, 6).clone(),
+                           ("vla_action", "tokens"): candidates.reshape(3, 1, 2)}, [3])
+        out = q(step)
+        state = out["next", "q_recurrent_state"][0]
+    torch.testing.assert_close(values, out["state_action_value"].reshape(3))

@@ -40,6 +40,7 @@ __all__ = [
     "deviation_success",
     "top_choice_success",
     "continuation_values",
+    "action_values",
 ]
 
 
@@ -363,4 +364,76 @@ def continuation_values(
     sequence.set(is_init_key, is_init)
     with set_recurrent_mode(True):
         values = predictor(sequence).get(value_key)
+    return values[:, -1].reshape(num).float()
+
+
+def action_values(
+    q_guide: TensorDictModuleBase,
+    history: TensorDictBase,
+    actions: torch.Tensor,
+    *,
+    action_key: NestedKey | None = None,
+    value_key: NestedKey = "state_action_value",
+    is_init_key: NestedKey = "is_init",
+) -> torch.Tensor:
+    """An action-conditioned guide's Q(h_t, a) for each of ``C`` candidate actions at the last history step.
+
+    What :class:`~torchrl_tdqc.search.ValueGuidedPolicy` reads with ``selection="q"``: the
+    guide run over the episode's steps ``0..t`` (one batched forward in TorchRL's recurrent
+    mode, the state from zero at step 0), with candidate ``c`` as the action. No lookahead:
+    the guide's recurrent state reads the history only
+    (:class:`~torchrl_tdqc.modules.RecurrentQGuide`), so the candidate is placed at every
+    step and only the value at step ``t`` is kept.
+
+    Args:
+        q_guide: a TensorDict module writing ``value_key`` ``[..., 1]`` from its history keys and
+            ``action_key``.
+        history: ``[t + 1]`` the guide's history inputs at steps ``0..t``.
+        actions: ``[C, *action_shape]`` candidates (e.g. token ids ``[C, 1, D]``, or ``[C, D]``
+            reshaped to the guide's ``action_shape`` when it has one).
+
+    Keyword Args:
+        action_key: where the guide reads the action; ``None``: its ``tensor_keys.action``.
+        value_key, is_init_key: key names.
+
+    Returns:
+        ``[C]`` float: Q(h_t, a_c).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_tdqc.modules import RecurrentQGuide
+        >>> q = RecurrentQGuide(history_shape=(3,), action_shape=(2,), num_tokens=5, hidden_size=4)
+        >>> q = q.set_keys(history="features", action="tokens")
+        >>> history = TensorDict({"features": torch.randn(6, 3)}, [6])
+        >>> action_values(q, history, torch.randint(5, (4, 2))).shape
+        torch.Size([4])
+    """
+    if history.batch_dims != 1 or history.batch_size[0] < 1:
+        raise ValueError(f"history must be a TensorDict [t + 1] with t >= 0; got batch_size {list(history.batch_size)}.")
+    if action_key is None:
+        keys = getattr(q_guide, "tensor_keys", None)
+        if keys is None or not hasattr(keys, "action"):
+            raise ValueError("q_guide has no tensor_keys.action: name the key it reads the candidate from (action_key=...).")
+        action_key = keys.action
+    action_key = unravel_key(action_key)
+    shape = getattr(q_guide, "action_shape", None)
+    num = actions.shape[0]
+    if shape is not None:
+        actions = actions.reshape(num, *shape)
+    out_keys = [unravel_key(k) for k in q_guide.out_keys]
+    state_keys = {unravel_key(k[1:]) for k in out_keys if isinstance(k, tuple) and k[0] == "next"}
+    in_keys = [k for k in map(unravel_key, q_guide.in_keys)
+               if k not in (unravel_key(is_init_key), action_key) and k not in state_keys]
+    missing = [k for k in in_keys if k not in history.keys(True)]
+    if missing:
+        raise ValueError(f"history lacks the Q-guide's history inputs {missing} (it holds {sorted(map(str, history.keys(True)))}).")
+    length = history.batch_size[0]
+    sequence = history.select(*in_keys).unsqueeze(0).expand(num, length).contiguous()
+    sequence.set(action_key, actions.unsqueeze(1).expand(num, length, *actions.shape[1:]).contiguous())
+    is_init = torch.zeros(num, length, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    sequence.set(is_init_key, is_init)
+    with set_recurrent_mode(True), torch.no_grad():
+        values = q_guide(sequence).get(value_key)
     return values[:, -1].reshape(num).float()

@@ -47,7 +47,20 @@ from envs.ranking_experiment import (
     score_column,
     summarise_group,
 )
-from envs.search_experiment import load_inputs, load_predictors, save_predictors, train_predictors
+from envs.cache import cache_home
+from envs.experiment_data import prepare_dataset
+from envs.search_experiment import (
+    Q_GUIDE,
+    load_inputs,
+    load_predictors,
+    load_q_guide,
+    q_guide_dataset_config,
+    q_guide_split,
+    save_predictors,
+    save_q_guide,
+    train_predictors,
+    train_q_guide,
+)
 from envs.search_report import write_csv
 from envs.suites import suite_tasks
 from torchrl_tdqc.data import split_by_task
@@ -90,6 +103,11 @@ def main(cfg: DictConfig) -> None:
         if cfg.tasks is not None:
             tasks = {g: [t for t in ts if t in set(cfg.tasks)] for g, ts in tasks.items()}
         print(f"run folder: {run_dir}\ntasks (split seed {cfg.split.seed}): {tasks}\nguides: {guides}")
+        q_split = None
+        if Q_GUIDE in guides and cfg.predictors_from is None:
+            # the Q-guide's off-greedy rollouts, as action_search trains it (built once if missing)
+            prepare_dataset(q_guide_dataset_config(cfg), offline=bool(cfg.offline), cache_root=cache_home())
+            q_split = q_guide_split(cfg, split.unseen_tasks)
 
         rows: list[dict] = []
         episodes: list[dict] = []
@@ -103,6 +121,13 @@ def main(cfg: DictConfig) -> None:
                 predictors, training[str(seed)] = train_predictors(learned, split, seed, cfg)
                 shapes = {n: split.train.get(METHODS[n].in_key).shape[1:] for n in learned}
                 save_predictors(predictors, shapes, seed, cfg, run_dir)
+            if Q_GUIDE in guides:
+                if cfg.predictors_from is not None:
+                    predictors[Q_GUIDE] = load_q_guide(seed, str(cfg.predictors_from))
+                else:
+                    predictors[Q_GUIDE], q_shapes, q_report = train_q_guide(q_split, seed, cfg, int(policy.vocab_size))
+                    save_q_guide(predictors[Q_GUIDE], q_shapes, seed, cfg, run_dir)
+                    training[str(seed)][Q_GUIDE] = q_report
             seed_guides = list(guides)
             for extra in cfg.get("extra_guides") or []:
                 # The same methods trained another way (e.g. to convergence), scored side by side.
@@ -143,7 +168,8 @@ def main(cfg: DictConfig) -> None:
         f"max {cfg.max_steps} steps; states every {cfg.probe_every} steps; M = {search.num_candidates} candidates at "
         f"temperature {float(search.temperature):g}; candidate sets 'sampled' (the M samples) and 'greedy+dedupe' "
         f"(the greedy action and M - 1 samples, repeats dropped); guides read after a lookahead of depth H "
-        f"(`@H<k>`; none: H = 1), a continuation that ends within H steps scored by its exact outcome; "
+        f"(`@H<k>`; none: H = 1), a continuation that ends within H steps scored by its exact outcome "
+        f"({Q_GUIDE}, the simulator-free Q(h_t, a), reads no lookahead: the same score at every H); "
         f"one-deviation success: a guide deviates at the first state where its best candidate scores more than "
         f"{float(search.get('margin', 0.0)):g} above greedy."
     )

@@ -7,7 +7,7 @@ defaults:
   - action_search_ci
   - _self_
 
-guides: [RNN-TDQC, SAFE-MLP-TDQC, probs_entropy, random]
+guides: [RNN-TDQC, SAFE-MLP-TDQC, Q-TDQC, probs_entropy, random]
 groups: [seen, unseen]
 seeds: [0]
 episodes_per_task: 1

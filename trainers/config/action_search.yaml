@@ -69,7 +69,8 @@ search:
   search_until_step: 60 # search only at steps <= 60, where the diagnostic finds every rescuable state; null: every step
   search_every: 10      # search only at steps 0, 10, ..., 60 (the others are greedy): M x H extra steps each
 
-# greedy | temperature | probs_entropy | <predictor method> | <predictor method>@<failure threshold>
+# greedy | temperature | <searched>[/H<depth>][@<failure threshold>], searched = probs_entropy | lookahead |
+# <predictor method> (H: that method's lookahead depth instead of search.depth) | Q-TDQC (no simulator, no H)
 # (probs_entropy, other thresholds: add them; each searched method adds about a quarter of the run's time)
 methods:
   - greedy
@@ -80,6 +81,9 @@ methods:
   - SAFE-MLP-TDQC       # white box: the policy's features, per step
   - RNN-TDQC@0.43       # search only where RNN-TDQC predicts failure above 0.43 (chosen on the seen tasks of
                         # seed 0, H = 80; the Results page has the sweep)
+  - RNN-TDQC/H1         # the paper's one-step lookahead (H = 1) with the same guide
+  - Q-TDQC              # no simulator: the Q-guide scores the candidates (zero extra simulator steps)
+  - Q-TDQC@0.4          # the Q-guide searching only where 1 - Q(h_t, greedy) exceeds 0.4
 
 seeds: [0, 1, 2]        # predictor training, task variations and candidate sampling
 episodes_per_task: 20   # seeded variations per task and seed, the same for every method: 3 x 20 x 3 = 180 matched episodes

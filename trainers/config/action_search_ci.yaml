@@ -27,6 +27,11 @@ train:
     mlp_hidden: 16
     head_hidden: 16
 
+q_guide:
+  hidden_size: 16
+  action_embed_size: 4
+  head_hidden: 16
+
 search:
   num_candidates: 4
   search_until_step: 20   # half of the 40-step episodes, as 60 of the default's 200 is early
