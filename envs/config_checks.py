@@ -385,6 +385,11 @@ def check_action_search_config(cfg: Mapping[str, Any]) -> None:
         if q_guide.get("history") not in ("token_probs", "token_entropy", "features"):
             _fail("q_guide.history", q_guide.get("history"), "an action-independent history signal: 'token_probs', "
                   "'token_entropy' or 'features'")
+        if q_guide.get("search_every") is not None:
+            positive_int("q_guide.search_every", q_guide["search_every"])
+        until = q_guide.get("search_until_step", "search")
+        if until not in ("search", None) and (isinstance(until, bool) or not isinstance(until, int) or until < 0):
+            _fail("q_guide.search_until_step", until, "'search' (search.search_until_step), null (every step) or an int >= 0")
         if q_guide.get("train"):
             check_train_settings({**cfg["train"], **q_guide["train"]})
     positive_int("search.num_candidates", cfg["search"]["num_candidates"])

@@ -366,6 +366,12 @@ def make_actor(method: SearchMethod, policy, predictors, env, generator, cfg: Di
     if method.kind == "sample":
         return SamplingTokenPolicy(policy=policy, temperature=float(search.temperature), generator=generator)
     until = search.get("search_until_step")
+    every = int(search.get("search_every", 1))
+    if method.kind == "q":
+        # a simulator-free search costs no simulator steps, so it may search more often (q_guide.search_*)
+        q = cfg.get("q_guide") or {}
+        every = every if q.get("search_every") is None else int(q["search_every"])
+        until = until if q.get("search_until_step", "search") == "search" else q["search_until_step"]
     depth = int(search.get("depth", 1)) if method.depth is None else method.depth
     # the Q-guide has no simulator to reach: no lookahead is built, so none can be called
     lookahead = None if method.kind == "q" else MetaWorldLookahead(env, policy=policy, depth=depth)
@@ -374,7 +380,7 @@ def make_actor(method: SearchMethod, policy, predictors, env, generator, cfg: Di
         num_candidates=int(search.num_candidates), temperature=float(search.temperature),
         include_greedy=bool(search.include_greedy), dedupe=bool(search.get("dedupe", False)),
         margin=float(search.get("margin", 0.0)), search_until_step=None if until is None else int(until),
-        search_every=int(search.get("search_every", 1)), generator=generator,
+        search_every=every, generator=generator,
     )
     if method.kind == "entropy":
         return ValueGuidedPolicy(selection="entropy", **common)

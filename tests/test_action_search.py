@@ -228,3 +228,27 @@ def test_summary_reports_wall_clock_per_decision():
     greedy, _ = search_report.summarise(rows, methods, ["a", "b"], [0, 1])
     assert greedy["ms_per_decision"] == pytest.approx((30.0, 10.0))  # 20 and 40 ms per step on seeds 0 and 1
     assert "Wall clock / decision (ms)" in search_report.table_markdown([greedy], methods[:1], ["a", "b"], 1.5)
+
+
+@pytest.mark.parametrize(
+    "override, match",
+    [
+        ({"hidden_size": 0}, "q_guide.hidden_size"),
+        ({"history": "chosen_token_probs"}, "action-independent"),
+        ({"search_every": 0}, "q_guide.search_every"),
+        ({"search_until_step": "never"}, "q_guide.search_until_step"),
+    ],
+)
+def test_bad_q_guide_settings_are_refused_before_any_work(override, match):
+    from hydra import compose, initialize_config_dir
+    from pathlib import Path
+
+    from envs.config_checks import check_action_search_config
+
+    folder = str(Path(__file__).parents[1] / "trainers" / "config")
+    with initialize_config_dir(config_dir=folder, version_base=None):
+        cfg = compose("action_search", overrides=["run_dir=unused"])
+    check_action_search_config(cfg)
+    cfg.q_guide.update(override)
+    with pytest.raises(ValueError, match=match):
+        check_action_search_config(cfg)

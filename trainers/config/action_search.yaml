@@ -51,6 +51,8 @@ q_guide:
   action_embed_size: 16
   head_hidden: 64
   train: {}             # overrides of `train` for the Q-guide (lr, epochs, patience, ...)
+  search_every: null    # null: search.search_every (its searches cost no simulator steps, so a Q method may search more often)
+  search_until_step: search  # 'search': search.search_until_step; an int, or null for every step
 
 search:
   num_candidates: 10    # M (the paper)
