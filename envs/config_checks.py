@@ -385,6 +385,8 @@ def check_action_search_config(cfg: Mapping[str, Any]) -> None:
         if q_guide.get("history") not in ("token_probs", "token_entropy", "features"):
             _fail("q_guide.history", q_guide.get("history"), "an action-independent history signal: 'token_probs', "
                   "'token_entropy' or 'features'")
+        if q_guide.get("action", "tokens") not in ("tokens", "action"):
+            _fail("q_guide.action", q_guide.get("action"), "'tokens' (token ids, embedded) or 'action' (the decoded env action)")
         if q_guide.get("search_every") is not None:
             positive_int("q_guide.search_every", q_guide["search_every"])
         until = q_guide.get("search_until_step", "search")

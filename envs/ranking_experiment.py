@@ -79,7 +79,7 @@ def score_column(guide: str, depth: int) -> str:
 
 
 def guide_scores(probe, history, guides: Sequence[str], predictors: dict, rng: np.random.Generator,
-                 depths: Sequence[int]) -> dict[str, np.ndarray]:
+                 depths: Sequence[int], decode=None) -> dict[str, np.ndarray]:
     """Each guide's score ``[1 + M]`` of the probe's rows (higher = predicted success), per lookahead depth.
 
     At depth ``H`` a guide reads the first ``H`` steps of each row's continuation (fewer
@@ -94,7 +94,10 @@ def guide_scores(probe, history, guides: Sequence[str], predictors: dict, rng: n
     rows = len(probe.lookahead)
     q_scores = None
     if Q_GUIDE in guides:
-        q_scores = action_values(predictors[Q_GUIDE], history, probe.tokens).numpy()
+        guide = predictors[Q_GUIDE]
+        # a continuous Q-guide reads the decoded env actions, as the search gives them (q_candidates="action")
+        actions = probe.tokens if guide.num_tokens is not None or decode is None else decode(probe.tokens)
+        q_scores = action_values(guide, history, actions).numpy()
     for depth in depths:
         looked = [la[:depth] for la in probe.lookahead]
         for name in guides:
@@ -164,7 +167,7 @@ def probe_task(task: str, group: str, suite: str, policy, predictors: dict, guid
                                  success=float(probed.success), length=int(probed.steps.batch_size[0])))
             for probe in probed.probes:
                 history = probed.steps[: probe.step + 1]
-                scores = guide_scores(probe, history, guides, predictors, rng, depths)
+                scores = guide_scores(probe, history, guides, predictors, rng, depths, decode=policy.decode)
                 sets = candidate_sets(probe.tokens)
                 for r in range(len(probe.lookahead)):
                     row = dict(seed=seed, group=group, task=task, episode=f"{seed}/{task}/{i}", step=probe.step,

@@ -251,15 +251,20 @@ def build_q_guide(policy_shapes: dict, cfg: DictConfig) -> RecurrentQGuide:
     """An untrained :class:`~torchrl_tdqc.modules.RecurrentQGuide` on ``q_guide.history``.
 
     ``policy_shapes``: ``history_shape`` (per-step shape of the history signal),
-    ``action_shape`` (``[1, D]``: the token policy's ``("vla_action", "tokens")``) and ``num_tokens``.
+    ``action_shape`` (``[1, D]``: the token policy's ``("vla_action", "tokens")``; ``[A]``: the
+    decoded env ``"action"``) and ``num_tokens`` (``None``: the continuous action, a
+    ``Linear, ReLU`` encoder, so neighbouring bins are neighbours; else one embedding row per
+    token and position, which knows nothing of the bins' order).
     """
     q = cfg.q_guide
+    tokens = policy_shapes.get("num_tokens") is not None
     guide = RecurrentQGuide(
         history_shape=tuple(policy_shapes["history_shape"]), action_shape=tuple(policy_shapes["action_shape"]),
-        num_tokens=int(policy_shapes["num_tokens"]), hidden_size=int(q.hidden_size),
+        num_tokens=int(policy_shapes["num_tokens"]) if tokens else None, hidden_size=int(q.hidden_size),
         action_embed_size=int(q.action_embed_size), head_hidden=int(q.get("head_hidden") or q.hidden_size),
     )
-    return guide.set_keys(history=str(q.history))
+    # token ids: ("vla_action", "tokens") [1, D], the guide's default; continuous: the env's "action" [A]
+    return guide.set_keys(history=str(q.history)) if tokens else guide.set_keys(history=str(q.history), action="action")
 
 
 def train_q_guide(split: Any, seed: int, cfg: DictConfig, num_tokens: int) -> tuple[RecurrentQGuide, dict, dict]:
@@ -273,9 +278,10 @@ def train_q_guide(split: Any, seed: int, cfg: DictConfig, num_tokens: int) -> tu
                 **(OmegaConf.to_container(overrides, resolve=True) if overrides else {})}
     train = to_padded_episodes(split.train)
     val = to_padded_episodes(split.val_seen)
-    action_key = RecurrentQGuide.default_keys.action
+    continuous = str(cfg.q_guide.get("action", "tokens")) == "action"
+    action_key = "action" if continuous else RecurrentQGuide.default_keys.action
     shapes = dict(history_shape=list(train.get(str(cfg.q_guide.history)).shape[2:]),
-                  action_shape=list(train.get(action_key).shape[2:]), num_tokens=num_tokens)
+                  action_shape=list(train.get(action_key).shape[2:]), num_tokens=None if continuous else num_tokens)
     torch.manual_seed(seed)
     start = time.perf_counter()
     guide = build_q_guide(shapes, cfg)

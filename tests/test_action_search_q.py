@@ -82,3 +82,16 @@ def test_a_method_depth_overrides_the_config_depth(raw_steps):
     # RNN-TDQC/H1 under depth 4 plays exactly what RNN-TDQC plays under depth 1
     assert [[r[k] for k in keys] for r in rows] == [[r[k] for k in keys] for r in rows_h1]
     assert [r["extra_sim_steps"] for r in rows_default] != [r["extra_sim_steps"] for r in rows]
+
+
+def test_a_continuous_q_guide_reads_the_decoded_action_and_takes_no_simulator_step(raw_steps):
+    policy, guides = _guides()
+    cfg = OmegaConf.merge(_cfg(), {"q_guide": {"action": "action"}})
+    shapes = dict(history_shape=[policy.action_dim, 10], action_shape=[policy.action_dim], num_tokens=None)
+    guide = search_experiment.build_q_guide(shapes, cfg).eval().requires_grad_(False)
+    assert guide.num_tokens is None and guide.tensor_keys.action == "action"
+    guides[search_experiment.Q_GUIDE] = guide
+    method = search_experiment.parse_methods(["Q-TDQC"])
+    rows = search_experiment.evaluate_task(TASK, "mt10", method, policy, guides, 0, cfg)
+    assert len(raw_steps) == sum(r["length"] for r in rows) and all(r["extra_sim_steps"] == 0 for r in rows)
+    assert sum(r["searched_steps"] for r in rows) == sum(r["length"] for r in rows)

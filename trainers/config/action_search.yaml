@@ -47,6 +47,7 @@ quantiles: [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
 q_guide:
   diversity: {share: 0.5, temperature: 1.5, step_prob: 0.1, seed: 0}  # half the episodes, a sampled step about every 10
   history: token_probs  # the history signal (action-independent: token_probs, token_entropy, features)
+  action: action        # what Q reads as the candidate: action (the decoded env action, chosen on the seen tasks) or tokens (one embedding per token id)
   hidden_size: 64
   action_embed_size: 16
   head_hidden: 64
@@ -85,7 +86,7 @@ methods:
                         # seed 0, H = 80; the Results page has the sweep)
   - RNN-TDQC/H1         # the paper's one-step lookahead (H = 1) with the same guide
   - Q-TDQC              # no simulator: the Q-guide scores the candidates (zero extra simulator steps)
-  - Q-TDQC@0.4          # the Q-guide searching only where 1 - Q(h_t, greedy) exceeds 0.4
+  - Q-TDQC@0.3          # the Q-guide searching only where 1 - Q(h_t, greedy) exceeds 0.3 (chosen on the seen tasks, seed 0)
 
 seeds: [0, 1, 2]        # predictor training, task variations and candidate sampling
 episodes_per_task: 20   # seeded variations per task and seed, the same for every method: 3 x 20 x 3 = 180 matched episodes
