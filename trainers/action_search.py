@@ -15,9 +15,12 @@ The paper's Algorithm 3 and its success-versus-compute figure, on the MetaWorld 
    seeded task variations with each method: greedy; temperature sampling without search;
    "probs entropy" selection; RNN-BCE- and RNN-TDQC-guided search (M candidates at
    temperature tau, one exact simulator step of lookahead each, ``search.*``); RNN-TDQC
-   searching only when its predicted failure exceeds a threshold;
+   searching only when its predicted failure exceeds a threshold; a method's own lookahead
+   depth (``RNN-TDQC/H1``); and the simulator-free ``Q-TDQC`` (``@threshold``): an
+   action-conditioned Q-guide, trained per seed on the seen tasks of an off-greedy collection
+   (``q_guide.*``), scores the candidates with zero simulator steps;
 4. report success per task and on average (mean +- standard error over seeds) against the
-   mean extra simulator steps per episode, and an exact McNemar test of each method
+   mean extra simulator steps per episode and the wall clock per decision, and an exact McNemar test of each method
    against greedy (and guide against guide, threshold against full search) on the matched
    episodes: ``results.md``, ``summary.csv``, ``episodes.csv``, ``results.json`` and
    ``success_vs_compute.png`` in the run folder.
