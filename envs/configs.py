@@ -10,6 +10,7 @@ what is expected (:func:`~torchrl_tdqc.experiment.configs.validate`).
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
@@ -23,6 +24,7 @@ from torchrl_tdqc.experiment.configs import (
     MonitorTrainSettings,
     SearchTrainSettings,
     as_list,
+    check_fit_values,
     check_quantiles,
     dataset_settings,
     fail,
@@ -174,6 +176,46 @@ class SearchSettings:
 
 
 @dataclass
+class DiversitySettings:
+    """``diversity``: a seeded share of episodes played off the greedy policy (:mod:`envs.diversity`)."""
+
+    share: float = MISSING
+    temperature: float = MISSING
+    step_prob: float = MISSING
+    seed: int = MISSING
+
+
+@dataclass
+class QGuideSettings:
+    """``q_guide``: the simulator-free search's action-conditioned guide (:class:`~torchrl_tdqc.modules.RecurrentQGuide`)."""
+
+    diversity: DiversitySettings = MISSING
+    history: str = MISSING
+    action: str = MISSING
+    hidden_size: int = MISSING
+    action_embed_size: int = MISSING
+    head_hidden: int = MISSING
+    train: dict[str, Any] = MISSING
+    search_every: Optional[int] = MISSING
+    search_until_step: Any = MISSING
+
+    def __post_init__(self) -> None:
+        for name in ("hidden_size", "action_embed_size"):
+            positive_int(f"q_guide.{name}", getattr(self, name))
+        if self.history not in ("token_probs", "token_entropy", "features"):
+            fail("q_guide.history", self.history, "an action-independent history signal: 'token_probs', "
+                 "'token_entropy' or 'features'")
+        if self.action not in ("tokens", "action"):
+            fail("q_guide.action", self.action, "'tokens' (token ids, embedded) or 'action' (the decoded env action)")
+        if self.search_every is not None:
+            positive_int("q_guide.search_every", self.search_every)
+        until = self.search_until_step
+        if until not in ("search", None) and (isinstance(until, bool) or not isinstance(until, int) or until < 0):
+            fail("q_guide.search_until_step", until, "'search' (search.search_until_step), null (every step) or an "
+                 "int >= 0")
+
+
+@dataclass
 class ActionSearchConfig:
     """``action_search.yaml``: value-guided search against compute on a split's unseen tasks."""
 
@@ -183,6 +225,7 @@ class ActionSearchConfig:
     predictors_from: Optional[str] = MISSING
     train: SearchTrainSettings = MISSING
     quantiles: list[float] = MISSING
+    q_guide: QGuideSettings = MISSING
     search: SearchSettings = MISSING
     methods: list[str] = MISSING
     seeds: list[int] = MISSING
@@ -201,6 +244,9 @@ class ActionSearchConfig:
         for name in ("episodes_per_task", "max_steps"):
             positive_int(name, getattr(self, name))
         check_quantiles("quantiles", self.quantiles)
+        if self.q_guide.train:
+            # the Q-guide's overrides of train: the same ranges on the merged settings
+            check_fit_values({**dataclasses.asdict(self.train), **self.q_guide.train})
         dataset = self.dataset = dataset_settings(self.dataset)
         if isinstance(dataset, MetaWorldDataset) and self.tasks is not None:
             check_tasks("tasks", str(dataset.suite), self.tasks)
@@ -225,16 +271,6 @@ class ActionRankingConfig(ActionSearchConfig):
         positive_int("probe_every", self.probe_every)
         for depth in as_list("depths", self.depths):
             positive_int("depths[]", depth)
-
-
-@dataclass
-class DiversitySettings:
-    """``diversity``: a seeded share of episodes played off the greedy policy (:mod:`envs.diversity`)."""
-
-    share: float = MISSING
-    temperature: float = MISSING
-    step_prob: float = MISSING
-    seed: int = MISSING
 
 
 @dataclass

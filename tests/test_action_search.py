@@ -39,6 +39,44 @@ def test_parse_methods_rejects_bad_names(names, match):
         search_experiment.parse_methods(names)
 
 
+def test_parse_methods_q_guide_and_depths():
+    methods = search_experiment.parse_methods(
+        ["Q-TDQC", "Q-TDQC@0.4", "q-tdqc@0.5", "RNN-TDQC/H1", "RNN-TDQC/H1@0.43", "lookahead/H1", "probs_entropy/H20"]
+    )
+    assert [m.kind for m in methods] == ["q", "q", "q", "value", "value", "lookahead", "entropy"]
+    assert [m.predictor for m in methods[:5]] == ["Q-TDQC"] * 3 + ["RNN-TDQC"] * 2
+    assert [m.threshold for m in methods] == [None, 0.4, 0.5, None, 0.43, None, None]
+    assert [m.depth for m in methods] == [None, None, None, 1, 1, 1, 20]
+    assert methods[0].display(1.5) == "Q-TDQC guided (no simulator)"
+    assert methods[1].display(1.5) == "Q-TDQC guided (no simulator, thresh 0.4)"
+    assert methods[4].display(1.5) == "RNN-TDQC guided, thresh 0.43, H = 1"
+    assert methods[5].display(1.5) == "Lookahead only (no value, H = 1)"
+    # the default depth stays the config's
+    assert search_experiment.parse_methods(["RNN-TDQC"])[0].depth is None
+
+
+@pytest.mark.parametrize(
+    "names, match",
+    [
+        (["Q-TDQC/H1"], "no lookahead depth"),
+        (["Q-TDQC@"], "nothing after '@'"),
+        (["Q-TDQC@x"], "not a number"),
+        (["Q-TDQC@-0.1"], r"\[0, 1\]"),
+        (["RNN-TDQC/H0"], "'/H<int >= 1>'"),
+        (["RNN-TDQC/80"], "'/H<int >= 1>'"),
+        (["RNN-TDQC/Hx"], "'/H<int >= 1>'"),
+        (["greedy/H1"], "does not search"),
+        (["temperature@0.4"], "does not search"),
+        (["lookahead@0.4"], "no predicted failure"),
+        (["Q-RNN/H1"], "neither"),
+        (["Q-TDQC", "Q-TDQC"], "repeated"),
+    ],
+)
+def test_parse_methods_rejects_bad_q_and_depth_names(names, match):
+    with pytest.raises(ValueError, match=match):
+        search_experiment.parse_methods(names)
+
+
 def _rows():
     # Two seeds, two tasks, two episodes each; success chosen by hand.
     rows = []
@@ -132,7 +170,7 @@ def test_table_has_a_row_per_method_and_a_column_per_task():
     table = search_report.table_markdown(summary, methods, ["a", "b"], 1.5)
     lines = table.splitlines()
     assert len(lines) == 4 and lines[0].startswith("| Method | a | b | Average")
-    assert "| RNN-TDQC guided | 0.75 ± 0.25 | 0.25 ± 0.25 | **0.50 ± 0.25** | 42 ± 0 | 52% | 20 ± 0 |" == lines[3]
+    assert "| RNN-TDQC guided | 0.75 ± 0.25 | 0.25 ± 0.25 | **0.50 ± 0.25** | 42 ± 0 | 52% | 20 ± 0 | n/a |" == lines[3]
 
 
 def test_primers_are_shared_per_key_and_conflicts_are_named():
@@ -174,3 +212,43 @@ def test_saved_predictors_reload_identically(tmp_path):
     assert torch.equal(net(td.clone())["state_value"], loaded(td.clone())["state_value"])
     with pytest.raises(FileNotFoundError, match="seed 4"):
         search_experiment.load_predictors(["RNN-TDQC"], 4, str(tmp_path))
+
+
+def test_q_methods_are_compared_with_greedy_their_full_search_and_the_simulator_guides():
+    methods = search_experiment.parse_methods(["greedy", "RNN-TDQC", "RNN-TDQC/H1", "Q-TDQC", "Q-TDQC@0.4"])
+    pairs = search_report.comparison_pairs(methods)
+    assert ("Q-TDQC", "greedy") in pairs and ("Q-TDQC@0.4", "greedy") in pairs
+    assert ("Q-TDQC@0.4", "Q-TDQC") in pairs
+    assert ("Q-TDQC", "RNN-TDQC") in pairs and ("Q-TDQC", "RNN-TDQC/H1") in pairs
+
+
+def test_summary_reports_wall_clock_per_decision():
+    rows = [dict(r, seconds=0.02 * r["length"] * (1 + r["seed"])) for r in _rows()]
+    methods = search_experiment.parse_methods(["greedy", "RNN-TDQC"])
+    greedy, _ = search_report.summarise(rows, methods, ["a", "b"], [0, 1])
+    assert greedy["ms_per_decision"] == pytest.approx((30.0, 10.0))  # 20 and 40 ms per step on seeds 0 and 1
+    assert "Wall clock / decision (ms)" in search_report.table_markdown([greedy], methods[:1], ["a", "b"], 1.5)
+
+
+@pytest.mark.parametrize(
+    "override, match",
+    [
+        ({"hidden_size": 0}, "q_guide.hidden_size"),
+        ({"history": "chosen_token_probs"}, "action-independent"),
+        ({"search_every": 0}, "q_guide.search_every"),
+        ({"search_until_step": "never"}, "q_guide.search_until_step"),
+    ],
+)
+def test_bad_q_guide_settings_are_refused_before_any_work(override, match):
+    from hydra import compose, initialize_config_dir
+    from pathlib import Path
+
+    from envs.configs import validate
+
+    folder = str(Path(__file__).parents[1] / "trainers" / "config")
+    with initialize_config_dir(config_dir=folder, version_base=None):
+        validate(compose("action_search", overrides=["run_dir=unused"]))
+        (key, value), = override.items()
+        cfg = compose("action_search", overrides=["run_dir=unused", f"q_guide.{key}={value}"])
+    with pytest.raises(ValueError, match=match):
+        validate(cfg)
