@@ -10,9 +10,7 @@ task) block of seeded task variations, run in worker processes or in this one.
 """
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-import multiprocessing
 from pathlib import Path
 import time
 from typing import Any, Iterator, Sequence
@@ -30,6 +28,7 @@ from envs.search import MetaWorldLookahead
 from envs.suites import suite_tasks
 from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes
 from torchrl_tdqc.experiment.evaluation import split_arrays
+from torchrl_tdqc.experiment.launchers import LocalLauncher
 from torchrl_tdqc.experiment.methods import METHODS, build_predictor, fit_learned, resolve_methods
 from torchrl_tdqc.modules import RecurrentQGuide
 from torchrl_tdqc.objectives import TDQCLoss
@@ -444,19 +443,31 @@ def evaluate_task(
     return rows
 
 
-def _init_worker() -> None:
+def _call(job: tuple) -> Any:
+    fn, args = job
     torch.set_num_threads(1)  # as the parent: the same rounding, whichever process trains or plays
+    return fn(*args)
 
 
 def run_jobs(fn, jobs: Sequence[tuple], workers: int) -> Iterator:
-    """``fn(*job)`` for each job, in order as each finishes, in ``workers`` spawned processes when
-    ``workers > 1`` (same order, same numbers: every job is seeded on its own)."""
-    if workers <= 1 or len(jobs) <= 1:
-        yield from (fn(*job) for job in jobs)
-        return
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context, initializer=_init_worker) as pool:
-        yield from pool.map(fn, *zip(*jobs))
+    """``fn(*job)`` for each job, yielded in the jobs' order as soon as it and those before it are done.
+
+    The jobs run on the experiment layer's :class:`~torchrl_tdqc.experiment.launchers.LocalLauncher`:
+    in this process with ``workers=1``, else over ``workers`` spawned processes (the same numbers:
+    every job is seeded on its own and runs on one thread).
+    """
+    jobs = list(jobs)
+    launcher = LocalLauncher(num_workers=max(1, min(int(workers), len(jobs))), progress=False)
+    try:
+        done: dict[int, Any] = {}
+        following = 0
+        for index, result in launcher.imap_unordered(_call, [(fn, job) for job in jobs]):
+            done[index] = result
+            while following in done:
+                yield done.pop(following)
+                following += 1
+    finally:
+        launcher.close()
 
 
 def seed_predictors(

@@ -252,3 +252,16 @@ def test_bad_q_guide_settings_are_refused_before_any_work(override, match):
         cfg = compose("action_search", overrides=["run_dir=unused", f"q_guide.{key}={value}"])
     with pytest.raises(ValueError, match=match):
         validate(cfg)
+
+
+def test_search_jobs_run_on_the_experiment_launcher_in_order_on_one_thread():
+    # one process pool in the project: the search's jobs go through LocalLauncher, same order either way
+    import torch
+
+    from envs.search_experiment import run_jobs
+
+    jobs = [(2, 10), (3, 2), (5, 1), (7, 3)]
+    assert list(run_jobs(pow, jobs, 1)) == list(run_jobs(pow, jobs, 2)) == [1024, 9, 5, 343]
+    # spawned workers play on one thread, as the parent does
+    assert list(run_jobs(torch.get_num_threads, [(), ()], 2)) == [1, 1]
+    assert list(run_jobs(pow, [], 2)) == []
