@@ -7,7 +7,7 @@
 # on the tuning seeds' val-seen Brier, then frozen for the evaluation seeds.
 defaults:
   - offline_calibrate_schema
-  - dataset: mt10_graded  # graded tasks (6 of 10 with greedy success in [0.2, 0.85]); dataset=mt10 for the plain suite
+  - dataset: mt10_graded  # graded, within-task-uncertain outcomes (the Results page has its success table); dataset=mt10 for the plain suite
   - launcher: local
   - logger: wandb
   - _self_

@@ -39,8 +39,8 @@ method: RNN-TDQC
 predictor_from: null
 train:
   lr: 0.003
-  epochs: 100           # at most; it stops early (seed 0: best epoch 17 of 37)
-  patience: 20          # 5 stopped at epoch 2, a predictor flat at P = 0.5 whose alarms were 0.01 wiggles
+  epochs: 100           # at most; it stops early
+  patience: 20          # a short patience stops at a predictor still flat near P = 0.5, whose alarms are noise
   batch_episodes: 8
   weight_decay: 0.01
   target_update_interval: 2   # offline_calibrate's (the results page: how the training settings were chosen)

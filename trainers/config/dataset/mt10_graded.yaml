@@ -1,6 +1,5 @@
 # MT10 with graded, within-task-uncertain outcomes, reached by knobs a real deployment has
-# (chosen on the policy's own success rates over other variations, 8 episodes per task, seed 1000;
-# see the docs' Results page): tasks the policy masters get fewer demonstrations (1-2), the hard ones
+# (chosen on the policy's own success rates over other variations; the docs' Results page has them): tasks the policy masters get fewer demonstrations (1-2), the hard ones
 # more (20), and the deployed robot's sensors carry Gaussian noise (std 0.01 on every observation
 # entry, seeded per episode). The labels are the physics' own; the probabilities the policy's own.
 kind: metaworld

@@ -2,9 +2,8 @@
 # 30% unseen tasks, 35 tasks train and 15 are held out on each seed (experiment=ml45: ML45's 5 instead).
 # The token policy is behaviour-cloned on all 50 tasks from their scripted experts with the default
 # knobs (5 demonstrations per task, a 64x64 MLP, 3000 steps), and the deployed robot's sensors carry
-# Gaussian noise (std 0.01, seeded per episode), as in mt10_graded. The knobs were checked on held-out
-# variations (variation seed 1000, never the dataset's); their per-task success table is on the docs'
-# Results page.
+# Gaussian noise (std 0.01, seeded per episode), as in mt10_graded. The per-task success table
+# (on held-out variations) is on the docs' Results page.
 kind: metaworld
 suite: mt50
 tasks: null
