@@ -743,7 +743,7 @@ _ALL: tuple[MethodSpec, ...] = (
                       "features", "forest"),
     # the mean token entropy over the first 10 steps: of {top-1 probability, entropy} x {step 0, first 10
     # steps}, the smallest level error leaving each of tuning seed 0's seen tasks out in turn (mt10_graded
-    # train episodes, RMS 0.22 against 0.23-0.26)
+    # train episodes; the Results page has the comparison)
     _reference("task_rate_entropy", "Task rate from early token entropy", "token_entropy", "task_rate",
                TASK_RATE_GROUP),
     _safe_rnn("SAFE-RNN", "SAFE-RNN", estimator="td1", loss_function="bce"),
