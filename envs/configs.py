@@ -161,6 +161,7 @@ class SearchSettings:
     margin: float = MISSING
     search_until_step: Optional[int] = MISSING
     search_every: int = MISSING
+    reuse_lookahead: bool = MISSING
 
     def __post_init__(self) -> None:
         positive_int("search.num_candidates", self.num_candidates)

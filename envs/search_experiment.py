@@ -24,7 +24,7 @@ from envs.cache import atomic_torch_save, cache_home
 from envs.experiment_data import prepare_dataset
 from envs.factory import EpisodeSpec, make_schedule_env, variation_seed
 from envs.policy import TokenPolicy
-from envs.search import MetaWorldLookahead
+from envs.search import LookaheadCache, MetaWorldLookahead
 from envs.suites import suite_tasks
 from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes
 from torchrl_tdqc.experiment.evaluation import split_arrays
@@ -364,7 +364,8 @@ def constant_guide() -> TensorDictModule:
     return TensorDictModule(_Half(), in_keys=["observation"], out_keys=["state_value"])
 
 
-def make_actor(method: SearchMethod, policy, predictors, env, generator, cfg: DictConfig):
+def make_actor(method: SearchMethod, policy, predictors, env, generator, cfg: DictConfig,
+               cache: LookaheadCache | None = None):
     search = cfg.search
     if method.kind == "greedy":
         return SamplingTokenPolicy(policy=policy)
@@ -379,7 +380,7 @@ def make_actor(method: SearchMethod, policy, predictors, env, generator, cfg: Di
         until = until if q.get("search_until_step", "search") == "search" else q["search_until_step"]
     depth = int(search.get("depth", 1)) if method.depth is None else method.depth
     # the Q-guide has no simulator to reach: no lookahead is built, so none can be called
-    lookahead = None if method.kind == "q" else MetaWorldLookahead(env, policy=policy, depth=depth)
+    lookahead = None if method.kind == "q" else MetaWorldLookahead(env, policy=policy, depth=depth, cache=cache)
     common = dict(
         policy=policy, lookahead=lookahead,
         num_candidates=int(search.num_candidates), temperature=float(search.temperature),
@@ -414,13 +415,15 @@ def evaluate_task(
     env = make_schedule_env(suite, schedule, max_steps=int(cfg.max_steps), repeat=False)
     add_primers(env, predictors)
     rows = []
+    # the methods' exact lookaheads from states they share, simulated once (search.reuse_lookahead)
+    cache = LookaheadCache() if cfg.search.get("reuse_lookahead", False) else None
     try:
         for method in methods:
             # The same candidate stream for every method (common random numbers): at a state two
             # guided methods both reach, they choose among the same candidates, so the paired
             # comparison sees the guides' difference; adding a method changes no other's numbers.
             generator = torch.Generator().manual_seed(seed * 1_000_003 + suite_tasks(suite).index(task))
-            actor = make_actor(method, policy, predictors, env, generator, cfg)
+            actor = make_actor(method, policy, predictors, env, generator, cfg, cache)
             for i, v in enumerate(variations):
                 tick = time.perf_counter()
                 rollout = env.rollout(int(cfg.max_steps), actor, break_when_any_done=True)

@@ -95,3 +95,28 @@ def test_a_continuous_q_guide_reads_the_decoded_action_and_takes_no_simulator_st
     rows = search_experiment.evaluate_task(TASK, "mt10", method, policy, guides, 0, cfg)
     assert len(raw_steps) == sum(r["length"] for r in rows) and all(r["extra_sim_steps"] == 0 for r in rows)
     assert sum(r["searched_steps"] for r in rows) == sum(r["length"] for r in rows)
+
+
+def test_reusing_lookaheads_across_methods_changes_no_episode_and_saves_physics(raw_steps, monkeypatch):
+    # the experiment's methods replay the same variations with the same candidate stream: where two of
+    # them reach a state with the same candidates, the second reads the first's exact lookahead
+    names = ["lookahead", "RNN-TDQC", "RNN-TDQC@0.2", "RNN-TDQC/H1"]
+    policy, guides = _guides()
+    methods = search_experiment.parse_methods(names)
+    fresh = search_experiment.evaluate_task(TASK, "mt10", methods, policy, guides, 0, _cfg(reuse_lookahead=False))
+    simulated = len(raw_steps)
+    caches, real = [], search_experiment.LookaheadCache
+
+    def spy():
+        caches.append(real())
+        return caches[-1]
+
+    monkeypatch.setattr(search_experiment, "LookaheadCache", spy)
+    shared = search_experiment.evaluate_task(TASK, "mt10", methods, policy, guides, 0, _cfg(reuse_lookahead=True))
+    reused = len(raw_steps) - simulated
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "seconds"} for r in rows]  # noqa: E731
+    assert drop(shared) == drop(fresh)  # every episode, every count, bit for bit
+    (cache,) = caches
+    assert cache.hits > 0 and len(cache) == cache.misses
+    # the hits are physics not stepped again; each method is still charged its extra steps
+    assert sum(r["length"] for r in shared) < reused < simulated

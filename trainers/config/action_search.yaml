@@ -66,6 +66,8 @@ search:
   margin: 0.01          # leave greedy only for a candidate scored more than this above it (needs include_greedy)
   search_until_step: 60 # search only at steps <= 60, where the diagnostic finds every rescuable state; null: every step
   search_every: 10      # search only at steps 0, 10, ..., 60 (the others are greedy): M x H extra steps each
+  reuse_lookahead: true # methods that reach the same state with the same candidates share one exact lookahead
+                        # (the same episodes bit for bit; each is still charged its extra simulator steps)
 
 # greedy | temperature | <searched>[/H<depth>][@<failure threshold>], searched = probs_entropy | lookahead |
 # <predictor method> (H: that method's lookahead depth instead of search.depth) | Q-TDQC (no simulator, no H)
