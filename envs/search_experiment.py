@@ -419,12 +419,15 @@ def evaluate_task(
     cache = LookaheadCache() if cfg.search.get("reuse_lookahead", False) else None
     try:
         for method in methods:
-            # The same candidate stream for every method (common random numbers): at a state two
-            # guided methods both reach, they choose among the same candidates, so the paired
-            # comparison sees the guides' difference; adding a method changes no other's numbers.
-            generator = torch.Generator().manual_seed(seed * 1_000_003 + suite_tasks(suite).index(task))
+            # The same candidate stream for every method (common random numbers), restarted at each
+            # episode: at a state two guided methods both reach, they choose among the same
+            # candidates, so the paired comparison sees the guides' difference (and the cache serves
+            # the second one's lookaheads); adding a method changes no other's numbers.
+            stream = (seed * 1_000_003 + suite_tasks(suite).index(task)) * 1_009
+            generator = torch.Generator()
             actor = make_actor(method, policy, predictors, env, generator, cfg, cache)
             for i, v in enumerate(variations):
+                generator.manual_seed(stream + i)
                 tick = time.perf_counter()
                 rollout = env.rollout(int(cfg.max_steps), actor, break_when_any_done=True)
                 seconds = time.perf_counter() - tick
