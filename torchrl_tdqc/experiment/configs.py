@@ -180,8 +180,19 @@ def _fields(obj: Any) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------ sections
+class _FitRules:
+    """The training settings' rules (:func:`check_fit_values`) for each trainer's ``train`` schema.
+
+    The schemas differ only in which keys their YAML sets (and in what order, which the composed
+    config and a run's recorded config keep), so they share this and not their fields.
+    """
+
+    def __post_init__(self) -> None:
+        check_fit_values(_fields(self))
+
+
 @dataclass
-class TrainSettings:
+class TrainSettings(_FitRules):
     """``train``: the learned methods' fit (:func:`~torchrl_tdqc.experiment.methods.fit_learned`)."""
 
     lr: float = MISSING
@@ -196,12 +207,10 @@ class TrainSettings:
     task_input: bool = MISSING
     model: dict[str, int] = MISSING
 
-    def __post_init__(self) -> None:
-        check_fit_values(_fields(self))
 
 
 @dataclass
-class SearchTrainSettings:
+class SearchTrainSettings(_FitRules):
     """``train`` of the search and its guides: no selection override, a minimum epoch count."""
 
     lr: float = MISSING
@@ -215,12 +224,10 @@ class SearchTrainSettings:
     grad_clip: Optional[float] = MISSING
     model: dict[str, int] = MISSING
 
-    def __post_init__(self) -> None:
-        check_fit_values(_fields(self))
 
 
 @dataclass
-class MonitorTrainSettings:
+class MonitorTrainSettings(_FitRules):
     """``train`` of a watched monitor's predictor."""
 
     lr: float = MISSING
@@ -233,8 +240,6 @@ class MonitorTrainSettings:
     grad_clip: Optional[float] = MISSING
     model: dict[str, int] = MISSING
 
-    def __post_init__(self) -> None:
-        check_fit_values(_fields(self))
 
 
 @dataclass
@@ -700,7 +705,7 @@ class SyntheticModelSettings:
 
 
 @dataclass
-class SyntheticTrainSettings:
+class SyntheticTrainSettings(_FitRules):
     epochs: int = MISSING
     lr: float = MISSING
     batch_size: int = MISSING
@@ -710,8 +715,6 @@ class SyntheticTrainSettings:
     target_update_interval: int = MISSING
     class_weights: Optional[str] = MISSING
 
-    def __post_init__(self) -> None:
-        check_fit_values(_fields(self))
 
 
 @dataclass
