@@ -211,16 +211,22 @@ def save_predictors(predictors: dict, shapes: dict, seed: int, cfg: DictConfig, 
         atomic_torch_save(payload, folder / f"{name}.pt")
 
 
+def _load_saved(source: str, seed: int, name: str, what: str) -> dict:
+    """The payload a run folder ``source`` saved for ``name`` on ``seed``, its format checked."""
+    path = Path(source).expanduser() / "predictors" / f"seed{seed}" / f"{name}.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"predictors_from={source}: no {path} (seed {seed}, method {name})")
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    if payload.get("format") != _PREDICTOR_FORMAT or payload.get("method") != name:
+        raise ValueError(f"{path}: not an action_search {what} {name} (format {payload.get('format')!r})")
+    return payload
+
+
 def load_predictors(names: Sequence[str], seed: int, source: str) -> dict:
     """Predictors saved by :func:`save_predictors` in the run folder ``source``."""
     predictors = {}
     for name in names:
-        path = Path(source).expanduser() / "predictors" / f"seed{seed}" / f"{name}.pt"
-        if not path.is_file():
-            raise FileNotFoundError(f"predictors_from={source}: no {path} (seed {seed}, method {name})")
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-        if payload.get("format") != _PREDICTOR_FORMAT or payload.get("method") != name:
-            raise ValueError(f"{path}: not an action_search predictor of {name} (format {payload.get('format')!r})")
+        payload = _load_saved(source, seed, name, "predictor of")
         net = build_predictor(METHODS[name], payload["input_shape"], payload["model"])
         net.load_state_dict(payload["state_dict"])
         predictors[name] = net.eval().requires_grad_(False)
@@ -318,12 +324,7 @@ def save_q_guide(guide: RecurrentQGuide, shapes: dict, seed: int, cfg: DictConfi
 
 def load_q_guide(seed: int, source: str) -> RecurrentQGuide:
     """The Q-guide saved by :func:`save_q_guide` in the run folder ``source``."""
-    path = Path(source).expanduser() / "predictors" / f"seed{seed}" / f"{Q_GUIDE}.pt"
-    if not path.is_file():
-        raise FileNotFoundError(f"predictors_from={source}: no {path} (seed {seed}, method {Q_GUIDE})")
-    payload = torch.load(path, map_location="cpu", weights_only=True)
-    if payload.get("format") != _PREDICTOR_FORMAT or payload.get("method") != Q_GUIDE:
-        raise ValueError(f"{path}: not an action_search {Q_GUIDE} guide (format {payload.get('format')!r})")
+    payload = _load_saved(source, seed, Q_GUIDE, "guide of")
     guide = build_q_guide(payload["shapes"], OmegaConf.create(dict(q_guide=payload["q_guide"])))
     guide.load_state_dict(payload["state_dict"])
     return guide.eval().requires_grad_(False)
