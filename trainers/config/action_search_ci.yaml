@@ -38,6 +38,9 @@ search:
   search_every: 5         # steps 0, 5, ..., 20
   depth: 10               # a quarter of the episode, as the default's 40 of its successes' 47-106 steps
 
+# the default's methods and the opt-in simulator-free ones, so CI plays every kind of search
+methods: [greedy, temperature, lookahead, RNN-BCE, RNN-TDQC, SAFE-MLP-TDQC, RNN-TDQC@0.43, RNN-TDQC/H1, Q-TDQC,
+          Q-TDQC@0.3]
 seeds: [0, 1, 2]
 episodes_per_task: 2
 max_steps: 40
