@@ -77,6 +77,7 @@ def comparison_pairs(methods: Sequence[SearchMethod]) -> list[tuple[str, str]]:
     threshold variant against its full search.
 
     Examples:
+        >>> from envs.search_experiment import parse_methods
         >>> comparison_pairs(parse_methods(["greedy", "RNN-BCE", "RNN-TDQC", "RNN-TDQC@0.3"]))  # doctest: +NORMALIZE_WHITESPACE
         [('RNN-BCE', 'greedy'), ('RNN-TDQC', 'greedy'), ('RNN-TDQC@0.3', 'greedy'),
          ('RNN-TDQC', 'RNN-BCE'), ('RNN-TDQC@0.3', 'RNN-TDQC')]
