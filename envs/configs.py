@@ -25,6 +25,7 @@ from torchrl_tdqc.experiment.configs import (
     SearchTrainSettings,
     as_list,
     check_fit_values,
+    check_split,
     check_quantiles,
     dataset_settings,
     fail,
@@ -101,9 +102,6 @@ class MetaWorldDataset(DatasetSettings):
     def planned_episodes(self) -> int:
         return int(self.num_episodes) * len(self._tasks())
 
-    def num_planned_tasks(self) -> int:
-        return len(self._tasks())
-
     def check_task_names(self, key: str, names: Sequence[str]) -> None:
         check_tasks(key, str(self.suite), names)
         if self.tasks:
@@ -131,8 +129,7 @@ class SeededSplit:
 
     def __post_init__(self) -> None:
         int_value("split.seed", self.seed)
-        for name in ("unseen_fraction", "train_fraction"):
-            open_unit(f"split.{name}", getattr(self, name))
+        check_split(dataclasses.asdict(self))
 
 
 @dataclass
@@ -140,13 +137,6 @@ class WatchSplit(SeededSplit):
     """``split`` of the watched episode: a seed's split, or the named unseen tasks."""
 
     unseen_tasks: Optional[list[str]] = MISSING
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.unseen_tasks is not None:
-            names = as_list("split.unseen_tasks", self.unseen_tasks)
-            if not names or len(set(names)) != len(names):
-                fail("split.unseen_tasks", names, "null or a non-empty list of distinct task names")
 
 
 @dataclass

@@ -424,10 +424,6 @@ class DatasetSettings:
         """How many episodes the dataset will hold (None: an existing folder, not known yet)."""
         return None
 
-    def num_planned_tasks(self) -> Optional[int]:
-        """How many tasks the dataset will hold (None: not known before it is read)."""
-        return None
-
     def check_task_names(self, key: str, names: Sequence[str]) -> None:
         """Refuses task names (a split's ``unseen_tasks``) this dataset cannot hold."""
 
@@ -465,9 +461,6 @@ class SyntheticDataset(DatasetSettings):
 
     def planned_episodes(self) -> int:
         return int(self.num_episodes)
-
-    def num_planned_tasks(self) -> int:
-        return int(self.num_tasks)
 
     def check_cross_suite(self, suite: str) -> None:
         """Any suite name: it seeds the second set's token projection and draws."""
@@ -552,8 +545,6 @@ def validate(cfg: DictConfig, schema: type | None = None) -> Any:
         plain = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
         _unknown_plain_keys(plain, schema)
         cfg = OmegaConf.merge(OmegaConf.structured(schema), plain)
-    else:
-        cfg = cfg.copy()
     if not dataclasses.is_dataclass(OmegaConf.get_type(cfg)):
         raise TypeError("validate: the config is not typed by a schema; name the schema first in its defaults "
                         "list or pass schema=")
