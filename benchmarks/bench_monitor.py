@@ -12,6 +12,9 @@ as in ``env.rollout``):
   logits (what ``VLATokenSignals.from_vla(vla)`` monitors);
 - monitor (TensorDict path): the same predictor run as a TensorDict module (the path
   every other predictor takes, and the only one before the lean step existed);
+- monitor, fused / monitor + signals, fused: the first two with ``fused=True`` (the monitor's
+  and ``VLATokenSignals``'): the predictor's step, the signals and the band check as compiled
+  numba calls (:mod:`torchrl_tdqc.modules.fused`); compiled before the clock starts;
 - predictor.step: :meth:`RecurrentSuccessPredictor.step` alone on plain tensors (the
   network's own cost, without the monitor or the TensorDict);
 - GRU cell: the bare ``torch.gru_cell`` step of the predictor's weights (the floor).
@@ -132,6 +135,10 @@ def main() -> None:
     band = torch.linspace(0.4, 0.7, 100)
     lean = EarlyStoppingMonitor(predictor=predictor, band=band)
     with_signals = EarlyStoppingMonitor(predictor=predictor, band=band, signals=VLATokenSignals(top_k=10))
+    fused = EarlyStoppingMonitor(predictor=predictor, band=band, fused=True)
+    fused_signals = EarlyStoppingMonitor(
+        predictor=predictor, band=band, signals=VLATokenSignals(top_k=10, fused=True), fused=True
+    )
     # The same predictor behind a plain TensorDictSequential: the monitor's TensorDict path.
     plain = EarlyStoppingMonitor(predictor=TensorDictSequential(predictor), band=band)
     inputs = step_inputs(args.steps, args.seed)
@@ -141,6 +148,8 @@ def main() -> None:
         "monitor": lambda: run_monitor(lean, inputs, args.hidden, probs_keys, clock),
         "monitor + VLATokenSignals": lambda: run_monitor(with_signals, inputs, args.hidden, logits_keys, clock),
         "monitor (TensorDict path)": lambda: run_monitor(plain, inputs, args.hidden, probs_keys, clock),
+        "monitor, fused": lambda: run_monitor(fused, inputs, args.hidden, probs_keys, clock),
+        "monitor + signals, fused": lambda: run_monitor(fused_signals, inputs, args.hidden, logits_keys, clock),
     }
 
     expected = episode_pass(predictor, inputs)
@@ -163,6 +172,9 @@ def main() -> None:
     for name, us in median.items():
         print(f"  {name:<28} {us:8.1f} us/step  {us / cell:6.2f}x GRU cell")
     print(f"  50 Hz budget used by monitor  {median['monitor'] / 20_000:8.2%}")
+    for name in ("monitor, fused", "monitor + signals, fused"):
+        base = name.replace(", fused", "").replace("signals", "VLATokenSignals")
+        print(f"  {name} against {base}: {median[base] / median[name]:.2f}x faster")
 
 
 if __name__ == "__main__":

@@ -525,6 +525,16 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
     the monitor's band: read it, do not write into it. ``benchmarks/bench_monitor.py`` measures
     the step against a bare GRU cell.
 
+    With ``fused=True`` the step of a GRU :class:`~torchrl_tdqc.modules.RecurrentSuccessPredictor`
+    (sigmoid head, float32 on the CPU) runs as one compiled call
+    (:class:`~torchrl_tdqc.modules.fused.FusedGRUStep`, numba): the network, ``1 - value`` and
+    the band comparison, about a third of the eager step's time at batch 1; give it
+    ``signals=VLATokenSignals(..., fused=True)`` for the same with a token head's signals. Its
+    numbers equal the eager step's to about 1e-7 (float32 summed in another order), not bit for
+    bit; it compiles at the first step (a few seconds, cached on disk afterwards) and refuses at
+    construction a predictor it cannot run, naming why. Inside ``set_recurrent_mode(True)`` the
+    monitor runs the predictor's episode pass as without it.
+
     With ``running_max=True`` the rule compares the running maximum of the failure score
     since the episode's first step (reset where ``"is_init"`` is True) with the band, for
     bands fitted on running-max curves (:func:`torchrl_tdqc.metrics.running_max`). The
@@ -545,6 +555,7 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         running_max (bool): stop on the running max of the failure score. Defaults to ``False``.
         running_max_key (NestedKey): where the running max ``[..., 1]`` is kept. Defaults to
             ``"failure_score_max"``.
+        fused (bool): run the step as one compiled call (see above). Defaults to ``False``.
 
     The keys (``step_count``, ``value``, ``failure_score``, ``band``, ``stop``,
     ``running_max``, ``is_init``) can also be renamed with :meth:`set_keys`.
@@ -592,6 +603,7 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         stop_key: NestedKey = "stop",
         running_max: bool = False,
         running_max_key: NestedKey = "failure_score_max",
+        fused: bool = False,
     ) -> None:
         super().__init__()
         where = "EarlyStoppingMonitor: "
@@ -611,6 +623,14 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         values = torch.as_tensor(array).to(torch.get_default_dtype()).reshape(-1)
         if values.numel() == 0 or torch.isnan(values).any():
             raise ValueError(f"{where}band: expected a non-empty band without NaN, got {tuple(values.shape)}")
+        self._fused_step = None
+        if fused:
+            from torchrl_tdqc.modules.fused import FusedGRUStep, fused_unsupported
+
+            reason = fused_unsupported(predictor)
+            if reason is not None:
+                raise ValueError(f"{where}fused=True runs a GRU RecurrentSuccessPredictor with a sigmoid head; {reason}")
+            self._fused_step = FusedGRUStep(predictor)
         self.predictor = predictor
         self.signals = signals
         self.register_buffer("band_values", values)
@@ -728,6 +748,8 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
             self._check_recurrent_inputs(tensordict)
         if self.signals is not None:
             tensordict = self.signals(tensordict)
+        if lean and self._fused_step is not None:
+            return self._fused(tensordict, direct, is_init, hidden, step, first)
         if lean:
             value = self._lean_step(tensordict, direct, is_init, hidden)
         else:
@@ -823,6 +845,59 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         write_entry(tensordict, self._step_keys["value"], value, direct)
         write_entry(tensordict, next_state_key, next_hidden, direct)
         return value
+
+    def _fused(
+        self,
+        tensordict: TensorDictBase,
+        direct: bool,
+        is_init: torch.Tensor,
+        hidden: torch.Tensor | None,
+        step: torch.Tensor,
+        first: int | None,
+    ) -> TensorDictBase:
+        """The whole step through :class:`~torchrl_tdqc.modules.fused.FusedGRUStep` (inputs checked by
+        the caller, as for :meth:`_lean_step`): network, failure score, band and stop decision."""
+        in_key, ndims, _, _, logits_key, next_state_key, _ = self._fast
+        batch = tensordict.batch_size
+        inputs = read_entry(tensordict, in_key, direct)
+        if inputs is None:
+            raise KeyError(
+                f"EarlyStoppingMonitor: the predictor's input {self.predictor.in_key!r} is missing from the step"
+            )
+        expected = self.predictor.input_shape
+        if inputs.shape[inputs.dim() - len(expected):] != expected:
+            self.predictor._check_input_shape(inputs.shape)
+        rows = inputs.numel() // self._fused_step._flat_in
+        values = self._buffers["band_values"]
+        cached = self.__dict__.get("_band_numpy")
+        if cached is None or cached[0] is not values:  # built again once .to() replaces the buffer
+            cached = self.__dict__["_band_numpy"] = (values, values.numpy(), values.numel() - 1)
+        if first is not None:  # one env: its band entry, no tensor op
+            index = min(first, cached[2])
+            band_row = cached[1][index:index + 1]
+        else:
+            index = np.minimum(step.numpy().reshape(rows), cached[2])
+            band_row = cached[1][index]
+        logits, value, next_hidden, failure, stop, finite = self._fused_step(inputs, hidden, is_init, band_row)
+        if not finite:
+            raise ValueError(
+                f"EarlyStoppingMonitor: the predictor wrote NaN or inf to {self._tensor_keys.value!r}; no stop "
+                "decision can be made from it"
+            )
+        if len(batch) != 1:
+            shape = (*batch, 1)
+            logits, value, failure, stop = (t.reshape(shape) for t in (logits, value, failure, stop))
+            next_hidden = next_hidden.reshape(*batch, *next_hidden.shape[-2:])
+        band = self._band_at(step, first, failure)
+        write_entry(tensordict, logits_key, logits, direct)
+        write_entry(tensordict, self._step_keys["value"], value, direct)
+        write_entry(tensordict, next_state_key, next_hidden, direct)
+        write_entry(tensordict, self._step_keys["failure_score"], failure, direct)
+        write_entry(tensordict, self._step_keys["band"], band, direct)
+        if self.running_max:
+            stop = self._running_max(tensordict, failure, direct) > band
+        write_entry(tensordict, self._step_keys["stop"], stop, direct)
+        return tensordict
 
     def _running_max(self, tensordict: TensorDictBase, failure: torch.Tensor, direct: bool) -> torch.Tensor:
         keys = self._tensor_keys

@@ -97,6 +97,15 @@ def _step_signals(
 
 
 _SCRIPTED: list = []
+_FUSED: list = []
+
+
+def _load_fused():
+    """:func:`~torchrl_tdqc.modules.fused.fused_token_signals`, imported once (numba loads at first use)."""
+    from torchrl_tdqc.modules.fused import fused_token_signals
+
+    _FUSED.append(fused_token_signals)
+    return fused_token_signals
 
 
 def _signals_step():
@@ -154,6 +163,11 @@ class VLATokenSignals(KeyedModuleMixin, TensorDictModuleBase):
         top_k (int): probabilities kept per dimension. Defaults to 10.
         chunk_step (int): the chunk position summarised (the executed one). Defaults to 0.
         write_action (bool): also write ``"action"`` from the chunk. Defaults to ``False``.
+        fused (bool): compute the three signals in one compiled call
+            (:func:`~torchrl_tdqc.modules.fused.fused_token_signals`, numba) on float32 CPU logits,
+            a fraction of the eager ops' time at batch 1; the same numbers to about 1e-7, not bit
+            for bit (what :class:`~torchrl_tdqc.conformal.EarlyStoppingMonitor`'s ``fused=True``
+            pairs with). Defaults to ``False``.
 
     Reads ``("vla_action", "logits")`` ``[..., H, D, V]`` and ``("vla_action", "tokens")``
     ``[..., H, D]`` (and ``("vla_action", "chunk")`` ``[..., H, A]`` with ``write_action``);
@@ -188,7 +202,7 @@ class VLATokenSignals(KeyedModuleMixin, TensorDictModuleBase):
 
     default_keys = _AcceptedKeys
 
-    def __init__(self, *, top_k: int = 10, chunk_step: int = 0, write_action: bool = False) -> None:
+    def __init__(self, *, top_k: int = 10, chunk_step: int = 0, write_action: bool = False, fused: bool = False) -> None:
         super().__init__()
         if isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 1:
             raise ValueError(f"VLATokenSignals: top_k={top_k!r}; expected an int >= 1")
@@ -197,6 +211,7 @@ class VLATokenSignals(KeyedModuleMixin, TensorDictModuleBase):
         self.top_k = top_k
         self.chunk_step = chunk_step
         self.write_action = bool(write_action)
+        self.fused = bool(fused)
         self._tensor_keys = self._AcceptedKeys()
         self._update_keys()
 
@@ -226,6 +241,18 @@ class VLATokenSignals(KeyedModuleMixin, TensorDictModuleBase):
         # Unravelled once: a monitor's step reads and writes these tuples as they are.
         self._step_keys = {name: key_tuple(getattr(keys, name)) for name in keys.__dataclass_fields__}
 
+    def _fused_signals(self, logits: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        fused = _FUSED[0] if _FUSED else _load_fused()
+        batch = logits.shape[:-3]
+        if len(batch) == 1:  # [N, H, D, V] as it is: no reshape at all
+            return fused(logits, tokens, self.top_k, chunk_step=self.chunk_step)
+        horizon, dims, vocab = logits.shape[-3:]
+        probs, entropy, chosen = fused(
+            logits.reshape(-1, horizon, dims, vocab), tokens.reshape(-1, horizon, dims), self.top_k,
+            chunk_step=self.chunk_step,
+        )
+        return probs.reshape(*batch, dims, self.top_k), entropy.reshape(*batch, dims), chosen.reshape(*batch, dims)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys, step_keys = self._tensor_keys, self._step_keys
         logits = tensordict.get(keys.action_logits, None)
@@ -251,7 +278,10 @@ class VLATokenSignals(KeyedModuleMixin, TensorDictModuleBase):
                 f"VLATokenSignals: tokens shape {tuple(tokens.shape)} does not match logits {tuple(logits.shape)} "
                 f"(expected {tuple(logits.shape[:-1])}: [..., H, D])"
             )
-        probs, entropy, chosen = _signals_step()(logits, tokens, self.chunk_step, self.top_k)
+        if self.fused and logits.dtype == torch.float32 and logits.device.type == "cpu":
+            probs, entropy, chosen = self._fused_signals(logits, tokens)
+        else:
+            probs, entropy, chosen = _signals_step()(logits, tokens, self.chunk_step, self.top_k)
         write_entry(tensordict, step_keys["token_probs"], probs, direct)
         write_entry(tensordict, step_keys["token_entropy"], entropy, direct)
         write_entry(tensordict, step_keys["chosen_token_probs"], chosen, direct)
