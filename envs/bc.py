@@ -15,7 +15,7 @@ from envs.demos import demo_counts_suffix, load_demos
 from envs.policy import TokenPolicy, tokenize
 from envs.suites import suite_tasks
 
-__all__ = ["BCConfig", "train_token_policy", "policy_path", "load_or_train_policy"]
+__all__ = ["BCConfig", "train_token_policy", "bootstrap_rows", "policy_path", "load_or_train_policy"]
 
 
 @dataclass
@@ -38,10 +38,19 @@ class BCConfig:
     ``K = 1`` is the single policy; only ``K != 1`` extends :meth:`name` (``-ens{K}``) and
     :meth:`to_dict`, so the default policy, its checkpoint and every dataset keep their keys.
 
+    ``ensemble_bootstrap`` makes it a bagged ensemble: member ``k`` trains on a bootstrap
+    resample of each task's demonstrations (as many demonstrations as the task has, drawn with
+    replacement, whole demonstrations at a time; the draw is fixed by ``seed + k``), so members
+    disagree where some demonstrations cover a state and others do not, not only where their
+    initial weights differ. Every member keeps the full demonstrations' observation
+    normalisation. It extends :meth:`name` with ``-bag`` and needs ``ensemble_size > 1``.
+
     Examples:
         >>> BCConfig(suite="mt50", ensemble_size=5).name().endswith("-seed0-ens5")
         True
         >>> BCConfig().name() == BCConfig(ensemble_size=1).name()
+        True
+        >>> BCConfig(suite="mt50", ensemble_size=5, ensemble_bootstrap=True).name().endswith("-ens5-bag")
         True
     """
 
@@ -56,6 +65,7 @@ class BCConfig:
     weight_decay: float = 0.01
     seed: int = 0
     ensemble_size: int = 1
+    ensemble_bootstrap: bool = False
 
     def __post_init__(self) -> None:
         # plain containers (a Hydra config passes DictConfig/ListConfig), so asdict() is JSON-ready
@@ -65,6 +75,11 @@ class BCConfig:
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ValueError(f"BCConfig.ensemble_size={k!r} ({type(k).__name__}); expected an int >= 1 "
                              "(1: a single policy, K > 1: an ensemble of K)")
+        if not isinstance(self.ensemble_bootstrap, bool):
+            raise ValueError(f"BCConfig.ensemble_bootstrap={self.ensemble_bootstrap!r}; expected true or false")
+        if self.ensemble_bootstrap and k == 1:
+            raise ValueError("BCConfig.ensemble_bootstrap=True needs ensemble_size > 1 (a bootstrap resample "
+                             "of the demonstrations for each member); got ensemble_size=1")
 
     def name(self) -> str:
         hidden = "x".join(map(str, self.hidden_sizes))
@@ -74,17 +89,20 @@ class BCConfig:
             f"{self.suite}-n{self.num_demos}{per_task}-noise{self.action_noise:g}-mlp{hidden}-steps{self.steps}"
             f"-bs{self.batch_size}-lr{self.lr:g}-wd{self.weight_decay:g}-seed{self.seed}"
             + (f"-ens{self.ensemble_size}" if self.ensemble_size != 1 else "")
+            + ("-bag" if self.ensemble_bootstrap else "")
         )
 
     def to_dict(self) -> dict[str, Any]:
         """The fields as a JSON-ready dict (what checkpoints and dataset metadata record).
 
-        ``ensemble_size`` is left out at 1, so a single policy's record is the one it had
-        before the knob existed; ``BCConfig(**config.to_dict()) == config``.
+        ``ensemble_size`` is left out at 1 and ``ensemble_bootstrap`` when false, so a policy's
+        record is the one it had before the knobs existed; ``BCConfig(**config.to_dict()) == config``.
         """
         record = json.loads(json.dumps(asdict(self)))
         if self.ensemble_size == 1:
             del record["ensemble_size"]
+        if not self.ensemble_bootstrap:
+            del record["ensemble_bootstrap"]
         return record
 
     def task_demo_counts(self) -> dict[str, int]:
@@ -111,7 +129,8 @@ def train_token_policy(demos: TensorDictBase, config: BCConfig, *, progress: boo
     """Trains a :class:`TokenPolicy` by cross-entropy on the demonstrations' binned actions.
 
     An ensemble (``config.ensemble_size`` ``K > 1``) trains its members one after the other,
-    member ``k`` as the single policy of ``seed + k``, and holds their weights.
+    member ``k`` as the single policy of ``seed + k``, and holds their weights; with
+    ``config.ensemble_bootstrap`` member ``k`` trains on :func:`bootstrap_rows` of ``seed + k``.
 
     Args:
         demos: ``[N]`` steps with ``"observation"``, ``"action"`` (in ``[-1, 1]``), ``"task_id"``.
@@ -119,23 +138,62 @@ def train_token_policy(demos: TensorDictBase, config: BCConfig, *, progress: boo
     """
     if config.ensemble_size == 1:
         return _train_single(demos, config, progress=progress)
-    members = [
-        _train_single(demos, replace(config, seed=config.seed + k, ensemble_size=1), progress=progress)
-        for k in range(config.ensemble_size)
-    ]
+    members = []
+    for k in range(config.ensemble_size):
+        member = replace(config, seed=config.seed + k, ensemble_size=1, ensemble_bootstrap=False)
+        rows = bootstrap_rows(demos, seed=member.seed) if config.ensemble_bootstrap else None
+        members.append(_train_single(demos, member, progress=progress, rows=rows))
     return TokenPolicy.ensemble(members).eval()
 
 
-def _train_single(demos: TensorDictBase, config: BCConfig, *, progress: bool) -> TokenPolicy:
-    """One MLP trained by cross-entropy (``config.seed`` fixes its initial weights and minibatches)."""
+def bootstrap_rows(demos: TensorDictBase, *, seed: int) -> torch.Tensor:
+    """The step indices of a bootstrap resample of ``demos``, drawn whole demonstration by demonstration.
+
+    Each task's ``n`` demonstrations are replaced by ``n`` drawn from them with replacement
+    (a seeded ``torch.Generator``), so a demonstration can appear twice or not at all; the
+    returned indices list the drawn demonstrations' steps, repeats included.
+
+    Args:
+        demos: ``[N]`` steps with ``"task_id"`` and ``"demo"`` (as :func:`envs.demos.load_demos` gives).
+        seed: fixes the draw.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> demos = TensorDict({"task_id": torch.tensor([0, 0, 0, 1, 1]), "demo": torch.tensor([0, 0, 1, 2, 3])}, [5])
+        >>> rows = bootstrap_rows(demos, seed=0)
+        >>> sorted(set(demos["task_id"][rows].tolist()))  # every task keeps its demonstrations' count
+        [0, 1]
+    """
+    generator = torch.Generator().manual_seed(int(seed))
+    task_id, demo = demos["task_id"], demos["demo"]
+    rows = []
+    for task in torch.unique(task_id).tolist():
+        ids = torch.unique(demo[task_id == task])
+        for d in ids[torch.randint(len(ids), (len(ids),), generator=generator)].tolist():
+            rows.append(torch.nonzero(demo == d).flatten())
+    return torch.cat(rows)
+
+
+def _train_single(
+    demos: TensorDictBase, config: BCConfig, *, progress: bool, rows: torch.Tensor | None = None
+) -> TokenPolicy:
+    """One MLP trained by cross-entropy (``config.seed`` fixes its initial weights and minibatches).
+
+    ``rows`` (a bootstrap resample's steps) restricts the training steps; the observation
+    normalisation is always the full ``demos``' (an ensemble's members share it).
+    """
     tasks = suite_tasks(config.suite)
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     policy = TokenPolicy(num_tasks=len(tasks), hidden_sizes=config.hidden_sizes, task_names=tasks)
     observation = demos["observation"].clone()
-    onehot = torch.nn.functional.one_hot(demos["task_id"].clone(), len(tasks)).float()
-    targets = tokenize(demos["action"].clone(), policy.config["num_bins"])
     policy.set_normalization(observation.mean(0), observation.std(0))
+    task_id, action = demos["task_id"].clone(), demos["action"].clone()
+    if rows is not None:
+        observation, task_id, action = observation[rows], task_id[rows], action[rows]
+    onehot = torch.nn.functional.one_hot(task_id, len(tasks)).float()
+    targets = tokenize(action, policy.config["num_bins"])
     optimizer = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     for _ in trange(config.steps, desc="behaviour cloning", disable=not progress, leave=False):
         rows = torch.randint(len(observation), (config.batch_size,), generator=generator)

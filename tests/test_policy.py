@@ -10,7 +10,7 @@ from tensordict import TensorDict
 from tensordict.nn import InteractionType
 from torchrl.envs.utils import set_exploration_type
 
-from envs.bc import BCConfig, train_token_policy
+from envs.bc import BCConfig, bootstrap_rows, train_token_policy
 from envs.policy import TokenPolicy, tokenize
 from envs.suites import suite_tasks
 
@@ -220,3 +220,54 @@ def test_ensemble_of_unlike_members_is_refused():
         TokenPolicy.ensemble(singles)
     with pytest.raises(ValueError, match="member 0 is itself an ensemble"):
         TokenPolicy.ensemble([TokenPolicy(num_tasks=NUM_TASKS, hidden_sizes=[8], ensemble_size=2), singles[0]])
+
+
+def _demos_with_ids(num_tasks: int = 3, per_task: int = 4, length: int = 6) -> TensorDict:
+    """``per_task`` demonstrations of ``length`` steps for each task, ids in task order (as load_demos records them)."""
+    g = torch.Generator().manual_seed(5)
+    n = num_tasks * per_task * length
+    return TensorDict({
+        "observation": torch.randn(n, 39, generator=g), "action": torch.rand(n, 4, generator=g) * 2 - 1,
+        "task_id": torch.arange(num_tasks).repeat_interleave(per_task * length),
+        "demo": torch.arange(num_tasks * per_task).repeat_interleave(length),
+    }, [n])
+
+
+def test_bootstrap_rows_draw_whole_demonstrations_per_task():
+    demos = _demos_with_ids()
+    rows = bootstrap_rows(demos, seed=3)
+    assert torch.equal(rows, bootstrap_rows(demos, seed=3))
+    assert not torch.equal(rows, bootstrap_rows(demos, seed=4))
+    drawn = demos[rows]
+    for task in range(3):
+        ids = drawn["demo"][drawn["task_id"] == task]
+        assert len(ids) == 4 * 6  # as many demonstrations as the task has
+        assert set(ids.tolist()) <= set(range(task * 4, task * 4 + 4))  # only its own
+        counts = torch.bincount(ids - task * 4, minlength=4)
+        assert torch.all(counts % 6 == 0)  # whole demonstrations, repeats included
+    many = [set(demos[bootstrap_rows(demos, seed=s)]["demo"].tolist()) for s in range(20)]
+    assert any(len(ids) < 12 for ids in many)  # some draws leave demonstrations out
+
+
+def test_bagged_ensemble_of_one_demo_per_task_is_the_plain_ensemble():
+    # a resample of one demonstration is that demonstration, so each member sees the plain member's data
+    demos = _demos_with_ids(num_tasks=10, per_task=1, length=8)
+    kwargs = dict(hidden_sizes=[16], steps=5, batch_size=32, seed=2, ensemble_size=3)
+    bagged = train_token_policy(demos, BCConfig(ensemble_bootstrap=True, **kwargs), progress=False)
+    plain = train_token_policy(demos, BCConfig(**kwargs), progress=False)
+    for mine, theirs in zip(bagged.parameters(), plain.parameters()):
+        assert torch.equal(mine, theirs)
+
+
+def test_bagged_ensemble_members_train_on_their_own_resamples():
+    demos = _demos_with_ids(num_tasks=10, per_task=4, length=6)
+    kwargs = dict(hidden_sizes=[16], steps=5, batch_size=32, seed=2, ensemble_size=2)
+    bagged = train_token_policy(demos, BCConfig(ensemble_bootstrap=True, **kwargs), progress=False)
+    plain = train_token_policy(demos, BCConfig(**kwargs), progress=False)
+    assert torch.equal(bagged.obs_mean, plain.obs_mean) and torch.equal(bagged.obs_std, plain.obs_std)
+    assert not torch.equal(bagged.heads[0].weight, plain.heads[0].weight)
+    config = BCConfig(suite="mt10", ensemble_bootstrap=True, ensemble_size=2)
+    assert config.name().endswith("-ens2-bag") and BCConfig(**config.to_dict()) == config
+    assert "ensemble_bootstrap" not in BCConfig(ensemble_size=2).to_dict()
+    with pytest.raises(ValueError, match="ensemble_bootstrap=True needs ensemble_size > 1"):
+        BCConfig(ensemble_bootstrap=True)

@@ -40,6 +40,7 @@ policy:                 # the BC config of the acting policy (see train_policy.y
   weight_decay: 0.01
   seed: 0
   ensemble_size: 1      # K > 1: a deep ensemble of K MLPs (seeds seed..seed+K-1); the policy is their mean softmax
+  ensemble_bootstrap: false  # true: member k trains on a bootstrap resample (seed+k) of each task's demonstrations
 
 hydra:
   run:

@@ -19,6 +19,7 @@ policy:
   weight_decay: 0.01
   seed: 0
   ensemble_size: 1      # K > 1: a deep ensemble of K MLPs (seeds seed..seed+K-1); the policy is their mean softmax
+  ensemble_bootstrap: false  # true: member k trains on a bootstrap resample (seed+k) of each task's demonstrations
 
 retrain: false          # true: train even if the cache holds this policy
 
