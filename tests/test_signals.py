@@ -83,6 +83,11 @@ def test_directions_come_from_the_seen_tasks_and_unseen_labels_choose_nothing():
     assert chosen["unseen_auc_by_seed"][1] == pytest.approx(0.0)
     assert chosen["unseen_auc"] == [pytest.approx(0.0), 0.0, 1]
     assert 20 < rows["noise"]["unseen_auc"][0] < 80
+    # over all tasks: the flipped ones run against the chosen direction, the others with it
+    per_task = chosen["per_task_auc"]
+    assert sorted(per_task) == list(range(10))
+    assert all(per_task[t] == pytest.approx(0.0 if t in unseen_1 else 100.0) for t in range(10))
+    assert chosen["tasks_agreeing"] == [10 - len(unseen_1), 10]
 
 
 def test_a_signal_that_carries_scores_100_on_every_seed():

@@ -197,7 +197,11 @@ def signal_transfer_table(
     Returns:
         one row per signal: ``{"signal", "description", "kind", "direction"`` (+1: higher means success),
         ``"seen_auc"`` (tuning seeds' seen tasks, oriented), ``"unseen_auc": [mean, std, seeds]``,
-        ``"unseen_auc_by_seed"``}, in ``signals``' order.
+        ``"unseen_auc_by_seed"``, ``"per_task_auc"``, ``"tasks_agreeing"``}, in ``signals``' order.
+        ``"per_task_auc"`` is ``{task id: ROC-AUC for success}`` over *all* of each task's episodes
+        (tasks with both outcomes) and ``"tasks_agreeing"`` ``[k, n]``: on ``k`` of those ``n`` tasks
+        the signal runs the chosen direction. Both read every task's labels, so they describe how
+        consistent a signal's direction is across tasks; they choose nothing.
 
     Examples:
         >>> from torchrl_tdqc.data.synthetic import HiddenProgressTask
@@ -233,6 +237,9 @@ def signal_transfer_table(
         oriented = direction * value
         by_seed = {s: within_task_auc(oriented, success, task_id, tasks) for s, tasks in unseen_sets.items()}
         scores = [v for v in by_seed.values() if not math.isnan(v)]
+        per_task = {int(t): within_task_auc(value, success, task_id, [t]) for t in np.unique(task_id)}
+        per_task = {t: auc for t, auc in per_task.items() if not math.isnan(auc)}
+        agreeing = sum(1 for auc in per_task.values() if (auc - 50.0) * direction > 0)
         rows.append({
             "signal": signal.name,
             "description": signal.description,
@@ -242,17 +249,21 @@ def signal_transfer_table(
             "unseen_auc": [float(np.mean(scores)) if scores else math.nan,
                            float(np.std(scores)) if scores else math.nan, len(scores)],
             "unseen_auc_by_seed": by_seed,
+            "per_task_auc": per_task,
+            "tasks_agreeing": [agreeing, len(per_task)],
         })
     return rows
 
 
 def signal_transfer_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
     """The table as markdown, best unseen within-task ROC-AUC first."""
-    lines = ["| signal | reads | what it measures | higher means | seen tasks (tuning) | unseen tasks ↑ |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| signal | reads | what it measures | higher means | seen tasks (tuning) | unseen tasks ↑ "
+             "| tasks that agree (all episodes) |",
+             "|---|---|---|---|---|---|---|"]
     for row in sorted(rows, key=lambda r: -np.nan_to_num(r["unseen_auc"][0], nan=-1.0)):
         mean, std, _ = row["unseen_auc"]
+        agreeing, tasks = row.get("tasks_agreeing", ("-", "-"))
         lines.append(f"| {row['signal']} | {row['kind']} | {row['description']} | "
                      f"{'success' if row['direction'] > 0 else 'failure'} | {row['seen_auc']:.1f} | "
-                     f"{mean:.1f} ± {std:.1f} |")
+                     f"{mean:.1f} ± {std:.1f} | {agreeing} / {tasks} |")
     return "\n".join(lines) + "\n"
