@@ -11,6 +11,8 @@ task) block of seeded task variations, run in worker processes or in this one.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import hashlib
+import json
 from pathlib import Path
 import time
 from typing import Any, Iterator, Sequence
@@ -182,12 +184,25 @@ def load_inputs(cfg: DictConfig) -> tuple[TokenPolicy, Any, dict, Path]:
 
 # ----------------------------------------------------------------------------- predictors
 def train_predictors(names: Sequence[str], split: Any, seed: int, cfg: DictConfig) -> tuple[dict, dict]:
-    """Each named predictor trained on ``split.train``, early-stopped on val-seen (as offline_calibrate)."""
+    """Each named predictor trained on ``split.train``, early-stopped on val-seen (as offline_calibrate).
+
+    A trained guide is cached under ``$TORCHRL_TDQC_HOME/guides/``, keyed by a digest of what
+    fixes it (:func:`guide_cache_path`: the method, seed, training settings, model sizes and the
+    split's episodes themselves), and loaded from there by the next run that would train the same
+    one (its report then says ``"cached"``); delete the folder to train again.
+    """
     train = to_padded_episodes(split.train)
     val = to_padded_episodes(split.val_seen)
     settings = OmegaConf.to_container(cfg.train, resolve=True)
+    model = OmegaConf.to_container(cfg.train.model, resolve=True)
     predictors, report = {}, {}
     for name in names:
+        path = guide_cache_path(name, seed, settings, split)
+        cached = _load_cached_guide(path, name)
+        if cached is not None:
+            predictors[name], summary = cached
+            report[name] = dict(summary, cached=str(path))
+            continue
         torch.manual_seed(seed)
         start = time.perf_counter()
         net, summary = fit_learned(
@@ -197,7 +212,43 @@ def train_predictors(names: Sequence[str], split: Any, seed: int, cfg: DictConfi
         predictors[name] = net.eval().requires_grad_(False)
         summary.pop("history")
         report[name] = dict(summary, seconds=round(time.perf_counter() - start, 1))
+        input_shape = list(split.train.get(METHODS[name].in_key).shape[1:])
+        atomic_torch_save(dict(format=_GUIDE_FORMAT, method=name, input_shape=input_shape, model=model,
+                               summary=json.loads(json.dumps(report[name])), state_dict=net.state_dict()), path)
     return predictors, report
+
+
+_GUIDE_FORMAT = "action_search.guide/1"  # bump when training changes, so older cached guides are not used
+
+
+def guide_cache_path(name: str, seed: int, settings: dict, split: Any) -> Path:
+    """Where :func:`train_predictors` caches guide ``name`` of ``seed``: a digest of the method, seed,
+    ``settings`` (the ``train`` block, model sizes included) and every tensor of ``split.train`` and
+    ``split.val_seen``, so any change to the data or the settings trains a new guide.
+
+    Hashing the episodes (tens of MB) takes a fraction of a second; a key built from the dataset's
+    name alone would miss a dataset rebuilt with the same name.
+    """
+    digest = hashlib.sha256(json.dumps(dict(format=_GUIDE_FORMAT, method=name, seed=int(seed), settings=settings),
+                                       sort_keys=True, default=str).encode())
+    for part in (split.train, split.val_seen):
+        for key in sorted(part.keys(include_nested=True, leaves_only=True), key=str):
+            tensor = part.get(key).detach().contiguous()
+            digest.update(f"{key}:{tuple(tensor.shape)}:{tensor.dtype}".encode())
+            digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes() if tensor.numel() else b"")
+    return cache_home() / "guides" / f"{name}-seed{int(seed)}-{digest.hexdigest()[:20]}.pt"
+
+
+def _load_cached_guide(path: Path, name: str) -> tuple[Any, dict] | None:
+    """The guide and training summary cached at ``path``, or ``None`` (missing, or another format)."""
+    if not path.is_file():
+        return None
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    if payload.get("format") != _GUIDE_FORMAT or payload.get("method") != name:
+        return None
+    net = build_predictor(METHODS[name], payload["input_shape"], payload["model"])
+    net.load_state_dict(payload["state_dict"])
+    return net.eval().requires_grad_(False), dict(payload["summary"])
 
 
 def save_predictors(predictors: dict, shapes: dict, seed: int, cfg: DictConfig, run_dir: Path) -> None:

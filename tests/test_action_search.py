@@ -265,3 +265,51 @@ def test_search_jobs_run_on_the_experiment_launcher_in_order_on_one_thread():
     # spawned workers play on one thread, as the parent does
     assert list(run_jobs(torch.get_num_threads, [(), ()], 2)) == [1, 1]
     assert list(run_jobs(pow, [], 2)) == []
+
+
+def _tiny_split(seed=0):
+    from torchrl_tdqc.data import split_by_task
+    from torchrl_tdqc.data.synthetic import HiddenProgressTask
+
+    td = HiddenProgressTask(num_tasks=4).sample(48, seed=seed)
+    return split_by_task(td, seed=0, unseen_fraction=0.25, train_fraction=0.6)
+
+
+def _guide_cfg(lr=0.01):
+    from omegaconf import OmegaConf
+
+    model = dict(rnn_hidden=8, safe_hidden=8, mlp_hidden=8, head_hidden=8)
+    train = dict(lr=lr, epochs=3, patience=2, min_epochs=0, batch_episodes=8, weight_decay=0.0,
+                 target_update_interval=2, class_weights=None, grad_clip=1.0, model=model)
+    return OmegaConf.create(dict(train=train, progress=False))
+
+
+def test_trained_guides_are_cached_and_reloaded_identically(tmp_path, monkeypatch):
+    from omegaconf import OmegaConf
+
+    monkeypatch.setenv("TORCHRL_TDQC_HOME", str(tmp_path))
+    split, cfg = _tiny_split(), _guide_cfg()
+    nets, report = search_experiment.train_predictors(["RNN-TDQC"], split, 1, cfg)
+    assert "cached" not in report["RNN-TDQC"] and report["RNN-TDQC"]["seconds"] >= 0
+    saved = list((tmp_path / "guides").iterdir())
+    assert len(saved) == 1 and saved[0].name.startswith("RNN-TDQC-seed1-")
+    assert saved[0] == search_experiment.guide_cache_path("RNN-TDQC", 1, OmegaConf.to_container(cfg.train), split)
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a cached guide was trained again")
+
+    monkeypatch.setattr(search_experiment, "fit_learned", no_training)
+    again, cached = search_experiment.train_predictors(["RNN-TDQC"], split, 1, cfg)
+    assert cached["RNN-TDQC"]["cached"] == str(saved[0])
+    assert cached["RNN-TDQC"]["best_epoch"] == report["RNN-TDQC"]["best_epoch"]
+    for mine, theirs in zip(again["RNN-TDQC"].state_dict().values(), nets["RNN-TDQC"].state_dict().values()):
+        assert torch.equal(mine, theirs)
+    # another seed, other settings or other episodes: another key, so the guide is trained
+    paths = {search_experiment.guide_cache_path("RNN-TDQC", 1, OmegaConf.to_container(cfg.train), split),
+             search_experiment.guide_cache_path("RNN-TDQC", 2, OmegaConf.to_container(cfg.train), split),
+             search_experiment.guide_cache_path("RNN-TDQC", 1, OmegaConf.to_container(_guide_cfg(lr=0.02).train), split),
+             search_experiment.guide_cache_path("RNN-TDQC", 1, OmegaConf.to_container(cfg.train), _tiny_split(seed=1)),
+             search_experiment.guide_cache_path("RNN-BCE", 1, OmegaConf.to_container(cfg.train), split)}
+    assert len(paths) == 5
+    with pytest.raises(AssertionError, match="trained again"):
+        search_experiment.train_predictors(["RNN-TDQC"], split, 2, cfg)
