@@ -191,11 +191,9 @@ def train_predictors(names: Sequence[str], split: Any, seed: int, cfg: DictConfi
     split's episodes themselves), and loaded from there by the next run that would train the same
     one (its report then says ``"cached"``); delete the folder to train again.
     """
-    train = to_padded_episodes(split.train)
-    val = to_padded_episodes(split.val_seen)
     settings = OmegaConf.to_container(cfg.train, resolve=True)
     model = OmegaConf.to_container(cfg.train.model, resolve=True)
-    predictors, report = {}, {}
+    predictors, report, padded = {}, {}, None
     for name in names:
         path = guide_cache_path(name, seed, settings, split)
         cached = _load_cached_guide(path, name)
@@ -203,6 +201,9 @@ def train_predictors(names: Sequence[str], split: Any, seed: int, cfg: DictConfi
             predictors[name], summary = cached
             report[name] = dict(summary, cached=str(path))
             continue
+        if padded is None:  # only when a guide is trained
+            padded = to_padded_episodes(split.train), to_padded_episodes(split.val_seen)
+        train, val = padded
         torch.manual_seed(seed)
         start = time.perf_counter()
         net, summary = fit_learned(
