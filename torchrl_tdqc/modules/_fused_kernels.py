@@ -11,6 +11,20 @@ _njit = numba.njit(cache=True, boundscheck=False)
 
 
 @_njit
+def affine(weights, w_offset, b_offset, x, size_in, size_out, out):
+    """``out = W x + b`` for ``W^T`` ``[size_in, size_out]`` and ``b`` stored at the offsets of ``weights``."""
+    # row views (not offset arithmetic on the flat buffer) let LLVM vectorise the loops
+    bias = weights[b_offset:b_offset + size_out]
+    for o in range(size_out):
+        out[o] = bias[o]
+    for i in range(size_in):
+        xi = x[i]
+        w = weights[w_offset + i * size_out:w_offset + (i + 1) * size_out]
+        for o in range(size_out):
+            out[o] += w[o] * xi
+
+
+@_njit
 def network_step(x, h, has_h, is_init, weights, program, eps, scratch, out_logit, out_h, band, out_value,
                  out_failure, out_stop):
     one = np.float32(1.0)
@@ -24,15 +38,7 @@ def network_step(x, h, has_h, is_init, weights, program, eps, scratch, out_logit
         for k in range(num_ops):
             op, a, b, c, d = program[k, 0], program[k, 1], program[k, 2], program[k, 3], program[k, 4]
             if op == LINEAR:  # a: in, b: out, c: offset of W^T [in, out], d: offset of the bias
-                # row views (not offset arithmetic on the flat buffer) let LLVM vectorise the loops
-                bias = weights[d:d + b]
-                for o in range(b):
-                    nxt[o] = bias[o]
-                for i in range(a):
-                    xi = cur[i]
-                    w = weights[c + i * b:c + (i + 1) * b]
-                    for o in range(b):
-                        nxt[o] += w[o] * xi
+                affine(weights, c, d, cur, a, b, nxt)
                 cur, nxt = nxt, cur
                 size = b
             elif op == LAYER_NORM:  # a: size, c: offset of the weight, d: of the bias
@@ -60,20 +66,8 @@ def network_step(x, h, has_h, is_init, weights, program, eps, scratch, out_logit
                 three = 3 * b
                 w_ih, w_hh = c, c + a * three
                 b_ih, b_hh = w_hh + b * three, w_hh + b * three + three
-                bias_ih, bias_hh = weights[b_ih:b_ih + three], weights[b_hh:b_hh + three]
-                for o in range(three):
-                    gi[o] = bias_ih[o]
-                    gh[o] = bias_hh[o]
-                for i in range(a):
-                    xi = cur[i]
-                    w = weights[w_ih + i * three:w_ih + (i + 1) * three]
-                    for o in range(three):
-                        gi[o] += w[o] * xi
-                for i in range(b):
-                    hi = hid[i]
-                    w = weights[w_hh + i * three:w_hh + (i + 1) * three]
-                    for o in range(three):
-                        gh[o] += w[o] * hi
+                affine(weights, w_ih, b_ih, cur, a, three, gi)
+                affine(weights, w_hh, b_hh, hid, b, three, gh)
                 for i in range(b):  # torch.gru_cell: r, z, n gates; h' = n + z * (h - n)
                     r = one / (one + np.exp(-(gi[i] + gh[i])))
                     z = one / (one + np.exp(-(gi[b + i] + gh[b + i])))
