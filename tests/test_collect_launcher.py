@@ -75,12 +75,31 @@ def test_a_ray_launcher_collects_the_default_dataset(default_dataset, tmp_path):
     launcher = RayLauncher(num_cpus=2, progress=False)
     try:
         path = collect_dataset(_policy(), tmp_path / "ray", launcher=launcher, **TINY)
+        assert launcher.started  # by the collection's first jobs
     finally:
         launcher.close()
     import ray
 
-    assert not ray.is_initialized()
+    assert not ray.is_initialized() and not launcher.started
     assert_same_dataset(default_dataset, path)
+
+
+def test_a_ray_launcher_starts_nothing_until_a_job_needs_it(default_dataset, monkeypatch):
+    pytest.importorskip("ray")
+    import ray
+
+    from envs import datasets
+    from torchrl_tdqc.experiment.launchers import RayLauncher
+
+    launcher = RayLauncher(num_cpus=2, progress=False)
+    assert not launcher.started and not ray.is_initialized()
+    # a cached dataset: rollout_dataset returns it without a job, so the cluster never starts
+    monkeypatch.setattr(datasets, "dataset_path", lambda *args, **kwargs: default_dataset)
+    assert datasets.rollout_dataset("mt10", tasks=TINY["tasks"], num_episodes=3, max_steps=20, progress=False,
+                                    launcher=launcher) == default_dataset
+    assert not launcher.started and not ray.is_initialized()
+    launcher.close()  # nothing was started: nothing to stop
+    assert not ray.is_initialized()
 
 
 def test_a_bad_launcher_is_refused(tmp_path):

@@ -197,21 +197,17 @@ class RayLauncher:
             raise ImportError(
                 "launcher=ray needs Ray: pip install -c constraints.txt -e '.[ray]' (or use launcher=local)"
             ) from err
-        self._ray = ray
-        self._started_here = not ray.is_initialized()
-        if self._started_here:
-            kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
-            if address:
-                kwargs["address"] = address
-            elif num_cpus is not None:
-                kwargs["num_cpus"] = int(num_cpus)
-            if runtime_env:
-                kwargs["runtime_env"] = dict(runtime_env)
-            ray.init(**kwargs)
+        self._ray, self._pool_class = ray, Pool
+        self._init_kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
+        if address:
+            self._init_kwargs["address"] = address
+        elif num_cpus is not None:
+            self._init_kwargs["num_cpus"] = int(num_cpus)
+        if runtime_env:
+            self._init_kwargs["runtime_env"] = dict(runtime_env)
         self.num_cpus_per_job = float(num_cpus_per_job)
-        workers = max(1, int(ray.cluster_resources().get("CPU", 1) // self.num_cpus_per_job))
-        self._pool = Pool(processes=workers, initializer=_init_worker,
-                          ray_remote_args={"num_cpus": self.num_cpus_per_job})
+        self._started_here = False
+        self._pool: Any = None
         self.progress = progress
 
     @property
@@ -219,20 +215,43 @@ class RayLauncher:
         return False
 
     def start(self) -> None:
-        """Nothing to do: the Ray pool starts with the launcher."""
+        """Joins or starts the cluster and its worker pool, once; ``map`` would do it otherwise.
+
+        Nothing starts before a job needs it, so a collection whose dataset is already cached
+        never starts Ray (several seconds and a cluster's worth of processes).
+        """
+        if self._pool is not None:
+            return
+        ray = self._ray
+        if not ray.is_initialized():
+            ray.init(**self._init_kwargs)
+            self._started_here = True
+        workers = max(1, int(ray.cluster_resources().get("CPU", 1) // self.num_cpus_per_job))
+        self._pool = self._pool_class(processes=workers, initializer=_init_worker,
+                                      ray_remote_args={"num_cpus": self.num_cpus_per_job})
+
+    @property
+    def started(self) -> bool:
+        """Whether the worker pool runs (the cluster was joined or started)."""
+        return self._pool is not None
 
     def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, desc: str) -> list[Any]:
+        self.start()
         return _pool_map(self._pool, fn, list(jobs), desc=f"{desc}: (seed, method) jobs on Ray",
                          progress=self.progress)
 
     def imap_unordered(self, fn: Callable[[Any], Any], jobs: Sequence[Any]) -> Iterator[tuple[int, Any]]:
         """``(index, fn(job))`` for every job as its Ray worker finishes it; no bar: the caller's."""
+        self.start()
         yield from _pool_imap(self._pool, fn, list(jobs))
 
     def close(self) -> None:
-        self._pool.terminate()
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool = None
         if self._started_here and self._ray.is_initialized():
             self._ray.shutdown()
+        self._started_here = False
 
 
 def make_launcher(cfg: Any, *, progress: bool = True) -> Launcher:
