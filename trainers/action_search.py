@@ -1,6 +1,6 @@
 """Value-guided test-time action search on unseen MetaWorld tasks: success against compute.
 
-    python trainers/action_search.py                                  # default (~20 min, 2 cores)
+    python trainers/action_search.py                                  # default (~16 min, 2 cores)
     python trainers/action_search.py --config-name action_search_ci   # CI (< 3 min)
     python trainers/action_search.py task_group=seen seeds=[0]        # tuning, on the seen tasks
     python trainers/action_search.py predictors_from=<run> workers=2  # reuse a run's guides
