@@ -16,6 +16,7 @@ import json
 from pathlib import Path
 import time
 from typing import Any, Iterator, Sequence
+import warnings
 
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModule
@@ -194,8 +195,9 @@ def train_predictors(names: Sequence[str], split: Any, seed: int, cfg: DictConfi
     settings = OmegaConf.to_container(cfg.train, resolve=True)
     model = OmegaConf.to_container(cfg.train.model, resolve=True)
     predictors, report, padded = {}, {}, None
+    episodes = _episodes_digest(split)  # once: it reads every tensor of the split
     for name in names:
-        path = guide_cache_path(name, seed, settings, split)
+        path = _guide_path(name, seed, settings, episodes)
         cached = _load_cached_guide(path, name)
         if cached is not None:
             predictors[name], summary = cached
@@ -230,13 +232,24 @@ def guide_cache_path(name: str, seed: int, settings: dict, split: Any) -> Path:
     Hashing the episodes (tens of MB) takes a fraction of a second; a key built from the dataset's
     name alone would miss a dataset rebuilt with the same name.
     """
-    digest = hashlib.sha256(json.dumps(dict(format=_GUIDE_FORMAT, method=name, seed=int(seed), settings=settings),
-                                       sort_keys=True, default=str).encode())
+    return _guide_path(name, seed, settings, _episodes_digest(split))
+
+
+def _episodes_digest(split: Any) -> str:
+    """A sha256 of every tensor of ``split.train`` and ``split.val_seen`` (keys, shapes, dtypes, bytes)."""
+    digest = hashlib.sha256()
     for part in (split.train, split.val_seen):
         for key in sorted(part.keys(include_nested=True, leaves_only=True), key=str):
             tensor = part.get(key).detach().contiguous()
             digest.update(f"{key}:{tuple(tensor.shape)}:{tensor.dtype}".encode())
             digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes() if tensor.numel() else b"")
+    return digest.hexdigest()
+
+
+def _guide_path(name: str, seed: int, settings: dict, episodes: str) -> Path:
+    """:func:`guide_cache_path` from the episodes' digest."""
+    digest = hashlib.sha256(json.dumps(dict(format=_GUIDE_FORMAT, method=name, seed=int(seed), settings=settings,
+                                            episodes=episodes), sort_keys=True, default=str).encode())
     return cache_home() / "guides" / f"{name}-seed{int(seed)}-{digest.hexdigest()[:20]}.pt"
 
 
@@ -247,9 +260,14 @@ def _load_cached_guide(path: Path, name: str) -> tuple[Any, dict] | None:
     payload = torch.load(path, map_location="cpu", weights_only=True)
     if payload.get("format") != _GUIDE_FORMAT or payload.get("method") != name:
         return None
+    return _predictor_from(payload, name), dict(payload["summary"])
+
+
+def _predictor_from(payload: dict, name: str) -> Any:
+    """Predictor ``name`` rebuilt from a saved payload (``input_shape``, ``model``, ``state_dict``), frozen."""
     net = build_predictor(METHODS[name], payload["input_shape"], payload["model"])
     net.load_state_dict(payload["state_dict"])
-    return net.eval().requires_grad_(False), dict(payload["summary"])
+    return net.eval().requires_grad_(False)
 
 
 def save_predictors(predictors: dict, shapes: dict, seed: int, cfg: DictConfig, run_dir: Path) -> None:
@@ -278,10 +296,7 @@ def load_predictors(names: Sequence[str], seed: int, source: str) -> dict:
     """Predictors saved by :func:`save_predictors` in the run folder ``source``."""
     predictors = {}
     for name in names:
-        payload = _load_saved(source, seed, name, "predictor of")
-        net = build_predictor(METHODS[name], payload["input_shape"], payload["model"])
-        net.load_state_dict(payload["state_dict"])
-        predictors[name] = net.eval().requires_grad_(False)
+        predictors[name] = _predictor_from(_load_saved(source, seed, name, "predictor of"), name)
     return predictors
 
 
@@ -344,8 +359,6 @@ def train_q_guide(split: Any, seed: int, cfg: DictConfig, num_tokens: int) -> tu
     guide = build_q_guide(shapes, cfg)
     loss = TDQCLoss(guide, class_weights=settings.get("class_weights") or None)
     loss.set_keys(**_Q_KEYS)
-    import warnings
-
     with warnings.catch_warnings():
         # fit_predictor probes the loss's target parameters before attaching its updater
         warnings.filterwarnings("ignore", message="No target network updater")

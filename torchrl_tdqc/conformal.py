@@ -764,7 +764,7 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
                 f"EarlyStoppingMonitor: the predictor wrote NaN or inf to {keys.value!r}; no stop decision can "
                 "be made from it"
             )
-        band = self._band_at(step, first, failure)
+        band = self._band_at(step, first, failure.shape, failure.dtype)
         # failure and band have the shape of the predictor's value, which it wrote into this tensordict
         direct = direct and band.shape == failure.shape
         write_entry(tensordict, self._step_keys["failure_score"], failure, direct)
@@ -774,11 +774,12 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         write_entry(tensordict, self._step_keys["stop"], failure > band, direct)
         return tensordict
 
-    def _band_at(self, step: torch.Tensor, first: int | None, failure: torch.Tensor) -> torch.Tensor:
-        """``delta_t`` at ``t = step`` (past the band's end its last value), shaped like ``failure``."""
+    def _band_at(self, step: torch.Tensor, first: int | None, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
+        """``delta_t`` at ``t = step`` (past the band's end its last value), of the failure score's
+        ``shape`` (``[*batch, 1]``) and ``dtype``."""
         values = self._buffers["band_values"]
         last = values.numel() - 1
-        if first is not None and failure.dim() == 2 and failure.shape[0] == 1:
+        if first is not None and len(shape) == 2 and shape[0] == 1:
             # One env's [1, 1] step: the band's entry as a [1, 1] view built once, no tensor op a
             # step (a view of the buffer, as the indexing below is a copy: do not write into it).
             cached = self.__dict__.get("_band_rows")
@@ -786,11 +787,11 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
                 cached = self.__dict__["_band_rows"] = (values, values.view(-1, 1, 1).unbind(0))
             band = cached[1][min(first, last)]
         else:
-            if step.dim() == failure.dim() - 1:
+            if step.dim() == len(shape) - 1:
                 step = step.unsqueeze(-1)
             index = step.clamp(0, last)
             band = values[index if index.dtype == torch.int64 else index.long()]
-        return band if band.dtype == failure.dtype else band.to(failure.dtype)
+        return band if band.dtype == dtype else band.to(dtype)
 
     def _check_recurrent_inputs(self, tensordict: TensorDictBase) -> None:
         """A step of a recurrent predictor needs ``is_init`` and, past an episode's first step, its state.
@@ -867,28 +868,19 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
         expected = self.predictor.input_shape
         if inputs.shape[inputs.dim() - len(expected):] != expected:
             self.predictor._check_input_shape(inputs.shape)
-        rows = inputs.numel() // self._fused_step._flat_in
-        values = self._buffers["band_values"]
-        cached = self.__dict__.get("_band_numpy")
-        if cached is None or cached[0] is not values:  # built again once .to() replaces the buffer
-            cached = self.__dict__["_band_numpy"] = (values, values.numpy(), values.numel() - 1)
-        if first is not None:  # one env: its band entry, no tensor op
-            index = min(first, cached[2])
-            band_row = cached[1][index:index + 1]
-        else:
-            index = np.minimum(step.numpy().reshape(rows), cached[2])
-            band_row = cached[1][index]
-        logits, value, next_hidden, failure, stop, finite = self._fused_step(inputs, hidden, is_init, band_row)
+        shape = (*batch, 1)  # the failure score's, as the eager step writes it
+        band = self._band_at(step, first, shape, torch.float32)
+        logits, value, next_hidden, failure, stop, finite = self._fused_step(
+            inputs, hidden, is_init, band.numpy().reshape(-1)
+        )
         if not finite:
             raise ValueError(
                 f"EarlyStoppingMonitor: the predictor wrote NaN or inf to {self._tensor_keys.value!r}; no stop "
                 "decision can be made from it"
             )
         if len(batch) != 1:
-            shape = (*batch, 1)
             logits, value, failure, stop = (t.reshape(shape) for t in (logits, value, failure, stop))
             next_hidden = next_hidden.reshape(*batch, *next_hidden.shape[-2:])
-        band = self._band_at(step, first, failure)
         write_entry(tensordict, logits_key, logits, direct)
         write_entry(tensordict, self._step_keys["value"], value, direct)
         write_entry(tensordict, next_state_key, next_hidden, direct)

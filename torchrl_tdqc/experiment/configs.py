@@ -23,8 +23,8 @@ import difflib
 import math
 import typing
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
-from typing import Any, ClassVar, Optional
+from dataclasses import dataclass
+from typing import Any, Optional
 
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
@@ -208,7 +208,6 @@ class TrainSettings(_FitRules):
     model: dict[str, int] = MISSING
 
 
-
 @dataclass
 class SearchTrainSettings(_FitRules):
     """``train`` of the search and its guides: no selection override, a minimum epoch count."""
@@ -225,7 +224,6 @@ class SearchTrainSettings(_FitRules):
     model: dict[str, int] = MISSING
 
 
-
 @dataclass
 class MonitorTrainSettings(_FitRules):
     """``train`` of a watched monitor's predictor."""
@@ -239,7 +237,6 @@ class MonitorTrainSettings(_FitRules):
     class_weights: Optional[str] = MISSING
     grad_clip: Optional[float] = MISSING
     model: dict[str, int] = MISSING
-
 
 
 @dataclass
@@ -705,7 +702,6 @@ class SyntheticTrainSettings(_FitRules):
     weight_decay: float = MISSING
     target_update_interval: int = MISSING
     class_weights: Optional[str] = MISSING
-
 
 
 @dataclass

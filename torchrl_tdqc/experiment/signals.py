@@ -262,7 +262,7 @@ def signal_transfer_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
              "|---|---|---|---|---|---|---|"]
     for row in sorted(rows, key=lambda r: -np.nan_to_num(r["unseen_auc"][0], nan=-1.0)):
         mean, std, _ = row["unseen_auc"]
-        agreeing, tasks = row.get("tasks_agreeing", ("-", "-"))
+        agreeing, tasks = row["tasks_agreeing"]
         lines.append(f"| {row['signal']} | {row['kind']} | {row['description']} | "
                      f"{'success' if row['direction'] > 0 else 'failure'} | {row['seen_auc']:.1f} | "
                      f"{mean:.1f} ± {std:.1f} | {agreeing} / {tasks} |")

@@ -95,7 +95,6 @@ class FusedGRUStep:
         reason = fused_unsupported(predictor)
         if reason is not None:
             raise ValueError(f"FusedGRUStep: {reason}")
-        self.predictor = predictor
         embed_layers, gru, cell_weights, head_layers, _ = predictor._step_plan
         self._layers = (embed_layers, gru, cell_weights, head_layers)
         self._params = tuple(predictor.parameters())
@@ -154,7 +153,8 @@ class FusedGRUStep:
         self._program = np.asarray(program, dtype=np.int64).reshape(-1, 5)
         self._eps = np.asarray(eps, dtype=np.float64)
         widest = max([self._flat_in] + [int(row[2]) for row in program if row[0] == LINEAR] + [gru.hidden_size])
-        self._scratch = np.zeros((5, 3 * max(widest, gru.hidden_size)), dtype=np.float32)
+        # rows: the layer input and output, the GRU's input and hidden gates (3 H each), its state
+        self._scratch = np.zeros((5, 3 * widest), dtype=np.float32)
         self._signature = self._versions()
 
     def __call__(

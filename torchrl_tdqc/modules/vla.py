@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.modules.vla import VLAWrapperBase
@@ -98,7 +98,6 @@ def _step_signals(
 
 _SCRIPTED: list = []
 _FUSED: list = []
-_CPU = torch.device("cpu")
 
 
 def _load_fused():
@@ -242,32 +241,6 @@ class VLATokenSignals(KeyedModuleMixin, TensorDictModuleBase):
         # Unravelled once: a monitor's step reads and writes these tuples as they are.
         self._step_keys = {name: key_tuple(getattr(keys, name)) for name in keys.__dataclass_fields__}
 
-    def _fused_forward(self, tensordict: TensorDictBase) -> bool:
-        """The fused step on a plain CPU ``TensorDict`` whose entries pass every check of the eager
-        path (then True); otherwise nothing is done and the eager path runs (and names what is wrong)."""
-        direct = direct_access(tensordict, _CPU)
-        if not direct:
-            return False
-        step_keys = self._step_keys
-        logits = read_entry(tensordict, step_keys["action_logits"], True)
-        tokens = read_entry(tensordict, step_keys["action_tokens"], True)
-        if (
-            logits is None
-            or tokens is None
-            or logits.dtype != torch.float32
-            or not logits.is_cpu
-            or logits.dim() < 3
-            or logits.shape[-3] <= self.chunk_step
-            or self.top_k > logits.shape[-1]
-            or tokens.shape != logits.shape[:-1]
-        ):
-            return False
-        probs, entropy, chosen = self._fused_signals(logits, tokens)
-        write_entry(tensordict, step_keys["token_probs"], probs, True)
-        write_entry(tensordict, step_keys["token_entropy"], entropy, True)
-        write_entry(tensordict, step_keys["chosen_token_probs"], chosen, True)
-        return True
-
     def _fused_signals(self, logits: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor, ...]:
         fused = _FUSED[0] if _FUSED else _load_fused()
         batch = logits.shape[:-3]
@@ -282,9 +255,8 @@ class VLATokenSignals(KeyedModuleMixin, TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys, step_keys = self._tensor_keys, self._step_keys
-        if self.fused and not self.write_action and self._fused_forward(tensordict):
-            return tensordict
-        logits = tensordict.get(keys.action_logits, None)
+        # a plain TensorDict's entry read directly: the public get parses the key (about 1.5 us a call)
+        logits = read_entry(tensordict, step_keys["action_logits"], type(tensordict) is TensorDict)
         if logits is None:
             raise KeyError(
                 f"VLATokenSignals: no logits at {keys.action_logits!r}; build the VLA with return_logits=True"
