@@ -84,6 +84,14 @@ class TokenPolicy(VLAWrapperBase):
     shape). ``K = 1`` is the single MLP (``trunk``, ``head``), with the same parameters,
     state dict and checkpoint config as before the knob existed.
 
+    An ensemble also writes how much its members disagree, ``"token_disagreement"``
+    ``[..., action_dim]``: per action dimension, the mutual information between the token and
+    the member, ``H(mixture) - mean_k H(softmax(logits_k))`` in nats (>= 0; 0 where every
+    member gives the same distribution). The mixture's entropy adds the members' own
+    uncertainty to their disagreement; this is the disagreement alone (the epistemic part),
+    the signal of an ensemble that tells a new task's failing episodes from its successful
+    ones best (``trainers/transfer_signals.py``). A single policy does not write it.
+
     Keyword Args:
         num_tasks (int): size of the task one-hot.
         obs_dim (int): observation size. Defaults to 39 (MetaWorld).
@@ -119,7 +127,8 @@ class TokenPolicy(VLAWrapperBase):
     ``("vla_action", "logits")`` ``[..., 1, action_dim, num_bins]``, ``"token_probs"``
     ``[..., action_dim, top_k]`` (the model's own probabilities at temperature 1, sorted
     descending), ``"token_entropy"`` ``[..., action_dim]``, ``"chosen_token_probs"``
-    ``[..., action_dim]`` and ``"features"`` ``[..., hidden_sizes[-1]]``.
+    ``[..., action_dim]``, ``"features"`` ``[..., hidden_sizes[-1]]`` and, for ``K > 1``,
+    ``"token_disagreement"`` ``[..., action_dim]``.
 
     Examples:
         >>> import torch
@@ -144,6 +153,9 @@ class TokenPolicy(VLAWrapperBase):
         >>> mixture = ensemble.member_logits(td).softmax(-1).mean(0)
         >>> torch.allclose(ensemble.action_logits(td).exp(), mixture, atol=1e-6)
         True
+        >>> disagreement = ensemble(td.clone())["token_disagreement"]  # [..., action_dim], nats
+        >>> disagreement.shape, bool((disagreement >= 0).all())
+        (torch.Size([3, 4]), True)
     """
 
     @dataclass
@@ -155,6 +167,7 @@ class TokenPolicy(VLAWrapperBase):
         token_probs: NestedKey = "token_probs"
         token_entropy: NestedKey = "token_entropy"
         chosen_token_probs: NestedKey = "chosen_token_probs"
+        token_disagreement: NestedKey = "token_disagreement"
 
     def __init__(
         self,
@@ -216,6 +229,7 @@ class TokenPolicy(VLAWrapperBase):
         if ensemble_size != 1:
             # only an ensemble records its size, so a single policy's checkpoint is the one it always was
             self.config["ensemble_size"] = int(ensemble_size)
+            self._update_keys()  # now with the ensemble's "token_disagreement"
         self.temperature = float(temperature)
         self.batch_invariant = bool(batch_invariant)
         self.register_buffer("obs_mean", torch.zeros(obs_dim))
@@ -295,6 +309,8 @@ class TokenPolicy(VLAWrapperBase):
             + ([keys.log_probs] if self.return_log_probs else [])
             + ([keys.action_logits] if self.return_logits else [])
             + [keys.token_probs, keys.token_entropy, keys.chosen_token_probs, keys.features]
+            # the base class calls this before the config exists; __init__ calls it again after
+            + ([keys.token_disagreement] if "config" in self.__dict__ and self.ensemble_size > 1 else [])
         )
 
     # -- core --------------------------------------------------------------------------
@@ -323,13 +339,24 @@ class TokenPolicy(VLAWrapperBase):
 
     def _outputs(self, observation: torch.Tensor, task_onehot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The policy's ``(features, logits)``: a single member's, or the ensemble's mean and mixture."""
+        return self._outputs_and_disagreement(observation, task_onehot)[:2]
+
+    def _outputs_and_disagreement(
+        self, observation: torch.Tensor, task_onehot: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """``(features, logits, disagreement [..., action_dim] or None for K = 1)`` (see the class docstring)."""
         outputs = self._member_outputs(observation, task_onehot)
         if len(outputs) == 1:
-            return outputs[0]
+            return (*outputs[0], None)
         features = torch.stack([f for f, _ in outputs]).mean(0)
         log_probs = torch.stack([torch.log_softmax(logits, -1) for _, logits in outputs])
         # log of the mean of the members' softmaxes, without underflowing a bin that one member rules out
-        return features, torch.logsumexp(log_probs, 0) - math.log(len(outputs))
+        mixture = torch.logsumexp(log_probs, 0) - math.log(len(outputs))
+        # xlogy: a bin a member rules out (probability 0) adds 0, not 0 * -inf
+        member_entropy = -torch.special.xlogy(log_probs.exp(), log_probs.exp()).sum(-1).mean(0)
+        mixture_entropy = -torch.special.xlogy(mixture.exp(), mixture.exp()).sum(-1)
+        # the difference is >= 0 (Jensen); rounding can leave -1e-7 where the members agree
+        return features, mixture, (mixture_entropy - member_entropy).clamp_min(0.0)
 
     def _td_outputs(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         return self._outputs(td.get(self._tensor_keys.state), td.get(self._tensor_keys.task))
@@ -379,11 +406,14 @@ class TokenPolicy(VLAWrapperBase):
             out = super().forward(tensordict, tensordict_out=tensordict_out, logits_only=logits_only, **kwargs)
             if logits_only or self.logits_only:
                 return out
-            features, logits = self._td_outputs(tensordict)
-            return self._write_signals(out, out.get(keys.action_tokens), features, logits=logits.unsqueeze(-3))
+            features, logits, disagreement = self._outputs_and_disagreement(tensordict.get(keys.state),
+                                                                            tensordict.get(keys.task))
+            return self._write_signals(out, out.get(keys.action_tokens), features, logits=logits.unsqueeze(-3),
+                                       disagreement=disagreement)
         # The per-step path: the same entries as the base class writes in place, without
         # its intermediate output TensorDict (the policy runs at every env step).
-        features, logits = self._td_outputs(tensordict)
+        features, logits, disagreement = self._outputs_and_disagreement(tensordict.get(keys.state),
+                                                                        tensordict.get(keys.task))
         logits = logits.unsqueeze(-3)
         interaction = interaction_type()
         if (self.default_interaction_type if interaction is None else interaction) == InteractionType.RANDOM:
@@ -410,10 +440,10 @@ class TokenPolicy(VLAWrapperBase):
             tensordict.set(keys.log_probs, log_probs)
         if self.return_logits:
             tensordict.set(keys.action_logits, logits)
-        return self._write_signals(tensordict, tokens, features, signals=signals)
+        return self._write_signals(tensordict, tokens, features, signals=signals, disagreement=disagreement)
 
     def _write_signals(self, td: TensorDictBase, tokens: torch.Tensor, features: torch.Tensor, *, logits=None,
-                       signals=None):
+                       signals=None, disagreement=None):
         """Writes the env action and the predictors' signals next to the schema entries."""
         keys = self._tensor_keys
         if signals is None:
@@ -424,6 +454,8 @@ class TokenPolicy(VLAWrapperBase):
         td.set(keys.token_entropy, signals.token_entropy)
         td.set(keys.chosen_token_probs, signals.chosen_token_probs)
         td.set(keys.features, features)
+        if disagreement is not None:
+            td.set(keys.token_disagreement, disagreement)
         return td
 
     # -- checkpoints -------------------------------------------------------------------

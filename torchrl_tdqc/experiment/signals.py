@@ -97,6 +97,12 @@ TOKEN_SIGNALS: tuple[EpisodeSignal, ...] = (
                   ("token_entropy",), _late_minus_early("token_entropy"), "tokens"),
     EpisodeSignal("chosen_prob_trend", "chosen-token probability, last quarter minus first quarter",
                   ("chosen_token_probs",), _late_minus_early("chosen_token_probs"), "tokens"),
+    # an ensemble policy's (or a dropout head's) members disagreeing: the mutual information between
+    # the token and the member, recorded only by policies that have members
+    EpisodeSignal("disagreement", "mean disagreement of the policy's members (mutual information)",
+                  ("token_disagreement",), lambda s: float(s["token_disagreement"].mean()), "tokens"),
+    EpisodeSignal("disagreement_trend", "members' disagreement, last quarter minus first quarter",
+                  ("token_disagreement",), _late_minus_early("token_disagreement"), "tokens"),
 )
 
 #: Signals of the executed actions (black box: what the policy outputs).
