@@ -12,7 +12,6 @@ by the :class:`TaskProgress` transform. Importing this module registers them
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import torch
 from tensordict import TensorDictBase
@@ -20,7 +19,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from torchrl_tdqc.experiment.methods import LEVEL_GUESS_KEY, FitContext, MethodSpec, Scorer, Scores, register_methods
+from torchrl_tdqc.experiment.methods import LEVEL_GUESS_KEY, DerivedInputSpec, register_methods
 
 __all__ = ["PROGRESS_KEY", "PROGRESS_TOKENS_KEY", "PROGRESS_FEATURES", "task_progress", "progress_from_start",
            "progress_distances", "TaskProgress",
@@ -152,19 +151,8 @@ def with_task_progress(padded: TensorDictBase, *, tokens_key: str | None = None)
     return out
 
 
-class _ProgressScorer:
-    """The inner scorer on episodes given the progress features first."""
-
-    def __init__(self, inner: Scorer, tokens_key: str | None) -> None:
-        self.inner, self.tokens_key = inner, tokens_key
-        self.summary = getattr(inner, "summary", {})
-
-    def __call__(self, padded: TensorDictBase, *, other_suite: bool = False) -> Scores:
-        return self.inner(with_task_progress(padded, tokens_key=self.tokens_key), other_suite=other_suite)
-
-
 @dataclasses.dataclass(frozen=True)
-class TaskProgressSpec(MethodSpec):
+class TaskProgressSpec(DerivedInputSpec):
     """A learned method whose network reads :data:`PROGRESS_KEY`, derived from the loaded ``"observation"``
     (with ``tokens_key``: :data:`PROGRESS_TOKENS_KEY`, the features and that recorded signal side by side)."""
 
@@ -175,10 +163,8 @@ class TaskProgressSpec(MethodSpec):
         keys = ("observation",) + ((self.tokens_key,) if self.tokens_key else ())
         return keys + ((LEVEL_GUESS_KEY,) if self.level_anchor else ())
 
-    def fit(self, train: TensorDictBase, context: FitContext) -> Scorer:
-        derive = functools.partial(with_task_progress, tokens_key=self.tokens_key)
-        context = dataclasses.replace(context, val=derive(context.val))
-        return _ProgressScorer(super().fit(derive(train), context), self.tokens_key)
+    def derive(self, padded: TensorDictBase) -> TensorDictBase:
+        return with_task_progress(padded, tokens_key=self.tokens_key)
 
 
 _GROUP = "Learned predictors (task progress in the state)"

@@ -41,7 +41,7 @@ from __future__ import annotations
 import pickle
 import sys
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Iterable, Literal, Mapping, Protocol, Sequence
 
 import numpy as np
@@ -81,6 +81,10 @@ __all__ = [
     "register_methods",
     "task_onehot",
     "MethodSpec",
+    "DerivedInputSpec",
+    "JoinedInputsSpec",
+    "join_inputs",
+    "DISAGREEMENT_INPUT_KEY",
     "METHODS",
     "REFERENCE_GROUP",
     "TASK_RATE_GROUP",
@@ -501,6 +505,82 @@ class MethodSpec(Method):
         return scorer
 
 
+def join_inputs(padded: TensorDictBase, source_keys: Sequence[str], out_key: str) -> TensorDictBase:
+    """A shallow copy of ``[B, T]`` episodes with ``out_key`` ``[B, T, F]``: each of ``source_keys``
+    flattened per step and concatenated in order (``F`` the sum of their per-step sizes).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"token_probs": torch.rand(2, 3, 4, 10), "token_disagreement": torch.rand(2, 3, 4)}, [2, 3])
+        >>> join_inputs(td, ("token_probs", "token_disagreement"), "joined")["joined"].shape
+        torch.Size([2, 3, 44])
+
+    Raises:
+        KeyError: a source key the episodes lack (named, with the keys they have).
+    """
+    missing = [key for key in source_keys if key not in padded.keys()]
+    if missing:
+        raise KeyError(f"join_inputs: the episodes lack {missing} (needed for {out_key!r}); they have "
+                       f"{sorted(map(str, padded.keys()))}")
+    parts = [padded.get(key) for key in source_keys]
+    dtype = torch.promote_types(torch.float32, parts[0].dtype)
+    out = padded.copy()
+    out.set(out_key, torch.cat([part.flatten(2).to(dtype) for part in parts], dim=-1))
+    return out
+
+
+class _DerivedScorer:
+    """The inner scorer on episodes given the derived input first."""
+
+    def __init__(self, inner: Scorer, derive: Callable[[TensorDictBase], TensorDictBase]) -> None:
+        self.inner, self.derive = inner, derive
+        self.summary = getattr(inner, "summary", {})
+
+    def __call__(self, padded: TensorDictBase, *, other_suite: bool = False) -> Scores:
+        return self.inner(self.derive(padded), other_suite=other_suite)
+
+
+@dataclass(frozen=True)
+class DerivedInputSpec(MethodSpec):
+    """A learned method whose network reads :attr:`in_key` derived from recorded keys when the episodes
+    are loaded (training, val-seen and every scored split alike): a subclass names the recorded keys
+    (:attr:`signal_keys`) and adds :attr:`in_key` to a copy of ``[B, T]`` episodes (:meth:`derive`).
+    Such a method's :attr:`input_recorded` is false: an env does not write its input."""
+
+    def derive(self, padded: TensorDictBase) -> TensorDictBase:
+        raise NotImplementedError(f"{type(self).__name__}.derive: a DerivedInputSpec subclass adds its in_key here")
+
+    def fit(self, train: TensorDictBase, context: FitContext) -> Scorer:
+        inner = super().fit(self.derive(train), replace(context, val=self.derive(context.val)))
+        return _DerivedScorer(inner, self.derive)
+
+
+@dataclass(frozen=True)
+class JoinedInputsSpec(DerivedInputSpec):
+    """A learned method whose network reads several recorded per-step keys side by side.
+
+    :attr:`in_key` is :func:`join_inputs` of :attr:`source_keys`, so the method's
+    :attr:`signal_keys` are the sources. Online, TorchRL's ``CatTensors`` (after flattening each
+    source) writes the same input.
+    """
+
+    source_keys: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if len(self.source_keys) < 2 or self.in_key in self.source_keys:
+            raise ValueError(f"JoinedInputsSpec {self.name!r}: source_keys={self.source_keys!r}; expected at least "
+                             f"two recorded keys, none of them the derived in_key {self.in_key!r}")
+
+    @property
+    def signal_keys(self) -> tuple[str, ...]:
+        keys = tuple(self.source_keys)
+        return keys + ((LEVEL_GUESS_KEY,) if self.level_anchor and LEVEL_GUESS_KEY not in keys else ())
+
+    def derive(self, padded: TensorDictBase) -> TensorDictBase:
+        return join_inputs(padded, self.source_keys, self.in_key)
+
+
 # a GRU job costs about three MLP jobs, an LSTM one and a half (SAFE-LSTM is narrower)
 _RELATIVE_COST = {"gru": 3.0, "lstm": 1.5, "mlp": 1.0}
 
@@ -713,6 +793,19 @@ def _black(name: str, display: str, group: str = _BLACK, **kwargs) -> MethodSpec
     )
 
 
+#: The joined input of the disagreement methods: the top-k token probabilities and, per action
+#: dimension, the ensemble members' disagreement (``"token_disagreement"``, written by an ensemble policy).
+DISAGREEMENT_INPUT_KEY = "token_probs_disagreement"
+_DISAGREEMENT = "Learned predictors (black box, an ensemble's disagreement)"
+
+
+def _disagreement(name: str, display: str, **kwargs) -> JoinedInputsSpec:
+    return JoinedInputsSpec(
+        name=name, display=display, family="learned", group=_DISAGREEMENT, in_key=DISAGREEMENT_INPUT_KEY,
+        source_keys=("token_probs", "token_disagreement"), predictor="gru", loss="tdqc", **kwargs,
+    )
+
+
 def _state(name: str, display: str, **kwargs) -> MethodSpec:
     # RNN-TDQC's network on the robot's observed state (proprioception, object and goal positions)
     # instead of the policy's tokens: what a monitor can read without any access to the policy
@@ -766,6 +859,12 @@ _ALL: tuple[MethodSpec, ...] = (
     _state("RNN-TDQC-state", "RNN-TDQC on the robot state (Ours)", estimator="td0", loss_function="l2",
            twin="RNN-BCE-state"),
     _black("RNN-TDQC", "RNN-TDQC (Ours)", estimator="td0", loss_function="l2", twin="RNN-BCE"),
+    # opt-in by name: the same pair also reading how much an ensemble policy's members disagree, the
+    # token signal that ranks a new task's episodes best (trainers/transfer_signals.py on mt50's bagged policy)
+    _disagreement("RNN-BCE-disagreement", "RNN-BCE on tokens and members' disagreement", estimator="td1",
+                  loss_function="bce"),
+    _disagreement("RNN-TDQC-disagreement", "RNN-TDQC on tokens and members' disagreement (Ours)", estimator="td0",
+                  loss_function="l2", twin="RNN-BCE-disagreement"),
     # RNN-TDQC's own network (its job seed and hyperparameters), each task's level set by what is known
     # of it: the seen tasks' training rates, the task-rate reference's guess for the others
     _black("RNN-TDQC-anchored", "RNN-TDQC, level from the task-rate reference", _ABLATION, estimator="td0",

@@ -1,0 +1,130 @@
+"""An ensemble policy's members' disagreement: the mutual information it records, and the methods that
+read it beside the token probabilities (an input joined when the episodes are loaded)."""
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from envs.policy import TokenPolicy
+from torchrl_tdqc.data import save_dataset
+from torchrl_tdqc.data.synthetic import HiddenProgressTask
+from torchrl_tdqc.experiment.methods import (
+    DISAGREEMENT_INPUT_KEY,
+    METHODS,
+    JoinedInputsSpec,
+    MethodSpec,
+    join_inputs,
+)
+from torchrl_tdqc.experiment.protocol import run_protocol
+from torchrl_tdqc.experiment.signals import TOKEN_SIGNALS, episode_signal_values
+
+SPLIT = {"unseen_fraction": 0.25, "train_fraction": 0.6}
+TRAIN = {"epochs": 2, "patience": 2, "batch_episodes": 16, "lr": 3e-3, "weight_decay": 0.0,
+         "target_update_interval": 2, "model": {"rnn_hidden": 8, "head_hidden": 8}}
+EVALUATION = {"quantiles": [0.0, 0.5, 1.0], "ece_bins": 5, "alphas": [0.3], "fit_fraction": 0.5, "example_alpha": 0.3}
+
+
+def _inputs(n: int = 6, seed: int = 0) -> TensorDict:
+    gen = torch.Generator().manual_seed(seed)
+    return TensorDict({"observation": 3 * torch.randn(n, 39, generator=gen),
+                       "task_onehot": torch.eye(4)[torch.arange(n) % 4]}, [n])
+
+
+def _entropy(probs: torch.Tensor) -> torch.Tensor:
+    return -(probs * probs.clamp_min(1e-30).log()).sum(-1)
+
+
+def test_the_disagreement_is_the_mutual_information_between_token_and_member():
+    torch.manual_seed(0)
+    policy = TokenPolicy(num_tasks=4, hidden_sizes=[16], ensemble_size=3)
+    td = _inputs()
+    with torch.no_grad():
+        out = policy(td.clone())
+        members = policy.member_logits(td).double().softmax(-1)  # [K, n, D, bins]
+    expected = _entropy(members.mean(0)) - _entropy(members).mean(0)
+    assert out["token_disagreement"].shape == (6, 4)
+    torch.testing.assert_close(out["token_disagreement"].double(), expected, atol=2e-6, rtol=0)
+    assert bool((out["token_disagreement"] >= 0).all()) and float(expected.min()) > 1e-4
+    # the mixture's entropy holds the members' own uncertainty too: it is never below the disagreement
+    assert bool((out["token_entropy"] >= out["token_disagreement"]).all())
+    assert "token_disagreement" in policy.out_keys
+
+
+@torch.no_grad()
+def test_members_that_agree_disagree_by_zero_and_a_single_policy_writes_none():
+    torch.manual_seed(0)
+    single = TokenPolicy(num_tasks=4, hidden_sizes=[16])
+    copies = TokenPolicy.ensemble([single, single, single])
+    td = _inputs()
+    out = copies(td.clone())
+    assert float(out["token_disagreement"].abs().max()) < 1e-5
+    assert float(out["token_entropy"].min()) > 1.0  # uncertain members that agree: no disagreement
+    alone = single(td.clone())
+    assert "token_disagreement" not in alone.keys() and "token_disagreement" not in single.out_keys
+    torch.testing.assert_close(alone["token_entropy"], out["token_entropy"], atol=1e-5, rtol=0)
+
+
+@torch.no_grad()
+def test_a_row_disagrees_as_it_does_alone_in_a_batch_invariant_policy_and_on_the_general_path():
+    torch.manual_seed(1)
+    policy = TokenPolicy(num_tasks=4, hidden_sizes=[16], ensemble_size=2, batch_invariant=True)
+    td = _inputs(5)
+    batched = policy(td.clone())["token_disagreement"]
+    for i in range(5):
+        assert torch.equal(batched[i], policy(td[i].clone())["token_disagreement"])
+    # the base class's general path (an output tensordict of its own) writes the same numbers
+    general = policy(td.clone(), tensordict_out=td.clone())["token_disagreement"]
+    assert torch.equal(general, batched)
+
+
+def test_the_disagreement_signal_reads_the_recorded_key():
+    signal = next(s for s in TOKEN_SIGNALS if s.name == "disagreement")
+    td = HiddenProgressTask(num_tasks=2).sample(8, seed=0)
+    assert "token_disagreement" in signal.missing_input(td)
+    value = torch.arange(td.shape[0], dtype=torch.float32).unsqueeze(-1).expand(-1, 2)
+    td.set("token_disagreement", value.clone())
+    got = episode_signal_values(td, [signal], window=2)["disagreement"]
+    starts = torch.nonzero(td.get("is_init").reshape(-1)).reshape(-1)
+    assert got.tolist() == pytest.approx([float(s) + 0.5 for s in starts])  # the mean of steps s and s + 1
+
+
+def test_join_inputs_flattens_and_concatenates_in_order_and_names_a_missing_key():
+    td = TensorDict({"a": torch.arange(12.).reshape(1, 2, 3, 2), "b": torch.tensor([[[7.], [8.]]])}, [1, 2])
+    joined = join_inputs(td, ("a", "b"), "ab")
+    assert joined["ab"].tolist() == [[[0., 1., 2., 3., 4., 5., 7.], [6., 7., 8., 9., 10., 11., 8.]]]
+    assert "ab" not in td.keys()  # a copy: the caller's episodes are left as they were
+    with pytest.raises(KeyError, match=r"lack \['c'\].*have \['a', 'b'\]"):
+        join_inputs(td, ("a", "c"), "ac")
+    with pytest.raises(ValueError, match="at least two recorded keys"):
+        JoinedInputsSpec(name="x", display="x", family="learned", group="g", in_key="a", source_keys=("a",),
+                         predictor="gru", loss="tdqc", estimator="td0", loss_function="l2")
+
+
+def _with_disagreement(td: TensorDict, *, store_joined: bool) -> TensorDict:
+    td = td.clone()
+    gen = torch.Generator().manual_seed(3)
+    probs = td.get("token_probs")
+    td.set("token_disagreement", torch.rand(*probs.shape[:-1], generator=gen))
+    if store_joined:
+        td.set(DISAGREEMENT_INPUT_KEY, torch.cat([probs.flatten(1).float(), td.get("token_disagreement").flatten(1)], -1))
+    return td
+
+
+@pytest.mark.parametrize("name", ["RNN-TDQC-disagreement", "RNN-BCE-disagreement"])
+def test_the_protocol_on_the_joined_input_equals_it_on_a_stored_one(tmp_path, name):
+    """Joined when loaded (train, val-seen and every scored split) or stored in the dataset: the same
+    network and the same numbers to the last bit."""
+    td = HiddenProgressTask(num_tasks=4).sample(120, seed=0)
+    meta = {"tasks": ["a", "b", "c", "d"]}
+    joined = save_dataset(_with_disagreement(td, store_joined=False), tmp_path / "joined", meta)
+    stored = save_dataset(_with_disagreement(td, store_joined=True), tmp_path / "stored", meta)
+    spec = METHODS[name]
+    assert spec.signal_keys == ("token_probs", "token_disagreement") and not spec.input_recorded
+    plain = MethodSpec(**{f.name: getattr(spec, f.name) for f in dataclasses.fields(MethodSpec)})
+    runs = [run_protocol([method], str(path), tuning_seeds=[], eval_seeds=[1], split=SPLIT, train=TRAIN,
+                         evaluation=EVALUATION).eval_results[0]
+            for method, path in ((spec, joined), (plain, stored))]
+    assert runs[0].splits == runs[1].splits and runs[0].training == runs[1].training
