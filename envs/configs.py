@@ -189,8 +189,19 @@ class QGuideSettings:
     train: dict[str, Any] = MISSING
     search_every: Optional[int] = MISSING
     search_until_step: Any = MISSING
+    branches: Any = MISSING  # Any, not Optional[dict]: a dict override replaces the null (omegaconf cannot merge into None)
 
     def __post_init__(self) -> None:
+        if self.branches is not None:
+            from envs.branches import BranchSettings
+
+            if not isinstance(self.branches, Mapping):
+                fail("q_guide.branches", self.branches, "null or a mapping of envs.branches.BranchSettings' fields")
+            try:
+                BranchSettings(**self.branches)
+            except TypeError as err:
+                fields = [f.name for f in dataclasses.fields(BranchSettings)]
+                raise ValueError(f"q_guide.branches={self.branches!r}: {err}; its keys are {fields}") from None
         for name in ("hidden_size", "action_embed_size"):
             positive_int(f"q_guide.{name}", getattr(self, name))
         if self.history not in ("token_probs", "token_entropy", "features"):

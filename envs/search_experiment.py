@@ -10,6 +10,7 @@ task) block of seeded task variations, run in worker processes or in this one.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 import hashlib
 import json
@@ -19,17 +20,18 @@ from typing import Any, Iterator, Sequence
 import warnings
 
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 import torch
 
 from envs.bc import BCConfig, load_or_train_policy
-from envs.cache import atomic_torch_save, cache_home
+from envs.cache import announce, atomic_torch_save, cache_home, cache_path
 from envs.experiment_data import prepare_dataset
 from envs.factory import EpisodeSpec, make_schedule_env, variation_seed
 from envs.policy import TokenPolicy
 from envs.search import LookaheadCache, MetaWorldLookahead
 from envs.suites import suite_tasks
-from torchrl_tdqc.data import load_dataset, split_by_task, to_padded_episodes
+from torchrl_tdqc.data import build_dataset, load_dataset, save_dataset, split_by_task, to_padded_episodes
 from torchrl_tdqc.experiment.evaluation import split_arrays
 from torchrl_tdqc.experiment.launchers import LocalLauncher
 from torchrl_tdqc.experiment.methods import METHODS, build_predictor, fit_learned, resolve_methods
@@ -313,10 +315,54 @@ def q_guide_dataset_config(cfg: DictConfig) -> DictConfig:
 
 def q_guide_split(cfg: DictConfig, unseen_tasks: Sequence[int], *, offline: bool = True) -> Any:
     """The Q-guide's rollouts split as the main dataset's: the same unseen tasks held out (``unseen_tasks``),
-    each seen task's episodes into train and val-seen by ``split.seed``."""
+    each seen task's episodes into train and val-seen by ``split.seed``. With ``q_guide.branches``,
+    the seen tasks' branched rollouts (:func:`q_guide_branches`) join the training episodes."""
     td, _ = load_dataset(prepare_dataset(q_guide_dataset_config(cfg), offline=offline, cache_root=cache_home()))
-    return split_by_task(td, seed=int(cfg.split.seed), unseen_tasks=list(unseen_tasks),
-                         train_fraction=float(cfg.split.train_fraction))
+    split = split_by_task(td, seed=int(cfg.split.seed), unseen_tasks=list(unseen_tasks),
+                          train_fraction=float(cfg.split.train_fraction))
+    if cfg.q_guide.get("branches") is None:
+        return split
+    branches = q_guide_branches(cfg)
+    seen = ~torch.isin(branches.get("task_id").reshape(-1), torch.as_tensor(list(unseen_tasks)))
+    branches = branches[seen]
+    keys = [key for key in branches.keys(True, True) if key in set(split.train.keys(True, True))]
+    first = int(split.train.get("episode").max()) + 1
+    branches.set("episode", branches.get("episode") + first)  # ids of their own, after the rollouts'
+    return dataclasses.replace(split, train=torch.cat([split.train.select(*keys), branches.select(*keys)], 0))
+
+
+def _branch_job(policy_config: dict, suite: str, specs: list, settings: dict) -> list:
+    from envs.branches import BranchSettings, play_branches
+
+    policy, _ = load_or_train_policy(BCConfig(**policy_config))
+    return play_branches(policy, suite, specs, BranchSettings(**settings))
+
+
+def q_guide_branches(cfg: DictConfig) -> Any:
+    """Every task's branched rollouts (``q_guide.branches``, :mod:`envs.branches`) as a flat dataset,
+    built once (over ``workers`` processes, a task per job) and cached beside the datasets, keyed by
+    the settings and the policy's checkpoint."""
+    from envs.branches import BRANCH_KEYS, BranchSettings
+
+    settings = BranchSettings(**OmegaConf.to_container(cfg.q_guide.branches, resolve=True))
+    policy, _, metadata, _ = load_inputs(cfg)
+    suite = str(cfg.dataset.suite)
+    bc = metadata.get("bc_config") or dict(suite=suite, **dict(cfg.dataset.get("policy") or {}))
+    name = f"{suite}-{settings.name()}-by-{BCConfig(**bc).name()}-{metadata['policy_hash']}"
+    path = cache_path("datasets", name)
+    if not (path / "metadata.json").is_file():
+        if bool(cfg.get("offline", False)):
+            raise FileNotFoundError(f"q_guide.branches: no branched rollouts at {path} and offline=true")
+        announce(f"building the Q-guide's branched rollouts {path.name} at {path}")
+        tasks = list(suite_tasks(suite))
+        jobs = [(bc, suite, settings.specs([task]), dataclasses.asdict(settings)) for task in tasks]
+        played = [row for rows in run_jobs(_branch_job, jobs, int(cfg.get("workers", 1))) for row in rows]
+        episodes = [TensorDict({**episode.to_dict(), "task_id": torch.full((episode.shape[0],), tasks.index(task))},
+                               episode.batch_size) for task, episode, _ in played]
+        save_dataset(build_dataset(episodes, labels=[label for *_, label in played]), path,
+                     dict(branches=dataclasses.asdict(settings), keys=list(BRANCH_KEYS), tasks=tasks,
+                          policy_hash=str(metadata["policy_hash"])))
+    return load_dataset(path)[0]
 
 
 def build_q_guide(policy_shapes: dict, cfg: DictConfig) -> RecurrentQGuide:

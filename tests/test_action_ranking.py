@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.data.vla import UniformActionTokenizer
 from torchrl.modules.vla import VLAWrapperBase
 
@@ -228,3 +229,42 @@ def test_the_q_guide_scores_each_row_action_without_the_lookahead():
     np.testing.assert_array_equal(scores["score/Q-TDQC"], expected)
     np.testing.assert_array_equal(scores["score/Q-TDQC@H2"], expected)
     assert 0 < expected[1] < 1
+
+
+@pytest.mark.parametrize("max_steps", [40, 36])  # greedy succeeds at step 38: within 40, not within 36
+def test_a_branch_is_the_greedy_prefix_the_candidate_and_its_continuation_labelled_with_its_exact_outcome(max_steps):
+    """Each branched rollout (envs.branches) equals a replay from a fresh env: the greedy episode's first
+    t actions, the candidate, then greedy play; its label is that replay's outcome, and it keeps the
+    candidate and the continuation's first ``horizon`` steps where an action was taken."""
+    from envs.branches import BranchSettings, play_branches
+    from envs.factory import EpisodeSpec
+
+    policy, horizon = Reacher(), 5
+    settings = BranchSettings(variations_per_task=1, probe_every=8, max_probe_step=32, num_candidates=3,
+                              temperature=3.0, horizon=horizon, max_steps=max_steps)
+    rows = play_branches(policy, "mt10", [EpisodeSpec(TASK, VARIATION, 0)], settings)
+    plain = make_env(TASK, VARIATION, max_steps=max_steps).rollout(max_steps, SamplingTokenPolicy(policy=policy))
+    task, greedy, label = rows[0]
+    assert task == TASK and torch.equal(greedy["action"], plain["action"]) and label == float(plain["next", "success"].any())
+    assert len(rows) > 3
+    for _, branch, label in rows[1:]:
+        differs = (branch["action"][: len(plain)] != plain["action"][: branch.shape[0]]).any(-1)
+        t = int(torch.nonzero(differs)[0])
+        assert t in (0, 8, 16, 24, 32) and torch.equal(branch["token_probs"][: t + 1], plain["token_probs"][: t + 1])
+        success, end_step, observations = _replay(max_steps, list(plain["action"][:t]), branch["action"][t], policy)
+        assert label == float(success)
+        taken = min(horizon, end_step - t - 1)
+        assert branch.shape[0] == t + 1 + taken
+        replayed = policy(TensorDict({"observation": observations[:taken]}, [taken]))
+        assert torch.equal(branch["action"][t + 1:], replayed["action"])
+        assert torch.equal(branch["token_probs"][t + 1:], replayed["token_probs"])
+
+
+def test_branch_settings_are_checked_and_name_their_cache_key():
+    from envs.branches import BranchSettings
+
+    assert BranchSettings().name() == "branches-v5-every10-until60-M4-T1.5-H80-max200-s0"
+    with pytest.raises(ValueError, match=r"q_guide.branches.horizon=0"):
+        BranchSettings(horizon=0)
+    with pytest.raises(ValueError, match="temperature"):
+        BranchSettings(temperature=-1.0)

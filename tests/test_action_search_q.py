@@ -120,3 +120,33 @@ def test_reusing_lookaheads_across_methods_changes_no_episode_and_saves_physics(
     assert cache.hits > 0 and len(cache) == cache.misses
     # the hits are physics not stepped again; each method is still charged its extra steps
     assert sum(r["length"] for r in shared) < reused < simulated
+
+
+def test_branched_rollouts_join_only_the_seen_tasks_training_episodes(tmp_path, monkeypatch):
+    """q_guide.branches: the branches of the held-out tasks never reach the Q-guide; the others join
+    its training episodes under ids of their own, with the keys both hold."""
+    from tensordict import TensorDict
+
+    from torchrl_tdqc.data import build_dataset, episode_index, save_dataset
+
+    def episodes(task_ids, length, offset):
+        return [TensorDict({"token_probs": torch.full((length, 4, 3), (offset + i) / 1000), "action": torch.zeros(length, 4),
+                            "task_id": torch.full((length,), t)}, [length]) for i, t in enumerate(task_ids)]
+
+    rollouts = build_dataset(episodes([0, 0, 0, 1, 1, 1, 2, 2, 2], 5, 0),
+                             labels=[1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0])
+    rollouts.set("extra", torch.zeros(rollouts.shape[0]))  # a key the branches lack: left out of the joined train
+    path = save_dataset(rollouts, tmp_path / "rollouts", {"tasks": ["a", "b", "c"]})
+    branches = build_dataset(episodes([0, 1, 2, 2], 3, 100), labels=[1.0, 1.0, 0.0, 1.0])
+    monkeypatch.setattr(search_experiment, "prepare_dataset", lambda *a, **k: path)
+    monkeypatch.setattr(search_experiment, "q_guide_branches", lambda cfg: branches)
+    cfg = OmegaConf.create(dict(dataset=dict(kind="path", path=str(path)), split=dict(seed=0, train_fraction=0.67),
+                                q_guide=dict(diversity=None, branches=dict(variations_per_task=1))))
+    plain = search_experiment.q_guide_split(OmegaConf.merge(cfg, {"q_guide": {"branches": None}}), [2])
+    joined = search_experiment.q_guide_split(cfg, [2])
+    assert torch.equal(joined.val_seen.get("token_probs"), plain.val_seen.get("token_probs"))
+    added = episode_index(joined.train).episode.numpy()[len(episode_index(plain.train)):]
+    assert len(added) == 2 and added.min() > int(plain.train.get("episode").max())
+    starts = episode_index(joined.train).start.numpy()[len(episode_index(plain.train)):]
+    assert [float(joined.train.get("token_probs")[s, 0, 0]) for s in starts] == pytest.approx([0.1, 0.101])  # tasks 0 and 1, not 2
+    assert "extra" not in joined.train.keys() and set(joined.train.keys()) <= set(plain.train.keys())

@@ -560,8 +560,9 @@ class JoinedInputsSpec(DerivedInputSpec):
     """A learned method whose network reads several recorded per-step keys side by side.
 
     :attr:`in_key` is :func:`join_inputs` of :attr:`source_keys`, so the method's
-    :attr:`signal_keys` are the sources. Online, TorchRL's ``CatTensors`` (after flattening each
-    source) writes the same input.
+    :attr:`signal_keys` are the sources. The sources are per-step outputs of the policy, not of the
+    env, so an env transform cannot join them; online, a module after the policy that flattens and
+    concatenates them in the same order gives the network the same input.
     """
 
     source_keys: tuple[str, ...] = ()

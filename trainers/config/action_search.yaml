@@ -53,6 +53,10 @@ q_guide:
   train: {}             # overrides of `train` for the Q-guide (lr, epochs, patience, ...)
   search_every: null    # null: search.search_every (its searches cost no simulator steps, so a Q method may search more often)
   search_until_step: search  # 'search': search.search_until_step; an int, or null for every step
+  # Branched rollouts added to the Q-guide's training episodes (envs/branches.py): on each seen task's
+  # greedy episodes, the search's candidates at its search steps, each continued to its exact outcome.
+  # Opt-in, e.g. {variations_per_task: 5, num_candidates: 4, horizon: 80} (the rest as the search's).
+  branches: null
 
 search:
   num_candidates: 10    # M (the paper)
