@@ -21,10 +21,7 @@ from torchrl_tdqc.experiment.methods import (
 from torchrl_tdqc.experiment.protocol import run_protocol
 from torchrl_tdqc.experiment.signals import TOKEN_SIGNALS, episode_signal_values
 
-SPLIT = {"unseen_fraction": 0.25, "train_fraction": 0.6}
-TRAIN = {"epochs": 2, "patience": 2, "batch_episodes": 16, "lr": 3e-3, "weight_decay": 0.0,
-         "target_update_interval": 2, "model": {"rnn_hidden": 8, "head_hidden": 8}}
-EVALUATION = {"quantiles": [0.0, 0.5, 1.0], "ece_bins": 5, "alphas": [0.3], "fit_fraction": 0.5, "example_alpha": 0.3}
+from test_progress import EVALUATION, SPLIT, TRAIN  # the derived-input methods' small protocol
 
 
 def _inputs(n: int = 6, seed: int = 0) -> TensorDict:
