@@ -95,6 +95,12 @@ def test_join_inputs_flattens_and_concatenates_in_order_and_names_a_missing_key(
     assert "ab" not in td.keys()  # a copy: the caller's episodes are left as they were
     with pytest.raises(KeyError, match=r"lack \['c'\].*have \['a', 'b'\]"):
         join_inputs(td, ("a", "c"), "ac")
+    from torchrl_tdqc.modules import JoinedInputs, join_signals
+
+    with pytest.raises(ValueError, match=r"leading dims differ"):
+        join_signals([torch.zeros(2, 4, 10), torch.zeros(3, 4)], [2, 1])
+    with pytest.raises(ValueError, match=r"event_dims=\[2, -1\]; expected ints >= 0"):
+        JoinedInputs(["a", "b"], [2, -1], "ab")
     with pytest.raises(ValueError, match="at least two recorded keys"):
         JoinedInputsSpec(name="x", display="x", family="learned", group="g", in_key="a", source_keys=("a",),
                          predictor="gru", loss="tdqc", estimator="td0", loss_function="l2")
@@ -125,3 +131,30 @@ def test_the_protocol_on_the_joined_input_equals_it_on_a_stored_one(tmp_path, na
                          evaluation=EVALUATION).eval_results[0]
             for method, path in ((spec, joined), (plain, stored))]
     assert runs[0].splits == runs[1].splits and runs[0].training == runs[1].training
+
+
+def test_a_joined_input_monitor_online_in_a_metaworld_rollout_scores_as_the_offline_pass():
+    """JoinedInputs after the ensemble policy (as the monitor's ``signals``) gives the recurrent predictor,
+    step by step in a TorchRL rollout, the input join_inputs builds from the recorded episode."""
+    from tensordict.nn import TensorDictSequential
+    from torchrl.modules import set_recurrent_mode
+
+    from envs.factory import make_env
+    from torchrl_tdqc.conformal import EarlyStoppingMonitor
+    from torchrl_tdqc.modules import RecurrentSuccessPredictor
+
+    torch.manual_seed(0)
+    policy = TokenPolicy(num_tasks=10, hidden_sizes=[16], ensemble_size=2)
+    spec = METHODS["RNN-TDQC-disagreement"]
+    net = RecurrentSuccessPredictor(spec.in_key, (44,), hidden_size=8).eval()
+    monitor = EarlyStoppingMonitor(predictor=net, band=torch.full((15,), 0.5), signals=spec.online_inputs((2, 1)))
+    env = make_env("reach-v3", 3, max_steps=15).append_transform(monitor.make_tensordict_primer())
+    with torch.no_grad():
+        data = env.rollout(15, TensorDictSequential(policy, monitor))
+        joined = join_inputs(data.unsqueeze(0), spec.source_keys, spec.in_key)
+        with set_recurrent_mode(True):
+            offline = net(joined.select(spec.in_key, "is_init"))["state_value"][0]
+    assert data[spec.in_key].shape == (15, 44)
+    torch.testing.assert_close(data["failure_score"], 1 - offline, atol=1e-6, rtol=0)
+    with pytest.raises(KeyError, match=r"lacks \['token_disagreement'\].*after the policy"):
+        spec.online_inputs((2, 1))(TensorDict({"token_probs": torch.rand(4, 10)}, []))

@@ -53,7 +53,13 @@ from tqdm.auto import tqdm
 from torchrl_tdqc.experiment.evaluation import SelectionScore, cumulative_score, split_arrays
 from torchrl_tdqc.metrics.indexing import time_indices
 from torchrl_tdqc.metrics.selection import SELECTION_METRICS, Metric, resolve_metric
-from torchrl_tdqc.modules import MLPSuccessPredictor, RecurrentSuccessPredictor, start_head_at
+from torchrl_tdqc.modules import (
+    JoinedInputs,
+    MLPSuccessPredictor,
+    RecurrentSuccessPredictor,
+    join_signals,
+    start_head_at,
+)
 from torchrl_tdqc.modules.static import static_signal
 from torchrl_tdqc.objectives import SafeCumulativeLoss, TDQCLoss
 from torchrl_tdqc.experiment.reference import (
@@ -523,9 +529,8 @@ def join_inputs(padded: TensorDictBase, source_keys: Sequence[str], out_key: str
         raise KeyError(f"join_inputs: the episodes lack {missing} (needed for {out_key!r}); they have "
                        f"{sorted(map(str, padded.keys()))}")
     parts = [padded.get(key) for key in source_keys]
-    dtype = torch.promote_types(torch.float32, parts[0].dtype)
     out = padded.copy()
-    out.set(out_key, torch.cat([part.flatten(2).to(dtype) for part in parts], dim=-1))
+    out.set(out_key, join_signals(parts, [part.dim() - 2 for part in parts]))
     return out
 
 
@@ -561,8 +566,9 @@ class JoinedInputsSpec(DerivedInputSpec):
 
     :attr:`in_key` is :func:`join_inputs` of :attr:`source_keys`, so the method's
     :attr:`signal_keys` are the sources. The sources are per-step outputs of the policy, not of the
-    env, so an env transform cannot join them; online, a module after the policy that flattens and
-    concatenates them in the same order gives the network the same input.
+    env, so an env transform cannot join them; online,
+    :class:`~torchrl_tdqc.modules.JoinedInputs` after the policy (:meth:`online_inputs`) gives the
+    network the same input.
     """
 
     source_keys: tuple[str, ...] = ()
@@ -580,6 +586,12 @@ class JoinedInputsSpec(DerivedInputSpec):
 
     def derive(self, padded: TensorDictBase) -> TensorDictBase:
         return join_inputs(padded, self.source_keys, self.in_key)
+
+    def online_inputs(self, event_dims: Sequence[int]) -> JoinedInputs:
+        """The module that writes :attr:`in_key` at each step from the policy's outputs (``event_dims``:
+        each source's number of per-step dims, e.g. ``(2, 1)`` for ``"token_probs"`` and
+        ``"token_disagreement"``)."""
+        return JoinedInputs(self.source_keys, event_dims, self.in_key)
 
 
 # a GRU job costs about three MLP jobs, an LSTM one and a half (SAFE-LSTM is narrower)

@@ -5,6 +5,7 @@ history, action) instead, for the simulator-free search (``ValueGuidedPolicy(sel
 """
 from torchrl_tdqc.modules.gru import BPTTGRU
 from torchrl_tdqc.modules.heads import ValueHead, start_head_at, value_support
+from torchrl_tdqc.modules.joined import JoinedInputs, join_signals
 from torchrl_tdqc.modules.level import TaskLevelShift
 from torchrl_tdqc.modules.mlp import MLPSuccessPredictor
 from torchrl_tdqc.modules.q_guide import RecurrentQGuide
@@ -14,6 +15,7 @@ from torchrl_tdqc.modules.vla import TokenSignals, VLATokenSignals, check_token_
 
 __all__ = [
     "BPTTGRU",
+    "JoinedInputs",
     "MLPSuccessPredictor",
     "RecurrentQGuide",
     "RecurrentSuccessPredictor",
@@ -24,6 +26,7 @@ __all__ = [
     "VLATokenSignals",
     "ValueHead",
     "check_token_vla",
+    "join_signals",
     "start_head_at",
     "static_uncertainty",
     "token_signals",
