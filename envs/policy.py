@@ -339,12 +339,14 @@ class TokenPolicy(VLAWrapperBase):
 
     def _outputs(self, observation: torch.Tensor, task_onehot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The policy's ``(features, logits)``: a single member's, or the ensemble's mean and mixture."""
-        return self._outputs_and_disagreement(observation, task_onehot)[:2]
+        return self._outputs_and_disagreement(observation, task_onehot, disagreement=False)[:2]
 
     def _outputs_and_disagreement(
-        self, observation: torch.Tensor, task_onehot: torch.Tensor
+        self, observation: torch.Tensor, task_onehot: torch.Tensor, *, disagreement: bool = True
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """``(features, logits, disagreement [..., action_dim] or None for K = 1)`` (see the class docstring)."""
+        """``(features, logits, disagreement [..., action_dim])`` (see the class docstring); the
+        disagreement is ``None`` for ``K = 1`` or when not asked for (``action_logits`` and the
+        lookaheads read the logits alone)."""
         outputs = self._member_outputs(observation, task_onehot)
         if len(outputs) == 1:
             return (*outputs[0], None)
@@ -352,9 +354,12 @@ class TokenPolicy(VLAWrapperBase):
         log_probs = torch.stack([torch.log_softmax(logits, -1) for _, logits in outputs])
         # log of the mean of the members' softmaxes, without underflowing a bin that one member rules out
         mixture = torch.logsumexp(log_probs, 0) - math.log(len(outputs))
+        if not disagreement:
+            return features, mixture, None
         # xlogy: a bin a member rules out (probability 0) adds 0, not 0 * -inf
-        member_entropy = -torch.special.xlogy(log_probs.exp(), log_probs.exp()).sum(-1).mean(0)
-        mixture_entropy = -torch.special.xlogy(mixture.exp(), mixture.exp()).sum(-1)
+        member_probs, mixture_probs = log_probs.exp(), mixture.exp()
+        member_entropy = -torch.special.xlogy(member_probs, member_probs).sum(-1).mean(0)
+        mixture_entropy = -torch.special.xlogy(mixture_probs, mixture_probs).sum(-1)
         # the difference is >= 0 (Jensen); rounding can leave -1e-7 where the members agree
         return features, mixture, (mixture_entropy - member_entropy).clamp_min(0.0)
 
