@@ -19,7 +19,8 @@ from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from torchrl_tdqc.experiment.methods import LEVEL_GUESS_KEY, DerivedInputSpec, register_methods
+from torchrl_tdqc.experiment.methods import DerivedInputSpec, register_methods
+from torchrl_tdqc.modules import join_signals
 
 __all__ = ["PROGRESS_KEY", "PROGRESS_TOKENS_KEY", "PROGRESS_FEATURES", "task_progress", "progress_from_start",
            "progress_distances", "TaskProgress",
@@ -147,7 +148,7 @@ def with_task_progress(padded: TensorDictBase, *, tokens_key: str | None = None)
     out.set(PROGRESS_KEY, progress)
     if tokens_key:
         tokens = padded.get(tokens_key)
-        out.set(PROGRESS_TOKENS_KEY, torch.cat([progress, tokens.flatten(2).to(progress.dtype)], dim=-1))
+        out.set(PROGRESS_TOKENS_KEY, join_signals([progress, tokens], [1, tokens.dim() - 2]))
     return out
 
 
@@ -159,9 +160,8 @@ class TaskProgressSpec(DerivedInputSpec):
     tokens_key: str | None = None
 
     @property
-    def signal_keys(self) -> tuple[str, ...]:
-        keys = ("observation",) + ((self.tokens_key,) if self.tokens_key else ())
-        return keys + ((LEVEL_GUESS_KEY,) if self.level_anchor else ())
+    def source_keys(self) -> tuple[str, ...]:
+        return ("observation",) + ((self.tokens_key,) if self.tokens_key else ())
 
     def derive(self, padded: TensorDictBase) -> TensorDictBase:
         return with_task_progress(padded, tokens_key=self.tokens_key)

@@ -549,8 +549,18 @@ class _DerivedScorer:
 class DerivedInputSpec(MethodSpec):
     """A learned method whose network reads :attr:`in_key` derived from recorded keys when the episodes
     are loaded (training, val-seen and every scored split alike): a subclass names the recorded keys
-    (:attr:`signal_keys`) and adds :attr:`in_key` to a copy of ``[B, T]`` episodes (:meth:`derive`).
+    (:attr:`source_keys`) and adds :attr:`in_key` to a copy of ``[B, T]`` episodes (:meth:`derive`).
     Such a method's :attr:`input_recorded` is false: an env does not write its input."""
+
+    @property
+    def source_keys(self) -> tuple[str, ...]:
+        """The recorded keys :meth:`derive` reads."""
+        raise NotImplementedError(f"{type(self).__name__}.source_keys: a DerivedInputSpec subclass names them")
+
+    @property
+    def signal_keys(self) -> tuple[str, ...]:
+        keys = tuple(self.source_keys)
+        return keys + ((LEVEL_GUESS_KEY,) if self.level_anchor and LEVEL_GUESS_KEY not in keys else ())
 
     def derive(self, padded: TensorDictBase) -> TensorDictBase:
         raise NotImplementedError(f"{type(self).__name__}.derive: a DerivedInputSpec subclass adds its in_key here")
@@ -571,18 +581,13 @@ class JoinedInputsSpec(DerivedInputSpec):
     network the same input.
     """
 
-    source_keys: tuple[str, ...] = ()
+    source_keys: tuple[str, ...] = ()  # a field here: it shadows DerivedInputSpec's property
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if len(self.source_keys) < 2 or self.in_key in self.source_keys:
             raise ValueError(f"JoinedInputsSpec {self.name!r}: source_keys={self.source_keys!r}; expected at least "
                              f"two recorded keys, none of them the derived in_key {self.in_key!r}")
-
-    @property
-    def signal_keys(self) -> tuple[str, ...]:
-        keys = tuple(self.source_keys)
-        return keys + ((LEVEL_GUESS_KEY,) if self.level_anchor and LEVEL_GUESS_KEY not in keys else ())
 
     def derive(self, padded: TensorDictBase) -> TensorDictBase:
         return join_inputs(padded, self.source_keys, self.in_key)

@@ -67,10 +67,11 @@ class JoinedInputs(TensorDictModuleBase):
         self.event_dims = tuple(event_dims)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        missing = [key for key in self.in_keys if tensordict.get(key, None) is None]
+        signals = [tensordict.get(key, None) for key in self.in_keys]
+        missing = [key for key, signal in zip(self.in_keys, signals) if signal is None]
         if missing:
             raise KeyError(f"JoinedInputs: the tensordict lacks {missing}; it has "
                            f"{sorted(map(str, tensordict.keys(True, True)))} (put this module after the policy "
                            "that writes them)")
-        tensordict.set(self.out_keys[0], join_signals([tensordict.get(key) for key in self.in_keys], self.event_dims))
+        tensordict.set(self.out_keys[0], join_signals(signals, self.event_dims))
         return tensordict
