@@ -178,11 +178,15 @@ def load_inputs(cfg: DictConfig) -> tuple[TokenPolicy, Any, dict, Path]:
     """
     path = prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home())
     td, metadata = load_dataset(path)
-    bc = metadata.get("bc_config")
-    if bc is None:
-        bc = dict(suite=str(cfg.dataset.suite), **dict(cfg.dataset.get("policy") or {}))
-    policy, _ = load_or_train_policy(BCConfig(**bc))
+    policy, _ = load_or_train_policy(BCConfig(**policy_config(cfg, metadata)))
     return policy, td, metadata, path
+
+
+def policy_config(cfg: DictConfig, metadata: dict) -> dict:
+    """The :class:`~envs.bc.BCConfig` fields of the policy that collected the dataset: its metadata's,
+    else the ``dataset`` config's."""
+    bc = metadata.get("bc_config")
+    return bc if bc is not None else dict(suite=str(cfg.dataset.suite), **dict(cfg.dataset.get("policy") or {}))
 
 
 # ----------------------------------------------------------------------------- predictors
@@ -325,7 +329,8 @@ def q_guide_split(cfg: DictConfig, unseen_tasks: Sequence[int], *, offline: bool
     branches = q_guide_branches(cfg)
     seen = ~torch.isin(branches.get("task_id").reshape(-1), torch.as_tensor(list(unseen_tasks)))
     branches = branches[seen]
-    keys = [key for key in branches.keys(True, True) if key in set(split.train.keys(True, True))]
+    train_keys = set(split.train.keys(True, True))
+    keys = [key for key in branches.keys(True, True) if key in train_keys]
     first = int(split.train.get("episode").max()) + 1
     branches.set("episode", branches.get("episode") + first)  # ids of their own, after the rollouts'
     return dataclasses.replace(split, train=torch.cat([split.train.select(*keys), branches.select(*keys)], 0))
@@ -345,9 +350,9 @@ def q_guide_branches(cfg: DictConfig) -> Any:
     from envs.branches import BRANCH_KEYS, BranchSettings
 
     settings = BranchSettings(**OmegaConf.to_container(cfg.q_guide.branches, resolve=True))
-    policy, _, metadata, _ = load_inputs(cfg)
+    _, metadata = load_dataset(prepare_dataset(cfg.dataset, offline=bool(cfg.offline), cache_root=cache_home()))
     suite = str(cfg.dataset.suite)
-    bc = metadata.get("bc_config") or dict(suite=suite, **dict(cfg.dataset.get("policy") or {}))
+    bc = policy_config(cfg, metadata)  # each job loads the policy itself
     name = f"{suite}-{settings.name()}-by-{BCConfig(**bc).name()}-{metadata['policy_hash']}"
     path = cache_path("datasets", name)
     if not (path / "metadata.json").is_file():
