@@ -14,6 +14,7 @@ from torchrl_tdqc.data.synthetic import HiddenProgressTask
 from torchrl_tdqc.experiment.methods import (
     DISAGREEMENT_INPUT_KEY,
     METHODS,
+    STEP_BUDGET,
     JoinedInputsSpec,
     MethodSpec,
     join_inputs,
@@ -106,26 +107,51 @@ def test_join_inputs_flattens_and_concatenates_in_order_and_names_a_missing_key(
                          predictor="gru", loss="tdqc", estimator="td0", loss_function="l2")
 
 
-def _with_disagreement(td: TensorDict, *, store_joined: bool) -> TensorDict:
+def test_scaled_sources_are_multiplied_after_the_integers_become_floats_and_bad_scales_are_named():
+    steps = torch.tensor([[0, 1, 250, 499]])
+    td = TensorDict({"a": torch.ones(1, 4, 2), "step_count": steps}, [1, 4])
+    joined = join_inputs(td, ("a", "step_count"), "a_time", (2.0, 1.0 / STEP_BUDGET))["a_time"]
+    assert joined.dtype == torch.float32
+    assert joined[0, :, :2].tolist() == [[2.0, 2.0]] * 4
+    assert joined[0, :, 2].tolist() == pytest.approx([0.0, 0.002, 0.5, 0.998], abs=1e-7)
+    from torchrl_tdqc.modules import JoinedInputs
+
+    # online, StepCounter's [..., 1] entry: the same numbers, to the bit
+    online = JoinedInputs(["a", "step_count"], [1, 1], "a_time", scales=[2.0, 1.0 / STEP_BUDGET])(
+        TensorDict({"a": torch.ones(4, 2), "step_count": steps.reshape(4, 1)}, [4]))["a_time"]
+    assert torch.equal(online, joined[0])
+    for bad in ([1.0], [1.0, 0.0], [1.0, float("nan")], [True, 1.0], [1.0, -2.0]):
+        with pytest.raises(ValueError, match=r"scales=.*expected 2 finite numbers > 0"):
+            JoinedInputs(["a", "step_count"], [1, 1], "a_time", scales=bad)
+    with pytest.raises(ValueError, match=r"JoinedInputsSpec 'x': scales=\[1.0\]; expected 2"):
+        JoinedInputsSpec(name="x", display="x", family="learned", group="g", in_key="ab", source_keys=("a", "b"),
+                         source_scales=(1.0,), predictor="gru", loss="tdqc", estimator="td0", loss_function="l2")
+
+
+def _with_disagreement(td: TensorDict, *, store_joined: str | None) -> TensorDict:
     td = td.clone()
     gen = torch.Generator().manual_seed(3)
     probs = td.get("token_probs")
     td.set("token_disagreement", torch.rand(*probs.shape[:-1], generator=gen))
-    if store_joined:
-        td.set(DISAGREEMENT_INPUT_KEY, torch.cat([probs.flatten(1).float(), td.get("token_disagreement").flatten(1)], -1))
+    if store_joined is not None:
+        parts = [probs.flatten(1).float(), td.get("token_disagreement").flatten(1)]
+        if store_joined != DISAGREEMENT_INPUT_KEY:  # the elapsed-time input: the step count over the budget
+            parts.append(td.get("step_count").unsqueeze(-1).float() * (1.0 / STEP_BUDGET))
+        td.set(store_joined, torch.cat(parts, -1))
     return td
 
 
-@pytest.mark.parametrize("name", ["RNN-TDQC-disagreement", "RNN-BCE-disagreement"])
+@pytest.mark.parametrize("name", ["RNN-TDQC-disagreement", "RNN-BCE-disagreement", "RNN-TDQC-disagreement-time"])
 def test_the_protocol_on_the_joined_input_equals_it_on_a_stored_one(tmp_path, name):
     """Joined when loaded (train, val-seen and every scored split) or stored in the dataset: the same
     network and the same numbers to the last bit."""
     td = HiddenProgressTask(num_tasks=4).sample(120, seed=0)
     meta = {"tasks": ["a", "b", "c", "d"]}
-    joined = save_dataset(_with_disagreement(td, store_joined=False), tmp_path / "joined", meta)
-    stored = save_dataset(_with_disagreement(td, store_joined=True), tmp_path / "stored", meta)
     spec = METHODS[name]
-    assert spec.signal_keys == ("token_probs", "token_disagreement") and not spec.input_recorded
+    joined = save_dataset(_with_disagreement(td, store_joined=None), tmp_path / "joined", meta)
+    stored = save_dataset(_with_disagreement(td, store_joined=spec.in_key), tmp_path / "stored", meta)
+    sources = ("token_probs", "token_disagreement") + (("step_count",) if name.endswith("-time") else ())
+    assert spec.signal_keys == sources and not spec.input_recorded
     plain = MethodSpec(**{f.name: getattr(spec, f.name) for f in dataclasses.fields(MethodSpec)})
     runs = [run_protocol([method], str(path), tuning_seeds=[], eval_seeds=[1], split=SPLIT, train=TRAIN,
                          evaluation=EVALUATION).eval_results[0]
@@ -133,9 +159,12 @@ def test_the_protocol_on_the_joined_input_equals_it_on_a_stored_one(tmp_path, na
     assert runs[0].splits == runs[1].splits and runs[0].training == runs[1].training
 
 
-def test_a_joined_input_monitor_online_in_a_metaworld_rollout_scores_as_the_offline_pass():
+@pytest.mark.parametrize("name, event_dims, size", [("RNN-TDQC-disagreement", (2, 1), 44),
+                                                     ("RNN-TDQC-disagreement-time", (2, 1, 1), 45)])
+def test_a_joined_input_monitor_online_in_a_metaworld_rollout_scores_as_the_offline_pass(name, event_dims, size):
     """JoinedInputs after the ensemble policy (as the monitor's ``signals``) gives the recurrent predictor,
-    step by step in a TorchRL rollout, the input join_inputs builds from the recorded episode."""
+    step by step in a TorchRL rollout, the input join_inputs builds from the recorded episode (the
+    elapsed time from the env's ``StepCounter``, as the dataset records it)."""
     from tensordict.nn import TensorDictSequential
     from torchrl.modules import set_recurrent_mode
 
@@ -145,16 +174,20 @@ def test_a_joined_input_monitor_online_in_a_metaworld_rollout_scores_as_the_offl
 
     torch.manual_seed(0)
     policy = TokenPolicy(num_tasks=10, hidden_sizes=[16], ensemble_size=2)
-    spec = METHODS["RNN-TDQC-disagreement"]
-    net = RecurrentSuccessPredictor(spec.in_key, (44,), hidden_size=8).eval()
-    monitor = EarlyStoppingMonitor(predictor=net, band=torch.full((15,), 0.5), signals=spec.online_inputs((2, 1)))
+    spec = METHODS[name]
+    net = RecurrentSuccessPredictor(spec.in_key, (size,), hidden_size=8).eval()
+    monitor = EarlyStoppingMonitor(predictor=net, band=torch.full((15,), 0.5), signals=spec.online_inputs(event_dims))
     env = make_env("reach-v3", 3, max_steps=15).append_transform(monitor.make_tensordict_primer())
     with torch.no_grad():
         data = env.rollout(15, TensorDictSequential(policy, monitor))
-        joined = join_inputs(data.unsqueeze(0), spec.source_keys, spec.in_key)
+        recorded = data.unsqueeze(0)
+        recorded.set("step_count", recorded.get("step_count").squeeze(-1))  # [1, T], as a dataset holds it
+        joined = join_inputs(recorded, spec.source_keys, spec.in_key, spec.source_scales)
         with set_recurrent_mode(True):
             offline = net(joined.select(spec.in_key, "is_init"))["state_value"][0]
-    assert data[spec.in_key].shape == (15, 44)
+    assert data[spec.in_key].shape == (15, size)
+    if name.endswith("-time"):
+        assert data[spec.in_key][:, -1].tolist() == pytest.approx([t / STEP_BUDGET for t in range(15)], abs=1e-7)
     torch.testing.assert_close(data["failure_score"], 1 - offline, atol=1e-6, rtol=0)
-    with pytest.raises(KeyError, match=r"lacks \['token_disagreement'\].*after the policy"):
-        spec.online_inputs((2, 1))(TensorDict({"token_probs": torch.rand(4, 10)}, []))
+    with pytest.raises(KeyError, match=r"lacks \['token_disagreement'.*after the policy"):
+        spec.online_inputs(event_dims)(TensorDict({"token_probs": torch.rand(4, 10)}, []))

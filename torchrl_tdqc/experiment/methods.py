@@ -58,8 +58,10 @@ from torchrl_tdqc.modules import (
     MLPSuccessPredictor,
     RecurrentSuccessPredictor,
     join_signals,
+    running_summaries,
     start_head_at,
 )
+from torchrl_tdqc.modules.joined import check_scales
 from torchrl_tdqc.modules.static import static_signal
 from torchrl_tdqc.objectives import SafeCumulativeLoss, TDQCLoss
 from torchrl_tdqc.experiment.reference import (
@@ -90,7 +92,12 @@ __all__ = [
     "DerivedInputSpec",
     "JoinedInputsSpec",
     "join_inputs",
+    "SummaryInputsSpec",
     "DISAGREEMENT_INPUT_KEY",
+    "DISAGREEMENT_TIME_INPUT_KEY",
+    "TOKENS_TIME_INPUT_KEY",
+    "SUMMARY_INPUT_KEY",
+    "STEP_BUDGET",
     "METHODS",
     "REFERENCE_GROUP",
     "TASK_RATE_GROUP",
@@ -363,7 +370,8 @@ class MethodSpec(Method):
         family: ``"constant"``, ``"static"``, ``"reference"`` or ``"learned"``.
         group: the table section the method sits in.
         in_key: the per-step signal the method reads (``None`` for the constant predictor).
-        predictor: ``"gru"``, ``"lstm"`` or ``"mlp"`` for learned methods.
+        predictor: ``"gru"``, ``"lstm"``, ``"mlp"`` or ``"linear"`` (a per-step logistic model, the
+            MLP without hidden layers) for learned methods.
         static_kind: the static score (one of ``torchrl_tdqc.modules.STATIC_SCORES``).
         reference_model: the first-step reference's classifier (``"logistic"`` or ``"forest"``), or
             ``"task_rate"`` (the task-rate reference).
@@ -412,7 +420,7 @@ class MethodSpec(Method):
     family: Literal["constant", "static", "reference", "learned"] = field()
     group: str
     in_key: str | None = None
-    predictor: Literal["gru", "lstm", "mlp"] | None = None
+    predictor: Literal["gru", "lstm", "mlp", "linear"] | None = None
     static_kind: str | None = None
     reference_model: str | None = None
     reference_pooled: bool = False
@@ -511,9 +519,11 @@ class MethodSpec(Method):
         return scorer
 
 
-def join_inputs(padded: TensorDictBase, source_keys: Sequence[str], out_key: str) -> TensorDictBase:
+def join_inputs(padded: TensorDictBase, source_keys: Sequence[str], out_key: str,
+                scales: Sequence[float] | None = None) -> TensorDictBase:
     """A shallow copy of ``[B, T]`` episodes with ``out_key`` ``[B, T, F]``: each of ``source_keys``
-    flattened per step and concatenated in order (``F`` the sum of their per-step sizes).
+    flattened per step (times ``scales[i]`` if given) and concatenated in order (``F`` the sum of
+    their per-step sizes).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -530,7 +540,7 @@ def join_inputs(padded: TensorDictBase, source_keys: Sequence[str], out_key: str
                        f"{sorted(map(str, padded.keys()))}")
     parts = [padded.get(key) for key in source_keys]
     out = padded.copy()
-    out.set(out_key, join_signals(parts, [part.dim() - 2 for part in parts]))
+    out.set(out_key, join_signals(parts, [part.dim() - 2 for part in parts], scales))
     return out
 
 
@@ -582,25 +592,94 @@ class JoinedInputsSpec(DerivedInputSpec):
     """
 
     source_keys: tuple[str, ...] = ()  # a field here: it shadows DerivedInputSpec's property
+    #: one factor per source (``None``: all 1), so that a step count enters as a fraction of the budget
+    source_scales: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if len(self.source_keys) < 2 or self.in_key in self.source_keys:
             raise ValueError(f"JoinedInputsSpec {self.name!r}: source_keys={self.source_keys!r}; expected at least "
                              f"two recorded keys, none of them the derived in_key {self.in_key!r}")
+        check_scales(self.source_scales, len(self.source_keys), f"JoinedInputsSpec {self.name!r}")
 
     def derive(self, padded: TensorDictBase) -> TensorDictBase:
-        return join_inputs(padded, self.source_keys, self.in_key)
+        return join_inputs(padded, self.source_keys, self.in_key, self.source_scales)
 
     def online_inputs(self, event_dims: Sequence[int]) -> JoinedInputs:
         """The module that writes :attr:`in_key` at each step from the policy's outputs (``event_dims``:
         each source's number of per-step dims, e.g. ``(2, 1)`` for ``"token_probs"`` and
-        ``"token_disagreement"``)."""
-        return JoinedInputs(self.source_keys, event_dims, self.in_key)
+        ``"token_disagreement"``; ``"step_count"``, as TorchRL's ``StepCounter`` writes it, ``[1]``: 1)."""
+        return JoinedInputs(self.source_keys, event_dims, self.in_key, scales=self.source_scales)
+
+
+#: The per-step action statistics a summary method reads from ``"action"``: its mean absolute value and
+#: its mean absolute change from the step before (0 at step 0).
+def _action_statistics(action: torch.Tensor) -> torch.Tensor:
+    change = torch.zeros_like(action)
+    change[:, 1:] = (action[:, 1:] - action[:, :-1]).abs()
+    return torch.stack([action.abs().mean(-1), change.mean(-1)], dim=-1)
+
+
+@dataclass(frozen=True)
+class SummaryInputsSpec(DerivedInputSpec):
+    """A learned method whose network reads running summaries of the policy's per-step signals
+    (:func:`~torchrl_tdqc.modules.running_summaries`: each signal's mean so far and over the last
+    ``window`` steps, and the elapsed time), derived when the episodes are loaded.
+
+    :attr:`source_keys` are per-step signals (each flattened per step) plus ``"action"`` (its mean
+    absolute value and change) and ``"step_count"``.
+    """
+
+    source_keys: tuple[str, ...] = ()  # a field here: it shadows DerivedInputSpec's property
+    window: int = 10
+    budget: int = 500
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        signals = [k for k in self.source_keys if k not in ("action", "step_count")]
+        if not signals or "step_count" not in self.source_keys or self.in_key in self.source_keys:
+            raise ValueError(f"SummaryInputsSpec {self.name!r}: source_keys={self.source_keys!r}; expected per-step "
+                             f"signals, 'step_count' and optionally 'action', none of them the in_key {self.in_key!r}")
+
+    def derive(self, padded: TensorDictBase) -> TensorDictBase:
+        missing = [key for key in self.source_keys if key not in padded.keys()]
+        if missing:
+            raise KeyError(f"{self.name}: the episodes lack {missing} (needed for {self.in_key!r}); they have "
+                           f"{sorted(map(str, padded.keys()))}")
+        batch = padded.batch_size
+        signals = [padded.get(k).reshape(*batch, -1) for k in self.source_keys if k not in ("action", "step_count")]
+        if "action" in self.source_keys:
+            signals.append(_action_statistics(padded.get("action").reshape(*batch, -1).to(torch.float32)))
+        out = padded.copy()
+        out.set(self.in_key, running_summaries(signals, padded.get("step_count").reshape(batch), window=self.window,
+                                               budget=self.budget))
+        return out
+
+    def fit(self, train: TensorDictBase, context: FitContext) -> Scorer:
+        """Fits on the summaries standardised by the training episodes' own mean and std per feature
+        (a logistic model's gradient steps need inputs of one scale); every scored split gets the
+        same standardisation."""
+        derived = self.derive(train)
+        steps = derived.get(self.in_key)[derived.get("mask")]
+        standardise = _Standardised(self, steps.mean(0), steps.std(0).clamp_min(1e-6))
+        inner = MethodSpec.fit(self, standardise(train), replace(context, val=standardise(context.val)))
+        return _DerivedScorer(inner, standardise)
+
+
+class _Standardised:
+    """A :class:`SummaryInputsSpec`'s derived input, standardised by fixed per-feature statistics."""
+
+    def __init__(self, spec: SummaryInputsSpec, mean: torch.Tensor, std: torch.Tensor) -> None:
+        self.spec, self.mean, self.std = spec, mean, std
+
+    def __call__(self, padded: TensorDictBase) -> TensorDictBase:
+        out = self.spec.derive(padded)
+        out.set(self.spec.in_key, (out.get(self.spec.in_key) - self.mean) / self.std)
+        return out
 
 
 # a GRU job costs about three MLP jobs, an LSTM one and a half (SAFE-LSTM is narrower)
-_RELATIVE_COST = {"gru": 3.0, "lstm": 1.5, "mlp": 1.0}
+_RELATIVE_COST = {"gru": 3.0, "lstm": 1.5, "mlp": 1.0, "linear": 1.0}
 
 
 def _fit_constant(spec: MethodSpec, train: TensorDictBase, context: FitContext) -> Scorer:
@@ -824,6 +903,41 @@ def _disagreement(name: str, display: str, **kwargs) -> JoinedInputsSpec:
     )
 
 
+#: The step budget the elapsed-time input is a fraction of: MetaWorld's 500 steps (``max_path_length``),
+#: the suites' ``max_steps``. A value is a function of the remaining time under a step limit, so a
+#: predictor that reads the observations alone has to count the steps itself.
+STEP_BUDGET = 500
+#: The joined inputs of the elapsed-time methods: the disagreement methods' input plus ``step_count /
+#: STEP_BUDGET``; and the top-k token probabilities plus the same (a single policy, no members).
+DISAGREEMENT_TIME_INPUT_KEY = "token_probs_disagreement_time"
+TOKENS_TIME_INPUT_KEY = "token_probs_time"
+_TIME = "Learned predictors (black box, with the elapsed time)"
+
+
+def _elapsed_time(name: str, display: str, *, members: bool, **kwargs) -> JoinedInputsSpec:
+    sources = ("token_probs", "token_disagreement") if members else ("token_probs",)
+    return JoinedInputsSpec(
+        name=name, display=display, family="learned", group=_TIME,
+        in_key=DISAGREEMENT_TIME_INPUT_KEY if members else TOKENS_TIME_INPUT_KEY,
+        source_keys=sources + ("step_count",), source_scales=(1.0,) * len(sources) + (1.0 / STEP_BUDGET,),
+        predictor="gru", loss="tdqc", **kwargs,
+    )
+
+
+#: The summary methods' input (:class:`SummaryInputsSpec`).
+SUMMARY_INPUT_KEY = "token_summaries"
+_SUMMARY = "Learned predictors (black box, running summaries)"
+
+
+def _summary(name: str, display: str, *, members: bool, **kwargs) -> SummaryInputsSpec:
+    signals = ("token_disagreement",) if members else ()
+    return SummaryInputsSpec(
+        name=name, display=display, family="learned", group=_SUMMARY, in_key=SUMMARY_INPUT_KEY,
+        source_keys=signals + ("token_entropy", "chosen_token_probs", "action", "step_count"), predictor="linear",
+        loss="tdqc", budget=STEP_BUDGET, **kwargs,
+    )
+
+
 def _state(name: str, display: str, **kwargs) -> MethodSpec:
     # RNN-TDQC's network on the robot's observed state (proprioception, object and goal positions)
     # instead of the policy's tokens: what a monitor can read without any access to the policy
@@ -883,6 +997,26 @@ _ALL: tuple[MethodSpec, ...] = (
                   loss_function="bce"),
     _disagreement("RNN-TDQC-disagreement", "RNN-TDQC on tokens and members' disagreement (Ours)", estimator="td0",
                   loss_function="l2", twin="RNN-BCE-disagreement"),
+    # opt-in by name: the same pairs also reading the elapsed time (step_count / STEP_BUDGET), so that the
+    # value can depend on the time left before the step limit, as a value under a time limit does
+    _elapsed_time("RNN-BCE-time", "RNN-BCE on tokens and elapsed time", members=False, estimator="td1",
+                  loss_function="bce"),
+    _elapsed_time("RNN-TDQC-time", "RNN-TDQC on tokens and elapsed time (Ours)", members=False, estimator="td0",
+                  loss_function="l2", twin="RNN-BCE-time"),
+    _elapsed_time("RNN-BCE-disagreement-time", "RNN-BCE on tokens, disagreement and elapsed time", members=True,
+                  estimator="td1", loss_function="bce"),
+    _elapsed_time("RNN-TDQC-disagreement-time", "RNN-TDQC on tokens, disagreement and elapsed time (Ours)",
+                  members=True, estimator="td0", loss_function="l2", twin="RNN-BCE-disagreement-time"),
+    # opt-in by name: a per-step logistic model on running summaries of the same signals (how sure the
+    # policy is, how much it moves, how long it has run), which cannot learn which task it is on
+    _summary("Linear-BCE-summary", "Linear BCE on running summaries", members=False, estimator="td1",
+             loss_function="bce"),
+    _summary("Linear-TDQC-summary", "Linear TDQC on running summaries (Ours)", members=False, estimator="td0",
+             loss_function="l2", twin="Linear-BCE-summary"),
+    _summary("Linear-BCE-summary-disagreement", "Linear BCE on running summaries with disagreement", members=True,
+             estimator="td1", loss_function="bce"),
+    _summary("Linear-TDQC-summary-disagreement", "Linear TDQC on running summaries with disagreement (Ours)",
+             members=True, estimator="td0", loss_function="l2", twin="Linear-BCE-summary-disagreement"),
     # RNN-TDQC's own network (its job seed and hyperparameters), each task's level set by what is known
     # of it: the seen tasks' training rates, the task-rate reference's guess for the others
     _black("RNN-TDQC-anchored", "RNN-TDQC, level from the task-rate reference", _ABLATION, estimator="td0",
@@ -1026,9 +1160,10 @@ def build_predictor(spec: MethodSpec, input_shape: Sequence[int], model: Mapping
         ('token_probs', 'state_value')
     """
     shape = tuple(int(s) for s in input_shape)
-    if spec.predictor == "mlp":
-        return MLPSuccessPredictor(spec.in_key, shape, hidden_size=int(model["mlp_hidden"]), num_layers=2,
-                                   num_bins=spec.num_bins)
+    if spec.predictor in ("mlp", "linear"):
+        linear = spec.predictor == "linear"  # no hidden layer: its width is unused
+        return MLPSuccessPredictor(spec.in_key, shape, hidden_size=1 if linear else int(model["mlp_hidden"]),
+                                   num_layers=0 if linear else 2, num_bins=spec.num_bins)
     if spec.predictor == "lstm":
         hidden = int(model["safe_hidden"])
         return RecurrentSuccessPredictor(
