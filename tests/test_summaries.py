@@ -97,3 +97,40 @@ def test_the_summary_method_runs_through_the_protocol_and_its_network_is_linear(
     net = build_predictor(METHODS["Linear-TDQC-summary"], [22], {})
     assert [type(m).__name__ for m in net.modules() if isinstance(m, torch.nn.Linear)] == ["Linear"]
     assert sum(p.numel() for p in net.parameters()) == 22 + 1
+
+
+@pytest.mark.parametrize("name, sizes", [("Linear-TDQC-summary-disagreement", (4, 4, 4)), ("Linear-TDQC-summary", (4, 4))])
+def test_running_summaries_online_in_a_metaworld_rollout_equal_the_offline_derivation(name, sizes):
+    """RunningSummaries as the monitor's ``signals`` after a K=2 ensemble policy: step by step in a TorchRL
+    rollout (its state carried by the monitor's primer, reset at the second episode's start) it writes the
+    summaries the method derives from the recorded episodes, and the predictor's failure scores agree."""
+    from tensordict.nn import TensorDictSequential
+
+    from envs.factory import make_env
+    from envs.policy import TokenPolicy
+    from torchrl_tdqc.conformal import EarlyStoppingMonitor
+    from torchrl_tdqc.modules import MLPSuccessPredictor
+
+    torch.manual_seed(0)
+    policy = TokenPolicy(num_tasks=10, hidden_sizes=[16], ensemble_size=2)
+    spec = METHODS[name]
+    online = spec.online_inputs(sizes, action_size=4)
+    net = MLPSuccessPredictor(spec.in_key, online.num_features * 2 + 2, num_layers=0).eval()
+    monitor = EarlyStoppingMonitor(predictor=net, band=torch.full((30,), 0.5), signals=online)
+    env = make_env("reach-v3", 3, max_steps=12).append_transform(monitor.make_tensordict_primer())
+    with torch.no_grad():
+        data = env.rollout(20, TensorDictSequential(policy, monitor), break_when_any_done=False)
+    starts = torch.nonzero(data["is_init"].reshape(-1)).reshape(-1).tolist()
+    assert starts == [0, 12]  # the step limit restarts the episode: the summaries must restart with it
+    for begin, end in ((0, 12), (12, 20)):
+        episode = data[begin:end].unsqueeze(0)
+        recorded = episode.select(*spec.source_keys[:-1]).clone()
+        recorded.set("step_count", episode.get("step_count").reshape(1, -1))
+        offline = spec.derive(recorded)[spec.in_key][0]
+        torch.testing.assert_close(data[spec.in_key][begin:end], offline, atol=1e-6, rtol=0)
+        with torch.no_grad():
+            score = 1 - net(TensorDict({spec.in_key: offline}, [end - begin]))["state_value"]
+        torch.testing.assert_close(data["failure_score"][begin:end], score, atol=1e-6, rtol=0)
+    with pytest.raises(KeyError, match=r"lacks \[\('running_summaries', 'sum'\), \('running_summaries', 'recent'\)"):
+        online(TensorDict({**{k: torch.zeros(4) for k in online.signal_keys}, "action": torch.zeros(4),
+                           "step_count": torch.tensor([3]), "is_init": torch.tensor([False])}, []))

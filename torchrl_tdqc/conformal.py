@@ -693,7 +693,8 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
 
     def make_tensordict_primer(self):
         """The predictor's primer (its own ``make_tensordict_primer()``, else those of its
-        submodules via ``torchrl.modules.utils.get_primers_from_module``), or ``None``.
+        submodules via ``torchrl.modules.utils.get_primers_from_module``) and the ``signals``' own
+        (a stateful signal's, e.g. :class:`~torchrl_tdqc.modules.RunningSummaries`), or ``None``.
 
         Use this rather than ``get_primers_from_module(monitor)``, which would also find the
         predictor's submodules and add their primers twice.
@@ -704,6 +705,12 @@ class EarlyStoppingMonitor(KeyedModuleMixin, TensorDictModuleBase):
             from torchrl.modules.utils import get_primers_from_module
 
             primer = get_primers_from_module(self.predictor, warn=False)
+        # signals that carry a state between steps (RunningSummaries) need their entries primed too
+        signals_primer = getattr(self.signals, "make_tensordict_primer", None)
+        if signals_primer is not None:
+            from torchrl.envs import Compose
+
+            primer = signals_primer() if primer is None else Compose(primer, signals_primer())
         if not self.running_max:
             return primer
         from torchrl.data import Unbounded

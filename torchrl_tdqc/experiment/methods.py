@@ -57,6 +57,8 @@ from torchrl_tdqc.modules import (
     JoinedInputs,
     MLPSuccessPredictor,
     RecurrentSuccessPredictor,
+    RunningSummaries,
+    action_statistics,
     join_signals,
     running_summaries,
     start_head_at,
@@ -612,14 +614,6 @@ class JoinedInputsSpec(DerivedInputSpec):
         return JoinedInputs(self.source_keys, event_dims, self.in_key, scales=self.source_scales)
 
 
-#: The per-step action statistics a summary method reads from ``"action"``: its mean absolute value and
-#: its mean absolute change from the step before (0 at step 0).
-def _action_statistics(action: torch.Tensor) -> torch.Tensor:
-    change = torch.zeros_like(action)
-    change[:, 1:] = (action[:, 1:] - action[:, :-1]).abs()
-    return torch.stack([action.abs().mean(-1), change.mean(-1)], dim=-1)
-
-
 @dataclass(frozen=True)
 class SummaryInputsSpec(DerivedInputSpec):
     """A learned method whose network reads running summaries of the policy's per-step signals
@@ -627,7 +621,9 @@ class SummaryInputsSpec(DerivedInputSpec):
     ``window`` steps, and the elapsed time), derived when the episodes are loaded.
 
     :attr:`source_keys` are per-step signals (each flattened per step) plus ``"action"`` (its mean
-    absolute value and change) and ``"step_count"``.
+    absolute value and change, :func:`~torchrl_tdqc.modules.action_statistics`) and ``"step_count"``.
+    Online, :class:`~torchrl_tdqc.modules.RunningSummaries` (:meth:`online_inputs`) writes the same
+    summaries step by step; the standardisation is the trained network's, fitted on the training steps.
     """
 
     source_keys: tuple[str, ...] = ()  # a field here: it shadows DerivedInputSpec's property
@@ -649,11 +645,21 @@ class SummaryInputsSpec(DerivedInputSpec):
         batch = padded.batch_size
         signals = [padded.get(k).reshape(*batch, -1) for k in self.source_keys if k not in ("action", "step_count")]
         if "action" in self.source_keys:
-            signals.append(_action_statistics(padded.get("action").reshape(*batch, -1).to(torch.float32)))
+            signals.append(action_statistics(padded.get("action").reshape(*batch, -1)))
         out = padded.copy()
         out.set(self.in_key, running_summaries(signals, padded.get("step_count").reshape(batch), window=self.window,
                                                budget=self.budget))
         return out
+
+    def online_inputs(self, sizes: Sequence[int], action_size: int | None = None) -> RunningSummaries:
+        """The module that writes :attr:`in_key` at each step after the policy (``sizes``: each per-step
+        signal's number of values, in :attr:`source_keys` order; ``action_size``: the action's, when
+        ``"action"`` is a source). Its state needs the env's primer:
+        ``EarlyStoppingMonitor(signals=...)`` includes it in its own ``make_tensordict_primer()``."""
+        signals = [k for k in self.source_keys if k not in ("action", "step_count")]
+        action = "action" in self.source_keys
+        return RunningSummaries(signals, sizes, self.in_key, action_key="action" if action else None,
+                                action_size=action_size if action else None, window=self.window, budget=self.budget)
 
     def fit(self, train: TensorDictBase, context: FitContext) -> Scorer:
         """Fits on the summaries standardised by the training episodes' own mean and std per feature

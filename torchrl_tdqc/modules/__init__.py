@@ -10,7 +10,7 @@ from torchrl_tdqc.modules.level import TaskLevelShift
 from torchrl_tdqc.modules.mlp import MLPSuccessPredictor
 from torchrl_tdqc.modules.q_guide import RecurrentQGuide
 from torchrl_tdqc.modules.recurrent import RecurrentSuccessPredictor
-from torchrl_tdqc.modules.summaries import running_summaries
+from torchrl_tdqc.modules.summaries import RunningSummaries, action_statistics, running_summaries
 from torchrl_tdqc.modules.static import STATIC_SCORES, StaticSuccessScorer, static_uncertainty
 from torchrl_tdqc.modules.vla import TokenSignals, VLATokenSignals, check_token_vla, token_signals
 
@@ -20,12 +20,14 @@ __all__ = [
     "MLPSuccessPredictor",
     "RecurrentQGuide",
     "RecurrentSuccessPredictor",
+    "RunningSummaries",
     "STATIC_SCORES",
     "StaticSuccessScorer",
     "TaskLevelShift",
     "TokenSignals",
     "VLATokenSignals",
     "ValueHead",
+    "action_statistics",
     "check_token_vla",
     "join_signals",
     "running_summaries",

@@ -5,8 +5,31 @@ import math
 from typing import Sequence
 
 import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 
-__all__ = ["running_summaries"]
+__all__ = ["RunningSummaries", "action_statistics", "running_summaries"]
+
+
+def action_statistics(action: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
+    """``[..., 2]``: the action's mean absolute value and its mean absolute change from ``previous``.
+
+    ``action`` is ``[B, T, A]`` episodes (the change from the step before, 0 at step 0) or, with
+    ``previous`` (the action of the step before, the same action at an episode's first step),
+    one step ``[*batch, A]``.
+
+    Examples:
+        >>> action_statistics(torch.tensor([[[1.0, -1.0], [0.0, 1.0]]]))[0].tolist()
+        [[1.0, 0.0], [0.5, 1.5]]
+    """
+    action = action.to(torch.float32)
+    if previous is None:
+        change = torch.zeros_like(action)
+        change[:, 1:] = (action[:, 1:] - action[:, :-1]).abs()
+    else:
+        change = (action - previous.to(torch.float32)).abs()
+    return torch.stack([action.abs().mean(-1), change.mean(-1)], dim=-1)
 
 
 def running_summaries(
@@ -40,8 +63,8 @@ def running_summaries(
     Examples:
         >>> x = torch.tensor([[[1.0], [3.0], [5.0], [7.0]]])
         >>> out = running_summaries([x], torch.arange(4)[None], window=2, budget=3)
-        >>> out[0, :, 0].tolist(), out[0, :, 1].tolist(), out[0, :, 3].tolist()
-        ([1.0, 2.0, 3.0, 4.0], [1.0, 2.0, 4.0, 6.0], [0.0, 0.3333333432674408, 0.6666666865348389, 1.0])
+        >>> out[0, :, 0].tolist(), out[0, :, 1].tolist(), [round(t, 4) for t in out[0, :, 3].tolist()]
+        ([1.0, 2.0, 3.0, 4.0], [1.0, 2.0, 4.0, 6.0], [0.0, 0.3333, 0.6667, 1.0])
     """
     if not signals:
         raise ValueError("running_summaries: no signals; expected at least one [B, T, F] tensor")
@@ -65,3 +88,126 @@ def running_summaries(
     t = step_count.to(torch.float64).unsqueeze(-1)
     time = torch.cat([torch.log1p(t) / math.log1p(budget), t / budget], dim=-1)
     return torch.cat([running, trailing, time], dim=-1).to(torch.float32)
+
+
+class RunningSummaries(TensorDictModuleBase):
+    """Writes :func:`running_summaries` of the policy's signals one step at a time, as a monitor reads them.
+
+    The online twin of a summary method's input (``torchrl_tdqc.experiment.methods.SummaryInputsSpec``):
+    at each step it adds the step's signals (each flattened, then the :func:`action_statistics` of
+    ``action_key`` if given) to a running sum and a buffer of the last ``window`` steps, carried
+    between steps as ``("next", state)`` entries, so it goes after the policy (e.g. as
+    ``EarlyStoppingMonitor(signals=...)``) in an env with ``InitTracker``, ``StepCounter`` and
+    :meth:`make_tensordict_primer` (the monitor's own primer includes it).
+
+    Args:
+        in_keys: the per-step signals, in the order the predictor was trained on.
+        sizes: each signal's number of values per step (``"token_entropy"`` ``[D]``: ``D``).
+        out_key: the summaries' key, ``[*batch, 2 * F + 2]``.
+
+    Keyword Args:
+        action_key: the action whose statistics follow the signals (``None``: none).
+        action_size: its number of values per step (needed with ``action_key``).
+        window: the trailing mean's length in steps.
+        budget: the step budget the elapsed time is a fraction of.
+        step_count_key, is_init_key: the env's ``StepCounter`` and ``InitTracker`` entries.
+        state_key: the prefix of the carried state's entries.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> summaries = RunningSummaries(["x"], [1], "s", window=2, budget=3)
+        >>> td = TensorDict({"x": torch.tensor([1.0]), "step_count": torch.tensor([0]),
+        ...                  "is_init": torch.tensor([True])}, [])
+        >>> summaries(td)["s"].tolist()
+        [1.0, 1.0, 0.0, 0.0]
+    """
+
+    def __init__(
+        self,
+        in_keys: Sequence[NestedKey],
+        sizes: Sequence[int],
+        out_key: NestedKey,
+        *,
+        action_key: NestedKey | None = None,
+        action_size: int | None = None,
+        window: int = 10,
+        budget: int = 500,
+        step_count_key: NestedKey = "step_count",
+        is_init_key: NestedKey = "is_init",
+        state_key: str = "running_summaries",
+    ) -> None:
+        super().__init__()
+        if not in_keys or len(in_keys) != len(sizes) or any(
+            isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in sizes
+        ):
+            raise ValueError(f"RunningSummaries: in_keys={list(in_keys)}, sizes={list(sizes)}; expected at least one "
+                             "signal and one size >= 1 per signal")
+        if (action_key is None) != (action_size is None):
+            raise ValueError(f"RunningSummaries: action_key={action_key!r}, action_size={action_size!r}; give both "
+                             "or neither")
+        running_summaries([torch.zeros(1, 1, 1)], torch.zeros(1, 1), window=window, budget=budget)  # checks both
+        self.signal_keys, self.sizes = list(in_keys), [int(n) for n in sizes]
+        self.action_key, self.action_size = action_key, action_size
+        self.window, self.budget = int(window), int(budget)
+        self.step_count_key, self.is_init_key = step_count_key, is_init_key
+        self.num_features = sum(self.sizes) + (2 if action_key is not None else 0)
+        self.state_keys = {name: (state_key, name) for name in ("sum", "recent", "previous_action")}
+        if action_key is None:
+            del self.state_keys["previous_action"]
+        state = list(self.state_keys.values())
+        self.in_keys = self.signal_keys + ([action_key] if action_key is not None else []) + [
+            step_count_key, is_init_key] + state
+        self.out_keys = [out_key] + [("next", *key) for key in state]
+
+    def make_tensordict_primer(self):
+        """The env transform that creates the carried state's entries (zeros) at reset."""
+        from torchrl.data import Composite, Unbounded
+        from torchrl.envs import TensorDictPrimer
+
+        specs = {self.state_keys["sum"]: Unbounded(shape=(self.num_features,), dtype=torch.float64),
+                 self.state_keys["recent"]: Unbounded(shape=(self.window, self.num_features), dtype=torch.float64)}
+        if self.action_key is not None:
+            specs[self.state_keys["previous_action"]] = Unbounded(shape=(self.action_size,))
+        return TensorDictPrimer(Composite(specs), expand_specs=True)
+
+    def _state(self, tensordict: TensorDictBase, name: str, default: torch.Tensor) -> torch.Tensor:
+        value = tensordict.get(self.state_keys[name], None)
+        return default if value is None else value
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = set(self.state_keys.values())
+        missing = [key for key in self.in_keys if key not in state and tensordict.get(key, None) is None]
+        if not missing:
+            step = tensordict.get(self.step_count_key)
+            batch = step.shape[:-1] if step.shape[-1:] == (1,) else step.shape
+            is_init = tensordict.get(self.is_init_key).reshape(*batch, 1)
+            # an episode's first step needs no state; a later one without it would restart the sums
+            if not bool(is_init.all()):
+                missing = [key for key in self.state_keys.values() if tensordict.get(key, None) is None]
+        if missing:
+            raise KeyError(f"RunningSummaries: the tensordict lacks {missing} (put it after the policy, in an env with "
+                           "InitTracker, StepCounter and this module's make_tensordict_primer())")
+        parts = [tensordict.get(k).reshape(*batch, -1).to(torch.float32) for k in self.signal_keys]
+        if self.action_key is not None:
+            action = tensordict.get(self.action_key).reshape(*batch, -1)
+            previous = self._state(tensordict, "previous_action", action)
+            previous = torch.where(is_init, action, previous.to(action.dtype))
+            parts.append(action_statistics(action, previous))
+        per_step = torch.cat(parts, dim=-1).to(torch.float64)
+        if per_step.shape[-1] != self.num_features:
+            raise ValueError(f"RunningSummaries: the signals give {per_step.shape[-1]} values a step, the sizes "
+                             f"{self.sizes} (and the action's 2) {self.num_features}")
+        fresh = is_init.unsqueeze(-1)
+        zeros = per_step.new_zeros(*batch, self.window, self.num_features)
+        total = torch.where(is_init, 0.0, self._state(tensordict, "sum", zeros[..., 0, :])) + per_step
+        recent = torch.where(fresh, 0.0, self._state(tensordict, "recent", zeros))
+        recent = torch.cat([recent[..., 1:, :], per_step.unsqueeze(-2)], dim=-2)
+        t = step.reshape(*batch, 1).to(torch.float64)
+        summaries = torch.cat([total / (t + 1), recent.sum(-2) / (t + 1).clamp(max=self.window),
+                               torch.log1p(t) / math.log1p(self.budget), t / self.budget], dim=-1)
+        tensordict.set(self.out_keys[0], summaries.to(torch.float32))
+        tensordict.set(("next", *self.state_keys["sum"]), total)
+        tensordict.set(("next", *self.state_keys["recent"]), recent)
+        if self.action_key is not None:
+            tensordict.set(("next", *self.state_keys["previous_action"]), action.to(torch.float32))
+        return tensordict
