@@ -521,6 +521,14 @@ class MethodSpec(Method):
         return scorer
 
 
+def _check_sources(padded: TensorDictBase, source_keys: Sequence[str], out_key: str, where: str) -> None:
+    """A ``KeyError`` naming the ``source_keys`` the episodes lack (and the keys they have)."""
+    missing = [key for key in source_keys if key not in padded.keys()]
+    if missing:
+        raise KeyError(f"{where}: the episodes lack {missing} (needed for {out_key!r}); they have "
+                       f"{sorted(map(str, padded.keys()))}")
+
+
 def join_inputs(padded: TensorDictBase, source_keys: Sequence[str], out_key: str,
                 scales: Sequence[float] | None = None) -> TensorDictBase:
     """A shallow copy of ``[B, T]`` episodes with ``out_key`` ``[B, T, F]``: each of ``source_keys``
@@ -536,10 +544,7 @@ def join_inputs(padded: TensorDictBase, source_keys: Sequence[str], out_key: str
     Raises:
         KeyError: a source key the episodes lack (named, with the keys they have).
     """
-    missing = [key for key in source_keys if key not in padded.keys()]
-    if missing:
-        raise KeyError(f"join_inputs: the episodes lack {missing} (needed for {out_key!r}); they have "
-                       f"{sorted(map(str, padded.keys()))}")
+    _check_sources(padded, source_keys, out_key, "join_inputs")
     parts = [padded.get(key) for key in source_keys]
     out = padded.copy()
     out.set(out_key, join_signals(parts, [part.dim() - 2 for part in parts], scales))
@@ -632,18 +637,19 @@ class SummaryInputsSpec(DerivedInputSpec):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        signals = [k for k in self.source_keys if k not in ("action", "step_count")]
-        if not signals or "step_count" not in self.source_keys or self.in_key in self.source_keys:
+        if not self.signal_sources or "step_count" not in self.source_keys or self.in_key in self.source_keys:
             raise ValueError(f"SummaryInputsSpec {self.name!r}: source_keys={self.source_keys!r}; expected per-step "
                              f"signals, 'step_count' and optionally 'action', none of them the in_key {self.in_key!r}")
 
+    @property
+    def signal_sources(self) -> tuple[str, ...]:
+        """The :attr:`source_keys` summarised as they are (all but ``"action"`` and ``"step_count"``)."""
+        return tuple(k for k in self.source_keys if k not in ("action", "step_count"))
+
     def derive(self, padded: TensorDictBase) -> TensorDictBase:
-        missing = [key for key in self.source_keys if key not in padded.keys()]
-        if missing:
-            raise KeyError(f"{self.name}: the episodes lack {missing} (needed for {self.in_key!r}); they have "
-                           f"{sorted(map(str, padded.keys()))}")
+        _check_sources(padded, self.source_keys, self.in_key, self.name)
         batch = padded.batch_size
-        signals = [padded.get(k).reshape(*batch, -1) for k in self.source_keys if k not in ("action", "step_count")]
+        signals = [padded.get(k).reshape(*batch, -1) for k in self.signal_sources]
         if "action" in self.source_keys:
             signals.append(action_statistics(padded.get("action").reshape(*batch, -1)))
         out = padded.copy()
@@ -656,9 +662,8 @@ class SummaryInputsSpec(DerivedInputSpec):
         signal's number of values, in :attr:`source_keys` order; ``action_size``: the action's, when
         ``"action"`` is a source). Its state needs the env's primer:
         ``EarlyStoppingMonitor(signals=...)`` includes it in its own ``make_tensordict_primer()``."""
-        signals = [k for k in self.source_keys if k not in ("action", "step_count")]
         action = "action" in self.source_keys
-        return RunningSummaries(signals, sizes, self.in_key, action_key="action" if action else None,
+        return RunningSummaries(self.signal_sources, sizes, self.in_key, action_key="action" if action else None,
                                 action_size=action_size if action else None, window=self.window, budget=self.budget)
 
     def fit(self, train: TensorDictBase, context: FitContext) -> Scorer:
@@ -668,7 +673,7 @@ class SummaryInputsSpec(DerivedInputSpec):
         derived = self.derive(train)
         steps = derived.get(self.in_key)[derived.get("mask")]
         standardise = _Standardised(self, steps.mean(0), steps.std(0).clamp_min(1e-6))
-        inner = MethodSpec.fit(self, standardise(train), replace(context, val=standardise(context.val)))
+        inner = MethodSpec.fit(self, standardise.scale(derived), replace(context, val=standardise(context.val)))
         return _DerivedScorer(inner, standardise)
 
 
@@ -679,9 +684,12 @@ class _Standardised:
         self.spec, self.mean, self.std = spec, mean, std
 
     def __call__(self, padded: TensorDictBase) -> TensorDictBase:
-        out = self.spec.derive(padded)
-        out.set(self.spec.in_key, (out.get(self.spec.in_key) - self.mean) / self.std)
-        return out
+        return self.scale(self.spec.derive(padded))
+
+    def scale(self, derived: TensorDictBase) -> TensorDictBase:
+        """``derived`` (episodes with the spec's input already derived) with that input standardised, in place."""
+        derived.set(self.spec.in_key, (derived.get(self.spec.in_key) - self.mean) / self.std)
+        return derived
 
 
 # a GRU job costs about three MLP jobs, an LSTM one and a half (SAFE-LSTM is narrower)

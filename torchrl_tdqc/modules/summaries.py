@@ -32,6 +32,18 @@ def action_statistics(action: torch.Tensor, previous: torch.Tensor | None = None
     return torch.stack([action.abs().mean(-1), change.mean(-1)], dim=-1)
 
 
+def _check_window_and_budget(window: int, budget: int, where: str) -> None:
+    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
+        raise ValueError(f"{where}: window={window!r}; expected an int >= 1")
+    if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
+        raise ValueError(f"{where}: budget={budget!r}; expected an int >= 1")
+
+
+def _time_features(t: torch.Tensor, budget: int) -> torch.Tensor:
+    """``[..., 2]`` from float64 steps ``t`` ``[..., 1]``: ``log(1 + t) / log(1 + budget)`` and ``t / budget``."""
+    return torch.cat([torch.log1p(t) / math.log1p(budget), t / budget], dim=-1)
+
+
 def running_summaries(
     signals: Sequence[torch.Tensor],
     step_count: torch.Tensor,
@@ -68,10 +80,7 @@ def running_summaries(
     """
     if not signals:
         raise ValueError("running_summaries: no signals; expected at least one [B, T, F] tensor")
-    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
-        raise ValueError(f"running_summaries: window={window!r}; expected an int >= 1")
-    if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
-        raise ValueError(f"running_summaries: budget={budget!r}; expected an int >= 1")
+    _check_window_and_budget(window, budget, "running_summaries")
     shapes = {tuple(x.shape[:2]) for x in signals} | {tuple(step_count.shape)}
     if len(shapes) != 1 or step_count.dim() != 2 or any(x.dim() != 3 for x in signals):
         raise ValueError(f"running_summaries: signals {[tuple(x.shape) for x in signals]} and step_count "
@@ -85,8 +94,7 @@ def running_summaries(
     if per_step.shape[1] > window:
         lagged[:, window:] = total[:, :-window]
     trailing = (total - lagged) / steps.clamp(max=window)
-    t = step_count.to(torch.float64).unsqueeze(-1)
-    time = torch.cat([torch.log1p(t) / math.log1p(budget), t / budget], dim=-1)
+    time = _time_features(step_count.to(torch.float64).unsqueeze(-1), budget)
     return torch.cat([running, trailing, time], dim=-1).to(torch.float32)
 
 
@@ -145,7 +153,7 @@ class RunningSummaries(TensorDictModuleBase):
         if (action_key is None) != (action_size is None):
             raise ValueError(f"RunningSummaries: action_key={action_key!r}, action_size={action_size!r}; give both "
                              "or neither")
-        running_summaries([torch.zeros(1, 1, 1)], torch.zeros(1, 1), window=window, budget=budget)  # checks both
+        _check_window_and_budget(window, budget, "RunningSummaries")
         self.signal_keys, self.sizes = list(in_keys), [int(n) for n in sizes]
         self.action_key, self.action_size = action_key, action_size
         self.window, self.budget = int(window), int(budget)
@@ -155,8 +163,10 @@ class RunningSummaries(TensorDictModuleBase):
         if action_key is None:
             del self.state_keys["previous_action"]
         state = list(self.state_keys.values())
-        self.in_keys = self.signal_keys + ([action_key] if action_key is not None else []) + [
-            step_count_key, is_init_key] + state
+        # every step needs these; the state only past an episode's first step
+        self._step_keys = self.signal_keys + ([action_key] if action_key is not None else []) + [
+            step_count_key, is_init_key]
+        self.in_keys = self._step_keys + state
         self.out_keys = [out_key] + [("next", *key) for key in state]
 
     def make_tensordict_primer(self):
@@ -170,13 +180,14 @@ class RunningSummaries(TensorDictModuleBase):
             specs[self.state_keys["previous_action"]] = Unbounded(shape=(self.action_size,))
         return TensorDictPrimer(Composite(specs), expand_specs=True)
 
-    def _state(self, tensordict: TensorDictBase, name: str, default: torch.Tensor) -> torch.Tensor:
+    def _state(self, tensordict: TensorDictBase, name: str, like: torch.Tensor) -> torch.Tensor:
+        """The carried entry ``name``, or zeros of ``like``'s shape and dtype at an episode's first step
+        (the only step it may be missing)."""
         value = tensordict.get(self.state_keys[name], None)
-        return default if value is None else value
+        return torch.zeros_like(like) if value is None else value
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        state = set(self.state_keys.values())
-        missing = [key for key in self.in_keys if key not in state and tensordict.get(key, None) is None]
+        missing = [key for key in self._step_keys if tensordict.get(key, None) is None]
         if not missing:
             step = tensordict.get(self.step_count_key)
             batch = step.shape[:-1] if step.shape[-1:] == (1,) else step.shape
@@ -190,21 +201,20 @@ class RunningSummaries(TensorDictModuleBase):
         parts = [tensordict.get(k).reshape(*batch, -1).to(torch.float32) for k in self.signal_keys]
         if self.action_key is not None:
             action = tensordict.get(self.action_key).reshape(*batch, -1)
-            previous = self._state(tensordict, "previous_action", action)
-            previous = torch.where(is_init, action, previous.to(action.dtype))
+            previous = self._state(tensordict, "previous_action", action).to(action.dtype)
+            previous = torch.where(is_init, action, previous)
             parts.append(action_statistics(action, previous))
         per_step = torch.cat(parts, dim=-1).to(torch.float64)
         if per_step.shape[-1] != self.num_features:
             raise ValueError(f"RunningSummaries: the signals give {per_step.shape[-1]} values a step, the sizes "
                              f"{self.sizes} (and the action's 2) {self.num_features}")
-        fresh = is_init.unsqueeze(-1)
-        zeros = per_step.new_zeros(*batch, self.window, self.num_features)
-        total = torch.where(is_init, 0.0, self._state(tensordict, "sum", zeros[..., 0, :])) + per_step
-        recent = torch.where(fresh, 0.0, self._state(tensordict, "recent", zeros))
+        buffer_shape = per_step.unsqueeze(-2).expand(*batch, self.window, self.num_features)
+        total = torch.where(is_init, 0.0, self._state(tensordict, "sum", per_step)) + per_step
+        recent = torch.where(is_init.unsqueeze(-1), 0.0, self._state(tensordict, "recent", buffer_shape))
         recent = torch.cat([recent[..., 1:, :], per_step.unsqueeze(-2)], dim=-2)
         t = step.reshape(*batch, 1).to(torch.float64)
         summaries = torch.cat([total / (t + 1), recent.sum(-2) / (t + 1).clamp(max=self.window),
-                               torch.log1p(t) / math.log1p(self.budget), t / self.budget], dim=-1)
+                               _time_features(t, self.budget)], dim=-1)
         tensordict.set(self.out_keys[0], summaries.to(torch.float32))
         tensordict.set(("next", *self.state_keys["sum"]), total)
         tensordict.set(("next", *self.state_keys["recent"]), recent)
